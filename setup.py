@@ -1,0 +1,60 @@
+"""Install the human_reach_prediction ROS 2 package (pip into a venv, or colcon)."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE_NAME = 'human_reach_prediction'
+
+setup(
+    name=PACKAGE_NAME,
+    version='0.1.0',
+    packages=find_packages(include=[
+        'hybrid_predictor', 'hybrid_predictor.*',
+        'ioc_worker', 'ioc_worker.*',
+        'msg_adapters', 'msg_adapters.*',
+        'reach_tools', 'reach_tools.*',
+    ]),
+    data_files=[
+        ('share/ament_index/resource_index/packages', [f'resource/{PACKAGE_NAME}']),
+        (f'share/{PACKAGE_NAME}', ['package.xml']),
+        (f'share/{PACKAGE_NAME}/config', glob('config/*.yaml')),
+        (f'share/{PACKAGE_NAME}/bags', glob('bags/*.md') + glob('bags/LICENSE*')),
+    ],
+    python_requires='>=3.11',
+    # Versions are pinned in constraints.txt (pip install -c constraints.txt).
+    install_requires=[
+        'ros-jazzy-rclpy[fastrtps]',
+        'ros-jazzy-common-interfaces',
+        'casadi',
+        'numpy',
+        'scipy',
+        'rerun-sdk',
+        'rosbags',
+    ],
+    extras_require={
+        'test': [
+            'pytest',
+            'flake8',
+            'flake8-docstrings',
+            'flake8-import-order',
+            'flake8-quotes',
+            'pin',
+            'mcap',
+            'mcap-ros2-support',
+        ],
+    },
+    zip_safe=True,
+    maintainer='human_reach_prediction maintainers',
+    maintainer_email='maintainers@human-reach-prediction.invalid',
+    description='Online human reaching-motion prediction: inverse optimal control of a '
+                '3-DoF arm model plus probabilistic movement primitives, for ROS 2 Jazzy.',
+    license='Apache-2.0',
+    tests_require=['pytest'],
+    entry_points={
+        'console_scripts': [
+            'reach_make_bag = reach_tools.make_bag:main',
+            'reach_arm_report = reach_tools.arm_report:main',
+        ],
+    },
+)
