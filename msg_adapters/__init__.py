@@ -1,0 +1,1 @@
+"""The only code that knows both ROS messages and numpy arrays."""
