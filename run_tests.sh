@@ -6,6 +6,6 @@ cd "$(dirname "$0")"
 source scripts/ensure_venv.sh
 # Isolate ROS traffic of this test session: own domain id, loopback only.
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
-export ROS_DOMAIN_ID=${ROS_DOMAIN_ID:-$(( (RANDOM % 100) + 101 ))}
+export ROS_DOMAIN_ID=${ROS_DOMAIN_ID:-$(( (RANDOM % 90) + 10 ))}
 # pytest exits 5 when it collected no tests; that is a failure here too.
 exec python -m pytest "$@"
