@@ -20,6 +20,8 @@ setup(
         (f'share/{PACKAGE_NAME}', ['package.xml']),
         (f'share/{PACKAGE_NAME}/config', glob('config/*.yaml')),
         (f'share/{PACKAGE_NAME}/bags', glob('bags/*.md') + glob('bags/LICENSE*')),
+        (f'share/{PACKAGE_NAME}/bags/ue_adl_adl003_adl008',
+         glob('bags/ue_adl_adl003_adl008/*')),
     ],
     python_requires='>=3.11',
     # Versions are pinned in constraints.txt (pip install -c constraints.txt).

@@ -146,7 +146,7 @@ def summarize_observed_arm(
 
 def format_summary_table(summaries: Iterable[ObservedArmSummary]) -> str:
     """Render summaries as a fixed-width text table (one row per person and arm)."""
-    header = (f'{"arm":<12} {"moves":>5} {"samples":>7}  '
+    header = (f'{"arm":<14} {"moves":>5} {"samples":>7}  '
               f'{"q1 range deg":>14} {"q2 range deg":>14} {"q3 range deg":>14}  '
               f'{"in limits %":>11}  {"resid mm p50/p95":>16}  {"plane deg p50":>13}  '
               f'{"upper arm m":>11} {"forearm m":>15}')
@@ -156,7 +156,7 @@ def format_summary_table(summaries: Iterable[ObservedArmSummary]) -> str:
         ranges = [f'{lo:6.1f}..{hi:6.1f}' for lo, hi in zip(s.q_min_deg, s.q_max_deg)]
         inside = 100.0 * min(s.fraction_within_limits)
         lines.append(
-            f'{s.label:<12} {s.n_movements:>5} {s.n_samples:>7}  '
+            f'{s.label:<14} {s.n_movements:>5} {s.n_samples:>7}  '
             f'{ranges[0]:>14} {ranges[1]:>14} {ranges[2]:>14}  {inside:>11.1f}  '
             f'{s.residual_mm_median:>7.1f}/{s.residual_mm_p95:<8.1f}  '
             f'{s.out_of_plane_deg_median:>13.1f}  {s.upper_arm_m_mean:>11.4f} '

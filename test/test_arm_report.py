@@ -53,3 +53,25 @@ def test_report_on_dataset_subset_writes_json(tmp_path, root, capsys, monkeypatc
 def test_report_missing_bag_is_a_clear_error(tmp_path, capsys):
     assert arm_report.main([str(tmp_path / 'nope')]) == 1
     assert 'error' in capsys.readouterr().err
+
+
+def test_report_on_bundled_bag_equals_report_on_its_csv_trials(tmp_path, root):
+    """The bag path (rosbags -> stamps matched -> movements) gives the CSV's figures."""
+    out = tmp_path / 'bag.json'
+    assert arm_report.main(['--json', str(out)]) == 0
+    from_bag = {arm['label']: arm for arm in json.loads(out.read_text())['arms']}
+    assert sorted(from_bag) == ['/adl003/left', '/adl003/right', '/adl008/left',
+                                '/adl008/right']
+    for subject in ('ADL003', 'ADL008'):
+        info = load_subjects(root)[subject]
+        params = arm_params_from_anthropometry(
+            info.height_m, info.mass_kg, info.gender)
+        trials = load_person(subject, root)
+        for side, name in (('R', 'right'), ('L', 'left')):
+            movements = [(t.shoulder_m, t.elbow_m, t.wrist_m) for t in trials
+                         if t.side == side]
+            expected = summarize_observed_arm(movements, side, params, name).to_dict()
+            got = from_bag[f'/{subject.lower()}/{name}']
+            for key in ('n_movements', 'n_samples', 'q_min_deg', 'q_max_deg',
+                        'residual_mm_median', 'upper_arm_m_mean', 'forearm_m_mean'):
+                assert got[key] == expected[key], key
