@@ -34,8 +34,15 @@ DEFAULT_BAG_NAME = 'ue_adl_adl003_adl008'
 def default_bag_path() -> Path:
     """Return the bundled real bag: in the source tree, else in the installed share dir."""
     candidates = [Path(__file__).resolve().parents[1] / 'bags' / DEFAULT_BAG_NAME]
-    share = Path(sys.prefix) / 'share' / 'human_reach_prediction' / 'bags' / DEFAULT_BAG_NAME
-    candidates.append(share)
+    try:
+        # A colcon install: the share directory is found through the ament index.
+        from ament_index_python.packages import get_package_share_directory
+        share = Path(get_package_share_directory('human_reach_prediction'))
+        candidates.append(share / 'bags' / DEFAULT_BAG_NAME)
+    except (ImportError, LookupError, ValueError):
+        pass
+    candidates.append(Path(sys.prefix) / 'share' / 'human_reach_prediction' / 'bags'
+                      / DEFAULT_BAG_NAME)
     for candidate in candidates:
         if candidate.exists():
             return candidate
