@@ -577,8 +577,11 @@ def arm_dynamics(params: ArmParams) -> ArmDynamics:
                 acc += 0.5 * (dmass[j][k, i] + dmass[i][k, j] - dmass[j][i, k]) * qd[i]
             coriolis[k, j] = acc
 
-    torque = mass @ qdd + coriolis @ qd + gravity
-    accel = ca.solve(mass, tau - coriolis @ qd - gravity)
+    # Common-subexpression elimination halves the expression graphs (fewer operations
+    # per evaluation inside an OCP).
+    torque = ca.cse(mass @ qdd + coriolis @ qd + gravity)
+    accel = ca.cse(ca.solve(mass, tau - coriolis @ qd - gravity))
+    mass, coriolis, gravity = ca.cse(mass), ca.cse(coriolis), ca.cse(gravity)
     return ArmDynamics(
         params=params,
         mass_matrix=ca.Function('mass_matrix', [q], [mass], ['q'], ['M']),
