@@ -25,6 +25,12 @@
   <exec_depend>python3-casadi-pip</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
   <exec_depend>python3-rerun-sdk-pip</exec_depend>
+  <exec_depend>python3-dtaidistance-pip</exec_depend>
+  <exec_depend>python3-sklearn</exec_depend>
+  <exec_depend>python3-dask</exec_depend>
+  <exec_depend>python3-distributed</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>python3-movement-primitives-pip</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>ament_flake8</test_depend>
@@ -32,6 +38,8 @@
   <test_depend>python3-pinocchio</test_depend>
   <test_depend>python3-mcap-pip</test_depend>
   <test_depend>python3-mcap-ros2-support-pip</test_depend>
+  <test_depend>python3-colcon-core</test_depend>
+  <test_depend>python3-colcon-ros</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

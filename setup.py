@@ -33,8 +33,16 @@ setup(
         'scipy',
         'rerun-sdk',
         'rosbags',
+        'dtaidistance',
+        'scikit-learn',
+        'dask[distributed]',
     ],
     extras_require={
+        # The evaluate command: plots and the independent ProMP baseline.
+        'eval': [
+            'matplotlib',
+            'movement-primitives',
+        ],
         'test': [
             'pytest',
             'flake8',

@@ -26,12 +26,13 @@ fi
 
 stamp_file="$venv_dir/.hrp-install-stamp"
 stamp=$(cat "$repo_root/setup.py" "$repo_root/setup.cfg" "$repo_root/constraints.txt" \
+  "${BASH_SOURCE[0]}" \
   | sha256sum | cut -d' ' -f1)
 if [ ! -f "$stamp_file" ] || [ "$(cat "$stamp_file")" != "$stamp" ]; then
   echo 'installing human_reach_prediction and its pinned dependencies (first run takes a few minutes)' >&2
   log_file="$venv_dir/pip-install.log"
   if ! "$venv_dir/bin/python" -m pip install --disable-pip-version-check \
-      -c "$repo_root/constraints.txt" -e "$repo_root[test]" >"$log_file" 2>&1; then
+      -c "$repo_root/constraints.txt" -e "$repo_root[test,eval]" >"$log_file" 2>&1; then
     grep -v '^WARNING: Location' "$log_file" | tail -40 >&2
     echo "error: pip install failed; full log in $log_file" >&2
     exit 1
