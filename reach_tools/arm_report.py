@@ -33,17 +33,20 @@ DEFAULT_BAG_NAME = 'ue_adl_adl003_adl008'
 
 def default_bag_path() -> Path:
     """Return the bundled real bag: in the source tree, else in the installed share dir."""
-    candidates = [Path(__file__).resolve().parents[1] / 'bags' / DEFAULT_BAG_NAME]
+    in_source = Path(__file__).resolve().parents[1] / 'bags' / DEFAULT_BAG_NAME
+    if in_source.exists():
+        return in_source
+    candidates = [in_source]
     try:
         # A colcon install: the share directory is found through the ament index.
         from ament_index_python.packages import get_package_share_directory
         share = Path(get_package_share_directory('human_reach_prediction'))
         candidates.append(share / 'bags' / DEFAULT_BAG_NAME)
-    except (ImportError, LookupError, ValueError):
+    except (ImportError, LookupError, OSError, ValueError):
         pass
     candidates.append(Path(sys.prefix) / 'share' / 'human_reach_prediction' / 'bags'
                       / DEFAULT_BAG_NAME)
-    for candidate in candidates:
+    for candidate in candidates[1:]:
         if candidate.exists():
             return candidate
     msg = f'bundled bag {DEFAULT_BAG_NAME!r} not found; looked in ' + ', '.join(
