@@ -19,3 +19,15 @@ class BagNotFoundError(BagError, FileNotFoundError):
 
 class ArmModelError(ValueError):
     """Arm-model parameters or an observed arm posture are invalid."""
+
+
+class PersonModelError(ValueError):
+    """A GPR person model, its training data or its ``person_model/1`` JSON is invalid."""
+
+
+class GprFitError(RuntimeError):
+    """A GPR fit failed numerically (e.g. a kernel matrix not positive definite).
+
+    Not a ValueError: well-formed data can still give an ill-conditioned fit; the message
+    says which bound or data to change.
+    """
