@@ -66,6 +66,7 @@ from typing import Any, Mapping
 import warnings
 
 import numpy as np
+from sklearn.base import BaseEstimator
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import ConstantKernel, RBF, WhiteKernel
@@ -294,7 +295,7 @@ class _SimplexPredictionMixin:
         return log_ratio_to_weights(z)
 
 
-class WeightGpr(_SimplexPredictionMixin):
+class WeightGpr(_SimplexPredictionMixin, BaseEstimator):
     """Population GPR from postures to cost weights, alpha* = GPR(q_s, q_e) (eq. 9).
 
     Parameters
@@ -445,7 +446,7 @@ class WeightGpr(_SimplexPredictionMixin):
         }
 
 
-class PersonGpr(_SimplexPredictionMixin):
+class PersonGpr(_SimplexPredictionMixin, BaseEstimator):
     """A person's GPR: population mean plus a person GP on log-ratio residuals (Sec. 4.3.3).
 
     Parameters
@@ -805,6 +806,11 @@ class PersonModel:
         model = cls(person_id, 0, gpr, float(upper_arm_m), float(forearm_m), float(stamp))
         check_person_model_dict(model.to_dict())
         return model
+
+    @property
+    def population(self) -> WeightGpr:
+        """The fitted population model this person's model builds on."""
+        return self.gpr.population
 
     @property
     def inputs_rad(self) -> np.ndarray:

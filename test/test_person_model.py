@@ -6,6 +6,7 @@ import os
 
 import numpy as np
 import pytest
+from sklearn.base import clone
 
 from ioc_worker.errors import GprFitError, PersonModelError
 from ioc_worker.person_model import (
@@ -136,7 +137,8 @@ def test_population_interpolates_and_beats_the_constant_mean(population, train):
     x_test = postures(rng, 300)
     alpha_test = log_ratio_to_weights(true_log_ratio(x_test))
     gp_error = np.abs(population.predict(x_test) - alpha_test).mean()
-    constant = log_ratio_to_weights(population.mean_log_ratio_)
+    # The constant mean: the training data's mean log-ratio (its compositional centre).
+    constant = log_ratio_to_weights(weights_to_log_ratio(alpha).mean(axis=0))
     constant_error = np.abs(constant - alpha_test).mean()
     # Measured: 0.011 against 0.067 (30 training points in 6 dimensions).
     assert gp_error < 0.3 * constant_error, (gp_error, constant_error)
@@ -200,11 +202,13 @@ def test_person_shrinks_towards_the_population_then_follows_the_person(populatio
     assert 0.4 < one < 0.6, one
     assert 0.5 < two < 0.75, two
     assert one < two
-    # Elsewhere a result counts through the person-wide offset c0 only: 1/4 far from it.
+    # Elsewhere a result counts less: through the person-wide offset c0 (1/4 beyond the
+    # length scales) plus what the RBF part carries over (measured 0.46 on average, the
+    # fitted length scales being 1.6-5.4 half-ranges).
     one_far = offset_fraction(models[1], population, x_test).mean()
     assert 0.15 < one_far < one, one_far
     # Twenty results: the person's kernel is fitted by marginal likelihood and the model
-    # follows the person on held-out postures (measured ~1.0, within the 0.05 scatter).
+    # follows the person on held-out postures (measured 0.977-0.982; IOC scatter 0.05).
     twenty = offset_fraction(models[20], population, x_test)
     assert np.all(np.abs(twenty - 1.0) < 0.1), (twenty.min(), twenty.max())
     truth = log_ratio_to_weights(true_log_ratio(x_test) + PERSON_OFFSET)
@@ -378,3 +382,11 @@ def test_load_skips_and_reports_bad_files(tmp_path, person_history, valid_dict):
     assert 'unsupported schema version' in problems['old_schema.json']
     assert "expected person_id 'renamed'" in problems['renamed.json']
     assert load_person_models(tmp_path / 'missing') == ({}, {})
+
+
+def test_estimators_follow_scikit_learn_conventions(population, train):
+    fresh = clone(population)
+    assert fresh.get_params() == WeightGpr().get_params()
+    assert not hasattr(fresh, 'gp_')
+    assert fresh.fit(*train) is fresh
+    assert fresh.kernel_params_ == population.kernel_params_
