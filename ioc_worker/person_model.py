@@ -13,7 +13,7 @@ simplex: ``z = V^T log(alpha)`` with ``V`` (5, 4) an orthonormal (Helmert) basis
 sum-zero subspace, and mapped back by ``alpha = softmax(V z)``, which is always a valid
 weight vector. The IOC may return exact zeros; every weight is floored at
 ``weight_floor`` (default 1e-4) and the vector renormalised before the log, so a zero
-weight becomes "1e-4 of the total", about 9 log units below an equal share. The ILR basis
+weight becomes "1e-4 of the total", log(2000) = 7.6 below an equal share (0.2). The ILR basis
 is isometric, and all four coordinates share one kernel, so the model does not depend on
 which basis or which reference cost is chosen (an additive log-ratio would single one
 out). The predictive mean on the simplex is the back-transformed mean (the centre of the
@@ -34,7 +34,7 @@ Population and persons
 ----------------------
 :class:`WeightGpr` is the population model: constant mean (the mean log-ratio of its data)
 plus the GP above. With no data at all it predicts :data:`PAPER_START_WEIGHTS`, the
-paper's IOC start (0.5, 1, 0.5, 0.5, 0.5) normalised (Sec. 3.3: joint jerk weighted 1 gave
+paper's IOC start (0.5, 1, 0.5, 0.5, 0.5) normalised (Sec. 3.2.3: joint jerk weighted 1 gave
 the best results in most cases), which is also where the IOC begins its search.
 
 :class:`PersonGpr` is a person's model: the population prediction plus a person GP on the
@@ -70,6 +70,7 @@ from sklearn.base import BaseEstimator
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import ConstantKernel, RBF, WhiteKernel
+from sklearn.utils.validation import check_is_fitted
 
 from ioc_worker.errors import GprFitError, PersonModelError
 
@@ -78,7 +79,7 @@ N_COSTS = len(COST_NAMES)
 N_INPUTS = 6
 SCHEMA = 'person_model/1'
 
-# Paper Sec. 3.3: the IOC starts from alpha = (0.5, 1, 0.5, 0.5, 0.5); normalised.
+# Paper Sec. 3.2.3: the IOC starts from alpha = (0.5, 1, 0.5, 0.5, 0.5); normalised.
 PAPER_START_WEIGHTS = np.array([0.5, 1.0, 0.5, 0.5, 0.5]) / 3.0
 
 # Joint ranges of real reaches (q1 in [1.2, 2.3], q2 in [-0.2, 0.9], q3 in [0.3, 2.0] rad)
@@ -303,7 +304,8 @@ class WeightGpr(_SimplexPredictionMixin, BaseEstimator):
     kernel : dict or None
         Hyperparameters ``{'amplitude': c, 'length_scales': [6], 'noise_level': w}`` of
         ``c * RBF + w`` (log-ratio units squared; length scales in normalised input units).
-        None starts from amplitude 1, length scales 1, noise 0.01.
+        None starts from amplitude 1, length scales 1, noise 0.01; without training data
+        ``c + w`` is the prior log-ratio variance (std ~1: weights within a factor ~e).
     optimize : bool
         Fit the hyperparameters by marginal likelihood (starting from ``kernel``); False
         uses ``kernel`` as given (how a stored model is rebuilt).
@@ -372,6 +374,9 @@ class WeightGpr(_SimplexPredictionMixin, BaseEstimator):
             dtype=float).reshape(N_INPUTS)
         if not np.all(self.input_scale_ > 0.0):
             raise PersonModelError(f'expected input scales > 0, got {self.input_scale_}')
+        if not 0.0 < self.weight_floor < 1.0 / N_COSTS:
+            raise PersonModelError(
+                f'expected weight_floor in (0, {1.0 / N_COSTS}), got {self.weight_floor}')
         self.x_train_rad_ = x
         self.alpha_train_ = a
         start = {'amplitude': 1.0, 'length_scales': [1.0] * N_INPUTS, 'noise_level': 1e-2}
@@ -422,6 +427,7 @@ class WeightGpr(_SimplexPredictionMixin, BaseEstimator):
         var : numpy.ndarray, shape (m,)
             Predictive variance, the same for each of the four coordinates (shared kernel).
         """
+        check_is_fitted(self, 'kernel_params_')
         x = check_inputs(x_rad)
         noise = self.kernel_params_['noise_level']
         if self.gp_ is None:
@@ -467,7 +473,8 @@ class PersonGpr(_SimplexPredictionMixin, BaseEstimator):
         Prior hyperparameters (log-ratio units squared). The defaults, 0.125 + 0.125 =
         0.25 = w, say "persons differ from the population about as much as one person's
         reaches scatter" (log-ratio std 0.5, weights a factor ~1.6 apart): one result moves
-        the prediction halfway at its posture, a quarter of the way far from it.
+        the prediction halfway at its posture, a quarter of the way beyond the length
+        scales.
     amplitude_bounds, noise_bounds : tuple of float
         Bounds of ``c0, c1`` and of ``w`` for the fit.
     n_restarts_optimizer, random_state : int
@@ -511,6 +518,7 @@ class PersonGpr(_SimplexPredictionMixin, BaseEstimator):
         """
         x, a = _check_training_data(x_rad, alpha)
         pop = self.population
+        check_is_fitted(pop, 'kernel_params_')
         self.x_train_rad_ = x
         self.alpha_train_ = a
         start = {
@@ -569,6 +577,7 @@ class PersonGpr(_SimplexPredictionMixin, BaseEstimator):
             Population latent variance + person GP variance (their correlation through the
             residuals is neglected).
         """
+        check_is_fitted(self, 'kernel_params_')
         x = check_inputs(x_rad)
         pop_mean, pop_var = self.population.predict_log_ratio(x, include_noise=False)
         params = self.kernel_params_

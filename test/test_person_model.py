@@ -7,12 +7,13 @@ import os
 import numpy as np
 import pytest
 from sklearn.base import clone
+from sklearn.exceptions import NotFittedError
 
 from ioc_worker.errors import GprFitError, PersonModelError
 from ioc_worker.person_model import (
     check_person_model_dict, INPUT_OFFSET_RAD, INPUT_SCALE_RAD, load_person_models,
     log_ratio_to_weights, MAX_JSON_BYTES, MAX_TRAINING_POINTS, PAPER_START_WEIGHTS,
-    PersonModel, posture_inputs, save_person_model, WeightGpr, weights_to_log_ratio,
+    PersonGpr, PersonModel, posture_inputs, save_person_model, WeightGpr, weights_to_log_ratio,
 )
 
 # Joint ranges of real reaches (arm_model.py): q1, q2, q3 of the start, then of the end.
@@ -329,6 +330,8 @@ def test_training_data_is_validated(train):
         WeightGpr().fit(x[:3], alpha[:2])
     with pytest.raises(PersonModelError, match='finite weights'):
         WeightGpr().fit(x[:1], [[np.inf, 0, 0, 0, 0]])
+    with pytest.raises(PersonModelError, match=r'weight_floor in \(0, 0.2\), got 0'):
+        WeightGpr(weight_floor=0.0).fit(x, alpha)
 
 
 def test_numerical_failure_says_what_to_change():
@@ -390,3 +393,7 @@ def test_estimators_follow_scikit_learn_conventions(population, train):
     assert not hasattr(fresh, 'gp_')
     assert fresh.fit(*train) is fresh
     assert fresh.kernel_params_ == population.kernel_params_
+    with pytest.raises(NotFittedError):
+        WeightGpr().predict(np.zeros((1, 6)))
+    with pytest.raises(NotFittedError):
+        PersonGpr(WeightGpr()).fit(np.empty((0, 6)), np.empty((0, 5)))
