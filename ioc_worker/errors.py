@@ -31,3 +31,21 @@ class GprFitError(RuntimeError):
     Not a ValueError: well-formed data can still give an ill-conditioned fit; the message
     says which bound or data to change.
     """
+
+
+class OcpInputError(ValueError):
+    """An argument of the reaching optimal control problem is malformed or out of range."""
+
+
+class OcpSolveError(RuntimeError):
+    """The NLP solver did not solve a reaching OCP; the message gives its return status.
+
+    Unlike the other classes here this is not a ValueError: a failed solve is a numerical
+    outcome (iteration limit, infeasibility of a well-formed problem), not malformed input.
+    """
+
+    def __init__(self, message: str, status: str = '', iterations: int = -1) -> None:
+        """Keep the solver's return status and iteration count next to the message."""
+        super().__init__(message)
+        self.status = status
+        self.iterations = iterations

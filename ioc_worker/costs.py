@@ -1,0 +1,373 @@
+"""Basic cost functions of human reaching (paper Sec. 3.2.2, Table 1) on a discretised path.
+
+Trajectory representation
+-------------------------
+A reach of duration ``T`` is cut into ``N`` equal intervals of length ``h = T / N``. The
+state at node k is ``x_k = (q_k, q'_k, q''_k)`` (9,) and the joint jerk ``q'''`` is constant
+on each interval (``j_k``, (3,)). The chain q -> q' -> q'' -> q''' is a linear triple
+integrator, so inside interval k the motion is the exact cubic
+
+    q(t_k + s) = q_k + s q'_k + s^2/2 q''_k + s^3/6 j_k,    0 <= s <= h,
+
+and the node-to-node map ``x_{k+1} = A(h) x_k + B(h) j_k`` (:func:`propagate`) is exact: it
+is the multiple-shooting continuity condition of the OCP without integration error.
+
+Cost integrands
+---------------
+Every quantity of Table 1 is a function of ``(q, q', q'', q''')`` along this motion:
+
+- the torque ``tau(q, q', q'')`` is the inverse dynamics of eq. 1;
+- time derivatives are exact chain rules along the state chain, ``d/dt e(q, q', q'') =
+  de/dq q' + de/dq' q'' + de/dq'' q'''`` (``q'''' = 0`` inside an interval), so the torque
+  change ``tau'`` and the hand jerk ``d^3/dt^3 p(q)`` of the model-frame wrist position
+  ``p`` are the true derivatives of the piecewise-cubic motion, not finite differences;
+- the absolute value in the absolute work and the square root of the geodesic are not
+  differentiable at zero (at rest, which every reach passes through at its ends). They are
+  smoothed as ``sqrt(y^2 + eps^2) - eps``: differentiable everywhere, zero at zero, and
+  within ``eps`` of the exact integrand (so the integral is off by at most ``eps T``). The
+  defaults, ``eps = 1e-3 W`` for the power and ``1e-3 sqrt(J)`` for ``sqrt(q'^T M q')``,
+  are about 1e-3 of the peak values of a 1 s reach of an adult arm.
+
+The integrals are Gauss-Legendre quadratures inside every interval (two points by default:
+exact for the polynomial integrands of the joint acceleration and joint jerk, and far
+below the discretisation error for the others at N = 50).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import casadi as ca
+import numpy as np
+
+from ioc_worker.arm_model import ArmDynamics, ArmParams, N_JOINTS
+from ioc_worker.errors import OcpInputError
+
+N_STATES = 3 * N_JOINTS
+
+# Table 1 in the paper's order; the keys are the paper's subscripts.
+COST_NAMES = ('HJ', 'JA', 'JJ', 'TC', 'Tor', 'Enr', 'Geo')
+COST_LABELS = {
+    'HJ': 'hand jerk',
+    'JA': 'joint angle acceleration',
+    'JJ': 'joint angle jerk',
+    'TC': 'torque change',
+    'Tor': 'torque',
+    'Enr': 'absolute work (energy)',
+    'Geo': 'geodesic',
+}
+# The five basic costs of the composite eq. 4 / 5.
+BASIC_COSTS = ('HJ', 'JJ', 'TC', 'Geo', 'Enr')
+N_COSTS = len(COST_NAMES)
+
+
+def cost_index(name: str) -> int:
+    """Return the position of a cost in :data:`COST_NAMES`, raising OcpInputError if unknown."""
+    try:
+        return COST_NAMES.index(name)
+    except ValueError:
+        msg = f'unknown cost {name!r}; expected one of {COST_NAMES}'
+        raise OcpInputError(msg) from None
+
+
+def cost_vector(values: Mapping[str, float] | Sequence[float] | np.ndarray,
+                what: str = 'weights') -> np.ndarray:
+    """Turn a {cost name: value} mapping or a (7,) sequence into a (7,) array.
+
+    Parameters
+    ----------
+    values : mapping or array_like, shape (7,)
+        Per-cost values in :data:`COST_NAMES` order; missing names of a mapping are 0.
+    what : str
+        Name of the argument, for error messages.
+
+    Returns
+    -------
+    ndarray, shape (7,)
+    """
+    if isinstance(values, Mapping):
+        vector = np.zeros(N_COSTS)
+        for name, value in values.items():
+            vector[cost_index(name)] = value
+    else:
+        vector = np.asarray(values, dtype=float)
+    if vector.shape != (N_COSTS,):
+        msg = f'{what} must have shape ({N_COSTS},) in the order {COST_NAMES}, got {vector.shape}'
+        raise OcpInputError(msg)
+    if not np.all(np.isfinite(vector)):
+        msg = f'{what} must be finite, got {vector}'
+        raise OcpInputError(msg)
+    if np.any(vector < 0.0):
+        msg = f'{what} must be non-negative, got {vector}'
+        raise OcpInputError(msg)
+    return vector
+
+
+def default_weights() -> np.ndarray:
+    """Equal weights on the paper's five basic costs (eq. 4), shape (7,), summing to 1."""
+    return cost_vector({name: 1.0 / len(BASIC_COSTS) for name in BASIC_COSTS})
+
+
+@dataclass(frozen=True)
+class CostSmoothing:
+    """Smoothing constants of the non-differentiable integrands.
+
+    Attributes
+    ----------
+    energy_eps_w : float
+        ``|P|`` of the mechanical power ``P = q'^T tau`` becomes
+        ``sqrt(P^2 + eps^2) - eps``.
+    geodesic_eps : float
+        ``sqrt(K2)`` of ``K2 = q'^T M q'`` (twice the kinetic energy, in J) becomes
+        ``sqrt(K2 + eps^2) - eps``; units sqrt(J).
+    """
+
+    energy_eps_w: float = 1e-3
+    geodesic_eps: float = 1e-3
+
+
+def _smooth_abs(value, eps: float):
+    """Differentiable |value|: sqrt(value^2 + eps^2) - eps (zero at zero, error <= eps)."""
+    return ca.sqrt(value ** 2 + eps ** 2) - eps
+
+
+def _smooth_sqrt(value, eps: float):
+    """Differentiable sqrt(value) for value >= 0: sqrt(value + eps^2) - eps."""
+    return ca.sqrt(value + eps ** 2) - eps
+
+
+def compact_dynamics(params: ArmParams) -> ca.Function:
+    """Derive eq. 1 of the arm in a compact symbolic form, for use inside the OCP.
+
+    The same equations of motion as :func:`ioc_worker.arm_model.arm_dynamics`, derived
+    from the Lagrangian written in the arm-plane frame, where the trigonometric products
+    of the full rotation matrices collapse (``c2 c23 + s2 s23 = c3``) by hand; CasADi
+    does not simplify these, and the cost derivatives (third time derivatives, their
+    Hessians) grow with the size of ``tau``. About 200 operations instead of 1200 for
+    ``tau``; the values agree to rounding (checked in the tests).
+
+    With ``w = q1'`` about the forward axis and the in-plane angles ``q2``, ``q2 + q3``,
+    the link angular velocities in the link frames are ``(c2 w, -s2 w, q2')`` and
+    ``(c23 w, -s23 w, q2' + q3')``; the centres of mass move in the arm plane and with
+    it about the forward axis. Then ``tau = M q'' + M' q' - dT/dq + dV/dq`` (Lagrange's
+    equation, identical to ``M q'' + C q' + G``).
+
+    Parameters
+    ----------
+    params : ArmParams
+
+    Returns
+    -------
+    casadi.Function
+        ``(q, qd, qdd) -> (tau (3,), M (3, 3), wrist (3,))``, wrist in the model frame.
+    """
+    q = ca.SX.sym('q', N_JOINTS)
+    qd = ca.SX.sym('qd', N_JOINTS)
+    qdd = ca.SX.sym('qdd', N_JOINTS)
+    ua, fa = params.upper_arm, params.forearm
+    l1, l2 = params.lengths_m
+    s1, c1 = ca.sin(q[0]), ca.cos(q[0])
+    s2, c2 = ca.sin(q[1]), ca.cos(q[1])
+    s23, c23 = ca.sin(q[1] + q[2]), ca.cos(q[1] + q[2])
+    c3 = ca.cos(q[2])
+    w_fore = qd[1] + qd[2]
+    omega_upper = ca.vertcat(c2 * qd[0], -s2 * qd[0], qd[1])
+    omega_fore = ca.vertcat(c23 * qd[0], -s23 * qd[0], w_fore)
+    kinetic = (0.5 * ca.dot(omega_upper, ca.DM(ua.inertia_kgm2) * omega_upper)
+               + 0.5 * ca.dot(omega_fore, ca.DM(fa.inertia_kgm2) * omega_fore))
+    # Centre-of-mass speeds: in-plane motion plus the swing of the plane about x, whose
+    # lever arm is the centre's in-plane coordinate along the plane's -y axis.
+    kinetic += 0.5 * ua.mass_kg * ua.com_m ** 2 * (qd[1] ** 2 + (c2 * qd[0]) ** 2)
+    lever_fore = l1 * c2 + fa.com_m * c23
+    kinetic += 0.5 * fa.mass_kg * (l1 ** 2 * qd[1] ** 2 + fa.com_m ** 2 * w_fore ** 2
+                                   + 2.0 * l1 * fa.com_m * c3 * qd[1] * w_fore
+                                   + (lever_fore * qd[0]) ** 2)
+    potential = -params.gravity_mps2 * s1 * (ua.mass_kg * ua.com_m * c2
+                                             + fa.mass_kg * lever_fore)
+    mass = ca.hessian(kinetic, qd)[0]
+    momentum = mass @ qd
+    tau = (mass @ qdd + ca.jtimes(momentum, q, qd) - ca.gradient(kinetic, q)
+           + ca.gradient(potential, q))
+    in_plane = ca.vertcat(l1 * s2 + l2 * s23, -(l1 * c2 + l2 * c23))
+    wrist = ca.vertcat(in_plane[0], c1 * in_plane[1], s1 * in_plane[1])
+    return ca.Function('compact_dynamics', [q, qd, qdd], [tau, mass, wrist],
+                       ['q', 'qd', 'qdd'], ['tau', 'M', 'wrist'])
+
+
+def integrand_function(dynamics: ArmDynamics,
+                       smoothing: CostSmoothing = CostSmoothing()) -> ca.Function:
+    """Build the pointwise integrands of Table 1 and the derived signals.
+
+    Parameters
+    ----------
+    dynamics : ArmDynamics
+    smoothing : CostSmoothing
+
+    Returns
+    -------
+    casadi.Function
+        ``(q (3,), qd (3,), qdd (3,), jerk (3,)) -> (integrands (7,), tau (3,),
+        tau_dot (3,), wrist (3,), wrist_jerk (3,))``; the integrands in
+        :data:`COST_NAMES` order, i.e. ``|p'''|^2, |q''|^2, |q'''|^2, |tau'|^2, |tau|^2,
+        |q'^T tau|, sqrt(q'^T M q')`` (the last two smoothed).
+    """
+    q = ca.SX.sym('q', N_JOINTS)
+    qd = ca.SX.sym('qd', N_JOINTS)
+    qdd = ca.SX.sym('qdd', N_JOINTS)
+    jerk = ca.SX.sym('jerk', N_JOINTS)
+    chain = ca.vertcat(q, qd, qdd)
+    chain_dot = ca.vertcat(qd, qdd, jerk)
+
+    def time_derivative(expr):
+        # Exact d/dt along the state chain; q'''' = 0 inside an interval.
+        return ca.jtimes(expr, chain, chain_dot)
+
+    tau, mass, wrist = compact_dynamics(dynamics.params)(q, qd, qdd)
+    tau_dot = time_derivative(tau)
+    wrist_jerk = time_derivative(time_derivative(time_derivative(wrist)))
+    power = ca.dot(qd, tau)
+    speed_sq = ca.dot(qd, mass @ qd)
+    integrands = ca.vertcat(
+        ca.sumsqr(wrist_jerk),                              # HJ
+        ca.sumsqr(qdd),                                     # JA
+        ca.sumsqr(jerk),                                    # JJ
+        ca.sumsqr(tau_dot),                                 # TC
+        ca.sumsqr(tau),                                     # Tor
+        _smooth_abs(power, smoothing.energy_eps_w),         # Enr
+        _smooth_sqrt(speed_sq, smoothing.geodesic_eps),     # Geo
+    )
+    return ca.Function('reach_integrands', [q, qd, qdd, jerk],
+                       [integrands, tau, tau_dot, wrist, wrist_jerk],
+                       ['q', 'qd', 'qdd', 'jerk'],
+                       ['integrands', 'tau', 'tau_dot', 'wrist', 'wrist_jerk'])
+
+
+def propagate(x, jerk, step_s):
+    """Advance the triple integrator exactly over one interval of constant jerk.
+
+    Works on numbers and on CasADi expressions alike.
+
+    Parameters
+    ----------
+    x : array_like or casadi expression, shape (9,)
+        ``(q, q', q'')`` at the start of the interval.
+    jerk : array_like or casadi expression, shape (3,)
+    step_s : float or casadi expression
+        Time advanced, ``0 <= s <= h``.
+
+    Returns
+    -------
+    same type as ``x``, shape (9,)
+    """
+    q, qd, qdd = x[0:3], x[3:6], x[6:9]
+    s = step_s
+    q_new = q + s * qd + s ** 2 / 2 * qdd + s ** 3 / 6 * jerk
+    qd_new = qd + s * qdd + s ** 2 / 2 * jerk
+    qdd_new = qdd + s * jerk
+    if isinstance(x, (ca.SX, ca.MX, ca.DM)):
+        return ca.vertcat(q_new, qd_new, qdd_new)
+    return np.concatenate([q_new, qd_new, qdd_new])
+
+
+def gauss_legendre(n_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Legendre nodes and weights on [0, 1], shapes (n_points,), weights sum to 1."""
+    nodes, weights = np.polynomial.legendre.leggauss(n_points)
+    return 0.5 * (nodes + 1.0), 0.5 * weights
+
+
+def interval_cost_function(dynamics: ArmDynamics, n_quadrature: int = 2,
+                           smoothing: CostSmoothing = CostSmoothing()) -> ca.Function:
+    """Build the seven cost integrals of Table 1 over one interval of constant jerk.
+
+    Parameters
+    ----------
+    dynamics : ArmDynamics
+    n_quadrature : int
+        Gauss-Legendre points on the interval.
+    smoothing : CostSmoothing
+
+    Returns
+    -------
+    casadi.Function
+        ``(x (9,), jerk (3,), step_s) -> costs (7,)``: the integrals over
+        ``[t_k, t_k + step_s]`` from the state ``x`` at ``t_k``, in :data:`COST_NAMES`
+        order.
+    """
+    if n_quadrature < 1:
+        msg = f'need n_quadrature >= 1, got {n_quadrature}'
+        raise OcpInputError(msg)
+    integrands = integrand_function(dynamics, smoothing)
+    x = ca.SX.sym('x', N_STATES)
+    jerk = ca.SX.sym('jerk', N_JOINTS)
+    step = ca.SX.sym('step_s')
+    total = ca.SX.zeros(N_COSTS)
+    for node, weight in zip(*gauss_legendre(n_quadrature)):
+        point = propagate(x, jerk, node * step)
+        total += weight * integrands(point[0:3], point[3:6], point[6:9], jerk)[0]
+    return ca.Function('interval_costs', [x, jerk, step], [step * total],
+                       ['x', 'jerk', 'step_s'], ['costs'])
+
+
+def discretised_cost_function(dynamics: ArmDynamics, n_intervals: int, n_quadrature: int = 2,
+                              smoothing: CostSmoothing = CostSmoothing()) -> ca.Function:
+    """Build the seven cost integrals of Table 1 as a function of the discretised trajectory.
+
+    Parameters
+    ----------
+    dynamics : ArmDynamics
+    n_intervals : int
+        N, the number of intervals.
+    n_quadrature : int
+        Gauss-Legendre points per interval.
+    smoothing : CostSmoothing
+
+    Returns
+    -------
+    casadi.Function
+        ``(x (9, N+1), jerk (3, N), duration_s) -> costs (7,)``, the integrals in
+        :data:`COST_NAMES` order. Column k of ``x`` is the state at ``t_k = k T / N``;
+        column k of ``jerk`` the joint jerk on ``[t_k, t_k+1)``.
+    """
+    if n_intervals < 1:
+        msg = f'need n_intervals >= 1, got {n_intervals}'
+        raise OcpInputError(msg)
+    interval = interval_cost_function(dynamics, n_quadrature, smoothing)
+    x = ca.SX.sym('x', N_STATES, n_intervals + 1)
+    jerk = ca.SX.sym('jerk', N_JOINTS, n_intervals)
+    duration = ca.SX.sym('duration_s')
+    per_interval = interval.map(n_intervals)(x[:, :n_intervals], jerk, duration / n_intervals)
+    return ca.Function('reach_costs', [x, jerk, duration], [ca.sum2(per_interval)],
+                       ['x', 'jerk', 'duration_s'], ['costs'])
+
+
+def evaluate_costs(dynamics: ArmDynamics, x_nodes: np.ndarray, jerk: np.ndarray,
+                   duration_s: float, n_quadrature: int = 2,
+                   smoothing: CostSmoothing = CostSmoothing()) -> dict[str, float]:
+    """Evaluate all seven costs of Table 1 on a numeric discretised trajectory.
+
+    Parameters
+    ----------
+    dynamics : ArmDynamics
+    x_nodes : array_like, shape (N+1, 9)
+        States ``(q, q', q'')`` at the nodes.
+    jerk : array_like, shape (N, 3)
+        Piecewise-constant joint jerk.
+    duration_s : float
+    n_quadrature : int
+    smoothing : CostSmoothing
+
+    Returns
+    -------
+    dict
+        {cost name: value} for all names in :data:`COST_NAMES`.
+    """
+    x_nodes = np.asarray(x_nodes, dtype=float)
+    jerk = np.asarray(jerk, dtype=float)
+    n = len(jerk)
+    if x_nodes.shape != (n + 1, N_STATES) or jerk.shape != (n, N_JOINTS):
+        msg = f'expected x_nodes (N+1, 9) and jerk (N, 3), got {x_nodes.shape}, {jerk.shape}'
+        raise OcpInputError(msg)
+    function = discretised_cost_function(dynamics, n, n_quadrature, smoothing)
+    values = np.asarray(function(x_nodes.T, jerk.T, float(duration_s))).ravel()
+    return dict(zip(COST_NAMES, (float(v) for v in values)))
