@@ -131,7 +131,8 @@ def test_predictions_always_on_the_simplex(population, person_history, train):
 
 def test_population_interpolates_and_beats_the_constant_mean(population, train):
     x, alpha = train
-    # Training targets carry 0.02 log-ratio noise: the fit passes within ~1% of a weight.
+    # Training targets carry 0.02 log-ratio noise; measured max error 1e-4 (the fitted
+    # noise level ends on its lower bound, the map is smooth enough to interpolate).
     train_error = np.abs(population.predict(x) - alpha).max()
     assert train_error < 0.01, train_error
     rng = np.random.default_rng(5)
@@ -141,7 +142,7 @@ def test_population_interpolates_and_beats_the_constant_mean(population, train):
     # The constant mean: the training data's mean log-ratio (its compositional centre).
     constant = log_ratio_to_weights(weights_to_log_ratio(alpha).mean(axis=0))
     constant_error = np.abs(constant - alpha_test).mean()
-    # Measured: 0.011 against 0.067 (30 training points in 6 dimensions).
+    # Measured: 0.008 against 0.065 (30 training points in 6 dimensions).
     assert gp_error < 0.3 * constant_error, (gp_error, constant_error)
     # Far from all data the prediction falls back to the constant mean, with more variance.
     far = np.full((1, 6), 40.0)
