@@ -1,0 +1,22 @@
+"""Domain error classes of the data-driven side (ProMPs, phase estimation).
+
+Every class derives from :class:`ValueError`: an argument, a stored state or a learned
+distribution is not what the code expects. Messages state what was expected and what was
+found.
+"""
+
+
+class ProMPError(ValueError):
+    """A ProMP argument (demonstration, phases, observations, state dict) is malformed."""
+
+
+class ProMPNotFittedError(ProMPError):
+    """A ProMP is used before it has a weight distribution (no demonstration, no seed)."""
+
+
+class ProMPNumericalError(ProMPError):
+    """A covariance that must be positive definite is not; the message says what to change."""
+
+
+class PhaseEstimationError(ValueError):
+    """An argument of the phase and duration estimator is malformed or out of range."""

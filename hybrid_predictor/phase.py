@@ -1,0 +1,342 @@
+"""Online phase and duration estimation for a ProMP, and prediction of the remaining motion.
+
+Online, the fraction of the movement observed so far is unknown (the paper conditions on
+"the first 30%", Sec. 5.2.2). Given the movement onset (from the caller's segmentation),
+the samples since then and a learned ProMP, the total duration ``T`` is estimated on a
+grid of candidates ``T_c`` around the ProMP's duration distribution::
+
+    p(T_c | y_1..m) ∝ p(y_1..m | phases t_i / T_c) ** evidence_weight * N(T_c; mu_T, sd_T)
+
+where the first factor is the prefix's marginal likelihood under the ProMP (eq. 12 with the
+observation noise ``Sigma_y``; samples after a candidate's end sit at phase 1). The phase
+now is ``elapsed / T``; the prediction of the remaining motion is the ProMP conditioned on
+the prefix (at the MAP candidate's phases) and rolled out from now to the predicted end.
+
+Incremental: per candidate the estimator keeps the sufficient statistics
+``sum phi phi^T`` (K, K) and ``sum phi y^T`` (K, D_obs); a new sample adds a rank-one term,
+and the likelihood of every candidate comes from one batched Cholesky of the (D*K)^2
+posterior precision, so the cost per sample does not grow with the prefix length.
+
+``evidence_weight`` (default 0.1) tempers the likelihood: it treats the 100 Hz samples as
+independent given the weights, but the model error of a ProMP fitted on a few movements is
+correlated over tens of samples, so the raw likelihood is overconfident. Weighting it by
+0.1 counts about one independent sample per 10 (a 0.1 s correlation time at 100 Hz).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+import math
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.linalg import cho_solve, solve_triangular
+
+from hybrid_predictor.errors import PhaseEstimationError
+from hybrid_predictor.promp import add_observation_information, ProMP
+
+
+@dataclass(frozen=True, eq=False)
+class PhaseEstimate:
+    """Posterior over the movement duration after the samples seen so far.
+
+    Attributes
+    ----------
+    elapsed_s : float
+        Time of the newest sample since the onset, s.
+    durations_s : numpy.ndarray, shape (C,)
+        Candidate durations, s.
+    posterior : numpy.ndarray, shape (C,)
+        Posterior probability of each candidate (sums to one).
+    log_likelihood : numpy.ndarray, shape (C,)
+        Untempered log marginal likelihood of the prefix per candidate.
+    duration_map_s, duration_mean_s, duration_std_s : float
+        MAP, posterior mean and posterior std of the duration, s.
+    phase_map, phase_mean : float
+        ``elapsed / T`` for the MAP and the posterior mean duration, clipped to [0, 1].
+    remaining_s : float
+        ``duration_mean_s - elapsed_s`` (may be negative once the movement overran).
+    n_samples : int
+        Samples used.
+
+    """
+
+    elapsed_s: float
+    durations_s: NDArray[np.float64]
+    posterior: NDArray[np.float64]
+    log_likelihood: NDArray[np.float64]
+    duration_map_s: float
+    duration_mean_s: float
+    duration_std_s: float
+    phase_map: float
+    phase_mean: float
+    remaining_s: float
+    n_samples: int
+
+
+@dataclass(frozen=True, eq=False)
+class Prediction:
+    """Predicted remaining motion, from just after the newest sample to the predicted end.
+
+    Attributes
+    ----------
+    times_s : numpy.ndarray, shape (n,)
+        Time of each step since the onset, s, strictly increasing, all after the newest
+        sample.
+    phases : numpy.ndarray, shape (n,)
+        Phase of each step under the duration used.
+    mean_m : numpy.ndarray, shape (n, D)
+        Predicted mean positions (all ProMP coordinates), m.
+    cov_blocks_m2 : numpy.ndarray, shape (n, D // g, g, g)
+        Covariance of each point (``g`` = group size, 3 for xyz) per step, m^2.
+    duration_s : float
+        Duration used (the MAP candidate).
+    conditioned : ProMP
+        The ProMP conditioned on the prefix (phases under ``duration_s``).
+
+    """
+
+    times_s: NDArray[np.float64]
+    phases: NDArray[np.float64]
+    mean_m: NDArray[np.float64]
+    cov_blocks_m2: NDArray[np.float64]
+    duration_s: float
+    conditioned: ProMP
+
+
+class PhaseEstimator:
+    """Estimate duration and phase of one movement online and predict its remainder.
+
+    Parameters
+    ----------
+    promp : ProMP
+        Fitted ProMP of this person and task (duration distribution included).
+    onset_time_s : float
+        Movement onset on the caller's clock, s.
+    dims : sequence of int, optional
+        ProMP coordinates that are observed (columns of the samples); default all.
+    n_candidates : int
+        Number of candidate durations (>= 2).
+    span_sd : float
+        The grid spans ``mu_T +- span_sd * sd_T`` (clipped below at ``min_duration_s``).
+    min_duration_s : float
+        Shortest candidate, s.
+    noise_std_m : float or sequence of float, optional
+        Observation noise std per ProMP coordinate; default the ProMP's.
+    evidence_weight : float
+        Exponent of the likelihood (see the module docstring), in (0, 1].
+    min_step_s : float
+        Length of the predicted horizon once the movement has reached its predicted end
+        (so that predicted times stay strictly increasing), s.
+
+    """
+
+    def __init__(self, promp: ProMP, onset_time_s: float, *,
+                 dims: Sequence[int] | None = None, n_candidates: int = 15,
+                 span_sd: float = 3.0, min_duration_s: float = 0.1,
+                 noise_std_m: float | Sequence[float] | None = None,
+                 evidence_weight: float = 0.1, min_step_s: float = 0.01) -> None:
+        """Set up the candidate grid and empty sufficient statistics."""
+        if not isinstance(promp, ProMP) or not hasattr(promp, 'weight_mean_'):
+            msg = f'promp: expected a fitted ProMP, got {type(promp).__name__}'
+            raise PhaseEstimationError(msg)
+        for name, value in (('onset_time_s', onset_time_s), ('span_sd', span_sd),
+                            ('min_duration_s', min_duration_s),
+                            ('evidence_weight', evidence_weight), ('min_step_s', min_step_s)):
+            if not (isinstance(value, (int, float, np.floating)) and math.isfinite(value)):
+                msg = f'{name}: expected a finite number, got {value!r}'
+                raise PhaseEstimationError(msg)
+        if not (0.0 < evidence_weight <= 1.0):
+            msg = f'evidence_weight: expected a value in (0, 1], got {evidence_weight!r}'
+            raise PhaseEstimationError(msg)
+        if span_sd <= 0.0 or min_duration_s <= 0.0 or min_step_s <= 0.0:
+            msg = (f'span_sd, min_duration_s, min_step_s: expected positive values, got '
+                   f'{span_sd!r}, {min_duration_s!r}, {min_step_s!r}')
+            raise PhaseEstimationError(msg)
+        if not isinstance(n_candidates, (int, np.integer)) or n_candidates < 2:
+            msg = f'n_candidates: expected an integer >= 2, got {n_candidates!r}'
+            raise PhaseEstimationError(msg)
+        self.promp = promp
+        self.onset_time_s = float(onset_time_s)
+        self.dims = (np.arange(promp.n_dims) if dims is None
+                     else np.asarray(dims, dtype=np.int64).reshape(-1))
+        if (self.dims.size == 0 or np.any(self.dims < 0) or np.any(self.dims >= promp.n_dims)
+                or np.unique(self.dims).size != self.dims.size):
+            msg = f'dims: expected distinct indices in [0, {promp.n_dims}), got {dims!r}'
+            raise PhaseEstimationError(msg)
+        noise = (promp.noise_std_per_dim_m if noise_std_m is None
+                 else np.broadcast_to(np.asarray(noise_std_m, dtype=np.float64),
+                                      (promp.n_dims,)))
+        if not (np.all(np.isfinite(noise)) and np.all(noise > 0.0)):
+            msg = f'noise_std_m: expected positive finite values, got {noise_std_m!r}'
+            raise PhaseEstimationError(msg)
+        self.noise_std_m = np.array(noise[self.dims], dtype=np.float64)
+        self.evidence_weight = float(evidence_weight)
+        self.min_step_s = float(min_step_s)
+        mu_t, sd_t = promp.duration_mean_s_, promp.duration_std_s_
+        low = max(min_duration_s, mu_t - span_sd * sd_t)
+        high = max(mu_t + span_sd * sd_t, low + min_step_s)
+        self.durations_s = np.linspace(low, high, int(n_candidates))
+        self.log_prior = -0.5 * ((self.durations_s - mu_t) / sd_t) ** 2
+        self._inv_var = 1.0 / self.noise_std_m ** 2
+        k = promp.n_basis
+        self._gram = np.zeros((self.durations_s.size, k, k))
+        self._proj = np.zeros((self.durations_s.size, k, self.dims.size))
+        self._weighted_sq = 0.0
+        self._n_samples = 0
+        self._elapsed_s = -math.inf
+        precision, precision_mean = promp.weight_precision()
+        self._precision = precision
+        self._precision_mean = precision_mean
+        # Constant part of the log-likelihood: log det Sigma_w + mu^T Sigma_w^-1 mu.
+        sign, logdet_precision = np.linalg.slogdet(precision)
+        self._const = -logdet_precision + float(promp.weight_mean_ @ precision_mean)
+        self._logdet_noise_per_sample = float(np.sum(np.log(self.noise_std_m ** 2)))
+        self._cache: tuple[PhaseEstimate, NDArray[np.float64], NDArray[np.float64]] | None = None
+
+    @property
+    def n_samples(self) -> int:
+        """Number of samples added so far."""
+        return self._n_samples
+
+    def add_sample(self, time_s: float, position_m: ArrayLike) -> None:
+        """Add one observed sample (absolute time on the onset's clock, observed coordinates).
+
+        Parameters
+        ----------
+        time_s : float
+            Sample time, s; not earlier than the previous sample.
+        position_m : array_like, shape (len(dims),)
+            Observed coordinates, m.
+
+        """
+        self.add_samples(np.array([time_s], dtype=np.float64),
+                         np.asarray(position_m, dtype=np.float64).reshape(1, -1))
+
+    def add_samples(self, times_s: ArrayLike, positions_m: ArrayLike) -> None:
+        """Add several samples at once; see :meth:`add_sample`.
+
+        Parameters
+        ----------
+        times_s : array_like, shape (m,)
+            Non-decreasing sample times, s.
+        positions_m : array_like, shape (m, len(dims))
+
+        """
+        times = np.asarray(times_s, dtype=np.float64).reshape(-1)
+        positions = np.asarray(positions_m, dtype=np.float64)
+        if positions.shape != (times.size, self.dims.size):
+            msg = (f'positions_m: expected shape ({times.size}, {self.dims.size}), got '
+                   f'{positions.shape}')
+            raise PhaseEstimationError(msg)
+        if not (np.all(np.isfinite(times)) and np.all(np.isfinite(positions))):
+            msg = 'add_samples: expected finite times and positions, got NaN or Inf'
+            raise PhaseEstimationError(msg)
+        elapsed = times - self.onset_time_s
+        if times.size == 0:
+            return
+        if np.any(np.diff(elapsed) < 0.0) or elapsed[0] < self._elapsed_s:
+            msg = (f'add_samples: expected non-decreasing times, got {times[0]!r} after '
+                   f'{self._elapsed_s + self.onset_time_s!r}')
+            raise PhaseEstimationError(msg)
+        # Phases of every sample under every candidate, (C, m); the basis clips to [0, 1].
+        phases = elapsed[None, :] / self.durations_s[:, None]
+        phi = self.promp._basis(phases.reshape(-1)).reshape(
+            self.durations_s.size, times.size, self.promp.n_basis)
+        self._gram += np.matmul(phi.transpose(0, 2, 1), phi)
+        self._proj += np.matmul(phi.transpose(0, 2, 1), positions)
+        self._weighted_sq += float(np.sum(positions ** 2 * self._inv_var))
+        self._n_samples += times.size
+        self._elapsed_s = float(elapsed[-1])
+        self._cache = None
+
+    def _evaluate(self) -> tuple[PhaseEstimate, NDArray[np.float64], NDArray[np.float64]]:
+        if self._cache is not None:
+            return self._cache
+        if self._n_samples == 0:
+            msg = 'estimate: expected at least one sample since the onset, got none'
+            raise PhaseEstimationError(msg)
+        n_cand = self.durations_s.size
+        lam = np.broadcast_to(self._precision, (n_cand,) + self._precision.shape).copy()
+        eta = np.broadcast_to(self._precision_mean, (n_cand, self._precision_mean.size)).copy()
+        add_observation_information(lam, eta, self._gram, self._proj, self.dims,
+                                    self._inv_var, self.promp.n_basis)
+        try:
+            lower = np.linalg.cholesky(lam)
+        except np.linalg.LinAlgError as err:
+            msg = ('estimate: the posterior precision is not positive definite; increase '
+                   'noise_std_m or check the ProMP')
+            raise PhaseEstimationError(msg) from err
+        logdet_post = 2.0 * np.sum(np.log(np.diagonal(lower, axis1=1, axis2=2)), axis=1)
+        whitened = np.empty_like(eta)
+        for c in range(n_cand):
+            whitened[c] = solve_triangular(lower[c], eta[c], lower=True, check_finite=False)
+        quad = self._weighted_sq + self._const - np.sum(whitened ** 2, axis=1)
+        n_obs = self._n_samples * self.dims.size
+        # Equation (12) integrated over the prefix, via the matrix determinant lemma.
+        log_lik = -0.5 * (n_obs * math.log(2.0 * math.pi)
+                          + self._n_samples * self._logdet_noise_per_sample
+                          + logdet_post + quad)
+        log_post = self.evidence_weight * log_lik + self.log_prior
+        log_post -= log_post.max()
+        post = np.exp(log_post)
+        post /= post.sum()
+        best = int(np.argmax(post))
+        t_mean = float(post @ self.durations_s)
+        t_std = float(math.sqrt(max(post @ (self.durations_s - t_mean) ** 2, 0.0)))
+        elapsed = max(self._elapsed_s, 0.0)
+        estimate = PhaseEstimate(
+            elapsed_s=self._elapsed_s, durations_s=self.durations_s, posterior=post,
+            log_likelihood=log_lik, duration_map_s=float(self.durations_s[best]),
+            duration_mean_s=t_mean, duration_std_s=t_std,
+            phase_map=min(elapsed / float(self.durations_s[best]), 1.0),
+            phase_mean=min(elapsed / t_mean, 1.0), remaining_s=t_mean - self._elapsed_s,
+            n_samples=self._n_samples)
+        self._cache = (estimate, lower[best], whitened[best])
+        return self._cache
+
+    def estimate(self) -> PhaseEstimate:
+        """Return the posterior over the duration given all samples so far."""
+        return self._evaluate()[0]
+
+    def predict(self, n_steps: int = 100, group_size: int = 3) -> Prediction:
+        """Predict the remaining motion at the MAP duration, from now to its end.
+
+        Parameters
+        ----------
+        n_steps : int
+            Future steps, evenly spaced in time from just after the newest sample to the
+            predicted end (``min_step_s`` long if that end has passed).
+        group_size : int
+            Coordinates per point for the covariance blocks (3 = xyz).
+
+        Returns
+        -------
+        Prediction
+
+        """
+        if not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
+            msg = f'n_steps: expected a positive integer, got {n_steps!r}'
+            raise PhaseEstimationError(msg)
+        estimate, lower, whitened = self._evaluate()
+        duration = estimate.duration_map_s
+        mean_w = solve_triangular(lower, whitened, lower=True, trans='T', check_finite=False)
+        cov_w = cho_solve((lower, True), np.eye(lower.shape[0]), check_finite=False)
+        conditioned = self.promp._conditioned_copy(mean_w, 0.5 * (cov_w + cov_w.T))
+        now = max(estimate.elapsed_s, 0.0)
+        end = max(duration, now + self.min_step_s)
+        times = now + (end - now) * np.arange(1, n_steps + 1) / n_steps
+        phases = np.minimum(times / duration, 1.0)
+        phi = conditioned._basis(phases)
+        blocks = conditioned._group_blocks(conditioned.cov_blocks_from_basis(phi), group_size)
+        return Prediction(times_s=times, phases=phases,
+                          mean_m=conditioned.mean_from_basis(phi), cov_blocks_m2=blocks,
+                          duration_s=duration, conditioned=conditioned)
+
+    def step(self, time_s: float, position_m: ArrayLike,
+             n_steps: int = 100) -> tuple[PhaseEstimate, Prediction]:
+        """Add one sample, then return the new estimate and prediction (the online loop)."""
+        self.add_sample(time_s, position_m)
+        prediction = self.predict(n_steps)
+        return self.estimate(), prediction
