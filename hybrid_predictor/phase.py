@@ -37,10 +37,12 @@ import math
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.linalg import cho_solve, solve_triangular
+from scipy.linalg.lapack import dtrtrs
 
 from hybrid_predictor.errors import PhaseEstimationError
-from hybrid_predictor.promp import add_observation_information, ProMP
+from hybrid_predictor.promp import (
+    add_observation_information, inverse_from_cholesky, ProMP,
+)
 
 
 @dataclass(frozen=True, eq=False)
@@ -275,9 +277,10 @@ class PhaseEstimator:
                    'noise_std_m or check the ProMP')
             raise PhaseEstimationError(msg) from err
         logdet_post = 2.0 * np.sum(np.log(np.diagonal(lower, axis1=1, axis2=2)), axis=1)
+        # numpy has no batched triangular solve; LAPACK trtrs per candidate is ~5 us each.
         whitened = np.empty_like(eta)
         for c in range(n_cand):
-            whitened[c] = solve_triangular(lower[c], eta[c], lower=True, check_finite=False)
+            whitened[c] = dtrtrs(lower[c], eta[c], lower=1)[0]
         quad = self._weighted_sq + self._const - np.sum(whitened ** 2, axis=1)
         n_obs = self._n_samples * self.dims.size
         # Equation (12) integrated over the prefix, via the matrix determinant lemma.
@@ -327,9 +330,8 @@ class PhaseEstimator:
             raise PhaseEstimationError(msg)
         estimate, lower, whitened = self._evaluate()
         duration = estimate.duration_map_s
-        mean_w = solve_triangular(lower, whitened, lower=True, trans='T', check_finite=False)
-        cov_w = cho_solve((lower, True), np.eye(lower.shape[0]), check_finite=False)
-        conditioned = self.promp._conditioned_copy(mean_w, 0.5 * (cov_w + cov_w.T))
+        mean_w = dtrtrs(lower, whitened, lower=1, trans=1)[0]
+        conditioned = self.promp._conditioned_copy(mean_w, inverse_from_cholesky(lower))
         now = max(estimate.elapsed_s, 0.0)
         end = max(duration, now + self.min_step_s)
         times = now + (end - now) * np.arange(1, n_steps + 1) / n_steps

@@ -56,6 +56,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import cho_factor, cho_solve, LinAlgError
+from scipy.linalg.lapack import dpotrf, dpotri, dpotrs
 
 from hybrid_predictor.errors import ProMPError, ProMPNotFittedError, ProMPNumericalError
 
@@ -201,8 +202,10 @@ def _basis_unchecked(z: NDArray[np.float64], centres: NDArray[np.float64],
                      inv_width: float) -> NDArray[np.float64]:
     # The hot path of online prediction: as few numpy calls as possible. With width >=
     # spacing / 20 the nearest centre's exponent is >= -50, so no max-shift is needed.
-    scaled = (np.clip(z, 0.0, 1.0)[:, None] - centres) * inv_width
-    activations = np.exp(-0.5 * scaled * scaled)
+    activations = np.subtract.outer(np.clip(z, 0.0, 1.0), centres)
+    activations *= activations
+    activations *= -0.5 * inv_width * inv_width
+    np.exp(activations, out=activations)
     activations /= activations.sum(axis=1, keepdims=True)
     return activations
 
@@ -214,6 +217,40 @@ def _cholesky(matrix: NDArray[np.float64], what: str) -> tuple[NDArray[np.float6
         msg = (f'{what}: expected a positive-definite matrix, Cholesky failed ({err}); '
                f'increase noise_std_m or prior_std_m, or check the observations')
         raise ProMPNumericalError(msg) from err
+
+
+def cholesky_lower(matrix: NDArray[np.float64], what: str) -> NDArray[np.float64]:
+    """Lower Cholesky factor of a symmetric positive-definite matrix (LAPACK ``potrf``).
+
+    The same factorisation as ``scipy.linalg.cho_factor`` without its wrapper overhead
+    (about 15 us per call here, a tenth of the per-sample budget); the upper triangle of the
+    result is garbage, as with ``cho_factor``.
+
+    Raises
+    ------
+    ProMPNumericalError
+        The matrix is not positive definite; ``what`` names it in the message.
+
+    """
+    lower, info = dpotrf(matrix, lower=1, clean=0, overwrite_a=0)
+    if info != 0:
+        msg = (f'{what}: expected a positive-definite matrix, Cholesky failed (LAPACK info '
+               f'{info}); increase noise_std_m or prior_std_m, or check the observations')
+        raise ProMPNumericalError(msg)
+    return lower
+
+
+def cholesky_solve(lower: NDArray[np.float64], rhs: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Solve ``A x = rhs`` from the lower Cholesky factor of A (LAPACK ``potrs``)."""
+    solution, _ = dpotrs(lower, rhs, lower=1)
+    return solution
+
+
+def inverse_from_cholesky(lower: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Symmetric inverse of A from its lower Cholesky factor (LAPACK ``potri``), (n, n)."""
+    inverse, _ = dpotri(lower, lower=1)
+    # potri fills the lower triangle only.
+    return np.tril(inverse) + np.tril(inverse, -1).T
 
 
 def _as_noise(noise_std_m: float | Sequence[float] | NDArray[np.float64],
@@ -303,7 +340,7 @@ class ProMP:
         self._inv_width = 1.0 / self.basis_width
         self.ridge = float(ridge)
         self.noise_std_m = noise_std_m
-        _as_noise(noise_std_m, self.n_dims)
+        self._noise_per_dim = _as_noise(noise_std_m, self.n_dims)
         self.prior_std_m = float(prior_std_m)
         self.prior_length_scale = float(prior_length_scale)
         self.kappa_0 = float(kappa_0)
@@ -329,7 +366,7 @@ class ProMP:
     @property
     def noise_std_per_dim_m(self) -> NDArray[np.float64]:
         """Observation noise std per coordinate, (D,) m."""
-        return _as_noise(self.noise_std_m, self.n_dims)
+        return self._noise_per_dim
 
     def hyperparameters(self) -> dict[str, Any]:
         """Return the constructor arguments (JSON-serialisable)."""
@@ -727,9 +764,13 @@ class ProMP:
                                       NDArray[np.int64], NDArray[np.float64]]:
         self._check_fitted()
         z = check_phases(phases)
-        dim_index = (np.arange(self.n_dims) if dims is None
-                     else np.asarray(dims, dtype=np.int64).reshape(-1))
-        if (dim_index.size == 0 or np.any(dim_index < 0) or np.any(dim_index >= self.n_dims)
+        if dims is None:
+            dim_index = np.arange(self.n_dims)
+        else:
+            dim_index = np.asarray(dims, dtype=np.int64).reshape(-1)
+        if dims is not None and (
+                dim_index.size == 0 or np.any(dim_index < 0)
+                or np.any(dim_index >= self.n_dims)
                 or np.unique(dim_index).size != dim_index.size):
             msg = f'dims: expected distinct indices in [0, {self.n_dims}), got {dims!r}'
             raise ProMPError(msg)
@@ -826,10 +867,8 @@ class ProMP:
 
     def _condition_information(self, phi, y, dim_index, noise):
         lam, eta, _ = self.posterior_information(phi, y, dim_index, noise)
-        factor = _cholesky(lam, 'posterior precision')
-        mean = cho_solve(factor, eta, check_finite=False)
-        cov = cho_solve(factor, np.eye(self.n_weights), check_finite=False)
-        return mean, 0.5 * (cov + cov.T)
+        lower = cholesky_lower(lam, 'posterior precision')
+        return cholesky_solve(lower, eta), inverse_from_cholesky(lower)
 
     def _observation_matrix(self, phi, dim_index):
         m, k = phi.shape
@@ -957,13 +996,13 @@ def add_observation_information(lam: NDArray[np.float64], eta: NDArray[np.float6
 
     Parameters
     ----------
-    lam : numpy.ndarray, shape (..., D*K, D*K)
-        Precision(s), updated in place.
-    eta : numpy.ndarray, shape (..., D*K)
+    lam : numpy.ndarray, shape (D*K, D*K) or (C, D*K, D*K)
+        Precision(s), updated in place (C: a batch, e.g. candidate durations).
+    eta : numpy.ndarray, shape (D*K,) or (C, D*K)
         Information vector(s), updated in place.
-    gram : numpy.ndarray, shape (..., K, K)
+    gram : numpy.ndarray, shape (K, K) or (C, K, K)
         ``sum_i phi_i phi_i^T`` over the observed samples.
-    proj : numpy.ndarray, shape (..., K, len(dims))
+    proj : numpy.ndarray, shape (K, len(dims)) or (C, K, len(dims))
         ``sum_i phi_i y_i^T``.
     dims : numpy.ndarray of int, shape (len(dims),)
     inv_var : numpy.ndarray, shape (len(dims),)
@@ -971,10 +1010,20 @@ def add_observation_information(lam: NDArray[np.float64], eta: NDArray[np.float6
     n_basis : int
 
     """
-    for j, d in enumerate(dims):
-        s = slice(d * n_basis, (d + 1) * n_basis)
-        lam[..., s, s] += gram * inv_var[j]
-        eta[..., s] += proj[..., :, j] * inv_var[j]
+    n_weights = lam.shape[-1]
+    n_dims = n_weights // n_basis
+    batch = lam.shape[:-2]
+    # One fancy-indexed add for all observed coordinates instead of a loop over them.
+    lam_blocks = lam.reshape(batch + (n_dims, n_basis, n_dims, n_basis))
+    eta_blocks = eta.reshape(batch + (n_dims, n_basis))
+    scaled_gram = gram[..., None, :, :] * inv_var[:, None, None]  # (..., len(dims), K, K)
+    scaled_proj = np.swapaxes(proj * inv_var, -1, -2)  # (..., len(dims), K)
+    if batch:
+        # Advanced indices split by a slice move to the front: (len(dims), C, K, K).
+        lam_blocks[:, dims, :, dims, :] += np.moveaxis(scaled_gram, -3, 0)
+    else:
+        lam_blocks[dims, :, dims, :] += scaled_gram
+    eta_blocks[..., dims, :] += scaled_proj
 
 
 def _logdet_spd(matrix: NDArray[np.float64]) -> float:
