@@ -156,11 +156,17 @@ def test_segmentation_helper_matches_the_dataset_readme(adl003_forward_right):
         assert times[0] == pytest.approx(onset) and times[-1] == pytest.approx(offset)
 
 
-def test_real_trial_remaining_duration_and_wrist_path(adl003_forward_right):
-    """ADL003 FR: ProMP of k = 1..4, movement k = 5 observed for 30% of its duration.
+@pytest.mark.parametrize('test_k', [5, 1, 2, 3, 4])
+def test_real_trial_remaining_duration_and_wrist_path(adl003_forward_right, test_k):
+    """ADL003 FR: ProMP of the other four repetitions, movement k observed for 30%.
+
+    The brief's case is k = 5 with a ProMP of k = 1..4; the others are leave-one-out.
+    Measured remaining-duration errors (s) for k = 5, 1, 2, 3, 4: +0.117, -0.118, +0.020,
+    +0.045, -0.025; wrist RMSE ProMP / constant velocity (mm): 5.8 / 61.7, 10.0 / 101.9,
+    4.3 / 63.7, 5.1 / 61.4, 7.9 / 70.3.
 
     Tolerance of the remaining duration: 0.15 s, about 2.5 standard deviations of this
-    person's FR durations (0.89-1.02 s, sd 0.058 s over k = 1..4). k = 5 lasts 0.83 s,
+    person's FR durations (0.83-1.02 s, sd 0.07 s over k = 1..5). k = 5 lasts 0.83 s,
     shorter than all of them, while its first 30% progresses like the others (0.29 of its
     path after 0.3 s against 0.27-0.34): it is short because of a quicker approach to the
     target in the slow tail below the 0.05 m/s offset threshold, which a 30% prefix cannot
@@ -169,8 +175,9 @@ def test_real_trial_remaining_duration_and_wrist_path(adl003_forward_right):
     posterior covers the true duration within 2 sd in 93% of the cases.
     """
     _, movements = adl003_forward_right
-    promp = ProMP(6).fit([t for t, _ in movements[:4]], [y for _, y in movements[:4]])
-    times, joints = movements[4]
+    train = [m for k, m in enumerate(movements, start=1) if k != test_k]
+    promp = ProMP(6).fit([t for t, _ in train], [y for _, y in train])
+    times, joints = movements[test_k - 1]
     onset, duration = times[0], times[-1] - times[0]
     n_seen = int(round(0.3 * duration * RATE_HZ)) + 1
     estimator = PhaseEstimator(promp, onset)
@@ -196,6 +203,5 @@ def test_real_trial_remaining_duration_and_wrist_path(adl003_forward_right):
     velocity = (joints[n_seen - 1, 3:] - joints[n_seen - 6, 3:]) / 0.05
     extrapolated = joints[n_seen - 1, 3:] + velocity * (future - elapsed)[:, None]
     rmse_cv = np.sqrt(np.mean(np.sum((extrapolated - actual) ** 2, axis=1)))
-    # Measured: ProMP 5.8 mm, constant velocity 61.7 mm.
     assert rmse_promp < 0.25 * rmse_cv
     assert rmse_promp < 0.015
