@@ -250,7 +250,7 @@ class PhaseEstimator:
             raise PhaseEstimationError(msg)
         # Phases of every sample under every candidate, (C, m); the basis clips to [0, 1].
         phases = elapsed[None, :] / self.durations_s[:, None]
-        phi = self.promp._basis(phases.reshape(-1)).reshape(
+        phi = self.promp.basis(phases.reshape(-1)).reshape(
             self.durations_s.size, times.size, self.promp.n_basis)
         self._gram += np.matmul(phi.transpose(0, 2, 1), phi)
         self._proj += np.matmul(phi.transpose(0, 2, 1), positions)
@@ -331,15 +331,13 @@ class PhaseEstimator:
         estimate, lower, whitened = self._evaluate()
         duration = estimate.duration_map_s
         mean_w = dtrtrs(lower, whitened, lower=1, trans=1)[0]
-        conditioned = self.promp._conditioned_copy(mean_w, inverse_from_cholesky(lower))
+        conditioned = self.promp.with_weight_distribution(mean_w, inverse_from_cholesky(lower))
         now = max(estimate.elapsed_s, 0.0)
         end = max(duration, now + self.min_step_s)
         times = now + (end - now) * np.arange(1, n_steps + 1) / n_steps
         phases = np.minimum(times / duration, 1.0)
-        phi = conditioned._basis(phases)
-        blocks = conditioned._group_blocks(conditioned.cov_blocks_from_basis(phi), group_size)
-        return Prediction(times_s=times, phases=phases,
-                          mean_m=conditioned.mean_from_basis(phi), cov_blocks_m2=blocks,
+        mean, blocks = conditioned.rollout(phases, group_size)
+        return Prediction(times_s=times, phases=phases, mean_m=mean, cov_blocks_m2=blocks,
                           duration_s=duration, conditioned=conditioned)
 
     def step(self, time_s: float, position_m: ArrayLike,

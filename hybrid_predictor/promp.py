@@ -850,12 +850,28 @@ class ProMP:
         else:
             msg = f"method: expected 'information' or 'standard', got {method!r}"
             raise ProMPError(msg)
-        return self._conditioned_copy(mean, cov)
+        return self.with_weight_distribution(mean, cov)
 
-    def _conditioned_copy(self, mean: NDArray[np.float64],
-                          cov: NDArray[np.float64]) -> ProMP:
-        # A shallow copy keeps the hyperparameters and the prior without re-validating them
-        # (this runs per sample online); the fitted arrays are replaced, never mutated.
+    def with_weight_distribution(self, mean: NDArray[np.float64],
+                                 cov: NDArray[np.float64]) -> ProMP:
+        """Return a NEW conditioned ProMP with this weight distribution (not validated).
+
+        For results of a conditioning done elsewhere (the phase estimator's information
+        form): a shallow copy keeps the hyperparameters, the prior and the duration
+        distribution without re-validating them, as this runs once per sample online.
+
+        Parameters
+        ----------
+        mean : numpy.ndarray, shape (D*K,)
+        cov : numpy.ndarray, shape (D*K, D*K)
+            Symmetric positive definite (the caller's responsibility).
+
+        Returns
+        -------
+        ProMP
+            ``conditioned_`` True, no storage.
+
+        """
         new = copy.copy(self)
         new.weight_mean_ = mean
         new.weight_cov_ = cov

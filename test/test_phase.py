@@ -167,7 +167,7 @@ def test_real_trial_remaining_duration_and_wrist_path(adl003_forward_right, test
 
     Tolerance of the remaining duration: 0.15 s, about 2.5 standard deviations of this
     person's FR durations (0.83-1.02 s, sd 0.07 s over k = 1..5). k = 5 lasts 0.83 s,
-    shorter than all of them, while its first 30% progresses like the others (0.29 of its
+    shorter than the other four, while its first 30% progresses like the others (0.29 of its
     path after 0.3 s against 0.27-0.34): it is short because of a quicker approach to the
     target in the slow tail below the 0.05 m/s offset threshold, which a 30% prefix cannot
     show. Such an end-time error costs little in position: the wrist moves about 1 cm in
