@@ -137,15 +137,61 @@ def _smooth_sqrt(value, eps: float):
     return ca.sqrt(value + eps ** 2) - eps
 
 
-def compact_dynamics(params: ArmParams) -> ca.Function:
+# Physical parameters of the arm as one vector, so that a single NLP (and a single compiled
+# library) serves every person: lengths and segment data enter as NLP parameters.
+ARM_PARAMETER_NAMES = (
+    'upper_arm_m', 'forearm_m', 'upper_mass_kg', 'upper_com_m', 'upper_ixx_kgm2',
+    'upper_iyy_kgm2', 'upper_izz_kgm2', 'fore_mass_kg', 'fore_com_m', 'fore_ixx_kgm2',
+    'fore_iyy_kgm2', 'fore_izz_kgm2', 'gravity_mps2',
+)
+N_ARM_PARAMETERS = len(ARM_PARAMETER_NAMES)
+
+
+def arm_parameter_vector(params: ArmParams) -> np.ndarray:
+    """Flatten the arm's physical parameters in :data:`ARM_PARAMETER_NAMES` order, (13,)."""
+    ua, fa = params.upper_arm, params.forearm
+    return np.array([ua.length_m, fa.length_m, ua.mass_kg, ua.com_m, *ua.inertia_kgm2,
+                     fa.mass_kg, fa.com_m, *fa.inertia_kgm2, params.gravity_mps2], dtype=float)
+
+
+def _compact_dynamics_expr(q, qd, qdd, arm):
+    """Torque (eq. 1), mass matrix and wrist position of the arm, see compact_dynamics."""
+    l1, l2, m_u, c_u = arm[0], arm[1], arm[2], arm[3]
+    inertia_u, m_f, c_f, inertia_f, gravity = arm[4:7], arm[7], arm[8], arm[9:12], arm[12]
+    s1, c1 = ca.sin(q[0]), ca.cos(q[0])
+    s2, c2 = ca.sin(q[1]), ca.cos(q[1])
+    s23, c23 = ca.sin(q[1] + q[2]), ca.cos(q[1] + q[2])
+    c3 = ca.cos(q[2])
+    w_fore = qd[1] + qd[2]
+    omega_upper = ca.vertcat(c2 * qd[0], -s2 * qd[0], qd[1])
+    omega_fore = ca.vertcat(c23 * qd[0], -s23 * qd[0], w_fore)
+    kinetic = (0.5 * ca.dot(omega_upper, inertia_u * omega_upper)
+               + 0.5 * ca.dot(omega_fore, inertia_f * omega_fore))
+    # Centre-of-mass speeds: in-plane motion plus the swing of the plane about x, whose
+    # lever arm is the centre's in-plane coordinate along the plane's -y axis.
+    kinetic += 0.5 * m_u * c_u ** 2 * (qd[1] ** 2 + (c2 * qd[0]) ** 2)
+    lever_fore = l1 * c2 + c_f * c23
+    kinetic += 0.5 * m_f * (l1 ** 2 * qd[1] ** 2 + c_f ** 2 * w_fore ** 2
+                            + 2.0 * l1 * c_f * c3 * qd[1] * w_fore + (lever_fore * qd[0]) ** 2)
+    potential = -gravity * s1 * (m_u * c_u * c2 + m_f * lever_fore)
+    mass = ca.hessian(kinetic, qd)[0]
+    momentum = mass @ qd
+    tau = (mass @ qdd + ca.jtimes(momentum, q, qd) - ca.gradient(kinetic, q)
+           + ca.gradient(potential, q))
+    in_plane = ca.vertcat(l1 * s2 + l2 * s23, -(l1 * c2 + l2 * c23))
+    wrist = ca.vertcat(in_plane[0], c1 * in_plane[1], s1 * in_plane[1])
+    return tau, mass, wrist
+
+
+def compact_dynamics(params: ArmParams | None = None) -> ca.Function:
     """Derive eq. 1 of the arm in a compact symbolic form, for use inside the OCP.
 
     The same equations of motion as :func:`ioc_worker.arm_model.arm_dynamics`, derived
     from the Lagrangian written in the arm-plane frame, where the trigonometric products
     of the full rotation matrices collapse (``c2 c23 + s2 s23 = c3``) by hand; CasADi
     does not simplify these, and the cost derivatives (third time derivatives, their
-    Hessians) grow with the size of ``tau``. About 200 operations instead of 1200 for
-    ``tau``; the values agree to rounding (checked in the tests).
+    Hessians) grow with the size of ``tau``: about 200 operations instead of 1200 for
+    ``tau``. The values agree to rounding (checked in the tests).
 
     With ``w = q1'`` about the forward axis and the in-plane angles ``q2``, ``q2 + q3``,
     the link angular velocities in the link frames are ``(c2 w, -s2 w, q2')`` and
@@ -155,67 +201,50 @@ def compact_dynamics(params: ArmParams) -> ca.Function:
 
     Parameters
     ----------
-    params : ArmParams
+    params : ArmParams, optional
+        With it the physical parameters are constants of the function; without it they
+        are its fourth input ``arm`` (13,) (:func:`arm_parameter_vector`).
 
     Returns
     -------
     casadi.Function
-        ``(q, qd, qdd) -> (tau (3,), M (3, 3), wrist (3,))``, wrist in the model frame.
+        ``(q, qd, qdd[, arm]) -> (tau (3,), M (3, 3), wrist (3,))``, wrist in the model
+        frame.
     """
     q = ca.SX.sym('q', N_JOINTS)
     qd = ca.SX.sym('qd', N_JOINTS)
     qdd = ca.SX.sym('qdd', N_JOINTS)
-    ua, fa = params.upper_arm, params.forearm
-    l1, l2 = params.lengths_m
-    s1, c1 = ca.sin(q[0]), ca.cos(q[0])
-    s2, c2 = ca.sin(q[1]), ca.cos(q[1])
-    s23, c23 = ca.sin(q[1] + q[2]), ca.cos(q[1] + q[2])
-    c3 = ca.cos(q[2])
-    w_fore = qd[1] + qd[2]
-    omega_upper = ca.vertcat(c2 * qd[0], -s2 * qd[0], qd[1])
-    omega_fore = ca.vertcat(c23 * qd[0], -s23 * qd[0], w_fore)
-    kinetic = (0.5 * ca.dot(omega_upper, ca.DM(ua.inertia_kgm2) * omega_upper)
-               + 0.5 * ca.dot(omega_fore, ca.DM(fa.inertia_kgm2) * omega_fore))
-    # Centre-of-mass speeds: in-plane motion plus the swing of the plane about x, whose
-    # lever arm is the centre's in-plane coordinate along the plane's -y axis.
-    kinetic += 0.5 * ua.mass_kg * ua.com_m ** 2 * (qd[1] ** 2 + (c2 * qd[0]) ** 2)
-    lever_fore = l1 * c2 + fa.com_m * c23
-    kinetic += 0.5 * fa.mass_kg * (l1 ** 2 * qd[1] ** 2 + fa.com_m ** 2 * w_fore ** 2
-                                   + 2.0 * l1 * fa.com_m * c3 * qd[1] * w_fore
-                                   + (lever_fore * qd[0]) ** 2)
-    potential = -params.gravity_mps2 * s1 * (ua.mass_kg * ua.com_m * c2
-                                             + fa.mass_kg * lever_fore)
-    mass = ca.hessian(kinetic, qd)[0]
-    momentum = mass @ qd
-    tau = (mass @ qdd + ca.jtimes(momentum, q, qd) - ca.gradient(kinetic, q)
-           + ca.gradient(potential, q))
-    in_plane = ca.vertcat(l1 * s2 + l2 * s23, -(l1 * c2 + l2 * c23))
-    wrist = ca.vertcat(in_plane[0], c1 * in_plane[1], s1 * in_plane[1])
-    return ca.Function('compact_dynamics', [q, qd, qdd], [tau, mass, wrist],
-                       ['q', 'qd', 'qdd'], ['tau', 'M', 'wrist'])
+    arm = ca.SX.sym('arm', N_ARM_PARAMETERS)
+    if params is not None:
+        outputs = _compact_dynamics_expr(q, qd, qdd, ca.DM(arm_parameter_vector(params)))
+        return ca.Function('compact_dynamics', [q, qd, qdd], list(outputs),
+                           ['q', 'qd', 'qdd'], ['tau', 'M', 'wrist'])
+    outputs = _compact_dynamics_expr(q, qd, qdd, arm)
+    return ca.Function('compact_dynamics', [q, qd, qdd, arm], list(outputs),
+                       ['q', 'qd', 'qdd', 'arm'], ['tau', 'M', 'wrist'])
 
 
-def integrand_function(dynamics: ArmDynamics,
-                       smoothing: CostSmoothing = CostSmoothing()) -> ca.Function:
+def integrand_function(smoothing: CostSmoothing = CostSmoothing()) -> ca.Function:
     """Build the pointwise integrands of Table 1 and the derived signals.
 
     Parameters
     ----------
-    dynamics : ArmDynamics
     smoothing : CostSmoothing
 
     Returns
     -------
     casadi.Function
-        ``(q (3,), qd (3,), qdd (3,), jerk (3,)) -> (integrands (7,), tau (3,),
+        ``(q (3,), qd (3,), qdd (3,), jerk (3,), arm (13,)) -> (integrands (7,), tau (3,),
         tau_dot (3,), wrist (3,), wrist_jerk (3,))``; the integrands in
         :data:`COST_NAMES` order, i.e. ``|p'''|^2, |q''|^2, |q'''|^2, |tau'|^2, |tau|^2,
-        |q'^T tau|, sqrt(q'^T M q')`` (the last two smoothed).
+        |q'^T tau|, sqrt(q'^T M q')`` (the last two smoothed); ``arm`` from
+        :func:`arm_parameter_vector`.
     """
     q = ca.SX.sym('q', N_JOINTS)
     qd = ca.SX.sym('qd', N_JOINTS)
     qdd = ca.SX.sym('qdd', N_JOINTS)
     jerk = ca.SX.sym('jerk', N_JOINTS)
+    arm = ca.SX.sym('arm', N_ARM_PARAMETERS)
     chain = ca.vertcat(q, qd, qdd)
     chain_dot = ca.vertcat(qd, qdd, jerk)
 
@@ -223,7 +252,7 @@ def integrand_function(dynamics: ArmDynamics,
         # Exact d/dt along the state chain; q'''' = 0 inside an interval.
         return ca.jtimes(expr, chain, chain_dot)
 
-    tau, mass, wrist = compact_dynamics(dynamics.params)(q, qd, qdd)
+    tau, mass, wrist = _compact_dynamics_expr(q, qd, qdd, arm)
     tau_dot = time_derivative(tau)
     wrist_jerk = time_derivative(time_derivative(time_derivative(wrist)))
     power = ca.dot(qd, tau)
@@ -237,9 +266,9 @@ def integrand_function(dynamics: ArmDynamics,
         _smooth_abs(power, smoothing.energy_eps_w),         # Enr
         _smooth_sqrt(speed_sq, smoothing.geodesic_eps),     # Geo
     )
-    return ca.Function('reach_integrands', [q, qd, qdd, jerk],
+    return ca.Function('reach_integrands', [q, qd, qdd, jerk, arm],
                        [integrands, tau, tau_dot, wrist, wrist_jerk],
-                       ['q', 'qd', 'qdd', 'jerk'],
+                       ['q', 'qd', 'qdd', 'jerk', 'arm'],
                        ['integrands', 'tau', 'tau_dot', 'wrist', 'wrist_jerk'])
 
 
@@ -276,13 +305,12 @@ def gauss_legendre(n_points: int) -> tuple[np.ndarray, np.ndarray]:
     return 0.5 * (nodes + 1.0), 0.5 * weights
 
 
-def interval_cost_function(dynamics: ArmDynamics, n_quadrature: int = 2,
+def interval_cost_function(n_quadrature: int = 2,
                            smoothing: CostSmoothing = CostSmoothing()) -> ca.Function:
     """Build the seven cost integrals of Table 1 over one interval of constant jerk.
 
     Parameters
     ----------
-    dynamics : ArmDynamics
     n_quadrature : int
         Gauss-Legendre points on the interval.
     smoothing : CostSmoothing
@@ -290,32 +318,32 @@ def interval_cost_function(dynamics: ArmDynamics, n_quadrature: int = 2,
     Returns
     -------
     casadi.Function
-        ``(x (9,), jerk (3,), step_s) -> costs (7,)``: the integrals over
+        ``(x (9,), jerk (3,), step_s, arm (13,)) -> costs (7,)``: the integrals over
         ``[t_k, t_k + step_s]`` from the state ``x`` at ``t_k``, in :data:`COST_NAMES`
         order.
     """
     if n_quadrature < 1:
         msg = f'need n_quadrature >= 1, got {n_quadrature}'
         raise OcpInputError(msg)
-    integrands = integrand_function(dynamics, smoothing)
+    integrands = integrand_function(smoothing)
     x = ca.SX.sym('x', N_STATES)
     jerk = ca.SX.sym('jerk', N_JOINTS)
     step = ca.SX.sym('step_s')
+    arm = ca.SX.sym('arm', N_ARM_PARAMETERS)
     total = ca.SX.zeros(N_COSTS)
     for node, weight in zip(*gauss_legendre(n_quadrature)):
         point = propagate(x, jerk, node * step)
-        total += weight * integrands(point[0:3], point[3:6], point[6:9], jerk)[0]
-    return ca.Function('interval_costs', [x, jerk, step], [step * total],
-                       ['x', 'jerk', 'step_s'], ['costs'])
+        total += weight * integrands(point[0:3], point[3:6], point[6:9], jerk, arm)[0]
+    return ca.Function('interval_costs', [x, jerk, step, arm], [step * total],
+                       ['x', 'jerk', 'step_s', 'arm'], ['costs'])
 
 
-def discretised_cost_function(dynamics: ArmDynamics, n_intervals: int, n_quadrature: int = 2,
+def discretised_cost_function(n_intervals: int, n_quadrature: int = 2,
                               smoothing: CostSmoothing = CostSmoothing()) -> ca.Function:
     """Build the seven cost integrals of Table 1 as a function of the discretised trajectory.
 
     Parameters
     ----------
-    dynamics : ArmDynamics
     n_intervals : int
         N, the number of intervals.
     n_quadrature : int
@@ -325,30 +353,32 @@ def discretised_cost_function(dynamics: ArmDynamics, n_intervals: int, n_quadrat
     Returns
     -------
     casadi.Function
-        ``(x (9, N+1), jerk (3, N), duration_s) -> costs (7,)``, the integrals in
-        :data:`COST_NAMES` order. Column k of ``x`` is the state at ``t_k = k T / N``;
+        ``(x (9, N+1), jerk (3, N), duration_s, arm (13,)) -> costs (7,)``, the integrals
+        in :data:`COST_NAMES` order. Column k of ``x`` is the state at ``t_k = k T / N``;
         column k of ``jerk`` the joint jerk on ``[t_k, t_k+1)``.
     """
     if n_intervals < 1:
         msg = f'need n_intervals >= 1, got {n_intervals}'
         raise OcpInputError(msg)
-    interval = interval_cost_function(dynamics, n_quadrature, smoothing)
+    interval = interval_cost_function(n_quadrature, smoothing)
     x = ca.SX.sym('x', N_STATES, n_intervals + 1)
     jerk = ca.SX.sym('jerk', N_JOINTS, n_intervals)
     duration = ca.SX.sym('duration_s')
-    per_interval = interval.map(n_intervals)(x[:, :n_intervals], jerk, duration / n_intervals)
-    return ca.Function('reach_costs', [x, jerk, duration], [ca.sum2(per_interval)],
-                       ['x', 'jerk', 'duration_s'], ['costs'])
+    arm = ca.SX.sym('arm', N_ARM_PARAMETERS)
+    per_interval = interval.map(n_intervals)(x[:, :n_intervals], jerk, duration / n_intervals,
+                                             arm)
+    return ca.Function('reach_costs', [x, jerk, duration, arm], [ca.sum2(per_interval)],
+                       ['x', 'jerk', 'duration_s', 'arm'], ['costs'])
 
 
-def evaluate_costs(dynamics: ArmDynamics, x_nodes: np.ndarray, jerk: np.ndarray,
+def evaluate_costs(params: ArmParams | ArmDynamics, x_nodes: np.ndarray, jerk: np.ndarray,
                    duration_s: float, n_quadrature: int = 2,
                    smoothing: CostSmoothing = CostSmoothing()) -> dict[str, float]:
     """Evaluate all seven costs of Table 1 on a numeric discretised trajectory.
 
     Parameters
     ----------
-    dynamics : ArmDynamics
+    params : ArmParams or ArmDynamics
     x_nodes : array_like, shape (N+1, 9)
         States ``(q, q', q'')`` at the nodes.
     jerk : array_like, shape (N, 3)
@@ -362,12 +392,15 @@ def evaluate_costs(dynamics: ArmDynamics, x_nodes: np.ndarray, jerk: np.ndarray,
     dict
         {cost name: value} for all names in :data:`COST_NAMES`.
     """
+    if isinstance(params, ArmDynamics):
+        params = params.params
     x_nodes = np.asarray(x_nodes, dtype=float)
     jerk = np.asarray(jerk, dtype=float)
     n = len(jerk)
     if x_nodes.shape != (n + 1, N_STATES) or jerk.shape != (n, N_JOINTS):
         msg = f'expected x_nodes (N+1, 9) and jerk (N, 3), got {x_nodes.shape}, {jerk.shape}'
         raise OcpInputError(msg)
-    function = discretised_cost_function(dynamics, n, n_quadrature, smoothing)
-    values = np.asarray(function(x_nodes.T, jerk.T, float(duration_s))).ravel()
+    function = discretised_cost_function(n, n_quadrature, smoothing)
+    values = np.asarray(function(x_nodes.T, jerk.T, float(duration_s),
+                                 arm_parameter_vector(params))).ravel()
     return dict(zip(COST_NAMES, (float(v) for v in values)))

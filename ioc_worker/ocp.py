@@ -56,17 +56,24 @@ returned member of the family (hence J_JJ,max and S) depends on the iteration pa
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+import hashlib
 import math
+import os
+from pathlib import Path
+import subprocess
+import tempfile
 import time
 from typing import Mapping, Sequence
+import warnings
 
 import casadi as ca
 import numpy as np
 
-from ioc_worker.arm_model import arm_dynamics, ArmDynamics, ArmParams, N_JOINTS
+from ioc_worker.arm_model import ArmDynamics, ArmParams, N_JOINTS
 from ioc_worker.costs import (
-    BASIC_COSTS, cost_index, COST_NAMES, cost_vector, CostSmoothing, discretised_cost_function,
-    integrand_function, interval_cost_function, N_COSTS, N_STATES, propagate,
+    arm_parameter_vector, BASIC_COSTS, cost_index, COST_NAMES, cost_vector, CostSmoothing,
+    discretised_cost_function, integrand_function, interval_cost_function, N_ARM_PARAMETERS,
+    N_COSTS, N_STATES, propagate,
 )
 from ioc_worker.errors import OcpInputError, OcpSolveError
 
@@ -100,6 +107,17 @@ class OcpConfig:
         Relative weight of the joint-jerk regulariser of degenerate single-cost problems.
     ipopt_options : tuple of (str, object)
         Further IPOPT options (names without the ``ipopt.`` prefix) for both solvers.
+    codegen : bool
+        Generate C code of the NLP functions, compile it once and load the library
+        (several times faster solves). Without a working compiler the solvers fall back
+        to CasADi's virtual machine with a RuntimeWarning.
+    cache_dir : str, optional
+        Where compiled libraries are kept, named by a hash of the generated code, the
+        compiler and its flags; default ``$XDG_CACHE_HOME/human_reach_prediction`` or
+        ``~/.cache/human_reach_prediction``.
+    compiler, compiler_flags : str, tuple of str
+        C compiler command and optimisation flags (``-O1``: ~1 min compile of a 4 MB
+        source, solves within 10 % of ``-O2``/``-O3``, which compile no faster).
     """
 
     n_intervals: int = 50
@@ -112,6 +130,10 @@ class OcpConfig:
     warm_mu_init: float = 1e-6
     single_cost_regularization: float = 1e-4
     ipopt_options: tuple[tuple[str, object], ...] = ()
+    codegen: bool = False
+    cache_dir: str | None = None
+    compiler: str = 'gcc'
+    compiler_flags: tuple[str, ...] = ('-O1',)
 
 
 @dataclass(frozen=True)
@@ -203,6 +225,69 @@ def _ipopt_options(config: OcpConfig, warm: bool, expand: bool) -> dict:
     return options
 
 
+class CodegenUnavailable(RuntimeError):
+    """The NLP's C code could not be compiled; callers fall back to the virtual machine."""
+
+
+# Functions IPOPT's CasADi interface loads from a compiled NLP library.
+_NLP_FUNCTIONS = ('nlp_grad_f', 'nlp_jac_g', 'nlp_hess_l', 'nlp_grad')
+
+
+def default_cache_dir() -> Path:
+    """Return the cache folder of compiled OCP libraries (XDG cache or ~/.cache)."""
+    base = os.environ.get('XDG_CACHE_HOME') or os.path.join(os.path.expanduser('~'), '.cache')
+    return Path(base) / 'human_reach_prediction'
+
+
+def compiled_nlp_library(nlp: dict, config: OcpConfig) -> Path:
+    """Generate C code of the NLP and its derivatives, compile it once, return the library.
+
+    The library's name is a hash of the generated source, the CasADi version, the
+    compiler and its flags, so a cached library is reused exactly when it would be
+    compiled from the same code; it is written under a temporary name and renamed, so
+    concurrent builds do not see half-written files.
+
+    Raises
+    ------
+    CodegenUnavailable
+        No compiler, or the compilation failed.
+    """
+    generator = ca.nlpsol('reach_ocp_codegen', 'ipopt', nlp, {'expand': False})
+    with tempfile.TemporaryDirectory() as tmp:
+        code = ca.CodeGenerator('reach_ocp_nlp.c', {'with_header': False})
+        code.add(generator.oracle())
+        for name in _NLP_FUNCTIONS:
+            code.add(generator.get_function(name))
+        code.generate(tmp + os.sep)
+        source = Path(tmp, 'reach_ocp_nlp.c').read_bytes()
+    key = b'\0'.join([source, ca.__version__.encode(), config.compiler.encode(),
+                      ' '.join(config.compiler_flags).encode()])
+    digest = hashlib.sha256(key).hexdigest()[:20]
+    cache = Path(config.cache_dir) if config.cache_dir else default_cache_dir()
+    library = cache / f'reach_ocp_{digest}.so'
+    if library.is_file():
+        return library
+    source_path = cache / f'reach_ocp_{digest}.{os.getpid()}.c'
+    partial = cache / f'reach_ocp_{digest}.{os.getpid()}.so.part'
+    command = [config.compiler, '-fPIC', '-shared', *config.compiler_flags,
+               str(source_path), '-o', str(partial), '-lm']
+    try:
+        cache.mkdir(parents=True, exist_ok=True)
+        source_path.write_bytes(source)
+        result = subprocess.run(command, capture_output=True, text=True, check=False)
+    except OSError as error:
+        raise CodegenUnavailable(f'cannot run {config.compiler!r}: {error}') from error
+    finally:
+        source_path.unlink(missing_ok=True)
+    if result.returncode != 0:
+        partial.unlink(missing_ok=True)
+        msg = (f'{config.compiler} exited with status {result.returncode}: '
+               f'{result.stderr.strip()[-500:]}')
+        raise CodegenUnavailable(msg)
+    os.replace(partial, library)
+    return library
+
+
 def _as_vector(value, size: int, what: str) -> np.ndarray:
     array = np.asarray(value, dtype=float)
     if array.shape != (size,):
@@ -273,21 +358,15 @@ class ReachingOcp:
         if config.n_intervals < 2:
             msg = f'n_intervals must be >= 2, got {config.n_intervals}'
             raise OcpInputError(msg)
-        self.dynamics = params if isinstance(params, ArmDynamics) else arm_dynamics(params)
-        self.params = self.dynamics.params
+        self.params = params.params if isinstance(params, ArmDynamics) else params
         self.config = config
         n = config.n_intervals
         self._n = n
-        self._integrands = integrand_function(self.dynamics, config.smoothing)
-        self._costs = discretised_cost_function(self.dynamics, n, config.n_quadrature,
-                                                config.smoothing)
-
-        self._nlp = self._build_nlp()
-        self._cold = ca.nlpsol('reach_ocp_cold', 'ipopt', self._nlp,
-                               _ipopt_options(config, False, expand=True))
-        self._warm = ca.nlpsol('reach_ocp_warm', 'ipopt', self._nlp,
-                               _ipopt_options(config, True, expand=True))
-        self._n_w = self._nlp['x'].shape[0]
+        self._arm = arm_parameter_vector(self.params)
+        self._integrands = integrand_function(config.smoothing)
+        self._costs = discretised_cost_function(n, config.n_quadrature, config.smoothing)
+        nlp = self._build_nlp()
+        self._n_w = nlp['x'].shape[0]
         # Index arrays to unpack w = (x_0, j_0, x_1, ..., x_N) into states and jerks.
         stride = N_STATES + N_JOINTS
         self._x_index = np.array([k * stride + np.arange(N_STATES) for k in range(n + 1)])
@@ -295,25 +374,42 @@ class ReachingOcp:
                                   for k in range(n)])
         self._lbx_base, self._ubx_base = self._path_bounds()
 
+        self.codegen_library: Path | None = None
+        if config.codegen:
+            try:
+                self.codegen_library = compiled_nlp_library(nlp, config)
+            except CodegenUnavailable as error:
+                warnings.warn(f'OCP code generation unavailable, using the CasADi virtual '
+                              f'machine instead (slower): {error}', RuntimeWarning,
+                              stacklevel=2)
+        source = nlp if self.codegen_library is None else str(self.codegen_library)
+        expand = self.codegen_library is None
+        self._cold = ca.nlpsol('reach_ocp_cold', 'ipopt', source,
+                               _ipopt_options(config, False, expand))
+        self._warm = ca.nlpsol('reach_ocp_warm', 'ipopt', source,
+                               _ipopt_options(config, True, expand))
+
     def _build_nlp(self) -> dict:
         """Assemble the parametric NLP in MX, the interval costs mapped over the intervals.
 
-        MX with one mapped interval function keeps the derivative code of a single interval
-        (small generated C code); the in-memory solvers expand it to SX, whose virtual
-        machine evaluates faster than MX's.
+        Parameters ``p = (alpha (7), S (7), T, arm (13))``: the arm's physical parameters
+        are parameters too, so one NLP (one compiled library) serves every person. MX with
+        one mapped interval function keeps the derivative code of a single interval (small
+        generated C code); the in-memory solvers expand it to SX, whose virtual machine
+        evaluates faster than MX's.
         """
         n = self._n
-        interval = interval_cost_function(self.dynamics, self.config.n_quadrature,
-                                          self.config.smoothing)
+        interval = interval_cost_function(self.config.n_quadrature, self.config.smoothing)
         stride = N_STATES + N_JOINTS
         w = ca.MX.sym('w', stride * n + N_STATES)
-        p = ca.MX.sym('p', 2 * N_COSTS + 1)
-        weights, scales, duration = p[:N_COSTS], p[N_COSTS:2 * N_COSTS], p[2 * N_COSTS]
+        p = ca.MX.sym('p', 2 * N_COSTS + 1 + N_ARM_PARAMETERS)
+        weights, scales = p[:N_COSTS], p[N_COSTS:2 * N_COSTS]
+        duration, arm = p[2 * N_COSTS], p[2 * N_COSTS + 1:]
         stages = ca.reshape(w[:stride * n], stride, n)
         x = ca.horzcat(stages[:N_STATES, :], w[stride * n:])
         jerk = stages[N_STATES:, :]
         step = duration / n
-        costs = ca.sum2(interval.map(n)(x[:, :n], jerk, step))
+        costs = ca.sum2(interval.map(n)(x[:, :n], jerk, step, arm))
         objective = ca.dot(scales * weights, costs)  # eq. 5
         # Multiple-shooting continuity with the exact triple-integrator map.
         g = ca.vertcat(*[x[:, k + 1] - propagate(x[:, k], jerk[:, k], step) for k in range(n)])
@@ -419,7 +515,7 @@ class ReachingOcp:
         lbx, ubx = self._lbx_base.copy(), self._ubx_base.copy()
         lbx[self._x_index[0]] = ubx[self._x_index[0]] = xs
         lbx[self._x_index[-1]] = ubx[self._x_index[-1]] = xe
-        args = {'p': np.concatenate([alpha, scale, [t_end]]), 'lbx': lbx, 'ubx': ubx,
+        args = {'p': np.concatenate([alpha, scale, [t_end], self._arm]), 'lbx': lbx, 'ubx': ubx,
                 'lbg': 0.0, 'ubg': 0.0}
         if warm_start is not None:
             if not isinstance(warm_start, OcpSolution) or warm_start.nlp_x.shape != (self._n_w,):
@@ -461,8 +557,8 @@ class ReachingOcp:
         jerk = w[self._u_index]
         node_jerk = np.vstack([jerk, jerk[-1:]])
         signals = self._integrands.map(self._n + 1)(
-            x_nodes[:, 0:3].T, x_nodes[:, 3:6].T, x_nodes[:, 6:9].T, node_jerk.T)
-        costs = np.asarray(self._costs(x_nodes.T, jerk.T, t_end)).ravel()
+            x_nodes[:, 0:3].T, x_nodes[:, 3:6].T, x_nodes[:, 6:9].T, node_jerk.T, self._arm)
+        costs = np.asarray(self._costs(x_nodes.T, jerk.T, t_end, self._arm)).ravel()
         return OcpSolution(
             t_s=np.linspace(0.0, t_end, self._n + 1),
             q_rad=x_nodes[:, 0:3].copy(),
@@ -555,10 +651,31 @@ class ReachingOcp:
             msg = f"the candidate costs must include 'JJ' (S_JJ = 1), got {tuple(costs)}"
             raise OcpInputError(msg)
         optima = self.single_cost_optima(x_start, x_end, duration_s, costs)
-        values = np.array([[sol.cost_terms[name] for name in COST_NAMES]
-                           for sol in optima.values()])
-        j_max = values.max(axis=0)
-        jj_max = j_max[cost_index('JJ')]
-        if normalise:
-            return jj_max / np.maximum(j_max, 1e-300)
-        return j_max / jj_max
+        return scale_factors_from_optima(optima, normalise)
+
+
+def scale_factors_from_optima(optima: Mapping[str, OcpSolution], normalise: bool = False
+                              ) -> np.ndarray:
+    """Scalar factors S of eq. 6 from given single-cost optima (see ReachingOcp.scale_factors).
+
+    Parameters
+    ----------
+    optima : mapping of str to OcpSolution
+        The candidate trajectories, e.g. from :meth:`ReachingOcp.single_cost_optima`.
+    normalise : bool
+        Return ``J_JJ,max / J_i,max`` instead of ``J_i,max / J_JJ,max``.
+
+    Returns
+    -------
+    ndarray, shape (7,)
+    """
+    if not optima:
+        msg = 'need at least one single-cost optimum'
+        raise OcpInputError(msg)
+    values = np.array([[sol.cost_terms[name] for name in COST_NAMES]
+                       for sol in optima.values()])
+    j_max = values.max(axis=0)
+    jj_max = j_max[cost_index('JJ')]
+    if normalise:
+        return jj_max / np.maximum(j_max, 1e-300)
+    return j_max / jj_max

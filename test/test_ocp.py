@@ -1,15 +1,17 @@
 """Tests of the reaching OCP (Sec. 3.2.1-3.2.2): costs of Table 1, solutions, errors."""
 
+import shutil
+
 import numpy as np
 import pytest
 
 from ioc_worker.arm_model import arm_dynamics, arm_params_from_anthropometry, forward_kinematics
 from ioc_worker.costs import (
-    BASIC_COSTS, compact_dynamics, COST_NAMES, cost_vector, default_weights, evaluate_costs,
-    integrand_function, propagate,
+    arm_parameter_vector, BASIC_COSTS, compact_dynamics, COST_NAMES, cost_vector,
+    default_weights, evaluate_costs, integrand_function, propagate,
 )
 from ioc_worker.errors import OcpInputError, OcpSolveError
-from ioc_worker.ocp import OcpConfig, OcpSolution, ReachingOcp
+from ioc_worker.ocp import OcpConfig, OcpSolution, ReachingOcp, scale_factors_from_optima
 
 Q_REST = np.array([np.pi / 2, 0.1, 1.4])
 # Realistic reach targets (Sec. 3.2 data: q2 ~ 0.6-0.9 rad, q3 ~ 0.4-1.0 rad).
@@ -45,8 +47,11 @@ def random_states(rng, n):
 def test_compact_dynamics_equal_the_arm_model(params, dynamics):
     rng = np.random.default_rng(0)
     function = compact_dynamics(params)
+    parametric = compact_dynamics()
     for q, qd, qdd in zip(*random_states(rng, 200)):
         tau, mass, wrist = (np.asarray(v).ravel() for v in function(q, qd, qdd))
+        tau_p = np.asarray(parametric(q, qd, qdd, arm_parameter_vector(params))[0]).ravel()
+        np.testing.assert_allclose(tau_p, tau, rtol=1e-14, atol=1e-14)
         np.testing.assert_allclose(tau, np.asarray(dynamics.inverse_dynamics(q, qd, qdd)).ravel(),
                                    atol=1e-10)
         np.testing.assert_allclose(mass, np.asarray(dynamics.mass_matrix(q)).ravel(),
@@ -58,7 +63,8 @@ def test_compact_dynamics_equal_the_arm_model(params, dynamics):
 def test_chain_rule_derivatives_match_finite_differences(dynamics, params):
     """The torque change and the hand jerk are exact time derivatives of the motion."""
     rng = np.random.default_rng(1)
-    integrands = integrand_function(dynamics)
+    integrands = integrand_function()
+    arm = arm_parameter_vector(params)
     q, qd, qdd = random_states(rng, 5)
     for x, jerk in zip(np.hstack([q, qd, qdd]), rng.normal(scale=20.0, size=(5, 3))):
         step = 1e-3
@@ -67,7 +73,7 @@ def test_chain_rule_derivatives_match_finite_differences(dynamics, params):
                for s in samples]
         wrist = [forward_kinematics(s[0:3], params.lengths_m)[1] for s in samples]
         _, _, tau_dot, _, wrist_jerk = (np.asarray(v).ravel()
-                                        for v in integrands(x[0:3], x[3:6], x[6:9], jerk))
+                                        for v in integrands(x[0:3], x[3:6], x[6:9], jerk, arm))
         np.testing.assert_allclose(tau_dot, (tau[3] - tau[1]) / (2 * step), rtol=1e-5,
                                    atol=1e-4)
         fd_jerk = (wrist[4] - 2 * wrist[3] + 2 * wrist[1] - wrist[0]) / (2 * step ** 3)
@@ -155,18 +161,19 @@ def test_warm_start_needs_fewer_iterations(ocp):
     np.testing.assert_allclose(warm.q_rad, fresh.q_rad, atol=1e-6)
 
 
-def test_scale_factors_follow_eq_6(ocp):
+def test_scale_factors_follow_eq_6(ocp, single_optima):
     scales = ocp.scale_factors(Q_REST, TARGETS[0], 1.0)
     assert scales.shape == (len(COST_NAMES),)
     assert scales[COST_NAMES.index('JJ')] == pytest.approx(1.0)
     assert np.all(scales > 0.0)
-    optima = ocp.single_cost_optima(Q_REST, TARGETS[0], 1.0)
-    assert set(optima) == set(BASIC_COSTS)
+    optima = {name: single_optima[name] for name in BASIC_COSTS}
     j_max = {n: max(sol.cost_terms[n] for sol in optima.values()) for n in COST_NAMES}
     for i, name in enumerate(COST_NAMES):
         assert scales[i] == pytest.approx(j_max[name] / j_max['JJ'], rel=1e-6)
-    balanced = ocp.scale_factors(Q_REST, TARGETS[0], 1.0, normalise=True)
+    balanced = scale_factors_from_optima(optima, normalise=True)
     np.testing.assert_allclose(balanced * scales, 1.0, rtol=1e-6)
+    with pytest.raises(OcpInputError, match="must include 'JJ'"):
+        ocp.scale_factors(Q_REST, TARGETS[0], 1.0, costs=('HJ', 'TC'))
 
 
 def test_iteration_limit_raises_with_the_status(params):
@@ -206,3 +213,37 @@ def test_invalid_input_raises(ocp, kwargs, match):
     with pytest.raises(OcpInputError, match=match):
         ocp.solve(**args)
     assert issubclass(OcpInputError, ValueError)
+
+
+def test_codegen_falls_back_without_a_compiler(params, tmp_path):
+    config = OcpConfig(n_intervals=5, codegen=True, cache_dir=str(tmp_path),
+                       compiler=str(tmp_path / 'no-such-cc'))
+    with pytest.warns(RuntimeWarning, match='code generation unavailable'):
+        fallback = ReachingOcp(params, config)
+    assert fallback.codegen_library is None
+    sol = fallback.solve(Q_REST, TARGETS[0], 1.0, {'JJ': 1.0})
+    assert sol.status == 'Solve_Succeeded'
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_codegen_library_is_compiled_once_and_gives_the_same_solution(params, tmp_path):
+    if shutil.which('gcc') is None:
+        pytest.skip('no gcc')
+    # -O0 keeps the one-off compilation short in the test (a few seconds).
+    config = OcpConfig(n_intervals=5, codegen=True, cache_dir=str(tmp_path),
+                       compiler_flags=('-O0',))
+    compiled = ReachingOcp(params, config)
+    assert compiled.codegen_library is not None and compiled.codegen_library.is_file()
+    assert [p.name for p in tmp_path.iterdir()] == [compiled.codegen_library.name]
+    mtime = compiled.codegen_library.stat().st_mtime_ns
+    again = ReachingOcp(params, config)
+    assert again.codegen_library == compiled.codegen_library
+    assert again.codegen_library.stat().st_mtime_ns == mtime
+    reference = ReachingOcp(params, OcpConfig(n_intervals=5))
+    for ocp in (compiled, reference):
+        sol = ocp.solve(Q_REST, TARGETS[0], 1.0, default_weights())
+        warm = ocp.solve(Q_REST, TARGETS[0], 1.0, default_weights() * 1.1, warm_start=sol)
+        if ocp is compiled:
+            expected = (sol.q_rad, warm.q_rad)
+    np.testing.assert_allclose(sol.q_rad, expected[0], atol=1e-8)
+    np.testing.assert_allclose(warm.q_rad, expected[1], atol=1e-8)
