@@ -41,7 +41,7 @@ from scipy.linalg.lapack import dtrtrs
 
 from hybrid_predictor.errors import PhaseEstimationError
 from hybrid_predictor.promp import (
-    add_observation_information, inverse_from_cholesky, ProMP,
+    add_observation_information, group_blocks, inverse_from_cholesky, ProMP,
 )
 
 
@@ -93,15 +93,16 @@ class Prediction:
         Time of each step since the onset, s, strictly increasing, all after the newest
         sample.
     phases : numpy.ndarray, shape (n,)
-        Phase of each step under the duration used.
+        Phase of each step under ``duration_s``.
     mean_m : numpy.ndarray, shape (n, D)
         Predicted mean positions (all ProMP coordinates), m.
     cov_blocks_m2 : numpy.ndarray, shape (n, D // g, g, g)
         Covariance of each point (``g`` = group size, 3 for xyz) per step, m^2.
     duration_s : float
-        Duration used (the MAP candidate).
+        Predicted duration the steps run up to: the MAP candidate, or the posterior mean
+        for a mixture prediction.
     conditioned : ProMP
-        The ProMP conditioned on the prefix (phases under ``duration_s``).
+        The ProMP conditioned on the prefix at the MAP candidate's phases.
 
     """
 
@@ -260,6 +261,7 @@ class PhaseEstimator:
         self._cache = None
 
     def _evaluate(self) -> tuple[PhaseEstimate, NDArray[np.float64], NDArray[np.float64]]:
+        """Return the estimate, and per candidate the Cholesky factor and L^-1 eta."""
         if self._cache is not None:
             return self._cache
         if self._n_samples == 0:
@@ -302,15 +304,16 @@ class PhaseEstimator:
             phase_map=min(elapsed / float(self.durations_s[best]), 1.0),
             phase_mean=min(elapsed / t_mean, 1.0), remaining_s=t_mean - self._elapsed_s,
             n_samples=self._n_samples)
-        self._cache = (estimate, lower[best], whitened[best])
+        self._cache = (estimate, lower, whitened)
         return self._cache
 
     def estimate(self) -> PhaseEstimate:
         """Return the posterior over the duration given all samples so far."""
         return self._evaluate()[0]
 
-    def predict(self, n_steps: int = 100, group_size: int = 3) -> Prediction:
-        """Predict the remaining motion at the MAP duration, from now to its end.
+    def predict(self, n_steps: int = 100, group_size: int = 3, *, mixture: bool = False,
+                min_weight: float = 1e-3) -> Prediction:
+        """Predict the remaining motion from now to its predicted end.
 
         Parameters
         ----------
@@ -319,26 +322,61 @@ class PhaseEstimator:
             predicted end (``min_step_s`` long if that end has passed).
         group_size : int
             Coordinates per point for the covariance blocks (3 = xyz).
+        mixture : bool
+            False: the ProMP conditioned at the MAP duration, up to that duration. True: the
+            moment-matched mixture over the candidates with posterior >= ``min_weight``
+            (renormalised), each conditioned at its own phases and evaluated at the same
+            times, up to the posterior mean duration; its covariance includes the spread
+            of the candidates' means (timing uncertainty). Costs one (D*K)^3 inverse per
+            candidate used.
+        min_weight : float
+            Smallest posterior weight of a candidate in the mixture.
 
         Returns
         -------
         Prediction
+            ``conditioned`` is always the MAP candidate's conditioned ProMP.
 
         """
         if not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
             msg = f'n_steps: expected a positive integer, got {n_steps!r}'
             raise PhaseEstimationError(msg)
         estimate, lower, whitened = self._evaluate()
-        duration = estimate.duration_map_s
-        mean_w = dtrtrs(lower, whitened, lower=1, trans=1)[0]
-        conditioned = self.promp.with_weight_distribution(mean_w, inverse_from_cholesky(lower))
+        best = int(np.argmax(estimate.posterior))
+        conditioned = self._conditioned(lower[best], whitened[best])
+        duration = estimate.duration_mean_s if mixture else estimate.duration_map_s
         now = max(estimate.elapsed_s, 0.0)
         end = max(duration, now + self.min_step_s)
         times = now + (end - now) * np.arange(1, n_steps + 1) / n_steps
         phases = np.minimum(times / duration, 1.0)
-        mean, blocks = conditioned.rollout(phases, group_size)
-        return Prediction(times_s=times, phases=phases, mean_m=mean, cov_blocks_m2=blocks,
-                          duration_s=duration, conditioned=conditioned)
+        if not mixture:
+            mean, blocks = conditioned.rollout(phases, group_size)
+            return Prediction(times_s=times, phases=phases, mean_m=mean, cov_blocks_m2=blocks,
+                              duration_s=duration, conditioned=conditioned)
+        if self.promp.n_dims % group_size:
+            msg = f'group_size: expected a divisor of {self.promp.n_dims}, got {group_size}'
+            raise PhaseEstimationError(msg)
+        used = np.flatnonzero(estimate.posterior >= min(min_weight, estimate.posterior[best]))
+        weights = estimate.posterior[used] / estimate.posterior[used].sum()
+        mean = np.zeros((n_steps, self.promp.n_dims))
+        second = np.zeros((n_steps, self.promp.n_dims, self.promp.n_dims))
+        for c, weight in zip(used, weights):
+            member = (conditioned if c == best
+                      else self._conditioned(lower[c], whitened[c]))
+            phi = self.promp.basis(np.minimum(times / self.durations_s[c], 1.0))
+            member_mean = member.mean_from_basis(phi)
+            mean += weight * member_mean
+            second += weight * (member.cov_blocks_from_basis(phi)
+                                + member_mean[:, :, None] * member_mean[:, None, :])
+        full = second - mean[:, :, None] * mean[:, None, :]
+        return Prediction(times_s=times, phases=phases, mean_m=mean,
+                          cov_blocks_m2=group_blocks(full, group_size), duration_s=duration,
+                          conditioned=conditioned)
+
+    def _conditioned(self, lower: NDArray[np.float64],
+                     whitened: NDArray[np.float64]) -> ProMP:
+        mean_w = dtrtrs(lower, whitened, lower=1, trans=1)[0]
+        return self.promp.with_weight_distribution(mean_w, inverse_from_cholesky(lower))
 
     def step(self, time_s: float, position_m: ArrayLike,
              n_steps: int = 100) -> tuple[PhaseEstimate, Prediction]:

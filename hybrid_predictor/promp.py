@@ -210,6 +210,28 @@ def _basis_unchecked(z: NDArray[np.float64], centres: NDArray[np.float64],
     return activations
 
 
+def group_blocks(full: NDArray[np.float64], group_size: int) -> NDArray[np.float64]:
+    """Cut per-step D x D covariances into the blocks of each point.
+
+    Parameters
+    ----------
+    full : numpy.ndarray, shape (n, D, D)
+    group_size : int
+        Coordinates per point (3 for xyz), a divisor of D.
+
+    Returns
+    -------
+    numpy.ndarray, shape (n, D // group_size, group_size, group_size)
+
+    """
+    n_groups = full.shape[1] // group_size
+    out = np.empty((full.shape[0], n_groups, group_size, group_size))
+    for j in range(n_groups):
+        s = slice(j * group_size, (j + 1) * group_size)
+        out[:, j] = full[:, s, s]
+    return out
+
+
 def _cholesky(matrix: NDArray[np.float64], what: str) -> tuple[NDArray[np.float64], bool]:
     try:
         return cho_factor(matrix, lower=True, check_finite=False)
@@ -691,12 +713,7 @@ class ProMP:
         if group_size < 1 or self.n_dims % group_size:
             msg = f'group_size: expected a divisor of n_dims={self.n_dims}, got {group_size}'
             raise ProMPError(msg)
-        n_groups = self.n_dims // group_size
-        out = np.empty((full.shape[0], n_groups, group_size, group_size))
-        for j in range(n_groups):
-            s = slice(j * group_size, (j + 1) * group_size)
-            out[:, j] = full[:, s, s]
-        return out
+        return group_blocks(full, group_size)
 
     def trajectory_basis(self, phases: ArrayLike) -> NDArray[np.float64]:
         """Joint observation matrix of a roll-out, time-major rows, (n*D, D*K)."""

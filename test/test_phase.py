@@ -92,6 +92,31 @@ def test_prediction_is_the_conditioned_promp_rolled_out_to_the_end(synthetic_pro
     assert np.all(np.linalg.eigvalsh(prediction.cov_blocks_m2) > 0.0)
 
 
+def test_mixture_prediction_matches_per_candidate_conditioning(synthetic_promp):
+    rng = np.random.default_rng(5)
+    times, positions = reach(1.05, START, END, rng)
+    estimator = PhaseEstimator(synthetic_promp, 0.0, n_candidates=7)
+    n = 25
+    estimator.add_samples(times[:n], positions[:n])
+    estimate = estimator.estimate()
+    prediction = estimator.predict(n_steps=20, mixture=True, min_weight=0.0)
+    assert prediction.duration_s == pytest.approx(estimate.duration_mean_s)
+    mean = np.zeros((20, 6))
+    second = np.zeros((20, 6, 6))
+    for duration, weight in zip(estimate.durations_s, estimate.posterior):
+        member = synthetic_promp.condition_position(times[:n] / duration, positions[:n])
+        phases = np.minimum(prediction.times_s / duration, 1.0)
+        member_mean = member.mean_trajectory(phases)
+        mean += weight * member_mean
+        joint = member.cov_trajectory(phases).reshape(20, 6, 20, 6)
+        second += weight * (np.einsum('tdte->tde', joint)
+                            + member_mean[:, :, None] * member_mean[:, None, :])
+    np.testing.assert_allclose(prediction.mean_m, mean, atol=1e-9)
+    cov = second - mean[:, :, None] * mean[:, None, :]
+    np.testing.assert_allclose(prediction.cov_blocks_m2[:, 1], cov[:, 3:, 3:], atol=1e-12)
+    assert np.count_nonzero(estimate.posterior > 1e-3) >= 2  # a real mixture was tested
+
+
 def test_prediction_after_the_predicted_end_stays_at_the_end(synthetic_promp):
     rng = np.random.default_rng(4)
     times, positions = reach(1.2, START, END, rng)
