@@ -44,6 +44,18 @@ a NEW ProMP with one more demonstration, so a caller can compare successive post
 
 Only positions are modelled: eq. (10) stacks velocities too, but the observations here are
 positions and velocities follow from the same weights.
+
+Defaults and why: K = 10 basis functions with width = centre spacing (a ~1 s reach is
+smooth; 8-14 gave the same leave-one-out errors on the UE-ADL data), observation noise
+5 mm, ``prior_std_m`` 5 cm for a ProMP learned from demonstrations only and 10 cm around a
+seed (wide: the composite model carries no variance), ``prior_length_scale`` 0.25,
+``kappa_0 = prior_strength = 1`` (the prior is worth one demonstration, so after about 10
+movements the data dominate, as in the paper's Fig. 10E), duration prior sd 0.15 s.
+
+Frame: the ProMP does not care; it models whatever coordinates it is given. The product
+feeds world-frame positions (REP-103: x forward, y left, z up, metres); a seed from the
+composite model must first be brought into the same frame (the arm-model frame has its
+origin at the shoulder, Sec. 3.2.3).
 """
 
 from __future__ import annotations
@@ -68,7 +80,7 @@ PROMP_SCHEMA = 'promp/1'
 # (independent per-weight std of 0.1 * prior_std_m, invisible in the roll-outs).
 _PRIOR_NUGGET = 1e-2
 
-# Default number of candidates for var/trajectory helpers that need a grid.
+# Default number of samples of the mean trajectory handed to the IOC (Sec. 4.3.3).
 _DEFAULT_N_STEPS = 100
 
 
@@ -362,7 +374,7 @@ class ProMP:
         self._inv_width = 1.0 / self.basis_width
         self.ridge = float(ridge)
         self.noise_std_m = noise_std_m
-        self._noise_per_dim = _as_noise(noise_std_m, self.n_dims)
+        self._noise_cache = (noise_std_m, _as_noise(noise_std_m, self.n_dims))
         self.prior_std_m = float(prior_std_m)
         self.prior_length_scale = float(prior_length_scale)
         self.kappa_0 = float(kappa_0)
@@ -388,7 +400,10 @@ class ProMP:
     @property
     def noise_std_per_dim_m(self) -> NDArray[np.float64]:
         """Observation noise std per coordinate, (D,) m."""
-        return self._noise_per_dim
+        # Cached because it runs per conditioning; recomputed if the attribute was reset.
+        if self._noise_cache[0] is not self.noise_std_m:
+            self._noise_cache = (self.noise_std_m, _as_noise(self.noise_std_m, self.n_dims))
+        return self._noise_cache[1]
 
     def hyperparameters(self) -> dict[str, Any]:
         """Return the constructor arguments (JSON-serialisable)."""
@@ -1118,7 +1133,7 @@ class ConvergenceMonitor:
     Attributes
     ----------
     kl_history_ : list of float
-        KL (total, nats) of each update against its predecessor.
+        ``KL(new || previous)`` (total, nats) of each update against its predecessor.
 
     """
 
