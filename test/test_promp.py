@@ -80,6 +80,26 @@ def test_few_demonstrations_give_positive_definite_covariance(n_demos):
     assert np.all(np.linalg.eigvalsh(blocks) > 0.0)
 
 
+def test_nine_coordinates_with_shoulder_and_partial_observation():
+    rng = np.random.default_rng(8)
+    base = np.hstack([BASE[:, :3] * 0.1, BASE])  # shoulder moves a little
+    # The whole arm shifts together from one movement to the next: cross-correlated.
+    demos = [base + 0.03 * rng.normal() + 0.002 * rng.normal(size=9) for _ in range(5)]
+    model = ProMP(9).fit([TIMES] * 5, demos)
+    assert model.weight_cov_.shape == (90, 90)
+    assert model.cov_blocks(PHASES).shape == (91, 3, 3, 3)
+    # Observing the wrist only also moves the (correlated) elbow and shoulder predictions.
+    conditioned = model.condition_position(PHASES[:20], demos[0][:20, 6:] + 0.02,
+                                           dims=[6, 7, 8])
+    shift = conditioned.mean_trajectory(PHASES) - model.mean_trajectory(PHASES)
+    wrist_shift = demos[0][:20, 6:] + 0.02 - model.mean_trajectory(PHASES[:20])[:, 6:]
+    # The unobserved coordinates follow a good part of the wrist's offset, with its sign.
+    ratio = shift[:20, :6].mean(axis=0) / wrist_shift.mean()
+    assert np.all(ratio > 0.3) and np.all(ratio < 1.1)
+    with pytest.raises(ProMPError, match='group_size: expected a divisor of n_dims=9'):
+        model.cov_blocks(PHASES, group_size=2)
+
+
 def test_demonstration_weights_reproduce_the_demonstration():
     model = ProMP(6, n_basis=15)
     times, positions = synthetic_demos(1, seed=1)
