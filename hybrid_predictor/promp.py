@@ -72,8 +72,9 @@ from scipy.linalg.lapack import dpotrf, dpotri, dpotrs
 
 from hybrid_predictor.errors import ProMPError, ProMPNotFittedError, ProMPNumericalError
 
-# Schema tag of the JSON-serialisable state.
+# Schema tags of the JSON-serialisable states.
 PROMP_SCHEMA = 'promp/1'
+CONVERGENCE_SCHEMA = 'promp_convergence/1'
 
 # Relative nugget added to the squared-exponential prior correlation: the SE matrix over
 # closely spaced centres is numerically singular; 1e-2 keeps its condition number near 1e3
@@ -1162,3 +1163,40 @@ class ConvergenceMonitor:
         recent = self.kl_history_[-self.n_consecutive:]
         return (len(recent) == self.n_consecutive
                 and all(kl / n_weights < self.threshold for kl in recent))
+
+    def to_dict(self) -> dict[str, Any]:
+        """Return the JSON-serialisable state (rule parameters and KL history).
+
+        The previous posterior is not included: persist the ProMP itself with
+        :meth:`ProMP.to_dict` and hand it back to :meth:`from_dict`.
+        """
+        return {'schema': CONVERGENCE_SCHEMA, 'threshold': self.threshold,
+                'n_consecutive': self.n_consecutive, 'kl_history': list(self.kl_history_)}
+
+    @classmethod
+    def from_dict(cls, state: dict[str, Any],
+                  previous: ProMP | None = None) -> ConvergenceMonitor:
+        """Rebuild a monitor from :meth:`to_dict` output and the last posterior pushed.
+
+        Raises
+        ------
+        ProMPError
+            Wrong schema or malformed values.
+
+        """
+        if not isinstance(state, dict) or state.get('schema') != CONVERGENCE_SCHEMA:
+            got = state.get('schema') if isinstance(state, dict) else type(state).__name__
+            msg = f'from_dict: expected schema {CONVERGENCE_SCHEMA!r}, got {got!r}'
+            raise ProMPError(msg)
+        try:
+            monitor = cls(float(state['threshold']), int(state['n_consecutive']))
+            history = [float(kl) for kl in state['kl_history']]
+        except (KeyError, TypeError, ValueError) as err:
+            msg = f'from_dict: expected a complete {CONVERGENCE_SCHEMA} state, got {err!r}'
+            raise ProMPError(msg) from err
+        if not all(math.isfinite(kl) and kl >= 0.0 for kl in history):
+            msg = 'from_dict: expected finite non-negative KL values in kl_history'
+            raise ProMPError(msg)
+        monitor.kl_history_ = history
+        monitor._previous = previous
+        return monitor

@@ -267,6 +267,24 @@ def test_convergence_rule_fires_on_stationary_not_on_wandering_stream():
     assert len(monitor.kl_history_) == 19
 
 
+def test_convergence_monitor_json_round_trip(fitted):
+    monitor = ConvergenceMonitor(threshold=0.02, n_consecutive=2)
+    times, positions = synthetic_demos(8, seed=11)
+    promp = ProMP(6).fit(times[:1], positions[:1])
+    monitor.push(promp)
+    for t, y in zip(times[1:5], positions[1:5]):
+        promp = promp.update(t, y)
+        monitor.push(promp)
+    state = json.loads(json.dumps(monitor.to_dict()))
+    restored = ConvergenceMonitor.from_dict(state, previous=ProMP.from_dict(promp.to_dict()))
+    for t, y in zip(times[5:], positions[5:]):
+        promp = promp.update(t, y)
+        assert restored.push(promp) == monitor.push(promp)
+    np.testing.assert_allclose(restored.kl_history_, monitor.kl_history_, rtol=1e-9)
+    with pytest.raises(ProMPError, match='expected schema'):
+        ConvergenceMonitor.from_dict({'schema': 'promp/1'})
+
+
 def test_mean_duration_trajectory_for_the_ioc(fitted):
     times, positions = fitted.mean_duration_trajectory(50)
     assert times.shape == (50,) and positions.shape == (50, 6)
