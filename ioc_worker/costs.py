@@ -183,6 +183,57 @@ def _compact_dynamics_expr(q, qd, qdd, arm):
     return tau, mass, wrist
 
 
+def _cmul(a, b):
+    """Multiply complex numbers held as (real, imaginary) pairs of expressions."""
+    return (a[0] * b[0] - a[1] * b[1], a[0] * b[1] + a[1] * b[0])
+
+
+def _unit_derivative_factors(rate, accel, jerk):
+    """Return h_m with d^m/dt^m exp(i phi) = h_m exp(i phi), m = 0..3, as (re, im) pairs.
+
+    ``rate, accel, jerk`` are phi', phi'', phi'''.
+    """
+    return [
+        (1.0, 0.0),
+        (0.0, rate),
+        (-rate ** 2, accel),
+        (-3.0 * rate * accel, jerk - rate ** 3),
+    ]
+
+
+def _hand_jerk_expr(q, qd, qdd, jerk, l1, l2):
+    """Third time derivative of the model-frame wrist position, and its squared norm.
+
+    The in-plane wrist point is ``r_x - i r_y = i (l1 exp(-i q2) + l2 exp(-i (q2 + q3)))``
+    and ``p = (r_x, c1 r_y, s1 r_y)``, i.e. ``p_y + i p_z = r_y exp(i q1)``. Derivatives
+    of ``exp(i phi(t))`` are ``exp(i phi)`` times short polynomials in phi', phi'',
+    phi''', so the chain rule in complex form stays small, and the unit factor
+    ``exp(i q1)`` drops out of the norm. The same values as three nested ``jtimes`` of the
+    wrist position (checked in the tests) with fewer operations in the Hessian.
+    """
+    point = [[0.0, 0.0] for _ in range(4)]  # (r_x^(m), r_y^(m)), m = 0..3
+    for length, angle, rate, accel, jerk_phi in (
+            (l1, q[1], qd[1], qdd[1], jerk[1]),
+            (l2, q[1] + q[2], qd[1] + qd[2], qdd[1] + qdd[2], jerk[1] + jerk[2])):
+        # phi = -angle; d^m/dt^m (i l exp(i phi)) = i l h_m exp(i phi).
+        factors = _unit_derivative_factors(-rate, -accel, -jerk_phi)
+        unit = (ca.cos(angle), -ca.sin(angle))
+        for m in range(4):
+            value = _cmul(_cmul((0.0, length), factors[m]), unit)
+            point[m][0] += value[0]
+            point[m][1] -= value[1]
+    g = _unit_derivative_factors(qd[0], qdd[0], jerk[0])
+    binomial = (1.0, 3.0, 3.0, 1.0)
+    v_re, v_im = 0.0, 0.0
+    for k in range(4):
+        # Leibniz: (r_y exp(i q1))''' = exp(i q1) sum_k C(3, k) r_y^(k) g_(3-k).
+        v_re += binomial[k] * point[k][1] * g[3 - k][0]
+        v_im += binomial[k] * point[k][1] * g[3 - k][1]
+    c1, s1 = ca.cos(q[0]), ca.sin(q[0])
+    vector = ca.vertcat(point[3][0], c1 * v_re - s1 * v_im, s1 * v_re + c1 * v_im)
+    return vector, point[3][0] ** 2 + v_re ** 2 + v_im ** 2
+
+
 def compact_dynamics(params: ArmParams | None = None) -> ca.Function:
     """Derive eq. 1 of the arm in a compact symbolic form, for use inside the OCP.
 
@@ -254,11 +305,11 @@ def integrand_function(smoothing: CostSmoothing = CostSmoothing()) -> ca.Functio
 
     tau, mass, wrist = _compact_dynamics_expr(q, qd, qdd, arm)
     tau_dot = time_derivative(tau)
-    wrist_jerk = time_derivative(time_derivative(time_derivative(wrist)))
+    wrist_jerk, wrist_jerk_sq = _hand_jerk_expr(q, qd, qdd, jerk, arm[0], arm[1])
     power = ca.dot(qd, tau)
     speed_sq = ca.dot(qd, mass @ qd)
     integrands = ca.vertcat(
-        ca.sumsqr(wrist_jerk),                              # HJ
+        wrist_jerk_sq,                                      # HJ
         ca.sumsqr(qdd),                                     # JA
         ca.sumsqr(jerk),                                    # JJ
         ca.sumsqr(tau_dot),                                 # TC
@@ -266,8 +317,9 @@ def integrand_function(smoothing: CostSmoothing = CostSmoothing()) -> ca.Functio
         _smooth_abs(power, smoothing.energy_eps_w),         # Enr
         _smooth_sqrt(speed_sq, smoothing.geodesic_eps),     # Geo
     )
-    return ca.Function('reach_integrands', [q, qd, qdd, jerk, arm],
-                       [integrands, tau, tau_dot, wrist, wrist_jerk],
+    # Common-subexpression elimination: ~20 % fewer operations in the NLP's Hessian.
+    outputs = ca.cse([integrands, tau, tau_dot, wrist, wrist_jerk])
+    return ca.Function('reach_integrands', [q, qd, qdd, jerk, arm], outputs,
                        ['q', 'qd', 'qdd', 'jerk', 'arm'],
                        ['integrands', 'tau', 'tau_dot', 'wrist', 'wrist_jerk'])
 

@@ -72,8 +72,11 @@ def test_chain_rule_derivatives_match_finite_differences(dynamics, params):
         tau = [np.asarray(dynamics.inverse_dynamics(s[0:3], s[3:6], s[6:9])).ravel()
                for s in samples]
         wrist = [forward_kinematics(s[0:3], params.lengths_m)[1] for s in samples]
-        _, _, tau_dot, _, wrist_jerk = (np.asarray(v).ravel()
-                                        for v in integrands(x[0:3], x[3:6], x[6:9], jerk, arm))
+        values, _, tau_dot, _, wrist_jerk = (
+            np.asarray(v).ravel() for v in integrands(x[0:3], x[3:6], x[6:9], jerk, arm))
+        assert values[COST_NAMES.index('HJ')] == pytest.approx(np.sum(wrist_jerk ** 2),
+                                                               rel=1e-12)
+        assert values[COST_NAMES.index('TC')] == pytest.approx(np.sum(tau_dot ** 2), rel=1e-12)
         np.testing.assert_allclose(tau_dot, (tau[3] - tau[1]) / (2 * step), rtol=1e-5,
                                    atol=1e-4)
         fd_jerk = (wrist[4] - 2 * wrist[3] + 2 * wrist[1] - wrist[0]) / (2 * step ** 3)
