@@ -20,3 +20,11 @@ class ProMPNumericalError(ProMPError):
 
 class PhaseEstimationError(ValueError):
     """An argument of the phase and duration estimator is malformed or out of range."""
+
+
+class SegmentationError(ValueError):
+    """A segmentation argument (sample, recording, configuration) is malformed."""
+
+
+class TargetError(ValueError):
+    """A target-inference argument (positions, models, prior, configuration) is malformed."""
