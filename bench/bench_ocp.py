@@ -34,13 +34,15 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument('--codegen', action='store_true', help='compiled NLP functions')
     parser.add_argument('--repeats', type=int, default=10, help='warm re-solves per task')
+    parser.add_argument('--quadrature', type=int, default=2, help='Gauss points per interval')
     parser.add_argument('--normalise', action='store_true',
                         help='S = J_JJ,max / J_i,max instead of eq. 6 as printed')
     args = parser.parse_args()
     rng = np.random.default_rng(0)
     params = arm_params_from_anthropometry(height_m=1.78, mass_kg=75.0, sex='M')
     started = time.perf_counter()
-    ocp = ReachingOcp(params, OcpConfig(n_intervals=50, codegen=args.codegen))
+    config = OcpConfig(n_intervals=50, n_quadrature=args.quadrature, codegen=args.codegen)
+    ocp = ReachingOcp(params, config)
     print(f'build: {time.perf_counter() - started:.2f} s (codegen library: '
           f'{ocp.codegen_library})')
     cold_s, warm_s, cold_it, warm_it = [], [], [], []
