@@ -31,11 +31,16 @@ node (the cubic between nodes is not bounded, as usual with node-wise path const
 optional large velocity and acceleration bounds (the paper sets them "to a large range":
 unbounded by default), and ``x_0 = x_s``, ``x_N = x_e`` as fixed variables.
 
-The NLP is built once per arm and configuration; ``alpha`` (7,), ``S`` (7,) and ``T`` are
-its parameters and the boundary states enter only through the variable bounds (IPOPT
-removes fixed variables, which is cheaper than equality constraints on parameters and
-the same problem), so a new task or new weights need no rebuild. Re-solves are warm
-started from a previous solution, primal and dual, with IPOPT's warm-start options.
+The NLP is built once per configuration; ``alpha`` (7,), ``S`` (7,), ``T`` and the arm's
+13 physical parameters are its parameters, and the boundary states enter through the
+variable bounds (IPOPT removes fixed variables: the same problem as parameters in
+equality constraints, and cheaper), so a new task, new weights or a new person need no
+rebuild. Re-solves are warm started from a previous solution, primal and dual, with
+IPOPT's warm-start options. The Hessian is exact (the problem is small and dense per
+interval; IPOPT converges in about 5 iterations cold and 2 warm).
+
+Speed: with ``OcpConfig(codegen=True)`` the NLP functions are compiled C (once, cached on
+disk), about 5x faster than CasADi's virtual machine; see ``bench/bench_ocp.py``.
 
 Scale factors (eq. 6)
 ---------------------
@@ -322,7 +327,7 @@ def quintic_guess(x_start: np.ndarray, x_end: np.ndarray, duration_s: float,
         rows.append([t ** k for k in range(6)])
         rows.append([k * t ** (k - 1) if k >= 1 else 0.0 for k in range(6)])
         rows.append([k * (k - 1) * t ** (k - 2) if k >= 2 else 0.0 for k in range(6)])
-    rows = np.array([rows[0], rows[1], rows[2], rows[3], rows[4], rows[5]])
+    rows = np.array(rows)
     rhs = np.stack([x_start[0:3], x_start[3:6], x_start[6:9],
                     x_end[0:3], x_end[3:6], x_end[6:9]])
     coeff = np.linalg.solve(rows, rhs)  # (6, 3)
@@ -382,18 +387,28 @@ class ReachingOcp:
                 warnings.warn(f'OCP code generation unavailable, using the CasADi virtual '
                               f'machine instead (slower): {error}', RuntimeWarning,
                               stacklevel=2)
-        source = nlp if self.codegen_library is None else str(self.codegen_library)
-        expand = self.codegen_library is None
-        self._cold = ca.nlpsol('reach_ocp_cold', 'ipopt', source,
-                               _ipopt_options(config, False, expand))
-        self._warm = ca.nlpsol('reach_ocp_warm', 'ipopt', source,
-                               _ipopt_options(config, True, expand))
+        if self.codegen_library is not None:
+            try:
+                library = str(self.codegen_library)
+                self._cold = ca.nlpsol('reach_ocp_cold', 'ipopt', library,
+                                       _ipopt_options(config, False, expand=False))
+                self._warm = ca.nlpsol('reach_ocp_warm', 'ipopt', library,
+                                       _ipopt_options(config, True, expand=False))
+            except RuntimeError as error:
+                warnings.warn(f'cannot load the compiled OCP {library}, using the CasADi '
+                              f'virtual machine instead (slower): {error}', RuntimeWarning,
+                              stacklevel=2)
+                self.codegen_library = None
+        if self.codegen_library is None:
+            self._cold = ca.nlpsol('reach_ocp_cold', 'ipopt', nlp,
+                                   _ipopt_options(config, False, expand=True))
+            self._warm = ca.nlpsol('reach_ocp_warm', 'ipopt', nlp,
+                                   _ipopt_options(config, True, expand=True))
 
     def _build_nlp(self) -> dict:
         """Assemble the parametric NLP in MX, the interval costs mapped over the intervals.
 
-        Parameters ``p = (alpha (7), S (7), T, arm (13))``: the arm's physical parameters
-        are parameters too, so one NLP (one compiled library) serves every person. MX with
+        Parameters ``p = (alpha (7), S (7), T, arm (13))``. MX with
         one mapped interval function keeps the derivative code of a single interval (small
         generated C code); the in-memory solvers expand it to SX, whose virtual machine
         evaluates faster than MX's.
@@ -592,8 +607,10 @@ class ReachingOcp:
 
         The joint-jerk optimum is solved first; geodesic and energy alone are degenerate
         and get a joint-jerk regulariser of relative size
-        ``config.single_cost_regularization`` (measured on the joint-jerk optimum), and
-        every other problem starts from the joint-jerk optimum.
+        ``config.single_cost_regularization`` (measured on the joint-jerk optimum). All
+        are cold solves from the quintic guess. The torque alone ('Tor', not one of the
+        five) is singular in the jerk (chattering controls between the nodes); it is
+        solved as it is, without regulariser.
 
         Returns
         -------
@@ -616,8 +633,7 @@ class ReachingOcp:
             if name in _DEGENERATE_ALONE:
                 ratio = base.cost_terms[name] / max(base.cost_terms['JJ'], 1e-300)
                 weights[jj] = self.config.single_cost_regularization * ratio
-            optima[name] = self.solve(x_start, x_end, duration_s, weights,
-                                      warm_start=None)
+            optima[name] = self.solve(x_start, x_end, duration_s, weights)
         return optima
 
     def scale_factors(self, x_start, x_end, duration_s: float,
