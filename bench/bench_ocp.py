@@ -45,9 +45,11 @@ def main():
     ocp = ReachingOcp(params, config)
     print(f'build: {time.perf_counter() - started:.2f} s (codegen library: '
           f'{ocp.codegen_library})')
-    cold_s, warm_s, cold_it, warm_it = [], [], [], []
+    cold_s, warm_s, cold_it, warm_it, scale_s = [], [], [], [], []
     for x_start, x_end, duration_s in TASKS:
+        started = time.perf_counter()
         scales = ocp.scale_factors(x_start, x_end, duration_s, normalise=args.normalise)
+        scale_s.append(time.perf_counter() - started)
         weights = default_weights()
         for _ in range(3):
             cold = ocp.solve(x_start, x_end, duration_s, weights, scales=scales)
@@ -69,6 +71,8 @@ def main():
     print(f'warm: median {warm_med:.1f} ms, p90 {warm_p90:.1f} ms, '
           f'median {np.median(warm_it):.0f} iterations ({len(warm_s)} solves)')
     print(f'warm / cold (medians): {warm_med / cold_med:.2f}')
+    print(f'scale factors (eq. 6, five single-cost solves): median '
+          f'{1e3 * np.median(scale_s):.0f} ms per task')
     print(f'time per iteration: cold {cold_med / np.median(cold_it):.1f} ms, '
           f'warm {warm_med / max(np.median(warm_it), 1):.1f} ms')
 
