@@ -1,0 +1,492 @@
+"""Reach targets: known or discovered candidates, assignment, and the online target posterior.
+
+Candidates
+    :class:`TargetSet` holds candidate target positions (world frame, m) and how many past
+    movements ended at each. Targets are *known* (from configuration or the ``targets``
+    topic, :meth:`TargetSet.set_known`) or *discovered* by clustering movement end points
+    online: an end point within ``cluster_radius_m`` (default 8 cm) of the nearest target
+    joins it, otherwise it founds a new target (leader clustering). A discovered target's
+    position is the running mean of its end points; a known one never moves. The result
+    depends on the order of the end points only when clusters are closer than about two
+    radii; reach targets are tens of cm apart while a person's end points for one target
+    lie within a few cm (UE-ADL: per task and arm, within 2-4 cm), so the radius separates
+    them. With discovery off (``discover = False``) an end point away from every target is
+    *unknown* (``None``).
+
+Posterior while a movement unfolds
+    :class:`TargetPosterior` combines a prior (past counts per target, Dirichlet-smoothed
+    by ``prior_pseudo_count``) with the evidence of the samples since the onset:
+
+    - a target with a model (an object with ``log_marginal_likelihood(phases,
+      positions_m)``, e.g. :class:`hybrid_predictor.promp.ProMP` over the
+      ``observed_points``) scores ``evidence_weight * log p(prefix | model)``, phases =
+      elapsed time over the model's mean duration (``duration_mean_s_``, clipped to 1).
+      With ``align_start`` the prefix is translated so that its first sample lies on the
+      model's mean start (``mean_trajectory``): where the movement starts says nothing
+      about where it goes, only the displacement does. ``evidence_weight`` (0.1) tempers
+      the likelihood as in :mod:`hybrid_predictor.phase`: 100 Hz samples are far from
+      independent given a ProMP fitted on a few movements.
+    - a target without a model gets a geometric, von Mises-Fisher-like score of the wrist
+      displacement ``d`` since the onset against the unit direction ``u`` from the start
+      to the target: ``kappa * (cos(angle(d, u)) - 1)`` with
+      ``kappa = 1 / (direction_noise_m**2 / |d|**2 + path_angle_sd_rad**2)`` (the
+      direction of a short displacement is noise, that of a long one is as reliable as
+      reaching paths are straight), minus ``0.5 * (overshoot / overshoot_sd_m)**2`` for
+      progress beyond the target along ``u`` (distance progress).
+
+    Scores of models and of the geometric fallback are not on one scale, so when only some
+    targets have a model the geometric score is used for all, and the model targets share
+    their group's weight by their relative model evidence (each model score minus the
+    log-mean-exp of the model scores). Near the onset every score tends to 0 (no
+    displacement, the aligned prefix fits every model), so the posterior stays close to
+    the prior.
+
+Published policy
+    ``'mixture'`` (default): the predictions of the targets are combined by moment matching
+    (:func:`combine_predictions`) with the posterior weights. The published distribution is
+    one Gaussian per step; with an ambiguous posterior, the most likely target's prediction
+    would carry the covariance of one target while the person may go to another, whereas
+    the moment-matched covariance covers every likely target; it becomes that of a single
+    target as the posterior concentrates. ``'most_likely'``: the prediction of the argmax
+    target (a plausible single path, overconfident while the posterior is ambiguous).
+
+Pure code: numpy only.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+import math
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from hybrid_predictor.errors import TargetError
+
+POLICIES = ('mixture', 'most_likely')
+_POINTS = ('shoulder', 'elbow', 'wrist')
+
+
+class TargetModel(Protocol):
+    """What :class:`TargetPosterior` needs of a target's model (the ProMP API)."""
+
+    def log_marginal_likelihood(self, phases: ArrayLike, positions_m: ArrayLike) -> float:
+        """Return the log density of positions (m, D) observed at phases (m,)."""
+
+
+@dataclass(frozen=True)
+class TargetConfig:
+    """Parameters of target discovery and inference (ROS parameters ``targets.<name>``).
+
+    Attributes
+    ----------
+    cluster_radius_m : float
+        Assignment / clustering radius around a target, m.
+    discover : bool
+        Found new targets from end points away from every target.
+    prior_pseudo_count : float
+        Dirichlet pseudo-count added to every target's count for the prior (> 0).
+    evidence_weight : float
+        Tempering of the models' log-likelihood, in (0, 1].
+    default_duration_s : float
+        Phase scale for a model without ``duration_mean_s_``, s.
+    align_start : bool
+        Translate the prefix onto the model's mean start before scoring.
+    direction_noise_m : float
+        Noise of the wrist displacement in the geometric fallback, m.
+    path_angle_sd_rad : float
+        Spread of the displacement direction around the target direction, rad.
+    overshoot_sd_m : float
+        Scale of the penalty for progress beyond a target, m.
+    observed_points : tuple of str
+        Points stacked (in this order) into a model's observation vector.
+    policy : str
+        Published policy, ``'mixture'`` or ``'most_likely'``.
+
+    """
+
+    cluster_radius_m: float = 0.08
+    discover: bool = True
+    prior_pseudo_count: float = 1.0
+    evidence_weight: float = 0.1
+    default_duration_s: float = 1.0
+    align_start: bool = True
+    direction_noise_m: float = 0.01
+    path_angle_sd_rad: float = 0.35
+    overshoot_sd_m: float = 0.05
+    observed_points: tuple[str, ...] = ('elbow', 'wrist')
+    policy: str = 'mixture'
+
+    def __post_init__(self) -> None:
+        """Check every parameter; raise :class:`TargetError` naming the first bad one."""
+        for name in ('cluster_radius_m', 'prior_pseudo_count', 'evidence_weight',
+                     'default_duration_s', 'direction_noise_m', 'path_angle_sd_rad',
+                     'overshoot_sd_m'):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float, np.floating)) and not isinstance(value, bool)
+                    and math.isfinite(value) and value > 0.0):
+                msg = f'targets.{name}: expected a finite positive number, got {value!r}'
+                raise TargetError(msg)
+        if self.evidence_weight > 1.0:
+            msg = ('targets.evidence_weight: expected a value in (0, 1], got '
+                   f'{self.evidence_weight}')
+            raise TargetError(msg)
+        for name in ('discover', 'align_start'):
+            if not isinstance(getattr(self, name), bool):
+                msg = f'targets.{name}: expected a bool, got {getattr(self, name)!r}'
+                raise TargetError(msg)
+        points = self.observed_points
+        if (not isinstance(points, tuple) or not points or len(set(points)) != len(points)
+                or any(p not in _POINTS for p in points)):
+            msg = (f'targets.observed_points: expected a non-empty tuple of distinct names '
+                   f'among {", ".join(_POINTS)}, got {points!r}')
+            raise TargetError(msg)
+        if self.policy not in POLICIES:
+            msg = f'targets.policy: expected one of {", ".join(POLICIES)}, got {self.policy!r}'
+            raise TargetError(msg)
+
+
+def _as_positions(positions_m: ArrayLike, name: str) -> NDArray[np.float64]:
+    positions = np.asarray(positions_m, dtype=np.float64)
+    if positions.ndim == 1 and positions.size == 0:
+        positions = positions.reshape(0, 3)
+    if positions.ndim != 2 or positions.shape[1] != 3 or not np.all(np.isfinite(positions)):
+        msg = f'{name}: expected finite positions of shape (k, 3), got shape {positions.shape}'
+        raise TargetError(msg)
+    return positions.copy()
+
+
+def _as_point(point_m: ArrayLike, name: str) -> NDArray[np.float64]:
+    point = np.asarray(point_m, dtype=np.float64)
+    if point.shape != (3,) or not np.all(np.isfinite(point)):
+        msg = f'{name}: expected a finite position of shape (3,), got {point!r}'
+        raise TargetError(msg)
+    return point
+
+
+class TargetSet:
+    """Candidate targets with past-movement counts; known or discovered online.
+
+    Parameters
+    ----------
+    positions_m : array_like, shape (k, 3), optional
+        Known targets (world frame, m); default none (all discovered).
+    config : TargetConfig, optional
+
+    """
+
+    def __init__(self, positions_m: ArrayLike | None = None,
+                 config: TargetConfig | None = None) -> None:
+        """Start with the known targets (count 0 each)."""
+        self.config = TargetConfig() if config is None else config
+        known = _as_positions(np.empty((0, 3)) if positions_m is None else positions_m,
+                              'positions_m')
+        self._positions = known
+        self._sums = known.copy()
+        self._counts = np.zeros(known.shape[0], dtype=np.int64)
+        self._known = np.ones(known.shape[0], dtype=bool)
+
+    @property
+    def n_targets(self) -> int:
+        """Number of candidate targets."""
+        return int(self._positions.shape[0])
+
+    @property
+    def positions_m(self) -> NDArray[np.float64]:
+        """Target positions, (k, 3) m (a copy)."""
+        return self._positions.copy()
+
+    @property
+    def counts(self) -> NDArray[np.int64]:
+        """Movements assigned to each target so far, (k,) (a copy)."""
+        return self._counts.copy()
+
+    @property
+    def known(self) -> NDArray[np.bool_]:
+        """True for targets from configuration / topic, False for discovered ones, (k,)."""
+        return self._known.copy()
+
+    def set_known(self, positions_m: ArrayLike) -> None:
+        """Replace all targets by known ones (e.g. a new ``targets`` message).
+
+        A new target inherits the count of the old targets within ``cluster_radius_m`` of
+        it, so the prior survives a re-publication of the same targets.
+        """
+        new = _as_positions(positions_m, 'positions_m')
+        counts = np.zeros(new.shape[0], dtype=np.int64)
+        if self.n_targets and new.shape[0]:
+            distances = np.linalg.norm(self._positions[:, None, :] - new[None, :, :], axis=2)
+            nearest = np.argmin(distances, axis=1)
+            for old, j in enumerate(nearest):
+                if distances[old, j] <= self.config.cluster_radius_m:
+                    counts[j] += self._counts[old]
+        self._positions = new
+        self._sums = new.copy()
+        self._counts = counts
+        self._known = np.ones(new.shape[0], dtype=bool)
+
+    def nearest(self, point_m: ArrayLike) -> tuple[int | None, float]:
+        """Return the nearest target within ``cluster_radius_m`` (or None) and its distance."""
+        point = _as_point(point_m, 'point_m')
+        if not self.n_targets:
+            return None, math.inf
+        distances = np.linalg.norm(self._positions - point, axis=1)
+        index = int(np.argmin(distances))
+        distance = float(distances[index])
+        return (index if distance <= self.config.cluster_radius_m else None), distance
+
+    def assign(self, point_m: ArrayLike) -> int | None:
+        """Target of an end point, without changing the set: nearest within radius or None."""
+        return self.nearest(point_m)[0]
+
+    def observe(self, point_m: ArrayLike) -> int | None:
+        """Record a movement's end point; return its target (new if discovered) or None.
+
+        The target's count grows by one; a discovered target's position becomes the mean of
+        its end points. Usable as the segmenter's ``assign_target``.
+        """
+        point = _as_point(point_m, 'point_m')
+        index, _ = self.nearest(point)
+        if index is None:
+            if not self.config.discover:
+                return None
+            self._positions = np.vstack([self._positions, point])
+            self._sums = np.vstack([self._sums, np.zeros(3)])
+            self._counts = np.append(self._counts, 0)
+            self._known = np.append(self._known, False)
+            index = self.n_targets - 1
+        self._counts[index] += 1
+        if not self._known[index]:
+            self._sums[index] += point
+            self._positions[index] = self._sums[index] / self._counts[index]
+        return index
+
+    def prior(self) -> NDArray[np.float64]:
+        """Prior over the targets, ``(counts + pseudo_count) / sum``, (k,)."""
+        weights = self._counts + self.config.prior_pseudo_count
+        return weights / weights.sum()
+
+
+def _logsumexp(values: NDArray[np.float64]) -> float:
+    top = float(np.max(values))
+    return top + math.log(float(np.sum(np.exp(values - top))))
+
+
+class TargetPosterior:
+    """Posterior over candidate targets from the samples of the running movement.
+
+    Parameters
+    ----------
+    targets_m : array_like, shape (k, 3)
+        Candidate target positions (world frame, m).
+    models : sequence of (TargetModel or None), length k, optional
+        Per target a model of the ``observed_points`` trajectory, or None for the geometric
+        fallback; default None for every target.
+    prior : array_like, shape (k,), optional
+        Prior probabilities (or counts); default uniform.
+    config : TargetConfig, optional
+
+    """
+
+    def __init__(self, targets_m: ArrayLike, models: Sequence[Any] | None = None,
+                 prior: ArrayLike | None = None, config: TargetConfig | None = None) -> None:
+        """Check the targets, models and prior; no movement is running yet."""
+        self.config = TargetConfig() if config is None else config
+        self.targets_m = _as_positions(targets_m, 'targets_m')
+        k = self.targets_m.shape[0]
+        if k == 0:
+            msg = 'targets_m: expected at least one target, got none'
+            raise TargetError(msg)
+        self.models = [None] * k if models is None else list(models)
+        if len(self.models) != k:
+            msg = f'models: expected {k} entries (one per target), got {len(self.models)}'
+            raise TargetError(msg)
+        for index, model in enumerate(self.models):
+            if model is not None and not callable(getattr(model, 'log_marginal_likelihood',
+                                                          None)):
+                msg = (f'models[{index}]: expected None or an object with '
+                       f'log_marginal_likelihood(phases, positions_m), got '
+                       f'{type(model).__name__}')
+                raise TargetError(msg)
+        weights = np.ones(k) if prior is None else np.asarray(prior, dtype=np.float64)
+        if (weights.shape != (k,) or not np.all(np.isfinite(weights)) or np.any(weights < 0)
+                or weights.sum() <= 0.0):
+            msg = (f'prior: expected {k} finite non-negative weights with a positive sum, '
+                   f'got {weights!r}')
+            raise TargetError(msg)
+        self.prior = weights / weights.sum()
+        self._has_model = np.array([m is not None for m in self.models])
+        self._durations_s = np.array([
+            float(getattr(m, 'duration_mean_s_', self.config.default_duration_s))
+            if m is not None else self.config.default_duration_s for m in self.models])
+        self._starts = [self._model_start(m) for m in self.models]
+        self._onset_s: float | None = None
+        self._times: list[float] = []
+        self._observations: list[NDArray[np.float64]] = []
+        self._wrists: list[NDArray[np.float64]] = []
+        self._cache: NDArray[np.float64] | None = None
+
+    def _model_start(self, model: Any) -> NDArray[np.float64] | None:
+        if model is None or not self.config.align_start:
+            return None
+        mean_trajectory = getattr(model, 'mean_trajectory', None)
+        if not callable(mean_trajectory):
+            return None
+        return np.asarray(mean_trajectory(np.zeros(1)), dtype=np.float64).reshape(-1)
+
+    @property
+    def n_targets(self) -> int:
+        """Number of candidate targets."""
+        return int(self.targets_m.shape[0])
+
+    @property
+    def n_samples(self) -> int:
+        """Samples of the running movement seen so far."""
+        return len(self._times)
+
+    def start(self, t_onset_s: float) -> None:
+        """Begin a movement at its (backdated) onset; forget the previous one."""
+        if not math.isfinite(float(t_onset_s)):
+            msg = f't_onset_s: expected a finite time, got {t_onset_s!r}'
+            raise TargetError(msg)
+        self._onset_s = float(t_onset_s)
+        self._times, self._observations, self._wrists = [], [], []
+        self._cache = None
+
+    def add_sample(self, t_s: float, shoulder_m: ArrayLike, elbow_m: ArrayLike,
+                   wrist_m: ArrayLike) -> None:
+        """Add one sample of the running movement (joint positions, m)."""
+        if self._onset_s is None:
+            msg = 'add_sample: expected a running movement, got none; call start() first'
+            raise TargetError(msg)
+        joints = {'shoulder': _as_point(shoulder_m, 'shoulder_m'),
+                  'elbow': _as_point(elbow_m, 'elbow_m'),
+                  'wrist': _as_point(wrist_m, 'wrist_m')}
+        self._times.append(float(t_s))
+        self._observations.append(np.concatenate([joints[p]
+                                                  for p in self.config.observed_points]))
+        self._wrists.append(joints['wrist'])
+        self._cache = None
+
+    def update(self, t_s: float, shoulder_m: ArrayLike, elbow_m: ArrayLike,
+               wrist_m: ArrayLike) -> NDArray[np.float64]:
+        """Add a sample and return the posterior probabilities, (k,)."""
+        self.add_sample(t_s, shoulder_m, elbow_m, wrist_m)
+        return self.probabilities()
+
+    def scores(self) -> NDArray[np.float64]:
+        """Evidence score of each target (log-likelihood up to a common constant), (k,)."""
+        k = self.n_targets
+        if not self._times:
+            return np.zeros(k)
+        geometric = self._geometric_scores()
+        if not np.any(self._has_model):
+            return geometric
+        model_scores = self._model_scores()
+        if np.all(self._has_model):
+            return model_scores
+        # Mixed: geometry weighs the model group against the fallback targets; inside the
+        # group the models' relative evidence redistributes that weight.
+        inside = model_scores[self._has_model]
+        relative = inside - (_logsumexp(inside) - math.log(inside.size))
+        out = geometric.copy()
+        out[self._has_model] += relative
+        return out
+
+    def probabilities(self) -> NDArray[np.float64]:
+        """Posterior over the targets, prior times evidence, normalised, (k,)."""
+        if self._cache is None:
+            with np.errstate(divide='ignore'):
+                log_post = np.log(self.prior) + self.scores()
+            finite = np.isfinite(log_post)
+            posterior = np.zeros(self.n_targets)
+            if np.any(finite):
+                posterior[finite] = np.exp(log_post[finite] - np.max(log_post[finite]))
+            self._cache = posterior / posterior.sum()
+        return self._cache.copy()
+
+    def most_likely(self) -> int:
+        """Index of the most probable target."""
+        return int(np.argmax(self.probabilities()))
+
+    def _model_scores(self) -> NDArray[np.float64]:
+        elapsed = np.asarray(self._times) - self._onset_s
+        observations = np.asarray(self._observations)
+        scores = np.zeros(self.n_targets)
+        for index, model in enumerate(self.models):
+            if model is None:
+                continue
+            phases = np.clip(elapsed / self._durations_s[index], 0.0, 1.0)
+            positions = observations
+            start = self._starts[index]
+            if start is not None:
+                if start.shape != observations[0].shape:
+                    msg = (f'models[{index}]: expected a mean start of {observations.shape[1]} '
+                           f'coordinates (observed_points), got {start.shape[0]}')
+                    raise TargetError(msg)
+                positions = observations - observations[0] + start
+            log_lik = float(model.log_marginal_likelihood(phases, positions))
+            scores[index] = self.config.evidence_weight * log_lik
+        return scores
+
+    def _geometric_scores(self) -> NDArray[np.float64]:
+        cfg = self.config
+        start = self._wrists[0]
+        displacement = self._wrists[-1] - start
+        length = float(np.linalg.norm(displacement))
+        to_target = self.targets_m - start
+        distance = np.linalg.norm(to_target, axis=1)
+        direction = to_target / np.maximum(distance, 1e-9)[:, None]
+        if length <= 0.0:
+            return np.zeros(self.n_targets)
+        kappa = 1.0 / ((cfg.direction_noise_m / length) ** 2 + cfg.path_angle_sd_rad ** 2)
+        progress = direction @ displacement
+        cosine = progress / length
+        overshoot = np.maximum(progress - distance, 0.0)
+        return kappa * (cosine - 1.0) - 0.5 * (overshoot / cfg.overshoot_sd_m) ** 2
+
+
+def combine_predictions(probabilities: ArrayLike, means: ArrayLike, covariances: ArrayLike,
+                        policy: str = 'mixture'
+                        ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Combine per-target predictions into the published one (see the module docstring).
+
+    Parameters
+    ----------
+    probabilities : array_like, shape (k,)
+        Posterior over the targets.
+    means : array_like, shape (k, ..., d)
+        Predicted means per target, e.g. (k, n_steps, n_points, 3) m.
+    covariances : array_like, shape (k, ..., d, d)
+        Matching covariance blocks, m^2.
+    policy : {'mixture', 'most_likely'}
+        Moment-matched mixture, or the prediction of the most probable target.
+
+    Returns
+    -------
+    mean : numpy.ndarray, shape (..., d)
+    covariance : numpy.ndarray, shape (..., d, d)
+
+    """
+    weights = np.asarray(probabilities, dtype=np.float64)
+    mu = np.asarray(means, dtype=np.float64)
+    cov = np.asarray(covariances, dtype=np.float64)
+    if weights.ndim != 1 or mu.shape[0] != weights.shape[0] or cov.shape != (
+            mu.shape + mu.shape[-1:]):
+        msg = (f'combine_predictions: expected probabilities (k,), means (k, ..., d) and '
+               f'covariances (k, ..., d, d), got {weights.shape}, {mu.shape}, {cov.shape}')
+        raise TargetError(msg)
+    if policy == 'most_likely':
+        best = int(np.argmax(weights))
+        return mu[best].copy(), cov[best].copy()
+    if policy != 'mixture':
+        msg = f'policy: expected one of {", ".join(POLICIES)}, got {policy!r}'
+        raise TargetError(msg)
+    weights = weights / weights.sum()
+    mean = np.tensordot(weights, mu, axes=1)
+    spread = mu - mean
+    outer = spread[..., :, None] * spread[..., None, :]
+    covariance = np.tensordot(weights, cov + outer, axes=1)
+    return mean, covariance
