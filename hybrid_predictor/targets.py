@@ -160,7 +160,8 @@ def _as_positions(positions_m: ArrayLike, name: str) -> NDArray[np.float64]:
 
 def _as_point(point_m: ArrayLike, name: str) -> NDArray[np.float64]:
     point = np.asarray(point_m, dtype=np.float64)
-    if point.shape != (3,) or not np.all(np.isfinite(point)):
+    # A sum is cheaper than isfinite + all, and NaN or inf propagates through it.
+    if point.shape != (3,) or not math.isfinite(float(point.sum())):
         msg = f'{name}: expected a finite position of shape (3,), got {point!r}'
         raise TargetError(msg)
     return point
@@ -317,6 +318,9 @@ class TargetPosterior:
                    f'got {weights!r}')
             raise TargetError(msg)
         self.prior = weights / weights.sum()
+        with np.errstate(divide='ignore'):
+            # log(0) = -inf: a target with prior 0 stays at probability 0.
+            self._log_prior = np.log(self.prior)
         self._has_model = np.array([m is not None for m in self.models])
         self._durations_s = np.array([
             float(getattr(m, 'duration_mean_s_', self.config.default_duration_s))
@@ -326,6 +330,8 @@ class TargetPosterior:
         self._times: list[float] = []
         self._observations: list[NDArray[np.float64]] = []
         self._wrists: list[NDArray[np.float64]] = []
+        self._direction = np.zeros((k, 3))
+        self._distance_m = np.zeros(k)
         self._cache: NDArray[np.float64] | None = None
 
     def _model_start(self, model: Any) -> NDArray[np.float64] | None:
@@ -368,6 +374,11 @@ class TargetPosterior:
         self._observations.append(np.concatenate([joints[p]
                                                   for p in self.config.observed_points]))
         self._wrists.append(joints['wrist'])
+        if len(self._wrists) == 1:
+            # Direction and distance from the start to every target, fixed per movement.
+            to_target = self.targets_m - joints['wrist']
+            self._distance_m = np.linalg.norm(to_target, axis=1)
+            self._direction = to_target / np.maximum(self._distance_m, 1e-9)[:, None]
         self._cache = None
 
     def update(self, t_s: float, shoulder_m: ArrayLike, elbow_m: ArrayLike,
@@ -381,12 +392,12 @@ class TargetPosterior:
         k = self.n_targets
         if not self._times:
             return np.zeros(k)
-        geometric = self._geometric_scores()
         if not np.any(self._has_model):
-            return geometric
+            return self._geometric_scores()
         model_scores = self._model_scores()
         if np.all(self._has_model):
             return model_scores
+        geometric = self._geometric_scores()
         # Mixed: geometry weighs the model group against the fallback targets; inside the
         # group the models' relative evidence redistributes that weight.
         inside = model_scores[self._has_model]
@@ -398,8 +409,7 @@ class TargetPosterior:
     def probabilities(self) -> NDArray[np.float64]:
         """Posterior over the targets, prior times evidence, normalised, (k,)."""
         if self._cache is None:
-            with np.errstate(divide='ignore'):
-                log_post = np.log(self.prior) + self.scores()
+            log_post = self._log_prior + self.scores()
             finite = np.isfinite(log_post)
             posterior = np.zeros(self.n_targets)
             if np.any(finite):
@@ -433,18 +443,14 @@ class TargetPosterior:
 
     def _geometric_scores(self) -> NDArray[np.float64]:
         cfg = self.config
-        start = self._wrists[0]
-        displacement = self._wrists[-1] - start
-        length = float(np.linalg.norm(displacement))
-        to_target = self.targets_m - start
-        distance = np.linalg.norm(to_target, axis=1)
-        direction = to_target / np.maximum(distance, 1e-9)[:, None]
+        displacement = self._wrists[-1] - self._wrists[0]
+        length = math.sqrt(float(displacement @ displacement))
         if length <= 0.0:
             return np.zeros(self.n_targets)
         kappa = 1.0 / ((cfg.direction_noise_m / length) ** 2 + cfg.path_angle_sd_rad ** 2)
-        progress = direction @ displacement
+        progress = self._direction @ displacement
         cosine = progress / length
-        overshoot = np.maximum(progress - distance, 0.0)
+        overshoot = np.maximum(progress - self._distance_m, 0.0)
         return kappa * (cosine - 1.0) - 0.5 * (overshoot / cfg.overshoot_sd_m) ** 2
 
 
