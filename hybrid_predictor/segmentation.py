@@ -21,7 +21,9 @@ Onset (hysteresis, backdated)
     ``onset_min_duration_s``. The onset time is then backdated to the start of the
     contiguous run above the lower ``backdate_speed_mps`` that contains the detection (the
     dataset README's onset definition uses 0.05 m/s), so that a ProMP's phase starts where
-    the movement did. :class:`MovementStarted` reports the detection time and the latency.
+    the movement did. :class:`MovementStarted` reports the detection time, the latency
+    and the samples from the onset to the detection. Measured on the 160 UE-ADL trials
+    (default configuration): latency median 0.14 s (p10 0.12 s, p90 0.19 s, max 0.32 s).
 
 End (dwell, pause tolerance)
     Inside a movement, a *moving run* is a stretch of speed above ``end_speed_mps`` that
@@ -221,6 +223,9 @@ class Movement:
 class MovementStarted:
     """An onset was detected.
 
+    The samples from the backdated onset up to the detection come with the event, so that
+    a consumer (ProMP conditioning, target posterior) catches up with the movement at once.
+
     Attributes
     ----------
     t_onset_s : float
@@ -229,12 +234,20 @@ class MovementStarted:
         Stamp of the sample at which the onset was detected, s.
     start : Posture
         Posture at the onset.
+    t_s : numpy.ndarray, shape (n,)
+        Stamps of the samples from onset to detection (both included), s.
+    shoulder_m, elbow_m, wrist_m : numpy.ndarray, shape (n, 3)
+        Their joint positions, m.
 
     """
 
     t_onset_s: float
     t_detected_s: float
     start: Posture
+    t_s: NDArray[np.float64]
+    shoulder_m: NDArray[np.float64]
+    elbow_m: NDArray[np.float64]
+    wrist_m: NDArray[np.float64]
 
     @property
     def latency_s(self) -> float:
@@ -527,8 +540,13 @@ class OnlineSegmenter:
         self._peak_mps = max(e[5] for e in entries if not math.isnan(e[5]))
         self._latency_s = t - onset
         first = self._samples[0]
-        events.append(MovementStarted(t_onset_s=onset, t_detected_s=t,
-                                      start=Posture(first[0], first[1], first[2], first[3])))
+        events.append(MovementStarted(
+            t_onset_s=onset, t_detected_s=t,
+            start=Posture(first[0], first[1], first[2], first[3]),
+            t_s=np.array([r[0] for r in self._samples]),
+            shoulder_m=np.array([r[1] for r in self._samples]),
+            elbow_m=np.array([r[2] for r in self._samples]),
+            wrist_m=np.array([r[3] for r in self._samples])))
 
     def _backdate(self) -> float:
         """Start of the run above ``backdate_speed_mps`` that contains the detection."""

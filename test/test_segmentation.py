@@ -192,6 +192,14 @@ def test_synthetic_reach_onset_end_and_latency():
     assert ended[0].t_end_s == pytest.approx(t_start + 0.924, abs=0.02)
     # Detection waits for 0.10 m/s held 0.05 s plus half the filter window.
     assert 0.05 < started[0].latency_s < 0.2
+    # The event carries the backlog from onset to detection.
+    backlog = started[0]
+    assert backlog.t_s[0] == pytest.approx(backlog.t_onset_s, abs=0.006)
+    assert backlog.t_s[-1] == backlog.t_detected_s
+    np.testing.assert_array_equal(backlog.wrist_m[0], backlog.start.wrist_m)
+    i = int(np.flatnonzero(t_s == backlog.t_detected_s)[0])
+    np.testing.assert_array_equal(backlog.wrist_m[-1], wrist[i])
+    assert backlog.elbow_m.shape == backlog.shoulder_m.shape == (backlog.t_s.size, 3)
     assert started[0].t_detected_s - t_start < 0.25
     movement = ended[0].movement
     assert np.linalg.norm(movement.end.wrist_m - WRIST_END) < 0.005
