@@ -334,6 +334,12 @@ class TargetPosterior:
         self._distance_m = np.zeros(k)
         self._cache: NDArray[np.float64] | None = None
 
+    @classmethod
+    def from_target_set(cls, targets: TargetSet, models: Sequence[Any] | None = None
+                        ) -> TargetPosterior:
+        """Build a posterior over a :class:`TargetSet`: its positions, its prior, its config."""
+        return cls(targets.positions_m, models, targets.prior(), targets.config)
+
     def _model_start(self, model: Any) -> NDArray[np.float64] | None:
         if model is None or not self.config.align_start:
             return None

@@ -187,6 +187,16 @@ def test_posterior_equals_prior_before_any_displacement():
     assert probabilities[2] == 0.0
 
 
+def test_posterior_from_a_target_set_uses_its_counts_as_prior():
+    targets = TargetSet()
+    for end in ([0.3, 0.0, 0.1], [0.31, 0.0, 0.1], [0.3, 0.01, 0.1], [0.0, 0.3, 0.1]):
+        targets.observe(end)
+    posterior = TargetPosterior.from_target_set(targets)
+    np.testing.assert_allclose(posterior.prior, [4 / 6, 2 / 6])
+    np.testing.assert_allclose(posterior.targets_m, targets.positions_m)
+    assert posterior.config is targets.config
+
+
 def test_geometric_overshoot_penalises_a_nearer_target():
     targets = np.array([[0.1, 0.0, 0.0], [0.4, 0.0, 0.0]])
     posterior = TargetPosterior(targets)
