@@ -70,6 +70,7 @@ setup(
         'console_scripts': [
             'reach_make_bag = reach_tools.make_bag:main',
             'reach_arm_report = reach_tools.arm_report:main',
+            'reach_batch_ioc = reach_tools.batch_ioc:main',
         ],
     },
 )

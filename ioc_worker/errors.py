@@ -21,18 +21,6 @@ class ArmModelError(ValueError):
     """Arm-model parameters or an observed arm posture are invalid."""
 
 
-class PersonModelError(ValueError):
-    """A GPR person model, its training data or its ``person_model/1`` JSON is invalid."""
-
-
-class GprFitError(RuntimeError):
-    """A GPR fit failed numerically (e.g. a kernel matrix not positive definite).
-
-    Not a ValueError: well-formed data can still give an ill-conditioned fit; the message
-    says which bound or data to change.
-    """
-
-
 class OcpInputError(ValueError):
     """An argument of the reaching optimal control problem is malformed or out of range."""
 
@@ -49,3 +37,19 @@ class OcpSolveError(RuntimeError):
         super().__init__(message)
         self.status = status
         self.iterations = iterations
+
+
+class IocError(RuntimeError):
+    """Inverse optimal control cannot run on the given observation or settings."""
+
+
+class PersonModelError(ValueError):
+    """A GPR person model, its training data or its ``person_model/1`` JSON is invalid."""
+
+
+class GprFitError(RuntimeError):
+    """A GPR fit failed numerically (e.g. a kernel matrix not positive definite).
+
+    Not a ValueError: well-formed data can still give an ill-conditioned fit; the message
+    says which bound or data to change.
+    """
