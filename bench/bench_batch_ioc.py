@@ -1,0 +1,42 @@
+"""Batch IOC on a Dask local cluster: speed-up of 2 workers over 1 on the same cases.
+
+Target of the issue: >= 1.8x with 2 workers. Cluster start-up and each worker's OCP
+build are excluded (a warm-up case per worker runs first).
+"""
+
+import time
+
+from dask.distributed import Client, LocalCluster, wait
+
+from ioc_worker.batch import run_case, trial_cases
+from ioc_worker.ioc import IocConfig
+
+
+def timed_batch(n_workers, cases, config):
+    env = {'OPENBLAS_NUM_THREADS': '1', 'OMP_NUM_THREADS': '1'}
+    with LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
+                      dashboard_address=None, env=env) as cluster, Client(cluster) as client:
+        workers = list(client.scheduler_info()['workers'])
+        warm = [client.submit(run_case, cases[0], config, False, workers=[w], pure=False)
+                for w in workers]
+        wait(warm)
+        start = time.perf_counter()
+        futures = [client.submit(run_case, case, config, False, pure=False) for case in cases]
+        results = client.gather(futures)
+        elapsed = time.perf_counter() - start
+    failed = sum(r['status'] != 'ok' for r in results)
+    return elapsed, failed
+
+
+def main():
+    cases = trial_cases(subjects=['ADL003', 'ADL008'], per_target_mean=True)
+    config = IocConfig(parallel=False)
+    one, failed_one = timed_batch(1, cases, config)
+    two, failed_two = timed_batch(2, cases, config)
+    print(f'{len(cases)} per-target mean cases: 1 worker {one:.1f} s, 2 workers {two:.1f} s, '
+          f'speed-up {one / two:.2f}x (target >= 1.8x); failed cases: {failed_one}, '
+          f'{failed_two}')
+
+
+if __name__ == '__main__':
+    main()
