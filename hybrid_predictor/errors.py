@@ -28,3 +28,11 @@ class SegmentationError(ValueError):
 
 class TargetError(ValueError):
     """A target-inference argument (positions, models, prior, configuration) is malformed."""
+
+
+class SeedingError(ValueError):
+    """An argument of the composite-model seeding (posture, target, model) is malformed."""
+
+
+class UnreachableTargetError(SeedingError):
+    """A target wrist position lies outside what the arm model can reach within its limits."""

@@ -1,0 +1,653 @@
+"""Seed a ProMP for a new task from the composite model (paper Sec. 4.3.1, Fig. 4).
+
+For a new reaching task the start posture is observed and the target is known as a world
+wrist position. The seeder runs the chain of Fig. 4:
+
+1. ``q_s = G(t_s, t_e, t_w)``: the observation transform of the start posture
+   (Sec. 3.2.3, :func:`ioc_worker.arm_model.observe_joint_angles`);
+2. ``q_e``: inverse kinematics of the arm model for the target wrist position relative to
+   the shoulder, with the person's segment lengths (:func:`inverse_kinematics`);
+3. ``alpha* = GPR(q_s, q_e)`` (eq. 9): the mean of the person's weight model, or default
+   weights without one; only the mean is used, as in Sec. 4.3.1;
+4. the duration ``T``: given, the mean of the person's previous durations, or a linear
+   model of the reach distance fitted on the UE-ADL reaches (:class:`DurationModel`);
+5. the OCP (eq. 3, 5) for ``alpha*`` with the task's scale factors (eq. 6, balancing form,
+   as the IOC identified alpha with them) gives ``q*_alpha(t)``; forward kinematics with
+   the person's lengths gives elbow and wrist in the model frame, mapped to the world frame
+   at the shoulder;
+6. :meth:`hybrid_predictor.promp.ProMP.from_seed` centres the ProMP prior on that
+   trajectory with a wide variance (``prior_std_m``).
+
+ProMP coordinates
+-----------------
+Nine, world frame: shoulder xyz, elbow xyz, wrist xyz (the points 0, 1, 2 of the published
+``prediction/distribution`` PointCloud2), sampled at ``n_samples`` evenly spaced times from
+onset (0) to the end (T), which is how :meth:`ProMP.from_seed` reads a seed.
+
+Shoulder (a documented deviation from a fixed shoulder)
+-------------------------------------------------------
+The arm model has no torso. On the UE-ADL reaches the shoulder moves 4-14 cm (median
+7 cm) between onset and end, and 107 of the 160 final wrist positions are farther from the
+*start* shoulder than the person's arm is long (up to 1.17 arm lengths): with the shoulder
+held at its start, two thirds of the real targets are out of reach. The seeder therefore
+moves the shoulder along the straight line ``shoulder_lean_ratio * (target - start wrist)``
+with a minimum-jerk time course, the least-squares fit of the observed shoulder
+displacement against the wrist displacement over all 160 reaches (ratio 0.230; it halves
+the median shoulder end error, 7.4 -> 3.8 cm). ``shoulder_lean_ratio = 0`` keeps the
+shoulder fixed at its observed position, as the paper's relative trajectories do.
+
+A target still beyond ``reach_limit_ratio`` of the arm's reach (0.98: the largest final
+wrist-shoulder distance observed was 0.98 arm lengths) is handled by ``out_of_reach``:
+
+- ``'lean'`` (default): the shoulder moves further towards the target until it is within
+  the limit (the trunk leans); the wrist still ends exactly at the target;
+- ``'clamp'``: the target is moved onto the reachable sphere; ``Seed.target_shortfall_m``
+  says by how much;
+- ``'raise'``: :class:`UnreachableTargetError`.
+
+Start anchoring
+---------------
+``q_s`` drawn with the person's measured lengths differs from the observed elbow and wrist
+by the difference between the observed and the measured segment lengths (0.95-1.01 of the
+measured arm length on UE-ADL, i.e. up to 2.5 cm). With ``anchor_start`` the start offsets of
+elbow and wrist are added with weight ``1 - s(t / T)`` (``s`` the minimum-jerk profile), so
+the seed starts exactly at the observed posture and the wrist still ends at the target.
+
+Inverse kinematics
+------------------
+The wrist fixes the elbow angle by the law of cosines and the arm plane (it contains the
+forward axis through the shoulder and the wrist); the elbow then has two branches in the
+plane, and every posture has a second description with ``q1 + pi``. Of the candidates
+inside the joint limits the one closest to the start posture in joint space (least sum of
+squared angle changes) is taken: the smallest joint excursion, which keeps the elbow on the
+side it started on (with ``q3 >= 0`` by the limits only one description survives per
+branch).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+import math
+import time
+from typing import Any, Sequence
+
+import numpy as np
+
+from hybrid_predictor.errors import SeedingError, UnreachableTargetError
+from hybrid_predictor.promp import ProMP
+from ioc_worker.arm_model import (
+    ArmParams, check_side, forward_kinematics, mirror_for_side, observe_joint_angles,
+    world_from_model,
+)
+from ioc_worker.costs import arm_parameter_vector, BASIC_COSTS, cost_index, N_COSTS
+from ioc_worker.errors import ArmModelError, OcpSolveError
+from ioc_worker.ioc import basic_weights, sample_solution
+from ioc_worker.ocp import OcpConfig, OcpSolution, ReachingOcp
+from ioc_worker.person_model import PAPER_START_WEIGHTS, PersonModel, posture_inputs
+
+# Number of the ProMP's coordinates: shoulder, elbow, wrist xyz (PointCloud2 points 0-2).
+SEED_DIMS = 9
+OUT_OF_REACH_POLICIES = ('lean', 'clamp', 'raise')
+# Distance tolerance of the reachability test (floating-point slack of |p|), m.
+_REACH_TOL_M = 1e-9
+
+
+# --------------------------------------------------------------------------------------
+# Configuration
+# --------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class DurationModel:
+    """Reach duration from the wrist travel distance: ``T = a + b * d`` (Sec. 4.3.1).
+
+    Fitted by least squares on the 160 UE-ADL reach windows (onset to offset of
+    :func:`ioc_worker.ioc.reach_window`; 8 subjects, forward and across, both arms):
+    ``a = 0.497 s``, ``b = 1.793 s/m``, RMS error 0.25 s against a duration standard
+    deviation of 0.28 s (the person matters more than the distance; a Fitts-like
+    ``a + b log2(1 + d / 5 cm)`` fits no better, RMS 0.25 s). Use a person's previous
+    durations whenever there are some.
+
+    Attributes
+    ----------
+    intercept_s : float
+        ``a``.
+    slope_s_per_m : float
+        ``b``.
+    min_duration_s, max_duration_s : float
+        Clip of the result (observed reach windows: 0.48-2.72 s).
+    """
+
+    intercept_s: float = 0.497
+    slope_s_per_m: float = 1.793
+    min_duration_s: float = 0.3
+    max_duration_s: float = 3.0
+
+    def __post_init__(self) -> None:
+        """Check that the clip range is positive and ordered."""
+        if not (0.0 < self.min_duration_s <= self.max_duration_s
+                and math.isfinite(self.max_duration_s)):
+            msg = (f'expected 0 < min_duration_s <= max_duration_s < inf, got '
+                   f'{self.min_duration_s}, {self.max_duration_s}')
+            raise SeedingError(msg)
+
+    def duration_s(self, distance_m: float) -> float:
+        """Return the predicted duration of a reach over ``distance_m``, s."""
+        value = self.intercept_s + self.slope_s_per_m * float(distance_m)
+        return float(np.clip(value, self.min_duration_s, self.max_duration_s))
+
+
+@dataclass(frozen=True)
+class SeedConfig:
+    """Settings of :class:`CompositeModelSeeder`.
+
+    Attributes
+    ----------
+    prior_std_m : float
+        Prior std of the ProMP around the seed, m. 0.1 m: the composite model carries no
+        variance (Sec. 4.3.1) and its seeds miss real reaches by 2-5 cm averaged DTW (see
+        ``test/test_seeding.py``), so two to five times that keeps the observations
+        well inside the prior.
+    n_basis : int
+        ProMP basis functions per coordinate.
+    n_samples : int
+        Samples of the seed trajectory, evenly spaced from 0 to T.
+    duration : DurationModel
+        Duration without a given one and without previous durations.
+    default_weights : tuple of 5 float
+        alpha in ``BASIC_COSTS`` order (HJ, JJ, TC, Geo, Enr) without a person model:
+        the GPR's own prior mean (:data:`PAPER_START_WEIGHTS`, the paper's IOC start
+        normalised), so a seed without a person model equals one from an empty model.
+    shoulder_lean_ratio : float
+        Shoulder displacement over the wrist displacement (see the module docstring).
+    reach_limit_ratio : float
+        Largest wrist-shoulder distance of the target posture over the arm's reach.
+    out_of_reach : {'lean', 'clamp', 'raise'}
+        What to do with a target beyond the limit.
+    anchor_start : bool
+        Blend the observed-minus-model start offset out over the reach.
+    task_scales : bool
+        Scale factors S of eq. 6 for the task (five single-cost OCPs, balancing form, as
+        the IOC uses them); False takes S = 1 (faster, but alpha then means something else
+        than in the IOC).
+    ocp : OcpConfig
+        The OCP's discretisation (built once per arm and process).
+    promp_options : tuple of (str, object)
+        Further :class:`ProMP` constructor arguments (``kappa_0``, ``noise_std_m``, ...).
+    """
+
+    prior_std_m: float = 0.1
+    n_basis: int = 10
+    n_samples: int = 101
+    duration: DurationModel = field(default_factory=DurationModel)
+    default_weights: tuple[float, ...] = tuple(float(v) for v in PAPER_START_WEIGHTS)
+    shoulder_lean_ratio: float = 0.230
+    reach_limit_ratio: float = 0.98
+    out_of_reach: str = 'lean'
+    anchor_start: bool = True
+    task_scales: bool = True
+    ocp: OcpConfig = field(default_factory=lambda: OcpConfig(codegen=True))
+    promp_options: tuple[tuple[str, Any], ...] = ()
+
+    def __post_init__(self) -> None:
+        """Check the ranges of the settings."""
+        if not (math.isfinite(self.prior_std_m) and self.prior_std_m > 0.0):
+            msg = f'prior_std_m: expected a finite positive std, got {self.prior_std_m!r}'
+            raise SeedingError(msg)
+        if self.n_samples < 2:
+            msg = f'n_samples: expected >= 2, got {self.n_samples!r}'
+            raise SeedingError(msg)
+        weights = np.asarray(self.default_weights, dtype=float)
+        if (weights.shape != (len(BASIC_COSTS),) or not np.all(np.isfinite(weights))
+                or np.any(weights < 0.0) or not np.any(weights > 0.0)):
+            msg = (f'default_weights: expected {len(BASIC_COSTS)} non-negative weights '
+                   f'{BASIC_COSTS}, not all zero, got {self.default_weights!r}')
+            raise SeedingError(msg)
+        if not (math.isfinite(self.shoulder_lean_ratio) and 0.0 <= self.shoulder_lean_ratio < 1.0):
+            msg = f'shoulder_lean_ratio: expected in [0, 1), got {self.shoulder_lean_ratio!r}'
+            raise SeedingError(msg)
+        if not 0.0 < self.reach_limit_ratio <= 1.0:
+            msg = f'reach_limit_ratio: expected in (0, 1], got {self.reach_limit_ratio!r}'
+            raise SeedingError(msg)
+        if self.out_of_reach not in OUT_OF_REACH_POLICIES:
+            msg = (f'out_of_reach: expected one of {OUT_OF_REACH_POLICIES}, got '
+                   f'{self.out_of_reach!r}')
+            raise SeedingError(msg)
+
+
+@dataclass(frozen=True)
+class Seed:
+    """A ProMP prior for one task and how it was made (Sec. 4.3.1).
+
+    Attributes
+    ----------
+    promp : ProMP
+        9 coordinates (shoulder, elbow, wrist xyz, world frame), no demonstration yet.
+    q_start_rad, q_end_rad : ndarray, shape (3,)
+        ``q_s`` (observed, clipped into the joint limits) and ``q_e`` (inverse kinematics).
+    alpha : ndarray, shape (5,)
+        ``alpha*`` in ``BASIC_COSTS`` order, on the simplex.
+    duration_s : float
+        T.
+    duration_source : str
+        ``'given'``, ``'previous'`` or ``'model'``.
+    t_s : ndarray, shape (n,)
+        Sample times of the seed, 0 to T.
+    positions_m : ndarray, shape (n, 9)
+        The seed trajectory ``t*_alpha``: shoulder, elbow, wrist, world frame.
+    target_m : ndarray, shape (3,)
+        The wrist end actually used (the target, or its clamp).
+    target_shortfall_m : float
+        Distance from the requested target to ``target_m`` (0 unless clamped).
+    shoulder_end_m : ndarray, shape (3,)
+        Shoulder position at the end of the seed.
+    scales : ndarray, shape (7,)
+        S of the OCP (eq. 6).
+    solution : OcpSolution
+    solve_time_s : float
+        Wall time of the OCP solves (scale factors included).
+    total_time_s : float
+        Wall time of the whole seed.
+    """
+
+    promp: ProMP
+    q_start_rad: np.ndarray
+    q_end_rad: np.ndarray
+    alpha: np.ndarray
+    duration_s: float
+    duration_source: str
+    t_s: np.ndarray
+    positions_m: np.ndarray
+    target_m: np.ndarray
+    target_shortfall_m: float
+    shoulder_end_m: np.ndarray
+    scales: np.ndarray
+    solution: OcpSolution = field(repr=False)
+    solve_time_s: float = 0.0
+    total_time_s: float = 0.0
+
+    @property
+    def wrist_m(self) -> np.ndarray:
+        """Seed wrist trajectory, shape (n, 3), world frame."""
+        return self.positions_m[:, 6:9]
+
+    @property
+    def elbow_m(self) -> np.ndarray:
+        """Seed elbow trajectory, shape (n, 3), world frame."""
+        return self.positions_m[:, 3:6]
+
+    @property
+    def shoulder_m(self) -> np.ndarray:
+        """Seed shoulder trajectory, shape (n, 3), world frame."""
+        return self.positions_m[:, 0:3]
+
+
+# --------------------------------------------------------------------------------------
+# Inverse kinematics
+# --------------------------------------------------------------------------------------
+
+def _check_point(value: Any, what: str) -> np.ndarray:
+    point = np.asarray(value, dtype=float)
+    if point.shape != (3,) or not np.all(np.isfinite(point)):
+        msg = f'{what}: expected a finite position of shape (3,), got {np.shape(value)} {value!r}'
+        raise SeedingError(msg)
+    return point
+
+
+def reach_range_m(params: ArmParams) -> tuple[float, float]:
+    """Return the (smallest, largest) shoulder-wrist distance the limits allow, m.
+
+    The distance ``sqrt(l1^2 + l2^2 + 2 l1 l2 cos q3)`` depends on the elbow angle only.
+    """
+    l1, l2 = params.lengths_m
+    lo, hi = float(params.q_min_rad[2]), float(params.q_max_rad[2])
+    straightest = 0.0 if lo <= 0.0 <= hi else min(abs(lo), abs(hi))
+    most_bent = min(max(abs(lo), abs(hi)), math.pi)
+
+    def distance(q3: float) -> float:
+        return math.sqrt(max(l1 ** 2 + l2 ** 2 + 2.0 * l1 * l2 * math.cos(q3), 0.0))
+
+    return distance(most_bent), distance(straightest)
+
+
+def _representatives(angle: float, low: float, high: float, tol: float) -> list[float]:
+    """Return the values ``angle + 2 pi k`` inside ``[low - tol, high + tol]``."""
+    base = (angle + math.pi) % (2.0 * math.pi) - math.pi
+    out = []
+    for k in (-2, -1, 0, 1, 2):
+        value = base + 2.0 * math.pi * k
+        if low - tol <= value <= high + tol:
+            out.append(float(np.clip(value, low, high)))
+    return out
+
+
+def ik_candidates(wrist_model_m: Any, params: ArmParams, q1_free_rad: float = math.pi / 2,
+                  tol_rad: float = 1e-9) -> np.ndarray:
+    """All arm-model postures inside the joint limits whose wrist is at a given point.
+
+    Parameters
+    ----------
+    wrist_model_m : array_like, shape (3,)
+        Wrist position in the model frame (shoulder at the origin, right arm).
+    params : ArmParams
+        Segment lengths and joint limits.
+    q1_free_rad : float
+        q1 when it is not determined (the wrist on the forward axis through the shoulder).
+    tol_rad : float
+        Slack on the joint limits.
+
+    Returns
+    -------
+    ndarray, shape (m, 3)
+        Candidate ``q`` (m >= 0; empty when the limits exclude every solution).
+
+    Raises
+    ------
+    UnreachableTargetError
+        The point is nearer or farther than the segment lengths allow.
+    """
+    p = _check_point(wrist_model_m, 'wrist_model_m')
+    l1, l2 = params.lengths_m
+    r = float(np.linalg.norm(p))
+    cos_q3 = (r ** 2 - l1 ** 2 - l2 ** 2) / (2.0 * l1 * l2)
+    slack = _REACH_TOL_M * (l1 + l2) / (l1 * l2)
+    if not -1.0 - slack <= cos_q3 <= 1.0 + slack:
+        msg = (f'wrist position {p} m is {r:.4f} m from the shoulder; the arm reaches '
+               f'[{abs(l1 - l2):.4f}, {l1 + l2:.4f}] m (upper arm {l1:.4f} m, '
+               f'forearm {l2:.4f} m)')
+        raise UnreachableTargetError(msg)
+    q3_abs = math.acos(float(np.clip(cos_q3, -1.0, 1.0)))
+    rho = math.hypot(p[1], p[2])
+    # The plane of q1 has the in-plane unit vector (0, -cos q1, -sin q1) normal to x.
+    theta = math.atan2(-p[2], -p[1]) if rho > 1e-12 else float(q1_free_rad)
+    q_min, q_max = params.q_min_rad, params.q_max_rad
+    found = []
+    for q1_raw in (theta, theta + math.pi):
+        c1, s1 = math.cos(q1_raw), math.sin(q1_raw)
+        down = -(c1 * p[1] + s1 * p[2])
+        phi = math.atan2(p[0], down)
+        for q3 in {q3_abs, -q3_abs}:
+            q2_raw = phi - math.atan2(l2 * math.sin(q3), l1 + l2 * math.cos(q3))
+            for q1 in _representatives(q1_raw, q_min[0], q_max[0], tol_rad):
+                for q2 in _representatives(q2_raw, q_min[1], q_max[1], tol_rad):
+                    if q_min[2] - tol_rad <= q3 <= q_max[2] + tol_rad:
+                        found.append((q1, q2, float(np.clip(q3, q_min[2], q_max[2]))))
+    if not found:
+        return np.empty((0, 3))
+    return np.unique(np.round(np.array(found), 12), axis=0)
+
+
+def inverse_kinematics(wrist_model_m: Any, params: ArmParams,
+                       q_reference_rad: Any | None = None) -> np.ndarray:
+    """Arm-model posture with its wrist at a given point, closest to a reference posture.
+
+    Parameters
+    ----------
+    wrist_model_m : array_like, shape (3,)
+        Wrist position in the model frame (shoulder at the origin, right arm; mirror a left
+        arm with :func:`ioc_worker.arm_model.mirror_for_side` first).
+    params : ArmParams
+    q_reference_rad : array_like, shape (3,), optional
+        Posture to stay close to (the start posture q_s); default the arm hanging with a
+        right-angle elbow, ``(pi/2, 0, pi/2)``.
+
+    Returns
+    -------
+    ndarray, shape (3,)
+        The candidate of :func:`ik_candidates` with the least squared joint change from the
+        reference.
+
+    Raises
+    ------
+    UnreachableTargetError
+        Out of the arm's reach, or no solution inside the joint limits.
+    """
+    q_ref = np.array([math.pi / 2, 0.0, math.pi / 2]) if q_reference_rad is None else (
+        _check_point(q_reference_rad, 'q_reference_rad'))
+    candidates = ik_candidates(wrist_model_m, params, q1_free_rad=float(q_ref[0]))
+    if len(candidates) == 0:
+        msg = (f'wrist position {np.asarray(wrist_model_m, dtype=float)} m: no posture '
+               f'inside the joint limits [{params.q_min_rad}, {params.q_max_rad}] rad '
+               f'reaches it')
+        raise UnreachableTargetError(msg)
+    cost = np.sum((candidates - q_ref) ** 2, axis=1)
+    return candidates[int(np.argmin(cost))].copy()
+
+
+# --------------------------------------------------------------------------------------
+# OCP cache
+# --------------------------------------------------------------------------------------
+
+_OCP_CACHE: dict[tuple, ReachingOcp] = {}
+
+
+def shared_ocp(params: ArmParams, config: OcpConfig) -> ReachingOcp:
+    """Return a ReachingOcp for this arm and configuration, built once per process."""
+    key = (tuple(arm_parameter_vector(params)), tuple(params.q_min_rad),
+           tuple(params.q_max_rad), float(params.gravity_mps2), config)
+    ocp = _OCP_CACHE.get(key)
+    if ocp is None:
+        ocp = _OCP_CACHE[key] = ReachingOcp(params, config)
+    return ocp
+
+
+def minimum_jerk_profile(phase: Any) -> np.ndarray:
+    """Return ``s = 10 z^3 - 15 z^4 + 6 z^5`` of phases ``z`` clipped to [0, 1]."""
+    z = np.clip(np.asarray(phase, dtype=float), 0.0, 1.0)
+    return z ** 3 * (10.0 - 15.0 * z + 6.0 * z ** 2)
+
+
+# --------------------------------------------------------------------------------------
+# Seeder
+# --------------------------------------------------------------------------------------
+
+class CompositeModelSeeder:
+    """Seed ProMPs of one person's arm from the composite model (Sec. 4.3.1).
+
+    Parameters
+    ----------
+    arm_params : ArmParams
+        The person's arm (segment lengths, masses, joint limits).
+    ocp : ReachingOcp, optional
+        An OCP of this arm; default one from the per-process cache (:func:`shared_ocp`).
+    config : SeedConfig
+    """
+
+    def __init__(self, arm_params: ArmParams, ocp: ReachingOcp | None = None,
+                 config: SeedConfig = SeedConfig()) -> None:
+        """Take the arm and its OCP (built now if not given and not cached)."""
+        if not isinstance(arm_params, ArmParams):
+            msg = f'arm_params: expected ArmParams, got {type(arm_params).__name__}'
+            raise SeedingError(msg)
+        if ocp is not None and not np.allclose(arm_parameter_vector(ocp.params),
+                                               arm_parameter_vector(arm_params)):
+            msg = ('ocp: expected a ReachingOcp of the same arm, got one with parameters '
+                   f'{arm_parameter_vector(ocp.params)} instead of '
+                   f'{arm_parameter_vector(arm_params)}')
+            raise SeedingError(msg)
+        self.arm_params = arm_params
+        self.config = config
+        self.ocp = shared_ocp(arm_params, config.ocp) if ocp is None else ocp
+        self._last_solution: OcpSolution | None = None
+
+    # ----------------------------------------------------------------------------------
+
+    def start_posture(self, shoulder_m: np.ndarray, elbow_m: np.ndarray, wrist_m: np.ndarray,
+                      side: str) -> np.ndarray:
+        """Return q_s = G(shoulder, elbow, wrist), clipped into the joint limits (3,)."""
+        try:
+            q = observe_joint_angles(shoulder_m[None], elbow_m[None], wrist_m[None],
+                                     side=side).q_rad[0]
+        except ArmModelError as error:
+            msg = f'start posture: {error}'
+            raise SeedingError(msg) from error
+        return np.clip(q, self.arm_params.q_min_rad, self.arm_params.q_max_rad)
+
+    def place_target(self, shoulder_m: np.ndarray, wrist_m: np.ndarray,
+                     target_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        """Shoulder at the end, wrist target used, and shortfall (see the module docstring).
+
+        Returns
+        -------
+        shoulder_end_m : ndarray, shape (3,)
+        target_used_m : ndarray, shape (3,)
+        shortfall_m : float
+        """
+        cfg = self.config
+        shoulder_end = shoulder_m + cfg.shoulder_lean_ratio * (target_m - wrist_m)
+        r_min, r_max = reach_range_m(self.arm_params)
+        limit = cfg.reach_limit_ratio * r_max
+        offset = target_m - shoulder_end
+        r = float(np.linalg.norm(offset))
+        if r <= limit and r >= r_min:
+            return shoulder_end, target_m.copy(), 0.0
+        if r > limit and cfg.out_of_reach == 'lean':
+            shoulder_end = shoulder_end + (r - limit) * offset / r
+            return shoulder_end, target_m.copy(), 0.0
+        if cfg.out_of_reach == 'clamp' and r > 1e-9:
+            radius = min(max(r, r_min * (1.0 + 1e-9)), limit)
+            used = shoulder_end + radius * offset / r
+            return shoulder_end, used, float(np.linalg.norm(used - target_m))
+        msg = (f'target {target_m} m is {r:.4f} m from the shoulder at the end of the reach '
+               f'{shoulder_end} m; the arm reaches [{r_min:.4f}, {limit:.4f}] m '
+               f'(reach_limit_ratio {cfg.reach_limit_ratio} of {r_max:.4f} m, '
+               f"out_of_reach='{cfg.out_of_reach}')")
+        raise UnreachableTargetError(msg)
+
+    def weights(self, q_start_rad: np.ndarray, q_end_rad: np.ndarray,
+                person_model: Any | None) -> np.ndarray:
+        """Return alpha* (5,), the mean of the weight model at (q_s, q_e) (eq. 9)."""
+        if person_model is None:
+            alpha = np.asarray(self.config.default_weights, dtype=float)
+        elif isinstance(person_model, PersonModel):
+            alpha = np.asarray(person_model.predict(q_start_rad, q_end_rad))[0]
+        elif hasattr(person_model, 'predict'):
+            alpha = np.asarray(person_model.predict(posture_inputs(q_start_rad, q_end_rad)))[0]
+        else:
+            msg = ('person_model: expected a PersonModel, a WeightGpr/PersonGpr or None, '
+                   f'got {type(person_model).__name__}')
+            raise SeedingError(msg)
+        if alpha.shape != (len(BASIC_COSTS),) or not np.all(np.isfinite(alpha)):
+            msg = f'person_model: expected a (5,) weight vector, got {alpha!r}'
+            raise SeedingError(msg)
+        return alpha / alpha.sum()
+
+    def duration(self, distance_m: float, duration_s: float | None,
+                 previous_durations_s: Sequence[float] | None) -> tuple[float, str]:
+        """Return T and where it came from: given, previous durations' mean, or model."""
+        if duration_s is not None:
+            value = float(duration_s)
+            if not (math.isfinite(value) and value > 0.0):
+                msg = f'duration_s: expected a finite positive duration, got {duration_s!r}'
+                raise SeedingError(msg)
+            return value, 'given'
+        if previous_durations_s is not None and len(previous_durations_s) > 0:
+            values = np.asarray(previous_durations_s, dtype=float)
+            if values.ndim != 1 or not np.all(np.isfinite(values)) or np.any(values <= 0):
+                msg = ('previous_durations_s: expected finite positive durations, got '
+                       f'{previous_durations_s!r}')
+                raise SeedingError(msg)
+            return float(values.mean()), 'previous'
+        return self.config.duration.duration_s(distance_m), 'model'
+
+    def _solve(self, q_start: np.ndarray, q_end: np.ndarray, duration_s: float,
+               alpha: np.ndarray) -> tuple[OcpSolution, np.ndarray]:
+        weights = basic_weights(alpha)
+        # Energy or geodesic alone leave the timing free: the IOC's joint-jerk floor.
+        jj = cost_index('JJ')
+        floor = self.ocp.config.single_cost_regularization * max(float(alpha.max()), 1e-12)
+        weights[jj] = max(weights[jj], floor)
+        if self.config.task_scales:
+            scales = self.ocp.scale_factors(q_start, q_end, duration_s, normalise=True)
+        else:
+            scales = np.ones(N_COSTS)
+        solution = None
+        starts = (self._last_solution, None) if self._last_solution is not None else (None,)
+        for warm in starts:
+            try:
+                solution = self.ocp.solve(q_start, q_end, duration_s, weights, scales,
+                                          warm_start=warm)
+                break
+            except OcpSolveError:
+                if warm is None:
+                    raise
+        self._last_solution = solution
+        return solution, scales
+
+    def seed(self, start_shoulder_m: Any, start_elbow_m: Any, start_wrist_m: Any,
+             target_wrist_m: Any, side: str, person_model: Any | None = None,
+             duration_s: float | None = None,
+             previous_durations_s: Sequence[float] | None = None) -> Seed:
+        """Build the ProMP prior of a new task (Sec. 4.3.1).
+
+        Parameters
+        ----------
+        start_shoulder_m, start_elbow_m, start_wrist_m : array_like, shape (3,)
+            Observed start posture, world frame, m.
+        target_wrist_m : array_like, shape (3,)
+            Target wrist position, world frame, m.
+        side : {'R', 'L'}
+            The reaching arm (a left arm is mirrored into the right-arm model).
+        person_model : PersonModel or WeightGpr or PersonGpr, optional
+            The person's weight model; None takes ``config.default_weights``.
+        duration_s : float, optional
+            T; default the mean of ``previous_durations_s``, else ``config.duration``.
+        previous_durations_s : sequence of float, optional
+            The person's earlier reach durations, s.
+
+        Returns
+        -------
+        Seed
+
+        Raises
+        ------
+        SeedingError
+            Malformed arguments.
+        UnreachableTargetError
+            The target is out of reach under ``config.out_of_reach``.
+        OcpSolveError
+            IPOPT failed on the task.
+        """
+        started = time.perf_counter()
+        try:
+            side = check_side(side)
+        except ArmModelError as error:
+            raise SeedingError(str(error)) from error
+        shoulder = _check_point(start_shoulder_m, 'start_shoulder_m')
+        elbow = _check_point(start_elbow_m, 'start_elbow_m')
+        wrist = _check_point(start_wrist_m, 'start_wrist_m')
+        target = _check_point(target_wrist_m, 'target_wrist_m')
+        cfg = self.config
+
+        q_start = self.start_posture(shoulder, elbow, wrist, side)
+        shoulder_end, target_used, shortfall = self.place_target(shoulder, wrist, target)
+        q_end = inverse_kinematics(mirror_for_side(target_used - shoulder_end, side),
+                                   self.arm_params, q_reference_rad=q_start)
+        alpha = self.weights(q_start, q_end, person_model)
+        travel_m = float(np.linalg.norm(target_used - wrist))
+        duration, source = self.duration(travel_m, duration_s, previous_durations_s)
+
+        solve_started = time.perf_counter()
+        solution, scales = self._solve(q_start, q_end, duration, alpha)
+        solve_time = time.perf_counter() - solve_started
+
+        # q*(t) at the ProMP's sample times, to world positions (Sec. 3.2.3 in reverse).
+        t_s = np.linspace(0.0, duration, cfg.n_samples)
+        q_t = sample_solution(solution, t_s)
+        elbow_model, wrist_model = forward_kinematics(q_t, self.arm_params.lengths_m)
+        s = minimum_jerk_profile(t_s / duration)[:, None]
+        shoulder_t = shoulder + s * (shoulder_end - shoulder)
+        elbow_t = world_from_model(elbow_model, shoulder_t, side)
+        wrist_t = world_from_model(wrist_model, shoulder_t, side)
+        if cfg.anchor_start:
+            elbow_t = elbow_t + (1.0 - s) * (elbow - elbow_t[0])
+            wrist_t = wrist_t + (1.0 - s) * (wrist - wrist_t[0])
+        positions = np.hstack([shoulder_t, elbow_t, wrist_t])
+        promp = ProMP.from_seed(positions, duration, prior_std_m=cfg.prior_std_m,
+                                n_basis=cfg.n_basis, **dict(cfg.promp_options))
+        return Seed(
+            promp=promp, q_start_rad=q_start, q_end_rad=q_end, alpha=alpha,
+            duration_s=duration, duration_source=source, t_s=t_s, positions_m=positions,
+            target_m=target_used, target_shortfall_m=shortfall, shoulder_end_m=shoulder_end,
+            scales=scales, solution=solution, solve_time_s=solve_time,
+            total_time_s=time.perf_counter() - started,
+        )
