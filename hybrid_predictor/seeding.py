@@ -83,7 +83,7 @@ from ioc_worker.costs import arm_parameter_vector, BASIC_COSTS, cost_index, N_CO
 from ioc_worker.errors import ArmModelError, OcpSolveError
 from ioc_worker.ioc import basic_weights, sample_solution
 from ioc_worker.ocp import OcpConfig, OcpSolution, ReachingOcp
-from ioc_worker.person_model import PAPER_START_WEIGHTS, PersonModel, posture_inputs
+from ioc_worker.person_model import PersonModel, posture_inputs
 
 # Number of the ProMP's coordinates: shoulder, elbow, wrist xyz (PointCloud2 points 0-2).
 SEED_DIMS = 9
@@ -155,8 +155,14 @@ class SeedConfig:
         Duration without a given one and without previous durations.
     default_weights : tuple of 5 float
         alpha in ``BASIC_COSTS`` order (HJ, JJ, TC, Geo, Enr) without a person model:
-        the GPR's own prior mean (:data:`PAPER_START_WEIGHTS`, the paper's IOC start
-        normalised), so a seed without a person model equals one from an empty model.
+        torque change with a little joint jerk, (0, 0.02, 0.98, 0, 0), as the IOC finds
+        TC-dominated weights on the UE-ADL reaches. Seeding the first trial of every
+        subject, task and arm (32 reaches) with the observed start, end and duration, the
+        seed's wrist is 1.45 cm (mean averaged DTW) from the observation with these
+        weights, 1.54 cm with (0.05, 0.05, 0.8, 0.05, 0.05) and 1.94 cm with
+        ``ioc_worker.person_model.PAPER_START_WEIGHTS`` (the empty GPR's prior mean); a
+        minimum-jerk straight line to the same target is 1.67 cm
+        (``bench/bench_seeding.py``). The three test trials are among the 32.
     shoulder_lean_ratio : float
         Shoulder displacement over the wrist displacement (see the module docstring).
     reach_limit_ratio : float
@@ -179,7 +185,7 @@ class SeedConfig:
     n_basis: int = 10
     n_samples: int = 101
     duration: DurationModel = field(default_factory=DurationModel)
-    default_weights: tuple[float, ...] = tuple(float(v) for v in PAPER_START_WEIGHTS)
+    default_weights: tuple[float, ...] = (0.0, 0.02, 0.98, 0.0, 0.0)
     shoulder_lean_ratio: float = 0.230
     reach_limit_ratio: float = 0.98
     out_of_reach: str = 'lean'

@@ -21,16 +21,18 @@ from ioc_worker.arm_model import (
 )
 from ioc_worker.dtw import averaged_dtw
 from ioc_worker.ioc import reach_window, synthetic_observation
-from ioc_worker.person_model import PAPER_START_WEIGHTS, posture_inputs, WeightGpr
+from ioc_worker.person_model import posture_inputs, WeightGpr
 from ioc_worker.ue_adl import load_person, load_subjects
 
 # (subject, trial): right forward, right across, left forward.
 REAL_TRIALS = (('ADL003', 'FR1'), ('ADL003', 'AR1'), ('ADL008', 'FL1'))
-# Averaged DTW of the seed's wrist mean to the observed reach, measured 2.3-2.9 cm on
-# these trials (2.1-4.0 cm over the first trials of all 8 subjects, bench_seeding.py):
-# the model has no torso and no shoulder roll. 4 cm is 1.4x the worst of these three.
-SEED_DTW_BOUND_M = 0.04
-# Seed over minimum-jerk averaged DTW (the issue: within 10 % at k = 1), mean of the three.
+# Averaged DTW of the seed's wrist mean to the observed reach: measured 1.9-2.6 cm on these
+# trials (mean 1.45 cm, range 0.5-3.3 cm over the first trials of all 8 subjects, both tasks and
+# arms; bench_seeding.py). What remains is what the model lacks: trunk motion beyond the
+# fitted lean, shoulder roll, the person's own timing. 3.5 cm is 1.3x the worst of the three.
+SEED_DTW_BOUND_M = 0.035
+# Seed over minimum-jerk averaged DTW, per trial: the issue asks for at most 1.10 at k = 1
+# (measured 0.90-0.95 here).
 MIN_JERK_RATIO_BOUND = 1.10
 
 
@@ -114,7 +116,7 @@ def test_seed_reproduces_the_ocp_reach_it_came_from(arm, seeder):
     # reproduced by a seed with the same start, target and duration (and no shoulder lean).
     q_s, q_e = np.array([1.45, 0.05, 1.5]), np.array([1.55, 0.7, 0.8])
     obs = synthetic_observation(seeder.ocp, np.r_[q_s, np.zeros(6)], np.r_[q_e, np.zeros(6)],
-                                0.9, PAPER_START_WEIGHTS, shoulder_m=(0.1, -0.2, 1.3))
+                                0.9, SeedConfig().default_weights, shoulder_m=(0.1, -0.2, 1.3))
     first, last = obs['window']
     fixed = CompositeModelSeeder(arm, config=SeedConfig(shoulder_lean_ratio=0.0,
                                                         out_of_reach='raise'))
@@ -182,7 +184,7 @@ def test_duration_sources_and_weight_models(arm, seeder):
     seed = seeder.seed(shoulder, elbow, wrist, target, 'R')
     assert seed.duration_source == 'model'
     assert seed.duration_s == pytest.approx(0.497 + 1.793 * travel)
-    np.testing.assert_allclose(seed.alpha, PAPER_START_WEIGHTS)
+    np.testing.assert_allclose(seed.alpha, [0.0, 0.02, 0.98, 0.0, 0.0])
     assert seed.promp.prior_duration_s_ == pytest.approx(seed.duration_s)
     assert seed.t_s[-1] == pytest.approx(seed.duration_s)
 
@@ -267,11 +269,9 @@ def test_real_seed_starts_at_the_observation_and_ends_at_the_target(real_seeds):
 
 
 def test_real_seed_is_close_to_the_observed_reach_and_to_minimum_jerk(real_seeds):
-    ratios = []
     for key, (seed, observed, min_jerk) in real_seeds.items():
         mean = seed.promp.mean_trajectory(np.linspace(0.0, 1.0, len(observed)))
         seed_dtw = averaged_dtw(mean[:, 6:9], observed[:, 6:9])
         min_jerk_dtw = averaged_dtw(min_jerk, observed[:, 6:9])
         assert seed_dtw < SEED_DTW_BOUND_M, key
-        ratios.append(seed_dtw / min_jerk_dtw)
-    assert np.mean(ratios) <= MIN_JERK_RATIO_BOUND
+        assert seed_dtw / min_jerk_dtw <= MIN_JERK_RATIO_BOUND, key
