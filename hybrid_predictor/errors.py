@@ -30,6 +30,14 @@ class TargetError(ValueError):
     """A target-inference argument (positions, models, prior, configuration) is malformed."""
 
 
+class BaselineError(ValueError):
+    """A baseline predictor's argument (prefix, earlier trials, horizon) is malformed."""
+
+
+class EvaluationError(ValueError):
+    """An argument of the prediction experiment (dataset, fractions, configuration) is bad."""
+
+
 class SeedingError(ValueError):
     """An argument of the composite-model seeding (posture, target, model) is malformed."""
 

@@ -1,0 +1,668 @@
+"""Offline reproduction of the paper's prediction experiment (Sec. 5.2.2.1, Fig. 10).
+
+Protocol (per subject, arm and task, trials in recorded order, k = 1..5):
+
+1. The reach window of a trial is onset..offset of :func:`ioc_worker.ioc.reach_window`
+   (wrist speed > 0.05 m/s, the dataset README's definition); rows with a missing joint
+   are dropped first. Times are re-zeroed at the onset.
+2. For a fraction ``f`` (0.3 for the pooled figures, 0.1..0.9 for the curves) the cut is
+   sample ``c = round(f * (n - 1))`` of the window; the prefix is samples ``0..c``, the
+   observed remainder is ``c + 1 .. n - 1`` (up to the offset).
+3. Every method predicts the remainder of the elbow and the wrist on its own time axis
+   (steps of 10 ms after the cut to its predicted end). Errors per trial and point:
+
+   - averaged DTW (:func:`ioc_worker.dtw.averaged_dtw`): mean distance of the DTW-matched
+     points between the predicted and the observed remainder, cm;
+   - time-aligned RMSE: the prediction is linearly interpolated at the observed
+     remainder's times; beyond the predicted end the last predicted point is held (and a
+     prediction that ends late is cut at the observed offset), cm;
+   - ellipsoid coverage (methods with a covariance): the fraction of observed remainder
+     points inside the predicted 95 % ellipsoid at the same time (chi-square, 3 dof), the
+     predicted covariance being the movement's plus the observation noise ``Sigma_y``.
+
+   Pooled figures are means over trials of the per-trial values.
+4. Ours then updates its ProMP with the whole trial (onset..offset, Sec. 4.3.2).
+
+Ours ("hybrid"): a 9-coordinate ProMP (shoulder, elbow, wrist, world frame) per subject,
+arm and task, seeded at k = 1 by a pluggable seed function (the composite model with the
+trial's final wrist position as the known target, Sec. 4.3.1, or a stand-in), conditioned
+on the prefix of all three points with the duration estimated online by
+:class:`hybrid_predictor.phase.PhaseEstimator` (the onset is known; the fraction observed
+is not given to it).
+
+Baselines (k >= 2, trained on the earlier trials of the same sequence): see
+:mod:`hybrid_predictor.baselines`. ``constant_velocity`` runs over the true remaining
+duration; ``minjerk_mean_end``: from the state at the cut to the mean end point of the
+earlier trials over their mean remaining duration ``(1 - f) * mean duration``;
+``template``; ``mp_promp``; ``minjerk_true_end``: to the true end point over the true
+remaining duration (an oracle; it also runs at k = 1, where it is the reference of ours).
+
+Alternating targets: per subject and arm the trials alternate F1, A1, F2, A2, ...; the
+target is inferred from the prefix by a :class:`hybrid_predictor.targets.TargetPosterior`
+over the two tasks' current ProMPs (each updated with its own earlier trials); accuracy is
+the fraction of trials whose most likely target is the true task at 10, 20, 30 %.
+
+Pure code: numpy, scipy (no ROS). Plots and files: :mod:`reach_tools.evaluate`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.stats import chi2
+
+from hybrid_predictor.baselines import (
+    constant_velocity, minimum_jerk_from_state, minimum_jerk_profile, mp_promp_prediction,
+    PointPrediction, template_prediction,
+)
+from hybrid_predictor.errors import EvaluationError
+from hybrid_predictor.phase import PhaseEstimator
+from hybrid_predictor.promp import kl_divergence, ProMP
+from hybrid_predictor.targets import TargetConfig, TargetPosterior
+from ioc_worker.dtw import averaged_dtw
+from ioc_worker.ioc import reach_window
+from ioc_worker.ue_adl import default_dataset_root, load_person, load_subjects, Trial
+
+POINTS = ('shoulder', 'elbow', 'wrist')
+# Points whose prediction is scored (indices into POINTS).
+SCORED_POINTS = ('elbow', 'wrist')
+_SCORED = (1, 2)
+OURS = 'ours'
+BASELINES = ('constant_velocity', 'minjerk_mean_end', 'template', 'mp_promp',
+             'minjerk_true_end')
+METHODS = (OURS,) + BASELINES
+DEFAULT_FRACTIONS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+TARGET_FRACTIONS = (0.1, 0.2, 0.3)
+SCHEMA = 'reach_evaluation/1'
+
+
+@dataclass(frozen=True, eq=False)
+class ReachTrial:
+    """The reach window of one trial (onset..offset), times from the onset.
+
+    Attributes
+    ----------
+    subject, side, task : str
+    index : int
+        Repetition k in recorded order (1-based).
+    t_s : numpy.ndarray, shape (n,)
+        Times since the onset, s (0 first, strictly increasing).
+    joints_m : numpy.ndarray, shape (n, 3, 3)
+        Shoulder, elbow, wrist positions per sample, world frame, m.
+
+    """
+
+    subject: str
+    side: str
+    task: str
+    index: int
+    t_s: NDArray[np.float64]
+    joints_m: NDArray[np.float64]
+
+    @property
+    def duration_s(self) -> float:
+        """Onset-to-offset duration, s."""
+        return float(self.t_s[-1])
+
+    @property
+    def flat_m(self) -> NDArray[np.float64]:
+        """Positions as ProMP coordinates (shoulder xyz, elbow xyz, wrist xyz), (n, 9) m."""
+        return self.joints_m.reshape(self.t_s.size, 9)
+
+    def cut_index(self, fraction: float) -> int:
+        """Return the last prefix sample for ``fraction`` of the window observed."""
+        if not 0.0 < fraction < 1.0:
+            msg = f'fraction: expected a value in (0, 1), got {fraction!r}'
+            raise EvaluationError(msg)
+        n = self.t_s.size
+        return int(min(max(round(fraction * (n - 1)), 2), n - 2))
+
+
+def reach_trial(trial: Trial, index: int | None = None) -> ReachTrial:
+    """Cut a dataset trial to its reach window (rows with a missing joint dropped first)."""
+    valid = trial.valid_mask
+    t = trial.t_s[valid]
+    joints = np.stack([trial.shoulder_m[valid], trial.elbow_m[valid], trial.wrist_m[valid]],
+                      axis=1)
+    first, last = reach_window(t, joints[:, 2])
+    if last - first < 10:
+        msg = f'{trial.subject} {trial.name}: expected a reach window of >= 10 samples'
+        raise EvaluationError(msg)
+    return ReachTrial(trial.subject, trial.side, trial.task,
+                      trial.index if index is None else index,
+                      t[first:last + 1] - t[first], joints[first:last + 1].copy())
+
+
+def load_sequences(root: Path | str | None = None, subjects: Iterable[str] | None = None
+                   ) -> dict[tuple[str, str, str], list[ReachTrial]]:
+    """Load the UE-ADL trials as sequences per (subject, side, task) in recorded order.
+
+    Returns
+    -------
+    dict
+        ``(subject, side, task) -> [ReachTrial k = 1, 2, ...]``.
+
+    """
+    root = default_dataset_root() if root is None else Path(root)
+    names = list(load_subjects(root)) if subjects is None else list(subjects)
+    sequences: dict[tuple[str, str, str], list[ReachTrial]] = {}
+    for subject in names:
+        for trial in load_person(subject, root):
+            key = (subject, trial.side, trial.task)
+            seq = sequences.setdefault(key, [])
+            seq.append(reach_trial(trial, len(seq) + 1))
+    return sequences
+
+
+# ----------------------------------------------------------------------------- ours
+
+
+@dataclass(frozen=True)
+class OursConfig:
+    """Hyperparameters of the hybrid predictor (ProMP and phase estimator).
+
+    Attributes
+    ----------
+    n_basis : int
+        Basis functions per coordinate.
+    prior_std_m : float
+        Prior std around the seed, m (Sec. 4.3.1: wide).
+    noise_std_m : float
+        Observation noise std ``Sigma_y``, m.
+    kappa_0, prior_strength : float
+        Prior worth of the seed mean and covariance, in demonstrations.
+    duration_prior_std_s : float
+        Prior std of the duration, s.
+    evidence_weight : float
+        Tempering of the phase estimator's likelihood.
+    n_candidates : int
+        Candidate durations of the phase estimator.
+    span_sd : float
+        Candidate grid half-width in duration sd.
+    mixture : bool
+        Moment-matched mixture over durations instead of the MAP duration.
+
+    """
+
+    n_basis: int = 10
+    prior_std_m: float = 0.1
+    noise_std_m: float = 0.005
+    kappa_0: float = 1.0
+    prior_strength: float = 1.0
+    duration_prior_std_s: float = 0.15
+    evidence_weight: float = 0.1
+    n_candidates: int = 15
+    span_sd: float = 3.0
+    mixture: bool = False
+
+    def promp_kwargs(self) -> dict[str, Any]:
+        """Return the ProMP constructor arguments."""
+        return {'n_basis': self.n_basis, 'noise_std_m': self.noise_std_m,
+                'kappa_0': self.kappa_0, 'prior_strength': self.prior_strength,
+                'duration_prior_std_s': self.duration_prior_std_s}
+
+
+@dataclass(frozen=True)
+class EvaluationConfig:
+    """Protocol settings (see the module docstring).
+
+    Attributes
+    ----------
+    fractions : tuple of float
+        Fractions of the window observed (the curve).
+    main_fraction : float
+        Fraction of the pooled figures (0.3, Sec. 5.2.2.1); must be in ``fractions``.
+    methods : tuple of str
+        Methods to run (subset of :data:`METHODS`).
+    dt_s : float
+        Step of the predicted time axes, s.
+    cv_n_last : int
+        Samples of the constant-velocity fit.
+    state_n_fit : int
+        Samples of the velocity/acceleration fit at the cut (minimum jerk).
+    coverage_level : float
+        Probability of the coverage ellipsoids.
+    target_fractions : tuple of float
+        Fractions of the alternating-target accuracy.
+    ours : OursConfig
+
+    """
+
+    fractions: tuple[float, ...] = DEFAULT_FRACTIONS
+    main_fraction: float = 0.3
+    methods: tuple[str, ...] = METHODS
+    dt_s: float = 0.01
+    cv_n_last: int = 5
+    state_n_fit: int = 9
+    coverage_level: float = 0.95
+    target_fractions: tuple[float, ...] = TARGET_FRACTIONS
+    ours: OursConfig = field(default_factory=OursConfig)
+
+    def __post_init__(self) -> None:
+        """Check the fractions and the method names."""
+        if not self.fractions or any(not 0.0 < f < 1.0 for f in self.fractions):
+            msg = f'fractions: expected values in (0, 1), got {self.fractions!r}'
+            raise EvaluationError(msg)
+        if not any(math.isclose(self.main_fraction, f) for f in self.fractions):
+            msg = (f'main_fraction: expected one of fractions {self.fractions!r}, got '
+                   f'{self.main_fraction!r}')
+            raise EvaluationError(msg)
+        unknown = [m for m in self.methods if m not in METHODS]
+        if unknown or not self.methods:
+            msg = f'methods: expected a non-empty subset of {METHODS!r}, got {self.methods!r}'
+            raise EvaluationError(msg)
+        if not 0.0 < self.coverage_level < 1.0:
+            msg = f'coverage_level: expected a value in (0, 1), got {self.coverage_level!r}'
+            raise EvaluationError(msg)
+
+
+# A seed function: the k = 1 trial of a sequence (its start and final wrist position are
+# the known task) and the hyperparameters -> a fitted 9-coordinate ProMP prior.
+SeedFunction = Callable[[ReachTrial, OursConfig], ProMP]
+
+
+def straight_line_seed(trial: ReachTrial, config: OursConfig, duration_s: float = 1.3,
+                       n_samples: int = 100) -> ProMP:
+    """Stand-in seed: minimum-jerk straight lines to the known target, wide variance.
+
+    The wrist moves on a straight minimum-jerk path from its start to the trial's final
+    wrist position (the known target); the elbow follows half of the wrist's displacement,
+    the shoulder stays; ``duration_s`` is a fixed guess of the reach duration (the
+    UE-ADL reaches last 1.0-1.8 s). No person data besides the start and the target.
+
+    Returns
+    -------
+    ProMP
+        ``ProMP.from_seed`` with ``config.prior_std_m``.
+
+    """
+    start = trial.joints_m[0]
+    shift = trial.joints_m[-1, 2] - start[2]
+    end = start + np.stack([0.0 * shift, 0.5 * shift, shift])
+    tau = np.linspace(0.0, duration_s, n_samples)
+    zeros = np.zeros_like(start)
+    path = minimum_jerk_profile(start, zeros, zeros, end, duration_s, tau)
+    return ProMP.from_seed(path.reshape(n_samples, 9), duration_s,
+                           prior_std_m=config.prior_std_m, **config.promp_kwargs())
+
+
+def predict_ours(promp: ProMP, trial: ReachTrial, cut: int, config: OursConfig,
+                 dt_s: float = 0.01) -> tuple[PointPrediction, float]:
+    """Predict the remaining elbow and wrist motion with the phase-estimated ProMP.
+
+    Parameters
+    ----------
+    promp : ProMP
+        The sequence's current 9-coordinate ProMP.
+    trial : ReachTrial
+    cut : int
+        Last prefix sample.
+    config : OursConfig
+    dt_s : float
+        Approximate step of the roll-out, s.
+
+    Returns
+    -------
+    prediction : PointPrediction
+        Elbow and wrist, ``cov_m2`` including the observation noise.
+    duration_s : float
+        Estimated duration of the movement, s.
+
+    """
+    estimator = PhaseEstimator(promp, 0.0, n_candidates=config.n_candidates,
+                               span_sd=config.span_sd, evidence_weight=config.evidence_weight)
+    estimator.add_samples(trial.t_s[:cut + 1], trial.flat_m[:cut + 1])
+    estimate = estimator.estimate()
+    duration = estimate.duration_mean_s if config.mixture else estimate.duration_map_s
+    n_steps = max(1, int(round((duration - trial.t_s[cut]) / dt_s)))
+    prediction = estimator.predict(n_steps, mixture=config.mixture)
+    mean = prediction.mean_m.reshape(-1, 3, 3)[:, _SCORED]
+    cov = prediction.cov_blocks_m2[:, _SCORED]
+    noise = promp.noise_std_per_dim_m.reshape(3, 3)[_SCORED, :]
+    cov = cov + noise[None, :, :, None] ** 2 * np.eye(3)[None, None]
+    return PointPrediction(prediction.times_s, mean, cov), float(prediction.duration_s)
+
+
+# ----------------------------------------------------------------------------- metrics
+
+
+def aligned_prediction(prediction: PointPrediction, times_s: NDArray[np.float64]
+                       ) -> NDArray[np.float64]:
+    """Interpolate a prediction's mean at ``times_s``; hold its ends outside its axis.
+
+    Returns
+    -------
+    numpy.ndarray, shape (len(times_s), P, 3)
+
+    """
+    flat = prediction.mean_m.reshape(prediction.times_s.size, -1)
+    out = np.stack([np.interp(times_s, prediction.times_s, flat[:, j])
+                    for j in range(flat.shape[1])], axis=1)
+    return out.reshape((times_s.size,) + prediction.mean_m.shape[1:])
+
+
+def coverage(prediction: PointPrediction, times_s: NDArray[np.float64],
+             observed_m: NDArray[np.float64], level: float = 0.95) -> NDArray[np.float64]:
+    """Fraction of observed points inside the predicted ``level`` ellipsoids, per point.
+
+    The covariance at an observed time is that of the nearest predicted step (the last
+    one beyond the predicted end). Returns shape (P,).
+    """
+    if prediction.cov_m2 is None:
+        msg = 'coverage: expected a prediction with a covariance, got None'
+        raise EvaluationError(msg)
+    index = np.clip(np.searchsorted(prediction.times_s, times_s), 0,
+                    prediction.times_s.size - 1)
+    mean = aligned_prediction(prediction, times_s)
+    diff = observed_m - mean
+    cov = prediction.cov_m2[index]
+    maha = np.einsum('tpi,tpi->tp', diff, np.linalg.solve(cov, diff[..., None])[..., 0])
+    return np.mean(maha <= chi2.ppf(level, 3), axis=0)
+
+
+def score(prediction: PointPrediction, trial: ReachTrial, cut: int,
+          level: float = 0.95) -> dict[str, list[float] | None]:
+    """Errors of one prediction of the elbow and wrist against the observed remainder.
+
+    Returns
+    -------
+    dict
+        ``dtw_cm``, ``rmse_cm`` (one value per scored point) and ``coverage`` (or None).
+
+    """
+    times = trial.t_s[cut + 1:]
+    observed = trial.joints_m[cut + 1:][:, _SCORED]
+    aligned = aligned_prediction(prediction, times)
+    dtw = [100.0 * averaged_dtw(prediction.mean_m[:, p], observed[:, p])
+           for p in range(len(_SCORED))]
+    rmse = [100.0 * float(np.sqrt(np.mean(np.sum((aligned[:, p] - observed[:, p]) ** 2,
+                                                 axis=1)))) for p in range(len(_SCORED))]
+    cov = (None if prediction.cov_m2 is None
+           else [float(c) for c in coverage(prediction, times, observed, level)])
+    return {'dtw_cm': dtw, 'rmse_cm': rmse, 'coverage': cov}
+
+
+def _joint_pairs(trials: Sequence[ReachTrial]) -> list[tuple[NDArray[np.float64], ...]]:
+    return [(t.t_s, t.joints_m[:, _SCORED]) for t in trials]
+
+
+def predict_baseline(method: str, earlier: Sequence[ReachTrial], trial: ReachTrial, cut: int,
+                     fraction: float, config: EvaluationConfig) -> PointPrediction:
+    """Run one baseline on the prefix of ``trial`` (``earlier`` = trials k' < k)."""
+    times = trial.t_s[:cut + 1]
+    prefix = trial.joints_m[:cut + 1][:, _SCORED]
+    cut_time = float(times[-1])
+    true_remaining = trial.duration_s - cut_time
+    if method == 'constant_velocity':
+        return constant_velocity(times, prefix, trial.duration_s, n_last=config.cv_n_last,
+                                 dt_s=config.dt_s)
+    if method == 'minjerk_true_end':
+        return minimum_jerk_from_state(times, prefix, trial.joints_m[-1][list(_SCORED)],
+                                       true_remaining, n_fit=config.state_n_fit,
+                                       dt_s=config.dt_s)
+    if not earlier:
+        msg = f'{method}: expected earlier trials (k >= 2), got none'
+        raise EvaluationError(msg)
+    if method == 'minjerk_mean_end':
+        end = np.mean([t.joints_m[-1][list(_SCORED)] for t in earlier], axis=0)
+        remaining = (1.0 - fraction) * float(np.mean([t.duration_s for t in earlier]))
+        return minimum_jerk_from_state(times, prefix, end, remaining,
+                                       n_fit=config.state_n_fit, dt_s=config.dt_s)
+    if method == 'template':
+        return template_prediction(_joint_pairs(earlier), cut_time, prefix[-1], fraction,
+                                   dt_s=config.dt_s)
+    if method == 'mp_promp':
+        return mp_promp_prediction(_joint_pairs(earlier), cut_time, prefix[-1], fraction,
+                                   dt_s=config.dt_s)
+    msg = f'method: expected one of {BASELINES!r}, got {method!r}'
+    raise EvaluationError(msg)
+
+
+# ----------------------------------------------------------------------------- protocol
+
+
+@dataclass
+class EvaluationResult:
+    """Everything the experiment measured (JSON-serialisable through :meth:`to_dict`).
+
+    Attributes
+    ----------
+    records : list of dict
+        One per (method, sequence, k, fraction): subject, side, task, k, fraction, method,
+        ``dtw_cm`` / ``rmse_cm`` per scored point, ``coverage`` (or None),
+        ``predicted_end_s``, ``true_end_s``.
+    kl : list of dict
+        Per sequence and update i (trial i added): ``KL(new || previous)`` nats.
+    targets : list of dict
+        Alternating variant: subject, side, task, k, fraction, correct, probability.
+    config : dict
+    seed : str
+        Name of the seed function.
+
+    """
+
+    records: list[dict[str, Any]] = field(default_factory=list)
+    kl: list[dict[str, Any]] = field(default_factory=list)
+    targets: list[dict[str, Any]] = field(default_factory=list)
+    config: dict[str, Any] = field(default_factory=dict)
+    seed: str = ''
+
+    def to_dict(self) -> dict[str, Any]:
+        """Return the JSON document (schema ``reach_evaluation/1``)."""
+        return {'schema': SCHEMA, 'seed': self.seed, 'config': self.config,
+                'scored_points': list(SCORED_POINTS), 'records': self.records,
+                'kl': self.kl, 'targets': self.targets, 'summary': summarise(self)}
+
+
+def evaluate_sequence(trials: Sequence[ReachTrial], seed_fn: SeedFunction,
+                      config: EvaluationConfig, result: EvaluationResult) -> ProMP:
+    """Run the protocol on one sequence (trials k = 1.. in order); append to ``result``.
+
+    Returns
+    -------
+    ProMP
+        The ProMP after the last update.
+
+    """
+    if not trials:
+        msg = 'trials: expected at least one trial, got none'
+        raise EvaluationError(msg)
+    promp = seed_fn(trials[0], config.ours)
+    meta = {'subject': trials[0].subject, 'side': trials[0].side, 'task': trials[0].task}
+    for position, trial in enumerate(trials):
+        earlier = trials[:position]
+        for fraction in config.fractions:
+            cut = trial.cut_index(fraction)
+            for method in config.methods:
+                if method == OURS:
+                    prediction, _ = predict_ours(promp, trial, cut, config.ours, config.dt_s)
+                elif earlier or method in ('constant_velocity', 'minjerk_true_end'):
+                    prediction = predict_baseline(method, earlier, trial, cut, fraction,
+                                                  config)
+                else:
+                    continue
+                record = dict(meta, k=trial.index, fraction=float(fraction), method=method,
+                              predicted_end_s=prediction.end_time_s,
+                              true_end_s=trial.duration_s)
+                record.update(score(prediction, trial, cut, config.coverage_level))
+                result.records.append(record)
+        new = promp.update(trial.t_s, trial.flat_m)
+        result.kl.append(dict(meta, update=trial.index, kl_nats=kl_divergence(new, promp),
+                              n_weights=new.n_weights))
+        promp = new
+    return promp
+
+
+def alternating_targets(sequences: Mapping[tuple[str, str, str], Sequence[ReachTrial]],
+                        seed_fn: SeedFunction, config: EvaluationConfig,
+                        result: EvaluationResult) -> None:
+    """Alternating-target variant: infer F vs A from the prefix; append to ``result``.
+
+    Per subject and arm the trials run F1, A1, F2, A2, ...; each task's ProMP is seeded
+    from its k = 1 trial (known targets, as in the paper's setup) and updated with its
+    own trials as they are observed. Both tasks' current ProMPs score the prefix
+    (:class:`TargetPosterior`, all three points observed, start-aligned); candidate
+    positions are the models' mean final wrist positions.
+    """
+    pairs = sorted({(s, side) for s, side, _ in sequences})
+    target_config = TargetConfig(observed_points=POINTS)
+    for subject, side in pairs:
+        tasks = [task for task in ('F', 'A') if (subject, side, task) in sequences]
+        if len(tasks) != 2:
+            continue
+        seqs = {task: list(sequences[(subject, side, task)]) for task in tasks}
+        models = {task: seed_fn(seqs[task][0], config.ours) for task in tasks}
+        n = max(len(s) for s in seqs.values())
+        for k in range(n):
+            for task in tasks:
+                if k >= len(seqs[task]):
+                    continue
+                trial = seqs[task][k]
+                ends = [models[t].mean_trajectory(np.ones(1)).reshape(3, 3)[2] for t in tasks]
+                for fraction in config.target_fractions:
+                    posterior = TargetPosterior(np.array(ends), [models[t] for t in tasks],
+                                                config=target_config)
+                    posterior.start(0.0)
+                    for i in range(trial.cut_index(fraction) + 1):
+                        joints = trial.joints_m[i]
+                        posterior.add_sample(float(trial.t_s[i]), joints[0], joints[1],
+                                             joints[2])
+                    prob = posterior.probabilities()
+                    truth = tasks.index(task)
+                    result.targets.append({
+                        'subject': subject, 'side': side, 'task': task, 'k': k + 1,
+                        'fraction': float(fraction),
+                        'correct': bool(int(np.argmax(prob)) == truth),
+                        'probability': float(prob[truth])})
+                models[task] = models[task].update(trial.t_s, trial.flat_m)
+
+
+def evaluate(sequences: Mapping[tuple[str, str, str], Sequence[ReachTrial]],
+             seed_fn: SeedFunction = straight_line_seed,
+             config: EvaluationConfig | None = None, *, targets: bool = True,
+             progress: Callable[[str], None] | None = None) -> EvaluationResult:
+    """Run the whole experiment on sequences of trials (see the module docstring).
+
+    Parameters
+    ----------
+    sequences : mapping
+        ``(subject, side, task) -> trials`` in recorded order (:func:`load_sequences`).
+    seed_fn : SeedFunction
+        Builds the k = 1 ProMP prior of a sequence.
+    config : EvaluationConfig, optional
+    targets : bool
+        Also run the alternating-target variant.
+    progress : callable, optional
+        Called with a line of text after each sequence.
+
+    Returns
+    -------
+    EvaluationResult
+
+    """
+    config = EvaluationConfig() if config is None else config
+    result = EvaluationResult(config=asdict(config),
+                              seed=getattr(seed_fn, '__name__', type(seed_fn).__name__))
+    for i, (key, trials) in enumerate(sorted(sequences.items())):
+        evaluate_sequence(trials, seed_fn, config, result)
+        if progress is not None:
+            progress(f'[{i + 1}/{len(sequences)}] {" ".join(key)}: {len(trials)} trials')
+    if targets:
+        alternating_targets(sequences, seed_fn, config, result)
+        if progress is not None:
+            progress(f'alternating targets: {len(result.targets)} cases')
+    return result
+
+
+# ----------------------------------------------------------------------------- summary
+
+
+def _mean(values: Iterable[float]) -> float | None:
+    values = [v for v in values if v is not None]
+    return float(np.mean(values)) if values else None
+
+
+def pooled(records: Sequence[Mapping[str, Any]], method: str, fraction: float,
+           ks: Iterable[int]) -> dict[str, Any]:
+    """Pooled means over the matching records: per scored point DTW, RMSE, coverage, n."""
+    ks = set(ks)
+    rows = [r for r in records if r['method'] == method and r['k'] in ks
+            and math.isclose(r['fraction'], fraction)]
+    out: dict[str, Any] = {'n': len(rows)}
+    for p, point in enumerate(SCORED_POINTS):
+        out[point] = {
+            'dtw_cm': _mean(r['dtw_cm'][p] for r in rows),
+            'rmse_cm': _mean(r['rmse_cm'][p] for r in rows),
+            'coverage': _mean(r['coverage'][p] if r['coverage'] else None for r in rows)}
+    return out
+
+
+def summarise(result: EvaluationResult) -> dict[str, Any]:
+    """Return the pooled figures: table (k = 2..5), k = 1, per k, curves, targets, KL."""
+    cfg = result.config
+    main = cfg.get('main_fraction', 0.3)
+    methods = [m for m in METHODS if any(r['method'] == m for r in result.records)]
+    ks = sorted({r['k'] for r in result.records})
+    later = [k for k in ks if k >= 2]
+    summary: dict[str, Any] = {
+        'main_fraction': main,
+        'pooled_k2plus': {m: pooled(result.records, m, main, later) for m in methods},
+        'k1': {m: pooled(result.records, m, main, [1]) for m in (OURS, 'minjerk_true_end')
+               if m in methods},
+        'per_k': {m: {str(k): pooled(result.records, m, main, [k]) for k in ks}
+                  for m in methods},
+        'per_fraction': {m: {str(f): pooled(result.records, m, f, later)
+                             for f in cfg.get('fractions', [main])} for m in methods},
+    }
+    if result.targets:
+        summary['target_accuracy'] = {}
+        for fraction in sorted({t['fraction'] for t in result.targets}):
+            for label, keep in (('k1', lambda k: k == 1), ('k2plus', lambda k: k >= 2)):
+                rows = [t for t in result.targets
+                        if math.isclose(t['fraction'], fraction) and keep(t['k'])]
+                if rows:
+                    summary['target_accuracy'].setdefault(label, {})[str(fraction)] = {
+                        'accuracy': float(np.mean([t['correct'] for t in rows])),
+                        'n': len(rows)}
+    if result.kl:
+        updates = sorted({r['update'] for r in result.kl})
+        summary['kl_per_update'] = {str(u): _mean(r['kl_nats'] for r in result.kl
+                                                  if r['update'] == u) for u in updates}
+    return summary
+
+
+def format_table(summary: Mapping[str, Any]) -> str:
+    """Format the pooled table (k >= 2, the main fraction) as markdown."""
+    lines = [f'Pooled over trials k >= 2, {int(round(100 * summary["main_fraction"]))} % '
+             'observed (cm; coverage = fraction inside the 95 % ellipsoids)', '',
+             '| method | n | wrist DTW | wrist RMSE | elbow DTW | elbow RMSE | wrist cov | '
+             'elbow cov |', '|---|---|---|---|---|---|---|---|']
+
+    def cell(value: float | None, digits: int = 2) -> str:
+        return '-' if value is None else f'{value:.{digits}f}'
+
+    for method, row in summary['pooled_k2plus'].items():
+        w, e = row['wrist'], row['elbow']
+        lines.append(f'| {method} | {row["n"]} | {cell(w["dtw_cm"])} | {cell(w["rmse_cm"])} | '
+                     f'{cell(e["dtw_cm"])} | {cell(e["rmse_cm"])} | '
+                     f'{cell(w["coverage"])} | {cell(e["coverage"])} |')
+    if summary.get('k1'):
+        lines += ['', 'k = 1 (ours from the seed only; minimum jerk told the true end):', '']
+        for method, row in summary['k1'].items():
+            w, e = row['wrist'], row['elbow']
+            lines.append(f'- {method}: wrist DTW {cell(w["dtw_cm"])}, RMSE '
+                         f'{cell(w["rmse_cm"])}; elbow DTW {cell(e["dtw_cm"])}, RMSE '
+                         f'{cell(e["rmse_cm"])} (n = {row["n"]})')
+    if summary.get('target_accuracy'):
+        lines += ['', 'Alternating targets, right target (most likely):', '']
+        for label, rows in summary['target_accuracy'].items():
+            text = ', '.join(f'{int(round(100 * float(f)))} %: {100 * r["accuracy"]:.1f} % '
+                             f'(n = {r["n"]})' for f, r in rows.items())
+            lines.append(f'- {label}: {text}')
+    return '\n'.join(lines)

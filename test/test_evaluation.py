@@ -1,0 +1,144 @@
+"""Tests of the prediction experiment (hybrid_predictor.evaluation, baselines, reach_evaluate)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from hybrid_predictor import baselines, evaluation
+from hybrid_predictor.errors import BaselineError, EvaluationError
+from ioc_worker.ue_adl import default_dataset_root
+
+RATE_HZ = 100.0
+SUBSET = ('ADL003',)
+
+
+def minimum_jerk_reach(start, end, duration_s):
+    times = np.arange(0.0, duration_s + 1e-9, 1.0 / RATE_HZ)
+    zero = np.zeros_like(start)
+    return times, baselines.minimum_jerk_profile(start, zero, zero, end, duration_s, times)
+
+
+def synthetic_trial(times, wrist, index=1):
+    joints = np.stack([np.zeros_like(wrist), 0.5 * wrist, wrist], axis=1)
+    return evaluation.ReachTrial('S', 'R', 'F', index, times, joints)
+
+
+def test_minimum_jerk_profile_meets_its_boundary_states():
+    x0, v0, a0, xf = np.array([0.1]), np.array([0.4]), np.array([-1.0]), np.array([0.5])
+    h = 1e-4
+
+    def derivatives(t):
+        y = baselines.minimum_jerk_profile(x0, v0, a0, xf, 0.8, np.array([t - h, t, t + h]))
+        y = y[:, 0]
+        return y[1], (y[2] - y[0]) / (2 * h), (y[2] - 2 * y[1] + y[0]) / h ** 2
+
+    def inside(t):
+        # Central differences strictly inside [0, T] (the profile is clamped outside).
+        return derivatives(min(max(t, 2 * h), 0.8 - 2 * h))
+
+    position, velocity, acceleration = inside(0.0)
+    assert position == pytest.approx(0.1 + 0.4 * 2 * h, abs=1e-6)
+    assert velocity == pytest.approx(0.4, abs=1e-3)
+    assert acceleration == pytest.approx(-1.0, abs=0.02)
+    position, velocity, acceleration = inside(0.8)
+    assert position == pytest.approx(0.5, abs=1e-6)
+    assert abs(velocity) < 1e-3 and abs(acceleration) < 0.02
+    beyond = baselines.minimum_jerk_profile(x0, v0, a0, xf, 0.8, np.array([1.0, 2.0]))
+    np.testing.assert_allclose(beyond[:, 0], 0.5)
+
+
+def test_minimum_jerk_told_the_true_end_on_an_exact_minimum_jerk_reach_is_exact():
+    start, end = np.array([0.1, -0.2, 0.0]), np.array([0.35, 0.05, 0.08])
+    times, wrist = minimum_jerk_reach(start, end, 1.2)
+    trial = synthetic_trial(times, wrist)
+    cut = trial.cut_index(0.3)
+    prediction = baselines.minimum_jerk_from_state(
+        times[:cut + 1], trial.joints_m[:cut + 1, 1:], trial.joints_m[-1, 1:],
+        trial.duration_s - times[cut], use_acceleration=True)
+    errors = evaluation.score(prediction, trial, cut)
+    assert max(errors['dtw_cm']) < 0.1 and max(errors['rmse_cm']) < 0.1
+    # The default (zero acceleration at the cut) is close, not exact.
+    rough = baselines.minimum_jerk_from_state(
+        times[:cut + 1], trial.joints_m[:cut + 1, 1:], trial.joints_m[-1, 1:],
+        trial.duration_s - times[cut])
+    assert 0.05 < max(evaluation.score(rough, trial, cut)['rmse_cm']) < 2.0
+
+
+def test_constant_velocity_on_a_constant_velocity_motion_is_exact():
+    rng = np.random.default_rng(3)
+    velocity = rng.normal(size=3) * 0.2
+    times = np.arange(0.0, 1.0 + 1e-9, 1.0 / RATE_HZ)
+    wrist = np.array([0.2, 0.0, 0.1]) + times[:, None] * velocity
+    trial = synthetic_trial(times, wrist)
+    cut = trial.cut_index(0.3)
+    prediction = baselines.constant_velocity(times[:cut + 1], trial.joints_m[:cut + 1, 1:],
+                                             trial.duration_s)
+    errors = evaluation.score(prediction, trial, cut)
+    assert max(errors['dtw_cm']) < 1e-6 and max(errors['rmse_cm']) < 1e-6
+    assert prediction.end_time_s == pytest.approx(1.0)
+
+
+def test_template_and_mp_promp_reproduce_identical_earlier_trials():
+    times, wrist = minimum_jerk_reach(np.array([0.1, -0.2, 0.0]), np.array([0.35, 0.0, 0.1]),
+                                      1.0)
+    trial = synthetic_trial(times, wrist, index=3)
+    earlier = [(times, trial.joints_m[:, 1:])] * 2
+    cut = trial.cut_index(0.4)
+    phase = times[cut] / times[-1]
+    template = baselines.template_prediction(earlier, times[cut], trial.joints_m[cut, 1:],
+                                             phase)
+    assert max(evaluation.score(template, trial, cut)['rmse_cm']) < 0.05
+    library = baselines.mp_promp_prediction(earlier + [(times, trial.joints_m[:, 1:] + 0.002)],
+                                            times[cut], trial.joints_m[cut, 1:], phase)
+    assert max(evaluation.score(library, trial, cut)['dtw_cm']) < 0.5
+
+
+def test_rmse_holds_the_last_predicted_point_beyond_the_predicted_end():
+    prediction = baselines.PointPrediction(np.array([0.1, 0.2]),
+                                           np.array([[[0.0, 0.0, 0.0]], [[0.01, 0.0, 0.0]]]))
+    aligned = evaluation.aligned_prediction(prediction, np.array([0.15, 0.5, 1.0]))
+    np.testing.assert_allclose(aligned[:, 0, 0], [0.005, 0.01, 0.01])
+
+
+def test_bad_arguments_raise_value_errors_with_expected_and_got():
+    with pytest.raises(BaselineError, match='expected at least one earlier trial'):
+        baselines.template_prediction([], 0.3, np.zeros((2, 3)), 0.3)
+    with pytest.raises(BaselineError, match='expected'):
+        baselines.constant_velocity(np.array([0.0, 0.0]), np.zeros((2, 3)), 1.0)
+    with pytest.raises(EvaluationError, match='main_fraction'):
+        evaluation.EvaluationConfig(fractions=(0.2,), main_fraction=0.3)
+    with pytest.raises(EvaluationError, match='methods'):
+        evaluation.EvaluationConfig(methods=('magic',))
+    assert issubclass(EvaluationError, ValueError) and issubclass(BaselineError, ValueError)
+
+
+@pytest.fixture(scope='module')
+def subset_result():
+    sequences = evaluation.load_sequences(default_dataset_root(), SUBSET)
+    config = evaluation.EvaluationConfig(fractions=(0.2, 0.3))
+    return evaluation.evaluate(sequences, config=config)
+
+
+def test_protocol_on_a_subset_scores_every_method_and_trial(subset_result):
+    summary = evaluation.summarise(subset_result)
+    table = summary['pooled_k2plus']
+    assert set(table) == set(evaluation.METHODS)
+    for method, row in table.items():
+        assert row['n'] == 4 * 4, method
+        for point in evaluation.SCORED_POINTS:
+            assert np.isfinite(row[point]['dtw_cm']) and np.isfinite(row[point]['rmse_cm'])
+    assert summary['k1']['ours']['n'] == 4
+    coverage = table['ours']['wrist']['coverage']
+    assert 0.0 <= coverage <= 1.0
+    assert len(subset_result.kl) == 4 * 5
+    accuracy = summary['target_accuracy']['k2plus']
+    assert set(accuracy) == {'0.1', '0.2', '0.3'} and accuracy['0.3']['n'] == 2 * 2 * 4
+    json.dumps(subset_result.to_dict())
+
+
+def test_ours_beats_constant_velocity_on_the_subset(subset_result):
+    table = evaluation.summarise(subset_result)['pooled_k2plus']
+    for point in evaluation.SCORED_POINTS:
+        assert table['ours'][point]['dtw_cm'] < table['constant_velocity'][point]['dtw_cm']
+        assert table['ours'][point]['rmse_cm'] < table['constant_velocity'][point]['rmse_cm']
