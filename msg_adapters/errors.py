@@ -1,0 +1,30 @@
+"""Error classes of the message adapters.
+
+A node catches :class:`MessageError` alone to log, count and drop a bad message: every
+decode error of :mod:`msg_adapters.conversions` and :mod:`msg_adapters.json_messages` is
+one of these (including errors of the pure cores' validators, which are re-raised as a
+:class:`JsonMessageError` with the original chained). Encoding refuses bad arrays
+(NaN, wrong shapes, non-PSD covariances) with the same classes, so a node never publishes
+what it could not read back. Every class derives from :class:`ValueError`; messages state
+what was expected and what was found.
+"""
+
+
+class MessageError(ValueError):
+    """A ROS message, or the arrays to put into one, breaks the interface contract."""
+
+
+class StampError(MessageError):
+    """A time stamp is not finite, negative or outside ``builtin_interfaces/Time``."""
+
+
+class PointCloudLayoutError(MessageError):
+    """A ``prediction/distribution`` PointCloud2 has other fields, offsets or sizes."""
+
+
+class JsonMessageError(MessageError):
+    """A JSON message (``std_msgs/String``) is too large, malformed or of another schema."""
+
+
+class SchemaVersionError(JsonMessageError):
+    """A JSON message names its schema but a version this code does not read."""
