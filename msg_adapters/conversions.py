@@ -583,14 +583,21 @@ def distribution_from_point_cloud(msg: PointCloud2) -> tuple[
     t_all = cloud['t'].astype(np.float64)
     if not np.all(np.isfinite(t_all)):
         raise MessageError('expected finite t in every point, got NaN or Inf')
-    n_points = int(np.count_nonzero(t_all == t_all[0]))
+    # The first step ends where its first point id comes round again.
+    point_ids = cloud['point']
+    repeats = np.flatnonzero(point_ids[1:] == point_ids[0])
     width = msg.width
+    n_points = int(repeats[0]) + 1 if repeats.size else width
+    if n_points > len(POINT_NAMES):
+        raise MessageError(
+            f'expected 1-{len(POINT_NAMES)} distinct point ids per step, got '
+            f'{point_ids[:n_points].tolist()[:8]} in the first step')
     if width % n_points:
         raise MessageError(
             f'expected width a multiple of the {n_points} point(s) of the first step, got '
             f'{width}')
     n_steps = width // n_points
-    ids = cloud['point'].reshape(n_steps, n_points)
+    ids = point_ids.reshape(n_steps, n_points)
     points = check_points(ids[0].tolist())
     if not np.all(ids == ids[0]):
         step = int(np.flatnonzero(np.any(ids != ids[0], axis=1))[0])
@@ -649,11 +656,21 @@ def path_from_trajectory(stamp_s: float, frame_id: str, t_s: ArrayLike,
         raise MessageError(
             f'expected positions_m of shape ({t.shape[0]}, 3) (one per t_s), got '
             f'{positions.shape}')
+    pose_ns = stamp_ns + np.round(t * NS_PER_S).astype(np.int64)
+    if pose_ns.size and int(pose_ns[-1]) > MAX_STAMP_NS:
+        raise StampError(f'expected pose stamps below 2**31 s, got {int(pose_ns[-1])} ns')
     poses = []
-    for t_k, position in zip(t.tolist(), positions):
-        pose_header = Header(stamp=stamp_from_nanoseconds(stamp_ns + round(t_k * NS_PER_S)),
-                             frame_id=frame_id)
-        poses.append(PoseStamped(header=pose_header, pose=_pose(position)))
+    # Filling default-constructed messages costs half of building them from keyword
+    # sub-messages (about 20 us a pose on the dev machine).
+    secs, nanosecs = np.divmod(pose_ns, NS_PER_S)
+    for sec, nanosec, (x, y, z) in zip(secs.tolist(), nanosecs.tolist(), positions.tolist()):
+        pose = PoseStamped()
+        pose.header.frame_id = frame_id
+        pose.header.stamp.sec, pose.header.stamp.nanosec = sec, nanosec
+        point = pose.pose.position
+        point.x, point.y, point.z = x, y, z
+        pose.pose.orientation.w = 1.0
+        poses.append(pose)
     return Path(header=header, poses=poses)
 
 

@@ -142,6 +142,50 @@ class ConvergedMovement:
         }
 
 
+def converged_movement_from_mean(person_id: str, target_id: int, q_start_rad: ArrayLike,
+                                 q_end_rad: ArrayLike, t_s: ArrayLike, mean_m: ArrayLike,
+                                 n_observations: int, kl_last: float, stamp_s: float,
+                                 duration_s: float | None = None) -> ConvergedMovement:
+    """Build a ``converged/1`` movement from a ProMP mean of shoulder, elbow and wrist.
+
+    Parameters
+    ----------
+    person_id : str
+        Person id.
+    target_id : int
+        Target index.
+    q_start_rad, q_end_rad : array_like, shape (3,)
+        Start and end postures of the arm model, rad.
+    t_s : array_like, shape (n,)
+        Sample times from the onset, s, strictly increasing.
+    mean_m : array_like, shape (n, 3, 3) or (n, 9)
+        Converged mean, world frame, m: points in the order shoulder, elbow, wrist (the
+        second form is a ProMP rollout of the three stacked points).
+    n_observations : int
+        Observations the ProMP was conditioned on.
+    kl_last : float
+        Last KL divergence between successive posteriors.
+    stamp_s : float
+        Time of convergence, s.
+    duration_s : float or None
+        Movement duration, s; None is ``t_s[-1] - t_s[0]``.
+    """
+    mean = np.asarray(mean_m, dtype=np.float64) if _numeric(mean_m) else None
+    if mean is not None and mean.ndim == 2 and mean.shape[1] == 9:
+        mean = mean.reshape(-1, 3, 3)
+    if mean is None or mean.ndim != 3 or mean.shape[1:] != (3, 3):
+        shape = np.shape(mean_m) if mean is not None else type(mean_m).__name__
+        raise JsonMessageError(f'expected mean_m of shape (n, 3, 3) or (n, 9), got {shape}')
+    t = _vector(t_s, 'samples.t', None)
+    if duration_s is None and t.shape[0]:
+        duration_s = float(t[-1] - t[0])
+    return ConvergedMovement(
+        person_id=person_id, target_id=target_id, q_start_rad=q_start_rad,
+        q_end_rad=q_end_rad, duration_s=duration_s, t_s=t, shoulder_m=mean[:, 0],
+        elbow_m=mean[:, 1], wrist_m=mean[:, 2], n_observations=n_observations,
+        kl_last=kl_last, stamp_s=stamp_s)
+
+
 def check_converged_dict(data: Any) -> ConvergedMovement:
     """Validate decoded ``converged/1`` JSON data and build the movement.
 

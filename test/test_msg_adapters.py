@@ -10,6 +10,8 @@ about 0.3 ms on the 2-core dev machine under load (median of 200 calls each).
 import json
 import math
 import struct
+import subprocess
+import sys
 import time
 
 from builtin_interfaces.msg import Time
@@ -296,7 +298,8 @@ def test_distribution_decoder_rejects_bad_values(cloud):
         (swap_steps, 'strictly increasing t'),
         (set_field('t', 4, 123.0), r'one t per step .* at step 1'),
         (set_field('point', 4, 0), r'every step to list points \[0, 1, 2\], got \[0, 0, 2\]'),
-        (set_field('point', 0, 7), 'distinct ids'),
+        (set_field('point', 0, 7), 'distinct point ids per step'),
+        (set_field('point', 2, 0), r'every step to list points \[0, 1\], got \[0, 0\] at step 1'),
         (set_field('cxx', 3, -1.0), 'positive semi-definite'),
     ]
     for change, match in cases:
@@ -482,6 +485,14 @@ def test_converged_round_trip(rng):
                  'stamp_s'):
         assert getattr(back, name) == getattr(movement, name)
     assert jm.converged_from_json(msg.data.encode('utf-8')).person_id == 'subject_01'
+    # From a ProMP rollout of the stacked shoulder, elbow and wrist (n, 9).
+    mean = np.hstack([movement.shoulder_m, movement.elbow_m, movement.wrist_m])
+    built = jm.converged_movement_from_mean('subject_01', 2, [1.6, 0.1, 0.4], [1.9, 0.5, 1.3],
+                                            movement.t_s, mean, 35, 0.0021, 1_700_000_000.5)
+    assert jm.json_from_converged(built) == msg.data  # duration_s = t[-1] - t[0] = 1.2
+    with pytest.raises(JsonMessageError, match=r'mean_m of shape \(n, 3, 3\)'):
+        jm.converged_movement_from_mean('p', 0, [0] * 3, [0] * 3, movement.t_s, mean[:, :6],
+                                        1, 0.0, 0.0)
 
 
 def test_converged_rejected(rng):
@@ -632,3 +643,15 @@ def test_prediction_info_round_trip_and_rejections():
         jm.prediction_info_from_json(json.dumps({**data, 'movement_id': 'four'}))
     with pytest.raises(SchemaVersionError, match='prediction_info/2'):
         jm.prediction_info_from_json(json.dumps({**data, 'schema': 'prediction_info/2'}))
+
+
+def test_adapters_import_no_rclpy_node():
+    """msg_adapters use message classes only: no rclpy node, executor or context."""
+    script = ('import sys\n'
+              'import msg_adapters.conversions, msg_adapters.json_messages\n'
+              'print(sorted(m for m in sys.modules if m.startswith("rclpy")))\n')
+    result = subprocess.run([sys.executable, '-c', script], capture_output=True, text=True,
+                            check=False)
+    assert result.returncode == 0, result.stderr
+    loaded = result.stdout.strip().splitlines()[-1]
+    assert 'rclpy.node' not in loaded and 'rclpy.executors' not in loaded, loaded
