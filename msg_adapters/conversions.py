@@ -5,7 +5,8 @@ Stamps, ``geometry_msgs/PoseStamped`` samples, the fixed ``prediction/distributi
 future stamps and ``visualization_msgs/MarkerArray`` (mean line strips and covariance
 ellipsoids). Every function validates its input and raises a
 :class:`~msg_adapters.errors.MessageError` subclass stating expected and actual values; no
-function creates a node or needs an rclpy context.
+function creates a node or needs an rclpy context. The readers also take the same message
+types as rosbags deserialises them (from a bag, see :mod:`msg_adapters.bag_io`).
 
 ``prediction/distribution`` layout
 ----------------------------------
@@ -397,8 +398,7 @@ def position_from_pose_stamped(msg: PoseStamped) -> tuple[float, NDArray[np.floa
     MessageError
         On another message type, an empty frame id, a bad stamp or a non-finite position.
     """
-    if not isinstance(msg, PoseStamped):
-        raise MessageError(f'expected a geometry_msgs/PoseStamped, got {type(msg).__name__}')
+    _check_message_type(msg, PoseStamped, 'geometry_msgs/msg/PoseStamped')
     frame_id = check_frame_id(msg.header.frame_id)
     t_s = seconds_from_stamp(msg.header.stamp)
     p = msg.pose.position
@@ -504,9 +504,7 @@ def check_distribution_layout(msg: PointCloud2) -> None:
     PointCloudLayoutError
         Naming the first field or size that differs from the module docstring's table.
     """
-    if not isinstance(msg, PointCloud2):
-        raise PointCloudLayoutError(
-            f'expected a sensor_msgs/PointCloud2, got {type(msg).__name__}')
+    _check_message_type(msg, PointCloud2, 'sensor_msgs/msg/PointCloud2', PointCloudLayoutError)
     expected = [name for name, *_ in DISTRIBUTION_FIELDS]
     actual = [f.name for f in msg.fields]
     if actual != expected:
@@ -695,8 +693,7 @@ def trajectory_from_path(msg: Path) -> tuple[float, str, NDArray[np.float64],
         On a pose in another frame (an empty pose frame id means the path's), stamps
         before the header stamp or not increasing, or non-finite positions.
     """
-    if not isinstance(msg, Path):
-        raise MessageError(f'expected a nav_msgs/Path, got {type(msg).__name__}')
+    _check_message_type(msg, Path, 'nav_msgs/msg/Path')
     frame_id = check_frame_id(msg.header.frame_id)
     stamp_ns = nanoseconds_from_stamp(msg.header.stamp)
     n = len(msg.poses)
@@ -909,6 +906,19 @@ def marker_array_from_distribution(stamp_s: float, frame_id: str, means_m: Array
 
 
 # --------------------------------------------------------------------------- helpers
+
+
+def _check_message_type(msg: object, rclpy_type: type, ros_type: str,
+                        error: type[MessageError] = MessageError) -> None:
+    """Accept an rclpy message of ``rclpy_type`` or a rosbags message of ``ros_type``.
+
+    The readers only use the fields, so messages deserialised by rosbags (bags, see
+    :mod:`msg_adapters.bag_io`) are read the same way as live ones.
+    """
+    if isinstance(msg, rclpy_type) or getattr(msg, '__msgtype__', None) == ros_type:
+        return
+    found = getattr(msg, '__msgtype__', type(msg).__name__)
+    raise error(f'expected a {ros_type} message, got {found}')
 
 
 def _float_array(value: ArrayLike, name: str) -> NDArray[np.float64]:

@@ -25,6 +25,7 @@ from visualization_msgs.msg import Marker
 from ioc_worker.person_model import PersonModel, WeightGpr
 from msg_adapters import conversions as cv
 from msg_adapters import json_messages as jm
+from msg_adapters.bag_io import jazzy_typestore
 from msg_adapters.errors import (
     JsonMessageError, MessageError, PointCloudLayoutError, SchemaVersionError, StampError,
 )
@@ -140,6 +141,29 @@ def test_distribution_round_trip_is_exact(rng):
     # One step, one point.
     msg = cv.point_cloud_from_distribution(5.0, 'map', [0.0], means[:1, 2:], cov[:1, 2:], (2,))
     assert cv.distribution_from_point_cloud(msg)[5] == (2,)
+
+
+def test_distribution_from_a_rosbags_message(cloud):
+    """A cloud as rosbags deserialises it from a bag is read like a live one."""
+    store = jazzy_typestore()
+    types = {name: store.types[f'{package}/msg/{name}'] for package, name in [
+        ('sensor_msgs', 'PointCloud2'), ('sensor_msgs', 'PointField'), ('std_msgs', 'Header'),
+        ('builtin_interfaces', 'Time')]}
+    header = types['Header'](stamp=types['Time'](sec=cloud.header.stamp.sec,
+                                                 nanosec=cloud.header.stamp.nanosec),
+                             frame_id=cloud.header.frame_id)
+    stored = types['PointCloud2'](
+        header=header, height=cloud.height, width=cloud.width,
+        fields=[types['PointField'](name=f.name, offset=f.offset, datatype=f.datatype,
+                                    count=f.count) for f in cloud.fields],
+        is_bigendian=cloud.is_bigendian, point_step=cloud.point_step,
+        row_step=cloud.row_step, data=np.frombuffer(bytes(cloud.data), np.uint8),
+        is_dense=cloud.is_dense)
+    stored = store.deserialize_cdr(store.serialize_cdr(stored, 'sensor_msgs/msg/PointCloud2'),
+                                   'sensor_msgs/msg/PointCloud2')
+    live = cv.distribution_from_point_cloud(cloud)
+    for a, b in zip(cv.distribution_from_point_cloud(stored), live):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_distribution_layout_byte_by_byte(rng):
@@ -265,7 +289,7 @@ def test_distribution_decoder_rejects_other_layouts(cloud):
         cv.distribution_from_point_cloud(mutated(lambda m: (setattr(m, 'width', 0),
                                                             setattr(m, 'row_step', 0),
                                                             setattr(m, 'data', b''))))
-    with pytest.raises(PointCloudLayoutError, match='PointCloud2'):
+    with pytest.raises(PointCloudLayoutError, match='PointCloud2 message, got String'):
         cv.distribution_from_point_cloud(String())
     cv.distribution_from_point_cloud(mutated(lambda m: None))  # the copy itself is valid
 
