@@ -179,6 +179,18 @@ class SeedConfig:
         The OCP's discretisation (built once per arm and process).
     promp_options : tuple of (str, object)
         Further :class:`ProMP` constructor arguments (``kappa_0``, ``noise_std_m``, ...).
+    spread_samples : int
+        0 (default): the prior std is ``prior_std_m``. n > 0 with a person model: n weight
+        vectors are drawn from the GPR's predictive distribution at (q_s, q_e), each one's
+        OCP is solved (warm started, same S) and drawn like the seed; the RMS deviation of
+        these trajectories from the seed (``Seed.weight_spread_m``) is added in quadrature:
+        ``sqrt(prior_std_m^2 + spread^2)``: what the model lacks plus what the weights
+        leave open. Costs n warm OCP solves (about 25 ms each). Measured: 0.1 mm RMS for
+        10 samples of a 4-point GPR on a 0.9 s forward reach (TC-dominated mixtures draw
+        nearly the same path; even TC against the paper's start weights differs by 2 mm
+        RMS), negligible next to what the model lacks, hence off by default.
+    spread_random_state : int
+        Seed of the weight samples.
     """
 
     prior_std_m: float = 0.1
@@ -193,11 +205,16 @@ class SeedConfig:
     task_scales: bool = True
     ocp: OcpConfig = field(default_factory=lambda: OcpConfig(codegen=True))
     promp_options: tuple[tuple[str, Any], ...] = ()
+    spread_samples: int = 0
+    spread_random_state: int = 0
 
     def __post_init__(self) -> None:
         """Check the ranges of the settings."""
         if not (math.isfinite(self.prior_std_m) and self.prior_std_m > 0.0):
             msg = f'prior_std_m: expected a finite positive std, got {self.prior_std_m!r}'
+            raise SeedingError(msg)
+        if not (isinstance(self.spread_samples, int) and self.spread_samples >= 0):
+            msg = f'spread_samples: expected an integer >= 0, got {self.spread_samples!r}'
             raise SeedingError(msg)
         if self.n_samples < 2:
             msg = f'n_samples: expected >= 2, got {self.n_samples!r}'
@@ -249,8 +266,13 @@ class Seed:
     scales : ndarray, shape (7,)
         S of the OCP (eq. 6).
     solution : OcpSolution
+    prior_std_m : float
+        Prior std the ProMP was built with, m.
+    weight_spread_m : float
+        RMS deviation of the OCP trajectories of sampled weights from the seed, m (0 without
+        ``spread_samples`` or without a person model).
     solve_time_s : float
-        Wall time of the OCP solves (scale factors included).
+        Wall time of the OCP solves (scale factors and spread samples included).
     total_time_s : float
         Wall time of the whole seed.
     """
@@ -268,6 +290,8 @@ class Seed:
     shoulder_end_m: np.ndarray
     scales: np.ndarray
     solution: OcpSolution = field(repr=False)
+    prior_std_m: float = 0.1
+    weight_spread_m: float = 0.0
     solve_time_s: float = 0.0
     total_time_s: float = 0.0
 
@@ -556,16 +580,16 @@ class CompositeModelSeeder:
         return self.config.duration.duration_s(distance_m), 'model'
 
     def _solve(self, q_start: np.ndarray, q_end: np.ndarray, duration_s: float,
-               alpha: np.ndarray) -> tuple[OcpSolution, np.ndarray]:
+               alpha: np.ndarray, scales: np.ndarray | None = None
+               ) -> tuple[OcpSolution, np.ndarray]:
         weights = basic_weights(alpha)
         # Energy or geodesic alone leave the timing free: the IOC's joint-jerk floor.
         jj = cost_index('JJ')
         floor = self.ocp.config.single_cost_regularization * max(float(alpha.max()), 1e-12)
         weights[jj] = max(weights[jj], floor)
-        if self.config.task_scales:
-            scales = self.ocp.scale_factors(q_start, q_end, duration_s, normalise=True)
-        else:
-            scales = np.ones(N_COSTS)
+        if scales is None:
+            scales = (self.ocp.scale_factors(q_start, q_end, duration_s, normalise=True)
+                      if self.config.task_scales else np.ones(N_COSTS))
         solution = None
         starts = (self._last_solution, None) if self._last_solution is not None else (None,)
         for warm in starts:
@@ -578,6 +602,46 @@ class CompositeModelSeeder:
                     raise
         self._last_solution = solution
         return solution, scales
+
+    def _positions(self, solution: OcpSolution, t_s: np.ndarray,
+                   start: tuple[np.ndarray, np.ndarray, np.ndarray], shoulder_end: np.ndarray,
+                   side: str) -> np.ndarray:
+        """Seed positions (n, 9): q*(t) drawn in the world frame (Sec. 3.2.3 in reverse)."""
+        shoulder, elbow, wrist = start
+        q_t = sample_solution(solution, t_s)
+        elbow_model, wrist_model = forward_kinematics(q_t, self.arm_params.lengths_m)
+        s = minimum_jerk_profile(t_s / t_s[-1])[:, None]
+        shoulder_t = shoulder + s * (shoulder_end - shoulder)
+        elbow_t = world_from_model(elbow_model, shoulder_t, side)
+        wrist_t = world_from_model(wrist_model, shoulder_t, side)
+        if self.config.anchor_start:
+            elbow_t = elbow_t + (1.0 - s) * (elbow - elbow_t[0])
+            wrist_t = wrist_t + (1.0 - s) * (wrist - wrist_t[0])
+        return np.hstack([shoulder_t, elbow_t, wrist_t])
+
+    def _weight_spread(self, person_model: Any, q_start: np.ndarray, q_end: np.ndarray,
+                       duration_s: float, scales: np.ndarray, positions: np.ndarray,
+                       t_s: np.ndarray, start: tuple[np.ndarray, np.ndarray, np.ndarray],
+                       shoulder_end: np.ndarray, side: str) -> float:
+        """RMS deviation (m) from the seed of the OCP reaches of sampled GPR weights."""
+        gpr = person_model.gpr if isinstance(person_model, PersonModel) else person_model
+        if not hasattr(gpr, 'sample'):
+            msg = (f'person_model: spread_samples needs a model with sample(), got '
+                   f'{type(person_model).__name__}')
+            raise SeedingError(msg)
+        samples = np.asarray(gpr.sample(posture_inputs(q_start, q_end),
+                                        self.config.spread_samples,
+                                        random_state=self.config.spread_random_state))[0]
+        squared = []
+        for alpha in samples:
+            try:
+                solution, _ = self._solve(q_start, q_end, duration_s, alpha / alpha.sum(),
+                                          scales)
+            except OcpSolveError:
+                continue  # a sample IPOPT cannot solve adds no spread information
+            drawn = self._positions(solution, t_s, start, shoulder_end, side)
+            squared.append(np.mean((drawn - positions) ** 2))
+        return float(math.sqrt(np.mean(squared))) if squared else 0.0
 
     def seed(self, start_shoulder_m: Any, start_elbow_m: Any, start_wrist_m: Any,
              target_wrist_m: Any, side: str, person_model: Any | None = None,
@@ -636,24 +700,23 @@ class CompositeModelSeeder:
         solution, scales = self._solve(q_start, q_end, duration, alpha)
         solve_time = time.perf_counter() - solve_started
 
-        # q*(t) at the ProMP's sample times, to world positions (Sec. 3.2.3 in reverse).
         t_s = np.linspace(0.0, duration, cfg.n_samples)
-        q_t = sample_solution(solution, t_s)
-        elbow_model, wrist_model = forward_kinematics(q_t, self.arm_params.lengths_m)
-        s = minimum_jerk_profile(t_s / duration)[:, None]
-        shoulder_t = shoulder + s * (shoulder_end - shoulder)
-        elbow_t = world_from_model(elbow_model, shoulder_t, side)
-        wrist_t = world_from_model(wrist_model, shoulder_t, side)
-        if cfg.anchor_start:
-            elbow_t = elbow_t + (1.0 - s) * (elbow - elbow_t[0])
-            wrist_t = wrist_t + (1.0 - s) * (wrist - wrist_t[0])
-        positions = np.hstack([shoulder_t, elbow_t, wrist_t])
-        promp = ProMP.from_seed(positions, duration, prior_std_m=cfg.prior_std_m,
+        start = (shoulder, elbow, wrist)
+        positions = self._positions(solution, t_s, start, shoulder_end, side)
+        spread = 0.0
+        if cfg.spread_samples > 0 and person_model is not None:
+            spread_started = time.perf_counter()
+            spread = self._weight_spread(person_model, q_start, q_end, duration, scales,
+                                         positions, t_s, start, shoulder_end, side)
+            solve_time += time.perf_counter() - spread_started
+        prior_std = math.hypot(cfg.prior_std_m, spread)
+        promp = ProMP.from_seed(positions, duration, prior_std_m=prior_std,
                                 n_basis=cfg.n_basis, **dict(cfg.promp_options))
         return Seed(
             promp=promp, q_start_rad=q_start, q_end_rad=q_end, alpha=alpha,
             duration_s=duration, duration_source=source, t_s=t_s, positions_m=positions,
             target_m=target_used, target_shortfall_m=shortfall, shoulder_end_m=shoulder_end,
-            scales=scales, solution=solution, solve_time_s=solve_time,
+            scales=scales, solution=solution, prior_std_m=prior_std, weight_spread_m=spread,
+            solve_time_s=solve_time,
             total_time_s=time.perf_counter() - started,
         )

@@ -204,6 +204,16 @@ def test_duration_sources_and_weight_models(arm, seeder):
                                                    modelled.q_end_rad))[0])
     assert np.argmax(modelled.alpha) == 2
     np.testing.assert_allclose(modelled.wrist_m[-1], target, atol=1e-9)
+    assert (modelled.weight_spread_m, modelled.prior_std_m) == (0.0, 0.1)
+
+    # The GPR's predictive spread, through the OCP, widens the prior (in quadrature).
+    spreading = CompositeModelSeeder(arm, config=SeedConfig(spread_samples=4))
+    spread = spreading.seed(shoulder, elbow, wrist, target, 'R', person_model=gpr,
+                            duration_s=0.9)
+    np.testing.assert_allclose(spread.positions_m, modelled.positions_m, atol=1e-6)
+    assert 1e-4 < spread.weight_spread_m < 0.05
+    assert spread.prior_std_m == pytest.approx(math.hypot(0.1, spread.weight_spread_m))
+    assert spread.promp.prior_std_m == pytest.approx(spread.prior_std_m)
 
 
 def test_bad_arguments_raise(arm, seeder):
