@@ -442,30 +442,36 @@ def _reject_constant(name: str) -> None:
 
 def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     """Build a JSON object, refusing duplicate keys."""
-    data = dict(pairs)
-    if len(data) != len(pairs):
-        seen: set[str] = set()
-        duplicate = next(k for k, _ in pairs if k in seen or seen.add(k))
-        raise JsonMessageError(f'expected unique keys in every JSON object, got {duplicate!r}'
-                               ' twice')
+    data: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in data:
+            raise JsonMessageError(f'expected unique keys in every JSON object, got {key!r} '
+                                   'twice')
+        data[key] = value
     return data
 
 
 def _load(text: str | bytes, max_bytes: int) -> Any:
-    """Parse JSON text of at most ``max_bytes`` bytes (UTF-8), strictly."""
-    if isinstance(text, str):
-        size = len(text.encode('utf-8', errors='surrogatepass'))
-    elif isinstance(text, (bytes, bytearray)):
-        size = len(text)
-    else:
+    """Parse UTF-8 JSON text of at most ``max_bytes`` bytes, strictly."""
+    if isinstance(text, (bytes, bytearray)):
+        if len(text) > max_bytes:
+            raise JsonMessageError(
+                f'expected a JSON message of at most {max_bytes} bytes, got {len(text)}')
+        try:
+            text = bytes(text).decode('utf-8')
+        except UnicodeDecodeError as exc:
+            raise JsonMessageError(f'expected UTF-8 JSON text, got: {exc}') from exc
+    elif not isinstance(text, str):
         raise JsonMessageError(f'expected JSON text (str or bytes), got {type(text).__name__}')
+    # Every character is at least one UTF-8 byte: long strings fail without encoding them.
+    size = len(text) if len(text) > max_bytes else len(text.encode('utf-8', 'surrogatepass'))
     if size > max_bytes:
         raise JsonMessageError(f'expected a JSON message of at most {max_bytes} bytes, got '
                                f'{size}')
     try:
         return json.loads(text, parse_constant=_reject_constant,
                           object_pairs_hook=_unique_keys)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+    except json.JSONDecodeError as exc:
         raise JsonMessageError(f'expected valid JSON, got: {exc}') from exc
     except RecursionError:
         raise JsonMessageError('expected JSON of a sane nesting depth, got one too deep'

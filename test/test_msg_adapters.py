@@ -580,8 +580,16 @@ def test_converged_rejected(rng):
         jm.converged_from_json(' ' * 1_000_001)
     with pytest.raises(JsonMessageError, match='valid JSON'):
         jm.converged_from_json(valid[:-1])
-    with pytest.raises(JsonMessageError, match='valid JSON'):
+    with pytest.raises(JsonMessageError, match='UTF-8'):
         jm.converged_from_json(b'\xff\xfe')
+    with pytest.raises(JsonMessageError, match='UTF-8'):
+        jm.converged_from_json(valid.encode('utf-16'))
+    with pytest.raises(JsonMessageError, match='nesting depth'):
+        jm.converged_from_json('[' * 100_000 + ']' * 100_000)
+    multibyte = valid[:-1] + ' ' * (999_999 - len(valid)) + '\u00e9}'  # 1e6 characters
+    assert len(multibyte) == 1_000_000
+    with pytest.raises(JsonMessageError, match='at most 1000000 bytes, got 1000001'):
+        jm.converged_from_json(multibyte)
     with pytest.raises(JsonMessageError, match="'stamp' twice"):
         jm.converged_from_json(valid[:-1] + ',"stamp":1.0}')
     with pytest.raises(JsonMessageError, match='JSON object, got array'):
