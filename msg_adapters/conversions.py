@@ -87,6 +87,7 @@ _DATATYPE_NAMES = {
 # Upper-triangle index pairs in the order cxx, cxy, cxz, cyy, cyz, czz.
 _UPPER_ROWS = np.array([0, 0, 0, 1, 1, 2])
 _UPPER_COLS = np.array([0, 1, 2, 1, 2, 2])
+_UPPER_FLAT = 3 * _UPPER_ROWS + _UPPER_COLS
 
 # Covariance checks: symmetric to REL * trace + ABS, eigenvalues >= -(REL * trace + ABS).
 COVARIANCE_REL_TOL = 1e-9
@@ -280,16 +281,21 @@ def check_covariances(covariances_m2: ArrayLike,
         raise MessageError(
             f'expected symmetric {name} (|C - C^T| <= {COVARIANCE_REL_TOL:g} * trace), got '
             f'an asymmetry of {asym[bad[0]]:.3g} m^2 at {index}')
+    _check_psd(xx, xy, xz, yy, yz, zz, tol, cov.shape[:-2], name)
+    return cov
+
+
+def _check_psd(xx, xy, xz, yy, yz, zz, tol, shape: tuple[int, ...], name: str) -> None:
+    """Raise unless every symmetric matrix (given by its upper triangle) is PSD to ``tol``."""
     bad = _not_psd(xx, xy, xz, yy, yz, zz, tol)
     if bad.size:
         k = int(bad[0])
-        matrix = flat[k].reshape(3, 3)
-        smallest = float(np.linalg.eigvalsh(0.5 * (matrix + matrix.T)).min())
-        index = _unravel(k, cov.shape[:-2])
+        matrix = np.array([[xx[k], xy[k], xz[k]], [xy[k], yy[k], yz[k]],
+                           [xz[k], yz[k], zz[k]]])
+        smallest = float(np.linalg.eigvalsh(matrix).min())
         raise MessageError(
             f'expected positive semi-definite {name} (eigenvalues >= -{tol[k]:.3g} m^2), got '
-            f'a smallest eigenvalue of {smallest:.6g} m^2 at {index}')
-    return cov
+            f'a smallest eigenvalue of {smallest:.6g} m^2 at {_unravel(k, shape)}')
 
 
 def _not_psd(xx, xy, xz, yy, yz, zz, tol) -> NDArray[np.intp]:
@@ -476,16 +482,16 @@ def point_cloud_from_distribution(stamp_s: float, frame_id: str, t_s: ArrayLike,
     _check_increasing(t32, 't_s (as float32)')
     n_steps, n_points = means.shape[:2]
     width = n_steps * n_points
-    cloud = np.zeros(width, dtype=DISTRIBUTION_DTYPE)
+    # x .. czz are nine consecutive doubles at bytes 8-79: fill them as columns 1-9 of a
+    # (width, 10) float64 array, then t and point through the structured view of it.
+    records = np.zeros((width, DISTRIBUTION_POINT_STEP // 8), dtype='<f8')
+    records[:, 1:4] = means.reshape(width, 3)
+    records[:, 4:] = cov.reshape(width, 9)[:, _UPPER_FLAT]
+    cloud = records.view(DISTRIBUTION_DTYPE)[:, 0]
     cloud['t'] = np.repeat(t32, n_points)
     cloud['point'] = np.tile(np.asarray(ids, dtype=np.uint8), n_steps)
-    flat_means = means.reshape(width, 3)
-    cloud['x'], cloud['y'], cloud['z'] = flat_means[:, 0], flat_means[:, 1], flat_means[:, 2]
-    upper = cov.reshape(width, 3, 3)[:, _UPPER_ROWS, _UPPER_COLS]
-    for column, name in enumerate(_FLOAT_FIELDS[3:]):
-        cloud[name] = upper[:, column]
     data = array.array('B')
-    data.frombytes(cloud.tobytes())
+    data.frombytes(records.tobytes())
     msg = PointCloud2(
         header=header, height=1, width=width,
         fields=[PointField(name=name, offset=offset, datatype=datatype, count=1)
@@ -608,22 +614,23 @@ def distribution_from_point_cloud(msg: PointCloud2) -> tuple[
         raise MessageError(
             f'expected one t per step (row-major by step then point), got '
             f'{t_steps[step].tolist()} at step {step}')
-    t = check_step_times(t_steps[:, 0], name='t')
-    values = np.empty((width, len(_FLOAT_FIELDS)), dtype=np.float64)
-    for column, name in enumerate(_FLOAT_FIELDS):
-        values[:, column] = cloud[name]
+    t = check_step_times(np.ascontiguousarray(t_steps[:, 0]), name='t')
+    # x .. czz: nine consecutive doubles at bytes 8-79 (layout checked above).
+    values = np.frombuffer(msg.data, dtype='<f8').reshape(width, -1)[:, 1:]
     if not np.all(np.isfinite(values)):
         row, column = np.argwhere(~np.isfinite(values))[0]
         raise MessageError(
             f'expected finite values, got {values[row, column]} in field '
             f'{_FLOAT_FIELDS[column]!r} of point {row}')
-    means = values[:, :3].reshape(n_steps, n_points, 3)
-    cov = np.empty((width, 3, 3), dtype=np.float64)
-    cov[:, _UPPER_ROWS, _UPPER_COLS] = values[:, 3:]
-    cov[:, _UPPER_COLS, _UPPER_ROWS] = values[:, 3:]
-    cov = cov.reshape(n_steps, n_points, 3, 3)
-    check_covariances(cov)
-    return stamp_s, frame_id, t, means, cov, points
+    means = np.ascontiguousarray(values[:, :3]).reshape(n_steps, n_points, 3)
+    upper = values[:, 3:].T
+    xx, xy, xz, yy, yz, zz = upper
+    tol = COVARIANCE_REL_TOL * np.abs(xx + yy + zz) + COVARIANCE_ABS_TOL_M2
+    _check_psd(xx, xy, xz, yy, yz, zz, tol, (n_steps, n_points), 'covariances')
+    cov = np.empty((width, 9), dtype=np.float64)
+    cov[:, _UPPER_FLAT] = values[:, 3:]
+    cov[:, 3 * _UPPER_COLS + _UPPER_ROWS] = values[:, 3:]
+    return stamp_s, frame_id, t, means, cov.reshape(n_steps, n_points, 3, 3), points
 
 
 # --------------------------------------------------------------------------- Path

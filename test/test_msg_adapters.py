@@ -131,6 +131,7 @@ def test_distribution_round_trip_is_exact(rng):
     np.testing.assert_array_equal(t_back, t_s.astype(np.float32))
     np.testing.assert_array_equal(means_back, means)
     np.testing.assert_array_equal(cov_back, cov)
+    assert all(a.flags.writeable and a.flags.c_contiguous for a in (t_back, means_back, cov_back))
     # A subset of points, means in ProMP rollout form (n_steps, n_points * 3).
     msg = cv.point_cloud_from_distribution(5.0, 'map', t_s[:4], means[:4, 1:].reshape(4, 6),
                                            cov[:4, 1:], points=(1, 2))
