@@ -39,7 +39,10 @@ tracked points in the same order; no field is NaN or Inf; covariances are symmet
 positive semi-definite (see :func:`check_covariances`).
 
 Measured (``test_msg_adapters.py::test_distribution_conversion_speed`` prints it): a
-100-step x 3-point cloud converts in about 0.1 ms each way on the 2-core dev machine.
+100-step x 3-point cloud packs in about 0.26 ms and unpacks in about 0.22 ms (median of
+200, 2-core dev machine at load 2.8; about a third of packing is building the 11 PointField
+objects and the message). A 100-pose Path takes about 2.5 ms (rclpy message objects, about
+20 us a pose), a MarkerArray of 3 line strips and 33 ellipsoids about 4 ms.
 """
 
 from __future__ import annotations
@@ -938,16 +941,16 @@ def _float_array(value: ArrayLike, name: str) -> NDArray[np.float64]:
 
 def _check_finite(arr: NDArray[np.float64], name: str) -> None:
     """Raise if ``arr`` holds NaN or Inf, naming the first index."""
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         index = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
         raise MessageError(f'expected finite {name}, got {arr[index]} at index {index}')
 
 
 def _check_increasing(t: NDArray, name: str) -> None:
     """Raise if ``t`` (1-D) is not strictly increasing, naming the first offending step."""
-    steps = np.diff(t)
-    if np.any(steps <= 0):
-        k = int(np.flatnonzero(steps <= 0)[0])
+    not_increasing = t[1:] <= t[:-1]
+    if not_increasing.any():
+        k = int(np.flatnonzero(not_increasing)[0])
         raise MessageError(
             f'expected strictly increasing {name}, got {t[k]!r} then {t[k + 1]!r} at steps '
             f'{k} and {k + 1}')

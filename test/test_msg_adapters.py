@@ -3,8 +3,8 @@
 Pure message construction: no rclpy node or context is created.
 
 Speed (see ``test_distribution_conversion_speed``, run with ``-s`` to see the print): a
-100-step x 3-point ``prediction/distribution`` cloud packs in about 0.3 ms and unpacks in
-about 0.3 ms on the 2-core dev machine under load (median of 200 calls each).
+100-step x 3-point ``prediction/distribution`` cloud packs in about 0.26 ms and unpacks in
+about 0.22 ms on the 2-core dev machine under load (median of 200 calls each).
 """
 
 import json
@@ -340,7 +340,7 @@ def test_distribution_decoder_rejects_bad_values(cloud):
 def test_distribution_conversion_speed(rng):
     """Print the median pack and unpack time of a 100-step x 3-point cloud (no assertion).
 
-    Measured on the dev machine: about 0.3 ms each way (see the module docstring).
+    Measured on the dev machine: about 0.26 ms / 0.22 ms (see the module docstring).
     """
     t_s, means, cov = random_distribution(rng)
     msg = cv.point_cloud_from_distribution(1.0, 'world', t_s, means, cov)
