@@ -22,7 +22,9 @@ from hybrid_predictor.promp import ProMP
 from hybrid_predictor.seeding import (
     CompositeModelSeeder, inverse_kinematics, minimum_jerk_profile, SeedConfig,
 )
-from ioc_worker.arm_model import arm_params_from_anthropometry, forward_kinematics
+from ioc_worker.arm_model import (
+    arm_params_from_anthropometry, forward_kinematics, observe_joint_angles,
+)
 from ioc_worker.dtw import averaged_dtw
 from ioc_worker.errors import DatasetError
 from ioc_worker.ioc import basic_weights, reach_window
@@ -119,7 +121,7 @@ def bench_accuracy():
         'fixed shoulder (clamp)': SeedConfig(shoulder_lean_ratio=0.0, out_of_reach='clamp'),
     }
     rows = {name: [] for name in variants}
-    min_jerk_cm = []
+    min_jerk_cm, points_cm, q_end_error_deg = [], [], []
     for subject, info in infos.items():
         for trial in load_person(subject):
             if trial.index != 1:
@@ -142,6 +144,13 @@ def bench_accuracy():
                 mean = seed.promp.mean_trajectory(np.linspace(0.0, 1.0, len(observed)))
                 rows[name].append((100 * averaged_dtw(mean[:, 6:9], observed),
                                    100 * np.linalg.norm(mean[-1, 6:9] - observed[-1])))
+                if name == 'default':
+                    points_cm.append([100 * averaged_dtw(mean[:, 3 * j:3 * j + 3],
+                                                         joints[j][first:last + 1])
+                                      for j in range(3)])
+                    q_obs = observe_joint_angles(*(j[last] for j in joints), side=side)
+                    q_end_error_deg.append(np.degrees(np.abs(seed.q_end_rad
+                                                             - q_obs.q_rad[0])))
             print(f'{subject} {trial.name}: seed {rows["default"][-1][0]:5.2f} cm, '
                   f'min-jerk {min_jerk_cm[-1]:5.2f} cm', file=sys.stderr)
     min_jerk_cm = np.array(min_jerk_cm)
@@ -155,6 +164,12 @@ def bench_accuracy():
               f'{np.median(values[:, 0]):5.2f} cm  seed/min-jerk median {np.median(ratio):.2f} '
               f'max {ratio.max():.2f} (<= 1.10: {np.mean(ratio <= 1.10):.0%})  '
               f'end error max {values[:, 1].max():.2f} cm')
+    points = np.array(points_cm)
+    print('default, averaged DTW per point (shoulder, elbow, wrist): median '
+          f'{np.round(np.median(points, axis=0), 2)} cm, max {np.round(points.max(axis=0), 2)} cm')
+    q_err = np.array(q_end_error_deg)
+    print(f'default, |q_e (IK) - G(observed end)| median {np.round(np.median(q_err, axis=0), 1)} '
+          f'deg, max {np.round(q_err.max(axis=0), 1)} deg (q1, q2, q3)')
 
 
 def main():

@@ -53,6 +53,17 @@ measured arm length on UE-ADL, i.e. up to 2.5 cm). With ``anchor_start`` the sta
 elbow and wrist are added with weight ``1 - s(t / T)`` (``s`` the minimum-jerk profile), so
 the seed starts exactly at the observed posture and the wrist still ends at the target.
 
+Measured (``bench/bench_seeding.py``)
+-------------------------------------
+First trial of every UE-ADL subject, task and arm (32 reaches), seeded with the observed
+start posture, final wrist position and duration, before any observation of the task:
+averaged DTW of the seed's wrist mean to the observed reach 1.45 cm mean (0.5-3.3 cm)
+against 1.67 cm for a minimum-jerk straight line to the same target (seed/min-jerk median
+0.87, within 1.10 for 31 of 32); shoulder 1.95 cm and elbow 4.6 cm median (elbow up to
+10.6 cm on across reaches: the model has no shoulder roll). A seed takes about 0.3-0.5 s,
+of which 0.4 s are the five single-cost OCPs of the scale factors; the composite OCP
+itself 30 ms cold, 22 ms warm.
+
 Inverse kinematics
 ------------------
 The wrist fixes the elbow angle by the law of cosines and the arm plane (it contains the
