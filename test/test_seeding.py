@@ -21,7 +21,7 @@ from ioc_worker.arm_model import (
 )
 from ioc_worker.dtw import averaged_dtw
 from ioc_worker.ioc import reach_window, synthetic_observation
-from ioc_worker.person_model import posture_inputs, WeightGpr
+from ioc_worker.person_model import PersonModel, posture_inputs, WeightGpr
 from ioc_worker.ue_adl import load_person, load_subjects
 
 # (subject, trial): right forward, right across, left forward.
@@ -205,6 +205,11 @@ def test_duration_sources_and_weight_models(arm, seeder):
     assert np.argmax(modelled.alpha) == 2
     np.testing.assert_allclose(modelled.wrist_m[-1], target, atol=1e-9)
     assert (modelled.weight_spread_m, modelled.prior_std_m) == (0.0, 0.1)
+    # A person at version 0 predicts the population.
+    person = PersonModel.new('p1', gpr, *arm.lengths_m)
+    personal = seeder.seed(shoulder, elbow, wrist, target, 'R', person_model=person,
+                           duration_s=0.9)
+    np.testing.assert_allclose(personal.alpha, modelled.alpha, atol=1e-9)
 
     # The GPR's predictive spread, through the OCP, widens the prior (in quadrature).
     spreading = CompositeModelSeeder(arm, config=SeedConfig(spread_samples=4))
