@@ -35,7 +35,11 @@ Baselines (k >= 2, trained on the earlier trials of the same sequence): see
 duration; ``minjerk_mean_end``: from the state at the cut to the mean end point of the
 earlier trials over their mean remaining duration ``(1 - f) * mean duration``;
 ``template``; ``mp_promp``; ``minjerk_true_end``: to the true end point over the true
-remaining duration (an oracle; it also runs at k = 1, where it is the reference of ours).
+remaining duration (an oracle); ``minjerk_known_target``: to the known target (the
+final wrist position, what the seed of ours is told; the elbow's true end point as well)
+over the remaining duration of the seeder's duration model ``T(d)`` of the wrist travel
+(what ours knows at k = 1). The last two also run at k = 1, where they are the reference
+of ours.
 
 Alternating targets: per subject and arm the trials alternate F1, A1, F2, A2, ...; the
 target is inferred from the prefix by a :class:`hybrid_predictor.targets.TargetPosterior`
@@ -75,11 +79,15 @@ SCORED_POINTS = ('elbow', 'wrist')
 _SCORED = (1, 2)
 OURS = 'ours'
 BASELINES = ('constant_velocity', 'minjerk_mean_end', 'template', 'mp_promp',
-             'minjerk_true_end')
+             'minjerk_true_end', 'minjerk_known_target')
+# Baselines that need no earlier trial (they also run at k = 1).
+_NO_HISTORY = ('constant_velocity', 'minjerk_true_end', 'minjerk_known_target')
 METHODS = (OURS,) + BASELINES
 DEFAULT_FRACTIONS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 TARGET_FRACTIONS = (0.1, 0.2, 0.3)
 SCHEMA = 'reach_evaluation/1'
+# Nominal levels of the calibration curve of the predicted ellipsoids.
+CALIBRATION_LEVELS = (0.5, 0.68, 0.8, 0.9, 0.95, 0.99)
 
 
 @dataclass(frozen=True, eq=False)
@@ -167,12 +175,24 @@ def load_sequences(root: Path | str | None = None, subjects: Iterable[str] | Non
 class OursConfig:
     """Hyperparameters of the hybrid predictor (ProMP and phase estimator).
 
+    Defaults tuned on subjects ADL001-ADL004 only (30 % observed, k = 2..5, wrist and
+    elbow averaged DTW and RMSE, stand-in seed), one setting at a time from the ProMP
+    module's defaults: ``kappa_0`` 1 -> 0.1 (the seed mean must not linger: wrist DTW
+    1.37 -> 1.15 cm), ``prior_std_m`` 0.1 -> 0.03 (0.99 cm at 0.05), ``evidence_weight``
+    0.1 -> 1.0 (0.85 cm), observing elbow and wrist only (0.81 cm; with the shoulder
+    0.85 cm, wrist only 0.82 cm but the elbow 0.93 cm). Left at their defaults after a
+    trial: ``n_basis`` (8 and 14 no better), ``noise_std_m`` (3, 8, 10, 20 mm no better),
+    ``prior_strength`` (0.2, 0.3 no better), ``prior_length_scale`` (0.5 worse),
+    ``duration_prior_std_s`` (0.3 no better), ``mixture`` (no better).
+
     Attributes
     ----------
     n_basis : int
         Basis functions per coordinate.
     prior_std_m : float
-        Prior std around the seed, m (Sec. 4.3.1: wide).
+        Prior std around the seed, m (Sec. 4.3.1: wide relative to the seed's error).
+    prior_length_scale : float
+        Correlation length of the prior over the basis centres, phase units.
     noise_std_m : float
         Observation noise std ``Sigma_y``, m.
     kappa_0, prior_strength : float
@@ -187,23 +207,38 @@ class OursConfig:
         Candidate grid half-width in duration sd.
     mixture : bool
         Moment-matched mixture over durations instead of the MAP duration.
+    observed_points : tuple of str
+        Points of the prefix the ProMP is conditioned on.
 
     """
 
     n_basis: int = 10
-    prior_std_m: float = 0.1
+    prior_std_m: float = 0.03
+    prior_length_scale: float = 0.25
     noise_std_m: float = 0.005
-    kappa_0: float = 1.0
+    kappa_0: float = 0.1
     prior_strength: float = 1.0
     duration_prior_std_s: float = 0.15
-    evidence_weight: float = 0.1
+    evidence_weight: float = 1.0
     n_candidates: int = 15
     span_sd: float = 3.0
     mixture: bool = False
+    observed_points: tuple[str, ...] = SCORED_POINTS
+
+    def __post_init__(self) -> None:
+        """Check the observed points (the ProMP and estimator check the numbers)."""
+        points = tuple(self.observed_points)
+        unknown = [p for p in points if p not in POINTS]
+        if not points or len(set(points)) != len(points) or unknown:
+            msg = (f'observed_points: expected distinct names among {POINTS}, got '
+                   f'{self.observed_points!r}')
+            raise EvaluationError(msg)
+        object.__setattr__(self, 'observed_points', points)
 
     def promp_kwargs(self) -> dict[str, Any]:
         """Return the ProMP constructor arguments."""
         return {'n_basis': self.n_basis, 'noise_std_m': self.noise_std_m,
+                'prior_length_scale': self.prior_length_scale,
                 'kappa_0': self.kappa_0, 'prior_strength': self.prior_strength,
                 'duration_prior_std_s': self.duration_prior_std_s}
 
@@ -292,6 +327,54 @@ def straight_line_seed(trial: ReachTrial, config: OursConfig, duration_s: float 
                            prior_std_m=config.prior_std_m, **config.promp_kwargs())
 
 
+class CompositeSeed:
+    """Seed function of the composite model (Sec. 4.3.1, :mod:`hybrid_predictor.seeding`).
+
+    Per subject and arm a :class:`~hybrid_predictor.seeding.CompositeModelSeeder` with the
+    arm built from the participant sheet (height, mass, gender, measured segment lengths);
+    the seed starts at the trial's observed start posture and ends at the known target
+    (the trial's final wrist position); the duration comes from the seeder's duration
+    model (the true duration is not given); no person model (default weights).
+
+    Parameters
+    ----------
+    root : pathlib.Path or str, optional
+        Dataset folder (for ``subjects.csv``).
+
+    """
+
+    __name__ = 'composite_model_seed'
+
+    def __init__(self, root: Path | str | None = None) -> None:
+        """Read the participant sheet; seeders are built on first use."""
+        self.infos = load_subjects(default_dataset_root() if root is None else Path(root))
+        self._seeders: dict[tuple[str, str, OursConfig], Any] = {}
+
+    def __call__(self, trial: ReachTrial, config: OursConfig) -> ProMP:
+        """Return the seeded 9-coordinate ProMP prior for the sequence of ``trial``."""
+        from hybrid_predictor.seeding import CompositeModelSeeder, SeedConfig
+        from ioc_worker.arm_model import arm_params_from_anthropometry
+
+        key = (trial.subject, trial.side, config)
+        if key not in self._seeders:
+            if trial.subject not in self.infos:
+                msg = f'subject {trial.subject!r}: expected one of {", ".join(self.infos)}'
+                raise EvaluationError(msg)
+            info = self.infos[trial.subject]
+            arm = arm_params_from_anthropometry(info.height_m, info.mass_kg, info.gender,
+                                                info.upper_arm_m[trial.side],
+                                                info.forearm_m[trial.side])
+            options = config.promp_kwargs()
+            options.pop('n_basis')
+            seed_config = SeedConfig(prior_std_m=config.prior_std_m, n_basis=config.n_basis,
+                                     promp_options=tuple(sorted(options.items())))
+            self._seeders[key] = CompositeModelSeeder(arm, config=seed_config)
+        start = trial.joints_m[0]
+        seed = self._seeders[key].seed(start[0], start[1], start[2], trial.joints_m[-1, 2],
+                                       trial.side)
+        return seed.promp
+
+
 def predict_ours(promp: ProMP, trial: ReachTrial, cut: int, config: OursConfig,
                  dt_s: float = 0.01) -> tuple[PointPrediction, float]:
     """Predict the remaining elbow and wrist motion with the phase-estimated ProMP.
@@ -315,9 +398,10 @@ def predict_ours(promp: ProMP, trial: ReachTrial, cut: int, config: OursConfig,
         Estimated duration of the movement, s.
 
     """
-    estimator = PhaseEstimator(promp, 0.0, n_candidates=config.n_candidates,
+    dims = [3 * POINTS.index(p) + i for p in config.observed_points for i in range(3)]
+    estimator = PhaseEstimator(promp, 0.0, dims=dims, n_candidates=config.n_candidates,
                                span_sd=config.span_sd, evidence_weight=config.evidence_weight)
-    estimator.add_samples(trial.t_s[:cut + 1], trial.flat_m[:cut + 1])
+    estimator.add_samples(trial.t_s[:cut + 1], trial.flat_m[:cut + 1][:, dims])
     estimate = estimator.estimate()
     duration = estimate.duration_mean_s if config.mixture else estimate.duration_map_s
     n_steps = max(1, int(round((duration - trial.t_s[cut]) / dt_s)))
@@ -348,11 +432,17 @@ def aligned_prediction(prediction: PointPrediction, times_s: NDArray[np.float64]
 
 
 def coverage(prediction: PointPrediction, times_s: NDArray[np.float64],
-             observed_m: NDArray[np.float64], level: float = 0.95) -> NDArray[np.float64]:
+             observed_m: NDArray[np.float64],
+             level: float | Sequence[float] = 0.95) -> NDArray[np.float64]:
     """Fraction of observed points inside the predicted ``level`` ellipsoids, per point.
 
-    The covariance at an observed time is that of the nearest predicted step (the last
-    one beyond the predicted end). Returns shape (P,).
+    The covariance at an observed time is that of the first predicted step not before it
+    (the last step beyond the predicted end); the mean is interpolated as for the RMSE.
+
+    Returns
+    -------
+    numpy.ndarray, shape (P,) for one level, (len(level), P) for several
+
     """
     if prediction.cov_m2 is None:
         msg = 'coverage: expected a prediction with a covariance, got None'
@@ -363,17 +453,22 @@ def coverage(prediction: PointPrediction, times_s: NDArray[np.float64],
     diff = observed_m - mean
     cov = prediction.cov_m2[index]
     maha = np.einsum('tpi,tpi->tp', diff, np.linalg.solve(cov, diff[..., None])[..., 0])
-    return np.mean(maha <= chi2.ppf(level, 3), axis=0)
+    levels = np.atleast_1d(np.asarray(level, dtype=np.float64))
+    inside = maha[None] <= chi2.ppf(levels, 3)[:, None, None]
+    fractions = np.mean(inside, axis=1)
+    return fractions[0] if np.ndim(level) == 0 else fractions
 
 
 def score(prediction: PointPrediction, trial: ReachTrial, cut: int,
-          level: float = 0.95) -> dict[str, list[float] | None]:
+          level: float = 0.95) -> dict[str, Any]:
     """Errors of one prediction of the elbow and wrist against the observed remainder.
 
     Returns
     -------
     dict
-        ``dtw_cm``, ``rmse_cm`` (one value per scored point) and ``coverage`` (or None).
+        ``dtw_cm``, ``rmse_cm`` (one value per scored point), ``coverage`` at ``level``
+        (or None) and, with a covariance, ``calibration``: level -> coverage per point
+        at :data:`CALIBRATION_LEVELS`.
 
     """
     times = trial.t_s[cut + 1:]
@@ -383,9 +478,13 @@ def score(prediction: PointPrediction, trial: ReachTrial, cut: int,
            for p in range(len(_SCORED))]
     rmse = [100.0 * float(np.sqrt(np.mean(np.sum((aligned[:, p] - observed[:, p]) ** 2,
                                                  axis=1)))) for p in range(len(_SCORED))]
-    cov = (None if prediction.cov_m2 is None
-           else [float(c) for c in coverage(prediction, times, observed, level)])
-    return {'dtw_cm': dtw, 'rmse_cm': rmse, 'coverage': cov}
+    out: dict[str, Any] = {'dtw_cm': dtw, 'rmse_cm': rmse, 'coverage': None}
+    if prediction.cov_m2 is not None:
+        out['coverage'] = [float(c) for c in coverage(prediction, times, observed, level)]
+        table = coverage(prediction, times, observed, CALIBRATION_LEVELS)
+        out['calibration'] = {str(q): [float(c) for c in row]
+                              for q, row in zip(CALIBRATION_LEVELS, table)}
+    return out
 
 
 def _joint_pairs(trials: Sequence[ReachTrial]) -> list[tuple[NDArray[np.float64], ...]]:
@@ -405,6 +504,14 @@ def predict_baseline(method: str, earlier: Sequence[ReachTrial], trial: ReachTri
     if method == 'minjerk_true_end':
         return minimum_jerk_from_state(times, prefix, trial.joints_m[-1][list(_SCORED)],
                                        true_remaining, n_fit=config.state_n_fit,
+                                       dt_s=config.dt_s)
+    if method == 'minjerk_known_target':
+        from hybrid_predictor.seeding import DurationModel
+
+        travel_m = float(np.linalg.norm(trial.joints_m[-1, 2] - trial.joints_m[0, 2]))
+        remaining = max(DurationModel().duration_s(travel_m) - cut_time, config.dt_s)
+        return minimum_jerk_from_state(times, prefix, trial.joints_m[-1][list(_SCORED)],
+                                       remaining, n_fit=config.state_n_fit,
                                        dt_s=config.dt_s)
     if not earlier:
         msg = f'{method}: expected earlier trials (k >= 2), got none'
@@ -482,7 +589,7 @@ def evaluate_sequence(trials: Sequence[ReachTrial], seed_fn: SeedFunction,
             for method in config.methods:
                 if method == OURS:
                     prediction, _ = predict_ours(promp, trial, cut, config.ours, config.dt_s)
-                elif earlier or method in ('constant_velocity', 'minjerk_true_end'):
+                elif earlier or method in _NO_HISTORY:
                     prediction = predict_baseline(method, earlier, trial, cut, fraction,
                                                   config)
                 else:
@@ -613,7 +720,7 @@ def summarise(result: EvaluationResult) -> dict[str, Any]:
     summary: dict[str, Any] = {
         'main_fraction': main,
         'pooled_k2plus': {m: pooled(result.records, m, main, later) for m in methods},
-        'k1': {m: pooled(result.records, m, main, [1]) for m in (OURS, 'minjerk_true_end')
+        'k1': {m: pooled(result.records, m, main, [1]) for m in (OURS,) + _NO_HISTORY[1:]
                if m in methods},
         'per_k': {m: {str(k): pooled(result.records, m, main, [k]) for k in ks}
                   for m in methods},
@@ -653,7 +760,9 @@ def format_table(summary: Mapping[str, Any]) -> str:
                      f'{cell(e["dtw_cm"])} | {cell(e["rmse_cm"])} | '
                      f'{cell(w["coverage"])} | {cell(e["coverage"])} |')
     if summary.get('k1'):
-        lines += ['', 'k = 1 (ours from the seed only; minimum jerk told the true end):', '']
+        lines += ['', 'k = 1 (ours from the seed only; minimum jerk to the true end over the '
+                  'true remaining duration, and to the known target over the duration '
+                  "model's):", '']
         for method, row in summary['k1'].items():
             w, e = row['wrist'], row['elbow']
             lines.append(f'- {method}: wrist DTW {cell(w["dtw_cm"])}, RMSE '

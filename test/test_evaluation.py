@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+from threadpoolctl import threadpool_limits
 
 from hybrid_predictor import baselines, evaluation
 from hybrid_predictor.errors import BaselineError, EvaluationError
@@ -11,6 +12,13 @@ from ioc_worker.ue_adl import default_dataset_root
 
 RATE_HZ = 100.0
 SUBSET = ('ADL003',)
+
+
+@pytest.fixture(scope='module', autouse=True)
+def one_blas_thread():
+    # Small matrices: BLAS threads only contend on the 2 shared cores (100 s -> 3 s).
+    with threadpool_limits(1):
+        yield
 
 
 def minimum_jerk_reach(start, end, duration_s):
