@@ -15,7 +15,7 @@ from ioc_worker.ioc import IocConfig
 def timed_batch(n_workers, cases, config):
     env = {'OPENBLAS_NUM_THREADS': '1', 'OMP_NUM_THREADS': '1'}
     with LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
-                      dashboard_address=None, env=env) as cluster, Client(cluster) as client:
+                      dashboard_address=':0', env=env) as cluster, Client(cluster) as client:
         workers = list(client.scheduler_info()['workers'])
         warm = [client.submit(run_case, cases[0], config, False, workers=[w], pure=False)
                 for w in workers]

@@ -12,7 +12,6 @@ from dataclasses import asdict, dataclass
 import json
 import os
 from pathlib import Path
-import tempfile
 import time
 import traceback
 from typing import Iterable
@@ -25,6 +24,7 @@ from ioc_worker.ioc import (
     compare_with_single_costs, InverseOptimalControl, IocConfig, observed_reach,
     reach_window,
 )
+from ioc_worker.persistence import atomic_write_json
 from ioc_worker.ue_adl import load_person, load_subjects, SubjectInfo
 
 RESULT_SCHEMA = 'ioc_case/1'
@@ -42,8 +42,10 @@ class IocCase:
     t_s : ndarray, shape (n,)
     shoulder_m, elbow_m, wrist_m : ndarray, shape (n, 3)
         World positions of the whole recording (rest included).
-    window : (int, int)
-        First and last sample of the reach.
+    window : (int, int) or None
+        First and last sample of the reach; None: found by
+        :func:`ioc_worker.ioc.reach_window` when the case runs (so that a recording
+        without a detectable reach fails as a case, not the whole batch).
     arm : dict
         Keyword arguments of :func:`arm_params_from_anthropometry`.
     """
@@ -56,7 +58,7 @@ class IocCase:
     shoulder_m: np.ndarray
     elbow_m: np.ndarray
     wrist_m: np.ndarray
-    window: tuple[int, int]
+    window: tuple[int, int] | None
     arm: dict
 
     def params(self) -> ArmParams:
@@ -108,7 +110,7 @@ def trial_cases(root: Path | str | None = None, subjects: Iterable[str] | None =
                 cases.append(IocCase(
                     case_id=f'{subject}_{trial.name}', subject=subject, side=trial.side,
                     task=trial.task, t_s=t, shoulder_m=positions[0], elbow_m=positions[1],
-                    wrist_m=positions[2], window=reach_window(t, positions[2]),
+                    wrist_m=positions[2], window=None,
                     arm=_arm_kwargs(infos[subject], trial.side)))
             continue
         for task in tasks:
@@ -160,8 +162,9 @@ def run_case(case: IocCase, config: IocConfig | None = None,
         if key not in _SOLVERS:
             _SOLVERS[key] = InverseOptimalControl(params, config)
         solver = _SOLVERS[key]
+        window = case.window or reach_window(case.t_s, case.wrist_m)
         reach = observed_reach(case.t_s, case.shoulder_m, case.elbow_m, case.wrist_m,
-                               case.side, params, window=case.window)
+                               case.side, params, window=window)
         result = solver.solve(reach)
         errors = compare_with_single_costs(solver.ocp, reach, result) if compare else {}
     except Exception as err:  # noqa: BLE001 - a failing case is reported, not fatal
@@ -218,17 +221,7 @@ class CaseStore:
     def save(self, result: dict) -> Path:
         """Write a result atomically (temp file, fsync, rename, fsync the folder)."""
         path = self.path(result['case_id'])
-        with tempfile.NamedTemporaryFile('w', dir=self.directory, prefix=path.name,
-                                         suffix='.tmp', delete=False) as handle:
-            json.dump(result, handle, indent=1)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(handle.name, path)
-        folder = os.open(self.directory, os.O_RDONLY)
-        try:
-            os.fsync(folder)
-        finally:
-            os.close(folder)
+        atomic_write_json(path, result)
         return path
 
     def results(self) -> list[dict]:

@@ -61,7 +61,6 @@ import math
 import os
 from pathlib import Path
 import re
-import tempfile
 from typing import Any, Mapping
 import warnings
 
@@ -73,6 +72,7 @@ from sklearn.gaussian_process.kernels import ConstantKernel, RBF, WhiteKernel
 from sklearn.utils.validation import check_is_fitted
 
 from ioc_worker.errors import GprFitError, PersonModelError
+from ioc_worker.persistence import atomic_write_text
 
 COST_NAMES = ('hand_jerk', 'joint_jerk', 'torque_change', 'geodesic', 'energy')
 N_COSTS = len(COST_NAMES)
@@ -950,27 +950,6 @@ def _reject_constant(name: str) -> None:
     raise PersonModelError(f'expected finite numbers, got {name}')
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` atomically: temp file, fsync, rename, fsync folder."""
-    fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f'.{path.name}.', suffix='.tmp')
-    try:
-        with os.fdopen(fd, 'w', encoding='utf-8') as handle:
-            handle.write(text)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp_name, path)
-    except BaseException:
-        # Leave no half-written temp file behind whatever went wrong.
-        if os.path.exists(tmp_name):
-            os.unlink(tmp_name)
-        raise
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
-
-
 def _stored_version(path: Path) -> int | None:
     """Return the version stored in ``path``, or None if it is missing or unreadable."""
     try:
@@ -1011,7 +990,7 @@ def save_person_model(directory: str | os.PathLike, model: PersonModel) -> bool:
         stored = _stored_version(path)
         if stored is not None and stored >= model.version:
             return False
-        _atomic_write_text(path, text)
+        atomic_write_text(path, text)
     return True
 
 

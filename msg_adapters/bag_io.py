@@ -8,7 +8,6 @@ version 9 with MCAP (default) or SQLite3 storage.
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from functools import lru_cache
-import os
 from pathlib import Path
 import re
 import shutil
@@ -24,6 +23,7 @@ from rosbags.typesys import get_typestore, Stores
 from rosbags.typesys.store import Typestore
 
 from ioc_worker.errors import BagError, BagNotFoundError
+from ioc_worker.persistence import atomic_write_bytes, fsync_path
 
 POSE_STAMPED = 'geometry_msgs/msg/PoseStamped'
 STORAGES = ('mcap', 'sqlite3')
@@ -136,41 +136,6 @@ class BagSummary:
     def total_messages(self) -> int:
         """Messages written over all topics."""
         return sum(self.message_counts.values())
-
-
-def _fsync_path(path: Path) -> None:
-    flags = (os.O_RDONLY | getattr(os, 'O_DIRECTORY', 0)) if path.is_dir() else os.O_RDONLY
-    fd = os.open(path, flags)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def atomic_write_bytes(path: Path | str, data: bytes) -> None:
-    """Write a file atomically: write a temporary sibling, fsync it, rename it over ``path``.
-
-    Parameters
-    ----------
-    path : pathlib.Path or str
-        Destination file; its folder must exist.
-    data : bytes
-        The complete content.
-
-    """
-    path = Path(path)
-    fd, tmp_name = tempfile.mkstemp(prefix=f'.{path.name}.', suffix='.tmp', dir=path.parent)
-    try:
-        os.chmod(fd, 0o644)
-        with os.fdopen(fd, 'wb') as stream:
-            stream.write(data)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(tmp_name, path)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
-    _fsync_path(path.parent)
 
 
 def _check_sidecar_name(name: str) -> None:
@@ -340,12 +305,12 @@ def write_pose_bag(path: Path | str, streams: Iterable[PoseStream], *, frame_id:
         for name, data in sidecars.items():
             atomic_write_bytes(bag_tmp / name, data)
         for item in bag_tmp.iterdir():
-            _fsync_path(item)
-        _fsync_path(bag_tmp)
+            fsync_path(item)
+        fsync_path(bag_tmp)
         if path.exists():
             path.rename(staging / f'{path.name}.replaced')
         bag_tmp.rename(path)
-        _fsync_path(path.parent)
+        fsync_path(path.parent)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
 

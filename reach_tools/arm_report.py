@@ -12,11 +12,8 @@ from __future__ import annotations
 
 import argparse
 from collections import defaultdict
-import json
-import os
 from pathlib import Path
 import sys
-import tempfile
 import time
 
 import numpy as np
@@ -24,6 +21,7 @@ import numpy as np
 from ioc_worker.arm_model import arm_params_from_anthropometry, ArmParams, check_side
 from ioc_worker.errors import ArmModelError, DatasetError
 from ioc_worker.observed_arm import format_summary_table, summarize_observed_arm
+from ioc_worker.persistence import atomic_write_json
 from ioc_worker.ue_adl import default_dataset_root, load_person, load_subjects
 from msg_adapters.bag_io import read_pose_bag
 
@@ -119,17 +117,6 @@ def params_for(subject: str | None, side: str, root: Path | None) -> ArmParams:
     return arm_params_from_anthropometry()
 
 
-def write_json_atomic(path: Path, payload: object) -> None:
-    """Write JSON to ``path`` atomically (write, fsync, rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile('w', dir=path.parent, delete=False,
-                                     prefix=path.name, suffix='.tmp') as handle:
-        json.dump(payload, handle, indent=2)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(handle.name, path)
-
-
 def build_parser() -> argparse.ArgumentParser:
     """Return the command-line parser."""
     parser = argparse.ArgumentParser(
@@ -207,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
           f'{n_samples} samples in {time.perf_counter() - started:.1f} s; lowest share '
           f'inside the joint limits: {100 * worst:.1f} %')
     if args.json is not None:
-        write_json_atomic(args.json, {'source': source,
+        atomic_write_json(args.json, {'source': source,
                                       'arms': [s.to_dict() for s in summaries]})
         print(f'wrote {args.json}')
     return 0

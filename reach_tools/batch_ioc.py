@@ -10,7 +10,6 @@ population GPR (eq. 9) trained from the results.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 from pathlib import Path
 import sys
@@ -23,6 +22,7 @@ from ioc_worker.costs import BASIC_COSTS
 from ioc_worker.errors import DatasetError
 from ioc_worker.ioc import IocConfig
 from ioc_worker.ocp import OcpConfig
+from ioc_worker.persistence import atomic_write_json
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -69,7 +69,7 @@ def _client(args):
     if args.scheduler:
         return Client(args.scheduler), None
     cluster = LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True,
-                           dashboard_address=None,
+                           dashboard_address=':0',
                            env={'OPENBLAS_NUM_THREADS': '1', 'OMP_NUM_THREADS': '1'})
     return Client(cluster), cluster
 
@@ -86,21 +86,12 @@ def fit_population_model(results: list[dict], output: Path) -> str:
     model = WeightGpr().fit(x, alpha)
     payload = {'schema': 'population_gpr/1', 'n_training': len(ok), 'gpr': model.to_dict()}
     CaseStore(output)  # make sure the folder exists
-    _write_json(output / 'population_model.json', payload)
+    atomic_write_json(output / 'population_model.json', payload)
     predicted = model.predict(x)
     mae = float(np.mean(np.abs(predicted - alpha)))
     baseline = float(np.mean(np.abs(alpha.mean(axis=0) - alpha)))
     return (f'population GPR on {len(ok)} results: training mean |error| {mae:.3f} '
             f'(constant mean: {baseline:.3f}); saved {output / "population_model.json"}')
-
-
-def _write_json(path: Path, payload) -> None:
-    tmp = path.with_suffix(path.suffix + '.tmp')
-    with open(tmp, 'w') as handle:
-        json.dump(payload, handle, indent=1)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
 
 
 def print_summary(results: list[dict]) -> None:
@@ -201,9 +192,9 @@ def main(argv: list[str] | None = None) -> int:
     print_summary(results)
     print(f'\nbatch wall time {wall:.1f} s for {len(todo)} cases')
     print(fit_population_model(results, args.output))
-    _write_json(args.output / 'summary.json',
-                {'schema': 'ioc_batch_summary/1', 'rows': summary_rows(results),
-                 'wall_time_s': wall, 'n_run': len(todo)})
+    atomic_write_json(args.output / 'summary.json',
+                      {'schema': 'ioc_batch_summary/1', 'rows': summary_rows(results),
+                       'wall_time_s': wall, 'n_run': len(todo)})
     return 1 if failed else 0
 
 
