@@ -53,3 +53,11 @@ class GprFitError(RuntimeError):
     Not a ValueError: well-formed data can still give an ill-conditioned fit; the message
     says which bound or data to change.
     """
+
+
+class IocJobError(ValueError):
+    """An IOC job (a converged movement to learn from) or its stored file is malformed."""
+
+
+class IocWorkerError(RuntimeError):
+    """The IOC worker cannot start or accept jobs (closed, bad population, bad folder)."""

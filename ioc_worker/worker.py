@@ -1,0 +1,763 @@
+"""IOC worker core: converged ProMP means -> IOC -> per-person GPR updates (Sec. 4.3.3).
+
+A converged movement (the ``converged/1`` message as plain data) is a job: the IOC of
+:mod:`ioc_worker.ioc` explains the converged mean with a weight vector alpha*, which is
+added to that person's GPR (:meth:`ioc_worker.person_model.PersonModel.update`) at its
+start and end postures. The IOC runs in worker processes (seconds per job); the GPR update
+and the persistence run on one applier thread of the core, so a caller (a ROS callback)
+never waits for either.
+
+Persistence layout under ``model_dir``::
+
+    <person_id>.json            person_model/1, written atomically, never older over newer
+    pending/<job_id>.json       ioc_job/1: accepted, not yet applied (written FIRST)
+    failed/<job_id>.json        ioc_failed/1: the job (or the unreadable file) and the error
+    ledger/<person_id>.json     ioc_ledger/1: job id -> model version that applied it
+
+A job id is ``<person_id>__t<target_id>__<stamp in ns>``: the same movement delivered twice
+(a TRANSIENT_LOCAL history replayed to a restarted worker) has the same id. Completion
+writes, in this order, the ledger entry, the model, then deletes the pending file. A job
+counts as applied when its ledger version is at most the stored model's version, so a
+crash between any two steps leaves either the pending job (run again on the next start:
+nothing learned is lost) or a model that holds it (the pending file is then just deleted:
+nothing is applied twice). Failed jobs (IOC or GPR errors) are kept with their error and
+not retried; unreadable pending files are moved there too.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import Executor, Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass, field
+import json
+import math
+import multiprocessing
+import os
+from pathlib import Path
+import queue
+import re
+import tempfile
+import threading
+import time
+import traceback
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from ioc_worker.arm_model import arm_params_from_anthropometry, ArmParams
+from ioc_worker.errors import (
+    GprFitError, IocJobError, IocWorkerError, PersonModelError,
+)
+from ioc_worker.ioc import InverseOptimalControl, IocConfig, observed_reach
+from ioc_worker.person_model import (
+    load_person_models, N_COSTS, N_INPUTS, PersonModel, save_person_model, WeightGpr,
+)
+
+JOB_SCHEMA = 'ioc_job/1'
+FAILED_SCHEMA = 'ioc_failed/1'
+LEDGER_SCHEMA = 'ioc_ledger/1'
+CONVERGED_SCHEMA = 'converged/1'
+MAX_FILE_BYTES = 5_000_000
+MAX_SAMPLES = 10_000
+# Kept of an unreadable pending file in its failed/ record, for a human to look at.
+MAX_QUARANTINED_CHARS = 4096
+_ID_PATTERN = re.compile(r'^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$')
+
+SUBMIT_QUEUED = 'queued'
+SUBMIT_DUPLICATE = 'duplicate'
+SUBMIT_TOO_MANY_PERSONS = 'too_many_persons'
+
+
+@dataclass(frozen=True)
+class IocWorkerConfig:
+    """Settings of the IOC worker core.
+
+    Attributes
+    ----------
+    ioc : IocConfig
+        IOC settings of each job; ``parallel`` should be False (the job already runs in a
+        worker process; three more processes per job would oversubscribe the cores).
+    workers : int
+        Worker processes of the core's own pool (ignored with an injected executor).
+    max_persons : int
+        Persons the worker keeps models of; jobs of further persons are refused.
+    side : {'R', 'L'}
+        The observed arm (``converged/1`` does not name it); a left arm is mirrored.
+    population_path : str
+        JSON file of the population model (see :func:`population_from_file`); empty: the
+        prior-only population (the paper's IOC start weights).
+    max_attempts : int
+        Runs of a job whose worker process died (a broken pool) before it counts as failed.
+    """
+
+    ioc: IocConfig = field(default_factory=lambda: IocConfig(parallel=False))
+    workers: int = 1
+    max_persons: int = 64
+    side: str = 'R'
+    population_path: str = ''
+    max_attempts: int = 2
+
+    def __post_init__(self) -> None:
+        """Check the settings; raise :class:`IocWorkerError` stating expected vs actual."""
+        if not isinstance(self.ioc, IocConfig):
+            raise IocWorkerError(f'expected ioc as IocConfig, got {type(self.ioc).__name__}')
+        for name in ('workers', 'max_persons', 'max_attempts'):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise IocWorkerError(f'expected {name} as an integer >= 1, got {value!r}')
+        if self.side not in ('R', 'L'):
+            raise IocWorkerError(f"expected side 'R' or 'L', got {self.side!r}")
+
+
+@dataclass(frozen=True)
+class IocWorkerStats:
+    """A snapshot of the worker's state, for diagnostics.
+
+    Attributes
+    ----------
+    queue_length : int
+        Accepted jobs not yet applied or failed (running ones included).
+    n_submitted, n_resumed, n_applied, n_failed, n_duplicate, n_rejected : int
+        Jobs accepted by :meth:`IocWorkerCore.submit`, resumed from ``pending/`` at start,
+        applied to a model, failed, ignored as duplicates, refused (too many persons).
+    last_ioc_wall_time_s, last_dtw_m, last_averaged_dtw_m : float
+        Of the last applied job: IOC wall time, eq. 8 DTW distance and averaged DTW (NaN
+        before the first).
+    last_latency_s : float
+        Of the last applied job: from its acceptance to the model being available, s.
+    last_error : str
+        The last job failure, empty if none.
+    model_versions : dict of str to int
+        Current model version per person.
+    problems : dict of str to str
+        Files skipped at start (unreadable models, corrupt pending jobs) and why.
+    """
+
+    queue_length: int
+    n_submitted: int
+    n_resumed: int
+    n_applied: int
+    n_failed: int
+    n_duplicate: int
+    n_rejected: int
+    last_ioc_wall_time_s: float
+    last_dtw_m: float
+    last_averaged_dtw_m: float
+    last_latency_s: float
+    last_error: str
+    model_versions: dict[str, int]
+    problems: dict[str, str]
+
+
+# --------------------------------------------------------------------------- jobs
+
+
+def job_id_for(person_id: str, target_id: int, stamp_s: float) -> str:
+    """Return the job id of a movement: ``<person_id>__t<target_id>__<stamp in ns>``."""
+    return f'{person_id}__t{int(target_id)}__{int(round(float(stamp_s) * 1e9))}'
+
+
+def _finite_array(value: Any, name: str, shape: tuple[int | None, ...]) -> np.ndarray:
+    """Return ``value`` as a finite float array of ``shape`` (None: any length)."""
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise IocJobError(f'expected {name} as numbers, got {type(value).__name__}') from exc
+    if arr.ndim != len(shape) or any(s is not None and a != s
+                                     for a, s in zip(arr.shape, shape)):
+        raise IocJobError(f'expected {name} of shape {shape}, got {arr.shape}')
+    if not np.all(np.isfinite(arr)):
+        raise IocJobError(f'expected finite {name}, got NaN or Inf')
+    return arr
+
+
+def _number(value: Any, name: str, minimum: float = 0.0) -> float:
+    """Return a finite number >= ``minimum`` (bool refused)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.number)):
+        raise IocJobError(f'expected {name} as a number, got {type(value).__name__}')
+    number = float(value)
+    if not math.isfinite(number) or number < minimum:
+        raise IocJobError(f'expected {name} finite and >= {minimum}, got {number!r}')
+    return number
+
+
+def check_converged_data(data: Any) -> dict[str, Any]:
+    """Validate a ``converged/1`` movement given as plain data or as an object with ``to_dict``.
+
+    The node validates the message itself (``msg_adapters``); this check keeps the core
+    safe on its own and on files read back from ``pending/``.
+
+    Parameters
+    ----------
+    data : dict or object with ``to_dict()``
+        The ``converged/1`` content (e.g. a ``msg_adapters`` ``ConvergedMovement``).
+
+    Returns
+    -------
+    dict
+        The same content, normalised to JSON types (lists of floats).
+
+    Raises
+    ------
+    IocJobError
+        Stating what was expected and what was found.
+    """
+    if not isinstance(data, Mapping) and callable(getattr(data, 'to_dict', None)):
+        data = data.to_dict()
+    if not isinstance(data, Mapping):
+        raise IocJobError(f'expected a converged/1 object, got {type(data).__name__}')
+    if data.get('schema', CONVERGED_SCHEMA) != CONVERGED_SCHEMA:
+        raise IocJobError(f'expected schema {CONVERGED_SCHEMA!r}, got {data.get("schema")!r}')
+    missing = [k for k in ('person_id', 'target_id', 'q_start', 'q_end', 'samples', 'stamp')
+               if k not in data]
+    if missing:
+        raise IocJobError(f'expected keys {missing} in the converged movement, they are missing')
+    person_id = data['person_id']
+    if not isinstance(person_id, str) or not _ID_PATTERN.match(person_id):
+        raise IocJobError(f'expected person_id of 1-64 characters [A-Za-z0-9_.-] not '
+                          f'starting with a dot or dash, got {person_id!r}')
+    target_id = data['target_id']
+    if isinstance(target_id, bool) or not isinstance(target_id, (int, np.integer)) \
+            or target_id < 0:
+        raise IocJobError(f'expected target_id as an integer >= 0, got {target_id!r}')
+    samples = data['samples']
+    if not isinstance(samples, Mapping):
+        raise IocJobError(f'expected samples as an object, got {type(samples).__name__}')
+    t = _finite_array(samples.get('t'), 'samples.t', (None,))
+    if not 2 <= t.shape[0] <= MAX_SAMPLES:
+        raise IocJobError(f'expected 2 to {MAX_SAMPLES} samples, got {t.shape[0]}')
+    if np.any(np.diff(t) <= 0.0):
+        raise IocJobError('expected strictly increasing samples.t')
+    points = {name: _finite_array(samples.get(name), f'samples.{name}', (t.shape[0], 3))
+              for name in ('shoulder', 'elbow', 'wrist')}
+    out = dict(data)
+    out.update({
+        'schema': CONVERGED_SCHEMA, 'person_id': person_id, 'target_id': int(target_id),
+        'q_start': _finite_array(data['q_start'], 'q_start', (3,)).tolist(),
+        'q_end': _finite_array(data['q_end'], 'q_end', (3,)).tolist(),
+        'stamp': _number(data['stamp'], 'stamp'),
+        'samples': {'t': t.tolist(), **{k: v.tolist() for k, v in points.items()}},
+    })
+    return out
+
+
+def _check_job(data: Any, file_stem: str) -> dict[str, Any]:
+    """Validate a job read back from ``pending/``; its id must match the file name."""
+    if not isinstance(data, dict) or data.get('schema') != JOB_SCHEMA:
+        found = data.get('schema') if isinstance(data, dict) else type(data).__name__
+        raise IocJobError(f'expected a {JOB_SCHEMA} object, got {found!r}')
+    converged = check_converged_data(data.get('converged'))
+    job_id = job_id_for(converged['person_id'], converged['target_id'], converged['stamp'])
+    if data.get('job_id') != job_id or file_stem != job_id:
+        raise IocJobError(f'expected job id {job_id!r} (from the movement) in the file and its '
+                          f'name, got {data.get("job_id")!r} in {file_stem!r}')
+    attempt = data.get('attempt', 0)
+    received = data.get('received_wall_s', 0.0)
+    return {'schema': JOB_SCHEMA, 'job_id': job_id, 'person_id': converged['person_id'],
+            'target_id': converged['target_id'], 'stamp': converged['stamp'],
+            'received_wall_s': _number(received, 'received_wall_s'),
+            'attempt': int(_number(attempt, 'attempt')), 'converged': converged}
+
+
+# --------------------------------------------------------------------------- files
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    """Write JSON atomically: temp file in the folder, flush, fsync, rename, fsync folder."""
+    text = json.dumps(data, allow_nan=False, separators=(',', ':'))
+    fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f'.{path.name}.', suffix='.tmp')
+    try:
+        with os.fdopen(fd, 'w', encoding='utf-8') as handle:
+            handle.write(text)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp_name, path)
+    except BaseException:
+        # Leave no half-written temp file behind, whatever went wrong.
+        if os.path.exists(tmp_name):
+            os.unlink(tmp_name)
+        raise
+    _fsync_folder(path.parent)
+
+
+def _fsync_folder(folder: Path) -> None:
+    """Make a rename or unlink in ``folder`` durable."""
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _read_json(path: Path) -> Any:
+    """Read a JSON file of at most :data:`MAX_FILE_BYTES` (raises OSError or ValueError)."""
+    size = path.stat().st_size
+    if size > MAX_FILE_BYTES:
+        raise IocJobError(f'expected at most {MAX_FILE_BYTES} bytes, got {size}')
+    return json.loads(path.read_bytes().decode('utf-8'))
+
+
+def _remove(path: Path) -> None:
+    """Delete a file durably; a missing file is fine."""
+    try:
+        path.unlink()
+    except FileNotFoundError:
+        return
+    _fsync_folder(path.parent)
+
+
+def population_from_file(path: str | os.PathLike) -> WeightGpr:
+    """Load the population model from a JSON file.
+
+    Two forms are read: a ``person_model/1`` record (its embedded population is used), or
+    a population object ``{"inputs_rad": [[6 numbers]...], "outputs": [[5 weights]...],
+    "kernel": {...}, "prior_weights": [5]}`` (``WeightGpr.to_dict()``; ``kernel`` and
+    ``prior_weights`` optional). With a kernel the stored hyperparameters are kept, without
+    one they are fitted by marginal likelihood.
+
+    Raises
+    ------
+    IocWorkerError
+        The file is missing, unreadable or not one of these forms.
+    """
+    try:
+        data = _read_json(Path(path))
+        extra: dict[str, Any] = {}
+        if isinstance(data, dict) and data.get('schema') == 'person_model/1':
+            return PersonModel.from_dict(data).population
+        if not isinstance(data, dict):
+            raise PersonModelError(f'expected a JSON object, got {type(data).__name__}')
+        if data.get('kernel') is not None:
+            extra.update(kernel=data['kernel'], optimize=False)
+        if data.get('prior_weights') is not None:
+            extra['prior_weights'] = data['prior_weights']
+        x = np.reshape(np.asarray(data.get('inputs_rad', []), dtype=float), (-1, N_INPUTS))
+        alpha = np.reshape(np.asarray(data.get('outputs', []), dtype=float), (-1, N_COSTS))
+        return WeightGpr(**extra).fit(x, alpha)
+    except (OSError, ValueError, TypeError, GprFitError) as exc:
+        raise IocWorkerError(f'cannot load the population model from {path}: '
+                             f'{type(exc).__name__}: {exc}') from exc
+
+
+# --------------------------------------------------------------------------- worker process
+
+# Per-process IOC solvers by (arm, settings): building the OCP costs about a second (tens of
+# seconds once per machine when its C code is compiled), a job's solve a few seconds.
+_SOLVERS: dict[str, InverseOptimalControl] = {}
+_MAX_SOLVERS = 8
+
+
+def run_ioc_job(converged: Mapping[str, Any], params: ArmParams, side: str,
+                config: IocConfig) -> dict[str, Any]:
+    """Run the IOC of one converged movement in this process (Sec. 3.2.3 on Sec. 4.3.3).
+
+    Parameters
+    ----------
+    converged : dict
+        Validated ``converged/1`` content; its samples are the whole reach (onset to end).
+    params : ArmParams
+        The person's arm.
+    side : {'R', 'L'}
+        The observed arm.
+    config : IocConfig
+        IOC settings (``parallel=False`` inside a worker process).
+
+    Returns
+    -------
+    dict
+        ``alpha`` (5, BASIC_COSTS order, sums to 1), ``dtw_m``, ``averaged_dtw_m``,
+        ``n_ocp``, ``ioc_wall_time_s``, ``job_wall_time_s``, ``worker_pid``.
+    """
+    started = time.perf_counter()
+    samples = converged['samples']
+    t_s = np.asarray(samples['t'], dtype=float)
+    n = t_s.shape[0]
+    reach = observed_reach(t_s - t_s[0], np.asarray(samples['shoulder'], dtype=float),
+                           np.asarray(samples['elbow'], dtype=float),
+                           np.asarray(samples['wrist'], dtype=float), side, params,
+                           window=(0, n - 1))
+    key = repr((params, config))
+    solver = _SOLVERS.get(key)
+    if solver is None:
+        if len(_SOLVERS) >= _MAX_SOLVERS:
+            _SOLVERS.pop(next(iter(_SOLVERS))).close()
+        solver = _SOLVERS[key] = InverseOptimalControl(params, config)
+    result = solver.solve(reach)
+    return {'alpha': [float(a) for a in result.alpha], 'dtw_m': float(result.dtw_m),
+            'averaged_dtw_m': float(result.averaged_dtw_m), 'n_ocp': int(result.n_ocp),
+            'ioc_wall_time_s': float(result.wall_time_s),
+            'job_wall_time_s': time.perf_counter() - started, 'worker_pid': os.getpid()}
+
+
+def default_arm_params(person_id: str) -> ArmParams:
+    """Return de Leva's arm of a 1.75 m, 75 kg man for any person (no anthropometry)."""
+    return arm_params_from_anthropometry()
+
+
+# --------------------------------------------------------------------------- core
+
+
+class IocWorkerCore:
+    """Turn converged movements into per-person GPR updates, persistently (Sec. 4.3.3).
+
+    Parameters
+    ----------
+    model_dir : path-like
+        Store folder (layout in the module docstring); created if missing.
+    config : IocWorkerConfig
+        Settings.
+    arm_params_for : callable, optional
+        ``arm_params_for(person_id) -> ArmParams``, called on the caller's thread when a job
+        is dispatched; default :func:`default_arm_params`.
+    executor : concurrent.futures.Executor, optional
+        Runs :func:`run_ioc_job`; it must not be the caller's thread. Default: the core's
+        own ``ProcessPoolExecutor`` (spawn context, ``config.workers`` processes), shut
+        down by :meth:`close`; an injected executor is left running.
+
+    Notes
+    -----
+    At start the core loads every stored model (:meth:`models`, to republish), moves
+    unreadable pending files to ``failed/`` (:attr:`IocWorkerStats.problems`) and resumes
+    every other pending job.
+    """
+
+    def __init__(self, model_dir: str | os.PathLike, config: IocWorkerConfig | None = None,
+                 arm_params_for: Callable[[str], ArmParams] | None = None,
+                 executor: Executor | None = None) -> None:
+        """Load the store, start the applier thread and resume pending jobs."""
+        self.config = IocWorkerConfig() if config is None else config
+        self.model_dir = Path(model_dir)
+        self._pending_dir = self.model_dir / 'pending'
+        self._failed_dir = self.model_dir / 'failed'
+        self._ledger_dir = self.model_dir / 'ledger'
+        try:
+            for folder in (self._pending_dir, self._failed_dir, self._ledger_dir):
+                folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise IocWorkerError(f'cannot create the model store in {self.model_dir}: '
+                                 f'{exc}') from exc
+        self._arm_params_for = default_arm_params if arm_params_for is None else arm_params_for
+        self._population = (population_from_file(self.config.population_path)
+                            if self.config.population_path
+                            else WeightGpr().fit(np.empty((0, N_INPUTS)),
+                                                 np.empty((0, N_COSTS))))
+        self._lock = threading.Lock()
+        self._changed = threading.Condition(self._lock)
+        models, problems = load_person_models(self.model_dir)
+        self._models: dict[str, PersonModel] = models
+        self._problems: dict[str, str] = dict(problems)
+        self._ledgers: dict[str, dict[str, int]] = {}
+        self._load_ledgers()
+        self._in_flight: dict[str, dict[str, Any]] = {}
+        self._updates: list[PersonModel] = []
+        self._counts = dict.fromkeys(('submitted', 'resumed', 'applied', 'failed',
+                                      'duplicate', 'rejected'), 0)
+        self._last = {'ioc_wall_time_s': math.nan, 'dtw_m': math.nan,
+                      'averaged_dtw_m': math.nan, 'latency_s': math.nan}
+        self._last_error = ''
+        self._closed = False
+        self._owns_executor = executor is None
+        self._executor = self._new_executor() if executor is None else executor
+        self._results: queue.Queue = queue.Queue()
+        self._applier = threading.Thread(target=self._apply_loop, name='ioc_worker_applier',
+                                         daemon=True)
+        self._applier.start()
+        self._resume_pending()
+
+    # ------------------------------------------------------------------ public API
+
+    def submit(self, converged: Any) -> str:
+        """Accept a converged movement: persist it as a pending job, then start its IOC.
+
+        Parameters
+        ----------
+        converged : dict or object with ``to_dict()``
+            ``converged/1`` content (see :func:`check_converged_data`).
+
+        Returns
+        -------
+        str
+            ``'queued'``; ``'duplicate'`` when the job is pending, applied or failed
+            already (nothing is done); ``'too_many_persons'`` when it would add a person
+            beyond ``config.max_persons`` (refused).
+
+        Raises
+        ------
+        IocJobError
+            The movement is malformed.
+        IocWorkerError
+            The core is closed, or the job cannot be written to ``pending/``.
+        """
+        data = check_converged_data(converged)
+        job_id = job_id_for(data['person_id'], data['target_id'], data['stamp'])
+        job = {'schema': JOB_SCHEMA, 'job_id': job_id, 'person_id': data['person_id'],
+               'target_id': data['target_id'], 'stamp': data['stamp'],
+               'received_wall_s': time.time(), 'attempt': 0, 'converged': data}
+        with self._lock:
+            if self._closed:
+                raise IocWorkerError('the IOC worker core is closed')
+            if self._known(job_id, data['person_id']):
+                self._counts['duplicate'] += 1
+                return SUBMIT_DUPLICATE
+            persons = set(self._models) | {j['person_id'] for j in self._in_flight.values()}
+            if data['person_id'] not in persons and len(persons) >= self.config.max_persons:
+                self._counts['rejected'] += 1
+                return SUBMIT_TOO_MANY_PERSONS
+            try:
+                # Persisted before anything runs: a crash from here on loses nothing.
+                write_json_atomic(self._pending_dir / f'{job_id}.json', job)
+            except (OSError, ValueError) as exc:
+                raise IocWorkerError(f'cannot persist job {job_id}: {exc}') from exc
+            self._in_flight[job_id] = job
+            self._counts['submitted'] += 1
+        self._dispatch(job)
+        return SUBMIT_QUEUED
+
+    def poll(self) -> list[PersonModel]:
+        """Return the models updated since the last call, oldest first."""
+        with self._lock:
+            updates, self._updates = self._updates, []
+        return updates
+
+    def models(self) -> dict[str, PersonModel]:
+        """Return the current model of every person (the stored ones and later updates)."""
+        with self._lock:
+            return dict(self._models)
+
+    def stats(self) -> IocWorkerStats:
+        """Return a snapshot of queue, counts, last IOC figures and model versions."""
+        with self._lock:
+            return IocWorkerStats(
+                queue_length=len(self._in_flight),
+                n_submitted=self._counts['submitted'], n_resumed=self._counts['resumed'],
+                n_applied=self._counts['applied'], n_failed=self._counts['failed'],
+                n_duplicate=self._counts['duplicate'], n_rejected=self._counts['rejected'],
+                last_ioc_wall_time_s=self._last['ioc_wall_time_s'],
+                last_dtw_m=self._last['dtw_m'],
+                last_averaged_dtw_m=self._last['averaged_dtw_m'],
+                last_latency_s=self._last['latency_s'], last_error=self._last_error,
+                model_versions={p: m.version for p, m in sorted(self._models.items())},
+                problems=dict(self._problems))
+
+    def wait_idle(self, timeout_s: float) -> bool:
+        """Wait until no job is queued or running; return False on timeout."""
+        with self._changed:
+            return self._changed.wait_for(lambda: not self._in_flight, timeout=timeout_s)
+
+    def close(self) -> None:
+        """Stop accepting jobs; shut down the own pool; stop the applier thread.
+
+        Running IOCs finish and are applied; jobs still queued are cancelled and stay in
+        ``pending/`` for the next start. An injected executor is left running (its jobs
+        that finish later are applied on the next start from ``pending/``).
+        """
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        if self._owns_executor:
+            self._executor.shutdown(wait=True, cancel_futures=True)
+        self._results.put(None)
+        self._applier.join()
+
+    # ------------------------------------------------------------------ internals
+
+    def _new_executor(self) -> Executor:
+        """Build the own process pool (spawn: no forked copies of threads or ROS state)."""
+        return ProcessPoolExecutor(max_workers=self.config.workers,
+                                   mp_context=multiprocessing.get_context('spawn'))
+
+    def _known(self, job_id: str, person_id: str) -> bool:
+        """Return whether a job is in flight, applied or failed (call with the lock)."""
+        if job_id in self._in_flight or (self._failed_dir / f'{job_id}.json').exists():
+            return True
+        return self._applied(job_id, person_id)
+
+    def _applied(self, job_id: str, person_id: str) -> bool:
+        """Return whether the current model of the person holds the job."""
+        version = self._ledgers.get(person_id, {}).get(job_id)
+        model = self._models.get(person_id)
+        return version is not None and model is not None and version <= model.version
+
+    def _load_ledgers(self) -> None:
+        """Read ``ledger/``; drop entries of versions that never got stored (a crash)."""
+        for path in sorted(self._ledger_dir.glob('*.json')):
+            try:
+                data = _read_json(path)
+                if (not isinstance(data, dict) or data.get('schema') != LEDGER_SCHEMA
+                        or data.get('person_id') != path.stem
+                        or not isinstance(data.get('applied'), dict)):
+                    raise IocJobError(f'expected a {LEDGER_SCHEMA} object of {path.stem!r}')
+                applied = {str(k): int(v) for k, v in data['applied'].items()}
+            except (OSError, ValueError, TypeError) as exc:
+                self._problems[f'ledger/{path.name}'] = f'{type(exc).__name__}: {exc}'
+                continue
+            model = self._models.get(path.stem)
+            stored = -1 if model is None else model.version
+            self._ledgers[path.stem] = {k: v for k, v in applied.items() if v <= stored}
+
+    def _resume_pending(self) -> None:
+        """Resume pending jobs left by a stopped or killed worker; quarantine bad files."""
+        for stale in self._pending_dir.glob('.*.tmp'):
+            stale.unlink(missing_ok=True)
+        for path in sorted(self._pending_dir.glob('*.json')):
+            try:
+                job = _check_job(_read_json(path), path.stem)
+            except (OSError, ValueError) as exc:
+                self._quarantine(path, f'{type(exc).__name__}: {exc}')
+                continue
+            with self._lock:
+                done = self._known(job['job_id'], job['person_id'])
+                if not done:
+                    self._in_flight[job['job_id']] = job
+                    self._counts['resumed'] += 1
+            if done:
+                # The model (or failed/) holds it already: the crash came after that.
+                _remove(path)
+                continue
+            self._dispatch(job)
+
+    def _quarantine(self, path: Path, reason: str) -> None:
+        """Move an unreadable pending file to ``failed/`` with the reason; go on."""
+        self._problems[f'pending/{path.name}'] = reason
+        try:
+            content = path.read_bytes()[:MAX_QUARANTINED_CHARS].decode('utf-8', 'replace')
+        except OSError:
+            content = ''
+        record = {'schema': FAILED_SCHEMA, 'job_id': path.stem, 'error': reason,
+                  'failed_wall_s': time.time(), 'content': content, 'job': None}
+        try:
+            write_json_atomic(self._failed_dir / f'{path.stem}.json', record)
+            _remove(path)
+        except OSError as exc:
+            self._problems[f'pending/{path.name}'] = f'{reason}; not moved: {exc}'
+
+    def _dispatch(self, job: dict[str, Any]) -> None:
+        """Start the IOC of a job; its result goes to the applier thread."""
+        try:
+            params = self._arm_params_for(job['person_id'])
+            future = self._executor.submit(run_ioc_job, job['converged'], params,
+                                           self.config.side, self.config.ioc)
+        except (BrokenProcessPool, RuntimeError) as exc:
+            # Shut down or broken pool: the job stays pending for the next start.
+            self._leave_pending(job, f'{type(exc).__name__}: {exc}')
+            return
+        except (ValueError, TypeError) as exc:
+            failed: Future = Future()
+            failed.set_exception(exc)
+            future = failed
+        future.add_done_callback(lambda done, job=job: self._results.put((job, done)))
+
+    def _leave_pending(self, job: dict[str, Any], reason: str) -> None:
+        """Give up on a job for this run only: it stays in ``pending/``."""
+        with self._changed:
+            self._in_flight.pop(job['job_id'], None)
+            self._last_error = f'{job["job_id"]} left pending: {reason}'
+            self._changed.notify_all()
+
+    def _apply_loop(self) -> None:
+        """Apply finished jobs one at a time (one writer per person model)."""
+        while True:
+            item = self._results.get()
+            if item is None:
+                return
+            job, future = item
+            try:
+                self._finish(job, future)
+            except Exception as exc:  # noqa: BLE001 - one bad job must not stop the worker
+                self._fail(job, exc)
+
+    def _finish(self, job: dict[str, Any], future: Future) -> None:
+        """Handle one finished IOC: cancelled, crashed, failed or done."""
+        if future.cancelled():
+            self._leave_pending(job, 'cancelled at shutdown')
+            return
+        error = future.exception()
+        if isinstance(error, BrokenProcessPool):
+            self._retry_broken(job, error)
+            return
+        if error is not None:
+            self._fail(job, error)
+            return
+        self._apply(job, future.result())
+
+    def _retry_broken(self, job: dict[str, Any], error: BaseException) -> None:
+        """Rerun a job whose worker process died, on a fresh pool, a few times."""
+        job = dict(job, attempt=job.get('attempt', 0) + 1)
+        if job['attempt'] >= self.config.max_attempts:
+            self._fail(job, error)
+            return
+        with self._lock:
+            closed = self._closed
+            if self._owns_executor and not closed:
+                self._executor.shutdown(wait=False, cancel_futures=False)
+                self._executor = self._new_executor()
+        if closed or not self._owns_executor:
+            self._leave_pending(job, f'{type(error).__name__}: {error}')
+            return
+        write_json_atomic(self._pending_dir / f'{job["job_id"]}.json', job)
+        self._dispatch(job)
+
+    def _apply(self, job: dict[str, Any], result: dict[str, Any]) -> None:
+        """Add one IOC result to the person's GPR; persist ledger, model; drop pending."""
+        person_id, job_id = job['person_id'], job['job_id']
+        converged = job['converged']
+        with self._lock:
+            model = self._models.get(person_id)
+            applied = self._applied(job_id, person_id)
+        if applied:
+            _remove(self._pending_dir / f'{job_id}.json')
+            self._done(job_id)
+            return
+        if model is None:
+            # Paper Sec. 4.3.3: an unknown person starts from the population (version 0);
+            # the update below makes it version 1.
+            upper_arm_m, forearm_m = self._arm_params_for(person_id).lengths_m
+            model = PersonModel.new(person_id, self._population, upper_arm_m, forearm_m,
+                                    stamp=job['stamp'])
+        updated = model.update(converged['q_start'], converged['q_end'], result['alpha'],
+                               stamp=job['stamp'])
+        ledger = dict(self._ledgers.get(person_id, {}))
+        ledger[job_id] = updated.version
+        # Order matters (module docstring): ledger intent, model, then the pending file.
+        write_json_atomic(self._ledger_dir / f'{person_id}.json',
+                          {'schema': LEDGER_SCHEMA, 'person_id': person_id,
+                           'applied': ledger})
+        if not save_person_model(self.model_dir, updated):
+            raise IocWorkerError(
+                f'{self.model_dir / (person_id + ".json")} holds a version >= '
+                f'{updated.version}: another process writes this store')
+        _remove(self._pending_dir / f'{job_id}.json')
+        with self._changed:
+            self._models[person_id] = updated
+            self._ledgers[person_id] = ledger
+            self._updates.append(updated)
+            self._counts['applied'] += 1
+            self._last.update(ioc_wall_time_s=result['ioc_wall_time_s'],
+                              dtw_m=result['dtw_m'], averaged_dtw_m=result['averaged_dtw_m'],
+                              latency_s=time.time() - job['received_wall_s'])
+            self._in_flight.pop(job_id, None)
+            self._changed.notify_all()
+
+    def _done(self, job_id: str) -> None:
+        """Forget a job that needed nothing more."""
+        with self._changed:
+            self._in_flight.pop(job_id, None)
+            self._changed.notify_all()
+
+    def _fail(self, job: dict[str, Any], error: BaseException) -> None:
+        """Keep a failed job under ``failed/`` with its error; drop it from ``pending/``."""
+        text = f'{type(error).__name__}: {error}'
+        record = {'schema': FAILED_SCHEMA, 'job_id': job['job_id'], 'error': text,
+                  'traceback': ''.join(traceback.format_exception(error))[-8000:],
+                  'failed_wall_s': time.time(), 'content': '', 'job': job}
+        try:
+            write_json_atomic(self._failed_dir / f'{job["job_id"]}.json', record)
+            _remove(self._pending_dir / f'{job["job_id"]}.json')
+        except (OSError, ValueError) as exc:
+            text = f'{text} (kept pending: {exc})'
+        with self._changed:
+            self._counts['failed'] += 1
+            self._last_error = f'{job["job_id"]}: {text}'
+            self._in_flight.pop(job['job_id'], None)
+            self._changed.notify_all()

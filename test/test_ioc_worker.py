@@ -1,0 +1,198 @@
+"""IOC worker: the pure core (jobs, persistence, resume) and the lifecycle node."""
+
+from concurrent.futures import Future, ProcessPoolExecutor
+import json
+import multiprocessing
+import time
+
+import numpy as np
+import pytest
+
+from ioc_worker.arm_model import arm_params_from_anthropometry, observe_joint_angles
+from ioc_worker.errors import IocJobError
+from ioc_worker.ioc import IocConfig, reach_window
+from ioc_worker.ocp import OcpConfig
+from ioc_worker.person_model import load_person_models
+from ioc_worker.ue_adl import load_person, load_subjects
+from ioc_worker.worker import (
+    IocWorkerConfig, IocWorkerCore, job_id_for, SUBMIT_DUPLICATE, SUBMIT_QUEUED,
+    SUBMIT_TOO_MANY_PERSONS,
+)
+
+# Coarse IOC for tests: 20 intervals, one trust-region run (about 2 s a job).
+TEST_IOC = IocConfig(parallel=False, radii=(0.3,),
+                     ocp=OcpConfig(n_intervals=20, codegen=True))
+TIMEOUT_S = 60.0
+
+
+@pytest.fixture(scope='module')
+def adl003():
+    info = load_subjects()['ADL003']
+    trials = [t for t in load_person('ADL003') if t.side == 'R'][:2]
+    params = arm_params_from_anthropometry(
+        height_m=info.height_m, mass_kg=info.mass_kg, upper_arm_m=info.upper_arm_m['R'],
+        forearm_m=info.forearm_m['R'])
+    return params, trials
+
+
+def converged_from_trial(trial, person_id='ADL003', target_id=0, stamp=100.0,
+                         n_samples=50):
+    """Build a converged/1 movement: one real reach resampled to ``n_samples`` points."""
+    valid = trial.valid_mask
+    t = trial.t_s[valid]
+    joints = [trial.shoulder_m[valid], trial.elbow_m[valid], trial.wrist_m[valid]]
+    first, last = reach_window(t, joints[2])
+    grid = np.linspace(t[first], t[last], n_samples)
+    points = [np.stack([np.interp(grid, t, j[:, i]) for i in range(3)], axis=1)
+              for j in joints]
+    q = observe_joint_angles(*points, side=trial.side).q_rad
+    return {
+        'schema': 'converged/1', 'person_id': person_id, 'target_id': target_id,
+        'q_start': q[0].tolist(), 'q_end': q[-1].tolist(),
+        'duration_s': float(grid[-1] - grid[0]),
+        'samples': {'t': (grid - grid[0]).tolist(), 'shoulder': points[0].tolist(),
+                    'elbow': points[1].tolist(), 'wrist': points[2].tolist()},
+        'n_observations': 30, 'kl_last': 0.001, 'stamp': stamp,
+    }
+
+
+@pytest.fixture(scope='module')
+def pool():
+    """One spawn pool for the core tests: its process keeps the built solver."""
+    executor = ProcessPoolExecutor(max_workers=1,
+                                   mp_context=multiprocessing.get_context('spawn'))
+    yield executor
+    executor.shutdown(wait=True, cancel_futures=True)
+
+
+class NeverRuns:
+    """An executor whose jobs never finish: the worker is 'killed' mid-IOC."""
+
+    def submit(self, fn, *args, **kwargs):
+        return Future()
+
+    def shutdown(self, wait=True, cancel_futures=False):
+        pass
+
+
+def make_core(path, params, executor, **kwargs):
+    config = IocWorkerConfig(ioc=TEST_IOC, **kwargs)
+    return IocWorkerCore(path, config, arm_params_for=lambda person: params,
+                         executor=executor)
+
+
+def test_jobs_update_the_person_model_and_persist(tmp_path, adl003, pool):
+    params, trials = adl003
+    core = make_core(tmp_path, params, pool)
+    try:
+        first = converged_from_trial(trials[0], stamp=100.0)
+        assert core.submit(first) == SUBMIT_QUEUED
+        job_id = job_id_for('ADL003', 0, 100.0)
+        # The job is on disk before its IOC has finished.
+        pending = json.loads((tmp_path / 'pending' / f'{job_id}.json').read_text())
+        assert pending['schema'] == 'ioc_job/1' and pending['converged']['stamp'] == 100.0
+        assert core.wait_idle(TIMEOUT_S)
+        updates = core.poll()
+        assert [(m.person_id, m.version) for m in updates] == [('ADL003', 1)]
+        assert not (tmp_path / 'pending' / f'{job_id}.json').exists()
+        stored, problems = load_person_models(tmp_path)
+        assert problems == {} and stored['ADL003'].version == 1
+        assert stored['ADL003'].upper_arm_m == pytest.approx(params.lengths_m[0])
+        stats = core.stats()
+        assert stats.n_applied == 1 and stats.queue_length == 0
+        assert 0.0 < stats.last_ioc_wall_time_s < TIMEOUT_S
+        assert 0.0 < stats.last_averaged_dtw_m < 0.05
+        assert stats.model_versions == {'ADL003': 1}
+
+        # The same movement again (a replayed TRANSIENT_LOCAL history) is not applied.
+        assert core.submit(first) == SUBMIT_DUPLICATE
+        assert core.submit(converged_from_trial(trials[1], stamp=101.0)) == SUBMIT_QUEUED
+        assert core.wait_idle(TIMEOUT_S)
+        assert [m.version for m in core.poll()] == [2]
+        model = core.models()['ADL003']
+        assert model.inputs_rad.shape == (2, 6)
+        np.testing.assert_allclose(model.inputs_rad[0, :3], first['q_start'])
+        assert core.stats().n_duplicate == 1
+    finally:
+        core.close()
+    # A new core (a restarted node) knows both models and still refuses the duplicate.
+    again = make_core(tmp_path, params, pool)
+    try:
+        assert again.models()['ADL003'].version == 2
+        assert again.submit(converged_from_trial(trials[0], stamp=100.0)) == SUBMIT_DUPLICATE
+        assert again.stats().queue_length == 0 and again.poll() == []
+    finally:
+        again.close()
+
+
+def test_pending_job_of_a_killed_worker_is_resumed(tmp_path, adl003, pool):
+    params, trials = adl003
+    killed = make_core(tmp_path, params, NeverRuns())
+    assert killed.submit(converged_from_trial(trials[0], person_id='p2')) == SUBMIT_QUEUED
+    assert killed.stats().queue_length == 1
+    assert len(list((tmp_path / 'pending').glob('*.json'))) == 1
+    # No close(): the process died mid-IOC. A bad file is left next to the good job.
+    (tmp_path / 'pending' / 'garbage.json').write_text('{"schema": "ioc_job/1", ')
+    core = make_core(tmp_path, params, pool)
+    try:
+        stats = core.stats()
+        assert stats.n_resumed == 1
+        assert 'pending/garbage.json' in stats.problems
+        failed = json.loads((tmp_path / 'failed' / 'garbage.json').read_text())
+        assert failed['schema'] == 'ioc_failed/1' and 'JSON' in failed['error']
+        assert core.wait_idle(TIMEOUT_S)
+        assert [(m.person_id, m.version) for m in core.poll()] == [('p2', 1)]
+        assert list((tmp_path / 'pending').glob('*.json')) == []
+    finally:
+        core.close()
+
+
+def test_crash_after_the_model_was_stored_does_not_apply_twice(tmp_path, adl003, pool):
+    params, trials = adl003
+    core = make_core(tmp_path, params, pool)
+    movement = converged_from_trial(trials[0], person_id='p3')
+    try:
+        core.submit(movement)
+        assert core.wait_idle(TIMEOUT_S)
+    finally:
+        core.close()
+    # Simulate a crash between "model stored" and "pending file deleted".
+    job_id = job_id_for('p3', 0, 100.0)
+    job = {'schema': 'ioc_job/1', 'job_id': job_id, 'person_id': 'p3', 'target_id': 0,
+           'stamp': 100.0, 'received_wall_s': time.time(), 'attempt': 0,
+           'converged': movement}
+    (tmp_path / 'pending' / f'{job_id}.json').write_text(json.dumps(job))
+    again = make_core(tmp_path, params, NeverRuns())
+    try:
+        assert again.stats().n_resumed == 0 and again.stats().queue_length == 0
+        assert again.models()['p3'].version == 1
+        assert list((tmp_path / 'pending').glob('*.json')) == []
+    finally:
+        again.close()
+
+
+def test_failing_job_is_kept_and_the_worker_goes_on(tmp_path, adl003, pool):
+    params, trials = adl003
+    core = make_core(tmp_path, params, pool, max_persons=1)
+    try:
+        # Six samples: too short for the IOC's boundary fit (IocError in the worker).
+        short = converged_from_trial(trials[0], person_id='p4', n_samples=6)
+        assert core.submit(short) == SUBMIT_QUEUED
+        assert core.wait_idle(TIMEOUT_S)
+        stats = core.stats()
+        assert stats.n_failed == 1 and 'IocError' in stats.last_error
+        record = json.loads((tmp_path / 'failed' / f'{job_id_for("p4", 0, 100.0)}.json')
+                            .read_text())
+        assert record['job']['person_id'] == 'p4' and 'IocError' in record['error']
+        assert core.submit(short) == SUBMIT_DUPLICATE
+        assert core.submit(converged_from_trial(trials[0], person_id='p5')) == SUBMIT_QUEUED
+        third = converged_from_trial(trials[0], person_id='p6')
+        assert core.wait_idle(TIMEOUT_S)
+        assert core.submit(third) == SUBMIT_TOO_MANY_PERSONS
+        assert core.stats().model_versions == {'p5': 1}
+        with pytest.raises(IocJobError, match='person_id'):
+            core.submit({**third, 'person_id': '../etc'})
+        with pytest.raises(IocJobError, match='finite'):
+            core.submit({**third, 'q_end': [0.0, float('nan'), 1.0]})
+    finally:
+        core.close()
