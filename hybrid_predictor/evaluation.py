@@ -690,6 +690,27 @@ def evaluate(sequences: Mapping[tuple[str, str, str], Sequence[ReachTrial]],
 # ----------------------------------------------------------------------------- summary
 
 
+def subset(result: EvaluationResult, subjects: Iterable[str]) -> EvaluationResult:
+    """Return the part of ``result`` that belongs to ``subjects`` (same config and seed)."""
+    keep = set(subjects)
+    return EvaluationResult(
+        records=[r for r in result.records if r['subject'] in keep],
+        kl=[r for r in result.kl if r['subject'] in keep],
+        targets=[r for r in result.targets if r['subject'] in keep],
+        config=result.config, seed=result.seed)
+
+
+def calibration_curve(records: Sequence[Mapping[str, Any]], method: str = OURS,
+                      ks: Iterable[int] = (2, 3, 4, 5), fraction: float = 0.3
+                      ) -> dict[str, list[float | None]]:
+    """Mean empirical coverage per nominal level (:data:`CALIBRATION_LEVELS`) per point."""
+    ks = set(ks)
+    rows = [r for r in records if r['method'] == method and r['k'] in ks
+            and math.isclose(r['fraction'], fraction) and r.get('calibration')]
+    return {point: [_mean(r['calibration'][str(q)][p] for r in rows)
+                    for q in CALIBRATION_LEVELS] for p, point in enumerate(SCORED_POINTS)}
+
+
 def _mean(values: Iterable[float]) -> float | None:
     values = [v for v in values if v is not None]
     return float(np.mean(values)) if values else None
@@ -726,6 +747,9 @@ def summarise(result: EvaluationResult) -> dict[str, Any]:
                   for m in methods},
         'per_fraction': {m: {str(f): pooled(result.records, m, f, later)
                              for f in cfg.get('fractions', [main])} for m in methods},
+        'calibration': {'levels': list(CALIBRATION_LEVELS),
+                        **calibration_curve(result.records, OURS, later, main)},
+        'subjects': sorted({r['subject'] for r in result.records}),
     }
     if result.targets:
         summary['target_accuracy'] = {}

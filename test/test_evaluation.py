@@ -150,3 +150,28 @@ def test_ours_beats_constant_velocity_on_the_subset(subset_result):
     for point in evaluation.SCORED_POINTS:
         assert table['ours'][point]['dtw_cm'] < table['constant_velocity'][point]['dtw_cm']
         assert table['ours'][point]['rmse_cm'] < table['constant_velocity'][point]['rmse_cm']
+
+
+def test_reach_evaluate_writes_its_files_and_prints_the_table(tmp_path, capsys):
+    from reach_tools.evaluate import main
+
+    out = tmp_path / 'eval'
+    status = main(['--subjects', ','.join(SUBSET), '--fractions', '0.3', '--out', str(out),
+                   '--held-out', 'ADL003', '--methods', 'ours,minjerk_mean_end'])
+    assert status == 0
+    for name in ('results.json', 'summary.md', 'per_k.png', 'kl.png', 'per_fraction.png',
+                 'calibration.png'):
+        assert (out / name).stat().st_size > 0, name
+    document = json.loads((out / 'results.json').read_text())
+    assert document['schema'] == evaluation.SCHEMA and document['seed'] == 'composite_model_seed'
+    assert document['summary_held_out']['pooled_k2plus']['ours']['n'] == 16
+    assert not list(out.glob('.*'))  # no temporary file left behind
+    printed = capsys.readouterr().out
+    assert '| ours | 16 |' in printed and 'minjerk_mean_end' in printed
+
+
+def test_reach_evaluate_rejects_a_bad_fraction(tmp_path, capsys):
+    from reach_tools.evaluate import main
+
+    assert main(['--subjects', 'ADL003', '--fractions', '1.5', '--out', str(tmp_path)]) == 2
+    assert 'expected values in (0, 1)' in capsys.readouterr().err

@@ -1,0 +1,300 @@
+"""Console script ``reach_evaluate``: the paper's prediction experiment on the UE-ADL data.
+
+Runs :func:`hybrid_predictor.evaluation.evaluate` (ours and the baselines on the same
+trials, per subject, arm and task in recorded order; see that module for the protocol),
+then writes to the output folder:
+
+- ``results.json``: every per-trial record, the KL per update, the alternating-target
+  cases, the configuration and the summary (schema ``reach_evaluation/1``);
+- ``summary.md``: the pooled tables (all subjects and, with ``--held-out``, the held-out
+  ones), per k, per fraction, the target accuracy, KL per update;
+- ``per_k.png`` (Fig. 10A-D), ``kl.png`` (Fig. 10E), ``per_fraction.png``,
+  ``calibration.png``.
+
+Every file is written atomically (temporary file, fsync, rename). Progress goes to
+stderr; the pooled table is printed at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import os
+from pathlib import Path
+import sys
+import tempfile
+import time
+from typing import Any
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from hybrid_predictor import evaluation as ev
+from hybrid_predictor.errors import EvaluationError
+from ioc_worker.errors import DatasetError
+from ioc_worker.ue_adl import default_dataset_root
+
+DEFAULT_HELD_OUT = ('ADL005', 'ADL006', 'ADL007', 'ADL008')
+
+
+def atomic_write(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically: temporary file, fsync, rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f'.{path.name}.', dir=path.parent)
+    umask = os.umask(0)
+    os.umask(umask)
+    try:
+        os.fchmod(fd, 0o666 & ~umask)
+        with os.fdopen(fd, 'wb') as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _save_figure(figure: Any, path: Path) -> None:
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format='png', dpi=110)
+    atomic_write(path, buffer.getvalue())
+
+
+def plot_per_k(result: ev.EvaluationResult, fraction: float, path: Path) -> None:
+    """Plot the error per update index k (Fig. 10A-D): mean per method, ours per sequence."""
+    import matplotlib.pyplot as plt
+
+    figure, axes = plt.subplots(2, 2, figsize=(11, 8), sharex=True)
+    ks = sorted({r['k'] for r in result.records})
+    methods = [m for m in ev.METHODS if any(r['method'] == m for r in result.records)]
+    sequences = sorted({(r['subject'], r['side'], r['task']) for r in result.records})
+    for row, measure in enumerate(('dtw_cm', 'rmse_cm')):
+        for col, point in enumerate(ev.SCORED_POINTS):
+            ax = axes[row, col]
+            for key in sequences:
+                values = [next((r[measure][col] for r in result.records
+                                if (r['subject'], r['side'], r['task']) == key
+                                and r['k'] == k and r['method'] == ev.OURS
+                                and np.isclose(r['fraction'], fraction)), np.nan) for k in ks]
+                ax.plot(ks, values, color='0.8', linewidth=0.7)
+            for method in methods:
+                values = [ev.pooled(result.records, method, fraction, [k])[point][measure]
+                          for k in ks]
+                ax.plot(ks, [np.nan if v is None else v for v in values], marker='o',
+                        label=method, linewidth=2.0 if method == ev.OURS else 1.2)
+            ax.set_title(f'{point}, {measure.replace("_cm", "")} '
+                         f'({int(round(100 * fraction))} % observed)')
+            ax.set_ylabel('cm')
+            ax.set_xlabel('update index k')
+            ax.set_xticks(ks)
+    axes[0, 0].legend(fontsize=7)
+    figure.suptitle('Error per update (grey: ours per sequence)')
+    figure.tight_layout()
+    _save_figure(figure, path)
+    plt.close(figure)
+
+
+def plot_kl(result: ev.EvaluationResult, path: Path) -> None:
+    """Plot KL(new || previous) per update and sequence (Fig. 10E)."""
+    import matplotlib.pyplot as plt
+
+    figure, ax = plt.subplots(figsize=(7, 4.5))
+    sequences = sorted({(r['subject'], r['side'], r['task']) for r in result.kl})
+    for key in sequences:
+        rows = [r for r in result.kl if (r['subject'], r['side'], r['task']) == key]
+        ax.plot([r['update'] for r in rows], [r['kl_nats'] for r in rows], color='0.75',
+                linewidth=0.8)
+    summary = ev.summarise(result).get('kl_per_update', {})
+    ax.plot([int(u) for u in summary], list(summary.values()), color='C0', marker='o',
+            linewidth=2.0, label='mean')
+    ax.set_yscale('log')
+    ax.set_xlabel('update i (trial i added)')
+    ax.set_ylabel('KL(new || previous), nats')
+    ax.set_title('ProMP convergence per sequence')
+    ax.legend()
+    figure.tight_layout()
+    _save_figure(figure, path)
+    plt.close(figure)
+
+
+def plot_per_fraction(summary: dict[str, Any], path: Path) -> None:
+    """Plot the pooled error (k >= 2) against the fraction observed, per method."""
+    import matplotlib.pyplot as plt
+
+    figure, axes = plt.subplots(2, 2, figsize=(11, 8), sharex=True)
+    for method, curve in summary['per_fraction'].items():
+        fractions = [float(f) for f in curve]
+        for row, measure in enumerate(('dtw_cm', 'rmse_cm')):
+            for col, point in enumerate(ev.SCORED_POINTS):
+                values = [curve[f][point][measure] for f in curve]
+                axes[row, col].plot(fractions, [np.nan if v is None else v for v in values],
+                                    marker='o', label=method,
+                                    linewidth=2.0 if method == ev.OURS else 1.2)
+                axes[row, col].set_title(f'{point}, {measure.replace("_cm", "")} (k >= 2)')
+                axes[row, col].set_xlabel('fraction of the reach observed')
+                axes[row, col].set_ylabel('cm')
+                axes[row, col].set_yscale('log')
+    axes[0, 0].legend(fontsize=7)
+    figure.tight_layout()
+    _save_figure(figure, path)
+    plt.close(figure)
+
+
+def plot_calibration(summary: dict[str, Any], path: Path) -> None:
+    """Plot the empirical coverage of ours' ellipsoids against the nominal level."""
+    import matplotlib.pyplot as plt
+
+    figure, ax = plt.subplots(figsize=(5, 5))
+    levels = summary['calibration']['levels']
+    ax.plot([0, 1], [0, 1], color='0.6', linestyle='--', label='ideal')
+    for point in ev.SCORED_POINTS:
+        values = summary['calibration'][point]
+        ax.plot(levels, [np.nan if v is None else v for v in values], marker='o', label=point)
+    ax.set_xlabel('nominal level (chi-square, 3 dof)')
+    ax.set_ylabel('observed remainder points inside')
+    ax.set_title(f'Calibration of ours (k >= 2, {int(round(100 * summary["main_fraction"]))} %)')
+    ax.legend()
+    figure.tight_layout()
+    _save_figure(figure, path)
+    plt.close(figure)
+
+
+def markdown_report(result: ev.EvaluationResult, held_out: list[str]) -> str:
+    """Return the markdown summary: pooled tables, per k, per fraction, KL."""
+    summary = ev.summarise(result)
+    lines = ['# Prediction experiment (paper Sec. 5.2.2.1)', '',
+             f'Seed of ours: `{result.seed}`; subjects: {", ".join(summary["subjects"])}.', '',
+             '## All subjects', '', ev.format_table(summary), '']
+    if held_out:
+        part = ev.summarise(ev.subset(result, held_out))
+        lines += [f'## Held-out subjects ({", ".join(held_out)})', '', ev.format_table(part), '']
+    lines += ['## Per update index k (wrist / elbow averaged DTW, cm)', '',
+              '| method | ' + ' | '.join(f'k = {k}' for k in next(iter(
+                  summary['per_k'].values()))) + ' |',
+              '|---|' + '---|' * len(next(iter(summary['per_k'].values())))]
+    for method, per_k in summary['per_k'].items():
+        cells = []
+        for row in per_k.values():
+            w, e = row['wrist']['dtw_cm'], row['elbow']['dtw_cm']
+            cells.append('-' if w is None else f'{w:.2f} / {e:.2f}')
+        lines.append(f'| {method} | ' + ' | '.join(cells) + ' |')
+    lines += ['', '## Per fraction observed (k >= 2, wrist averaged DTW, cm)', '']
+    fractions = list(next(iter(summary['per_fraction'].values())))
+    lines += ['| method | ' + ' | '.join(f'{float(f):.1f}' for f in fractions) + ' |',
+              '|---|' + '---|' * len(fractions)]
+    for method, curve in summary['per_fraction'].items():
+        cells = ['-' if curve[f]['wrist']['dtw_cm'] is None
+                 else f'{curve[f]["wrist"]["dtw_cm"]:.2f}' for f in fractions]
+        lines.append(f'| {method} | ' + ' | '.join(cells) + ' |')
+    cal = summary['calibration']
+    lines += ['', '## Calibration of ours (k >= 2)', '',
+              '| nominal | ' + ' | '.join(f'{q:.2f}' for q in cal['levels']) + ' |',
+              '|---|' + '---|' * len(cal['levels'])]
+    for point in ev.SCORED_POINTS:
+        lines.append(f'| {point} | ' + ' | '.join(
+            '-' if v is None else f'{v:.3f}' for v in cal[point]) + ' |')
+    if summary.get('kl_per_update'):
+        lines += ['', '## Mean KL(new || previous) per update (nats)', '',
+                  ', '.join(f'{u}: {v:.1f}' for u, v in summary['kl_per_update'].items())]
+    return '\n'.join(lines) + '\n'
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the command-line parser."""
+    parser = argparse.ArgumentParser(
+        prog='reach_evaluate',
+        description='Offline reproduction of the prediction experiment of the paper (Sec. '
+                    '5.2.2.1, Fig. 10) on the UE-ADL dataset: per subject, arm and task, '
+                    'predict each trial from a fraction of its reach window with the '
+                    'hybrid predictor (ProMP seeded by the composite model, updated with '
+                    'every trial, phase estimated online) and the baselines, score elbow '
+                    'and wrist (averaged DTW, time-aligned RMSE, 95 % coverage), infer '
+                    'the target in the alternating variant, and write JSON, markdown and '
+                    'PNG plots to the output folder.')
+    parser.add_argument('--dataset', type=Path, default=None,
+                        help='UE-ADL dataset folder (default: HRP_UE_ADL_ROOT or the shared '
+                             'dataset next to the repository)')
+    parser.add_argument('--subjects', default=None,
+                        help='comma-separated subject ids (default: all in subjects.csv)')
+    parser.add_argument('--held-out', default=','.join(DEFAULT_HELD_OUT),
+                        help='comma-separated subjects for a second pooled table (the ones '
+                             'the defaults were not tuned on; default %(default)s; empty '
+                             'string: none)')
+    parser.add_argument('--seed', choices=('composite', 'straight_line'), default='composite',
+                        help='k = 1 prior of ours: the composite model (OCP, about 0.5 s '
+                             'per sequence) or a minimum-jerk straight-line stand-in '
+                             '(default %(default)s)')
+    parser.add_argument('--fractions', default=','.join(str(f) for f in ev.DEFAULT_FRACTIONS),
+                        help='comma-separated fractions of the reach window observed '
+                             '(default %(default)s)')
+    parser.add_argument('--main-fraction', type=float, default=0.3,
+                        help='fraction of the pooled tables (default %(default)s)')
+    parser.add_argument('--methods', default=','.join(ev.METHODS),
+                        help='comma-separated methods (default %(default)s)')
+    parser.add_argument('--no-targets', action='store_true',
+                        help='skip the alternating-target variant')
+    parser.add_argument('--no-plots', action='store_true', help='write no PNG files')
+    parser.add_argument('--out', type=Path, default=Path('reach_evaluation'),
+                        help='output folder (default %(default)s)')
+    return parser
+
+
+def _split(text: str | None) -> list[str]:
+    return [item.strip() for item in (text or '').split(',') if item.strip()]
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the command; return the exit status."""
+    args = build_parser().parse_args(argv)
+    started = time.perf_counter()
+    try:
+        fractions = tuple(float(f) for f in _split(args.fractions))
+        config = ev.EvaluationConfig(fractions=fractions, main_fraction=args.main_fraction,
+                                     methods=tuple(_split(args.methods)))
+        root = default_dataset_root() if args.dataset is None else args.dataset
+        subjects = _split(args.subjects) or None
+        print(f'loading {root} ...', file=sys.stderr)
+        sequences = ev.load_sequences(root, subjects)
+        seed_fn = (ev.CompositeSeed(root) if args.seed == 'composite'
+                   else ev.straight_line_seed)
+
+        def progress(line: str) -> None:
+            print(f'{time.perf_counter() - started:7.1f} s  {line}', file=sys.stderr,
+                  flush=True)
+
+        with threadpool_limits(1):
+            result = ev.evaluate(sequences, seed_fn, config, targets=not args.no_targets,
+                                 progress=progress)
+    except (EvaluationError, DatasetError, ValueError) as error:
+        print(f'reach_evaluate: error: {error}', file=sys.stderr)
+        return 2
+    present = {key[0] for key in sequences}
+    held_out = [s for s in _split(args.held_out) if s in present]
+    out = args.out
+    document = result.to_dict()
+    document['held_out'] = held_out
+    if held_out:
+        document['summary_held_out'] = ev.summarise(ev.subset(result, held_out))
+    atomic_write(out / 'results.json', json.dumps(document, indent=1).encode())
+    atomic_write(out / 'summary.md', markdown_report(result, held_out).encode())
+    if not args.no_plots:
+        import matplotlib
+        matplotlib.use('Agg')
+        summary = document['summary']
+        plot_per_k(result, config.main_fraction, out / 'per_k.png')
+        plot_kl(result, out / 'kl.png')
+        plot_per_fraction(summary, out / 'per_fraction.png')
+        plot_calibration(summary, out / 'calibration.png')
+    progress(f'wrote {out}')
+    print(ev.format_table(document['summary']))
+    if held_out:
+        print(f'\nHeld-out subjects ({", ".join(held_out)}):')
+        print(ev.format_table(document['summary_held_out']))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
