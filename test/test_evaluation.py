@@ -157,13 +157,14 @@ def test_reach_evaluate_writes_its_files_and_prints_the_table(tmp_path, capsys):
 
     out = tmp_path / 'eval'
     status = main(['--subjects', ','.join(SUBSET), '--fractions', '0.3', '--out', str(out),
-                   '--held-out', 'ADL003', '--methods', 'ours,minjerk_mean_end'])
+                   '--held-out', 'ADL003', '--methods', 'ours,minjerk_mean_end',
+                   '--seed', 'straight_line'])  # the composite seed: in the full run
     assert status == 0
     for name in ('results.json', 'summary.md', 'per_k.png', 'kl.png', 'per_fraction.png',
                  'calibration.png'):
         assert (out / name).stat().st_size > 0, name
     document = json.loads((out / 'results.json').read_text())
-    assert document['schema'] == evaluation.SCHEMA and document['seed'] == 'composite_model_seed'
+    assert document['schema'] == evaluation.SCHEMA and document['seed'] == 'straight_line_seed'
     assert document['summary_held_out']['pooled_k2plus']['ours']['n'] == 16
     assert not list(out.glob('.*'))  # no temporary file left behind
     printed = capsys.readouterr().out
