@@ -36,7 +36,6 @@ import os
 from pathlib import Path
 import queue
 import re
-import tempfile
 import threading
 import time
 import traceback
@@ -49,6 +48,7 @@ from ioc_worker.errors import (
     GprFitError, IocJobError, IocWorkerError, PersonModelError,
 )
 from ioc_worker.ioc import InverseOptimalControl, IocConfig, observed_reach
+from ioc_worker.persistence import atomic_write_json, fsync_path
 from ioc_worker.person_model import (
     load_person_models, N_COSTS, N_INPUTS, PersonModel, save_person_model, WeightGpr,
 )
@@ -262,33 +262,6 @@ def _check_job(data: Any, file_stem: str) -> dict[str, Any]:
 # --------------------------------------------------------------------------- files
 
 
-def write_json_atomic(path: Path, data: Any) -> None:
-    """Write JSON atomically: temp file in the folder, flush, fsync, rename, fsync folder."""
-    text = json.dumps(data, allow_nan=False, separators=(',', ':'))
-    fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f'.{path.name}.', suffix='.tmp')
-    try:
-        with os.fdopen(fd, 'w', encoding='utf-8') as handle:
-            handle.write(text)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp_name, path)
-    except BaseException:
-        # Leave no half-written temp file behind, whatever went wrong.
-        if os.path.exists(tmp_name):
-            os.unlink(tmp_name)
-        raise
-    _fsync_folder(path.parent)
-
-
-def _fsync_folder(folder: Path) -> None:
-    """Make a rename or unlink in ``folder`` durable."""
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def _read_json(path: Path) -> Any:
     """Read a JSON file of at most :data:`MAX_FILE_BYTES` (raises OSError or ValueError)."""
     size = path.stat().st_size
@@ -303,7 +276,7 @@ def _remove(path: Path) -> None:
         path.unlink()
     except FileNotFoundError:
         return
-    _fsync_folder(path.parent)
+    fsync_path(path.parent)
 
 
 def population_from_file(path: str | os.PathLike) -> WeightGpr:
@@ -505,7 +478,7 @@ class IocWorkerCore:
                 return SUBMIT_TOO_MANY_PERSONS
             try:
                 # Persisted before anything runs: a crash from here on loses nothing.
-                write_json_atomic(self._pending_dir / f'{job_id}.json', job)
+                atomic_write_json(self._pending_dir / f'{job_id}.json', job, indent=None)
             except (OSError, ValueError) as exc:
                 raise IocWorkerError(f'cannot persist job {job_id}: {exc}') from exc
             self._in_flight[job_id] = job
@@ -627,7 +600,7 @@ class IocWorkerCore:
         record = {'schema': FAILED_SCHEMA, 'job_id': path.stem, 'error': reason,
                   'failed_wall_s': time.time(), 'content': content, 'job': None}
         try:
-            write_json_atomic(self._failed_dir / f'{path.stem}.json', record)
+            atomic_write_json(self._failed_dir / f'{path.stem}.json', record)
             _remove(path)
         except OSError as exc:
             self._problems[f'pending/{path.name}'] = f'{reason}; not moved: {exc}'
@@ -695,7 +668,8 @@ class IocWorkerCore:
         if closed or not self._owns_executor:
             self._leave_pending(job, f'{type(error).__name__}: {error}')
             return
-        write_json_atomic(self._pending_dir / f'{job["job_id"]}.json', job)
+        atomic_write_json(self._pending_dir / f'{job["job_id"]}.json', job,
+                          indent=None)
         self._dispatch(job)
 
     def _apply(self, job: dict[str, Any], result: dict[str, Any]) -> None:
@@ -720,7 +694,7 @@ class IocWorkerCore:
         ledger = dict(self._ledgers.get(person_id, {}))
         ledger[job_id] = updated.version
         # Order matters (module docstring): ledger intent, model, then the pending file.
-        write_json_atomic(self._ledger_dir / f'{person_id}.json',
+        atomic_write_json(self._ledger_dir / f'{person_id}.json',
                           {'schema': LEDGER_SCHEMA, 'person_id': person_id,
                            'applied': ledger})
         if not save_person_model(self.model_dir, updated):
@@ -752,7 +726,7 @@ class IocWorkerCore:
                   'traceback': ''.join(traceback.format_exception(error))[-8000:],
                   'failed_wall_s': time.time(), 'content': '', 'job': job}
         try:
-            write_json_atomic(self._failed_dir / f'{job["job_id"]}.json', record)
+            atomic_write_json(self._failed_dir / f'{job["job_id"]}.json', record)
             _remove(self._pending_dir / f'{job["job_id"]}.json')
         except (OSError, ValueError) as exc:
             text = f'{text} (kept pending: {exc})'

@@ -196,3 +196,132 @@ def test_failing_job_is_kept_and_the_worker_goes_on(tmp_path, adl003, pool):
             core.submit({**third, 'q_end': [0.0, float('nan'), 1.0]})
     finally:
         core.close()
+
+
+# --------------------------------------------------------------------------- node
+
+
+def node_overrides(model_dir):
+    from rclpy.parameter import Parameter
+    return [Parameter('model_dir', value=str(model_dir)),
+            Parameter('max_persons', value=4),
+            Parameter('ioc.n_intervals', value=20),
+            Parameter('ioc.radii', Parameter.Type.DOUBLE_ARRAY, [0.3]),
+            Parameter('poll_period_s', value=0.05),
+            Parameter('diagnostics_period_s', value=0.2),
+            Parameter('arm.height_m', value=1.8), Parameter('arm.mass_kg', value=100.0),
+            Parameter('arm.upper_arm_m', value=0.3108),
+            Parameter('arm.forearm_m', value=0.2903)]
+
+
+class RosHarness:
+    """An own context, executor and probe node; spin until a condition, bounded."""
+
+    def __init__(self):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.probe = rclpy.create_node('ioc_worker_probe', context=self.context)
+        self.executor.add_node(self.probe)
+
+    def spin_until(self, condition, timeout_s):
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if condition():
+                return True
+            self.executor.spin_once(timeout_sec=0.05)
+        return condition()
+
+    def close(self):
+        import rclpy
+        self.executor.shutdown()
+        self.probe.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+def model_versions(messages):
+    from msg_adapters.json_messages import person_model_dict_from_json
+    return [(d['person_id'], d['version'])
+            for d in (person_model_dict_from_json(m.data) for m in messages)]
+
+
+def test_node_learns_publishes_latched_and_republishes_after_restart(tmp_path, adl003):
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.lifecycle import TransitionCallbackReturn
+    from std_msgs.msg import String
+
+    from ioc_worker.node import converged_qos, IocWorkerNode, models_qos
+    _, trials = adl003
+    ros = RosHarness()
+    node = None
+    try:
+        node = IocWorkerNode(context=ros.context,
+                             parameter_overrides=node_overrides(tmp_path))
+        ros.executor.add_node(node)
+        assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+        assert node.trigger_activate() == TransitionCallbackReturn.SUCCESS
+        diagnostics = []
+        ros.probe.create_subscription(DiagnosticArray, '/diagnostics', diagnostics.append, 10)
+        publisher = ros.probe.create_publisher(String, 'converged', converged_qos())
+        assert ros.spin_until(lambda: publisher.get_subscription_count() >= 1, 10.0)
+        movement = converged_from_trial(trials[0], person_id='node_p1', stamp=5.0)
+        started = time.monotonic()
+        publisher.publish(String(data='{"schema": "converged/1", "person_id": 3'))
+        publisher.publish(String(data=json.dumps(movement)))
+        assert ros.spin_until(lambda: node.core.stats().n_applied == 1, TIMEOUT_S)
+        # A subscriber that joins after the publication still gets the model (latched).
+        late = []
+        ros.probe.create_subscription(String, 'models', late.append, models_qos(4))
+        assert ros.spin_until(lambda: late, 10.0)
+        latency_s = time.monotonic() - started
+        assert model_versions(late) == [('node_p1', 1)]
+        assert latency_s < TIMEOUT_S
+
+        def diag_values():
+            if not diagnostics:
+                return {}
+            return {kv.key: kv.value for kv in diagnostics[-1].status[0].values}
+        assert ros.spin_until(lambda: diag_values().get('model_version.node_p1') == '1',
+                              10.0)
+        values = diag_values()
+        assert values['dropped.invalid_message'] == '1'
+        assert values['queue_length'] == '0' and float(values['last_ioc_wall_time_s']) > 0
+        # The same movement again is a duplicate: counted, not learned twice.
+        publisher.publish(String(data=json.dumps(movement)))
+        assert ros.spin_until(lambda: diag_values().get('dropped.duplicate') == '1', 10.0)
+        assert node.core.models()['node_p1'].version == 1
+        # Warm latency: the worker process and its solver exist now.
+        warm_started = time.monotonic()
+        publisher.publish(String(data=json.dumps(
+            converged_from_trial(trials[1], person_id='node_p1', stamp=6.0))))
+        assert ros.spin_until(lambda: diag_values().get('model_version.node_p1') == '2',
+                              TIMEOUT_S)
+        warm_latency_s = time.monotonic() - warm_started
+
+        assert node.trigger_deactivate() == TransitionCallbackReturn.SUCCESS
+        assert node.trigger_cleanup() == TransitionCallbackReturn.SUCCESS
+        ros.executor.remove_node(node)
+        node.destroy_node()
+        node = None
+
+        # A new instance on the same store republishes the model at activation.
+        node = IocWorkerNode(context=ros.context,
+                             parameter_overrides=node_overrides(tmp_path))
+        ros.executor.add_node(node)
+        assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+        assert node.trigger_activate() == TransitionCallbackReturn.SUCCESS
+        after = []
+        ros.probe.create_subscription(String, 'models', after.append, models_qos(4))
+        assert ros.spin_until(lambda: after, 10.0)
+        assert model_versions(after) == [('node_p1', 2)]
+        # The probe's latched converged history reaches the new instance: all duplicates.
+        assert ros.spin_until(lambda: node.core.stats().n_duplicate == 3, 10.0)
+        assert node.core.stats().n_submitted == 0
+        print(f'converged -> models latency: cold {latency_s:.2f} s, '
+              f'warm {warm_latency_s:.2f} s')
+    finally:
+        if node is not None:
+            node.destroy_node()
+        ros.close()
