@@ -265,6 +265,10 @@ class EvaluationConfig:
         Probability of the coverage ellipsoids.
     target_fractions : tuple of float
         Fractions of the alternating-target accuracy.
+    target_points : tuple of str
+        Points the target posterior scores (start-aligned). Wrist only by default: on
+        ADL001-ADL004 (k >= 2) right at 10/20/30 %: wrist 38/83/98 %, elbow + wrist
+        38/78/95 %, all three 31/72/92 %.
     ours : OursConfig
 
     """
@@ -277,6 +281,7 @@ class EvaluationConfig:
     state_n_fit: int = 9
     coverage_level: float = 0.95
     target_fractions: tuple[float, ...] = TARGET_FRACTIONS
+    target_points: tuple[str, ...] = ('wrist',)
     ours: OursConfig = field(default_factory=OursConfig)
 
     def __post_init__(self) -> None:
@@ -606,6 +611,25 @@ def evaluate_sequence(trials: Sequence[ReachTrial], seed_fn: SeedFunction,
     return promp
 
 
+class _PointsView:
+    """A ProMP seen through some of its coordinates (the target posterior's model API)."""
+
+    def __init__(self, promp: ProMP, dims: Sequence[int]) -> None:
+        """Keep the ProMP and the coordinates to expose."""
+        self.promp = promp
+        self.dims = list(dims)
+        self.duration_mean_s_ = promp.duration_mean_s_
+
+    def log_marginal_likelihood(self, phases: NDArray[np.float64],
+                                positions_m: NDArray[np.float64]) -> float:
+        """Return the log density of the exposed coordinates (eq. 12)."""
+        return self.promp.log_marginal_likelihood(phases, positions_m, dims=self.dims)
+
+    def mean_trajectory(self, phases: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Return the mean of the exposed coordinates, (n, len(dims)) m."""
+        return self.promp.mean_trajectory(phases)[:, self.dims]
+
+
 def alternating_targets(sequences: Mapping[tuple[str, str, str], Sequence[ReachTrial]],
                         seed_fn: SeedFunction, config: EvaluationConfig,
                         result: EvaluationResult) -> None:
@@ -614,11 +638,17 @@ def alternating_targets(sequences: Mapping[tuple[str, str, str], Sequence[ReachT
     Per subject and arm the trials run F1, A1, F2, A2, ...; each task's ProMP is seeded
     from its k = 1 trial (known targets, as in the paper's setup) and updated with its
     own trials as they are observed. Both tasks' current ProMPs score the prefix
-    (:class:`TargetPosterior`, all three points observed, start-aligned); candidate
+    (:class:`TargetPosterior` over ``config.target_points``, uniform prior); candidate
     positions are the models' mean final wrist positions.
+
+    The prefix is start-aligned (``TargetConfig.align_start``): the dataset recorded the
+    tasks in separate blocks, so the absolute start posture would give the task away
+    (without alignment 67 % right at 10 % on ADL001-ADL004, where the aligned prefix is
+    right in only 31-38 %: the first 10 % of the reach says little about its direction).
     """
     pairs = sorted({(s, side) for s, side, _ in sequences})
-    target_config = TargetConfig(observed_points=POINTS)
+    target_config = TargetConfig(observed_points=tuple(config.target_points))
+    dims = [3 * POINTS.index(p) + i for p in config.target_points for i in range(3)]
     for subject, side in pairs:
         tasks = [task for task in ('F', 'A') if (subject, side, task) in sequences]
         if len(tasks) != 2:
@@ -633,7 +663,8 @@ def alternating_targets(sequences: Mapping[tuple[str, str, str], Sequence[ReachT
                 trial = seqs[task][k]
                 ends = [models[t].mean_trajectory(np.ones(1)).reshape(3, 3)[2] for t in tasks]
                 for fraction in config.target_fractions:
-                    posterior = TargetPosterior(np.array(ends), [models[t] for t in tasks],
+                    posterior = TargetPosterior(np.array(ends),
+                                                [_PointsView(models[t], dims) for t in tasks],
                                                 config=target_config)
                     posterior.start(0.0)
                     for i in range(trial.cut_index(fraction) + 1):
