@@ -117,9 +117,10 @@ class IocWorkerStats:
     ----------
     queue_length : int
         Accepted jobs not yet applied or failed (running ones included).
-    n_submitted, n_resumed, n_applied, n_failed, n_duplicate, n_rejected : int
+    n_submitted, n_resumed, n_applied, n_failed, n_duplicate, n_rejected, n_retried : int
         Jobs accepted by :meth:`IocWorkerCore.submit`, resumed from ``pending/`` at start,
-        applied to a model, failed, ignored as duplicates, refused (too many persons).
+        applied to a model, failed, ignored as duplicates, refused (too many persons),
+        rerun after their worker process died.
     last_ioc_wall_time_s, last_dtw_m, last_averaged_dtw_m : float
         Of the last applied job: IOC wall time, eq. 8 DTW distance and averaged DTW (NaN
         before the first).
@@ -140,6 +141,7 @@ class IocWorkerStats:
     n_failed: int
     n_duplicate: int
     n_rejected: int
+    n_retried: int
     last_ioc_wall_time_s: float
     last_dtw_m: float
     last_averaged_dtw_m: float
@@ -424,7 +426,7 @@ class IocWorkerCore:
         self._in_flight: dict[str, dict[str, Any]] = {}
         self._updates: list[PersonModel] = []
         self._counts = dict.fromkeys(('submitted', 'resumed', 'applied', 'failed',
-                                      'duplicate', 'rejected'), 0)
+                                      'duplicate', 'rejected', 'retried'), 0)
         self._last = {'ioc_wall_time_s': math.nan, 'dtw_m': math.nan,
                       'averaged_dtw_m': math.nan, 'latency_s': math.nan}
         self._last_error = ''
@@ -505,6 +507,7 @@ class IocWorkerCore:
                 n_submitted=self._counts['submitted'], n_resumed=self._counts['resumed'],
                 n_applied=self._counts['applied'], n_failed=self._counts['failed'],
                 n_duplicate=self._counts['duplicate'], n_rejected=self._counts['rejected'],
+                n_retried=self._counts['retried'],
                 last_ioc_wall_time_s=self._last['ioc_wall_time_s'],
                 last_dtw_m=self._last['dtw_m'],
                 last_averaged_dtw_m=self._last['averaged_dtw_m'],
@@ -607,10 +610,11 @@ class IocWorkerCore:
 
     def _dispatch(self, job: dict[str, Any]) -> None:
         """Start the IOC of a job; its result goes to the applier thread."""
+        executor = self._executor
         try:
             params = self._arm_params_for(job['person_id'])
-            future = self._executor.submit(run_ioc_job, job['converged'], params,
-                                           self.config.side, self.config.ioc)
+            future = executor.submit(run_ioc_job, job['converged'], params,
+                                     self.config.side, self.config.ioc)
         except (BrokenProcessPool, RuntimeError) as exc:
             # Shut down or broken pool: the job stays pending for the next start.
             self._leave_pending(job, f'{type(exc).__name__}: {exc}')
@@ -619,7 +623,8 @@ class IocWorkerCore:
             failed: Future = Future()
             failed.set_exception(exc)
             future = failed
-        future.add_done_callback(lambda done, job=job: self._results.put((job, done)))
+        future.add_done_callback(
+            lambda done, job=job, executor=executor: self._results.put((job, done, executor)))
 
     def _leave_pending(self, job: dict[str, Any], reason: str) -> None:
         """Give up on a job for this run only: it stays in ``pending/``."""
@@ -634,27 +639,28 @@ class IocWorkerCore:
             item = self._results.get()
             if item is None:
                 return
-            job, future = item
+            job, future, executor = item
             try:
-                self._finish(job, future)
+                self._finish(job, future, executor)
             except Exception as exc:  # noqa: BLE001 - one bad job must not stop the worker
                 self._fail(job, exc)
 
-    def _finish(self, job: dict[str, Any], future: Future) -> None:
+    def _finish(self, job: dict[str, Any], future: Future, executor: Executor) -> None:
         """Handle one finished IOC: cancelled, crashed, failed or done."""
         if future.cancelled():
             self._leave_pending(job, 'cancelled at shutdown')
             return
         error = future.exception()
         if isinstance(error, BrokenProcessPool):
-            self._retry_broken(job, error)
+            self._retry_broken(job, error, executor)
             return
         if error is not None:
             self._fail(job, error)
             return
         self._apply(job, future.result())
 
-    def _retry_broken(self, job: dict[str, Any], error: BaseException) -> None:
+    def _retry_broken(self, job: dict[str, Any], error: BaseException,
+                      broken: Executor) -> None:
         """Rerun a job whose worker process died, on a fresh pool, a few times."""
         job = dict(job, attempt=job.get('attempt', 0) + 1)
         if job['attempt'] >= self.config.max_attempts:
@@ -662,7 +668,9 @@ class IocWorkerCore:
             return
         with self._lock:
             closed = self._closed
-            if self._owns_executor and not closed:
+            self._counts['retried'] += 1
+            # All jobs of a broken pool fail at once: replace it only once.
+            if self._owns_executor and not closed and self._executor is broken:
                 self._executor.shutdown(wait=False, cancel_futures=False)
                 self._executor = self._new_executor()
         if closed or not self._owns_executor:

@@ -3,20 +3,22 @@
 from concurrent.futures import Future, ProcessPoolExecutor
 import json
 import multiprocessing
+import os
+import signal
 import time
 
 import numpy as np
 import pytest
 
 from ioc_worker.arm_model import arm_params_from_anthropometry, observe_joint_angles
-from ioc_worker.errors import IocJobError
+from ioc_worker.errors import IocJobError, IocWorkerError
 from ioc_worker.ioc import IocConfig, reach_window
 from ioc_worker.ocp import OcpConfig
-from ioc_worker.person_model import load_person_models
+from ioc_worker.person_model import load_person_models, PersonModel, WeightGpr
 from ioc_worker.ue_adl import load_person, load_subjects
 from ioc_worker.worker import (
-    IocWorkerConfig, IocWorkerCore, job_id_for, SUBMIT_DUPLICATE, SUBMIT_QUEUED,
-    SUBMIT_TOO_MANY_PERSONS,
+    IocWorkerConfig, IocWorkerCore, job_id_for, population_from_file, SUBMIT_DUPLICATE,
+    SUBMIT_QUEUED, SUBMIT_TOO_MANY_PERSONS,
 )
 
 # Coarse IOC for tests: 20 intervals, one trust-region run (about 2 s a job).
@@ -198,6 +200,49 @@ def test_failing_job_is_kept_and_the_worker_goes_on(tmp_path, adl003, pool):
         core.close()
 
 
+def test_killed_worker_process_is_replaced_and_the_job_rerun(tmp_path, adl003):
+    params, trials = adl003
+    before = {child.pid for child in multiprocessing.active_children()}
+    core = make_core(tmp_path, params, None)  # the core's own spawn pool
+    try:
+        assert core.submit(converged_from_trial(trials[0], person_id='p7')) == SUBMIT_QUEUED
+        deadline = time.monotonic() + 20.0
+        spawned = []
+        while not spawned and time.monotonic() < deadline:
+            spawned = [c for c in multiprocessing.active_children() if c.pid not in before]
+            time.sleep(0.05)
+        assert spawned, 'the pool started no worker process'
+        os.kill(spawned[0].pid, signal.SIGKILL)
+        assert core.wait_idle(TIMEOUT_S)
+        stats = core.stats()
+        assert stats.n_retried == 1 and stats.n_applied == 1 and stats.n_failed == 0
+        assert stats.model_versions == {'p7': 1}
+    finally:
+        core.close()
+
+
+def test_population_from_file(tmp_path):
+    x = np.array([[1.5, 0.1, 1.4, 1.5, 0.6, 0.8], [1.9, 0.3, 1.2, 1.7, 0.5, 0.9]])
+    alpha = np.array([[0.1, 0.5, 0.2, 0.1, 0.1], [0.05, 0.6, 0.15, 0.1, 0.1]])
+    path = tmp_path / 'population.json'
+    path.write_text(json.dumps({'inputs_rad': x.tolist(), 'outputs': alpha.tolist()}))
+    population = population_from_file(path)
+    assert population.x_train_rad_.shape == (2, 6)
+    # A person_model/1 record gives its embedded population back, hyperparameters kept.
+    model = PersonModel.new('someone', population, 0.3, 0.28)
+    record = tmp_path / 'someone.json'
+    record.write_text(model.to_json())
+    again = population_from_file(record)
+    assert again.kernel_params_ == population.kernel_params_
+    np.testing.assert_allclose(again.predict(x), population.predict(x))
+    (tmp_path / 'bad.json').write_text('[1, 2')
+    with pytest.raises(IocWorkerError, match='population'):
+        population_from_file(tmp_path / 'bad.json')
+    with pytest.raises(IocWorkerError, match='population'):
+        IocWorkerCore(tmp_path / 'store', IocWorkerConfig(
+            population_path=str(tmp_path / 'missing.json')), executor=NeverRuns())
+
+
 # --------------------------------------------------------------------------- node
 
 
@@ -325,3 +370,39 @@ def test_node_learns_publishes_latched_and_republishes_after_restart(tmp_path, a
         if node is not None:
             node.destroy_node()
         ros.close()
+
+
+def test_main_runs_the_node_and_stops_on_sigint(tmp_path):
+    import subprocess
+    import sys
+
+    from std_msgs.msg import String
+
+    from ioc_worker.node import models_qos
+    population = empty_population()
+    model = PersonModel.new('stored_p', population, 0.3, 0.28, stamp=1.0).update(
+        [1.5, 0.1, 1.4], [1.5, 0.6, 0.8], [0.1, 0.5, 0.2, 0.1, 0.1], stamp=2.0)
+    (tmp_path / 'stored_p.json').write_text(model.to_json())
+    ros = RosHarness()
+    process = subprocess.Popen(
+        [sys.executable, '-m', 'ioc_worker.node', '--ros-args', '-p',
+         f'model_dir:={tmp_path}', '-p', 'max_persons:=4'],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        received = []
+        ros.probe.create_subscription(String, 'models', received.append, models_qos(4))
+        assert ros.spin_until(lambda: received, 30.0), 'no model from the node process'
+        assert model_versions(received) == [('stored_p', 1)]
+        process.send_signal(signal.SIGINT)
+        output, _ = process.communicate(timeout=20.0)
+        assert process.returncode == 0, output
+        assert 'active after' in output
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+        ros.close()
+
+
+def empty_population():
+    return WeightGpr().fit(np.empty((0, 6)), np.empty((0, 5)))
