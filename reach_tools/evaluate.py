@@ -33,9 +33,68 @@ from threadpoolctl import threadpool_limits
 from hybrid_predictor import evaluation as ev
 from hybrid_predictor.errors import EvaluationError
 from ioc_worker.errors import DatasetError
-from ioc_worker.ue_adl import default_dataset_root
+from ioc_worker.ue_adl import default_dataset_root, Trial, UE_ADL_RATE_HZ
+from msg_adapters.bag_io import read_pose_bag
 
 DEFAULT_HELD_OUT = ('ADL005', 'ADL006', 'ADL007', 'ADL008')
+TRIALS_FORMAT = 'human_reach_prediction/ue_adl_trials/1'
+JOINTS = ('shoulder', 'elbow', 'wrist')
+
+
+def load_bag_sequences(bag_dir: Path, subjects: list[str] | None = None
+                       ) -> dict[tuple[str, str, str], list[ev.ReachTrial]]:
+    """Cut a bag into trials with its ``trials.json`` sidecar (see ``bags/README.md``).
+
+    Per listed trial the shoulder, elbow and wrist samples of its namespace between its
+    first and last stamp are matched on identical stamps (a stamp missing for one joint
+    is dropped), then cut to the reach window like a dataset trial. Sequences per
+    (subject, side, task) are ordered by the listed repetition k.
+
+    Raises
+    ------
+    EvaluationError
+        No or malformed ``trials.json``, or a listed trial without samples.
+
+    """
+    sidecar = Path(bag_dir) / 'trials.json'
+    try:
+        listing = json.loads(sidecar.read_text())
+    except (OSError, ValueError) as error:
+        msg = f'{sidecar}: expected a readable trials.json sidecar, got {error}'
+        raise EvaluationError(msg) from error
+    if not isinstance(listing, dict) or listing.get('format') != TRIALS_FORMAT:
+        got = listing.get('format') if isinstance(listing, dict) else type(listing).__name__
+        msg = f'{sidecar}: expected format {TRIALS_FORMAT!r}, got {got!r}'
+        raise EvaluationError(msg)
+    streams = read_pose_bag(bag_dir)
+    entries = sorted((e for e in listing.get('trials', [])
+                      if subjects is None or e['subject'] in subjects),
+                     key=lambda e: (e['subject'], e['side'], e['task'], int(e['k'])))
+    sequences: dict[tuple[str, str, str], list[ev.ReachTrial]] = {}
+    for entry in entries:
+        parts = []
+        for joint in JOINTS:
+            stream = streams.get(f'{entry["namespace"]}/{joint}/pose')
+            if stream is None:
+                msg = f'{entry["name"]}: expected topic {entry["namespace"]}/{joint}/pose'
+                raise EvaluationError(msg)
+            keep = ((stream.stamps_ns >= entry['first_stamp_ns'])
+                    & (stream.stamps_ns <= entry['last_stamp_ns']))
+            parts.append((stream.stamps_ns[keep], stream.positions_m[keep]))
+        stamps = parts[0][0]
+        for other, _ in parts[1:]:
+            stamps = np.intersect1d(stamps, other)
+        if stamps.size < 20:
+            msg = f'{entry["subject"]} {entry["name"]}: expected samples in the bag, got none'
+            raise EvaluationError(msg)
+        joints = [positions[np.searchsorted(own, stamps)] for own, positions in parts]
+        trial = Trial(entry['subject'], entry['task'], entry['side'], int(entry['k']),
+                      (stamps - stamps[0]) * 1e-9, joints[0], joints[1], joints[2],
+                      np.full_like(joints[2], np.nan), UE_ADL_RATE_HZ, Path(entry['source']))
+        key = (entry['subject'], entry['side'], entry['task'])
+        seq = sequences.setdefault(key, [])
+        seq.append(ev.reach_trial(trial, len(seq) + 1))
+    return sequences
 
 
 def atomic_write(path: Path, data: bytes) -> None:
@@ -217,6 +276,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--dataset', type=Path, default=None,
                         help='UE-ADL dataset folder (default: HRP_UE_ADL_ROOT or the shared '
                              'dataset next to the repository)')
+    parser.add_argument('--bag', type=Path, default=None,
+                        help='evaluate on a rosbag2 bag with a trials.json sidecar (e.g. '
+                             'bags/ue_adl_adl003_adl008) instead of the CSV dataset; the '
+                             'composite seed still reads subjects.csv from the dataset')
     parser.add_argument('--subjects', default=None,
                         help='comma-separated subject ids (default: all in subjects.csv)')
     parser.add_argument('--held-out', default=','.join(DEFAULT_HELD_OUT),
@@ -256,8 +319,9 @@ def main(argv: list[str] | None = None) -> int:
                                      methods=tuple(_split(args.methods)))
         root = default_dataset_root() if args.dataset is None else args.dataset
         subjects = _split(args.subjects) or None
-        print(f'loading {root} ...', file=sys.stderr)
-        sequences = ev.load_sequences(root, subjects)
+        print(f'loading {args.bag or root} ...', file=sys.stderr)
+        sequences = (ev.load_sequences(root, subjects) if args.bag is None
+                     else load_bag_sequences(args.bag, subjects))
         seed_fn = (ev.CompositeSeed(root) if args.seed == 'composite'
                    else ev.straight_line_seed)
 

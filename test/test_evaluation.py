@@ -176,3 +176,22 @@ def test_reach_evaluate_rejects_a_bad_fraction(tmp_path, capsys):
 
     assert main(['--subjects', 'ADL003', '--fractions', '1.5', '--out', str(tmp_path)]) == 2
     assert 'expected values in (0, 1)' in capsys.readouterr().err
+
+
+def test_the_bundled_bag_gives_the_same_errors_as_the_csv_dataset():
+    from pathlib import Path
+
+    from reach_tools.evaluate import load_bag_sequences
+
+    bag = Path(__file__).resolve().parents[1] / 'bags' / 'ue_adl_adl003_adl008'
+    from_bag = load_bag_sequences(bag, list(SUBSET))
+    from_csv = evaluation.load_sequences(default_dataset_root(), SUBSET)
+    assert sorted(from_bag) == sorted(from_csv)
+    config = evaluation.EvaluationConfig(fractions=(0.3,),
+                                         methods=('ours', 'minjerk_mean_end'))
+    results = [evaluation.evaluate(s, config=config, targets=False).records
+               for s in (from_bag, from_csv)]
+    assert len(results[0]) == len(results[1]) == 4 * 5 + 4 * 4
+    for a, b in zip(*results):
+        np.testing.assert_allclose(a['dtw_cm'], b['dtw_cm'], atol=1e-9)
+        np.testing.assert_allclose(a['rmse_cm'], b['rmse_cm'], atol=1e-9)
