@@ -232,7 +232,11 @@ def check_converged_data(data: Any) -> dict[str, Any]:
         raise IocJobError('expected strictly increasing samples.t')
     points = {name: _finite_array(samples.get(name), f'samples.{name}', (t.shape[0], 3))
               for name in ('shoulder', 'elbow', 'wrist')}
-    out = dict(data)
+    out: dict[str, Any] = {}
+    # The optional fields are kept (as JSON numbers) for a human reading the job files.
+    for key, kind in (('duration_s', float), ('kl_last', float), ('n_observations', int)):
+        if key in data:
+            out[key] = kind(_number(data[key], key))
     out.update({
         'schema': CONVERGED_SCHEMA, 'person_id': person_id, 'target_id': int(target_id),
         'q_start': _finite_array(data['q_start'], 'q_start', (3,)).tolist(),
@@ -382,8 +386,9 @@ class IocWorkerCore:
     config : IocWorkerConfig
         Settings.
     arm_params_for : callable, optional
-        ``arm_params_for(person_id) -> ArmParams``, called on the caller's thread when a job
-        is dispatched; default :func:`default_arm_params`.
+        ``arm_params_for(person_id) -> ArmParams``, called on the caller's thread and on
+        the core's applier thread (so it must be thread-safe; it should be cheap);
+        default :func:`default_arm_params`.
     executor : concurrent.futures.Executor, optional
         Runs :func:`run_ioc_job`; it must not be the caller's thread. Default: the core's
         own ``ProcessPoolExecutor`` (spawn context, ``config.workers`` processes), shut
@@ -481,7 +486,7 @@ class IocWorkerCore:
             try:
                 # Persisted before anything runs: a crash from here on loses nothing.
                 atomic_write_json(self._pending_dir / f'{job_id}.json', job, indent=None)
-            except (OSError, ValueError) as exc:
+            except (OSError, ValueError, TypeError) as exc:
                 raise IocWorkerError(f'cannot persist job {job_id}: {exc}') from exc
             self._in_flight[job_id] = job
             self._counts['submitted'] += 1
