@@ -147,6 +147,7 @@ def plot_per_k(result: ev.EvaluationResult, fraction: float, path: Path) -> None
             ax.set_title(f'{point}, {measure.replace("_cm", "")} '
                          f'({int(round(100 * fraction))} % observed)')
             ax.set_ylabel('cm')
+            ax.set_yscale('log')
             ax.set_xlabel('update index k')
             ax.set_xticks(ks)
     axes[0, 0].legend(fontsize=7)
