@@ -44,3 +44,7 @@ class SeedingError(ValueError):
 
 class UnreachableTargetError(SeedingError):
     """A target wrist position lies outside what the arm model can reach within its limits."""
+
+
+class PipelineError(ValueError):
+    """A predictor-core argument (sample, configuration, person model, seeder) is malformed."""

@@ -1,0 +1,1042 @@
+"""Predictor core: segmentation, target inference, phase, roll-out and learning (Sec. 4.3).
+
+:class:`PredictorCore` is the pure part of the predictor node. The node feeds it one
+time-assembled sample (shoulder, elbow, wrist, world frame) per call of
+:meth:`PredictorCore.push_sample` and publishes what comes back; between calls it may poll
+:meth:`PredictorCore.pop_events` for ``converged/1`` messages. No ROS, no messages.
+
+Per sample (the realtime path)
+    The sample goes through :class:`~hybrid_predictor.segmentation.OnlineSegmenter`.
+    During a movement the target posterior (:class:`~hybrid_predictor.targets.
+    TargetPosterior`, one ProMP per candidate target as its model) is updated, the phase and
+    duration of the movement are estimated per target (:class:`~hybrid_predictor.phase.
+    PhaseEstimator`, incremental), each target's ProMP is conditioned on the prefix and the
+    rest of the movement is rolled out on ``prediction.n_steps`` steps up to the predicted
+    end: mean and 3x3 covariance of shoulder, elbow and wrist.
+
+Target policy (``targets.policy``)
+    ``'mixture'`` (default): the targets with posterior >= ``prediction.min_target_probability``
+    (at most ``prediction.max_mixture_targets``, the most likely always included, weights
+    renormalised) are each rolled out on ONE common time grid and moment-matched
+    (:func:`~hybrid_predictor.targets.combine_predictions`): the published covariance then
+    covers every likely target while the posterior is ambiguous and shrinks to that of one
+    target as it concentrates. The common grid ends at the probability-weighted mean of the
+    targets' predicted ends; a target whose own end comes earlier holds its end posture
+    (phase clipped to 1). ``'most_likely'``: the argmax target alone (cheaper, overconfident
+    while ambiguous).
+
+Models per (person, target) and seeding (Sec. 4.3.1)
+    A target gets its ProMP when it first appears: at the :class:`MovementEnded` that
+    discovers it, or, for a known target, at the first :class:`MovementStarted` (the start
+    posture is needed). Its prior is a *fallback*, built on the spot: a minimum-jerk straight
+    line of the wrist from the movement's start posture to the target, with the shoulder and
+    elbow moving along by ``seeding.fallback_shoulder_ratio`` and
+    ``seeding.fallback_elbow_ratio`` of the wrist displacement, duration from the target's
+    previous movements or the distance model, wide prior ``seeding.fallback_prior_std_m``.
+    At the same time the composite-model seed (OCP, 0.3-1 s) is submitted to the injected
+    ``executor`` (default one background thread); nothing on the per-sample path waits for
+    it. Each call polls the finished futures (``Future.done``, no wait); a ready seed
+    replaces the prior and the stored movements are replayed onto it (the data storage holds
+    all observations, Sec. 4.3.2), the convergence monitor is rebuilt from the replayed
+    posteriors. A running movement keeps the models it started with. A failed seed is
+    counted (``seed_failed:<error class>``) and the target keeps its fallback prior.
+
+Learning and convergence (Sec. 4.3.2-4.3.3)
+    At each :class:`MovementEnded` the end wrist position is assigned to a target
+    (``TargetSet.observe``: discovery by clustering), the movement (shoulder, elbow, wrist
+    from onset to end) updates that target's ProMP and the
+    :class:`~hybrid_predictor.promp.ConvergenceMonitor` compares the new posterior with the
+    previous one. When it reports convergence (and the prior is the composite seed, or
+    seeding is off or failed for the target) a :class:`ConvergedEvent` is queued, once per
+    convergence (re-armed when the monitor stops reporting convergence).
+
+Output
+    During a movement every accepted sample returns a :class:`StepOutput` (status
+    ``'predicting'``: the used targets' ProMPs are seeded, ``'predicting_unseeded'``: some
+    used target still has its fallback prior, ``'fallback'``: the prediction failed or was
+    not finite; the output then holds the newest posture over the remaining predicted time
+    with ``prediction.fallback_std_m``). Between movements :meth:`push_sample` returns None
+    (nothing to predict; the node publishes nothing), unless ``prediction.publish_resting``,
+    then a ``'resting'`` output that holds the newest posture for
+    ``prediction.resting_horizon_s`` with the observation noise. A movement while no target
+    is known yet (the very first movement of a discovering person) returns None and is
+    counted as ``no_target``. Every output is validated (finite, strictly increasing times,
+    symmetric covariances with non-negative eigenvalues); a failure is counted under
+    ``fallback:<reason>``.
+
+Resets
+    A stamp earlier than the previous one (a bag loop) calls :meth:`PredictorCore.reset`
+    (``reset:time_backwards``); a gap resets the segmenter itself (``reset:gap``). A reset
+    drops the transient state (segmenter, running movement, phase) and keeps the targets,
+    the learned models and the pending seeds. Non-finite samples are dropped
+    (``dropped_nonfinite``), duplicate stamps ignored (``duplicates``).
+
+Threads: all methods are to be called from one thread (the node's callback); the only other
+thread is the seed executor, which touches nothing but the seeder (under a lock). BLAS: run
+with one OpenBLAS thread (``OPENBLAS_NUM_THREADS=1`` or ``threadpoolctl``); the small
+Cholesky factorisations of the phase estimation are about 50x slower with two threads on
+the 2-core machines.
+
+Measured (``bench/bench_pipeline.py``, ADL003 right arm from the bundled bag, one BLAS
+thread): see the bench's printout; figures in the issue note.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Callable
+from concurrent.futures import Executor, Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+import math
+import threading
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from hybrid_predictor.errors import (
+    PhaseEstimationError, PipelineError, ProMPError, TargetError,
+)
+from hybrid_predictor.phase import PhaseEstimator
+from hybrid_predictor.promp import ConvergenceMonitor, ProMP
+from hybrid_predictor.seeding import (
+    CompositeModelSeeder, DurationModel, minimum_jerk_profile, SeedConfig,
+)
+from hybrid_predictor.segmentation import (
+    Movement, MovementCancelled, MovementEnded, MovementStarted, OnlineSegmenter, Posture,
+    SegmentationConfig, SegmenterReset,
+)
+from hybrid_predictor.targets import combine_predictions, TargetConfig, TargetPosterior, TargetSet
+from ioc_worker.arm_model import ArmParams, observe_joint_angles
+
+POINTS = ('shoulder', 'elbow', 'wrist')
+STATUS_PREDICTING = 'predicting'
+STATUS_UNSEEDED = 'predicting_unseeded'
+STATUS_FALLBACK = 'fallback'
+STATUS_RESTING = 'resting'
+_POINT_INDEX = {'shoulder': 0, 'elbow': 1, 'wrist': 2}
+
+
+def _positive(value: Any, name: str, integer: bool = False) -> None:
+    ok = (isinstance(value, (int, np.integer)) if integer
+          else isinstance(value, (int, float, np.floating)) and math.isfinite(value))
+    if isinstance(value, bool) or not ok or value <= 0:
+        kind = 'a positive integer' if integer else 'a finite positive number'
+        msg = f'{name}: expected {kind}, got {value!r}'
+        raise PipelineError(msg)
+
+
+# ------------------------------------------------------------------------------ config
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """ProMP learning and convergence (ROS parameters ``promp.<name>``).
+
+    Attributes
+    ----------
+    n_basis : int
+        Basis functions per coordinate of the fallback prior (the seed's come from
+        ``seeding.seed``).
+    noise_std_m : float
+        Observation noise of the fallback prior's ProMP, m.
+    kl_threshold : float
+        KL per weight between successive posteriors below which an update counts as
+        converged, nats (:class:`~hybrid_predictor.promp.ConvergenceMonitor`).
+    kl_n_consecutive : int
+        Consecutive updates below the threshold for convergence.
+    converged_n_samples : int
+        Samples of the converged mean in a :class:`ConvergedEvent` (>= 2).
+
+    """
+
+    n_basis: int = 10
+    noise_std_m: float = 0.005
+    kl_threshold: float = 0.01
+    kl_n_consecutive: int = 3
+    converged_n_samples: int = 100
+
+    def __post_init__(self) -> None:
+        """Check every parameter; raise :class:`PipelineError` naming the first bad one."""
+        _positive(self.n_basis, 'promp.n_basis', integer=True)
+        _positive(self.noise_std_m, 'promp.noise_std_m')
+        _positive(self.kl_threshold, 'promp.kl_threshold')
+        _positive(self.kl_n_consecutive, 'promp.kl_n_consecutive', integer=True)
+        _positive(self.converged_n_samples - 1, 'promp.converged_n_samples - 1', integer=True)
+        if self.n_basis < 2:
+            msg = f'promp.n_basis: expected >= 2, got {self.n_basis}'
+            raise PipelineError(msg)
+
+
+@dataclass(frozen=True)
+class SeedingConfig:
+    """Seeding of a new target's ProMP and its fallback prior (``seeding.<name>``).
+
+    Attributes
+    ----------
+    enabled : bool
+        Request composite-model seeds; False keeps the fallback prior for good.
+    fallback_prior_std_m : float
+        Prior std of the fallback ProMP around the minimum-jerk line, m (wider than the
+        seed's 0.1 m: the line ignores the arm).
+    fallback_shoulder_ratio, fallback_elbow_ratio : float
+        Shoulder and elbow displacement of the fallback over the wrist displacement (0.23
+        is the seeder's fitted shoulder lean; the elbow about halfway).
+    fallback_n_samples : int
+        Samples of the fallback line handed to ``ProMP.from_seed`` (>= 2).
+    duration : DurationModel
+        Fallback duration from the reach distance when the target has no movement yet.
+    use_previous_durations : bool
+        Seed and fallback durations = mean of the target's previous movements, if any.
+    seed : SeedConfig
+        Configuration of the default :class:`CompositeModelSeeder` (unused when a seeder
+        is injected).
+
+    """
+
+    enabled: bool = True
+    fallback_prior_std_m: float = 0.15
+    fallback_shoulder_ratio: float = 0.23
+    fallback_elbow_ratio: float = 0.5
+    fallback_n_samples: int = 51
+    duration: DurationModel = field(default_factory=DurationModel)
+    use_previous_durations: bool = True
+    seed: SeedConfig = field(default_factory=SeedConfig)
+
+    def __post_init__(self) -> None:
+        """Check every parameter; raise :class:`PipelineError` naming the first bad one."""
+        for name in ('enabled', 'use_previous_durations'):
+            if not isinstance(getattr(self, name), bool):
+                msg = f'seeding.{name}: expected a bool, got {getattr(self, name)!r}'
+                raise PipelineError(msg)
+        _positive(self.fallback_prior_std_m, 'seeding.fallback_prior_std_m')
+        for name in ('fallback_shoulder_ratio', 'fallback_elbow_ratio'):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and 0.0 <= value <= 1.0):
+                msg = f'seeding.{name}: expected a number in [0, 1], got {value!r}'
+                raise PipelineError(msg)
+        _positive(self.fallback_n_samples - 1, 'seeding.fallback_n_samples - 1', integer=True)
+        if not isinstance(self.duration, DurationModel):
+            msg = f'seeding.duration: expected a DurationModel, got {self.duration!r}'
+            raise PipelineError(msg)
+        if not isinstance(self.seed, SeedConfig):
+            msg = f'seeding.seed: expected a SeedConfig, got {type(self.seed).__name__}'
+            raise PipelineError(msg)
+
+
+@dataclass(frozen=True)
+class PredictionConfig:
+    """Online prediction (ROS parameters ``prediction.<name>``).
+
+    Attributes
+    ----------
+    n_steps : int
+        Future steps of every output, evenly spaced from just after the newest sample to
+        the predicted end.
+    target_evidence : {'phase', 'posterior'}
+        Evidence of the targets. ``'phase'`` (default): each target's prefix likelihood
+        under its ProMP (absolute positions of all nine coordinates), marginalised over
+        the phase estimator's duration grid with the grid's normalised duration prior,
+        tempered by ``target_evidence_weight``; the estimators are the ones the roll-out
+        uses, so every target is estimated on every sample. ``'posterior'``:
+        :class:`TargetPosterior` (start-aligned prefix of ``targets.observed_points`` at
+        the model's mean duration, tempered by ``targets.evidence_weight``).
+    target_evidence_weight : float
+        Tempering of the ``'phase'`` evidence, in (0, 1]. Measured on ADL003 R (bundled
+        bag, F1-5 then A1-5, then the loop again; mean wrist RMSE at 30 % of the movements
+        whose target was known, first pass / second pass): 'posterior' 4.2 / 4.7 cm;
+        'phase' 0.3: 3.4 / 1.9 cm, 0.5: 3.0 / 1.0 cm, 1.0: 2.8 / 0.6 cm. 1.0 is
+        overconfident (P = 0.99 on the wrong target for the second across reach), 0.5 keeps
+        most of the gain.
+    min_target_probability : float
+        Targets below this posterior are left out of the mixture, in [0, 1).
+    max_mixture_targets : int
+        Most targets rolled out per sample (cost bound; the most likely first).
+    n_phase_candidates : int
+        Candidate durations of the phase estimator.
+    phase_evidence_weight : float
+        Tempering of the phase estimator's likelihood, in (0, 1].
+    min_horizon_s : float
+        Horizon once the predicted end has passed (keeps times strictly increasing), s.
+    fallback_std_m : float
+        Std of each coordinate of a ``'fallback'`` output, m.
+    publish_resting : bool
+        Return a ``'resting'`` output between movements instead of None.
+    resting_horizon_s : float
+        Horizon of a resting output, s.
+    max_abs_position_m : float
+        Predicted coordinates beyond this are invalid (fallback), m.
+
+    """
+
+    n_steps: int = 50
+    target_evidence: str = 'phase'
+    target_evidence_weight: float = 0.5
+    min_target_probability: float = 0.01
+    max_mixture_targets: int = 3
+    n_phase_candidates: int = 15
+    phase_evidence_weight: float = 0.1
+    min_horizon_s: float = 0.05
+    fallback_std_m: float = 0.1
+    publish_resting: bool = False
+    resting_horizon_s: float = 0.5
+    max_abs_position_m: float = 100.0
+
+    def __post_init__(self) -> None:
+        """Check every parameter; raise :class:`PipelineError` naming the first bad one."""
+        for name in ('n_steps', 'max_mixture_targets'):
+            _positive(getattr(self, name), f'prediction.{name}', integer=True)
+        if not isinstance(self.n_phase_candidates, int) or self.n_phase_candidates < 2:
+            msg = (f'prediction.n_phase_candidates: expected an integer >= 2, got '
+                   f'{self.n_phase_candidates!r}')
+            raise PipelineError(msg)
+        if self.target_evidence not in ('phase', 'posterior'):
+            msg = (f"prediction.target_evidence: expected 'phase' or 'posterior', got "
+                   f'{self.target_evidence!r}')
+            raise PipelineError(msg)
+        for name in ('phase_evidence_weight', 'target_evidence_weight', 'min_horizon_s',
+                     'fallback_std_m', 'resting_horizon_s', 'max_abs_position_m'):
+            _positive(getattr(self, name), f'prediction.{name}')
+        for name in ('phase_evidence_weight', 'target_evidence_weight'):
+            if getattr(self, name) > 1.0:
+                msg = (f'prediction.{name}: expected a value in (0, 1], got '
+                       f'{getattr(self, name)}')
+                raise PipelineError(msg)
+        p = self.min_target_probability
+        if not (isinstance(p, (int, float)) and 0.0 <= p < 1.0):
+            msg = f'prediction.min_target_probability: expected a value in [0, 1), got {p!r}'
+            raise PipelineError(msg)
+        if not isinstance(self.publish_resting, bool):
+            msg = f'prediction.publish_resting: expected a bool, got {self.publish_resting!r}'
+            raise PipelineError(msg)
+
+
+@dataclass(frozen=True)
+class PredictorConfig:
+    """All parameters of :class:`PredictorCore`, one nested config per parameter group."""
+
+    segmentation: SegmentationConfig = field(default_factory=SegmentationConfig)
+    targets: TargetConfig = field(default_factory=TargetConfig)
+    promp: ModelConfig = field(default_factory=ModelConfig)
+    seeding: SeedingConfig = field(default_factory=SeedingConfig)
+    prediction: PredictionConfig = field(default_factory=PredictionConfig)
+
+    def __post_init__(self) -> None:
+        """Check the type of every group."""
+        for name, kind in (('segmentation', SegmentationConfig), ('targets', TargetConfig),
+                           ('promp', ModelConfig), ('seeding', SeedingConfig),
+                           ('prediction', PredictionConfig)):
+            if not isinstance(getattr(self, name), kind):
+                msg = (f'{name}: expected a {kind.__name__}, got '
+                       f'{type(getattr(self, name)).__name__}')
+                raise PipelineError(msg)
+
+
+# ------------------------------------------------------------------------------ outputs
+
+
+@dataclass(frozen=True, eq=False)
+class StepOutput:
+    """Prediction after one sample (what the node publishes).
+
+    Attributes
+    ----------
+    person_id : str
+    stamp_s : float
+        Stamp of the newest sample used, s.
+    t_s : numpy.ndarray, shape (n_steps,)
+        Step times after ``stamp_s``, s, strictly increasing, > 0.
+    means_m : numpy.ndarray, shape (n_steps, 3, 3)
+        Mean of (shoulder, elbow, wrist) xyz per step, world frame, m.
+    covariances_m2 : numpy.ndarray, shape (n_steps, 3, 3, 3)
+        3x3 covariance of each point per step, m^2.
+    target_probabilities : numpy.ndarray, shape (k,)
+        Posterior per target index (the prior when resting); empty without targets.
+    most_likely_target : int or None
+    phase : float or None
+        Elapsed time over the predicted duration, in [0, 1]; None when resting.
+    duration_s : float or None
+        Predicted duration of the movement, s.
+    movement_id : int or None
+        Number of the running movement (0, 1, ...); None when resting.
+    model_version : int or None
+        Version of the person model that seeded the most likely target's ProMP; None for
+        the default (population) weights or a target not seeded yet.
+    status : str
+        ``'predicting'``, ``'predicting_unseeded'``, ``'fallback'`` or ``'resting'``.
+
+    """
+
+    person_id: str
+    stamp_s: float
+    t_s: NDArray[np.float64]
+    means_m: NDArray[np.float64]
+    covariances_m2: NDArray[np.float64]
+    target_probabilities: NDArray[np.float64]
+    most_likely_target: int | None
+    phase: float | None
+    duration_s: float | None
+    movement_id: int | None
+    model_version: int | None
+    status: str
+
+    @property
+    def wrist_m(self) -> NDArray[np.float64]:
+        """Predicted wrist mean, (n_steps, 3) m."""
+        return self.means_m[:, 2]
+
+
+@dataclass(frozen=True, eq=False)
+class ConvergedEvent:
+    """A (person, target) ProMP has converged: the fields of ``converged/1``.
+
+    Field names match :class:`msg_adapters.json_messages.ConvergedMovement`.
+
+    Attributes
+    ----------
+    person_id : str
+    target_id : int
+    q_start_rad, q_end_rad : numpy.ndarray, shape (3,)
+        Arm-model postures ``G`` of the converged mean's first and last sample, rad.
+    duration_s : float
+        Mean duration of the converged ProMP, s.
+    t_s : numpy.ndarray, shape (n,)
+        Sample times from the onset, 0 to ``duration_s``, s.
+    shoulder_m, elbow_m, wrist_m : numpy.ndarray, shape (n, 3)
+        Converged mean, world frame, m.
+    n_observations : int
+        Movements stored in the ProMP.
+    kl_last : float
+        Last KL divergence between successive posteriors, nats.
+    stamp_s : float
+        Stamp of the sample at which the convergence was found, s.
+
+    """
+
+    person_id: str
+    target_id: int
+    q_start_rad: NDArray[np.float64]
+    q_end_rad: NDArray[np.float64]
+    duration_s: float
+    t_s: NDArray[np.float64]
+    shoulder_m: NDArray[np.float64]
+    elbow_m: NDArray[np.float64]
+    wrist_m: NDArray[np.float64]
+    n_observations: int
+    kl_last: float
+    stamp_s: float
+
+
+# ------------------------------------------------------------------------------ internals
+
+
+class _ObservedModel:
+    """A 9-D ProMP seen through the target posterior's ``observed_points``."""
+
+    def __init__(self, promp: ProMP, dims: NDArray[np.int64]) -> None:
+        self.promp = promp
+        self.dims = [int(d) for d in dims]
+        self.duration_mean_s_ = promp.duration_mean_s_
+
+    def log_marginal_likelihood(self, phases: ArrayLike, positions_m: ArrayLike) -> float:
+        return self.promp.log_marginal_likelihood(phases, positions_m, dims=self.dims)
+
+    def mean_trajectory(self, phases: ArrayLike) -> NDArray[np.float64]:
+        return self.promp.mean_trajectory(phases)[:, self.dims]
+
+
+@dataclass(eq=False)
+class _TargetState:
+    """Learned model of one (person, target) and its seeding state."""
+
+    target_id: int
+    promp: ProMP
+    monitor: ConvergenceMonitor
+    start: Posture
+    times_s: list[NDArray[np.float64]] = field(default_factory=list)
+    positions_m: list[NDArray[np.float64]] = field(default_factory=list)
+    seeded: bool = False
+    seed_version: int | None = None
+    pending_version: int | None = None
+    future: Future | None = None
+    seed_error: str | None = None
+    converged_sent: bool = False
+
+    @property
+    def final_prior(self) -> bool:
+        return self.seeded or self.seed_error is not None or self.future is None
+
+
+@dataclass(eq=False)
+class _Running:
+    """Transient state of the running movement."""
+
+    movement_id: int
+    onset_s: float
+    posterior: TargetPosterior | None
+    models: list[ProMP]
+    prior: NDArray[np.float64] | None
+    seeded: list[bool]
+    versions: list[int | None]
+    times_s: list[float] = field(default_factory=list)
+    positions_m: list[NDArray[np.float64]] = field(default_factory=list)
+    estimators: dict[int, PhaseEstimator] = field(default_factory=dict)
+
+
+class _InlineFailure(PipelineError):
+    """Internal marker: a prediction step produced an unusable result."""
+
+
+def _logsumexp(values: NDArray[np.float64]) -> float:
+    top = float(np.max(values))
+    return top + math.log(float(np.sum(np.exp(values - top))))
+
+
+def _stack(shoulder: NDArray, elbow: NDArray, wrist: NDArray) -> NDArray[np.float64]:
+    return np.concatenate([shoulder, elbow, wrist], axis=-1)
+
+
+# ------------------------------------------------------------------------------ core
+
+
+class PredictorCore:
+    """Online predictor of one person's arm (see the module docstring).
+
+    Parameters
+    ----------
+    person_id : str
+        Person the core predicts (``converged/1`` and ``prediction/info``).
+    side : {'R', 'L'}
+        The tracked arm.
+    arm_params : ArmParams
+        The person's arm model (seeding; ``G`` of the converged postures).
+    config : PredictorConfig, optional
+    targets : TargetSet or array_like of shape (k, 3), optional
+        Known candidate targets (world frame, m); default none (all discovered).
+    seeder : object with ``seed(...)`` like :class:`CompositeModelSeeder`, optional
+        Default: a :class:`CompositeModelSeeder` built on the executor at the first seed.
+    executor : concurrent.futures.Executor, optional
+        Runs the seeds; default a single background thread owned (and closed) by the core.
+
+    """
+
+    def __init__(self, person_id: str, side: str, arm_params: ArmParams,
+                 config: PredictorConfig | None = None, targets: Any = None,
+                 seeder: Any = None, executor: Executor | None = None) -> None:
+        """Check the arguments and start resting, with no learned model."""
+        if not isinstance(person_id, str) or not person_id:
+            msg = f'person_id: expected a non-empty str, got {person_id!r}'
+            raise PipelineError(msg)
+        if side not in ('R', 'L'):
+            msg = f"side: expected 'R' or 'L', got {side!r}"
+            raise PipelineError(msg)
+        if not isinstance(arm_params, ArmParams):
+            msg = f'arm_params: expected ArmParams, got {type(arm_params).__name__}'
+            raise PipelineError(msg)
+        self.config = PredictorConfig() if config is None else config
+        if not isinstance(self.config, PredictorConfig):
+            msg = f'config: expected a PredictorConfig, got {type(self.config).__name__}'
+            raise PipelineError(msg)
+        if seeder is not None and not callable(getattr(seeder, 'seed', None)):
+            msg = f'seeder: expected an object with seed(...), got {type(seeder).__name__}'
+            raise PipelineError(msg)
+        if executor is not None and not isinstance(executor, Executor):
+            msg = f'executor: expected a concurrent.futures.Executor, got {executor!r}'
+            raise PipelineError(msg)
+        self.person_id = person_id
+        self.side = side
+        self.arm_params = arm_params
+        if isinstance(targets, TargetSet):
+            self.targets = targets
+        else:
+            try:
+                self.targets = TargetSet(targets, self.config.targets)
+            except TargetError as err:
+                raise PipelineError(f'targets: {err}') from err
+        self._observed_dims = np.concatenate([
+            np.arange(3) + 3 * _POINT_INDEX[p] for p in self.targets.config.observed_points])
+        self._seeder = seeder
+        self._seeder_lock = threading.Lock()
+        self._owns_executor = executor is None
+        self._executor = executor
+        self.segmenter = OnlineSegmenter(self.config.segmentation)
+        self.person_model: Any = None
+        self._states: dict[int, _TargetState] = {}
+        self._running: _Running | None = None
+        self._next_movement_id = 0
+        self._last_t: float | None = None
+        self._last_posture: NDArray[np.float64] | None = None
+        self._events: list[ConvergedEvent] = []
+        self._stats: Counter[str] = Counter()
+        self._noise_m = self.config.promp.noise_std_m
+
+    # ------------------------------------------------------------------ public API
+
+    @property
+    def stats(self) -> dict[str, int]:
+        """Counters (samples, drops, resets and fallbacks by reason, seeds, events), a copy."""
+        return dict(self._stats)
+
+    @property
+    def in_movement(self) -> bool:
+        """True while a movement is running."""
+        return self._running is not None
+
+    @property
+    def model_version(self) -> int | None:
+        """Version of the newest accepted person model; None = default weights."""
+        return None if self.person_model is None else int(self.person_model.version)
+
+    def target_promp(self, target_id: int) -> ProMP | None:
+        """Return the current learned ProMP of a target (None if it has none yet)."""
+        state = self._states.get(int(target_id))
+        return None if state is None else state.promp
+
+    def target_seeded(self, target_id: int) -> bool:
+        """Return whether a target's ProMP prior is the composite-model seed."""
+        state = self._states.get(int(target_id))
+        return state is not None and state.seeded
+
+    def pending_seeds(self) -> int:
+        """Return the number of seeds submitted and not yet applied or failed."""
+        return sum(1 for s in self._states.values()
+                   if s.future is not None and not s.seeded and s.seed_error is None)
+
+    def pop_events(self) -> list[ConvergedEvent]:
+        """Return and forget the queued :class:`ConvergedEvent` s, oldest first."""
+        events, self._events = self._events, []
+        return events
+
+    def set_person_model(self, model: Any) -> bool:
+        """Accept a newer person model; return whether it is used (older/equal ignored).
+
+        Seeds requested from now on use its weights; existing ProMPs are kept.
+        """
+        version = getattr(model, 'version', None)
+        if (not isinstance(version, (int, np.integer)) or isinstance(version, bool)
+                or not callable(getattr(model, 'predict', None))):
+            msg = (f'model: expected a PersonModel (integer version, predict), got '
+                   f'{type(model).__name__}')
+            raise PipelineError(msg)
+        owner = getattr(model, 'person_id', self.person_id)
+        if owner != self.person_id:
+            msg = f'model: expected person {self.person_id!r}, got {owner!r}'
+            raise PipelineError(msg)
+        if self.person_model is not None and int(version) <= int(self.person_model.version):
+            self._stats['person_model_ignored'] += 1
+            return False
+        self.person_model = model
+        self._stats['person_model_accepted'] += 1
+        return True
+
+    def reset(self, reason: str = 'manual') -> None:
+        """Drop the transient state (segmenter, movement, phase); keep the learned models."""
+        self.segmenter.reset(reason=reason)
+        self._drop_movement()
+        self._last_t = None
+        self._stats[f'reset:{reason}'] += 1
+
+    def close(self) -> None:
+        """Shut down an owned executor (pending seeds are cancelled)."""
+        if self._owns_executor and self._executor is not None:
+            self._executor.shutdown(wait=False, cancel_futures=True)
+            self._executor = None
+
+    def __enter__(self) -> PredictorCore:
+        """Return self (``with PredictorCore(...) as core``)."""
+        return self
+
+    def __exit__(self, *exc_info: Any) -> None:
+        """Close the owned executor."""
+        self.close()
+
+    def push_sample(self, t_s: float, shoulder_m: ArrayLike, elbow_m: ArrayLike,
+                    wrist_m: ArrayLike) -> StepOutput | None:
+        """Process one time-assembled sample; return the prediction, or None.
+
+        Parameters
+        ----------
+        t_s : float
+            Acquisition stamp, s.
+        shoulder_m, elbow_m, wrist_m : array_like, shape (3,)
+            Joint centres, world frame, m; a non-finite value drops the sample.
+
+        Returns
+        -------
+        StepOutput or None
+            During a movement (with a target) a validated prediction; between movements
+            None, or a resting output with ``prediction.publish_resting``.
+
+        """
+        self._stats['samples'] += 1
+        try:
+            t = float(t_s)
+            posture = np.array([shoulder_m, elbow_m, wrist_m], dtype=np.float64)
+        except (TypeError, ValueError) as err:
+            msg = f'push_sample: expected a float stamp and three (3,) positions, got {err}'
+            raise PipelineError(msg) from err
+        if posture.shape != (3, 3):
+            msg = f'push_sample: expected three positions of shape (3,), got {posture.shape}'
+            raise PipelineError(msg)
+        if not (math.isfinite(t) and math.isfinite(float(posture.sum()))):
+            self._stats['dropped_nonfinite'] += 1
+            return None
+        if self._last_t is not None:
+            if t == self._last_t:
+                self._stats['duplicates'] += 1
+                return None
+            if t < self._last_t:
+                self.reset('time_backwards')
+        self._last_t = t
+        self._last_posture = posture
+        self._poll_seeds()
+        for event in self.segmenter.push(t, posture[0], posture[1], posture[2]):
+            self._handle(event, t)
+        running = self._running
+        if running is None:
+            return self._resting(t) if self.config.prediction.publish_resting else None
+        if not running.times_s or t > running.times_s[-1]:
+            self._add_sample(running, t, posture.reshape(9))
+        if not running.models:
+            self._stats['no_target'] += 1
+            return None
+        return self._predict(running, t)
+
+    # ------------------------------------------------------------------ events
+
+    def _handle(self, event: Any, t: float) -> None:
+        if isinstance(event, SegmenterReset):
+            self._drop_movement()
+            self._stats[f'reset:{event.reason}'] += 1
+        elif isinstance(event, MovementStarted):
+            self._start_movement(event)
+        elif isinstance(event, MovementEnded):
+            self._drop_movement()
+            self._stats['movements_ended'] += 1
+            self._learn(event.movement, t)
+        elif isinstance(event, MovementCancelled):
+            self._drop_movement()
+            self._stats['movements_cancelled'] += 1
+
+    def _drop_movement(self) -> None:
+        self._running = None
+
+    def _start_movement(self, event: MovementStarted) -> None:
+        self._stats['movements_started'] += 1
+        for index in range(self.targets.n_targets):
+            if index not in self._states:
+                self._new_target(index, event.start)
+        k = self.targets.n_targets
+        models = [self._states[i].promp for i in range(k)]
+        posterior = None
+        if k and self.config.prediction.target_evidence == 'posterior':
+            observed = [_ObservedModel(m, self._observed_dims) for m in models]
+            posterior = TargetPosterior.from_target_set(self.targets, observed)
+            posterior.start(event.t_onset_s)
+        running = _Running(
+            movement_id=self._next_movement_id, onset_s=float(event.t_onset_s),
+            posterior=posterior, models=models, prior=self.targets.prior() if k else None,
+            seeded=[self._states[i].seeded for i in range(k)],
+            versions=[self._states[i].seed_version for i in range(k)])
+        self._next_movement_id += 1
+        self._running = running
+        for i in range(event.t_s.shape[0]):
+            self._add_sample(running, float(event.t_s[i]), _stack(
+                event.shoulder_m[i], event.elbow_m[i], event.wrist_m[i]))
+
+    def _add_sample(self, running: _Running, t: float, y: NDArray[np.float64]) -> None:
+        running.times_s.append(t)
+        running.positions_m.append(y)
+        if running.posterior is not None:
+            running.posterior.add_sample(t, y[0:3], y[3:6], y[6:9])
+        for estimator in running.estimators.values():
+            estimator.add_sample(t, y)
+
+    def _estimator(self, running: _Running, index: int) -> PhaseEstimator:
+        estimator = running.estimators.get(index)
+        if estimator is None:
+            cfg = self.config.prediction
+            estimator = PhaseEstimator(
+                running.models[index], running.onset_s, n_candidates=cfg.n_phase_candidates,
+                evidence_weight=cfg.phase_evidence_weight, min_step_s=cfg.min_horizon_s)
+            estimator.add_samples(np.asarray(running.times_s), np.asarray(running.positions_m))
+            running.estimators[index] = estimator
+        return estimator
+
+    # ------------------------------------------------------------------ models
+
+    def _new_target(self, index: int, start: Posture) -> _TargetState:
+        target = self.targets.positions_m[index]
+        promp = self._fallback_promp(start, target, [])
+        monitor = ConvergenceMonitor(self.config.promp.kl_threshold,
+                                     self.config.promp.kl_n_consecutive)
+        monitor.push(promp)
+        state = _TargetState(target_id=index, promp=promp, monitor=monitor, start=start)
+        self._states[index] = state
+        if self.config.seeding.enabled:
+            self._request_seed(state, target)
+        return state
+
+    def _fallback_promp(self, start: Posture, target_m: NDArray[np.float64],
+                        durations_s: list[float]) -> ProMP:
+        cfg = self.config.seeding
+        displacement = target_m - start.wrist_m
+        if durations_s and cfg.use_previous_durations:
+            duration = float(np.mean(durations_s))
+        else:
+            duration = cfg.duration.duration_s(float(np.linalg.norm(displacement)))
+        s = minimum_jerk_profile(np.linspace(0.0, 1.0, cfg.fallback_n_samples))[:, None]
+        line = _stack(start.shoulder_m + cfg.fallback_shoulder_ratio * s * displacement,
+                      start.elbow_m + cfg.fallback_elbow_ratio * s * displacement,
+                      start.wrist_m + s * displacement)
+        return ProMP.from_seed(line, duration, prior_std_m=cfg.fallback_prior_std_m,
+                               n_basis=self.config.promp.n_basis,
+                               noise_std_m=self.config.promp.noise_std_m)
+
+    def _request_seed(self, state: _TargetState, target_m: NDArray[np.float64]) -> None:
+        if self._executor is None:
+            if not self._owns_executor:
+                return
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix='seed')
+        durations = None
+        if self.config.seeding.use_previous_durations and state.times_s:
+            durations = [float(t[-1] - t[0]) for t in state.times_s]
+        start = state.start
+        person_model = self.person_model
+        version = None if person_model is None else int(person_model.version)
+        task = self._seed_task(start, target_m.copy(), person_model, durations)
+        state.future = self._executor.submit(task)
+        state.seed_version = None
+        state.pending_version = version
+        self._stats['seeds_requested'] += 1
+
+    def _seed_task(self, start: Posture, target_m: NDArray[np.float64], person_model: Any,
+                   durations: list[float] | None) -> Callable[[], Any]:
+        def run() -> Any:
+            with self._seeder_lock:
+                if self._seeder is None:
+                    self._seeder = CompositeModelSeeder(self.arm_params,
+                                                        config=self.config.seeding.seed)
+                return self._seeder.seed(start.shoulder_m, start.elbow_m, start.wrist_m,
+                                         target_m, self.side, person_model=person_model,
+                                         previous_durations_s=durations)
+        return run
+
+    def _poll_seeds(self) -> None:
+        for state in self._states.values():
+            future = state.future
+            if future is None or state.seeded or state.seed_error is not None:
+                continue
+            if not future.done():
+                continue
+            if future.cancelled():
+                state.seed_error = 'cancelled'
+                self._stats['seed_failed:cancelled'] += 1
+                continue
+            error = future.exception()
+            if error is not None:
+                state.seed_error = f'{type(error).__name__}: {error}'
+                self._stats[f'seed_failed:{type(error).__name__}'] += 1
+                continue
+            self._apply_seed(state, future.result())
+
+    def _apply_seed(self, state: _TargetState, seed: Any) -> None:
+        promp = getattr(seed, 'promp', None)
+        if (not isinstance(promp, ProMP) or promp.n_dims != 9
+                or not np.all(np.isfinite(promp.weight_mean_))):
+            state.seed_error = 'invalid seed'
+            self._stats['seed_failed:invalid'] += 1
+            return
+        monitor = ConvergenceMonitor(self.config.promp.kl_threshold,
+                                     self.config.promp.kl_n_consecutive)
+        monitor.push(promp)
+        try:
+            for times, positions in zip(state.times_s, state.positions_m):
+                promp = promp.update(times, positions)
+                monitor.push(promp)
+        except ProMPError as err:
+            state.seed_error = f'{type(err).__name__}: {err}'
+            self._stats['seed_failed:replay'] += 1
+            return
+        state.promp = promp
+        state.monitor = monitor
+        state.seeded = True
+        state.seed_version = state.pending_version
+        state.converged_sent = False
+        self._stats['seeds_applied'] += 1
+
+    def _learn(self, movement: Movement, t: float) -> None:
+        index = self.targets.observe(movement.end.wrist_m)
+        if index is None:
+            self._stats['movements_unassigned'] += 1
+            return
+        state = self._states.get(index)
+        if state is None:
+            state = self._new_target(index, movement.start)
+        times = movement.t_s - movement.t_onset_s
+        positions = _stack(movement.shoulder_m, movement.elbow_m, movement.wrist_m)
+        try:
+            promp = state.promp.update(times, positions)
+        except ProMPError as err:
+            self._stats[f'update_failed:{type(err).__name__}'] += 1
+            return
+        state.times_s.append(times)
+        state.positions_m.append(positions)
+        state.promp = promp
+        self._stats['updates'] += 1
+        converged = state.monitor.push(promp)
+        if not converged:
+            state.converged_sent = False
+        elif state.final_prior and not state.converged_sent:
+            event = self._converged_event(state, t)
+            if event is not None:
+                state.converged_sent = True
+                self._events.append(event)
+                self._stats['converged_events'] += 1
+
+    def _converged_event(self, state: _TargetState, t: float) -> ConvergedEvent | None:
+        promp = state.promp
+        times, mean = promp.mean_duration_trajectory(self.config.promp.converged_n_samples)
+        ends = mean[[0, -1]]
+        q = observe_joint_angles(ends[:, 0:3], ends[:, 3:6], ends[:, 6:9], side=self.side).q_rad
+        kl_last = state.monitor.kl_history_[-1]
+        values = np.concatenate([times, mean.ravel(), q.ravel(), [kl_last]])
+        if not np.all(np.isfinite(values)) or not np.all(np.diff(times) > 0.0):
+            self._stats['converged_invalid'] += 1
+            return None
+        return ConvergedEvent(
+            person_id=self.person_id, target_id=state.target_id, q_start_rad=q[0].copy(),
+            q_end_rad=q[1].copy(), duration_s=float(promp.duration_mean_s_), t_s=times,
+            shoulder_m=mean[:, 0:3].copy(), elbow_m=mean[:, 3:6].copy(),
+            wrist_m=mean[:, 6:9].copy(), n_observations=promp.n_demos_,
+            kl_last=float(kl_last), stamp_s=float(t))
+
+    # ------------------------------------------------------------------ prediction
+
+    def _predict(self, running: _Running, t: float) -> StepOutput:
+        cfg = self.config.prediction
+        try:
+            if running.posterior is not None:
+                probs = running.posterior.probabilities()
+            else:
+                probs = self._phase_probabilities(running)
+        except (PhaseEstimationError, ProMPError, TargetError, np.linalg.LinAlgError) as err:
+            probs = running.prior
+            self._stats[f'fallback:target_{type(err).__name__}'] += 1
+        best = int(np.argmax(probs))
+        try:
+            if not np.all(np.isfinite(probs)):
+                raise _InlineFailure('probabilities')
+            used = self._used_targets(probs, best)
+            weights = probs[used] / probs[used].sum()
+            conditioned, durations = [], []
+            for index in used:
+                prediction = self._estimator(running, index).predict(1)
+                conditioned.append(prediction.conditioned)
+                durations.append(prediction.duration_s)
+            elapsed = t - running.onset_s
+            duration = float(weights @ np.asarray(durations))
+            end = max(duration, elapsed + cfg.min_horizon_s)
+            steps = np.arange(1, cfg.n_steps + 1) / cfg.n_steps
+            offsets = (end - elapsed) * steps
+            times = elapsed + offsets
+            means = np.empty((len(used), cfg.n_steps, 3, 3))
+            covs = np.empty((len(used), cfg.n_steps, 3, 3, 3))
+            for j, promp in enumerate(conditioned):
+                mean, blocks = promp.rollout(np.minimum(times / durations[j], 1.0), 3)
+                means[j] = mean.reshape(cfg.n_steps, 3, 3)
+                covs[j] = blocks
+            mean, cov = combine_predictions(weights, means, covs, 'mixture')
+            cov = 0.5 * (cov + np.swapaxes(cov, -1, -2))
+            reason = self._invalid(offsets, mean, cov)
+            if reason is not None:
+                raise _InlineFailure(reason)
+        except (_InlineFailure, PhaseEstimationError, ProMPError, TargetError,
+                np.linalg.LinAlgError, FloatingPointError) as err:
+            reason = str(err) if isinstance(err, _InlineFailure) else type(err).__name__
+            return self._fallback(running, t, probs, best, reason)
+        seeded = all(running.seeded[i] for i in used)
+        self._stats['predictions'] += 1
+        return StepOutput(
+            person_id=self.person_id, stamp_s=t, t_s=offsets, means_m=mean,
+            covariances_m2=cov, target_probabilities=probs, most_likely_target=best,
+            phase=float(min(max(elapsed / end, 0.0), 1.0)), duration_s=float(end),
+            movement_id=running.movement_id, model_version=running.versions[best],
+            status=STATUS_PREDICTING if seeded else STATUS_UNSEEDED)
+
+    def _phase_probabilities(self, running: _Running) -> NDArray[np.float64]:
+        weight = self.config.prediction.target_evidence_weight
+        scores = np.empty(len(running.models))
+        for index in range(scores.size):
+            estimator = self._estimator(running, index)
+            log_lik = estimator.estimate().log_likelihood
+            log_prior = estimator.log_prior - _logsumexp(estimator.log_prior)
+            scores[index] = _logsumexp(weight * log_lik + log_prior)
+        with np.errstate(divide='ignore'):
+            log_post = np.log(running.prior) + scores
+        log_post = np.where(np.isfinite(log_post), log_post, -np.inf)
+        if not np.any(np.isfinite(log_post)):
+            return running.prior.copy()
+        post = np.exp(log_post - np.max(log_post))
+        return post / post.sum()
+
+    def _used_targets(self, probs: NDArray[np.float64], best: int) -> list[int]:
+        if self.targets.config.policy == 'most_likely':
+            return [best]
+        cfg = self.config.prediction
+        order = [int(i) for i in np.argsort(-probs, kind='stable')]
+        used = [i for i in order if probs[i] >= cfg.min_target_probability]
+        used = used[:cfg.max_mixture_targets]
+        return used if best in used else [best] + used[:cfg.max_mixture_targets - 1]
+
+    def _invalid(self, offsets: NDArray[np.float64], mean: NDArray[np.float64],
+                 cov: NDArray[np.float64]) -> str | None:
+        if not (np.all(np.isfinite(offsets)) and offsets[0] > 0.0
+                and np.all(np.diff(offsets) > 0.0)):
+            return 'times'
+        if not (math.isfinite(float(mean.sum())) and math.isfinite(float(cov.sum()))):
+            return 'nonfinite'
+        if np.max(np.abs(mean)) > self.config.prediction.max_abs_position_m:
+            return 'out_of_range'
+        if np.min(np.linalg.eigvalsh(cov)) < -1e-12:
+            return 'covariance'
+        return None
+
+    def _hold(self, t: float, horizon_s: float, std_m: float
+              ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        n = self.config.prediction.n_steps
+        offsets = horizon_s * np.arange(1, n + 1) / n
+        means = np.broadcast_to(self._last_posture, (n, 3, 3)).copy()
+        covs = np.broadcast_to(std_m ** 2 * np.eye(3), (n, 3, 3, 3)).copy()
+        return offsets, means, covs
+
+    def _fallback(self, running: _Running, t: float, probs: NDArray[np.float64], best: int,
+                  reason: str) -> StepOutput:
+        cfg = self.config.prediction
+        self._stats[f'fallback:{reason}'] += 1
+        elapsed = t - running.onset_s
+        duration = float(running.models[best].duration_mean_s_)
+        if not math.isfinite(duration):
+            duration = elapsed
+        horizon = max(duration - elapsed, cfg.min_horizon_s)
+        offsets, means, covs = self._hold(t, horizon, cfg.fallback_std_m)
+        if not np.all(np.isfinite(probs)):
+            probs = np.full(probs.shape, 1.0 / probs.size)
+        return StepOutput(
+            person_id=self.person_id, stamp_s=t, t_s=offsets, means_m=means,
+            covariances_m2=covs, target_probabilities=probs, most_likely_target=best,
+            phase=float(min(max(elapsed / (elapsed + horizon), 0.0), 1.0)),
+            duration_s=float(elapsed + horizon), movement_id=running.movement_id,
+            model_version=running.versions[best], status=STATUS_FALLBACK)
+
+    def _resting(self, t: float) -> StepOutput:
+        cfg = self.config.prediction
+        offsets, means, covs = self._hold(t, cfg.resting_horizon_s, self._noise_m)
+        k = self.targets.n_targets
+        probs = self.targets.prior() if k else np.empty(0)
+        return StepOutput(
+            person_id=self.person_id, stamp_s=t, t_s=offsets, means_m=means,
+            covariances_m2=covs, target_probabilities=probs,
+            most_likely_target=int(np.argmax(probs)) if k else None, phase=None,
+            duration_s=None, movement_id=None, model_version=self.model_version,
+            status=STATUS_RESTING)

@@ -1,0 +1,436 @@
+"""Tests of the predictor core (pipeline.py, paper Sec. 4.3).
+
+Real data: the bundled bag's ``/adl003/right`` stream (ADL003 FR1-5 then AR1-5 on one
+timeline with 2 s gaps), fed sample by sample. Seeds run through a synchronous executor
+there (deterministic: a seed is ready at the next sample); the non-blocking behaviour is
+tested separately with an executor that runs nothing until the test releases it.
+"""
+
+from concurrent.futures import Executor, Future
+import json
+from pathlib import Path
+import threading
+
+import numpy as np
+import pytest
+from threadpoolctl import threadpool_limits
+
+from hybrid_predictor.errors import PipelineError
+from hybrid_predictor.pipeline import (
+    ModelConfig, PredictionConfig, PredictorConfig, PredictorCore, SeedingConfig,
+    STATUS_PREDICTING, STATUS_UNSEEDED,
+)
+from hybrid_predictor.promp import ProMP
+from hybrid_predictor.seeding import minimum_jerk_profile
+from hybrid_predictor.segmentation import segment_recording
+from hybrid_predictor.targets import TargetConfig
+from ioc_worker.arm_model import arm_params_from_anthropometry
+from ioc_worker.ue_adl import load_subjects
+from msg_adapters.bag_io import read_pose_bag
+
+BAG = Path(__file__).resolve().parents[1] / 'bags' / 'ue_adl_adl003_adl008'
+NAMESPACE = '/adl003/right'
+FRACTION = 0.3
+# Time-aligned wrist RMSE at 30 % of a movement whose target has been seen before. Measured
+# on this stream: see test_prediction_error_at_30_percent (printed). 3 cm is about a tenth
+# of the reach distance (25-35 cm) and the scale of the 95 % ellipsoids after one or two
+# demonstrations; ProMP leave-one-out errors on UE-ADL at 30 % are 1-3 cm.
+RMSE_BOUND_M = 0.03
+
+
+class InlineExecutor(Executor):
+    """Run every task inside ``submit`` (deterministic seeds)."""
+
+    def submit(self, fn, /, *args, **kwargs):
+        future = Future()
+        try:
+            future.set_result(fn(*args, **kwargs))
+        except Exception as err:  # noqa: B902 - the future carries any task error
+            future.set_exception(err)
+        return future
+
+
+class ManualExecutor(Executor):
+    """Hold every task until ``run_all`` (a seed that is arbitrarily late)."""
+
+    def __init__(self):
+        self.tasks = []
+
+    def submit(self, fn, /, *args, **kwargs):
+        future = Future()
+        self.tasks.append((future, fn, args, kwargs))
+        return future
+
+    def run_all(self):
+        for future, fn, args, kwargs in self.tasks:
+            future.set_result(fn(*args, **kwargs))
+        self.tasks = []
+
+
+class LineSeed:
+    """What the core reads of a seed: a 9-D ProMP prior."""
+
+    def __init__(self, promp):
+        self.promp = promp
+
+
+class LineSeeder:
+    """Cheap stand-in for the composite-model seeder: a minimum-jerk line, 10 cm prior."""
+
+    def __init__(self, gate=None):
+        self.calls = []
+        self.gate = gate
+
+    def seed(self, shoulder, elbow, wrist, target, side, person_model=None,
+             duration_s=None, previous_durations_s=None):
+        if self.gate is not None:
+            assert self.gate.wait(30.0)
+        self.calls.append((np.array(wrist), np.array(target), person_model))
+        s = minimum_jerk_profile(np.linspace(0.0, 1.0, 51))[:, None]
+        d = np.asarray(target) - wrist
+        line = np.hstack([shoulder + 0.23 * s * d, elbow + 0.5 * s * d, wrist + s * d])
+        duration = 0.9 if not previous_durations_s else float(np.mean(previous_durations_s))
+        return LineSeed(ProMP.from_seed(line, duration, prior_std_m=0.1))
+
+
+@pytest.fixture(scope='module', autouse=True)
+def one_blas_thread():
+    with threadpool_limits(1):
+        yield
+
+
+@pytest.fixture(scope='module')
+def arm():
+    info = load_subjects()['ADL003']
+    return arm_params_from_anthropometry(info.height_m, info.mass_kg, info.gender,
+                                         info.upper_arm_m['R'], info.forearm_m['R'])
+
+
+@pytest.fixture(scope='module')
+def stream():
+    """Stamps (n,) s and postures (n, 3, 3) m of /adl003/right, plus the bag's trials."""
+    topics = [f'{NAMESPACE}/{p}/pose' for p in ('shoulder', 'elbow', 'wrist')]
+    streams = read_pose_bag(BAG, topics)
+    stamps = streams[topics[0]].stamps_ns
+    for topic in topics[1:]:
+        np.testing.assert_array_equal(streams[topic].stamps_ns, stamps)
+    postures = np.stack([streams[t].positions_m for t in topics], axis=1)
+    trials = [t for t in json.loads((BAG / 'trials.json').read_text())['trials']
+              if t['namespace'] == NAMESPACE]
+    return stamps * 1e-9, postures, trials
+
+
+def _feed(core, t, x):
+    outputs = []
+    for i in range(t.shape[0]):
+        out = core.push_sample(t[i], x[i, 0], x[i, 1], x[i, 2])
+        if out is not None:
+            outputs.append(out)
+    return outputs
+
+
+def _movements(t, x):
+    return segment_recording(t, x[:, 0], x[:, 1], x[:, 2])
+
+
+@pytest.fixture(scope='module')
+def run(arm, stream):
+    """One pass of the real stream with the real composite-model seeder, synchronous."""
+    t, x, _ = stream
+    core = PredictorCore('adl003', 'R', arm, executor=InlineExecutor())
+    outputs = _feed(core, t, x)
+    return core, outputs
+
+
+def _rmse_at(outputs, movement, fraction=FRACTION):
+    """Wrist RMSE of the first output at or after ``fraction`` of the movement, m."""
+    when = movement.t_onset_s + fraction * movement.duration_s
+    chosen = next(o for o in outputs
+                  if movement.t_onset_s <= o.stamp_s <= movement.t_end_s and o.stamp_s >= when)
+    times = chosen.stamp_s + chosen.t_s
+    observed = np.stack([np.interp(times, movement.t_s, movement.wrist_m[:, j])
+                         for j in range(3)], axis=1)
+    return float(np.sqrt(np.mean(np.sum((chosen.wrist_m - observed) ** 2, axis=1))))
+
+
+def _errors(outputs, movements):
+    return [_rmse_at(outputs, m) for m in movements]
+
+
+# ------------------------------------------------------------------ real stream
+
+
+def test_one_movement_per_trial_two_targets_each_seeded(run, stream):
+    core, outputs = run
+    t, _, trials = stream
+    stats = core.stats
+    assert stats['movements_ended'] == len(trials) == 10
+    assert stats.get('movements_cancelled', 0) == 0
+    # Each detected movement lies inside one trial window, one per trial.
+    starts = sorted({o.movement_id for o in outputs})
+    assert len(starts) == 9  # the first movement has no target yet
+    assert core.targets.n_targets == 2
+    np.testing.assert_array_equal(core.targets.counts, [5, 5])
+    assert stats['seeds_requested'] == 2 and stats['seeds_applied'] == 2
+    assert core.target_seeded(0) and core.target_seeded(1)
+    assert stats['no_target'] > 0 and stats['reset:gap'] == 9
+    for trial in trials:
+        lo, hi = trial['first_stamp_ns'] * 1e-9, trial['last_stamp_ns'] * 1e-9
+        ids = {o.movement_id for o in outputs if lo <= o.stamp_s <= hi}
+        assert len(ids) <= 1
+
+
+def test_outputs_are_finite_with_increasing_times(run):
+    _, outputs = run
+    assert len(outputs) > 500
+    for out in outputs:
+        n = out.t_s.shape[0]
+        assert n == PredictionConfig().n_steps
+        assert out.means_m.shape == (n, 3, 3) and out.covariances_m2.shape == (n, 3, 3, 3)
+        assert np.all(np.isfinite(out.means_m)) and np.all(np.isfinite(out.covariances_m2))
+        assert out.t_s[0] > 0.0 and np.all(np.diff(out.t_s) > 0.0)
+        assert 0.0 <= out.phase <= 1.0
+        np.testing.assert_allclose(out.target_probabilities.sum(), 1.0)
+        eig = np.linalg.eigvalsh(out.covariances_m2)
+        assert eig.min() >= -1e-12
+        assert out.status in (STATUS_PREDICTING, STATUS_UNSEEDED)
+    # Synchronous seeds: every movement after the first of a target predicts seeded.
+    assert all(o.status == STATUS_PREDICTING for o in outputs)
+
+
+def test_prediction_error_at_30_percent(run, stream):
+    core, outputs = run
+    t, x, _ = stream
+    movements = _movements(t, x)
+    assert len(movements) == 10
+    forward, across = movements[:5], movements[5:]
+    # F2-5: the forward target is known from FR1 on; AR2-5: the across target from AR1 on.
+    err_f = _errors(outputs, forward[1:])
+    err_a = _errors(outputs, across[1:])
+    print('\nwrist RMSE at 30 %, cm: F2-5', np.round(np.array(err_f) * 100, 2),
+          'A2-5', np.round(np.array(err_a) * 100, 2))
+    # Forward reaches (posterior on F at 30 %): measured 2.1, 1.0, 1.0, 0.5 cm.
+    assert max(err_f) < RMSE_BOUND_M
+    # Across reaches: with 1-2 A movements against 5 F the posterior at 30 % still leans
+    # to F (measured P(A) 0.05 and 0.45 for AR2 and AR3: 10.5 and 6.8 cm); from AR4 on it
+    # is on A (0.88, 0.98): 1.8 and 0.7 cm.
+    assert max(err_a[2:]) < RMSE_BOUND_M
+    # Improves from the first to the last trials of a target.
+    assert err_f[-1] < err_f[0] and err_a[-1] < err_a[0]
+    assert np.mean(err_f[-2:]) < np.mean(err_f[:2]) and np.mean(err_a[-2:]) < np.mean(err_a[:2])
+
+
+def test_time_jump_back_resets_and_keeps_models(run, stream):
+    core, outputs = run
+    t, x, _ = stream
+    movements = _movements(t, x)
+    before = _errors(outputs, movements[1:5] + movements[6:])
+    n_demos = core.target_promp(0).n_demos_
+    # The bag loops: the same stream again, with the same stamps (time jumps back).
+    again = _feed(core, t, x)
+    stats = core.stats
+    assert stats['reset:time_backwards'] == 1
+    assert core.targets.n_targets == 2
+    assert core.target_promp(0).n_demos_ == n_demos + 5
+    after = _errors(again, movements[1:5] + movements[6:])
+    print('\nmean wrist RMSE at 30 %, cm: first pass', round(np.mean(before) * 100, 2),
+          'second pass', round(np.mean(after) * 100, 2))
+    # Measured 3.0 cm first pass, 1.0 cm second (every movement, the targets known).
+    assert np.mean(after) <= np.mean(before)
+    assert max(after) < RMSE_BOUND_M + 0.01
+    # The first movement of the loop now predicts (its target is known).
+    first = [o for o in again if movements[0].t_onset_s <= o.stamp_s <= movements[0].t_end_s]
+    assert first
+
+
+# ------------------------------------------------------------------ seeding off the path
+
+
+def _synthetic_stream(n_moves, target_m, start_t_s=0.0, rng=None, rest_s=1.0):
+    """Rest, minimum-jerk reach to the target, rest; repeated; 100 Hz (t, (n, 3, 3))."""
+    rng = np.random.default_rng(0) if rng is None else rng
+    shoulder = np.array([0.0, -0.2, 0.4])
+    elbow = shoulder + [0.05, -0.02, -0.28]
+    wrist = elbow + [0.25, 0.0, 0.03]
+    times, postures = [], []
+    t = start_t_s
+    for _ in range(n_moves):
+        duration = 0.9 + 0.05 * rng.standard_normal()
+        goal = np.asarray(target_m) + 0.005 * rng.standard_normal(3)
+        n_rest, n_move = int(rest_s * 100), int(duration * 100)
+        s = np.concatenate([np.zeros(n_rest), minimum_jerk_profile(
+            np.linspace(0.0, 1.0, n_move)), np.ones(n_rest)])[:, None]
+        d = goal - wrist
+        block = np.stack([shoulder + 0.23 * s * d, elbow + 0.5 * s * d, wrist + s * d], axis=1)
+        block += 0.0005 * rng.standard_normal(block.shape)
+        times.append(t + 0.01 * np.arange(block.shape[0]))
+        postures.append(block)
+        t = times[-1][-1] + 0.01
+    return np.concatenate(times), np.concatenate(postures)
+
+
+TARGET = np.array([0.35, -0.15, 0.5])
+
+
+def test_slow_seed_never_blocks_push(arm):
+    executor = ManualExecutor()
+    seeder = LineSeeder()
+    core = PredictorCore('p1', 'R', arm, targets=[TARGET], seeder=seeder, executor=executor)
+    t, x = _synthetic_stream(3, TARGET)
+    outputs = _feed(core, t, x)
+    # The seed was submitted at the first onset and never ran: every push returned, with
+    # the fallback prior, and the model kept learning.
+    assert len(executor.tasks) == 1 and not seeder.calls
+    assert core.pending_seeds() == 1 and not core.target_seeded(0)
+    assert outputs and all(o.status == STATUS_UNSEEDED for o in outputs)
+    assert core.target_promp(0).n_demos_ == 3
+    executor.run_all()
+    t2, x2 = _synthetic_stream(1, TARGET, start_t_s=t[-1] + 0.01)
+    later = _feed(core, t2, x2)
+    assert core.target_seeded(0) and core.stats['seeds_applied'] == 1
+    # The stored movements were replayed onto the seed.
+    assert core.target_promp(0).n_demos_ == 4
+    assert later and all(o.status == STATUS_PREDICTING for o in later)
+
+
+def test_seed_on_a_background_thread_does_not_block(arm):
+    gate = threading.Event()
+    seeder = LineSeeder(gate=gate)
+    with PredictorCore('p1', 'R', arm, targets=[TARGET], seeder=seeder) as core:
+        t, x = _synthetic_stream(2, TARGET)
+        outputs = _feed(core, t, x)   # returns although the seed thread is blocked
+        assert outputs and all(o.status == STATUS_UNSEEDED for o in outputs)
+        gate.set()
+        future = core._states[0].future
+        future.result(timeout=30.0)
+        t2, x2 = _synthetic_stream(1, TARGET, start_t_s=t[-1] + 0.01)
+        later = _feed(core, t2, x2)
+        assert later and all(o.status == STATUS_PREDICTING for o in later)
+
+
+def test_failed_seed_is_counted_and_fallback_kept(arm):
+    class Broken:
+        def seed(self, *args, **kwargs):
+            raise PipelineError('expected a seed, got none')
+
+    core = PredictorCore('p1', 'R', arm, targets=[TARGET], seeder=Broken(),
+                         executor=InlineExecutor())
+    t, x = _synthetic_stream(2, TARGET)
+    outputs = _feed(core, t, x)
+    assert core.stats['seed_failed:PipelineError'] == 1
+    assert outputs and all(o.status == STATUS_UNSEEDED for o in outputs)
+
+
+# ------------------------------------------------------------------ faults, models, events
+
+
+def test_nan_samples_are_dropped_and_counted(arm):
+    core = PredictorCore('p1', 'R', arm, targets=[TARGET], seeder=LineSeeder(),
+                         executor=InlineExecutor())
+    t, x = _synthetic_stream(2, TARGET)
+    x = x.copy()
+    bad = np.arange(150, x.shape[0], 37)
+    x[bad, 2, 1] = np.nan
+    x[bad[::2], 0, 0] = np.inf
+    outputs = _feed(core, t, x)
+    assert core.stats['dropped_nonfinite'] == bad.size
+    assert core.stats['movements_ended'] == 2
+    assert outputs
+    for out in outputs:
+        assert np.all(np.isfinite(out.means_m)) and np.all(np.isfinite(out.covariances_m2))
+    assert core.push_sample(float('nan'), x[0, 0], x[0, 1], x[0, 2]) is None
+    with pytest.raises(PipelineError, match='expected'):
+        core.push_sample(1.0, [0.0, 0.0], x[0, 1], x[0, 2])
+
+
+def test_resting_output_between_movements(arm):
+    config = PredictorConfig(prediction=PredictionConfig(publish_resting=True, n_steps=10))
+    core = PredictorCore('p1', 'R', arm, config=config, targets=[TARGET],
+                         seeder=LineSeeder(), executor=InlineExecutor())
+    t, x = _synthetic_stream(1, TARGET)
+    out = core.push_sample(t[0], x[0, 0], x[0, 1], x[0, 2])
+    assert out.status == 'resting' and out.movement_id is None and out.phase is None
+    np.testing.assert_allclose(out.means_m[-1], x[0])
+    assert out.t_s.shape == (10,) and np.all(np.diff(out.t_s) > 0.0)
+    assert PredictorCore('p1', 'R', arm, seeder=LineSeeder()).push_sample(
+        t[0], x[0, 0], x[0, 1], x[0, 2]) is None
+
+
+class FakePersonModel:
+    def __init__(self, version, person_id='p1'):
+        self.version = version
+        self.person_id = person_id
+
+    def predict(self, q_start, q_end, return_cov=False):
+        return np.array([0.0, 0.02, 0.98, 0.0, 0.0])
+
+
+def test_person_model_versions(arm):
+    seeder = LineSeeder()
+    core = PredictorCore('p1', 'R', arm, seeder=seeder, executor=InlineExecutor())
+    assert core.set_person_model(FakePersonModel(2))
+    assert not core.set_person_model(FakePersonModel(2))
+    assert not core.set_person_model(FakePersonModel(1))
+    newest = FakePersonModel(3)
+    assert core.set_person_model(newest)
+    with pytest.raises(PipelineError, match="expected person 'p1'"):
+        core.set_person_model(FakePersonModel(9, person_id='other'))
+    t, x = _synthetic_stream(3, TARGET)
+    outputs = _feed(core, t, x)
+    # The discovered target was seeded with the newest model; outputs report its version.
+    assert seeder.calls and seeder.calls[0][2] is newest
+    assert outputs and {o.model_version for o in outputs} == {3}
+    assert core.stats['person_model_ignored'] == 2
+
+
+def test_converged_event_fields(arm):
+    config = PredictorConfig(promp=ModelConfig(kl_threshold=0.05, kl_n_consecutive=2,
+                                               converged_n_samples=40))
+    core = PredictorCore('p1', 'R', arm, config=config, seeder=LineSeeder(),
+                         executor=InlineExecutor())
+    t, x = _synthetic_stream(7, TARGET, rng=np.random.default_rng(5), rest_s=0.6)
+    _feed(core, t, x)
+    events = core.pop_events()
+    assert core.pop_events() == []
+    assert len(events) == 1
+    event = events[0]
+    kl = core._states[0].monitor.kl_history_
+    assert event.person_id == 'p1' and event.target_id == 0
+    assert 2 <= event.n_observations <= 7
+    assert event.t_s.shape == (40,) and event.t_s[0] == 0.0
+    assert np.all(np.diff(event.t_s) > 0.0)
+    np.testing.assert_allclose(event.t_s[-1], event.duration_s)
+    assert 0.7 < event.duration_s < 1.1
+    for rows in (event.shoulder_m, event.elbow_m, event.wrist_m):
+        assert rows.shape == (40, 3) and np.all(np.isfinite(rows))
+    assert np.linalg.norm(event.wrist_m[-1] - TARGET) < 0.02
+    assert event.q_start_rad.shape == (3,) and event.q_end_rad.shape == (3,)
+    assert np.all(np.isfinite(event.q_start_rad)) and np.all(np.isfinite(event.q_end_rad))
+    assert event.kl_last >= 0.0 and event.kl_last / (9 * 10) < 0.05
+    assert event.kl_last in kl
+    assert t[0] <= event.stamp_s <= t[-1]
+    # The converged/1 adapter accepts the event field by field.
+    from msg_adapters.json_messages import ConvergedMovement, json_from_converged
+    fields = {k: getattr(event, k) for k in ConvergedMovement.__dataclass_fields__}
+    assert json.loads(json_from_converged(ConvergedMovement(**fields)))['target_id'] == 0
+
+
+def test_config_validation(arm):
+    with pytest.raises(PipelineError, match='prediction.n_steps'):
+        PredictionConfig(n_steps=0)
+    with pytest.raises(PipelineError, match='seeding.fallback_elbow_ratio'):
+        SeedingConfig(fallback_elbow_ratio=2.0)
+    with pytest.raises(PipelineError, match='promp.kl_threshold'):
+        ModelConfig(kl_threshold=float('nan'))
+    with pytest.raises(PipelineError, match='targets'):
+        PredictorConfig(targets='x')
+    with pytest.raises(PipelineError, match='side'):
+        PredictorCore('p1', 'X', arm)
+    most_likely = PredictorConfig(targets=TargetConfig(policy='most_likely'))
+    core = PredictorCore('p1', 'R', arm, config=most_likely,
+                         targets=[TARGET, TARGET + [0.0, 0.4, 0.0]], seeder=LineSeeder(),
+                         executor=InlineExecutor())
+    t, x = _synthetic_stream(2, TARGET)
+    outputs = _feed(core, t, x)
+    assert outputs and all(np.all(np.isfinite(o.means_m)) for o in outputs)
+    assert outputs[-1].most_likely_target == 0
