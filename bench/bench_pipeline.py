@@ -1,0 +1,113 @@
+"""Per-sample cost of ``PredictorCore.push_sample`` on the real stream, and its accuracy.
+
+The bundled bag's ``/adl003/right`` stream (ADL003 FR1-5, AR1-5 on one timeline with 2 s
+gaps) is fed sample by sample, twice (the second pass is a bag loop: time jumps back, the
+learned models are kept). Seeds run synchronously (they are timed separately, see
+``bench_seeding.py``; the calls that ran one are listed apart), so the other figures are
+those of the per-sample path only. Printed:
+median, p99 and max of ``push_sample`` during movements and between movements, per policy
+and target evidence, and the wrist RMSE at 30 % of every movement whose target was known.
+BLAS runs single-threaded, as in the product nodes.
+"""
+
+from concurrent.futures import Executor, Future
+from pathlib import Path
+import time
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from hybrid_predictor.pipeline import PredictionConfig, PredictorConfig, PredictorCore
+from hybrid_predictor.segmentation import segment_recording
+from hybrid_predictor.targets import TargetConfig
+from ioc_worker.arm_model import arm_params_from_anthropometry
+from ioc_worker.ue_adl import load_subjects
+from msg_adapters.bag_io import read_pose_bag
+
+BAG = Path(__file__).resolve().parents[1] / 'bags' / 'ue_adl_adl003_adl008'
+NAMESPACE = '/adl003/right'
+
+
+class InlineExecutor(Executor):
+    """Run every task inside ``submit``."""
+
+    def submit(self, fn, /, *args, **kwargs):
+        future = Future()
+        future.set_result(fn(*args, **kwargs))
+        return future
+
+
+def load_stream():
+    topics = [f'{NAMESPACE}/{p}/pose' for p in ('shoulder', 'elbow', 'wrist')]
+    streams = read_pose_bag(BAG, topics)
+    t = streams[topics[0]].stamps_ns * 1e-9
+    return t, np.stack([streams[k].positions_m for k in topics], axis=1)
+
+
+def summary_ms(values_s):
+    values = np.asarray(values_s) * 1e3
+    if values.size == 0:
+        return 'none'
+    return (f'median {np.median(values):6.2f} ms, p99 {np.percentile(values, 99):6.2f} ms, '
+            f'max {values.max():6.2f} ms (n = {values.size})')
+
+
+def rmse_at(outputs, movement, fraction=0.3):
+    when = movement.t_onset_s + fraction * movement.duration_s
+    chosen = [o for o in outputs
+              if movement.t_onset_s <= o.stamp_s <= movement.t_end_s and o.stamp_s >= when]
+    if not chosen:
+        return float('nan')
+    out = chosen[0]
+    times = out.stamp_s + out.t_s
+    observed = np.stack([np.interp(times, movement.t_s, movement.wrist_m[:, j])
+                         for j in range(3)], axis=1)
+    return float(np.sqrt(np.mean(np.sum((out.wrist_m - observed) ** 2, axis=1))))
+
+
+def run(label, config, arm, t, x, movements):
+    core = PredictorCore('adl003', 'R', arm, config=config, executor=InlineExecutor())
+    for loop in range(2):
+        moving, resting, seeding, outputs = [], [], [], []
+        for i in range(t.shape[0]):
+            was_moving = core.in_movement
+            requested = core.stats.get('seeds_requested', 0)
+            started = time.perf_counter()
+            out = core.push_sample(t[i], x[i, 0], x[i, 1], x[i, 2])
+            elapsed = time.perf_counter() - started
+            if core.stats.get('seeds_requested', 0) > requested:
+                seeding.append(elapsed)   # the synchronous seed ran inside this call
+            else:
+                (moving if (out is not None or was_moving) else resting).append(elapsed)
+            if out is not None:
+                outputs.append(out)
+        known = movements[1:5] + movements[6:] if loop == 0 else movements
+        errors = np.array([rmse_at(outputs, m) for m in known]) * 100
+        print(f'{label}, pass {loop + 1}:')
+        print(f'  push_sample during movements: {summary_ms(moving)}')
+        print(f'  push_sample between movements: {summary_ms(resting)}')
+        print(f'  calls that ran a synchronous seed (background in the node): '
+              f'{summary_ms(seeding)}')
+        print(f'  wrist RMSE at 30 %, cm: {np.round(errors, 2)} '
+              f'(mean {np.nanmean(errors):.2f})')
+    print(f'  stats: {core.stats}')
+
+
+def main():
+    info = load_subjects()['ADL003']
+    arm = arm_params_from_anthropometry(info.height_m, info.mass_kg, info.gender,
+                                        info.upper_arm_m['R'], info.forearm_m['R'])
+    t, x = load_stream()
+    movements = segment_recording(t, x[:, 0], x[:, 1], x[:, 2])
+    print(f'{NAMESPACE}: {t.shape[0]} samples, {len(movements)} movements')
+    with threadpool_limits(1):
+        run('mixture, phase evidence (default)', PredictorConfig(), arm, t, x, movements)
+        run('most likely, phase evidence',
+            PredictorConfig(targets=TargetConfig(policy='most_likely')), arm, t, x, movements)
+        run('mixture, TargetPosterior evidence',
+            PredictorConfig(prediction=PredictionConfig(target_evidence='posterior')),
+            arm, t, x, movements)
+
+
+if __name__ == '__main__':
+    main()
