@@ -398,7 +398,10 @@ class IocWorkerCore:
     -----
     At start the core loads every stored model (:meth:`models`, to republish), moves
     unreadable pending files to ``failed/`` (:attr:`IocWorkerStats.problems`) and resumes
-    every other pending job.
+    every other pending job. The own pool spawns its processes (no fork of a process that
+    runs threads or DDS), so a script that builds a core needs the
+    ``if __name__ == '__main__':`` guard; without it the jobs stay pending (reported in
+    :attr:`IocWorkerStats.last_error`).
     """
 
     def __init__(self, model_dir: str | os.PathLike, config: IocWorkerConfig | None = None,

@@ -406,3 +406,22 @@ def test_main_runs_the_node_and_stops_on_sigint(tmp_path):
 
 def empty_population():
     return WeightGpr().fit(np.empty((0, 6)), np.empty((0, 5)))
+
+
+def test_node_refuses_bad_parameters_and_stays_alive(tmp_path):
+    from rclpy.lifecycle import TransitionCallbackReturn
+    from rclpy.parameter import Parameter
+
+    from ioc_worker.node import IocWorkerNode
+    ros = RosHarness()
+    node = None
+    try:
+        node = IocWorkerNode(context=ros.context, parameter_overrides=[
+            Parameter('model_dir', value=str(tmp_path)), Parameter('arm.side', value='X')])
+        assert node.trigger_configure() == TransitionCallbackReturn.FAILURE
+        assert node.core is None
+        assert list(tmp_path.iterdir()) == []
+    finally:
+        if node is not None:
+            node.destroy_node()
+        ros.close()
