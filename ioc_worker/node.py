@@ -149,6 +149,41 @@ def models_qos(max_persons: int) -> QoSProfile:
     return _qos(max(1, int(max_persons)))
 
 
+class LatchedHistory:
+    """Which persons' models to republish so that a KEEP_LAST history holds all of them.
+
+    ``models`` keeps the last ``depth`` messages, not the last one per person: a person
+    updated ``depth`` times would push the others' models out of what a late-joining
+    predictor receives. After each publication, :meth:`record` names the persons whose
+    latest model is no longer among the last ``depth`` messages; republishing them keeps
+    every person's latest model in the history (for at most ``depth`` persons).
+
+    Parameters
+    ----------
+    depth : int
+        History depth of the ``models`` publisher.
+    """
+
+    def __init__(self, depth: int) -> None:
+        """Start with an empty history."""
+        self.depth = max(1, int(depth))
+        self._order: list[str] = []
+        self._persons: set[str] = set()
+
+    def clear(self) -> None:
+        """Forget the history (a new publisher starts empty)."""
+        self._order.clear()
+        self._persons.clear()
+
+    def record(self, person_id: str) -> list[str]:
+        """Note one publication; return the persons to republish (sorted)."""
+        self._order.append(person_id)
+        self._persons.add(person_id)
+        del self._order[:-self.depth]
+        kept = set(self._order)
+        return sorted(self._persons - kept)
+
+
 class IocWorkerNode(LifecycleNode):
     """Lifecycle node that learns person models from converged movements (Sec. 4.3.3).
 
@@ -176,6 +211,8 @@ class IocWorkerNode(LifecycleNode):
         self._dropped: dict[str, int] = {}
         self._received = 0
         self._published = 0
+        self._latest: dict = {}
+        self._history = LatchedHistory(1)
 
     # ------------------------------------------------------------------ configuration
 
@@ -230,6 +267,8 @@ class IocWorkerNode(LifecycleNode):
             f'{stats.n_resumed} pending job(s) resumed')
         self._models_pub = self.create_lifecycle_publisher(
             String, 'models', models_qos(self.config.worker.max_persons))
+        self._history = LatchedHistory(models_qos(self.config.worker.max_persons).depth)
+        self._latest = {}
         self._diagnostics_pub = self.create_lifecycle_publisher(
             DiagnosticArray, '/diagnostics', 10)
         self._converged_sub = self.create_subscription(
@@ -328,16 +367,27 @@ class IocWorkerNode(LifecycleNode):
             self._drop(status, f'person {movement.person_id!r}')
 
     def _publish_model(self, model) -> None:
-        """Publish one model on ``models``; an unencodable one is counted and skipped."""
-        try:
-            self._models_pub.publish(string_from_person_model(model))
-        except MessageError as exc:
-            self._dropped['unpublishable_model'] = self._dropped.get('unpublishable_model',
-                                                                     0) + 1
-            self.get_logger().error(f'cannot publish model {model.person_id}: {exc}',
-                                    throttle_duration_sec=LOG_THROTTLE_S)
-            return
-        self._published += 1
+        """Publish a model on ``models``, and republish any the history would lose."""
+        self._latest[model.person_id] = model
+        todo = [model]
+        # Bounded: each round publishes only persons missing from the last `depth` messages.
+        for _ in range(len(self._latest) + 1):
+            if not todo:
+                break
+            evicted: list[str] = []
+            for item in todo:
+                try:
+                    self._models_pub.publish(string_from_person_model(item))
+                except MessageError as exc:
+                    self._dropped['unpublishable_model'] = (
+                        self._dropped.get('unpublishable_model', 0) + 1)
+                    self.get_logger().error(f'cannot publish model {item.person_id}: {exc}',
+                                            throttle_duration_sec=LOG_THROTTLE_S)
+                    self._latest.pop(item.person_id, None)
+                    continue
+                self._published += 1
+                evicted = self._history.record(item.person_id)
+            todo = [self._latest[p] for p in evicted if p in self._latest]
 
     def _publish_updates(self) -> None:
         """Publish the models the core updated since the last call."""

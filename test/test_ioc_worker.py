@@ -425,3 +425,43 @@ def test_node_refuses_bad_parameters_and_stays_alive(tmp_path):
         if node is not None:
             node.destroy_node()
         ros.close()
+
+
+def test_latched_history_keeps_every_persons_latest_model(tmp_path):
+    from rclpy.lifecycle import TransitionCallbackReturn
+    from rclpy.parameter import Parameter
+    from std_msgs.msg import String
+
+    from ioc_worker.node import IocWorkerNode, LatchedHistory, models_qos
+    history = LatchedHistory(2)
+    assert history.record('a') == [] and history.record('b') == []
+    assert history.record('b') == ['a']  # 'a' fell out of the last two messages
+    assert history.record('a') == []
+
+    def model(person, version):
+        out = PersonModel.new(person, empty_population(), 0.3, 0.28, stamp=1.0)
+        for k in range(version):
+            out = out.update([1.5, 0.1, 1.4 + 0.1 * k], [1.5, 0.6, 0.8],
+                             [0.1, 0.5, 0.2, 0.1, 0.1], stamp=2.0 + k)
+        return out
+    for person in ('A', 'B'):
+        (tmp_path / f'{person}.json').write_text(model(person, 1).to_json())
+    ros = RosHarness()
+    node = None
+    try:
+        node = IocWorkerNode(context=ros.context, parameter_overrides=[
+            Parameter('model_dir', value=str(tmp_path)), Parameter('max_persons', value=2)])
+        ros.executor.add_node(node)
+        assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+        assert node.trigger_activate() == TransitionCallbackReturn.SUCCESS
+        # B is updated twice: without republishing A, A would leave the depth-2 history.
+        node._publish_model(model('B', 2))
+        node._publish_model(model('B', 3))
+        late = []
+        ros.probe.create_subscription(String, 'models', late.append, models_qos(2))
+        assert ros.spin_until(lambda: len(late) >= 2, 10.0)
+        assert sorted(model_versions(late)) == [('A', 1), ('B', 3)]
+    finally:
+        if node is not None:
+            node.destroy_node()
+        ros.close()
