@@ -209,10 +209,10 @@ def test_prediction_error_at_30_percent(run, stream):
     err_a = _errors(outputs, across[1:])
     print('\nwrist RMSE at 30 %, cm: F2-5', np.round(np.array(err_f) * 100, 2),
           'A2-5', np.round(np.array(err_a) * 100, 2))
-    # Forward reaches (posterior on F at 30 %): measured 2.1, 1.0, 1.0, 0.5 cm.
+    # Forward reaches (posterior on F at 30 %): measured 1.6, 0.8, 1.0, 0.5 cm.
     assert max(err_f) < RMSE_BOUND_M
     # Across reaches: with 1-2 A movements against 5 F the posterior at 30 % still leans
-    # to F (measured P(A) 0.05 and 0.45 for AR2 and AR3: 10.5 and 6.8 cm); from AR4 on it
+    # to F (measured P(A) 0.05 and 0.45 for AR2 and AR3: 10.4 and 6.5 cm); from AR4 on it
     # is on A (0.88, 0.98): 1.8 and 0.7 cm.
     assert max(err_a[2:]) < RMSE_BOUND_M
     # Improves from the first to the last trials of a target.
@@ -235,7 +235,7 @@ def test_time_jump_back_resets_and_keeps_models(run, stream):
     after = _errors(again, movements[1:5] + movements[6:])
     print('\nmean wrist RMSE at 30 %, cm: first pass', round(np.mean(before) * 100, 2),
           'second pass', round(np.mean(after) * 100, 2))
-    # Measured 3.0 cm first pass, 1.0 cm second (every movement, the targets known).
+    # Measured 2.9 cm first pass, 1.0 cm second (every movement, the targets known).
     assert np.mean(after) <= np.mean(before)
     assert max(after) < RMSE_BOUND_M + 0.01
     # The first movement of the loop now predicts (its target is known).
