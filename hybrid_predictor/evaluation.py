@@ -46,6 +46,22 @@ target is inferred from the prefix by a :class:`hybrid_predictor.targets.TargetP
 over the two tasks' current ProMPs (each updated with its own earlier trials); accuracy is
 the fraction of trials whose most likely target is the true task at 10, 20, 30 %.
 
+Calibration of the protocol against the issue author's reference figures (8 subjects, 32
+sequences, k = 2..5 pooled, wrist, 30 %): minimum jerk to the mean earlier end point
+0.86 cm averaged DTW / 1.33 cm RMSE (reference 0.82 / 1.41), template 1.05 cm (1.05),
+movement_primitives ProMP 1.23 cm (1.22), minimum jerk told the true end point 0.59 cm
+(0.58). Choices that mattered: zero acceleration at the cut for minimum jerk (with the
+fitted acceleration 0.95 / 0.56 cm), the template translated onto the observed point at
+the cut, the library ProMP conditioned with a 1 mm observation std.
+
+Measured with the composite-model seed (``reach_evaluate``, all 8 subjects, 30 %,
+k = 2..5): ours wrist 0.79 cm DTW / 1.20 cm RMSE, elbow 0.64 / 1.16 cm, 95 % coverage
+0.98 / 0.99 (over-dispersed: 0.89 inside the nominal 50 % ellipsoids); on the held-out
+ADL005-ADL008 wrist 0.76 / 1.17 cm, elbow 0.61 / 1.09 cm. Per k the wrist error is 0.95 cm
+at k = 2 (one trial learned) and 0.71-0.76 cm for k = 3..5. At k = 1 (seed only) wrist
+0.86 cm against 0.68 cm for minimum jerk to the same target over the duration model's
+remaining time. Alternating targets (k >= 2) right at 10/20/30 %: 56/92/99 %.
+
 Pure code: numpy, scipy (no ROS). Plots and files: :mod:`reach_tools.evaluate`.
 """
 
