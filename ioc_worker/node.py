@@ -13,11 +13,18 @@ Topics (relative names, so a namespace per person works):
   100. Accepted also while inactive (persisted as a job; nothing learned is lost); a bad
   message is logged (throttled), counted by reason in the diagnostics and dropped.
 - ``models`` (out): std_msgs/String ``person_model/1``, RELIABLE, TRANSIENT_LOCAL, depth
-  ``max_persons``: a late-joining predictor gets the latest model of every person.
+  ``max_persons``: a late-joining predictor gets the latest model of every person (models
+  the KEEP_LAST history would drop are republished, see :class:`LatchedHistory`).
 - ``/diagnostics`` (out): diagnostic_msgs/DiagnosticArray once per
   ``diagnostics_period_s``.
 
 Run: ``python -m ioc_worker.node --ros-args -p model_dir:=/path/to/models``.
+
+Measured on the 2-core test machine (one worker process, ADL003 reaches of 50 samples):
+``converged`` -> ``models`` took 6-10 s for the first job (process spawn, imports, OCP
+build from the compiled cache) and 2-3.4 s warm with the tests' coarse IOC (20 intervals,
+one radius); with the defaults (50 intervals, three radii one after another) one job's IOC
+took 17-45 s while other work loaded the machine (averaged DTW 1.7-2.4 cm).
 """
 
 from __future__ import annotations
