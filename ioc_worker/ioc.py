@@ -37,7 +37,7 @@ from ioc_worker.arm_model import (
 from ioc_worker.costs import BASIC_COSTS, cost_index, N_COSTS
 from ioc_worker.dtw import averaged_dtw, dtw_distance
 from ioc_worker.errors import IocError, OcpSolveError
-from ioc_worker.ocp import OcpConfig, OcpSolution, ReachingOcp
+from ioc_worker.ocp import OcpConfig, OcpSolution, ReachingOcp, scale_factors_from_optima
 
 # The paper's start point, in BASIC_COSTS order (HJ, JJ, TC, Geo, Enr).
 PAPER_START = (0.5, 1.0, 0.5, 0.5, 0.5)
@@ -548,9 +548,12 @@ class InverseOptimalControl:
         IocResult
         """
         started = time.perf_counter()
-        scales = self.ocp.scale_factors(reach.x_start, reach.x_end, reach.duration_s,
-                                        normalise=True)
-        n_scale_solves = len(BASIC_COSTS)
+        # The single-cost optima give S (eq. 6) and are candidates themselves: a one-hot
+        # alpha is a composite model too, so the result is never worse than the best
+        # single cost, whatever local optimum the upper-level runs end in.
+        optima = self.ocp.single_cost_optima(reach.x_start, reach.x_end, reach.duration_s)
+        scales = scale_factors_from_optima(optima, normalise=True)
+        n_scale_solves = len(optima)
         if self.config.parallel and len(self.config.radii) > 1:
             pool = self._executor()
             futures = [pool.submit(_worker_run, self.params, self.config, reach, scales, r)
@@ -561,12 +564,22 @@ class InverseOptimalControl:
             for radius in self.config.radii:
                 evaluator = _Evaluator(self.ocp, reach, scales)
                 runs.append(_run_upper_level(evaluator, self.config, radius))
-        best = min(runs, key=lambda r: r.dtw_m)
         evaluator = _Evaluator(self.ocp, reach, scales)
-        dtw_best, solution = evaluator.solve(best.alpha / best.alpha.max())
+        best = min(runs, key=lambda r: r.dtw_m)
+        best_alpha = best.alpha / best.alpha.max()
+        dtw_best, solution = evaluator.solve(best_alpha)
+        for name, single in optima.items():
+            if dtw_distance(single.wrist_m, evaluator.target) < dtw_best:
+                one_hot = np.array([float(c == name) for c in BASIC_COSTS])
+                value, candidate = evaluator.solve(one_hot)
+                if candidate is not None and value < dtw_best:
+                    dtw_best, solution, best_alpha = value, candidate, one_hot
         if solution is None:
             msg = f'the lower level failed at the best weights {best.alpha} of all runs'
             raise IocError(msg)
+        best = IocRun(radius=best.radius, alpha=best_alpha / best_alpha.sum(),
+                      dtw_m=dtw_best, n_ocp=best.n_ocp, fixed=best.fixed,
+                      wall_time_s=best.wall_time_s)
         identifiability = self._identifiability(evaluator, best, runs)
         n_ocp = n_scale_solves + sum(r.n_ocp for r in runs) + evaluator.n_ocp
         return IocResult(
