@@ -563,6 +563,7 @@ class PredictorCore:
         self._owns_executor = executor is None
         self._executor = executor
         self._closed = False
+        self._pending_targets: NDArray[np.float64] | None = None
         self.segmenter = OnlineSegmenter(self.config.segmentation)
         self.person_model: Any = None
         self._states: dict[int, _TargetState] = {}
@@ -632,6 +633,43 @@ class PredictorCore:
         self.person_model = model
         self._stats['person_model_accepted'] += 1
         return True
+
+    def set_targets(self, positions_m: ArrayLike) -> None:
+        """Replace the candidate targets by known ones (e.g. a ``targets`` message).
+
+        A new target within ``targets.cluster_radius_m`` of an old one takes over its
+        learned model and count; the others get a model at the next movement start. During
+        a movement the change waits for the movement's end, cancel or reset.
+        """
+        positions = np.asarray(positions_m, dtype=np.float64)
+        if positions.ndim == 1 and positions.size == 0:
+            positions = positions.reshape(0, 3)
+        if positions.ndim != 2 or positions.shape[1] != 3 or not np.all(np.isfinite(positions)):
+            msg = f'positions_m: expected finite positions of shape (k, 3), got {positions.shape}'
+            raise PipelineError(msg)
+        self._pending_targets = positions.copy()
+        if self._running is None:
+            self._apply_targets()
+
+    def _apply_targets(self) -> None:
+        positions, self._pending_targets = self._pending_targets, None
+        old = self.targets.positions_m
+        self.targets.set_known(positions)
+        radius = self.targets.config.cluster_radius_m
+        states: dict[int, _TargetState] = {}
+        taken: set[int] = set()
+        for j, point in enumerate(self.targets.positions_m):
+            if not old.shape[0]:
+                break
+            distances = np.linalg.norm(old - point, axis=1)
+            i = int(np.argmin(distances))
+            if distances[i] <= radius and i in self._states and i not in taken:
+                taken.add(i)
+                state = self._states[i]
+                state.target_id = j
+                states[j] = state
+        self._states = states
+        self._stats['targets_set'] += 1
 
     def reset(self, reason: str = 'manual') -> None:
         """Drop the transient state (segmenter, movement, phase); keep the learned models."""
@@ -725,6 +763,8 @@ class PredictorCore:
 
     def _drop_movement(self) -> None:
         self._running = None
+        if self._pending_targets is not None:
+            self._apply_targets()
 
     def _start_movement(self, event: MovementStarted) -> None:
         self._stats['movements_started'] += 1

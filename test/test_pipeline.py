@@ -434,3 +434,41 @@ def test_config_validation(arm):
     outputs = _feed(core, t, x)
     assert outputs and all(np.all(np.isfinite(o.means_m)) for o in outputs)
     assert outputs[-1].most_likely_target == 0
+
+
+def test_prediction_failure_falls_back_finite_and_counted(arm, monkeypatch):
+    from hybrid_predictor import phase
+    from hybrid_predictor.errors import PhaseEstimationError
+
+    def broken(self, *args, **kwargs):
+        raise PhaseEstimationError('expected a positive definite precision, got none')
+
+    core = PredictorCore('p1', 'R', arm, targets=[TARGET], seeder=LineSeeder(),
+                         executor=InlineExecutor())
+    t, x = _synthetic_stream(1, TARGET)
+    monkeypatch.setattr(phase.PhaseEstimator, 'predict', broken)
+    outputs = _feed(core, t, x)
+    assert outputs and all(o.status == 'fallback' for o in outputs)
+    assert core.stats['fallback:PhaseEstimationError'] == len(outputs)
+    for out in outputs:
+        assert np.all(np.isfinite(out.means_m)) and np.all(np.isfinite(out.covariances_m2))
+        assert out.t_s[0] > 0.0 and np.all(np.diff(out.t_s) > 0.0)
+        np.testing.assert_allclose(out.means_m[0], x[np.searchsorted(t, out.stamp_s)])
+
+
+def test_set_targets_keeps_matching_models(arm):
+    core = PredictorCore('p1', 'R', arm, seeder=LineSeeder(), executor=InlineExecutor())
+    t, x = _synthetic_stream(2, TARGET)
+    _feed(core, t, x)
+    assert core.targets.n_targets == 1 and core.target_promp(0).n_demos_ == 2
+    other = TARGET + [0.0, 0.3, 0.0]
+    core.set_targets([other, TARGET + 0.01])
+    assert core.targets.n_targets == 2 and np.all(core.targets.known)
+    assert core.target_promp(0) is None and core.target_promp(1).n_demos_ == 2
+    np.testing.assert_array_equal(core.targets.counts, [0, 2])
+    t2, x2 = _synthetic_stream(1, TARGET, start_t_s=t[-1] + 0.01)
+    outputs = _feed(core, t2, x2)
+    assert core.target_promp(0) is not None and core.target_promp(1).n_demos_ == 3
+    assert outputs[-1].most_likely_target == 1 and outputs[-1].target_probabilities.shape == (2,)
+    with pytest.raises(PipelineError, match=r'shape \(k, 3\)'):
+        core.set_targets([[0.0, 1.0]])
