@@ -36,6 +36,7 @@ import os
 from pathlib import Path
 import queue
 import re
+import signal
 import threading
 import time
 import traceback
@@ -368,6 +369,11 @@ def run_ioc_job(converged: Mapping[str, Any], params: ArmParams, side: str,
             'job_wall_time_s': time.perf_counter() - started, 'worker_pid': os.getpid()}
 
 
+def _ignore_interrupts() -> None:
+    """Let Ctrl-C reach the parent only: it stops the worker; a job is not failed by it."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def default_arm_params(person_id: str) -> ArmParams:
     """Return de Leva's arm of a 1.75 m, 75 kg man for any person (no anthropometry)."""
     return arm_params_from_anthropometry()
@@ -549,7 +555,8 @@ class IocWorkerCore:
     def _new_executor(self) -> Executor:
         """Build the own process pool (spawn: no forked copies of threads or ROS state)."""
         return ProcessPoolExecutor(max_workers=self.config.workers,
-                                   mp_context=multiprocessing.get_context('spawn'))
+                                   mp_context=multiprocessing.get_context('spawn'),
+                                   initializer=_ignore_interrupts)
 
     def _known(self, job_id: str, person_id: str) -> bool:
         """Return whether a job is in flight, applied or failed (call with the lock)."""
@@ -661,6 +668,10 @@ class IocWorkerCore:
         error = future.exception()
         if isinstance(error, BrokenProcessPool):
             self._retry_broken(job, error, executor)
+            return
+        if error is not None and not isinstance(error, Exception):
+            # KeyboardInterrupt or SystemExit in an injected executor: not the job's fault.
+            self._leave_pending(job, f'interrupted: {type(error).__name__}')
             return
         if error is not None:
             self._fail(job, error)
