@@ -71,6 +71,9 @@ setup(
             'reach_make_bag = reach_tools.make_bag:main',
             'reach_arm_report = reach_tools.arm_report:main',
             'reach_batch_ioc = reach_tools.batch_ioc:main',
+            'reach_evaluate = reach_tools.evaluate:main',
+            'reach_predictor = hybrid_predictor.node:main',
+            'reach_ioc_worker = ioc_worker.node:main',
         ],
     },
 )

@@ -1,0 +1,20 @@
+# IOC worker node (reach_ioc_worker). The /**/ key applies under any namespace.
+/**/ioc_worker:
+  ros__parameters:
+    # Folder of the person models (<person>.json, person_model/1) and pending jobs.
+    model_dir: ~/.local/share/human_reach_prediction/person_models
+    # Depth of the latched models topic: at least the number of persons.
+    max_persons: 64
+    # Worker processes running IOC jobs.
+    workers: 1
+    # Optional population model (person_model/1 file or WeightGpr JSON); '' = prior only.
+    population_model_path: ''
+    # Configure and activate at start.
+    autostart: true
+    # How often finished jobs are collected and published, s.
+    poll_period_s: 0.2
+    diagnostics_period_s: 1.0
+    # Arm model of the persons (0.0 lengths = from the height).
+    arm: {side: R, height_m: 1.75, mass_kg: 75.0, sex: M, upper_arm_m: 0.0, forearm_m: 0.0}
+    # IOC settings: OCP intervals, compiled C code, trust-region radii, budget per run.
+    ioc: {n_intervals: 50, codegen: true, radii: [0.15, 0.3, 0.45], max_ocp_per_run: 150}
