@@ -48,3 +48,7 @@ class UnreachableTargetError(SeedingError):
 
 class PipelineError(ValueError):
     """A predictor-core argument (sample, configuration, person model, seeder) is malformed."""
+
+
+class AssemblyError(ValueError):
+    """Per-joint pose samples cannot be assembled as configured."""

@@ -1,0 +1,288 @@
+"""The realtime predictor node: poses in, predicted trajectory distributions out.
+
+A thin shell around :class:`hybrid_predictor.pipeline.PredictorCore`: parameters are
+declared once and frozen into the core's config, pose messages are converted by
+``msg_adapters``, assembled by stamp, pushed through the core, and its outputs converted
+back and published. Seeding new targets (GPR + OCP) runs on the core's background thread,
+so a late seed never blocks a prediction. A bad message is logged (throttled), counted in
+``/diagnostics`` and dropped; the node goes on.
+
+Topics (relative, so one namespace per person works, e.g. ``/adl003/right``): see
+``config/predictor.yaml`` and the architecture page.
+"""
+
+from __future__ import annotations
+
+from collections import Counter, deque
+import sys
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PoseArray, PoseStamped
+from nav_msgs.msg import Path
+import numpy as np
+from rcl_interfaces.msg import ParameterDescriptor
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.experimental import EventsExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import String
+from threadpoolctl import threadpool_limits
+from visualization_msgs.msg import MarkerArray
+
+from hybrid_predictor.assembly import AssemblyConfig, JOINTS, SampleAssembler
+from hybrid_predictor.pipeline import PredictorConfig, PredictorCore
+from ioc_worker.arm_model import arm_params_from_anthropometry, check_side
+from msg_adapters.conversions import (
+    marker_array_from_distribution, nanoseconds_from_stamp, path_from_trajectory,
+    point_cloud_from_distribution, position_from_pose_stamped,
+)
+from msg_adapters.errors import MessageError
+from msg_adapters.json_messages import (
+    converged_movement_from_mean, person_model_from_string, PredictionInfo,
+    string_from_converged, string_from_prediction_info,
+)
+from reach_tools.ros_params import declare_config
+
+# Poses: BEST_EFFORT so that best-effort and reliable mocap drivers both connect. The
+# architecture names depth 10; measured here, depth 10 loses samples when the machine
+# stalls for 100 ms, so the queue is deeper (stamps, not counts, time everything).
+POSE_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT,
+                      history=HistoryPolicy.KEEP_LAST)
+PREDICTION_QOS = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE)
+INFO_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+CONVERGED_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
+TARGETS_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def models_qos(max_persons: int) -> QoSProfile:
+    """Return the QoS of ``models``: latched, deep enough for one message per person."""
+    return QoSProfile(depth=max(1, max_persons), reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+class PredictorNode(Node):
+    """Predict one person's arm from shoulder, elbow and wrist poses."""
+
+    def __init__(self, **kwargs) -> None:
+        """Declare parameters, build the core, and create the topics."""
+        super().__init__('reach_predictor', **kwargs)
+        namespace = [p for p in self.get_namespace().split('/') if p]
+        self.person_id = self._param('person_id', namespace[0] if namespace else 'person',
+                                     'person id in converged/1 and prediction/info; '
+                                     'default: the first namespace component')
+        default_side = 'L' if namespace and namespace[-1] in ('left', 'l') else 'R'
+        self.side = check_side(self._param('side', default_side,
+                                           "tracked arm 'R' or 'L'; default from a "
+                                           'namespace ending in right/left'))
+        self.frame_id = self._param('frame_id', 'world', 'world frame of poses and outputs')
+        height = self._param('arm.height_m', 1.75, 'body height for the arm model, m')
+        mass = self._param('arm.mass_kg', 75.0, 'body mass for the arm model, kg')
+        sex = self._param('arm.sex', 'M', "anthropometric table 'M' or 'F'")
+        upper = self._param('arm.upper_arm_m', 0.0,
+                            'measured shoulder-elbow length, m; 0 = from the height')
+        fore = self._param('arm.forearm_m', 0.0,
+                           'measured elbow-wrist length, m; 0 = from the height')
+        targets = self._param('targets.positions_m', [0.0],
+                              'known targets as x1, y1, z1, x2, ... (world, m); [0.0] = '
+                              'none (discovered by clustering end points)')
+        self.markers_every = self._param('markers.every_n', 5,
+                                         'publish markers every n-th prediction (they cost '
+                                         'milliseconds)')
+        max_persons = self._param('models.max_persons', 16,
+                                  'depth of the latched models subscription')
+        period = self._param('diagnostics.period_s', 1.0, 'diagnostics period, s')
+        self.assembly_config = declare_config(self, AssemblyConfig(), 'assembly.')
+        config = declare_config(self, PredictorConfig())
+        arm = arm_params_from_anthropometry(height, mass, sex, upper_arm_m=upper or None,
+                                            forearm_m=fore or None)
+        known = np.asarray(targets, dtype=float)
+        known = known.reshape(-1, 3) if known.size >= 3 and known.size % 3 == 0 else None
+        self.core = PredictorCore(self.person_id, self.side, arm, config, targets=known)
+        self.assembler = SampleAssembler(self.assembly_config)
+
+        self.dropped: Counter[str] = Counter()
+        self.received: Counter[str] = Counter()
+        self.latencies_s: deque[float] = deque(maxlen=2000)
+        self.n_predictions = 0
+        self._rate_window: dict[str, int] = Counter()
+        self._last_diag = time.monotonic()
+
+        self.distribution_pub = self.create_publisher(
+            PointCloud2, 'prediction/distribution', PREDICTION_QOS)
+        self.wrist_path_pub = self.create_publisher(Path, 'prediction/wrist_path',
+                                                    PREDICTION_QOS)
+        self.elbow_path_pub = self.create_publisher(Path, 'prediction/elbow_path',
+                                                    PREDICTION_QOS)
+        self.markers_pub = self.create_publisher(MarkerArray, 'prediction/markers',
+                                                 PREDICTION_QOS)
+        self.info_pub = self.create_publisher(String, 'prediction/info', INFO_QOS)
+        self.converged_pub = self.create_publisher(String, 'converged', CONVERGED_QOS)
+        self.diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        for joint in JOINTS:
+            self.create_subscription(PoseStamped, f'{joint}/pose',
+                                     lambda msg, joint=joint: self._on_pose(joint, msg),
+                                     POSE_QOS)
+        self.create_subscription(String, 'models', self._on_model, models_qos(max_persons))
+        self.create_subscription(PoseArray, 'targets', self._on_targets, TARGETS_QOS)
+        self.create_timer(period, self._publish_diagnostics)
+        self.get_logger().info(
+            f'predicting person {self.person_id!r} ({self.side} arm) in frame '
+            f'{self.frame_id!r}; {0 if known is None else len(known)} known targets')
+
+    def _param(self, name, default, description):
+        return self.declare_parameter(
+            name, default, ParameterDescriptor(description=description, read_only=True)).value
+
+    def _drop(self, reason: str, detail: str) -> None:
+        self.dropped[reason] += 1
+        self.get_logger().warning(f'dropped a message ({reason}): {detail}',
+                                  throttle_duration_sec=5.0)
+
+    # ------------------------------------------------------------------ callbacks
+
+    def _on_pose(self, joint: str, msg: PoseStamped) -> None:
+        received = time.perf_counter()
+        self.received[joint] += 1
+        self._rate_window[joint] += 1
+        try:
+            _, position, frame_id = position_from_pose_stamped(msg)
+            stamp_ns = nanoseconds_from_stamp(msg.header.stamp)
+        except MessageError as err:
+            self._drop('invalid_pose', str(err))
+            return
+        if frame_id != self.frame_id:
+            self._drop('wrong_frame', f'{joint} in {frame_id!r}, expected {self.frame_id!r}')
+            return
+        result = self.assembler.add(joint, stamp_ns, position)
+        if result.dropped:
+            self.dropped[result.dropped] += 1
+        if result.reset:
+            self.core.reset('time_backwards')
+            self.get_logger().info('time jumped backwards: transient state reset, '
+                                   'learned models kept')
+        for sample in result.samples:
+            output = self.core.push_sample(sample.t_s, sample.shoulder_m, sample.elbow_m,
+                                           sample.wrist_m)
+            if output is not None:
+                self._publish_prediction(output)
+                self.latencies_s.append(time.perf_counter() - received)
+        for event in self.core.pop_events():
+            self._publish_converged(event)
+
+    def _publish_prediction(self, output) -> None:
+        try:
+            cloud = point_cloud_from_distribution(output.stamp_s, self.frame_id, output.t_s,
+                                                  output.means_m, output.covariances_m2)
+        except MessageError as err:
+            # The core validates its outputs; this guards the wire against NaN anyway.
+            self._drop('invalid_prediction', str(err))
+            return
+        self.distribution_pub.publish(cloud)
+        self.wrist_path_pub.publish(path_from_trajectory(
+            output.stamp_s, self.frame_id, output.t_s, output.means_m[:, 2]))
+        self.elbow_path_pub.publish(path_from_trajectory(
+            output.stamp_s, self.frame_id, output.t_s, output.means_m[:, 1]))
+        self.n_predictions += 1
+        if self.n_predictions % max(1, self.markers_every) == 1 or self.markers_every <= 1:
+            self.markers_pub.publish(marker_array_from_distribution(
+                output.stamp_s, self.frame_id, output.means_m, output.covariances_m2))
+        info = PredictionInfo(
+            person_id=self.person_id, movement_id=output.movement_id, phase=output.phase,
+            target_probabilities=tuple(float(p) for p in output.target_probabilities),
+            model_version=output.model_version, status=output.status,
+            stamp_s=output.stamp_s)
+        self.info_pub.publish(string_from_prediction_info(info))
+
+    def _publish_converged(self, event) -> None:
+        means = np.stack([event.shoulder_m, event.elbow_m, event.wrist_m], axis=1)
+        try:
+            movement = converged_movement_from_mean(
+                event.person_id, event.target_id, event.q_start_rad, event.q_end_rad,
+                event.t_s, means, event.n_observations, event.kl_last, event.stamp_s,
+                duration_s=event.duration_s)
+        except MessageError as err:
+            self._drop('invalid_converged', str(err))
+            return
+        self.converged_pub.publish(string_from_converged(movement))
+        self.get_logger().info(f'target {event.target_id} converged after '
+                               f'{event.n_observations} movements; sent to the IOC worker')
+
+    def _on_model(self, msg: String) -> None:
+        try:
+            model = person_model_from_string(msg)
+        except MessageError as err:
+            self._drop('invalid_model', str(err))
+            return
+        if model.person_id != self.person_id:
+            return
+        if self.core.set_person_model(model):
+            self.get_logger().info(f'using person model version {model.version}')
+        else:
+            self.dropped['old_model_version'] += 1
+
+    def _on_targets(self, msg: PoseArray) -> None:
+        positions = np.array([[p.position.x, p.position.y, p.position.z] for p in msg.poses])
+        if positions.size == 0 or not np.all(np.isfinite(positions)):
+            self._drop('invalid_targets', 'empty or non-finite PoseArray')
+            return
+        try:
+            self.core.targets.set_known(positions)
+        except ValueError as err:
+            self._drop('invalid_targets', str(err))
+
+    def _publish_diagnostics(self) -> None:
+        now = time.monotonic()
+        period = max(now - self._last_diag, 1e-9)
+        self._last_diag = now
+        values = {f'rate_hz.{j}': f'{self._rate_window[j] / period:.1f}' for j in JOINTS}
+        self._rate_window = Counter()
+        if self.latencies_s:
+            latency = np.array(self.latencies_s) * 1e3
+            values['latency_ms.p50'] = f'{np.percentile(latency, 50):.3f}'
+            values['latency_ms.p99'] = f'{np.percentile(latency, 99):.3f}'
+        for reason, count in sorted({**self.dropped, **self.assembler.dropped}.items()):
+            values[f'dropped.{reason}'] = str(count)
+        for key, count in sorted(self.core.stats.items()):
+            values[f'core.{key}'] = str(count)
+        values['predictions'] = str(self.n_predictions)
+        values['model_version'] = str(self.core.model_version)
+        status = DiagnosticStatus(
+            level=DiagnosticStatus.OK, name=f'{self.get_fully_qualified_name()}',
+            message=f'person {self.person_id}', hardware_id=self.person_id,
+            values=[KeyValue(key=k, value=v) for k, v in values.items()])
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self.diagnostics_pub.publish(array)
+
+    def destroy_node(self) -> None:
+        """Stop the core's background seeding, then destroy the node."""
+        self.core.close()
+        super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> None:
+    """Run the predictor node until shutdown (``--ros-args`` are honoured)."""
+    # Small dense solves (ProMP conditioning) are fastest on one BLAS thread.
+    threadpool_limits(1)
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = PredictorNode()
+        executor = EventsExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main(sys.argv)

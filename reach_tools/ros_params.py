@@ -1,0 +1,110 @@
+"""ROS parameters from frozen config dataclasses: declare once, read back a new config.
+
+Each field of a (nested) config dataclass becomes one parameter named by its dotted path
+(``segmentation.onset_speed_mps``), with the field's default as the parameter default and
+the description taken from the dataclass's numpydoc ``Attributes`` section. Values are read
+once at start and turned at once into a new frozen config, so cores never read ROS
+parameters; the config's own validation reports a bad value with its name.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from typing import Any
+
+from rcl_interfaces.msg import ParameterDescriptor, ParameterType
+
+_ATTRIBUTE_LINE = re.compile(r'^(\s*)([a-z_][a-z0-9_, ]*) : (.+)$')
+
+
+def attribute_descriptions(cls: type) -> dict[str, str]:
+    """Return {field name: description} from a class's numpydoc ``Attributes`` section."""
+    doc = cls.__doc__ or ''
+    lines = doc.splitlines()
+    try:
+        start = next(i for i, line in enumerate(lines) if line.strip() == 'Attributes')
+    except StopIteration:
+        return {}
+    descriptions: dict[str, str] = {}
+    names: list[str] = []
+    indent = None
+    for line in lines[start + 2:]:
+        match = _ATTRIBUTE_LINE.match(line)
+        if match and (indent is None or len(match.group(1)) == indent):
+            indent = len(match.group(1))
+            names = [n.strip() for n in match.group(2).split(',')]
+            for name in names:
+                descriptions[name] = match.group(3).strip()
+            continue
+        if not line.strip():
+            if names:
+                continue
+            break
+        if indent is not None and len(line) - len(line.lstrip()) <= indent:
+            break
+        for name in names:
+            descriptions[name] = f'{descriptions[name]}: {line.strip()}'.replace(
+                ': :', ':')
+    return descriptions
+
+
+def _parameter_type(value: Any) -> int | None:
+    if isinstance(value, bool):
+        return ParameterType.PARAMETER_BOOL
+    if isinstance(value, int):
+        return ParameterType.PARAMETER_INTEGER
+    if isinstance(value, float):
+        return ParameterType.PARAMETER_DOUBLE
+    if isinstance(value, str):
+        return ParameterType.PARAMETER_STRING
+    if isinstance(value, (tuple, list)) and value:
+        if all(isinstance(v, str) for v in value):
+            return ParameterType.PARAMETER_STRING_ARRAY
+        if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+            return ParameterType.PARAMETER_DOUBLE_ARRAY
+    return None
+
+
+def declare_config(node: Any, config: Any, prefix: str = '') -> Any:
+    """Declare every field of ``config`` as a read-only parameter and return the values.
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+    config : dataclass instance
+        Defaults; nested dataclasses become dotted groups. Fields whose default is None
+        or an empty sequence have no ROS parameter type and keep their default.
+    prefix : str
+        Group of this config (``'segmentation.'``), empty at the top.
+
+    Returns
+    -------
+    dataclass instance
+        A new config of the same type built from the parameter values (the config's own
+        validation runs and raises on a bad value).
+    """
+    descriptions = attribute_descriptions(type(config))
+    changes = {}
+    for field in dataclasses.fields(config):
+        value = getattr(config, field.name)
+        name = f'{prefix}{field.name}'
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            changes[field.name] = declare_config(node, value, f'{name}.')
+            continue
+        kind = _parameter_type(value)
+        if kind is None:
+            continue
+        descriptor = ParameterDescriptor(
+            name=name, type=kind, read_only=True,
+            description=descriptions.get(field.name, field.name.replace('_', ' ')))
+        default = list(value) if isinstance(value, tuple) else value
+        if kind == ParameterType.PARAMETER_DOUBLE_ARRAY:
+            default = [float(v) for v in default]
+        declared = node.declare_parameter(name, default, descriptor).value
+        if isinstance(value, tuple):
+            declared = tuple(type(value[0])(v) for v in declared)
+        elif isinstance(value, float):
+            declared = float(declared)
+        changes[field.name] = declared
+    return dataclasses.replace(config, **changes)

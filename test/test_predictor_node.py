@@ -1,0 +1,107 @@
+"""The predictor node in-process over DDS: real poses in, distributions out, bad input."""
+
+import threading
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped
+import numpy as np
+import pytest
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import String
+
+from hybrid_predictor.node import POSE_QOS, PREDICTION_QOS, PredictorNode
+from msg_adapters.bag_io import read_pose_bag
+from msg_adapters.conversions import distribution_from_point_cloud, pose_stamped_from_position
+from msg_adapters.json_messages import prediction_info_from_string
+from reach_tools.arm_report import default_bag_path
+
+NAMESPACE = '/adl003/right'
+JOINTS = ('shoulder', 'elbow', 'wrist')
+
+
+def wait_until(condition, timeout_s=30.0):
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.02)
+    return True
+
+
+@pytest.fixture()
+def ros():
+    context = rclpy.Context()
+    rclpy.init(context=context, args=['--ros-args', '-r', f'__ns:={NAMESPACE}',
+                                      '-p', 'diagnostics.period_s:=0.2'])
+    node = PredictorNode(context=context)
+    feeder = Node('feeder', context=context, namespace=NAMESPACE)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    executor.add_node(feeder)
+    thread = threading.Thread(target=executor.spin, daemon=True)
+    thread.start()
+    yield node, feeder
+    executor.shutdown(timeout_sec=5.0)
+    node.destroy_node()
+    feeder.destroy_node()
+    rclpy.shutdown(context=context)
+    thread.join(timeout=5.0)
+
+
+def test_real_reach_gives_finite_distributions_and_bad_input_is_dropped(ros):
+    node, feeder = ros
+    streams = read_pose_bag(default_bag_path(),
+                            topics=[f'{NAMESPACE}/{j}/pose' for j in JOINTS])
+    publishers = {j: feeder.create_publisher(PoseStamped, f'{j}/pose', POSE_QOS)
+                  for j in JOINTS}
+    clouds, infos, diagnostics = [], [], []
+    feeder.create_subscription(PointCloud2, 'prediction/distribution', clouds.append,
+                               QoSProfile(depth=1000, reliability=PREDICTION_QOS.reliability))
+    feeder.create_subscription(String, 'prediction/info', infos.append, 1000)
+    feeder.create_subscription(DiagnosticArray, '/diagnostics', diagnostics.append, 10)
+    models = feeder.create_publisher(String, 'models', QoSProfile(
+        depth=16, reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    assert wait_until(lambda: all(p.get_subscription_count() for p in publishers.values())
+                      and models.get_subscription_count()
+                      and node.distribution_pub.get_subscription_count()
+                      and node.info_pub.get_subscription_count())
+
+    # Bad input first: NaN, wrong frame, a malformed model message.
+    publishers['wrist'].publish(pose_stamped_from_position(1.0, [0.0, 0.0, 0.0], 'world'))
+    bad = pose_stamped_from_position(1.0, [0.0, 0.0, 0.0], 'world')
+    bad.pose.position.x = float('nan')
+    publishers['elbow'].publish(bad)
+    publishers['shoulder'].publish(pose_stamped_from_position(1.0, [0.0, 0.0, 0.0], 'map'))
+    models.publish(String(data='{"schema": "person_model/0"}'))
+    assert wait_until(lambda: node.dropped['invalid_pose'] + node.dropped['wrong_frame']
+                      + node.dropped['invalid_model'] >= 3, 10.0)
+
+    # The first two real trials of ADL003's right arm (FR1, FR2: 348 + 391 samples). No
+    # target is known: the first reach's end point becomes one, the second is predicted.
+    shoulder, elbow, wrist = (streams[f'{NAMESPACE}/{j}/pose'] for j in JOINTS)
+    n = 348 + 391
+    for i in range(n):
+        for joint, stream in zip(JOINTS, (shoulder, elbow, wrist)):
+            publishers[joint].publish(pose_stamped_from_position(
+                stream.stamps_ns[i] * 1e-9, stream.positions_m[i], 'world'))
+        if i % 20 == 0:
+            wait_until(lambda: sum(node.received.values()) >= 3 * (i + 1) - 30, 5.0)
+    assert wait_until(lambda: node.core.stats.get('movements_ended', 0) >= 2, 60.0)
+    assert len(clouds) > 10, (node.n_predictions, node.core.stats, dict(node.dropped))
+    for msg in clouds[::5]:
+        stamp_s, frame_id, t_s, means, covariances, points = distribution_from_point_cloud(msg)
+        assert frame_id == 'world' and points == (0, 1, 2)
+        assert np.all(np.isfinite(means)) and np.all(np.diff(t_s) > 0)
+        # The predicted wrist stays within a metre of the shoulder.
+        assert np.all(np.linalg.norm(means[:, 2] - means[:, 0], axis=1) < 1.0)
+    info = prediction_info_from_string(infos[-1])
+    assert info.person_id == 'adl003' and info.movement_id == 1
+    assert wait_until(lambda: any(
+        kv.key == 'dropped.wrong_frame' for d in diagnostics for s in d.status
+        for kv in s.values), 5.0)
