@@ -78,7 +78,16 @@ Cholesky factorisations of the phase estimation are about 50x slower with two th
 the 2-core machines.
 
 Measured (``bench/bench_pipeline.py``, ADL003 right arm from the bundled bag, one BLAS
-thread): see the bench's printout; figures in the issue note.
+thread, default config, shared 2-core machine at load 3-9, so ranges)
+    ``push_sample`` during movements (two targets, both estimated and rolled out): median
+    2.4-3.7 ms, p99 6-14 ms; between movements median 0.04 ms, p99 0.1 ms, the sample
+    that ends a movement (ProMP update, KL) a few ms. A seed run synchronously takes
+    0.6-1.6 s, the reason it runs on the executor. Wrist RMSE at 30 % of a movement
+    (time-aligned, against the observed remainder): forward reaches with their target known
+    1.6, 0.8, 1.0, 0.5 cm; across reaches 10.4, 6.5, 1.8, 0.7 cm (the first two are
+    predicted mostly towards the forward target: the posterior at 30 % still leans to the
+    target with five movements); on the bag's second loop (models kept) 1.4 cm mean over
+    all ten movements against 2.9 cm on the first pass.
 """
 
 from __future__ import annotations
@@ -316,7 +325,22 @@ class PredictionConfig:
 
 @dataclass(frozen=True)
 class PredictorConfig:
-    """All parameters of :class:`PredictorCore`, one nested config per parameter group."""
+    """All parameters of :class:`PredictorCore`, one nested config per parameter group.
+
+    Attributes
+    ----------
+    segmentation : SegmentationConfig
+        Movement onset and end detection (``segmentation.*``).
+    targets : TargetConfig
+        Target discovery, the TargetPosterior's evidence and the policy (``targets.*``).
+    promp : ModelConfig
+        Fallback ProMP and convergence (``promp.*``).
+    seeding : SeedingConfig
+        Composite-model seeds and their fallback (``seeding.*``).
+    prediction : PredictionConfig
+        Roll-out, mixture, validation and resting output (``prediction.*``).
+
+    """
 
     segmentation: SegmentationConfig = field(default_factory=SegmentationConfig)
     targets: TargetConfig = field(default_factory=TargetConfig)
