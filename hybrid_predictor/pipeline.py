@@ -117,6 +117,7 @@ from hybrid_predictor.segmentation import (
 )
 from hybrid_predictor.targets import combine_predictions, TargetConfig, TargetPosterior, TargetSet
 from ioc_worker.arm_model import ArmParams, observe_joint_angles
+from ioc_worker.errors import ArmModelError
 
 POINTS = ('shoulder', 'elbow', 'wrist')
 STATUS_PREDICTING = 'predicting'
@@ -954,7 +955,11 @@ class PredictorCore:
         state.positions_m.append(positions)
         state.promp = promp
         self._stats['updates'] += 1
-        converged = state.monitor.push(promp)
+        try:
+            converged = state.monitor.push(promp)
+        except ProMPError as err:
+            self._stats[f'kl_failed:{type(err).__name__}'] += 1
+            return
         if not converged:
             state.converged_sent = False
         elif state.final_prior and not state.converged_sent:
@@ -968,7 +973,12 @@ class PredictorCore:
         promp = state.promp
         times, mean = promp.mean_duration_trajectory(self.config.promp.converged_n_samples)
         ends = mean[[0, -1]]
-        q = observe_joint_angles(ends[:, 0:3], ends[:, 3:6], ends[:, 6:9], side=self.side).q_rad
+        try:
+            q = observe_joint_angles(ends[:, 0:3], ends[:, 3:6], ends[:, 6:9],
+                                     side=self.side).q_rad
+        except ArmModelError:
+            self._stats['converged_invalid'] += 1
+            return None
         kl_last = state.monitor.kl_history_[-1]
         values = np.concatenate([times, mean.ravel(), q.ravel(), [kl_last]])
         if not np.all(np.isfinite(values)) or not np.all(np.diff(times) > 0.0):
