@@ -72,13 +72,16 @@ class PredictorNode(Node):
         """Declare parameters, build the core, and create the topics."""
         super().__init__('reach_predictor', **kwargs)
         namespace = [p for p in self.get_namespace().split('/') if p]
-        self.person_id = self._param('person_id', namespace[0] if namespace else 'person',
-                                     'person id in converged/1 and prediction/info; '
-                                     'default: the first namespace component')
-        default_side = 'L' if namespace and namespace[-1] in ('left', 'l') else 'R'
-        self.side = check_side(self._param('side', default_side,
-                                           "tracked arm 'R' or 'L'; default from a "
-                                           'namespace ending in right/left'))
+        self.person_id = self._param('person_id', '',
+                                     "person id in converged/1 and prediction/info; '' = "
+                                     "the first namespace component (else 'person')")
+        if not self.person_id:
+            self.person_id = namespace[0] if namespace else 'person'
+        side = self._param('side', '', "tracked arm 'R' or 'L'; '' = 'L' for a namespace "
+                                       "ending in left, else 'R'")
+        if not side:
+            side = 'L' if namespace and namespace[-1].lower() in ('left', 'l') else 'R'
+        self.side = check_side(side)
         self.frame_id = self._param('frame_id', 'world', 'world frame of poses and outputs')
         height = self._param('arm.height_m', 1.75, 'body height for the arm model, m')
         mass = self._param('arm.mass_kg', 75.0, 'body mass for the arm model, kg')

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import dataclasses
 import re
+import sys
+import textwrap
 from typing import Any
 
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType
@@ -27,6 +29,7 @@ def attribute_descriptions(cls: type) -> dict[str, str]:
     except StopIteration:
         return {}
     descriptions: dict[str, str] = {}
+    kinds: dict[str, str] = {}
     names: list[str] = []
     indent = None
     for line in lines[start + 2:]:
@@ -35,7 +38,8 @@ def attribute_descriptions(cls: type) -> dict[str, str]:
             indent = len(match.group(1))
             names = [n.strip() for n in match.group(2).split(',')]
             for name in names:
-                descriptions[name] = match.group(3).strip()
+                kinds[name] = match.group(3).strip()
+                descriptions[name] = ''
             continue
         if not line.strip():
             if names:
@@ -44,9 +48,8 @@ def attribute_descriptions(cls: type) -> dict[str, str]:
         if indent is not None and len(line) - len(line.lstrip()) <= indent:
             break
         for name in names:
-            descriptions[name] = f'{descriptions[name]}: {line.strip()}'.replace(
-                ': :', ':')
-    return descriptions
+            descriptions[name] = f'{descriptions[name]} {line.strip()}'.strip()
+    return {name: descriptions[name] or kinds[name] for name in descriptions}
 
 
 def _parameter_type(value: Any) -> int | None:
@@ -108,3 +111,91 @@ def declare_config(node: Any, config: Any, prefix: str = '') -> Any:
             declared = float(declared)
         changes[field.name] = declared
     return dataclasses.replace(config, **changes)
+
+
+def _yaml_scalar(value: Any) -> str:
+    if isinstance(value, bool):
+        return 'true' if value else 'false'
+    if isinstance(value, str):
+        return "''" if value == '' else repr(value).replace('"', "'")
+    if isinstance(value, (list, tuple)):
+        return '[' + ', '.join(_yaml_scalar(v) for v in value) + ']'
+    return repr(value)
+
+
+def parameters_yaml(node: Any, key: str) -> str:
+    """Render a node's declared parameters as a documented ``--params-file`` YAML.
+
+    Every parameter appears with its current value and its description as a comment,
+    nested by its dotted groups; ``use_sim_time`` (declared by rclpy itself) is left out.
+    """
+    tree: dict = {}
+    for name in sorted(node._parameters):
+        if name == 'use_sim_time':
+            continue
+        parameter = node.get_parameter(name)
+        descriptor = node.describe_parameter(name)
+        node_dict = tree
+        parts = name.split('.')
+        for part in parts[:-1]:
+            node_dict = node_dict.setdefault(part, {})
+        node_dict[parts[-1]] = (parameter.value, descriptor.description)
+    lines = [f'{key}:', '  ros__parameters:']
+
+    def emit(subtree: dict, indent: int) -> None:
+        for name, value in subtree.items():
+            pad = ' ' * indent
+            if isinstance(value, dict):
+                lines.append(f'{pad}{name}:')
+                emit(value, indent + 2)
+                continue
+            current, description = value
+            for comment in textwrap.wrap(description, width=max(40, 95 - indent)):
+                lines.append(f'{pad}# {comment}')
+            current = list(current) if not isinstance(current, (str, bool, int, float)) \
+                else current
+            lines.append(f'{pad}{name}: {_yaml_scalar(current)}')
+
+    emit(tree, 4)
+    return '\n'.join(lines) + '\n'
+
+
+PREDICTOR_YAML_HEADER = '''\
+# Predictor node (reach_predictor): every parameter with its default and its meaning.
+# Generated from the node's declarations; test/test_config_files.py keeps it in step:
+#   .venv/bin/python -m reach_tools.ros_params predictor > config/predictor.yaml
+# All parameters are read once at start (read-only). The /**/ key applies under any
+# namespace, e.g. reach_predictor --ros-args -r __ns:=/adl003/right \\
+#   --params-file config/predictor.yaml
+'''
+
+
+def predictor_yaml() -> str:
+    """Return the documented parameter file of the predictor node with its defaults."""
+    import rclpy
+
+    from hybrid_predictor.node import PredictorNode
+    context = rclpy.Context()
+    rclpy.init(context=context, args=[])
+    try:
+        node = PredictorNode(context=context)
+        try:
+            return PREDICTOR_YAML_HEADER + parameters_yaml(node, '/**/reach_predictor')
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.shutdown(context=context)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Print the parameter file of a node: ``python -m reach_tools.ros_params predictor``."""
+    argv = sys.argv[1:] if argv is None else argv
+    if argv != ['predictor']:
+        print('usage: python -m reach_tools.ros_params predictor', file=sys.stderr)
+        return 2
+    sys.stdout.write(predictor_yaml())
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

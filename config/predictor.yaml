@@ -1,0 +1,261 @@
+# Predictor node (reach_predictor): every parameter with its default and its meaning.
+# Generated from the node's declarations; test/test_config_files.py keeps it in step:
+#   .venv/bin/python -m reach_tools.ros_params predictor > config/predictor.yaml
+# All parameters are read once at start (read-only). The /**/ key applies under any
+# namespace, e.g. reach_predictor --ros-args -r __ns:=/adl003/right \
+#   --params-file config/predictor.yaml
+/**/reach_predictor:
+  ros__parameters:
+    arm:
+      # measured elbow-wrist length, m; 0 = from the height
+      forearm_m: 0.0
+      # body height for the arm model, m
+      height_m: 1.75
+      # body mass for the arm model, kg
+      mass_kg: 75.0
+      # anthropometric table 'M' or 'F'
+      sex: 'M'
+      # measured shoulder-elbow length, m; 0 = from the height
+      upper_arm_m: 0.0
+    assembly:
+      # A stamp this much older than the newest emitted one means the clock jumped back.
+      backward_jump_ns: 1000000000
+      # How long an incomplete frame waits for its other joints.
+      max_pending_ns: 100000000
+      # Stamps closer than this are the same frame.
+      tolerance_ns: 500000
+    diagnostics:
+      # diagnostics period, s
+      period_s: 1.0
+    # world frame of poses and outputs
+    frame_id: 'world'
+    markers:
+      # publish markers every n-th prediction (they cost milliseconds)
+      every_n: 5
+    models:
+      # depth of the latched models subscription
+      max_persons: 16
+    # person id in converged/1 and prediction/info; '' = the first namespace component (else
+    # 'person')
+    person_id: ''
+    prediction:
+      # Std of each coordinate of a ``'fallback'`` output, m.
+      fallback_std_m: 0.1
+      # Predicted coordinates beyond this are invalid (fallback), m.
+      max_abs_position_m: 100.0
+      # Most targets rolled out per sample (cost bound; the most likely first).
+      max_mixture_targets: 3
+      # Horizon once the predicted end has passed (keeps times strictly increasing), s.
+      min_horizon_s: 0.05
+      # Targets below this posterior are left out of the mixture, in [0, 1).
+      min_target_probability: 0.01
+      # Candidate durations of the phase estimator. Its batched Cholesky (one 90x90 per candidate
+      # and target) is most of the per-sample cost; 9 instead of the estimator's 15 cut it by 40
+      # % with the same errors on ADL003 R (mean wrist RMSE at 30 % 2.9 / 1.0 cm against 3.0 /
+      # 1.0 cm, first / second pass).
+      n_phase_candidates: 9
+      # Future steps of every output, evenly spaced from just after the newest sample to the
+      # predicted end.
+      n_steps: 50
+      # Tempering of the phase estimator's likelihood, in (0, 1].
+      phase_evidence_weight: 0.1
+      # Return a ``'resting'`` output between movements instead of None.
+      publish_resting: false
+      # Horizon of a resting output, s.
+      resting_horizon_s: 0.5
+      # Evidence of the targets. ``'phase'`` (default): each target's prefix likelihood under its
+      # ProMP (absolute positions of all nine coordinates), marginalised over the phase
+      # estimator's duration grid with the grid's normalised duration prior, tempered by
+      # ``target_evidence_weight``; the estimators are the ones the roll-out uses, so every
+      # target is estimated on every sample. ``'posterior'``: :class:`TargetPosterior` (start-
+      # aligned prefix of ``targets.observed_points`` at the model's mean duration, tempered by
+      # ``targets.evidence_weight``).
+      target_evidence: 'phase'
+      # Tempering of the ``'phase'`` evidence, in (0, 1]. Measured on ADL003 R (bundled bag, F1-5
+      # then A1-5, then the loop again; mean wrist RMSE at 30 % of the movements whose target was
+      # known, first pass / second pass): 'posterior' 4.2 / 4.7 cm; 'phase' 0.3: 3.4 / 1.9 cm,
+      # 0.5: 3.0 / 1.0 cm, 1.0: 2.8 / 0.6 cm. 1.0 is overconfident (P = 0.99 on the wrong target
+      # for the second across reach), 0.5 keeps most of the gain.
+      target_evidence_weight: 0.5
+    promp:
+      # Samples of the converged mean in a :class:`ConvergedEvent` (>= 2).
+      converged_n_samples: 100
+      # Consecutive updates below the threshold for convergence.
+      kl_n_consecutive: 3
+      # KL per weight between successive posteriors below which an update counts as converged,
+      # nats (:class:`~hybrid_predictor.promp.ConvergenceMonitor`).
+      kl_threshold: 0.01
+      # Basis functions per coordinate of the fallback prior (the seed's come from
+      # ``seeding.seed``).
+      n_basis: 10
+      # Observation noise of the fallback prior's ProMP, m.
+      noise_std_m: 0.005
+    seeding:
+      duration:
+        # ``a``.
+        intercept_s: 0.497
+        # Clip of the result (observed reach windows: 0.48-2.72 s).
+        max_duration_s: 3.0
+        # Clip of the result (observed reach windows: 0.48-2.72 s).
+        min_duration_s: 0.3
+        # ``b``.
+        slope_s_per_m: 1.793
+      # Request composite-model seeds; False keeps the fallback prior for good.
+      enabled: true
+      # Shoulder and elbow displacement of the fallback over the wrist displacement (0.23 is the
+      # seeder's fitted shoulder lean; the elbow about halfway).
+      fallback_elbow_ratio: 0.5
+      # Samples of the fallback line handed to ``ProMP.from_seed`` (>= 2).
+      fallback_n_samples: 51
+      # Prior std of the fallback ProMP around the minimum-jerk line, m (wider than the seed's
+      # 0.1 m: the line ignores the arm).
+      fallback_prior_std_m: 0.15
+      # Shoulder and elbow displacement of the fallback over the wrist displacement (0.23 is the
+      # seeder's fitted shoulder lean; the elbow about halfway).
+      fallback_shoulder_ratio: 0.23
+      seed:
+        # Blend the observed-minus-model start offset out over the reach.
+        anchor_start: true
+        # alpha in ``BASIC_COSTS`` order (HJ, JJ, TC, Geo, Enr) without a person model: torque
+        # change with a little joint jerk, (0, 0.02, 0.98, 0, 0), as the IOC finds TC-dominated
+        # weights on the UE-ADL reaches. Seeding the first trial of every subject, task and arm
+        # (32 reaches) with the observed start, end and duration, the seed's wrist is 1.45 cm
+        # (mean averaged DTW) from the observation with these weights, 1.54 cm with (0.05, 0.05,
+        # 0.8, 0.05, 0.05) and 1.94 cm with ``ioc_worker.person_model.PAPER_START_WEIGHTS`` (the
+        # empty GPR's prior mean); a minimum-jerk straight line to the same target is 1.67 cm
+        # (``bench/bench_seeding.py``). The three test trials are among the 32.
+        default_weights: [0.0, 0.02, 0.98, 0.0, 0.0]
+        duration:
+          # ``a``.
+          intercept_s: 0.497
+          # Clip of the result (observed reach windows: 0.48-2.72 s).
+          max_duration_s: 3.0
+          # Clip of the result (observed reach windows: 0.48-2.72 s).
+          min_duration_s: 0.3
+          # ``b``.
+          slope_s_per_m: 1.793
+        # ProMP basis functions per coordinate.
+        n_basis: 10
+        # Samples of the seed trajectory, evenly spaced from 0 to T.
+        n_samples: 101
+        ocp:
+          # Generate C code of the NLP functions, compile it once and load the library (several
+          # times faster solves). Without a working compiler the solvers fall back to CasADi's
+          # virtual machine with a RuntimeWarning.
+          codegen: true
+          # C compiler command and optimisation flags (``-O1``: ~1 min compile of a 4 MB source,
+          # solves within 10 % of ``-O2``/``-O3``, which compile no faster).
+          compiler: 'gcc'
+          # C compiler command and optimisation flags (``-O1``: ~1 min compile of a 4 MB source,
+          # solves within 10 % of ``-O2``/``-O3``, which compile no faster).
+          compiler_flags: ['-O1']
+          # IPOPT iteration limit.
+          max_iter: 500
+          # N, shooting intervals of equal length T / N.
+          n_intervals: 50
+          # Gauss-Legendre points per interval for the cost integrals.
+          n_quadrature: 2
+          # Symmetric bounds on joint velocities and accelerations (default: none).
+          qd_limit_rad_s: inf
+          # Symmetric bounds on joint velocities and accelerations (default: none).
+          qdd_limit_rad_s2: inf
+          # Relative weight of the joint-jerk regulariser of degenerate single-cost problems.
+          single_cost_regularization: 0.0001
+          smoothing:
+            # ``|P|`` of the mechanical power ``P = q'^T tau`` becomes ``sqrt(P^2 + eps^2) -
+            # eps``.
+            energy_eps_w: 0.001
+            # ``sqrt(K2)`` of ``K2 = q'^T M q'`` (twice the kinetic energy, in J) becomes
+            # ``sqrt(K2 + eps^2) - eps``; units sqrt(J).
+            geodesic_eps: 0.001
+          # IPOPT ``tol``; ``constr_viol_tol`` is ``tol`` too.
+          tol: 1e-08
+          # Initial barrier parameter of warm-started solves.
+          warm_mu_init: 1e-06
+        # What to do with a target beyond the limit.
+        out_of_reach: 'lean'
+        # Prior std of the ProMP around the seed, m. 0.1 m: the composite model carries no
+        # variance (Sec. 4.3.1) and its seeds miss real reaches by 2-5 cm averaged DTW (see
+        # ``test/test_seeding.py``), so two to five times that keeps the observations well inside
+        # the prior.
+        prior_std_m: 0.1
+        # Largest wrist-shoulder distance of the target posture over the arm's reach.
+        reach_limit_ratio: 0.98
+        # Shoulder displacement over the wrist displacement (see the module docstring).
+        shoulder_lean_ratio: 0.23
+        # Seed of the weight samples.
+        spread_random_state: 0
+        # 0 (default): the prior std is ``prior_std_m``. n > 0 with a person model: n weight
+        # vectors are drawn from the GPR's predictive distribution at (q_s, q_e), each one's OCP
+        # is solved (warm started, same S) and drawn like the seed; the RMS deviation of these
+        # trajectories from the seed (``Seed.weight_spread_m``) is added in quadrature:
+        # ``sqrt(prior_std_m^2 + spread^2)``: what the model lacks plus what the weights leave
+        # open. Costs n warm OCP solves (about 25 ms each). Measured: 0.1 mm RMS for 10 samples
+        # of a 4-point GPR on a 0.9 s forward reach (TC-dominated mixtures draw nearly the same
+        # path; even TC against the paper's start weights differs by 2 mm RMS), negligible next
+        # to what the model lacks, hence off by default.
+        spread_samples: 0
+        # Scale factors S of eq. 6 for the task (five single-cost OCPs, balancing form, as the
+        # IOC uses them); False takes S = 1 (faster, but alpha then means something else than in
+        # the IOC).
+        task_scales: true
+      # Seed and fallback durations = mean of the target's previous movements, if any.
+      use_previous_durations: true
+    segmentation:
+      # History kept for backdating the onset, s.
+      backdate_max_s: 1.0
+      # Lower level the onset is backdated to (<= ``onset_speed_mps``), m/s.
+      backdate_speed_mps: 0.05
+      # Rest time after the last moving run that ends a movement: the pause tolerance, s.
+      end_dwell_s: 0.3
+      # Below this speed the hand counts as resting (<= ``onset_speed_mps``), m/s.
+      end_speed_mps: 0.05
+      # Samples of the causal least-squares slope (>= 3); 9 = 80 ms at 100 Hz.
+      filter_window: 9
+      # Accepted movement durations (onset to end), s.
+      max_duration_s: 4.0
+      # Largest accepted interval between valid samples; longer resets, s.
+      max_gap_s: 0.1
+      # Minimal wrist distance between start and end posture, m.
+      min_displacement_m: 0.05
+      # Accepted movement durations (onset to end), s.
+      min_duration_s: 0.3
+      # How long the speed must stay above ``onset_speed_mps``, s.
+      onset_min_duration_s: 0.05
+      # Speed that must be exceeded for ``onset_min_duration_s`` to detect an onset, m/s.
+      onset_speed_mps: 0.1
+      # Minimal length of a run above ``end_speed_mps`` to count as motion inside a movement
+      # (shorter blips are ignored), s.
+      resume_min_duration_s: 0.1
+      # Time constant of an extra exponential smoother on the speed, s; 0 = off.
+      speed_smoothing_tau_s: 0.0
+    # tracked arm 'R' or 'L'; '' = 'L' for a namespace ending in left, else 'R'
+    side: ''
+    # If enabled, start the ~/get_type_description service.
+    start_type_description_service: true
+    targets:
+      # Translate the prefix onto the model's mean start before scoring.
+      align_start: true
+      # Assignment / clustering radius around a target, m.
+      cluster_radius_m: 0.08
+      # Phase scale for a model without ``duration_mean_s_``, s.
+      default_duration_s: 1.0
+      # Noise of the wrist displacement in the geometric fallback, m.
+      direction_noise_m: 0.01
+      # Found new targets from end points away from every target.
+      discover: true
+      # Tempering of the models' log-likelihood, in (0, 1].
+      evidence_weight: 0.1
+      # Points stacked (in this order) into a model's observation vector.
+      observed_points: ['elbow', 'wrist']
+      # Scale of the penalty for progress beyond a target, m.
+      overshoot_sd_m: 0.05
+      # Spread of the displacement direction around the target direction, rad.
+      path_angle_sd_rad: 0.35
+      # Published policy, ``'mixture'`` or ``'most_likely'``.
+      policy: 'mixture'
+      # known targets as x1, y1, z1, x2, ... (world, m); [0.0] = none (discovered by clustering
+      # end points)
+      positions_m: [0.0]
+      # Dirichlet pseudo-count added to every target's count for the prior (> 0).
+      prior_pseudo_count: 1.0
