@@ -589,6 +589,7 @@ class PredictorCore:
         self._executor = executor
         self._closed = False
         self._pending_targets: NDArray[np.float64] | None = None
+        self._snapshot_targets()
         self.segmenter = OnlineSegmenter(self.config.segmentation)
         self.person_model: Any = None
         self._states: dict[int, _TargetState] = {}
@@ -678,8 +679,13 @@ class PredictorCore:
 
     def _apply_targets(self) -> None:
         positions, self._pending_targets = self._pending_targets, None
+        self._sync_targets()
         old = self.targets.positions_m
         self.targets.set_known(positions)
+        self._remap_states(old)
+        self._stats['targets_set'] += 1
+
+    def _remap_states(self, old: NDArray[np.float64]) -> None:
         radius = self.targets.config.cluster_radius_m
         states: dict[int, _TargetState] = {}
         taken: set[int] = set()
@@ -694,7 +700,20 @@ class PredictorCore:
                 state.target_id = j
                 states[j] = state
         self._states = states
-        self._stats['targets_set'] += 1
+        self._snapshot_targets()
+
+    def _snapshot_targets(self) -> None:
+        self._target_snapshot = (self.targets.positions_m, self.targets.known)
+
+    def _sync_targets(self) -> None:
+        """Remap the models if the TargetSet was replaced behind the core's back."""
+        old, old_known = self._target_snapshot
+        known = self.targets.known
+        if (old.shape[0] == self.targets.n_targets and np.array_equal(known, old_known)
+                and np.array_equal(self.targets.positions_m[known], old[old_known])):
+            return
+        self._remap_states(old)
+        self._stats['targets_replaced_externally'] += 1
 
     def reset(self, reason: str = 'manual') -> None:
         """Drop the transient state (segmenter, movement, phase); keep the learned models."""
@@ -793,6 +812,7 @@ class PredictorCore:
 
     def _start_movement(self, event: MovementStarted) -> None:
         self._stats['movements_started'] += 1
+        self._sync_targets()
         for index in range(self.targets.n_targets):
             if index not in self._states:
                 self._new_target(index, event.start)
@@ -937,7 +957,9 @@ class PredictorCore:
         self._stats['seeds_applied'] += 1
 
     def _learn(self, movement: Movement, t: float) -> None:
+        self._sync_targets()
         index = self.targets.observe(movement.end.wrist_m)
+        self._snapshot_targets()
         if index is None:
             self._stats['movements_unassigned'] += 1
             return

@@ -241,6 +241,18 @@ def test_time_jump_back_resets_and_keeps_models(run, stream):
     # The first movement of the loop now predicts (its target is known).
     first = [o for o in again if movements[0].t_onset_s <= o.stamp_s <= movements[0].t_end_s]
     assert first
+    # With the default rule (KL per weight < 0.01, 3 in a row) both targets converge
+    # within the 10 movements each has by now, one converged/1 each.
+    events = core.pop_events()
+    assert sorted(e.target_id for e in events) == [0, 1]
+    for event in events:
+        assert 4 <= event.n_observations <= 10
+        values = np.concatenate([event.q_start_rad, event.q_end_rad, event.t_s,
+                                 event.shoulder_m.ravel(), event.elbow_m.ravel(),
+                                 event.wrist_m.ravel(), [event.kl_last, event.duration_s]])
+        assert np.all(np.isfinite(values))
+        target = core.targets.positions_m[event.target_id]
+        assert np.linalg.norm(event.wrist_m[-1] - target) < 0.05
 
 
 # ------------------------------------------------------------------ seeding off the path
@@ -472,3 +484,10 @@ def test_set_targets_keeps_matching_models(arm):
     assert outputs[-1].most_likely_target == 1 and outputs[-1].target_probabilities.shape == (2,)
     with pytest.raises(PipelineError, match=r'shape \(k, 3\)'):
         core.set_targets([[0.0, 1.0]])
+    # Replacing the TargetSet's targets directly is noticed at the next movement.
+    core.targets.set_known([TARGET - 0.01])
+    t3, x3 = _synthetic_stream(1, TARGET, start_t_s=t2[-1] + 0.01)
+    outputs = _feed(core, t3, x3)
+    assert core.stats['targets_replaced_externally'] == 1
+    assert core.targets.n_targets == 1 and core.target_promp(0).n_demos_ == 4
+    assert outputs and outputs[-1].target_probabilities.shape == (1,)
