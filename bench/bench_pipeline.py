@@ -6,18 +6,22 @@ learned models are kept). Seeds run synchronously (they are timed separately, se
 ``bench_seeding.py``; the calls that ran one are listed apart), so the other figures are
 those of the per-sample path only. Printed:
 median, p99 and max of ``push_sample`` during movements and between movements, per policy
-and target evidence, and the wrist RMSE at 30 % of every movement whose target was known.
-BLAS runs single-threaded, as in the product nodes.
+and target evidence, and the wrist RMSE at 30 % of every movement whose target was known;
+last, the per-sample cost while the background seed thread is busy all the time (it shares
+the GIL and the two cores with the per-sample path). BLAS runs single-threaded, as in the
+product nodes.
 """
 
 from concurrent.futures import Executor, Future
 from pathlib import Path
+import threading
 import time
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
 from hybrid_predictor.pipeline import PredictionConfig, PredictorConfig, PredictorCore
+from hybrid_predictor.seeding import CompositeModelSeeder
 from hybrid_predictor.segmentation import segment_recording
 from hybrid_predictor.targets import TargetConfig
 from ioc_worker.arm_model import arm_params_from_anthropometry
@@ -93,6 +97,36 @@ def run(label, config, arm, t, x, movements):
     print(f'  stats: {core.stats}')
 
 
+def run_with_busy_seeder(arm, t, x):
+    """Per-sample cost while the background thread seeds without pause (GIL sharing)."""
+    seeder = CompositeModelSeeder(arm)
+    core = PredictorCore('adl003', 'R', arm, seeder=seeder)
+    for i in range(t.shape[0]):
+        core.push_sample(t[i], x[i, 0], x[i, 1], x[i, 2])
+    while core.pending_seeds():
+        time.sleep(0.1)
+        core.push_sample(t[-1] + 0.01, x[-1, 0], x[-1, 1], x[-1, 2])
+    stop = threading.Event()
+
+    def spin():
+        while not stop.is_set():
+            seeder.seed(x[0, 0], x[0, 1], x[0, 2], x[100, 2], 'R')
+
+    thread = threading.Thread(target=spin)
+    thread.start()
+    moving, resting = [], []
+    for i in range(t.shape[0]):
+        started = time.perf_counter()
+        out = core.push_sample(t[i], x[i, 0], x[i, 1], x[i, 2])
+        (moving if out is not None else resting).append(time.perf_counter() - started)
+    stop.set()
+    thread.join()
+    core.close()
+    print('mixture, phase evidence, second pass while a seed thread runs without pause:')
+    print(f'  push_sample during movements: {summary_ms(moving)}')
+    print(f'  push_sample between movements: {summary_ms(resting)}')
+
+
 def main():
     info = load_subjects()['ADL003']
     arm = arm_params_from_anthropometry(info.height_m, info.mass_kg, info.gender,
@@ -107,6 +141,7 @@ def main():
         run('mixture, TargetPosterior evidence',
             PredictorConfig(prediction=PredictionConfig(target_evidence='posterior')),
             arm, t, x, movements)
+        run_with_busy_seeder(arm, t, x)
 
 
 if __name__ == '__main__':

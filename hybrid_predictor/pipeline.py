@@ -82,7 +82,10 @@ thread, default config, shared 2-core machine at load 3-9, so ranges)
     ``push_sample`` during movements (two targets, both estimated and rolled out): median
     2.4-3.7 ms, p99 6-14 ms; between movements median 0.04 ms, p99 0.1 ms, the sample
     that ends a movement (ProMP update, KL) a few ms. A seed run synchronously takes
-    0.6-1.6 s, the reason it runs on the executor. Wrist RMSE at 30 % of a movement
+    0.6-1.8 s, the reason it runs on the executor; while the seed thread computes, it
+    shares the GIL and the cores with the per-sample path: median 11.7 ms, p99 22 ms
+    during movements (measured with a thread that seeds without pause; a real seed lasts
+    about a second per new target). Wrist RMSE at 30 % of a movement
     (time-aligned, against the observed remainder): forward reaches with their target known
     1.6, 0.8, 1.0, 0.5 cm; across reaches 10.4, 6.5, 1.8, 0.7 cm (the first two are
     predicted mostly towards the forward target: the posterior at 30 % still leans to the
