@@ -139,6 +139,12 @@ def _positive(value: Any, name: str, integer: bool = False) -> None:
         raise PipelineError(msg)
 
 
+def _at_least_two(value: Any, name: str) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 2:
+        msg = f'{name}: expected an integer >= 2, got {value!r}'
+        raise PipelineError(msg)
+
+
 # ------------------------------------------------------------------------------ config
 
 
@@ -175,7 +181,7 @@ class ModelConfig:
         _positive(self.noise_std_m, 'promp.noise_std_m')
         _positive(self.kl_threshold, 'promp.kl_threshold')
         _positive(self.kl_n_consecutive, 'promp.kl_n_consecutive', integer=True)
-        _positive(self.converged_n_samples - 1, 'promp.converged_n_samples - 1', integer=True)
+        _at_least_two(self.converged_n_samples, 'promp.converged_n_samples')
         if self.n_basis < 2:
             msg = f'promp.n_basis: expected >= 2, got {self.n_basis}'
             raise PipelineError(msg)
@@ -228,7 +234,7 @@ class SeedingConfig:
             if not (isinstance(value, (int, float)) and 0.0 <= value <= 1.0):
                 msg = f'seeding.{name}: expected a number in [0, 1], got {value!r}'
                 raise PipelineError(msg)
-        _positive(self.fallback_n_samples - 1, 'seeding.fallback_n_samples - 1', integer=True)
+        _at_least_two(self.fallback_n_samples, 'seeding.fallback_n_samples')
         if not isinstance(self.duration, DurationModel):
             msg = f'seeding.duration: expected a DurationModel, got {self.duration!r}'
             raise PipelineError(msg)

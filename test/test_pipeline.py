@@ -24,7 +24,7 @@ from hybrid_predictor.promp import ProMP
 from hybrid_predictor.seeding import minimum_jerk_profile
 from hybrid_predictor.segmentation import segment_recording
 from hybrid_predictor.targets import TargetConfig
-from ioc_worker.arm_model import arm_params_from_anthropometry
+from ioc_worker.arm_model import arm_params_from_anthropometry, observe_joint_angles
 from ioc_worker.ue_adl import load_subjects
 from msg_adapters.bag_io import read_pose_bag
 
@@ -420,6 +420,10 @@ def test_converged_event_fields(arm):
     assert np.all(np.isfinite(event.q_start_rad)) and np.all(np.isfinite(event.q_end_rad))
     assert event.kl_last >= 0.0 and event.kl_last / (9 * 10) < 0.05
     assert event.kl_last in kl
+    ends = (event.shoulder_m[[0, -1]], event.elbow_m[[0, -1]], event.wrist_m[[0, -1]])
+    q = observe_joint_angles(*ends, side='R').q_rad
+    np.testing.assert_allclose(event.q_start_rad, q[0])
+    np.testing.assert_allclose(event.q_end_rad, q[1])
     assert t[0] <= event.stamp_s <= t[-1]
     # The converged/1 adapter accepts the event field by field.
     from msg_adapters.json_messages import ConvergedMovement, json_from_converged
@@ -432,6 +436,8 @@ def test_config_validation(arm):
         PredictionConfig(n_steps=0)
     with pytest.raises(PipelineError, match='seeding.fallback_elbow_ratio'):
         SeedingConfig(fallback_elbow_ratio=2.0)
+    with pytest.raises(PipelineError, match=r'converged_n_samples: expected an integer >= 2'):
+        ModelConfig(converged_n_samples=1)
     with pytest.raises(PipelineError, match='promp.kl_threshold'):
         ModelConfig(kl_threshold=float('nan'))
     with pytest.raises(PipelineError, match='targets'):
