@@ -905,7 +905,13 @@ class PredictorCore:
         person_model = self.person_model
         version = None if person_model is None else int(person_model.version)
         task = self._seed_task(start, target_m.copy(), person_model, durations)
-        state.future = self._executor.submit(task)
+        try:
+            state.future = self._executor.submit(task)
+        except RuntimeError as err:
+            # An injected executor that was shut down: keep the fallback prior.
+            state.seed_error = f'{type(err).__name__}: {err}'
+            self._stats['seed_failed:executor'] += 1
+            return
         state.seed_version = None
         state.pending_version = version
         self._stats['seeds_requested'] += 1

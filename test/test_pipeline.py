@@ -497,3 +497,15 @@ def test_set_targets_keeps_matching_models(arm):
     assert core.stats['targets_replaced_externally'] == 1
     assert core.targets.n_targets == 1 and core.target_promp(0).n_demos_ == 4
     assert outputs and outputs[-1].target_probabilities.shape == (1,)
+
+
+def test_shut_down_executor_keeps_the_fallback(arm):
+    from concurrent.futures import ThreadPoolExecutor
+    executor = ThreadPoolExecutor(max_workers=1)
+    executor.shutdown()
+    core = PredictorCore('p1', 'R', arm, targets=[TARGET], seeder=LineSeeder(),
+                         executor=executor)
+    t, x = _synthetic_stream(1, TARGET)
+    outputs = _feed(core, t, x)
+    assert core.stats['seed_failed:executor'] == 1
+    assert outputs and all(o.status == STATUS_UNSEEDED for o in outputs)
