@@ -7,12 +7,15 @@ time-assembled sample (shoulder, elbow, wrist, world frame) per call of
 
 Per sample (the realtime path)
     The sample goes through :class:`~hybrid_predictor.segmentation.OnlineSegmenter`.
-    During a movement the target posterior (:class:`~hybrid_predictor.targets.
-    TargetPosterior`, one ProMP per candidate target as its model) is updated, the phase and
-    duration of the movement are estimated per target (:class:`~hybrid_predictor.phase.
-    PhaseEstimator`, incremental), each target's ProMP is conditioned on the prefix and the
-    rest of the movement is rolled out on ``prediction.n_steps`` steps up to the predicted
-    end: mean and 3x3 covariance of shoulder, elbow and wrist.
+    During a movement the phase and duration are estimated per candidate target with its
+    ProMP (:class:`~hybrid_predictor.phase.PhaseEstimator`, incremental, all nine
+    coordinates observed); the target posterior is the prior of past counts times each
+    target's tempered prefix likelihood marginalised over its duration grid
+    (``prediction.target_evidence = 'phase'``, default) or
+    :class:`~hybrid_predictor.targets.TargetPosterior` (``'posterior'``); each used
+    target's ProMP is conditioned on the prefix and the rest of the movement is rolled out
+    on ``prediction.n_steps`` steps up to the predicted end: mean and 3x3 covariance of
+    shoulder, elbow and wrist. Before the first target exists nothing is predicted.
 
 Target policy (``targets.policy``)
     ``'mixture'`` (default): the targets with posterior >= ``prediction.min_target_probability``
