@@ -509,3 +509,26 @@ def test_shut_down_executor_keeps_the_fallback(arm):
     outputs = _feed(core, t, x)
     assert core.stats['seed_failed:executor'] == 1
     assert outputs and all(o.status == STATUS_UNSEEDED for o in outputs)
+
+
+def test_faulty_stream_never_raises_nor_returns_nonfinite(arm):
+    rng = np.random.default_rng(11)
+    core = PredictorCore('p1', 'R', arm, seeder=LineSeeder(), executor=InlineExecutor())
+    t, x = _synthetic_stream(6, TARGET, rng=rng, rest_s=0.6)
+    t, x = t.copy(), x.copy()
+    x[rng.random(t.size) < 0.02] = np.nan                  # missing markers
+    dup = rng.random(t.size) < 0.01
+    t[1:][dup[1:]] = t[:-1][dup[1:]]                       # duplicate stamps
+    back = int(t.size * 0.6)
+    t[back:] -= 3.0                                        # one jump backwards
+    t[int(t.size * 0.3):] += 0.5                           # one gap
+    x[int(t.size * 0.8):] += 2.0 * rng.standard_normal(3)  # a teleport (outlier jump)
+    outputs = _feed(core, t, x)
+    stats = core.stats
+    assert stats['dropped_nonfinite'] > 0 and stats['duplicates'] > 0
+    assert stats['reset:time_backwards'] == 1 and stats['reset:gap'] >= 1
+    assert outputs
+    for out in outputs:
+        assert np.all(np.isfinite(out.means_m)) and np.all(np.isfinite(out.covariances_m2))
+        assert np.all(np.isfinite(out.t_s)) and out.t_s[0] > 0.0
+        assert np.all(np.diff(out.t_s) > 0.0)
