@@ -74,6 +74,7 @@ setup(
             'reach_evaluate = reach_tools.evaluate:main',
             'reach_predictor = hybrid_predictor.node:main',
             'reach_ioc_worker = ioc_worker.node:main',
+            'reach_bringup = reach_tools.bringup:main',
         ],
     },
 )

@@ -24,7 +24,7 @@ import numpy as np
 from rcl_interfaces.msg import ParameterDescriptor
 import rclpy
 from rclpy.executors import ExternalShutdownException
-from rclpy.experimental import EventsExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
@@ -234,7 +234,7 @@ class PredictorNode(Node):
             self._drop('invalid_targets', 'empty or non-finite PoseArray')
             return
         try:
-            self.core.targets.set_known(positions)
+            self.core.set_targets(positions)
         except ValueError as err:
             self._drop('invalid_targets', str(err))
 
@@ -276,7 +276,7 @@ def main(args: list[str] | None = None) -> None:
     node = None
     try:
         node = PredictorNode()
-        executor = EventsExecutor()
+        executor = SingleThreadedExecutor()
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -1,0 +1,85 @@
+"""Bringup in separate processes: real poses over DDS in, predictions out, clean stop."""
+
+import os
+from pathlib import Path
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+from geometry_msgs.msg import PoseStamped
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import PointCloud2
+
+from hybrid_predictor.node import POSE_QOS
+from msg_adapters.bag_io import read_pose_bag
+from msg_adapters.conversions import distribution_from_point_cloud, pose_stamped_from_position
+from reach_tools.arm_report import default_bag_path
+
+NAMESPACE = '/adl008/right'
+JOINTS = ('shoulder', 'elbow', 'wrist')
+
+
+def wait_until(condition, timeout_s):
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.05)
+    return True
+
+
+def test_bringup_predicts_real_poses_and_stops_cleanly(tmp_path):
+    bringup = subprocess.Popen(
+        [sys.executable, '-m', 'reach_tools.bringup', '--namespaces', NAMESPACE,
+         '--model-dir', str(tmp_path / 'models')],
+        env=dict(os.environ), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = Node('bringup_test', context=context, namespace=NAMESPACE)
+    clouds = []
+    node.create_subscription(PointCloud2, 'prediction/distribution', clouds.append,
+                             QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
+    publishers = {j: node.create_publisher(PoseStamped, f'{j}/pose', POSE_QOS)
+                  for j in JOINTS}
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    thread = threading.Thread(target=executor.spin, daemon=True)
+    thread.start()
+    failure = None
+    try:
+        assert wait_until(lambda: all(p.get_subscription_count() for p in publishers.values())
+                          and node.count_publishers(f'{NAMESPACE}/prediction/distribution'),
+                          60.0), 'the predictor did not come up'
+        streams = read_pose_bag(default_bag_path(),
+                                topics=[f'{NAMESPACE}/{j}/pose' for j in JOINTS])
+        shoulder, elbow, wrist = (streams[f'{NAMESPACE}/{j}/pose'] for j in JOINTS)
+        # ADL008's right arm: FR1 and FR2 (289 + 278 samples), at about 2x real time.
+        for i in range(289 + 278):
+            for joint, stream in zip(JOINTS, (shoulder, elbow, wrist)):
+                publishers[joint].publish(pose_stamped_from_position(
+                    stream.stamps_ns[i] * 1e-9, stream.positions_m[i], 'world'))
+            time.sleep(0.005)
+        if not wait_until(lambda: len(clouds) > 5, 30.0):
+            failure = 'no predictions arrived'
+        else:
+            _, frame_id, t_s, means, _, _ = distribution_from_point_cloud(clouds[-1])
+            assert frame_id == 'world' and len(t_s) == means.shape[0] > 1
+    finally:
+        executor.shutdown(timeout_sec=5.0)
+        node.destroy_node()
+        rclpy.shutdown(context=context)
+        bringup.send_signal(signal.SIGINT)
+        try:
+            output, _ = bringup.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            bringup.kill()
+            output, _ = bringup.communicate()
+    assert failure is None, f'{failure}; bringup output:\n{output}'
+    assert bringup.returncode == 0, output
+    assert 'starting predictor /adl008/right' in output and 'starting ioc_worker' in output
+    assert not list(Path(tmp_path).glob('models/pending/*.json'))
