@@ -1,0 +1,351 @@
+"""Shared pieces of the ROS 2 command-line tools (replay, record, echo).
+
+QoS profiles of the topic table in ``architecture.md`` as named constants, the rules the
+tools use to pick a profile per topic, context / executor set-up, graceful stop on SIGINT
+and SIGTERM, and bounded waits for subscribers and for topics to appear (never
+sleep-and-hope: a publisher that starts before its subscriber is matched loses messages).
+
+QoS compatibility, in short (DDS request/offer rules): a RELIABLE publisher serves both
+RELIABLE and BEST_EFFORT subscriptions, a BEST_EFFORT publisher only BEST_EFFORT ones; a
+TRANSIENT_LOCAL publisher serves both durabilities, a VOLATILE publisher only VOLATILE
+subscriptions. Hence the replay publishers offer RELIABLE (and TRANSIENT_LOCAL on the latched
+topics), and the recorder requests no more than every discovered publisher offers.
+"""
+
+from collections.abc import Callable, Iterable, Mapping, Sequence
+import importlib
+import re
+import signal
+import threading
+import time
+from types import FrameType
+
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import Executor, SingleThreadedExecutor
+from rclpy.experimental import EventsExecutor
+from rclpy.node import Node
+from rclpy.publisher import Publisher
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+NS_PER_S = 1_000_000_000
+CLOCK_TOPIC = '/clock'
+CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
+
+# Subscription profiles of the architecture table (what our nodes use).
+POSE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                      reliability=ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.VOLATILE)
+TARGETS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+PREDICTION_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2,
+                            reliability=ReliabilityPolicy.RELIABLE,
+                            durability=DurabilityPolicy.VOLATILE)
+INFO_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+CONVERGED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                           reliability=ReliabilityPolicy.RELIABLE,
+                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
+MODELS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                        reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
+DEFAULT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
+
+# Tool profiles. Depths are deep because a 100 ms stall of a 2-core machine must not
+# overflow a queue at replay rates of several hundred messages per second per topic.
+TOOL_DEPTH = 1000
+CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                       reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
+
+# Relative topic names (the tail of a resolved name) -> table profile and message type.
+_POSE_TAILS = ('shoulder/pose', 'elbow/pose', 'wrist/pose')
+_TABLE: tuple[tuple[str, QoSProfile, str], ...] = (
+    ('shoulder/pose', POSE_QOS, 'geometry_msgs/msg/PoseStamped'),
+    ('elbow/pose', POSE_QOS, 'geometry_msgs/msg/PoseStamped'),
+    ('wrist/pose', POSE_QOS, 'geometry_msgs/msg/PoseStamped'),
+    ('targets', TARGETS_QOS, 'geometry_msgs/msg/PoseArray'),
+    ('prediction/distribution', PREDICTION_QOS, 'sensor_msgs/msg/PointCloud2'),
+    ('prediction/wrist_path', PREDICTION_QOS, 'nav_msgs/msg/Path'),
+    ('prediction/elbow_path', PREDICTION_QOS, 'nav_msgs/msg/Path'),
+    ('prediction/markers', PREDICTION_QOS, 'visualization_msgs/msg/MarkerArray'),
+    ('prediction/info', INFO_QOS, 'std_msgs/msg/String'),
+    ('converged', CONVERGED_QOS, 'std_msgs/msg/String'),
+    ('models', MODELS_QOS, 'std_msgs/msg/String'),
+)
+# Output topics of the predictor and worker, relative (resolved in the tool's namespace).
+PREDICTION_TOPICS: dict[str, str] = {tail: type_name for tail, _, type_name in _TABLE
+                                     if tail.startswith('prediction/')
+                                     or tail in ('converged', 'models')}
+
+_TYPE_RE = re.compile(r'^([A-Za-z][A-Za-z0-9_]*)/(msg)/([A-Z][A-Za-z0-9]*)$')
+_POLL_S = 0.01
+
+
+class ToolError(Exception):
+    """A tool cannot do what was asked (bad argument, missing topic, unreadable bag)."""
+
+
+def table_qos_for_topic(topic: str) -> QoSProfile | None:
+    """Return the architecture table's profile of a topic by its name's tail, or None."""
+    name = topic.rstrip('/')
+    for tail, profile, _ in _TABLE:
+        if name == tail or name.endswith('/' + tail):
+            return profile
+    return None
+
+
+def is_pose_topic(topic: str) -> bool:
+    """Return True for a shoulder, elbow or wrist pose topic of the table."""
+    return any(topic == t or topic.endswith('/' + t) for t in _POSE_TAILS)
+
+
+def replay_qos_for_topic(topic: str) -> QoSProfile:
+    """Return the profile a replay publisher offers on ``topic``.
+
+    RELIABLE with depth :data:`TOOL_DEPTH`, so RELIABLE and BEST_EFFORT subscriptions both
+    connect; TRANSIENT_LOCAL on the table's latched topics (``targets``, ``converged``,
+    ``models``) so their TRANSIENT_LOCAL subscriptions connect too, VOLATILE elsewhere so a
+    late subscriber does not get a burst of stale poses.
+    """
+    table = table_qos_for_topic(topic)
+    durability = (DurabilityPolicy.TRANSIENT_LOCAL
+                  if table is not None and table.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                  else DurabilityPolicy.VOLATILE)
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=TOOL_DEPTH,
+                      reliability=ReliabilityPolicy.RELIABLE, durability=durability)
+
+
+def subscription_qos_for_topic(topic: str, offered: Sequence[QoSProfile] = (),
+                               depth: int = TOOL_DEPTH) -> QoSProfile:
+    """Return the profile a tool subscription requests on ``topic``.
+
+    Starts from the table (pose topics BEST_EFFORT, predictions RELIABLE, ``converged`` /
+    ``models`` / ``targets`` RELIABLE + TRANSIENT_LOCAL; other topics RELIABLE, VOLATILE)
+    and requests no more than the discovered publishers offer, so it always matches them:
+    RELIABLE only if every publisher is RELIABLE (for pose topics: only if there are
+    publishers and all are RELIABLE, which makes recording of a reliable source lossless),
+    TRANSIENT_LOCAL only if the table says so and every publisher offers it.
+
+    Parameters
+    ----------
+    topic : str
+        Resolved topic name.
+    offered : sequence of QoSProfile
+        Profiles of the publishers found on the topic (may be empty).
+    depth : int
+        History depth (at least the table's).
+
+    """
+    table = table_qos_for_topic(topic) or DEFAULT_QOS
+    reliable_pubs = all(p.reliability == ReliabilityPolicy.RELIABLE for p in offered)
+    if is_pose_topic(topic):
+        reliable = bool(offered) and reliable_pubs
+    else:
+        reliable = table.reliability == ReliabilityPolicy.RELIABLE and reliable_pubs
+    latched = (table.durability == DurabilityPolicy.TRANSIENT_LOCAL
+               and all(p.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in offered))
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=max(depth, table.depth),
+        reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+        durability=(DurabilityPolicy.TRANSIENT_LOCAL if latched
+                    else DurabilityPolicy.VOLATILE))
+
+
+def offered_qos(node: Node, topic: str) -> list[QoSProfile]:
+    """Return the QoS profiles of the publishers currently known on ``topic``."""
+    return [info.qos_profile for info in node.get_publishers_info_by_topic(topic)]
+
+
+def describe_qos(profile: QoSProfile) -> str:
+    """Return a short text like ``RELIABLE/VOLATILE/depth 1000``."""
+    return (f'{profile.reliability.name}/{profile.durability.name}/'
+            f'depth {profile.depth}')
+
+
+def check_type_name(type_name: str) -> str:
+    """Validate a message type name ``pkg/msg/Type`` (``pkg/Type`` is widened)."""
+    parts = type_name.split('/')
+    if len(parts) == 2:
+        type_name = f'{parts[0]}/msg/{parts[1]}'
+    if not _TYPE_RE.match(type_name):
+        msg = f'message type: expected pkg/msg/Type, e.g. std_msgs/msg/String, got {type_name!r}'
+        raise ToolError(msg)
+    return type_name
+
+
+def message_class(type_name: str) -> type:
+    """Import the rclpy message class of ``pkg/msg/Type`` by name.
+
+    Raises
+    ------
+    ToolError
+        Malformed name, or the package or type is not installed.
+
+    """
+    package, _, name = check_type_name(type_name).split('/')
+    try:
+        module = importlib.import_module(f'{package}.msg')
+    except ImportError as err:
+        msg = f'message type {type_name}: package {package!r} is not importable here: {err}'
+        raise ToolError(msg) from err
+    cls = getattr(module, name, None)
+    if cls is None:
+        msg = f'message type {type_name}: {package}.msg has no type {name!r}'
+        raise ToolError(msg)
+    return cls
+
+
+def parse_topic_type(spec: str) -> tuple[str, str | None]:
+    """Split ``TOPIC`` or ``TOPIC:=pkg/msg/Type`` into (topic, type name or None)."""
+    topic, sep, type_name = spec.partition(':=')
+    if not topic:
+        msg = f'topic: expected TOPIC or TOPIC:=pkg/msg/Type, got {spec!r}'
+        raise ToolError(msg)
+    return topic, (check_type_name(type_name) if sep else None)
+
+
+def parse_remap(spec: str) -> tuple[str, str]:
+    """Split a topic remapping ``FROM:=TO`` into its two names."""
+    source, sep, target = spec.partition(':=')
+    if not sep or not source or not target:
+        msg = f'--remap: expected FROM:=TO, got {spec!r}'
+        raise ToolError(msg)
+    return source, target
+
+
+def split_ros_args(argv: Sequence[str]) -> tuple[list[str], list[str]]:
+    """Split a command line into (tool arguments, ROS arguments).
+
+    ROS arguments are those from ``--ros-args`` up to a ``--`` or the end (several
+    sections allowed). Only they may reach ``rclpy.init``: rcl takes any bare
+    ``FROM:=TO`` as a (deprecated) global remapping and would swallow our ``--remap`` and
+    ``TOPIC:=pkg/msg/Type`` values.
+    """
+    tool: list[str] = []
+    ros: list[str] = []
+    in_ros = False
+    for arg in argv:
+        if arg == '--ros-args':
+            in_ros = True
+            ros.append(arg)
+        elif in_ros and arg == '--':
+            in_ros = False
+        else:
+            (ros if in_ros else tool).append(arg)
+    return tool, ros
+
+
+def init_context(args: Sequence[str] | None = None) -> Context:
+    """Create and initialise a non-default rclpy context.
+
+    rclpy installs no signal handlers for a non-default context, so the tools handle
+    SIGINT / SIGTERM themselves (:class:`StopOnSignal`) and can finish cleanly (drain
+    queues, close the bag) while the context is still valid.
+    """
+    context = Context()
+    rclpy.init(args=list(args) if args is not None else None, context=context)
+    return context
+
+
+def make_executor(context: Context, kind: str = 'events') -> Executor:
+    """Return an ``'events'`` (EventsExecutor, the faster) or ``'single'`` executor."""
+    if kind == 'events':
+        return EventsExecutor(context=context)
+    if kind == 'single':
+        return SingleThreadedExecutor(context=context)
+    msg = f'executor: expected events or single, got {kind!r}'
+    raise ToolError(msg)
+
+
+class StopOnSignal:
+    """Context manager: SIGINT and SIGTERM set :attr:`event` instead of killing the tool.
+
+    A second signal of the same kind raises :class:`KeyboardInterrupt` (the way out of
+    a stuck tool). The previous handlers are restored on exit. Only works in the main
+    thread; elsewhere it installs nothing and :attr:`event` can still be set by hand.
+    """
+
+    def __init__(self) -> None:
+        """Create the stop event; handlers are installed by ``__enter__``."""
+        self.event = threading.Event()
+        self.signal_name: str | None = None
+        self._previous: dict[int, Callable | int | None] = {}
+
+    def _handle(self, signum: int, frame: FrameType | None) -> None:
+        if self.event.is_set():
+            raise KeyboardInterrupt
+        self.signal_name = signal.Signals(signum).name
+        self.event.set()
+
+    def __enter__(self) -> 'StopOnSignal':
+        """Install the handlers (main thread only)."""
+        if threading.current_thread() is threading.main_thread():
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                self._previous[signum] = signal.signal(signum, self._handle)
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        """Restore the previous handlers."""
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+        self._previous.clear()
+
+
+def wait_until(condition: Callable[[], bool], timeout_s: float,
+               stop: threading.Event | None = None, poll_s: float = _POLL_S) -> bool:
+    """Poll ``condition`` until it holds, ``timeout_s`` passes or ``stop`` is set."""
+    deadline = time.monotonic() + max(0.0, timeout_s)
+    while True:
+        if condition():
+            return True
+        if (stop is not None and stop.is_set()) or time.monotonic() >= deadline:
+            return False
+        time.sleep(poll_s)
+
+
+def wait_for_subscribers(publishers: Iterable[Publisher], count: int, timeout_s: float,
+                         stop: threading.Event | None = None) -> bool:
+    """Wait until every publisher has at least ``count`` matched subscriptions.
+
+    Returns True when matched, False on timeout or stop. ``count <= 0`` returns at once.
+    """
+    publishers = list(publishers)
+    if count <= 0 or not publishers:
+        return True
+    return wait_until(lambda: all(p.get_subscription_count() >= count for p in publishers),
+                      timeout_s, stop)
+
+
+def wait_for_topics(node: Node, topics: Iterable[str], timeout_s: float,
+                    stop: threading.Event | None = None) -> dict[str, str]:
+    """Wait until the topics appear in the ROS graph and return {topic: type name}.
+
+    Topics that did not appear within ``timeout_s`` are missing from the result; a topic
+    with more than one type gets its first one. The graph cache updates without spinning.
+    """
+    wanted = list(dict.fromkeys(topics))
+    found: dict[str, str] = {}
+
+    def all_found() -> bool:
+        for name, types in node.get_topic_names_and_types():
+            if name in wanted and types and name not in found:
+                found[name] = types[0]
+        return len(found) == len(wanted)
+
+    wait_until(all_found, timeout_s, stop, poll_s=0.05)
+    return found
+
+
+def resolve_topics(node: Node, topics: Iterable[str]) -> list[str]:
+    """Resolve names relative to the node's namespace (remappings included)."""
+    return [node.resolve_topic_name(t) for t in topics]
+
+
+def count_summary(counts: Mapping[str, int]) -> str:
+    """Return ``'topic: n, ...'`` sorted by topic, or ``'none'``."""
+    return ', '.join(f'{t}: {n}' for t, n in sorted(counts.items())) or 'none'
