@@ -26,6 +26,7 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
 from rosbags.rosbag2 import Reader
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import PointCloud2
@@ -33,7 +34,12 @@ from std_msgs.msg import String
 
 from msg_adapters.bag_io import PoseStream, read_pose_bag, write_pose_bag
 from msg_adapters.conversions import nanoseconds_from_stamp, point_cloud_from_distribution
-from msg_adapters.json_messages import converged_movement_from_mean, string_from_converged
+from msg_adapters.errors import MessageError
+from msg_adapters.json_messages import (
+    converged_movement_from_mean, PredictionInfo, string_from_converged,
+    string_from_prediction_info,
+)
+from reach_tools.echo import summarize
 from reach_tools.replay import BagReplayer, ReplayOptions
 from reach_tools.ros_common import (
     CONVERGED_QOS, POSE_QOS, PREDICTION_QOS, subscription_qos_for_topic, wait_until,
@@ -402,3 +408,71 @@ def test_tools_report_bad_arguments_clearly(tmp_path):
     assert bad_rate.returncode == 2 and '--rate' in bad_rate.stderr
     existing = run_tool('record', str(tmp_path), '--topics', '/x')
     assert existing.returncode == 2 and 'exists' in existing.stderr
+
+
+def test_record_keeps_latched_messages_and_finalises_on_duration(context, tmp_path):
+    node = Node(f'latched_source_{TOKEN}', context=context)
+    topic = f'/{TOKEN}/latched/converged'
+    out_dir = tmp_path / 'latched'
+    try:
+        # Published before the recorder exists: only TRANSIENT_LOCAL brings them over.
+        publisher = node.create_publisher(String, topic, CONVERGED_QOS)
+        good = converged_string()
+        publisher.publish(good)
+        publisher.publish(String(data='second'))
+        recorder = start_tool('record', str(out_dir), '--topics', topic, '--duration-s', '2',
+                              '--progress-interval-s', '0')
+        code, out, err = finish(recorder)
+    finally:
+        node.destroy_node()
+    assert code == 0, out + err
+    assert 'RELIABLE/TRANSIENT_LOCAL' in out
+    assert 'duration: 2 messages' in out
+    with Reader(out_dir) as reader:
+        assert [c.msgtype for c in reader.connections] == ['std_msgs/msg/String']
+        texts = [deserialize_message(raw, String).data
+                 for _, _, raw in reader.messages()]
+    assert texts == [good.data, 'second']
+
+
+def test_record_sigterm_writes_a_complete_empty_bag(context, tmp_path):
+    node = Node(f'sigterm_probe_{TOKEN}', context=context)
+    topic = f'/{TOKEN}/nothing'
+    out_dir = tmp_path / 'empty'
+    recorder = start_tool('record', str(out_dir), '--topics', f'{topic}:=std_msgs/msg/String',
+                          '--progress-interval-s', '0')
+    try:
+        assert wait_until(lambda: node.count_subscribers(topic) >= 1, 20.0)
+        recorder.send_signal(signal.SIGTERM)
+        code, out, err = finish(recorder)
+    finally:
+        if recorder.poll() is None:
+            recorder.kill()
+            recorder.communicate()
+        node.destroy_node()
+    assert code == 0, out + err
+    assert 'SIGTERM: 0 messages' in out
+    with Reader(out_dir) as reader:
+        assert reader.message_count == 0
+        assert [c.topic for c in reader.connections] == [topic]
+
+
+def test_echo_summaries_without_ros_graph():
+    info = PredictionInfo(person_id='p01', movement_id=4, phase=0.42,
+                          target_probabilities=(0.25, 0.75), model_version=3,
+                          status='predicting', stamp_s=1700000000.25)
+    line = summarize(string_from_prediction_info(info), 'std_msgs/msg/String',
+                     '/h1/prediction/info')
+    assert line == ('prediction_info/1 person=p01 movement=4 phase=0.420 targets=[0.25, 0.75] '
+                    'model_version=3 status=predicting stamp=1700000000.250')
+    with pytest.raises(MessageError, match='schema'):
+        summarize(String(data='{"schema": "converged/9"}'), 'std_msgs/msg/String', '/x')
+    assert summarize(String(data='hello'), 'std_msgs/msg/String', '/chatter') == (
+        "string (5 chars) 'hello'")
+    bad_cloud = distribution_cloud()
+    bad_cloud.point_step = 40
+    with pytest.raises(MessageError):
+        summarize(bad_cloud, 'sensor_msgs/msg/PointCloud2', '/h1/prediction/distribution')
+    clock = Clock()
+    clock.clock.sec = 5
+    assert summarize(clock, 'rosgraph_msgs/msg/Clock').startswith('rosgraph_msgs/msg/Clock ')
