@@ -16,32 +16,30 @@ CASES = [('ADL001', 'FR', 2), ('ADL003', 'AL', 1), ('ADL005', 'FL', 3),
          ('ADL006', 'AR', 4), ('ADL008', 'FR', 1), ('ADL002', 'AL', 5)]
 
 
-def reaches():
+def reaches(params):
+    # One arm model for all reaches (its lengths draw t_obs and the OCP's t*_alpha alike),
+    # so one solver serves the whole run, as in a per-person batch.
     root = default_dataset_root()
-    infos = load_subjects(root)
     for subject, name, k in CASES:
         trial = next(t for t in load_person(subject, root)
                      if t.name == f'{name}{k}')
-        info = infos[subject]
-        params = arm_params_from_anthropometry(
-            info.height_m, info.mass_kg, info.gender, upper_arm_m=info.upper_arm_m[trial.side],
-            forearm_m=info.forearm_m[trial.side])
-        yield f'{subject} {trial.name}', params, observed_reach(
+        yield f'{subject} {trial.name}', observed_reach(
             trial.t_s, trial.shoulder_m, trial.elbow_m, trial.wrist_m, trial.side, params)
 
 
 def main():
-    cases = list(reaches())
-    params = cases[0][1]
+    info = load_subjects(default_dataset_root())['ADL003']
+    params = arm_params_from_anthropometry(info.height_m, info.mass_kg, info.gender,
+                                           upper_arm_m=info.upper_arm_m['R'],
+                                           forearm_m=info.forearm_m['R'])
+    cases = list(reaches(params))
     timings = {}
     for parallel in (False, True):
         with InverseOptimalControl(params, IocConfig(parallel=parallel)) as ioc:
             # Warm-up: worker processes start and load the compiled OCP once.
-            ioc.solve(cases[0][2])
+            ioc.solve(cases[0][1])
             times = []
-            for label, _, reach in cases:
-                # The OCP's arm parameters are NLP parameters; one solver per arm is
-                # what the batch does, here one arm model serves all reaches.
+            for label, reach in cases:
                 start = time.perf_counter()
                 result = ioc.solve(reach)
                 times.append(time.perf_counter() - start)
