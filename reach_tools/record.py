@@ -331,7 +331,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--topics', nargs='+', default=[], metavar='T',
                         help='topics to record, TOPIC or TOPIC:=pkg/msg/Type; relative names '
                              'are resolved in the node namespace; without a type the tool '
-                             'waits for the topic to appear')
+                             'waits for the topic to appear (give OUTPUT_DIR before --topics)')
     parser.add_argument('--all-prediction-topics', action='store_true',
                         help='also record prediction/{distribution,wrist_path,elbow_path,'
                              'markers,info}, converged and models (types known)')

@@ -253,7 +253,13 @@ def init_context(args: Sequence[str] | None = None) -> Context:
 
 
 def make_executor(context: Context, kind: str = 'events') -> Executor:
-    """Return an ``'events'`` (EventsExecutor, the faster) or ``'single'`` executor."""
+    """Return an ``'events'`` (EventsExecutor, the faster) or ``'single'`` executor.
+
+    The tools spin the EventsExecutor in their main thread. Spun in a second thread it
+    deadlocked (rclpy 7.1.6, Fast DDS) when a publisher of the same process published to
+    its node or when a subscription was added to its node while spinning; use
+    ``'single'`` there.
+    """
     if kind == 'events':
         return EventsExecutor(context=context)
     if kind == 'single':
