@@ -246,10 +246,13 @@ class BagReplayer:
             for t in self.topics}
         self.clock_publisher = None
         self._clock_class = None
+        clock_out = remaps.get(CLOCK_TOPIC, CLOCK_TOPIC)
+        if options.clock and clock_out in self.output_topic.values():
+            raise ToolError(f'the bag plays {clock_out} itself; pass --no-clock (or remap one '
+                            'of the two)')
         if options.clock:
             self._clock_class = message_class(CLOCK_TYPE)
-            self.clock_publisher = node.create_publisher(
-                self._clock_class, remaps.get(CLOCK_TOPIC, CLOCK_TOPIC), CLOCK_QOS)
+            self.clock_publisher = node.create_publisher(self._clock_class, clock_out, CLOCK_QOS)
         self.window_start_ns = self.bag_start_ns + round(options.start_offset_s * NS_PER_S)
         self.window_stop_ns = (None if options.duration_s is None
                                else self.window_start_ns + round(options.duration_s * NS_PER_S))

@@ -289,6 +289,8 @@ def test_record_and_replay_processes_round_trip_the_bundled_bag(tmp_path):
         code, out, err = finish(recorder)
     assert code == 0, out + err
     assert 'SIGINT' in out
+    # Every publisher offered RELIABLE, so the recorder subscribed RELIABLE: lossless.
+    assert out.count('RELIABLE/VOLATILE/depth 1000') == 3, out
     assert (out_dir / 'metadata.yaml').is_file()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith('.')], 'staging left'
 
