@@ -37,11 +37,15 @@ from typing import TextIO
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.qos import QoSProfile
+from rosbags.interfaces import (
+    Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime,
+)
 from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 
 from msg_adapters.bag_io import jazzy_typestore
 from reach_tools.ros_common import (
-    describe_qos, init_context, make_executor, message_class, offered_qos,
+    describe_qos, init_context, make_executor, message_class, NS_PER_S, offered_qos,
     parse_topic_type, PREDICTION_TOPICS, split_ros_args, StopOnSignal,
     subscription_qos_for_topic, ToolError, wait_for_topics,
 )
@@ -137,6 +141,25 @@ def _fsync(path: Path) -> None:
         os.close(fd)
 
 
+def bag_qos_from_profile(profile: QoSProfile) -> Qos:
+    """Convert an rclpy QoS profile into rosbags' ``Qos`` (metadata ``offered_qos_profiles``).
+
+    Both follow the rmw enum values, so the conversion is by value.
+    """
+    def qos_time(duration) -> QosTime:
+        sec, nsec = divmod(int(duration.nanoseconds), NS_PER_S)
+        return QosTime(sec=sec, nsec=nsec)
+
+    return Qos(
+        history=QosHistory(int(profile.history)), depth=int(profile.depth),
+        reliability=QosReliability(int(profile.reliability)),
+        durability=QosDurability(int(profile.durability)),
+        deadline=qos_time(profile.deadline), lifespan=qos_time(profile.lifespan),
+        liveliness=QosLiveliness(int(profile.liveliness)),
+        liveliness_lease_duration=qos_time(profile.liveliness_lease_duration),
+        avoid_ros_namespace_conventions=bool(profile.avoid_ros_namespace_conventions))
+
+
 class BagRecorder:
     """Record raw messages of live topics into an MCAP bag (see the module docstring)."""
 
@@ -226,9 +249,14 @@ class BagRecorder:
             writer.open()
             typestore = jazzy_typestore()
             for topic, type_name in sorted(types.items()):
-                connection = writer.add_connection(topic, type_name, typestore=typestore)
+                offered = offered_qos(self.node, topic)
+                # The publishers' profiles go into metadata.yaml, so ros2 bag play offers
+                # them again (latched topics stay latched).
+                connection = writer.add_connection(
+                    topic, type_name, typestore=typestore,
+                    offered_qos_profiles=[bag_qos_from_profile(p) for p in offered])
                 stats.counts[topic] = 0
-                qos = subscription_qos_for_topic(topic, offered_qos(self.node, topic))
+                qos = subscription_qos_for_topic(topic, offered)
 
                 def write(data: bytes, topic: str = topic, connection=connection) -> None:
                     writer.write(connection, time.time_ns(), data)

@@ -432,6 +432,9 @@ def test_record_keeps_latched_messages_and_finalises_on_duration(context, tmp_pa
     assert 'duration: 2 messages' in out
     with Reader(out_dir) as reader:
         assert [c.msgtype for c in reader.connections] == ['std_msgs/msg/String']
+        offered = reader.connections[0].ext.offered_qos_profiles
+        assert [q.durability.name for q in offered] == ['TRANSIENT_LOCAL']
+        assert [q.reliability.name for q in offered] == ['RELIABLE']  # depth: not discoverable
         texts = [deserialize_message(raw, String).data
                  for _, _, raw in reader.messages()]
     assert texts == [good.data, 'second']
