@@ -75,6 +75,9 @@ setup(
             'reach_predictor = hybrid_predictor.node:main',
             'reach_ioc_worker = ioc_worker.node:main',
             'reach_bringup = reach_tools.bringup:main',
+            'reach_replay = reach_tools.replay:main',
+            'reach_record = reach_tools.record:main',
+            'reach_echo = reach_tools.echo:main',
         ],
     },
 )
