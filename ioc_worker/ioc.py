@@ -418,7 +418,12 @@ class _Evaluator:
         reach = self.reach
         weights = self.weights(np.asarray(alpha5, dtype=float))
         sol = None
-        for warm in (self.last, None) if self.last is not None else (None,):
+        # Warm start from the solved weights nearest to these (COBYQA's interpolation
+        # points jump by the trust radius; the last solve is often not the closest).
+        nearest = min(((np.sum((np.asarray(k) - alpha5) ** 2), v[1])
+                       for k, v in self.cache.items() if v[1] is not None),
+                      key=lambda item: item[0], default=(None, self.last))[1]
+        for warm in (nearest, None) if nearest is not None else (None,):
             try:
                 sol = self.ocp.solve(reach.x_start, reach.x_end, reach.duration_s,
                                      weights, self.scales, warm_start=warm)
