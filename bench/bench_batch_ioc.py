@@ -29,7 +29,7 @@ def timed_batch(n_workers, cases, config):
 
 
 def main():
-    cases = trial_cases(subjects=['ADL003', 'ADL008'], per_target_mean=True)
+    cases = trial_cases(subjects=['ADL003', 'ADL005', 'ADL006', 'ADL008'], per_target_mean=True)
     config = IocConfig(parallel=False)
     one, failed_one = timed_batch(1, cases, config)
     two, failed_two = timed_batch(2, cases, config)
