@@ -26,7 +26,7 @@ import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import String
 from threadpoolctl import threadpool_limits
@@ -44,25 +44,17 @@ from msg_adapters.json_messages import (
     converged_movement_from_mean, person_model_from_string, PredictionInfo,
     string_from_converged, string_from_prediction_info,
 )
+from reach_tools.ros_common import (
+    CONVERGED_QOS, INFO_QOS, models_qos, PREDICTION_QOS, TARGETS_QOS,
+)
 from reach_tools.ros_params import declare_config
 
 # Poses: BEST_EFFORT so that best-effort and reliable mocap drivers both connect. The
 # architecture names depth 10; measured here, depth 10 loses samples when the machine
-# stalls for 100 ms, so the queue is deeper (stamps, not counts, time everything).
+# stalls for 100 ms, so the queue is deeper (stamps, not counts, time everything). The
+# other topics use the architecture table's profiles (reach_tools.ros_common).
 POSE_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT,
                       history=HistoryPolicy.KEEP_LAST)
-PREDICTION_QOS = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE)
-INFO_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-CONVERGED_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
-                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
-TARGETS_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
-
-
-def models_qos(max_persons: int) -> QoSProfile:
-    """Return the QoS of ``models``: latched, deep enough for one message per person."""
-    return QoSProfile(depth=max(1, max_persons), reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 class PredictorNode(Node):

@@ -42,7 +42,7 @@ from rcl_interfaces.msg import (
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import QoSProfile
 from std_msgs.msg import String
 
 from ioc_worker.arm_model import arm_params_from_anthropometry, ArmParams
@@ -54,9 +54,9 @@ from ioc_worker.worker import (
 )
 from msg_adapters.errors import MessageError, SchemaVersionError
 from msg_adapters.json_messages import converged_from_string, string_from_person_model
+from reach_tools.ros_common import CONVERGED_QOS, models_qos
 
 NODE_NAME = 'ioc_worker'
-CONVERGED_DEPTH = 100
 DEFAULT_MODEL_DIR = '~/.local/share/human_reach_prediction/person_models'
 LOG_THROTTLE_S = 5.0
 
@@ -139,21 +139,9 @@ PARAMETERS = {
 }
 
 
-def _qos(depth: int) -> QoSProfile:
-    """Reliable, latched (TRANSIENT_LOCAL), keep-last QoS of the JSON topics."""
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
-
-
 def converged_qos() -> QoSProfile:
     """Return the ``converged`` QoS (architecture.md): RELIABLE, TRANSIENT_LOCAL, 100."""
-    return _qos(CONVERGED_DEPTH)
-
-
-def models_qos(max_persons: int) -> QoSProfile:
-    """Return the ``models`` QoS: RELIABLE, TRANSIENT_LOCAL, one slot per person."""
-    return _qos(max(1, int(max_persons)))
+    return CONVERGED_QOS
 
 
 class LatchedHistory:

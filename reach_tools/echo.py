@@ -20,8 +20,6 @@ import time
 from typing import Any
 
 import numpy as np
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.serialization import serialize_message
 
@@ -35,9 +33,8 @@ from msg_adapters.json_messages import (
     prediction_info_from_string, PREDICTION_INFO_SCHEMA,
 )
 from reach_tools.ros_common import (
-    check_type_name, describe_qos, init_context, make_executor, message_class, NS_PER_S,
-    offered_qos, split_ros_args, StopOnSignal, subscription_qos_for_topic, ToolError,
-    wait_for_topics,
+    check_type_name, describe_qos, make_executor, message_class, NS_PER_S, offered_qos,
+    run_tool, subscription_qos_for_topic, ToolError, wait_for_topics,
 )
 
 NODE_NAME = 'reach_echo'
@@ -220,34 +217,19 @@ def _run(node: Node, parsed: argparse.Namespace, stop) -> int:
     return 0
 
 
+def _check_echo_args(parsed: argparse.Namespace) -> argparse.Namespace:
+    if parsed.count is not None and parsed.count < 1:
+        raise ToolError(f'--count: expected >= 1, got {parsed.count}')
+    if parsed.timeout_s is not None and not parsed.timeout_s > 0.0:
+        raise ToolError(f'--timeout-s: expected > 0, got {parsed.timeout_s}')
+    return parsed
+
+
 def main(args: Sequence[str] | None = None) -> int:
     """Run the echo command; return the exit status (0 ok, 1 too few messages, 2 error)."""
-    tool_args, ros_args = split_ros_args(sys.argv if args is None else args)
-    parsed = build_parser().parse_args(tool_args[1:])
-    if parsed.count is not None and parsed.count < 1:
-        print(f'reach_echo: error: --count: expected >= 1, got {parsed.count}', file=sys.stderr)
-        return 2
-    if parsed.timeout_s is not None and not parsed.timeout_s > 0.0:
-        print(f'reach_echo: error: --timeout-s: expected > 0, got {parsed.timeout_s}',
-              file=sys.stderr)
-        return 2
-    context = init_context(tool_args[:1] + ros_args)
-    node = None
-    status = 0
-    try:
-        with StopOnSignal() as stopper:
-            node = Node(NODE_NAME, context=context)
-            status = _run(node, parsed, stopper.event)
-    except ToolError as err:
-        print(f'reach_echo: error: {err}', file=sys.stderr)
-        status = 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        status = 1
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown(context=context)
-    return status
+    return run_tool('reach_echo', args, build_parser(), NODE_NAME,
+                    lambda node, parsed, stopper: _run(node, parsed, stopper.event),
+                    prepare=_check_echo_args)
 
 
 if __name__ == '__main__':

@@ -34,8 +34,6 @@ import threading
 import time
 from typing import TextIO
 
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from rosbags.interfaces import (
@@ -45,9 +43,9 @@ from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 
 from msg_adapters.bag_io import jazzy_typestore
 from reach_tools.ros_common import (
-    describe_qos, init_context, make_executor, message_class, NS_PER_S, offered_qos,
-    parse_topic_type, PREDICTION_TOPICS, split_ros_args, StopOnSignal,
-    subscription_qos_for_topic, ToolError, wait_for_topics,
+    describe_qos, make_executor, message_class, NS_PER_S, offered_qos, parse_topic_type,
+    PREDICTION_TOPICS, run_tool, StopOnSignal, subscription_qos_for_topic, ToolError,
+    wait_for_topics,
 )
 
 NODE_NAME = 'reach_record'
@@ -382,37 +380,19 @@ def options_from_args(namespace: argparse.Namespace) -> RecordOptions:
         progress_interval_s=namespace.progress_interval_s)
 
 
+def _record(node: Node, options: RecordOptions, stopper: StopOnSignal) -> int:
+    recorder = BagRecorder(node, options, stopper.event)
+    stats = recorder.run()
+    if stats.stop_reason == 'stop' and stopper.signal_name:
+        stats.stop_reason = stopper.signal_name
+    print(recorder.summary(stats), flush=True)
+    return 0 if stats.path is not None else 1
+
+
 def main(args: Sequence[str] | None = None) -> int:
     """Run the record command; return the exit status (0 recorded, 1 nothing, 2 error)."""
-    tool_args, ros_args = split_ros_args(sys.argv if args is None else args)
-    parsed = build_parser().parse_args(tool_args[1:])
-    try:
-        options = options_from_args(parsed)
-    except ToolError as err:
-        print(f'reach_record: error: {err}', file=sys.stderr)
-        return 2
-    context = init_context(tool_args[:1] + ros_args)
-    node = None
-    status = 0
-    try:
-        with StopOnSignal() as stopper:
-            node = Node(NODE_NAME, context=context)
-            recorder = BagRecorder(node, options, stopper.event)
-            stats = recorder.run()
-            if stats.stop_reason == 'stop' and stopper.signal_name:
-                stats.stop_reason = stopper.signal_name
-            print(recorder.summary(stats), flush=True)
-            status = 0 if stats.path is not None else 1
-    except (ToolError, WriterError) as err:
-        print(f'reach_record: error: {err}', file=sys.stderr)
-        status = 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        status = 1
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown(context=context)
-    return status
+    return run_tool('reach_record', args, build_parser(), NODE_NAME, _record,
+                    prepare=options_from_args, errors=(WriterError,))
 
 
 if __name__ == '__main__':

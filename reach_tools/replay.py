@@ -39,18 +39,15 @@ import threading
 import time
 from typing import TextIO
 
-import rclpy
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 from rosbags.rosbag2 import Reader, ReaderError
 
 from msg_adapters.conversions import stamp_from_nanoseconds
 from reach_tools.ros_common import (
-    CLOCK_QOS, CLOCK_TOPIC, CLOCK_TYPE, describe_qos, init_context, message_class,
-    NS_PER_S, parse_remap, replay_qos_for_topic, split_ros_args, StopOnSignal, ToolError,
-    wait_for_subscribers,
+    CLOCK_QOS, CLOCK_TOPIC, CLOCK_TYPE, describe_qos, message_class, NS_PER_S, parse_remap,
+    replay_qos_for_topic, run_tool, StopOnSignal, ToolError, wait_for_subscribers,
 )
 
 LATE_THRESHOLD_S = 0.005
@@ -441,36 +438,18 @@ def options_from_args(namespace: argparse.Namespace) -> ReplayOptions:
         progress_interval_s=namespace.progress_interval_s)
 
 
+def _replay(node: Node, options: ReplayOptions, stopper: StopOnSignal) -> int:
+    replayer = BagReplayer(node, options, stopper.event)
+    print(replayer.describe(), flush=True)
+    stats = replayer.run()
+    print(replayer.summary(stats), flush=True)
+    return 1 if stats.stopped else 0
+
+
 def main(args: Sequence[str] | None = None) -> int:
     """Run the replay command; return the exit status (0 done, 1 stopped early, 2 error)."""
-    tool_args, ros_args = split_ros_args(sys.argv if args is None else args)
-    parsed = build_parser().parse_args(tool_args[1:])
-    try:
-        options = options_from_args(parsed)
-    except ToolError as err:
-        print(f'reach_replay: error: {err}', file=sys.stderr)
-        return 2
-    context = init_context(tool_args[:1] + ros_args)
-    node = None
-    status = 0
-    try:
-        with StopOnSignal() as stop:
-            node = Node(NODE_NAME, context=context)
-            replayer = BagReplayer(node, options, stop.event)
-            print(replayer.describe(), flush=True)
-            stats = replayer.run()
-            print(replayer.summary(stats), flush=True)
-            status = 1 if stats.stopped else 0
-    except ToolError as err:
-        print(f'reach_replay: error: {err}', file=sys.stderr)
-        status = 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        status = 1
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown(context=context)
-    return status
+    return run_tool('reach_replay', args, build_parser(), NODE_NAME, _replay,
+                    prepare=options_from_args)
 
 
 if __name__ == '__main__':

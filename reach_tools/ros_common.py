@@ -16,13 +16,14 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 import importlib
 import re
 import signal
+import sys
 import threading
 import time
 from types import FrameType
 
 import rclpy
 from rclpy.context import Context
-from rclpy.executors import Executor, SingleThreadedExecutor
+from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from rclpy.publisher import Publisher
@@ -51,6 +52,15 @@ CONVERGED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
 MODELS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
                         reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def models_qos(max_persons: int) -> QoSProfile:
+    """Return the ``models`` QoS: RELIABLE, TRANSIENT_LOCAL, one slot per person."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=max(1, int(max_persons)),
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
 DEFAULT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
@@ -355,3 +365,39 @@ def resolve_topics(node: Node, topics: Iterable[str]) -> list[str]:
 def count_summary(counts: Mapping[str, int]) -> str:
     """Return ``'topic: n, ...'`` sorted by topic, or ``'none'``."""
     return ', '.join(f'{t}: {n}' for t, n in sorted(counts.items())) or 'none'
+
+
+def run_tool(prog: str, argv: Sequence[str] | None, parser, node_name: str,
+             run: Callable[[Node, object, StopOnSignal], int],
+             prepare: Callable[[object], object] | None = None,
+             errors: tuple[type[BaseException], ...] = ()) -> int:
+    """Run a command-line tool's node from start to clean shutdown; return its exit code.
+
+    Splits ``--ros-args`` off ``argv``, parses the rest with ``parser``, turns the parsed
+    arguments into options with ``prepare`` (a ``ToolError`` there exits 2 before ROS
+    starts), creates the node in its own context and calls ``run(node, options, stopper)``
+    with SIGINT/SIGTERM caught by ``stopper``. ``ToolError`` and ``errors`` exit 2,
+    an interrupt 1; the node and context are always destroyed.
+    """
+    tool_args, ros_args = split_ros_args(sys.argv if argv is None else argv)
+    parsed = parser.parse_args(tool_args[1:])
+    try:
+        options = parsed if prepare is None else prepare(parsed)
+    except ToolError as err:
+        print(f'{prog}: error: {err}', file=sys.stderr)
+        return 2
+    context = init_context(tool_args[:1] + ros_args)
+    node = None
+    try:
+        with StopOnSignal() as stopper:
+            node = Node(node_name, context=context)
+            return run(node, options, stopper)
+    except (ToolError, *errors) as err:
+        print(f'{prog}: error: {err}', file=sys.stderr)
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        return 1
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)
