@@ -20,8 +20,18 @@
     assembly:
       # A stamp this much older than the newest emitted one means the clock jumped back.
       backward_jump_ns: 1000000000
+      # Largest distance of a segment from its expected length, m (the joint centres of the
+      # bundled bag are within 0.05 m of the default 1.75 m body's lengths).
+      max_length_deviation_m: 0.15
       # How long an incomplete frame waits for its other joints.
       max_pending_ns: 100000000
+      # Plausible shoulder-elbow and elbow-wrist distances, m.
+      max_segment_m: 0.8
+      # Fastest plausible joint speed between accepted frames, m/s; faster is a teleport. Reaches
+      # in the bundled bag peak below 0.7 m/s; 10 m/s is beyond any human arm.
+      max_speed_mps: 10.0
+      # Plausible shoulder-elbow and elbow-wrist distances, m.
+      min_segment_m: 0.05
       # Stamps closer than this are the same frame.
       tolerance_ns: 500000
     diagnostics:

@@ -41,7 +41,7 @@ from msg_adapters.conversions import (
 )
 from msg_adapters.errors import MessageError
 from msg_adapters.json_messages import (
-    converged_movement_from_mean, person_model_from_string, PredictionInfo,
+    converged_movement_from_mean, drop_reason, person_model_from_string, PredictionInfo,
     string_from_converged, string_from_prediction_info,
 )
 from reach_tools.ros_common import (
@@ -98,7 +98,9 @@ class PredictorNode(Node):
         known = np.asarray(targets, dtype=float)
         known = known.reshape(-1, 3) if known.size >= 3 and known.size % 3 == 0 else None
         self.core = PredictorCore(self.person_id, self.side, arm, config, targets=known)
-        self.assembler = SampleAssembler(self.assembly_config)
+        # Implausible arms are judged against this person's arm model (assembly docs).
+        self.assembler = SampleAssembler(self.assembly_config,
+                                         expected_lengths_m=arm.lengths_m)
 
         self.dropped: Counter[str] = Counter()
         self.received: Counter[str] = Counter()
@@ -155,7 +157,8 @@ class PredictorNode(Node):
             return
         result = self.assembler.add(joint, stamp_ns, position)
         if result.dropped:
-            self.dropped[result.dropped] += 1
+            # Reasons and semantics: hybrid_predictor.assembly (counted there, logged here).
+            self._drop(result.dropped, f'{joint} at stamp {stamp_ns} ns')
         if result.reset:
             self.core.reset('time_backwards')
             self.get_logger().info('time jumped backwards: transient state reset, '
@@ -211,9 +214,13 @@ class PredictorNode(Node):
         try:
             model = person_model_from_string(msg)
         except MessageError as err:
+            # Counted in total and by kind (oversized, schema_version, invalid_message).
             self._drop('invalid_model', str(err))
+            self.dropped[f'invalid_model:{drop_reason(err)}'] += 1
             return
         if model.person_id != self.person_id:
+            # One worker serves every predictor: another person's model is not ours.
+            self.dropped['other_person'] += 1
             return
         if self.core.set_person_model(model):
             self.get_logger().info(f'using person model version {model.version}')

@@ -28,3 +28,11 @@ class JsonMessageError(MessageError):
 
 class SchemaVersionError(JsonMessageError):
     """A JSON message names its schema but a version this code does not read."""
+
+
+class JsonSizeError(JsonMessageError):
+    """A JSON message is larger than its schema's size limit (refused before parsing)."""
+
+
+class UnknownKeysError(JsonMessageError):
+    """A JSON object has keys its schema version does not define (a new key = a new version)."""

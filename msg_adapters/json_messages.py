@@ -11,8 +11,10 @@ means a new version) with their JSON types, finite numbers (``1e999`` parses to 
 refused), consistent lengths and strictly increasing sample times. Every failure raises a
 :class:`~msg_adapters.errors.JsonMessageError` (a
 :class:`~msg_adapters.errors.MessageError`), so a node catches one class to log, count and
-drop. Encoding validates the same way and writes with ``allow_nan=False``; Python's float
-``repr`` makes number round trips exact.
+drop; :func:`drop_reason` names the kind it counts under (``oversized``,
+``schema_version``, ``unknown_fields``, ``invalid_message``). Encoding validates the same
+way and writes with ``allow_nan=False``; Python's float ``repr`` makes number round trips
+exact.
 
 ``converged/1`` (predictor -> IOC worker)::
 
@@ -46,7 +48,9 @@ from ioc_worker.errors import GprFitError, PersonModelError
 from ioc_worker.person_model import (
     check_person_model_dict, MAX_JSON_BYTES as PERSON_MODEL_MAX_JSON_BYTES, PersonModel,
 )
-from msg_adapters.errors import JsonMessageError, SchemaVersionError
+from msg_adapters.errors import (
+    JsonMessageError, JsonSizeError, MessageError, SchemaVersionError, UnknownKeysError,
+)
 
 MAX_JSON_BYTES = 1_000_000
 CONVERGED_SCHEMA = 'converged/1'
@@ -419,6 +423,23 @@ def prediction_info_from_string(msg: String) -> PredictionInfo:
 # --------------------------------------------------------------------------- shared checks
 
 
+def drop_reason(error: MessageError) -> str:
+    """Return the short reason a node counts a refused JSON message under.
+
+    ``'oversized'`` (:class:`JsonSizeError`), ``'schema_version'``
+    (:class:`SchemaVersionError`: another version of the schema, e.g. an older
+    ``converged/0``), ``'unknown_fields'`` (:class:`UnknownKeysError`), else
+    ``'invalid_message'`` (malformed JSON, wrong types, non-finite numbers, ...).
+    """
+    if isinstance(error, JsonSizeError):
+        return 'oversized'
+    if isinstance(error, SchemaVersionError):
+        return 'schema_version'
+    if isinstance(error, UnknownKeysError):
+        return 'unknown_fields'
+    return 'invalid_message'
+
+
 def check_identifier(value: Any, name: str) -> str:
     """Validate an id string: 1-64 characters ``[A-Za-z0-9_.-]``, no leading dot or dash."""
     if not isinstance(value, str) or not _ID_PATTERN.match(value):
@@ -455,7 +476,7 @@ def _load(text: str | bytes, max_bytes: int) -> Any:
     """Parse UTF-8 JSON text of at most ``max_bytes`` bytes, strictly."""
     if isinstance(text, (bytes, bytearray)):
         if len(text) > max_bytes:
-            raise JsonMessageError(
+            raise JsonSizeError(
                 f'expected a JSON message of at most {max_bytes} bytes, got {len(text)}')
         try:
             text = bytes(text).decode('utf-8')
@@ -466,8 +487,8 @@ def _load(text: str | bytes, max_bytes: int) -> Any:
     # Every character is at least one UTF-8 byte: long strings fail without encoding them.
     size = len(text) if len(text) > max_bytes else len(text.encode('utf-8', 'surrogatepass'))
     if size > max_bytes:
-        raise JsonMessageError(f'expected a JSON message of at most {max_bytes} bytes, got '
-                               f'{size}')
+        raise JsonSizeError(f'expected a JSON message of at most {max_bytes} bytes, got '
+                            f'{size}')
     try:
         return json.loads(text, parse_constant=_reject_constant,
                           object_pairs_hook=_unique_keys)
@@ -514,7 +535,7 @@ def _check_keys(data: Mapping[str, Any], keys: Sequence[str], where: str) -> Non
         raise JsonMessageError(f'missing key(s) {[where + k for k in missing]}')
     unknown = sorted(set(data) - set(keys))
     if unknown:
-        raise JsonMessageError(
+        raise UnknownKeysError(
             f'unknown key(s) {[where + k for k in unknown]}; expected only {list(keys)}')
 
 

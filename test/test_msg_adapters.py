@@ -605,6 +605,24 @@ def test_converged_rejected(rng):
     assert issubclass(MessageError, ValueError)
 
 
+def test_drop_reason_names_the_kind_of_bad_json(rng):
+    good = converged(rng).to_dict()
+    cases = [
+        (' ' * 1_000_001, 'oversized'),
+        (b' ' * 1_000_001, 'oversized'),
+        (json.dumps({**good, 'schema': 'converged/0'}), 'schema_version'),
+        (json.dumps({**good, 'extra': 1}), 'unknown_fields'),
+        (json.dumps({**good, 'samples': {**good['samples'], 'hand': []}}), 'unknown_fields'),
+        ('{"schema": "converged/1", "person_id": 3', 'invalid_message'),
+        (json.dumps({k: v for k, v in good.items() if k != 'kl_last'}), 'invalid_message'),
+    ]
+    for text, reason in cases:
+        with pytest.raises(MessageError) as info:
+            jm.converged_from_json(text)
+        assert jm.drop_reason(info.value) == reason, text[:80]
+    assert isinstance(info.value, JsonMessageError)
+
+
 # --------------------------------------------------------------------------- person_model/1
 
 
