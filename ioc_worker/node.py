@@ -16,7 +16,17 @@ Topics (relative names, so a namespace per person works):
   ``max_persons``: a late-joining predictor gets the latest model of every person (models
   the KEEP_LAST history would drop are republished, see :class:`LatchedHistory`).
 - ``/diagnostics`` (out): diagnostic_msgs/DiagnosticArray once per
-  ``diagnostics_period_s``.
+  ``diagnostics_period_s``: ``queue_length`` (jobs accepted, not yet applied or failed),
+  the last applied IOC's ``last_ioc_wall_time_s`` (its duration), ``last_ioc_finished_wall_s``
+  (Unix time) and ``last_ioc_age_s`` (seconds since), its DTW ``last_dtw_m`` (eq. 8) and
+  ``last_averaged_dtw_m``, job counts, ``model_version.<person>`` and
+  ``dropped.<reason>``. Drop reasons of ``converged``: ``oversized``, ``schema_version``
+  (another version, e.g. an older ``converged/0``), ``unknown_fields``,
+  ``invalid_message`` (malformed JSON, types, non-finite numbers;
+  :func:`msg_adapters.json_messages.drop_reason`), ``invalid_movement`` (refused by the
+  core), ``duplicate``, ``too_many_persons``. A ``converged`` of a person without a model
+  is a new person: the core starts the model from the population prior (version 0, so
+  the first update is version 1).
 
 Run: ``python -m ioc_worker.node --ros-args -p model_dir:=/path/to/models``.
 
@@ -52,8 +62,10 @@ from ioc_worker.ocp import OcpConfig
 from ioc_worker.worker import (
     IocWorkerConfig, IocWorkerCore, SUBMIT_DUPLICATE, SUBMIT_QUEUED,
 )
-from msg_adapters.errors import MessageError, SchemaVersionError
-from msg_adapters.json_messages import converged_from_string, string_from_person_model
+from msg_adapters.errors import MessageError
+from msg_adapters.json_messages import (
+    converged_from_string, drop_reason, string_from_person_model,
+)
 from reach_tools.ros_common import CONVERGED_QOS, models_qos
 
 NODE_NAME = 'ioc_worker'
@@ -342,11 +354,8 @@ class IocWorkerNode(LifecycleNode):
             return
         try:
             movement = converged_from_string(msg)
-        except SchemaVersionError as exc:
-            self._drop('schema_version', str(exc))
-            return
         except MessageError as exc:
-            self._drop('invalid_message', str(exc))
+            self._drop(drop_reason(exc), str(exc))
             return
         try:
             status = self.core.submit(movement)
@@ -405,6 +414,9 @@ class IocWorkerNode(LifecycleNode):
             'failed': str(stats.n_failed), 'retried': str(stats.n_retried),
             'published': str(self._published),
             'last_ioc_wall_time_s': figure(stats.last_ioc_wall_time_s),
+            'last_ioc_finished_wall_s': ('nan' if math.isnan(stats.last_applied_wall_s)
+                                         else f'{stats.last_applied_wall_s:.3f}'),
+            'last_ioc_age_s': figure(time.time() - stats.last_applied_wall_s),
             'last_dtw_m': figure(stats.last_dtw_m),
             'last_averaged_dtw_m': figure(stats.last_averaged_dtw_m),
             'last_latency_s': figure(stats.last_latency_s),

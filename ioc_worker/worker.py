@@ -125,6 +125,9 @@ class IocWorkerStats:
     last_ioc_wall_time_s, last_dtw_m, last_averaged_dtw_m : float
         Of the last applied job: IOC wall time, eq. 8 DTW distance and averaged DTW (NaN
         before the first).
+    last_applied_wall_s : float
+        When the last job was applied (its IOC finished and the model was stored), Unix
+        time, s (NaN before the first).
     last_latency_s : float
         Of the last applied job: from its acceptance to the model being available, s.
     last_error : str
@@ -150,6 +153,7 @@ class IocWorkerStats:
     last_error: str
     model_versions: dict[str, int]
     problems: dict[str, str]
+    last_applied_wall_s: float = math.nan
 
 
 # --------------------------------------------------------------------------- jobs
@@ -442,7 +446,8 @@ class IocWorkerCore:
         self._counts = dict.fromkeys(('submitted', 'resumed', 'applied', 'failed',
                                       'duplicate', 'rejected', 'retried'), 0)
         self._last = {'ioc_wall_time_s': math.nan, 'dtw_m': math.nan,
-                      'averaged_dtw_m': math.nan, 'latency_s': math.nan}
+                      'averaged_dtw_m': math.nan, 'latency_s': math.nan,
+                      'applied_wall_s': math.nan}
         self._last_error = ''
         self._closed = False
         self._owns_executor = executor is None
@@ -527,7 +532,8 @@ class IocWorkerCore:
                 last_averaged_dtw_m=self._last['averaged_dtw_m'],
                 last_latency_s=self._last['latency_s'], last_error=self._last_error,
                 model_versions={p: m.version for p, m in sorted(self._models.items())},
-                problems=dict(self._problems))
+                problems=dict(self._problems),
+                last_applied_wall_s=self._last['applied_wall_s'])
 
     def wait_idle(self, timeout_s: float) -> bool:
         """Wait until no job is queued or running; return False on timeout."""
@@ -734,9 +740,10 @@ class IocWorkerCore:
             self._ledgers[person_id] = ledger
             self._updates.append(updated)
             self._counts['applied'] += 1
+            now = time.time()
             self._last.update(ioc_wall_time_s=result['ioc_wall_time_s'],
                               dtw_m=result['dtw_m'], averaged_dtw_m=result['averaged_dtw_m'],
-                              latency_s=time.time() - job['received_wall_s'])
+                              latency_s=now - job['received_wall_s'], applied_wall_s=now)
             self._in_flight.pop(job_id, None)
             self._changed.notify_all()
 

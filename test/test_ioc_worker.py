@@ -104,6 +104,7 @@ def test_jobs_update_the_person_model_and_persist(tmp_path, adl003, pool):
         assert stats.n_applied == 1 and stats.queue_length == 0
         assert 0.0 < stats.last_ioc_wall_time_s < TIMEOUT_S
         assert 0.0 < stats.last_averaged_dtw_m < 0.05
+        assert 0.0 < stats.last_dtw_m and 0.0 <= time.time() - stats.last_applied_wall_s < 5.0
         assert stats.model_versions == {'ADL003': 1}
 
         # The same movement again (a replayed TRANSIENT_LOCAL history) is not applied.
@@ -333,6 +334,11 @@ def test_node_learns_publishes_latched_and_republishes_after_restart(tmp_path, a
         values = diag_values()
         assert values['dropped.invalid_message'] == '1'
         assert values['queue_length'] == '0' and float(values['last_ioc_wall_time_s']) > 0
+        # Diagnostics of the last IOC: when it finished, how long ago, its DTW (eq. 8).
+        finished = float(values['last_ioc_finished_wall_s'])
+        assert 0.0 <= time.time() - finished < TIMEOUT_S
+        assert 0.0 <= float(values['last_ioc_age_s']) < TIMEOUT_S
+        assert 0.0 < float(values['last_dtw_m']) and 0.0 < float(values['last_averaged_dtw_m'])
         # The same movement again is a duplicate: counted, not learned twice.
         publisher.publish(String(data=json.dumps(movement)))
         assert ros.spin_until(lambda: diag_values().get('dropped.duplicate') == '1', 10.0)
@@ -393,6 +399,9 @@ def test_main_runs_the_node_and_stops_on_sigint(tmp_path):
         ros.probe.create_subscription(String, 'models', received.append, models_qos(4))
         assert ros.spin_until(lambda: received, 30.0), 'no model from the node process'
         assert model_versions(received) == [('stored_p', 1)]
+        # The model is published inside on_activate, before main() logs 'active after':
+        # give the log line a moment, or SIGINT can overtake it.
+        time.sleep(1.0)
         process.send_signal(signal.SIGINT)
         output, _ = process.communicate(timeout=20.0)
         assert process.returncode == 0, output
