@@ -78,6 +78,8 @@ setup(
             'reach_replay = reach_tools.replay:main',
             'reach_record = reach_tools.record:main',
             'reach_echo = reach_tools.echo:main',
+            'reach_rerun = reach_tools.rerun_view:main',
+            'reach_pipeline = reach_tools.pipeline_job:main',
         ],
     },
 )

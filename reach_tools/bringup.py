@@ -86,7 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Start the nodes and wait; return 0 on a clean stop, 1 if a node failed."""
+    """Start the nodes and wait; return 0 on a clean stop, 1 if a node failed or was killed."""
     args = build_parser().parse_args(argv)
     try:
         config = config_dir()
@@ -123,6 +123,7 @@ def main(argv: list[str] | None = None) -> int:
         if process.poll() is None:
             process.send_signal(signal.SIGINT)
     deadline = time.monotonic() + 20.0
+    killed = False
     for label, process in processes:
         try:
             process.wait(timeout=max(0.1, deadline - time.monotonic()))
@@ -130,7 +131,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f'{label} did not stop in time; killing it', file=sys.stderr)
             process.kill()
             process.wait()
-    return 1 if failed and failed[1] not in (0, -signal.SIGINT) else 0
+            killed = True
+    # A node that had to be killed did not stop cleanly: that is a failure too.
+    return 1 if killed or (failed and failed[1] not in (0, -signal.SIGINT)) else 0
 
 
 if __name__ == '__main__':

@@ -1,0 +1,1031 @@
+"""``reach_pipeline``: the end-to-end main job on a real bag, over ROS 2.
+
+Steps (each prints a line; the replay prints its progress):
+
+1. Plan: the person namespaces of the bag (``<ns>/{shoulder,elbow,wrist}/pose``, or
+   ``--namespaces``), the replayed window (``--duration-s`` / ``--max-trials``), the ground
+   truth ``trials.json`` next to the bag (needed for the accuracy summary).
+2. Nodes: ``reach_bringup`` in its own process (one predictor per namespace, the IOC
+   worker with a fresh model folder ``OUT/models`` unless ``--keep-models``); logs in
+   ``OUT/logs/nodes.log``.
+3. Recorder: ``reach_record`` in its own process into ``OUT/predictions`` (MCAP): every
+   namespace's ``prediction/*``, ``/converged``, ``/models``, ``/diagnostics`` and
+   ``/clock``; the job waits until the graph shows every predictor, the worker and the
+   recorder matched.
+4. Replay: the window of the bag onto live topics with ``/clock`` at ``--rate``
+   (:class:`reach_tools.replay.BagReplayer`, in this process), after the predictors'
+   pose subscriptions are matched.
+5. Tail: waits until every predictor's prediction count stops growing (its own
+   ``/diagnostics`` count equals the ``prediction/info`` messages seen) and, bounded by
+   ``--ioc-wait-s``, until the IOC worker's queue is empty; then SIGINT to the nodes and
+   the recorder, whose exit codes are checked.
+6. Summary from the recorded bag: accuracy, latency, model round trip (below), written to
+   ``OUT/summary.json`` and ``OUT/summary.md``; ``OUT/pipeline.rrd`` by
+   :mod:`reach_tools.rerun_view`.
+
+Accuracy (per trial of ``trials.json`` in the window): the reach window onset..offset of
+the observed samples (:func:`ioc_worker.ioc.reach_window`, as the offline evaluation), the
+cut at ``f`` = 30 % and 50 % (:meth:`hybrid_predictor.evaluation.ReachTrial.cut_index`);
+the first recorded prediction whose header stamp is at or after the cut sample's stamp
+(and before the offset) is scored against the observed remainder after its stamp with
+:func:`hybrid_predictor.evaluation.score` (averaged DTW and time-aligned RMSE of elbow and
+wrist, cm; 95 % ellipsoid coverage). The offline baseline on the same cut:
+``minjerk_mean_end`` of :func:`hybrid_predictor.evaluation.predict_baseline` (minimum jerk
+from the state at the cut to the mean end point of the earlier trials of the same
+namespace and task, k >= 2). Pooled figures are means over trials; ``k >= 2`` pools only
+trials where both methods ran, ``all`` every scored prediction of ours.
+
+Latency, what is measured honestly here:
+
+- ``node``: the predictor's own ``latency_ms.p50`` / ``p99`` of its last ``/diagnostics``
+  (entry of the pose callback that completes a sample to all five ``prediction/*``
+  outputs published, ``time.perf_counter`` inside the node, over its last 2000
+  predictions; time a pose waits in the middleware or the executor is not in it);
+- ``end_to_end``: the recorder's receive time of each ``prediction/distribution`` minus
+  the recorder's receive time of the ``/clock`` message that carries the prediction's
+  header stamp. The replay publishes that ``/clock`` just before the poses of that stamp,
+  so this is pose published -> DDS -> predictor (assembly, conditioning, roll-out) -> DDS
+  -> recorder, both ends on the recorder's clock; the recorder's own delay in receiving
+  ``/clock`` is subtracted, not added. Header stamps are bag time and cannot be compared
+  with any wall clock; the nodes run on the wall clock (no ``use_sim_time``) so their
+  timers (diagnostics, the worker's polling) go on after the replay ends.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+import json
+import math
+import os
+from pathlib import Path
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from typing import Any, TextIO
+
+import numpy as np
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosbags.rosbag2 import Reader, ReaderError
+
+from hybrid_predictor.baselines import PointPrediction
+from hybrid_predictor.errors import EvaluationError
+from hybrid_predictor.evaluation import (
+    EvaluationConfig, predict_baseline, ReachTrial, score,
+)
+from ioc_worker.errors import IocError
+from ioc_worker.ioc import reach_window
+from msg_adapters.bag_io import jazzy_typestore
+from msg_adapters.errors import MessageError
+from reach_tools.replay import BagReplayer, ReplayOptions
+from reach_tools.rerun_view import (
+    observed_arms_from_bag, ObservedArm, pose_namespaces, predictions_from_bag,
+    RecordedPrediction, ViewError, write_rrd,
+)
+from reach_tools.ros_common import (
+    CLOCK_TOPIC, CLOCK_TYPE, CONVERGED_QOS, INFO_QOS, init_context, models_qos, NS_PER_S,
+    PREDICTION_TOPICS, StopOnSignal, ToolError,
+)
+
+PROG = 'reach_pipeline'
+SCHEMA = 'reach_pipeline/1'
+FRACTIONS = (0.3, 0.5)
+BASELINE = 'minjerk_mean_end'
+DIAGNOSTICS_TOPIC = '/diagnostics'
+DIAGNOSTICS_TYPE = 'diagnostic_msgs/msg/DiagnosticArray'
+STRING_TYPE = 'std_msgs/msg/String'
+# Bag time kept after the last selected trial, so the segmenter sees the movement end.
+TRIAL_TAIL_S = 1.0
+# A predictor is idle when its prediction count did not change for this long (wall).
+IDLE_S = 2.0
+# Largest difference between a prediction's stamp and the /clock value it is matched to.
+CLOCK_MATCH_NS = 100_000
+_POLL_S = 0.1
+
+
+class PipelineError(Exception):
+    """The main job cannot run or a step failed (message says which and why)."""
+
+
+# ----------------------------------------------------------------------------- plan
+
+
+@dataclass(frozen=True)
+class TrialTruth:
+    """One trial of ``trials.json`` (the ground-truth segmentation of the bag)."""
+
+    namespace: str
+    subject: str
+    side: str
+    task: str
+    k: int
+    name: str
+    first_stamp_ns: int
+    last_stamp_ns: int
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What the job will do (validated command line)."""
+
+    bag: Path
+    out: Path
+    namespaces: tuple[str, ...]
+    bag_start_ns: int
+    start_ns: int
+    stop_ns: int | None
+    trials: tuple[TrialTruth, ...]
+    rate: float
+    keep_models: bool
+    ioc_wait_s: float
+    ready_timeout_s: float
+    tail_timeout_s: float
+    progress_interval_s: float
+    rrd: bool
+    predictor_args: tuple[str, ...] = ()
+
+    @property
+    def models(self) -> Path:
+        """IOC worker's person-model folder."""
+        return self.out / 'models'
+
+    @property
+    def predictions(self) -> Path:
+        """Recorded bag."""
+        return self.out / 'predictions'
+
+    @property
+    def logs(self) -> Path:
+        """Node and recorder logs."""
+        return self.out / 'logs'
+
+    @property
+    def duration_s(self) -> float | None:
+        """Replayed bag time, s (None = to the end)."""
+        return None if self.stop_ns is None else (self.stop_ns - self.start_ns) / NS_PER_S
+
+
+def load_trials(path: Path) -> list[TrialTruth]:
+    """Read a ``trials.json`` sidecar (``human_reach_prediction/ue_adl_trials/1``)."""
+    try:
+        data = json.loads(path.read_text())
+        return [TrialTruth(t['namespace'], t['subject'], t['side'], t['task'], int(t['k']),
+                           t['name'], int(t['first_stamp_ns']), int(t['last_stamp_ns']))
+                for t in data['trials']]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise PipelineError(f'{path}: expected a trials.json with trials[].namespace, task, k, '
+                            f'first_stamp_ns, last_stamp_ns: {err}') from err
+
+
+def make_plan(args: argparse.Namespace) -> Plan:
+    """Check the bag, namespaces and window; raise PipelineError with the reason."""
+    bag = args.bag
+    if bag is None:
+        from reach_tools.arm_report import default_bag_path
+        bag = default_bag_path()
+    bag = Path(bag)
+    if not bag.exists():
+        raise PipelineError(f'{bag}: expected a rosbag2 bag (directory or .mcap), not found')
+    if not args.rate > 0.0:
+        raise PipelineError(f'--rate: expected > 0, got {args.rate!r}')
+    try:
+        with Reader(bag) as reader:
+            connections = list(reader.connections)
+            bag_start_ns = int(reader.start_time)
+            end_ns = int(reader.end_time)
+    except (ReaderError, OSError) as err:
+        raise PipelineError(f'{bag}: expected a readable rosbag2 bag: {err}') from err
+    topics = [c.topic for c in connections]
+    available = pose_namespaces(topics)
+    if not available:
+        raise PipelineError(f'{bag}: expected pose topics <ns>/{{shoulder,elbow,wrist}}/pose, '
+                            f'got: {", ".join(sorted(topics)) or "none"}')
+    if args.namespaces:
+        namespaces = ['/' + n.strip('/') for n in args.namespaces]
+        unknown = [n for n in namespaces if n not in available]
+        if unknown:
+            raise PipelineError(f'--namespaces: {", ".join(unknown)} not in the bag; it has '
+                                f'{", ".join(available)}')
+    else:
+        namespaces = available
+    # The window starts at the first pose of the selected namespaces (not the bag's start).
+    with Reader(bag) as reader:
+        selected = [c for c in reader.connections
+                    if any(c.topic.startswith(ns + '/') for ns in namespaces)]
+        first = next(reader.messages(connections=selected), None)
+    if first is None:
+        raise PipelineError(f'{bag}: no pose message of {", ".join(namespaces)}')
+    start_ns = int(first[1])
+    sidecar = (bag if bag.is_dir() else bag.parent) / 'trials.json'
+    trials = load_trials(sidecar) if sidecar.exists() else []
+    trials = sorted((t for t in trials if t.namespace in namespaces),
+                    key=lambda t: t.last_stamp_ns)
+    stop_ns = None
+    if args.duration_s is not None:
+        if not args.duration_s > 0.0:
+            raise PipelineError(f'--duration-s: expected > 0, got {args.duration_s!r}')
+        stop_ns = start_ns + round(args.duration_s * NS_PER_S)
+    if args.max_trials is not None:
+        if args.max_trials < 1:
+            raise PipelineError(f'--max-trials: expected >= 1, got {args.max_trials}')
+        if not trials:
+            raise PipelineError(f'--max-trials: needs {sidecar}, not found or no trial of '
+                                f'{", ".join(namespaces)}')
+        last = trials[min(args.max_trials, len(trials)) - 1].last_stamp_ns
+        trial_stop = last + round(TRIAL_TAIL_S * NS_PER_S)
+        stop_ns = trial_stop if stop_ns is None else min(stop_ns, trial_stop)
+    if stop_ns is not None and stop_ns >= end_ns:
+        stop_ns = None
+    if stop_ns is not None:
+        trials = [t for t in trials if t.last_stamp_ns <= stop_ns]
+    for name in ('ioc_wait_s', 'ready_timeout_s', 'tail_timeout_s'):
+        if not getattr(args, name) >= 0.0:
+            raise PipelineError(f'--{name.replace("_", "-")}: expected >= 0')
+    return Plan(bag=bag, out=Path(args.out), namespaces=tuple(namespaces),
+                bag_start_ns=bag_start_ns, start_ns=start_ns,
+                stop_ns=stop_ns, trials=tuple(trials), rate=float(args.rate),
+                keep_models=args.keep_models, ioc_wait_s=float(args.ioc_wait_s),
+                ready_timeout_s=float(args.ready_timeout_s),
+                tail_timeout_s=float(args.tail_timeout_s),
+                progress_interval_s=float(args.progress_interval_s), rrd=not args.no_rrd,
+                predictor_args=tuple(args.predictor_arg))
+
+
+def record_topics(namespaces: Sequence[str]) -> list[str]:
+    """Return the recorder's ``TOPIC:=TYPE`` arguments."""
+    specs = [f'{ns}/{tail}:={type_name}' for ns in namespaces
+             for tail, type_name in sorted(PREDICTION_TOPICS.items())
+             if tail.startswith('prediction/')]
+    specs += [f'/converged:={STRING_TYPE}', f'/models:={STRING_TYPE}',
+              f'{DIAGNOSTICS_TOPIC}:={DIAGNOSTICS_TYPE}', f'{CLOCK_TOPIC}:={CLOCK_TYPE}']
+    return specs
+
+
+# ----------------------------------------------------------------------------- live monitor
+
+
+class Monitor:
+    """A node in this process that watches the graph, ``prediction/info`` and diagnostics."""
+
+    def __init__(self, context: Context, namespaces: Sequence[str]) -> None:
+        """Create the node and its subscriptions; :meth:`start` spins it in a thread."""
+        from diagnostic_msgs.msg import DiagnosticArray
+        from std_msgs.msg import String
+
+        self.node = Node('reach_pipeline_monitor', context=context)
+        self.namespaces = list(namespaces)
+        self.lock = threading.Lock()
+        self.info_counts = {ns: 0 for ns in namespaces}
+        self.last_change = {ns: time.monotonic() for ns in namespaces}
+        self.diagnostics: dict[str, dict[str, str]] = {}
+        self.converged = 0
+        self.models = 0
+        for ns in namespaces:
+            self.node.create_subscription(String, f'{ns}/prediction/info',
+                                          lambda _, ns=ns: self._on_info(ns),
+                                          QoSProfile(depth=1000,
+                                                     reliability=INFO_QOS.reliability))
+        self.node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics,
+                                      QoSProfile(depth=100,
+                                                 reliability=ReliabilityPolicy.RELIABLE))
+        self.node.create_subscription(String, '/converged', self._on_converged, CONVERGED_QOS)
+        self.node.create_subscription(String, '/models', self._on_model, models_qos(64))
+        self.executor = SingleThreadedExecutor(context=context)
+        self.executor.add_node(self.node)
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+
+    def _spin(self) -> None:
+        try:
+            self.executor.spin()
+        except Exception:  # the context shutting down under the executor ends the thread
+            return
+
+    def start(self) -> None:
+        """Spin the node in a background thread."""
+        self.thread.start()
+
+    def stop(self) -> None:
+        """Stop spinning and destroy the node."""
+        self.executor.shutdown(timeout_sec=2.0)
+        self.node.destroy_node()
+
+    def _on_info(self, namespace: str) -> None:
+        with self.lock:
+            self.info_counts[namespace] += 1
+            self.last_change[namespace] = time.monotonic()
+
+    def _on_diagnostics(self, msg) -> None:
+        with self.lock:
+            for status in msg.status:
+                self.diagnostics[status.name] = {kv.key: kv.value for kv in status.values}
+
+    def _on_converged(self, _) -> None:
+        with self.lock:
+            self.converged += 1
+
+    def _on_model(self, _) -> None:
+        with self.lock:
+            self.models += 1
+
+    def predictor_count(self, namespace: str) -> int | None:
+        """Return the ``predictions`` value of the predictor's last diagnostics (or None)."""
+        with self.lock:
+            values = self.diagnostics.get(f'{namespace}/reach_predictor')
+            return None if values is None else int(values.get('predictions', '0'))
+
+    def worker_values(self) -> dict[str, str] | None:
+        """Return the IOC worker's last diagnostic values (None before the first)."""
+        with self.lock:
+            for name, values in self.diagnostics.items():
+                if name.endswith('IOC worker'):
+                    return dict(values)
+        return None
+
+    def graph_ready(self) -> list[str]:
+        """Return what is not matched yet (empty when every node and the recorder are up)."""
+        node = self.node
+        missing = []
+        for ns in self.namespaces:
+            if node.count_subscribers(f'{ns}/wrist/pose') < 1:
+                missing.append(f'predictor {ns}')
+            elif node.count_subscribers(f'{ns}/prediction/distribution') < 1:
+                missing.append(f'recorder on {ns}/prediction/distribution')
+            elif self.predictor_count(ns) is None:
+                # Its diagnostics timer fires only if its executor spins.
+                missing.append(f'first /diagnostics of predictor {ns} (is its executor '
+                               'spinning?)')
+        if node.count_publishers('/models') < 1:
+            missing.append('IOC worker (/models)')
+        if node.count_subscribers('/converged') < 3:
+            missing.append('IOC worker and recorder on /converged')
+        if node.count_subscribers(CLOCK_TOPIC) < 1:
+            missing.append('recorder on /clock')
+        return missing
+
+
+# ----------------------------------------------------------------------------- processes
+
+
+@dataclass
+class Child:
+    """A child process whose output goes to a log file."""
+
+    label: str
+    process: subprocess.Popen
+    log_path: Path
+    log: TextIO
+
+    def tail(self, lines: int = 25) -> str:
+        """Return the last lines of the log."""
+        self.log.flush()
+        text = self.log_path.read_text(errors='replace').splitlines()
+        return '\n'.join(text[-lines:])
+
+
+def start_child(label: str, command: list[str], log_path: Path) -> Child:
+    """Start a child process with its own log (OPENBLAS on one thread, as the nodes want)."""
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    log = log_path.open('w')
+    env = dict(os.environ, OPENBLAS_NUM_THREADS=os.environ.get('OPENBLAS_NUM_THREADS', '1'),
+               PYTHONUNBUFFERED='1')
+    process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env)
+    return Child(label, process, log_path, log)
+
+
+def stop_child(child: Child, timeout_s: float) -> int:
+    """SIGINT, wait up to ``timeout_s``, then kill; return the exit code."""
+    if child.process.poll() is None:
+        child.process.send_signal(signal.SIGINT)
+    try:
+        child.process.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        child.process.kill()
+        child.process.wait()
+    child.log.close()
+    return child.process.returncode
+
+
+def _say(text: str) -> None:
+    print(f'[{PROG}] {text}', flush=True)
+
+
+def _check_alive(children: Sequence[Child]) -> None:
+    for child in children:
+        if child.process.poll() is not None:
+            raise PipelineError(f'{child.label} exited early with code '
+                                f'{child.process.returncode}; last lines of '
+                                f'{child.log_path}:\n{child.tail()}')
+
+
+# ----------------------------------------------------------------------------- the run
+
+
+@dataclass
+class RunResult:
+    """What the live part did."""
+
+    replay: dict[str, Any] = field(default_factory=dict)
+    exit_codes: dict[str, int] = field(default_factory=dict)
+    tail: dict[str, Any] = field(default_factory=dict)
+    wall_s: dict[str, float] = field(default_factory=dict)
+
+
+def run_live(plan: Plan, stopper: StopOnSignal) -> RunResult:
+    """Run steps 2-5: bring up, record, replay, wait for the tail, stop everything."""
+    result = RunResult()
+    if plan.models.exists() and not plan.keep_models:
+        shutil.rmtree(plan.models)
+    if plan.predictions.exists():
+        shutil.rmtree(plan.predictions)
+    plan.out.mkdir(parents=True, exist_ok=True)
+    context = init_context([PROG])
+    monitor = None
+    children: list[Child] = []
+    try:
+        monitor = Monitor(context, plan.namespaces)
+        monitor.start()
+        time.sleep(1.0)  # discovery: find nodes of an earlier run still on this domain
+        busy = [ns for ns in plan.namespaces
+                if monitor.node.count_publishers(f'{ns}/prediction/distribution')]
+        if busy or monitor.node.count_publishers(CLOCK_TOPIC):
+            raise PipelineError(
+                'another predictor or /clock publisher is already running on this ROS domain '
+                f'({", ".join(busy) or "/clock"}); stop it or set another ROS_DOMAIN_ID')
+        python = sys.executable
+        t0 = time.monotonic()
+        _say(f'step 2/6: starting {len(plan.namespaces)} predictor(s) and the IOC worker '
+             f'(models in {plan.models}; log {plan.logs / "nodes.log"})')
+        children.append(start_child('reach_bringup', [
+            python, '-m', 'reach_tools.bringup', '--namespaces', *plan.namespaces,
+            '--model-dir', str(plan.models),
+            *[f'--predictor-arg={a}' for a in plan.predictor_args]], plan.logs / 'nodes.log'))
+        _say(f'step 3/6: starting the recorder into {plan.predictions} '
+             f'(log {plan.logs / "record.log"})')
+        children.append(start_child('reach_record', [
+            python, '-m', 'reach_tools.record', str(plan.predictions), '--topics',
+            *record_topics(plan.namespaces), '--progress-interval-s', '0'],
+            plan.logs / 'record.log'))
+        deadline = time.monotonic() + plan.ready_timeout_s
+        missing = monitor.graph_ready()
+        while missing:
+            _check_alive(children)
+            if stopper.event.is_set():
+                raise KeyboardInterrupt
+            if time.monotonic() > deadline:
+                raise PipelineError(f'not up within {plan.ready_timeout_s:g} s: '
+                                    f'{", ".join(missing)}; see {plan.logs}')
+            time.sleep(_POLL_S)
+            missing = monitor.graph_ready()
+        result.wall_s['startup'] = time.monotonic() - t0
+        _say(f'nodes and recorder up after {result.wall_s["startup"]:.1f} s')
+
+        window = ('the whole bag' if plan.duration_s is None
+                  else f'{plan.duration_s:.2f} s of bag time')
+        _say(f'step 4/6: replaying {window} of {plan.bag} at rate {plan.rate:g}')
+        replay_node = Node('reach_pipeline_replay', context=context)
+        try:
+            replayer = BagReplayer(replay_node, ReplayOptions(
+                bag=plan.bag, rate=plan.rate, duration_s=plan.duration_s,
+                start_offset_s=(plan.start_ns - plan.bag_start_ns) / NS_PER_S,
+                topics=tuple(f'{ns}/*/pose' for ns in plan.namespaces),
+                wait_for_subscribers=1, wait_timeout_s=plan.ready_timeout_s,
+                progress_interval_s=plan.progress_interval_s), stopper.event)
+            t1 = time.monotonic()
+            stats = replayer.run()
+            result.wall_s['replay'] = time.monotonic() - t1
+            print(replayer.summary(stats), flush=True)
+        finally:
+            replay_node.destroy_node()
+        if stats.stopped:
+            raise KeyboardInterrupt
+        result.replay = {
+            'messages': stats.total, 'clock_messages': stats.clock_messages,
+            'bag_s': stats.bag_s, 'wall_s': stats.wall_s,
+            'achieved_rate': stats.achieved_rate, 'requested_rate': plan.rate,
+            'late_messages': stats.late, 'max_late_ms': stats.max_late_s * 1e3,
+            'acked': stats.acked}
+        _check_alive(children)
+        result.tail = wait_for_tail(plan, monitor, children, stopper)
+    finally:
+        _say('stopping the nodes and the recorder (SIGINT)')
+        for child in children:
+            result.exit_codes[child.label] = stop_child(child, 40.0)
+        if monitor is not None:
+            monitor.stop()
+        from rclpy import try_shutdown
+        try_shutdown(context=context)
+    bad = {k: v for k, v in result.exit_codes.items() if v != 0}
+    if bad:
+        logs = '\n'.join(f'--- {c.label} ({c.log_path}):\n{c.tail()}' for c in children
+                         if c.label in bad)
+        raise PipelineError(f'unclean exit: {bad}\n{logs}')
+    return result
+
+
+def wait_for_tail(plan: Plan, monitor: Monitor, children: Sequence[Child],
+                  stopper: StopOnSignal) -> dict[str, Any]:
+    """Wait until the predictors are idle and (bounded) the IOC worker's queue is empty."""
+    t0 = time.monotonic()
+    _say('step 5/6: waiting for the predictors to finish the tail')
+    deadline = t0 + plan.tail_timeout_s
+    idle = False
+    while time.monotonic() < deadline and not stopper.event.is_set():
+        _check_alive(children)
+        now = time.monotonic()
+        with monitor.lock:
+            quiet = all(now - monitor.last_change[ns] >= IDLE_S for ns in plan.namespaces)
+            seen = dict(monitor.info_counts)
+        counts = {ns: monitor.predictor_count(ns) for ns in plan.namespaces}
+        if quiet and all(counts[ns] is not None and counts[ns] <= seen[ns]
+                         for ns in plan.namespaces):
+            idle = True
+            break
+        time.sleep(_POLL_S)
+    tail: dict[str, Any] = {'predictors_idle': idle,
+                            'predictors_wait_s': time.monotonic() - t0}
+    if not idle:
+        _say(f'warning: predictors still busy after {plan.tail_timeout_s:g} s')
+    t1 = time.monotonic()
+    values = monitor.worker_values() or {}
+    queue = int(values.get('queue_length', '0'))
+    if queue and plan.ioc_wait_s > 0:
+        _say(f'waiting up to {plan.ioc_wait_s:g} s for {queue} IOC job(s) of the worker')
+        deadline = t1 + plan.ioc_wait_s
+        next_line = t1 + 10.0
+        while time.monotonic() < deadline and not stopper.event.is_set():
+            _check_alive(children)
+            values = monitor.worker_values() or {}
+            queue = int(values.get('queue_length', '0'))
+            if queue == 0:
+                break
+            if time.monotonic() >= next_line:
+                next_line += 10.0
+                _say(f'  IOC: {queue} job(s) queued, {values.get("applied", "?")} applied')
+            time.sleep(0.2)
+        # The worker publishes a finished model on its next poll; give it a moment.
+        time.sleep(1.0)
+    values = monitor.worker_values() or {}
+    tail.update({'ioc_queue_left': int(values.get('queue_length', '0')),
+                 'ioc_wait_s': time.monotonic() - t1})
+    if tail['ioc_queue_left']:
+        _say(f'{tail["ioc_queue_left"]} IOC job(s) still queued (persisted in '
+             f'{plan.models / "pending"}; --ioc-wait-s waits longer)')
+    return tail
+
+
+# ----------------------------------------------------------------------------- analysis
+
+
+def _reach(arm: ObservedArm, truth: TrialTruth) -> tuple[ReachTrial, np.ndarray] | None:
+    """Cut a trial's observed samples to its reach window; return it and its stamps."""
+    keep = (arm.stamps_ns >= truth.first_stamp_ns) & (arm.stamps_ns <= truth.last_stamp_ns)
+    stamps, joints = arm.stamps_ns[keep], arm.joints_m[keep]
+    if stamps.size < 20:
+        return None
+    t = (stamps - stamps[0]) / NS_PER_S
+    try:
+        first, last = reach_window(t, joints[:, 2])
+    except IocError:
+        return None
+    if last - first < 10:
+        return None
+    stamps = stamps[first:last + 1]
+    trial = ReachTrial(truth.subject, truth.side, truth.task, truth.k,
+                       (stamps - stamps[0]) / NS_PER_S, joints[first:last + 1].copy())
+    return trial, stamps
+
+
+def prediction_at(predictions: Sequence[RecordedPrediction], stamps_ns: Sequence[int],
+                  cut_stamp_ns: int, end_stamp_ns: int) -> RecordedPrediction | None:
+    """Return the first prediction with ``cut <= stamp < end`` (stamps sorted), else None."""
+    i = int(np.searchsorted(np.asarray(stamps_ns), cut_stamp_ns, side='left'))
+    if i < len(predictions) and predictions[i].stamp_ns < end_stamp_ns:
+        return predictions[i]
+    return None
+
+
+def point_prediction(prediction: RecordedPrediction, onset_ns: int) -> PointPrediction:
+    """Convert a recorded prediction to elbow + wrist on the trial's time axis."""
+    columns = [prediction.point(1), prediction.point(2)]
+    times = (prediction.stamp_ns - onset_ns) / NS_PER_S + prediction.t_s
+    return PointPrediction(times, prediction.means_m[:, columns],
+                           prediction.covariances_m2[:, columns])
+
+
+def _score_entry(result: dict[str, Any]) -> dict[str, float]:
+    out = {'elbow_dtw_cm': result['dtw_cm'][0], 'wrist_dtw_cm': result['dtw_cm'][1],
+           'elbow_rmse_cm': result['rmse_cm'][0], 'wrist_rmse_cm': result['rmse_cm'][1]}
+    if result.get('coverage') is not None:
+        out['elbow_coverage'] = result['coverage'][0]
+        out['wrist_coverage'] = result['coverage'][1]
+    return out
+
+
+def accuracy(plan: Plan, arms: dict[str, ObservedArm],
+             recorded: dict[str, Any]) -> dict[str, Any]:
+    """Score the recorded predictions per trial against the observed remainder."""
+    config = EvaluationConfig()
+    reaches: dict[TrialTruth, tuple[ReachTrial, np.ndarray]] = {}
+    for truth in plan.trials:
+        reach = _reach(arms[truth.namespace], truth)
+        if reach is not None:
+            reaches[truth] = reach
+    rows = []
+    for truth in plan.trials:
+        row: dict[str, Any] = {'namespace': truth.namespace, 'trial': truth.name,
+                               'task': truth.task, 'k': truth.k}
+        rows.append(row)
+        if truth not in reaches:
+            row['error'] = 'no reach window'
+            continue
+        trial, stamps = reaches[truth]
+        entry = recorded.get(truth.namespace)
+        predictions = entry.predictions if entry is not None else []
+        pred_stamps = [p.stamp_ns for p in predictions]
+        earlier = [reaches[t][0] for t in plan.trials
+                   if t.namespace == truth.namespace and t.task == truth.task
+                   and t.k < truth.k and t in reaches]
+        for fraction in FRACTIONS:
+            key = f'{round(fraction * 100)}%'
+            cell: dict[str, Any] = {}
+            row[key] = cell
+            cut = trial.cut_index(fraction)
+            found = prediction_at(predictions, pred_stamps, int(stamps[cut]), int(stamps[-2]))
+            if found is not None:
+                cut_used = int(np.searchsorted(stamps, found.stamp_ns, side='right')) - 1
+                cell['delay_after_cut_ms'] = (found.stamp_ns - int(stamps[cut])) / 1e6
+                cell['ours'] = _score_entry(score(point_prediction(found, int(stamps[0])),
+                                                  trial, cut_used))
+            else:
+                cut_used = cut
+                cell['ours'] = None
+            if earlier:
+                fraction_used = float(trial.t_s[cut_used] / trial.duration_s)
+                try:
+                    baseline = predict_baseline(BASELINE, earlier, trial, cut_used,
+                                                fraction_used, config)
+                    cell[BASELINE] = _score_entry(score(baseline, trial, cut_used))
+                except EvaluationError as err:
+                    cell[BASELINE] = None
+                    cell['baseline_error'] = str(err)
+            else:
+                cell[BASELINE] = None
+    return {'trials': rows, 'pooled': pool_accuracy(rows, plan.namespaces)}
+
+
+def _mean(values: list[float]) -> float | None:
+    return float(np.mean(values)) if values else None
+
+
+def pool_accuracy(rows: Sequence[dict[str, Any]],
+                  namespaces: Sequence[str]) -> dict[str, Any]:
+    """Means over trials per namespace and pooled, per fraction, for both methods."""
+    metrics = ('wrist_dtw_cm', 'wrist_rmse_cm', 'elbow_dtw_cm', 'elbow_rmse_cm',
+               'wrist_coverage')
+    pooled: dict[str, Any] = {}
+    for scope in [*namespaces, 'all']:
+        scoped = [r for r in rows if scope in ('all', r['namespace'])]
+        pooled[scope] = {}
+        for fraction in FRACTIONS:
+            key = f'{round(fraction * 100)}%'
+            cells = [r[key] for r in scoped if key in r]
+            both = [c for c in cells if c.get('ours') and c.get(BASELINE)]
+            ours_all = [c['ours'] for c in cells if c.get('ours')]
+            entry: dict[str, Any] = {
+                'trials': len(scoped), 'predicted': len(ours_all), 'k>=2 both': len(both)}
+            for m in metrics:
+                entry[f'ours_all.{m}'] = _mean([c[m] for c in ours_all if m in c])
+                entry[f'ours_k>=2.{m}'] = _mean([c['ours'][m] for c in both if m in c['ours']])
+                if m != 'wrist_coverage':
+                    entry[f'{BASELINE}_k>=2.{m}'] = _mean([c[BASELINE][m] for c in both])
+            pooled[scope][key] = entry
+    return pooled
+
+
+def _percentiles(values_ms: Sequence[float]) -> dict[str, float] | None:
+    if not len(values_ms):
+        return None
+    v = np.asarray(values_ms, dtype=np.float64)
+    return {'n': int(v.size), 'p50_ms': float(np.percentile(v, 50)),
+            'p90_ms': float(np.percentile(v, 90)), 'p99_ms': float(np.percentile(v, 99)),
+            'max_ms': float(v.max())}
+
+
+def read_recording(path: Path) -> dict[str, Any]:
+    """Read /clock, /diagnostics, /converged and /models of the recorded bag."""
+    from msg_adapters.json_messages import converged_from_json, person_model_dict_from_json
+
+    typestore = jazzy_typestore()
+    clock_value, clock_recv = [], []
+    diagnostics: dict[str, dict[str, str]] = {}
+    converged: list[dict[str, Any]] = []
+    models: list[dict[str, Any]] = []
+    counts: dict[str, int] = {}
+    bad = 0
+    with Reader(path) as reader:
+        for connection in reader.connections:
+            counts[connection.topic] = counts.get(connection.topic, 0) + connection.msgcount
+        wanted = [c for c in reader.connections
+                  if c.topic in (CLOCK_TOPIC, DIAGNOSTICS_TOPIC, '/converged', '/models')]
+        for connection, log_ns, rawdata in reader.messages(connections=wanted):
+            msg = typestore.deserialize_cdr(rawdata, connection.msgtype)
+            if connection.topic == CLOCK_TOPIC:
+                clock_value.append(msg.clock.sec * NS_PER_S + msg.clock.nanosec)
+                clock_recv.append(log_ns)
+            elif connection.topic == DIAGNOSTICS_TOPIC:
+                for status in msg.status:
+                    diagnostics[status.name] = {kv.key: kv.value for kv in status.values}
+            elif connection.topic == '/converged':
+                try:
+                    m = converged_from_json(msg.data)
+                    converged.append({'person_id': m.person_id, 'target_id': m.target_id,
+                                      'n_observations': m.n_observations,
+                                      'stamp_s': m.stamp_s, 'received_ns': int(log_ns)})
+                except MessageError:
+                    bad += 1
+            else:
+                try:
+                    d = person_model_dict_from_json(msg.data)
+                    models.append({'person_id': d['person_id'], 'version': int(d['version']),
+                                   'received_ns': int(log_ns)})
+                except MessageError:
+                    bad += 1
+    order = np.argsort(np.asarray(clock_value, dtype=np.int64), kind='stable')
+    return {'clock_value_ns': np.asarray(clock_value, dtype=np.int64)[order],
+            'clock_recv_ns': np.asarray(clock_recv, dtype=np.int64)[order],
+            'diagnostics': diagnostics, 'converged': converged, 'models': models,
+            'counts': counts, 'bad': bad}
+
+
+def latency(plan: Plan, recorded: dict[str, Any], recording: dict[str, Any]
+            ) -> dict[str, Any]:
+    """End-to-end latency from the recording and the nodes' own figures (module docs)."""
+    values, recv = recording['clock_value_ns'], recording['clock_recv_ns']
+    per_ns: dict[str, Any] = {}
+    pooled: list[float] = []
+    for ns in plan.namespaces:
+        entry = recorded.get(ns)
+        e2e = []
+        unmatched = 0
+        for p in (entry.predictions if entry is not None else []):
+            # The header stamp went through float seconds in the node: match the nearest
+            # /clock value within CLOCK_MATCH_NS.
+            i = int(np.searchsorted(values, p.stamp_ns))
+            near = [j for j in (i - 1, i) if 0 <= j < values.size]
+            if not near:
+                continue
+            j = min(near, key=lambda j: abs(int(values[j]) - p.stamp_ns))
+            if abs(int(values[j]) - p.stamp_ns) <= CLOCK_MATCH_NS:
+                e2e.append((p.receive_ns - int(recv[j])) / 1e6)
+            else:
+                unmatched += 1
+        pooled += e2e
+        diag = recording['diagnostics'].get(f'{ns}/reach_predictor', {})
+        dropped = {k[len('dropped.'):]: int(v) for k, v in diag.items()
+                   if k.startswith('dropped.')}
+        per_ns[ns] = {
+            'end_to_end': _percentiles(e2e),
+            'end_to_end_unmatched': unmatched,
+            'node_p50_ms': float(diag['latency_ms.p50']) if 'latency_ms.p50' in diag else None,
+            'node_p99_ms': float(diag['latency_ms.p99']) if 'latency_ms.p99' in diag else None,
+            'predictions_node': int(diag['predictions']) if 'predictions' in diag else None,
+            'predictions_recorded': len(entry.predictions) if entry is not None else 0,
+            'dropped': dropped,
+            'core': {k[len('core.'):]: v for k, v in diag.items() if k.startswith('core.')},
+        }
+    return {'per_namespace': per_ns, 'end_to_end_pooled': _percentiles(pooled)}
+
+
+def model_round_trip(recording: dict[str, Any]) -> dict[str, Any]:
+    """Converged messages seen and model versions published."""
+    worker = next((v for k, v in recording['diagnostics'].items()
+                   if k.endswith('IOC worker')), {})
+    versions: dict[str, list[int]] = {}
+    for m in recording['models']:
+        versions.setdefault(m['person_id'], [])
+        if m['version'] not in versions[m['person_id']]:
+            versions[m['person_id']].append(m['version'])
+    per_person: dict[str, int] = {}
+    for c in recording['converged']:
+        per_person[c['person_id']] = per_person.get(c['person_id'], 0) + 1
+    return {
+        'converged_messages': len(recording['converged']),
+        'converged_per_person': per_person,
+        'models_messages': len(recording['models']),
+        'model_versions': {p: sorted(v) for p, v in sorted(versions.items())},
+        'worker': {k: worker.get(k) for k in (
+            'received', 'applied', 'failed', 'queue_length', 'last_ioc_wall_time_s',
+            'last_averaged_dtw_m', 'last_latency_s', 'last_error') if k in worker},
+    }
+
+
+# ----------------------------------------------------------------------------- report
+
+
+def _fmt(value: float | None, digits: int = 2) -> str:
+    return '-' if value is None or (isinstance(value, float) and math.isnan(value)) \
+        else f'{value:.{digits}f}'
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """Return the summary as markdown (also printed)."""
+    lines = [f'# reach_pipeline summary ({summary["bag"]})', '',
+             f'namespaces: {", ".join(summary["namespaces"])}; replayed '
+             f'{_fmt(summary["replay"].get("bag_s"), 1)} s of bag time at rate '
+             f'{summary["replay"].get("requested_rate")} (achieved '
+             f'{_fmt(summary["replay"].get("achieved_rate"), 3)}, '
+             f'{summary["replay"].get("late_messages")} late > 5 ms); '
+             f'{len(summary["accuracy"]["trials"])} trials', '',
+             '## Accuracy (cm; mean over trials; k >= 2 = trials where both methods ran)', '',
+             '| scope | cut | predicted/trials | ours wrist DTW / RMSE | '
+             f'{BASELINE} wrist DTW / RMSE | ours elbow DTW / RMSE | {BASELINE} elbow '
+             'DTW / RMSE | ours all k: wrist DTW / RMSE | ours wrist 95 % coverage |',
+             '|---|---|---|---|---|---|---|---|---|']
+    for scope, by_cut in summary['accuracy']['pooled'].items():
+        for cut, e in by_cut.items():
+            lines.append(
+                f'| {scope} | {cut} | {e["predicted"]}/{e["trials"]} (k>=2: {e["k>=2 both"]}) '
+                f'| {_fmt(e["ours_k>=2.wrist_dtw_cm"])} / {_fmt(e["ours_k>=2.wrist_rmse_cm"])} '
+                f'| {_fmt(e[f"{BASELINE}_k>=2.wrist_dtw_cm"])} / '
+                f'{_fmt(e[f"{BASELINE}_k>=2.wrist_rmse_cm"])} '
+                f'| {_fmt(e["ours_k>=2.elbow_dtw_cm"])} / {_fmt(e["ours_k>=2.elbow_rmse_cm"])} '
+                f'| {_fmt(e[f"{BASELINE}_k>=2.elbow_dtw_cm"])} / '
+                f'{_fmt(e[f"{BASELINE}_k>=2.elbow_rmse_cm"])} '
+                f'| {_fmt(e["ours_all.wrist_dtw_cm"])} / {_fmt(e["ours_all.wrist_rmse_cm"])} '
+                f'| {_fmt(e["ours_all.wrist_coverage"])} |')
+    lat = summary['latency']
+    lines += ['', '## Latency (ms)', '',
+              'end-to-end = recorder receive of prediction/distribution - recorder receive '
+              "of the /clock carrying its stamp; node = the predictor's own time from the pose "
+              'callback to all five outputs published (last /diagnostics, last 2000 '
+              'predictions).', '',
+              '| namespace | predictions (node / recorded) | end-to-end p50 / p90 / p99 / max '
+              '| node p50 / p99 | dropped |', '|---|---|---|---|---|']
+    for ns, e in lat['per_namespace'].items():
+        e2e = e['end_to_end'] or {}
+        dropped = ', '.join(f'{k} {v}' for k, v in e['dropped'].items()) or 'none'
+        lines.append(f'| {ns} | {e["predictions_node"]} / {e["predictions_recorded"]} '
+                     f'| {_fmt(e2e.get("p50_ms"), 1)} / {_fmt(e2e.get("p90_ms"), 1)} / '
+                     f'{_fmt(e2e.get("p99_ms"), 1)} / {_fmt(e2e.get("max_ms"), 1)} '
+                     f'| {_fmt(e["node_p50_ms"])} / {_fmt(e["node_p99_ms"])} | {dropped} |')
+    pooled = lat['end_to_end_pooled'] or {}
+    lines.append(f'| all | - / {pooled.get("n", 0)} | {_fmt(pooled.get("p50_ms"), 1)} / '
+                 f'{_fmt(pooled.get("p90_ms"), 1)} / {_fmt(pooled.get("p99_ms"), 1)} / '
+                 f'{_fmt(pooled.get("max_ms"), 1)} | | |')
+    rt = summary['model_round_trip']
+    versions = ', '.join(f'{p}: {v}' for p, v in rt['model_versions'].items()) or 'none'
+    lines += ['', '## Model round trip', '',
+              f'converged messages: {rt["converged_messages"]} '
+              f'({", ".join(f"{p} {n}" for p, n in rt["converged_per_person"].items()) or "-"})'
+              f'; models messages: {rt["models_messages"]}; versions per person: {versions}; '
+              f'worker: {json.dumps(rt["worker"])}; IOC queue left at stop: '
+              f'{summary["tail"].get("ioc_queue_left")}', '',
+              f'wall time: {json.dumps({k: round(v, 1) for k, v in summary["wall_s"].items()})}'
+              f'; files: {", ".join(summary["files"].values())}']
+    return '\n'.join(lines) + '\n'
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f'.{path.name}.', suffix='.tmp', dir=path.parent)
+    try:
+        with os.fdopen(fd, 'w') as stream:
+            stream.write(text)
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, (np.floating, float)):
+        return None if not math.isfinite(float(value)) else float(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
+
+
+def summarise(plan: Plan, run: RunResult) -> dict[str, Any]:
+    """Step 6: read the recording, score, write the files; return the summary."""
+    t0 = time.monotonic()
+    _say(f'step 6/6: summary from {plan.predictions}')
+    arms = observed_arms_from_bag(plan.bag, plan.namespaces)
+    recorded = predictions_from_bag(plan.predictions, plan.namespaces)
+    recording = read_recording(plan.predictions)
+    summary: dict[str, Any] = {
+        'schema': SCHEMA, 'bag': str(plan.bag), 'namespaces': list(plan.namespaces),
+        'window': {'start_ns': plan.start_ns, 'stop_ns': plan.stop_ns},
+        'replay': run.replay, 'tail': run.tail, 'exit_codes': run.exit_codes,
+        'recorded_counts': recording['counts'],
+        'bad_messages': recording['bad'] + sum(e.bad for e in recorded.values()),
+        'accuracy': accuracy(plan, arms, recorded),
+        'latency': latency(plan, recorded, recording),
+        'model_round_trip': model_round_trip(recording),
+    }
+    files = {'predictions': str(plan.predictions), 'summary_json': str(plan.out / 'summary.json'),
+             'summary_md': str(plan.out / 'summary.md')}
+    if plan.rrd:
+        stop = plan.stop_ns
+        stats = write_rrd(plan.out / 'pipeline.rrd', plan.bag, plan.predictions,
+                          plan.namespaces, start_ns=plan.start_ns, stop_ns=stop, arms=arms,
+                          recorded=recorded)
+        files['rrd'] = str(stats.path)
+        summary['rrd_rows'] = stats.rows
+    run.wall_s['summary'] = time.monotonic() - t0
+    summary['wall_s'] = dict(run.wall_s)
+    summary['files'] = files
+    summary = _jsonable(summary)
+    _write_atomic(plan.out / 'summary.json', json.dumps(summary, indent=1) + '\n')
+    _write_atomic(plan.out / 'summary.md', format_summary(summary))
+    return summary
+
+
+# ----------------------------------------------------------------------------- command line
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the command-line parser."""
+    parser = argparse.ArgumentParser(
+        prog=PROG,
+        description='The end-to-end main job: bring up one predictor per person namespace '
+                    'and the IOC worker, record their outputs, replay a real bag with /clock, '
+                    'wait for the tail, stop everything, then print and write an accuracy, '
+                    'latency and model round-trip summary (OUT/summary.json, summary.md) and '
+                    'a Rerun recording (OUT/pipeline.rrd).')
+    parser.add_argument('bag', type=Path, nargs='?', default=None,
+                        help='input pose bag with trials.json next to it (default: the '
+                             'bundled bags/ue_adl_adl003_adl008)')
+    parser.add_argument('--out', type=Path, default=Path('out/pipeline'),
+                        help='output folder (default: out/pipeline); predictions/, models/, '
+                             'logs/ inside are replaced')
+    parser.add_argument('--rate', type=float, default=1.0,
+                        help='replay speed factor (default: 1.0, real time)')
+    parser.add_argument('--namespaces', nargs='+', default=None, metavar='NS',
+                        help='replay and predict only these namespaces (default: all in the bag)')
+    parser.add_argument('--duration-s', type=float, default=None, metavar='S',
+                        help='replay at most S s of bag time from its start')
+    parser.add_argument('--max-trials', type=int, default=None, metavar='N',
+                        help='replay up to the end of the N-th trial (trials.json) of the '
+                             f'selected namespaces, plus {TRIAL_TAIL_S:g} s')
+    parser.add_argument('--keep-models', action='store_true',
+                        help='keep OUT/models from an earlier run (default: start fresh)')
+    parser.add_argument('--ioc-wait-s', type=float, default=60.0, metavar='S',
+                        help='after the replay, wait up to S s for queued IOC jobs '
+                             '(default: 60; jobs left are persisted and resumed next time '
+                             'with --keep-models)')
+    parser.add_argument('--ready-timeout-s', type=float, default=90.0, metavar='S',
+                        help='longest wait for the nodes and the recorder (default: 90)')
+    parser.add_argument('--tail-timeout-s', type=float, default=30.0, metavar='S',
+                        help='longest wait for the predictors to go idle (default: 30)')
+    parser.add_argument('--progress-interval-s', type=float, default=10.0, metavar='S',
+                        help='wall time between replay progress lines (default: 10)')
+    parser.add_argument('--predictor-arg', action='append', default=[], metavar='ARG',
+                        help='extra --ros-args item for every predictor (passed to '
+                             'reach_bringup), e.g. --predictor-arg=-p '
+                             '--predictor-arg=prediction.n_steps:=30')
+    parser.add_argument('--no-rrd', action='store_true', help='do not write OUT/pipeline.rrd')
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the main job; return 0 on success, 1 if interrupted, 2 on an error."""
+    args = build_parser().parse_args(argv)
+    t0 = time.monotonic()
+    try:
+        plan = make_plan(args)
+        window = ('whole bag' if plan.duration_s is None
+                  else f'{plan.duration_s:.2f} s of bag time')
+        _say(f'step 1/6: {plan.bag}: {len(plan.namespaces)} namespace(s) '
+             f'{", ".join(plan.namespaces)}, {window}, {len(plan.trials)} trials in '
+             f'trials.json; output {plan.out}')
+        with StopOnSignal() as stopper:
+            run = run_live(plan, stopper)
+        summary = summarise(plan, run)
+    except KeyboardInterrupt:
+        print(f'{PROG}: interrupted', file=sys.stderr)
+        return 1
+    except (PipelineError, ToolError, ViewError, ReaderError, OSError) as err:
+        print(f'{PROG}: error: {err}', file=sys.stderr)
+        return 2
+    print(format_summary(summary), end='', flush=True)
+    _say(f'done in {time.monotonic() - t0:.1f} s: {plan.out / "summary.md"}, '
+         f'{plan.out / "summary.json"}' + (f', {plan.out / "pipeline.rrd"}' if plan.rrd else ''))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,668 @@
+"""``reach_rerun``: a Rerun view of observed arms, predicted means and covariance ellipsoids.
+
+Reads an input pose bag (``<ns>/{shoulder,elbow,wrist}/pose``, ``geometry_msgs/PoseStamped``)
+and, optionally, a bag of recorded predictions (``<ns>/prediction/distribution`` and
+``<ns>/prediction/info``, as ``reach_record`` or ``reach_pipeline`` write them), both with
+rosbags (no ROS graph needed), and logs them to Rerun on the timeline ``stamp``: the header
+stamps (bag time, ns since the epoch). Entities per namespace ``<ns>`` (e.g.
+``adl003/right``):
+
+- ``<ns>/observed/joints``: Points3D, shoulder, elbow and wrist of each sample;
+- ``<ns>/observed/arm``: LineStrips3D shoulder-elbow-wrist of each sample;
+- ``<ns>/prediction/elbow_mean``, ``<ns>/prediction/wrist_mean``: LineStrips3D of the
+  predicted mean from the newest observation to the predicted end, one per prediction;
+- ``<ns>/prediction/ellipsoids``: Ellipsoids3D of the elbow and wrist covariances at every
+  ``ellipsoid_stride``-th predicted step (95 % by default: the eigen-decomposition of each
+  3x3 covariance gives the axes, semi-axes ``sqrt(chi2_3(p) * lambda_i)``);
+- ``<ns>/info/phase`` and ``<ns>/info/target_probability/<i>``: Scalars from
+  ``prediction/info``.
+
+A prediction holds (latest-at) until the next one, so scrubbing the timeline shows the
+prediction that was current at that stamp. ``--save FILE.rrd`` writes a file (headless, the
+default of the main job; written to a temporary sibling and renamed); ``--spawn`` starts a
+viewer. The pure helpers (:func:`ellipsoid_axes_from_covariances`,
+:func:`ellipsoids_from_prediction`, ...) take numpy arrays and return Rerun archetypes.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+import os
+from pathlib import Path
+import re
+import sys
+import tempfile
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+import rerun as rr
+from rosbags.rosbag2 import Reader, ReaderError
+from scipy.spatial.transform import Rotation
+
+from ioc_worker.errors import BagError
+from msg_adapters.bag_io import jazzy_typestore, read_pose_bag
+from msg_adapters.conversions import (
+    chi2_3_quantile, distribution_from_point_cloud, nanoseconds_from_seconds,
+)
+from msg_adapters.errors import MessageError
+
+APPLICATION_ID = 'human_reach_prediction'
+TIMELINE = 'stamp'
+JOINTS = ('shoulder', 'elbow', 'wrist')
+# RGB per tracked point id (0 shoulder, 1 elbow, 2 wrist), the markers' colours.
+POINT_COLORS = np.array([[31, 119, 180], [44, 160, 44], [214, 39, 40]], dtype=np.uint8)
+ARM_COLOR = (150, 150, 150)
+MEAN_RADIUS_M = 0.004
+MEAN_POINTS = (1, 2)
+DEFAULT_ELLIPSOID_STRIDE = 5
+DEFAULT_PROBABILITY = 0.95
+ELLIPSOID_ALPHA = 90
+_POSE_RE = re.compile(r'^(?P<ns>/.+)/(?P<joint>shoulder|elbow|wrist)/pose$')
+_NS_PER_S = 1_000_000_000
+
+
+class ViewError(Exception):
+    """The view cannot be built (missing or unreadable bag, nothing to show)."""
+
+
+@dataclass(frozen=True, eq=False)
+class ObservedArm:
+    """Samples of one namespace where all three joints have the same stamp.
+
+    Attributes
+    ----------
+    namespace : str
+        E.g. ``'/adl003/right'``.
+    stamps_ns : numpy.ndarray, shape (n,), int64
+        Header stamps, ns.
+    joints_m : numpy.ndarray, shape (n, 3, 3)
+        Shoulder, elbow, wrist per sample, world frame, m.
+
+    """
+
+    namespace: str
+    stamps_ns: NDArray[np.int64]
+    joints_m: NDArray[np.float64]
+
+
+@dataclass(frozen=True, eq=False)
+class RecordedPrediction:
+    """One decoded ``prediction/distribution`` message.
+
+    Attributes
+    ----------
+    stamp_ns : int
+        Header stamp (newest observation used), ns.
+    receive_ns : int
+        The recorder's receive time (the bag's log time), ns.
+    t_s : numpy.ndarray, shape (m,)
+        Step times after the stamp, s.
+    means_m : numpy.ndarray, shape (m, P, 3)
+    covariances_m2 : numpy.ndarray, shape (m, P, 3, 3)
+    points : tuple of int
+        Tracked point ids of axis 1 (0 shoulder, 1 elbow, 2 wrist).
+
+    """
+
+    stamp_ns: int
+    receive_ns: int
+    t_s: NDArray[np.float64]
+    means_m: NDArray[np.float64]
+    covariances_m2: NDArray[np.float64]
+    points: tuple[int, ...]
+
+    def point(self, point_id: int) -> int:
+        """Return the index along axis 1 of a tracked point id (ValueError if absent)."""
+        return self.points.index(point_id)
+
+
+@dataclass(frozen=True)
+class RecordedInfo:
+    """One decoded ``prediction/info`` message (the fields the view shows)."""
+
+    stamp_ns: int
+    phase: float | None
+    target_probabilities: tuple[float, ...]
+    status: str
+
+
+@dataclass
+class RecordedPredictions:
+    """The predictions bag of one namespace."""
+
+    predictions: list[RecordedPrediction] = field(default_factory=list)
+    infos: list[RecordedInfo] = field(default_factory=list)
+    bad: int = 0
+
+
+@dataclass
+class ViewStats:
+    """What was logged: rows per entity path (one row = one timeline entry)."""
+
+    rows: dict[str, int] = field(default_factory=dict)
+    path: Path | None = None
+
+    def add(self, entity: str, n: int = 1) -> None:
+        """Count ``n`` rows of ``entity``."""
+        self.rows[entity] = self.rows.get(entity, 0) + n
+
+
+# ----------------------------------------------------------------------------- pure helpers
+
+
+def entity_namespace(namespace: str) -> str:
+    """Return the entity path prefix of a namespace (``'/adl003/right'`` -> ``'adl003/right'``)."""
+    return namespace.strip('/')
+
+
+def ellipsoid_axes_from_covariances(covariances_m2: ArrayLike,
+                                    probability: float = DEFAULT_PROBABILITY
+                                    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Return half-sizes and orientations of the ``probability`` ellipsoids of covariances.
+
+    The ellipsoid ``{x : x^T C^-1 x <= chi2_3(p)}`` has semi-axes ``sqrt(chi2_3(p) lambda_i)``
+    along the eigenvectors of ``C`` (ascending eigenvalues on the local x, y, z axes).
+
+    Parameters
+    ----------
+    covariances_m2 : array_like, shape (n, 3, 3)
+        Symmetric positive semi-definite, m^2 (tiny negative eigenvalues are clipped).
+    probability : float
+        Probability mass inside, in (0, 1).
+
+    Returns
+    -------
+    half_sizes_m : numpy.ndarray, shape (n, 3)
+    quaternions_xyzw : numpy.ndarray, shape (n, 4)
+        Rotations whose matrices have the eigenvectors as columns (made right-handed).
+
+    """
+    cov = np.asarray(covariances_m2, dtype=np.float64)
+    if cov.ndim != 3 or cov.shape[1:] != (3, 3):
+        msg = f'covariances_m2: expected shape (n, 3, 3), got {cov.shape}'
+        raise ValueError(msg)
+    if not np.all(np.isfinite(cov)):
+        msg = 'covariances_m2: expected finite values, got NaN or Inf'
+        raise ValueError(msg)
+    if cov.shape[0] == 0:
+        return np.zeros((0, 3)), np.zeros((0, 4))
+    eigenvalues, eigenvectors = np.linalg.eigh(0.5 * (cov + np.swapaxes(cov, 1, 2)))
+    flip = np.linalg.det(eigenvectors) < 0.0
+    eigenvectors[flip, :, 2] *= -1.0
+    half_sizes = np.sqrt(chi2_3_quantile(probability) * np.clip(eigenvalues, 0.0, None))
+    return half_sizes, Rotation.from_matrix(eigenvectors).as_quat()
+
+
+def ellipsoid_arrays(means_m: ArrayLike, covariances_m2: ArrayLike, points: Sequence[int],
+                     *, show: Sequence[int] = MEAN_POINTS,
+                     stride: int = DEFAULT_ELLIPSOID_STRIDE,
+                     probability: float = DEFAULT_PROBABILITY
+                     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64],
+                                NDArray[np.uint8]]:
+    """Return the ellipsoids of every ``stride``-th step of the tracked points ``show``.
+
+    Parameters
+    ----------
+    means_m : array_like, shape (m, P, 3)
+    covariances_m2 : array_like, shape (m, P, 3, 3)
+    points : sequence of int, length P
+        Tracked point ids of axis 1.
+    show : sequence of int
+        Point ids to draw (those not tracked are skipped).
+    stride : int
+        Every ``stride``-th step from the first, and always the last one.
+    probability : float
+
+    Returns
+    -------
+    centers_m, half_sizes_m : numpy.ndarray, shape (k, 3)
+        Step-major (all shown points of a step, then the next step).
+    quaternions_xyzw : numpy.ndarray, shape (k, 4)
+    colors_rgba : numpy.ndarray, shape (k, 4), uint8
+
+    """
+    means = np.asarray(means_m, dtype=np.float64)
+    cov = np.asarray(covariances_m2, dtype=np.float64)
+    if stride < 1:
+        msg = f'stride: expected >= 1, got {stride}'
+        raise ValueError(msg)
+    steps = np.unique(np.r_[np.arange(0, means.shape[0], stride), means.shape[0] - 1])
+    columns = [list(points).index(p) for p in show if p in points]
+    centers = means[steps][:, columns].reshape(-1, 3)
+    half_sizes, quats = ellipsoid_axes_from_covariances(
+        cov[steps][:, columns].reshape(-1, 3, 3), probability)
+    colors = np.tile(POINT_COLORS[[points[c] for c in columns]], (steps.size, 1))
+    rgba = np.c_[colors, np.full(len(colors), ELLIPSOID_ALPHA, np.uint8)].astype(np.uint8)
+    return centers, half_sizes, quats, rgba
+
+
+def ellipsoids_from_prediction(means_m: ArrayLike, covariances_m2: ArrayLike,
+                               points: Sequence[int], **options) -> rr.Ellipsoids3D:
+    """Build one Ellipsoids3D of a prediction (``options`` of :func:`ellipsoid_arrays`)."""
+    centers, half_sizes, quats, colors = ellipsoid_arrays(means_m, covariances_m2, points,
+                                                          **options)
+    return rr.Ellipsoids3D(centers=centers, half_sizes=half_sizes,
+                           quaternions=[rr.Quaternion(xyzw=q) for q in quats], colors=colors,
+                           fill_mode='solid')
+
+
+def mean_strip(start_m: ArrayLike | None, means_m: ArrayLike, point_id: int) -> rr.LineStrips3D:
+    """Build the LineStrips3D of one point's predicted mean (optionally from ``start_m``)."""
+    path = np.asarray(means_m, dtype=np.float64).reshape(-1, 3)
+    if start_m is not None:
+        path = np.vstack([np.asarray(start_m, dtype=np.float64).reshape(1, 3), path])
+    return rr.LineStrips3D([path], colors=[POINT_COLORS[point_id]], radii=MEAN_RADIUS_M)
+
+
+def _time_column(stamps_ns: ArrayLike) -> rr.TimeColumn:
+    return rr.TimeColumn(TIMELINE, timestamp=np.asarray(stamps_ns, dtype=np.int64)
+                         .astype('datetime64[ns]'))
+
+
+def arm_columns(stamps_ns: ArrayLike, joints_m: ArrayLike
+                ) -> tuple[rr.TimeColumn, list, list]:
+    """Return the time column and the column batches of observed joints and arm strips.
+
+    Parameters
+    ----------
+    stamps_ns : array_like, shape (n,)
+    joints_m : array_like, shape (n, 3, 3)
+
+    Returns
+    -------
+    time : rerun.TimeColumn
+        ``stamp`` timestamps.
+    joints : list of columns
+        Points3D columns, three points per row, coloured per joint.
+    arm : list of columns
+        LineStrips3D columns, one strip of three vertices per row.
+
+    """
+    stamps = np.asarray(stamps_ns, dtype=np.int64)
+    joints = np.asarray(joints_m, dtype=np.float64)
+    if joints.shape != (stamps.size, 3, 3):
+        msg = f'joints_m: expected shape ({stamps.size}, 3, 3), got {joints.shape}'
+        raise ValueError(msg)
+    n = stamps.size
+    time = _time_column(stamps)
+    points = rr.Points3D.columns(positions=joints.reshape(-1, 3),
+                                 colors=np.tile(POINT_COLORS, (n, 1)),
+                                 radii=np.full(3 * n, 0.012, np.float32)).partition([3] * n)
+    strips = rr.LineStrips3D.columns(strips=list(joints),
+                                     colors=np.tile(ARM_COLOR, (n, 1)),
+                                     radii=np.full(n, 0.005, np.float32))
+    return time, points, strips
+
+
+# ----------------------------------------------------------------------------- bag readers
+
+
+def pose_namespaces(topics: Iterable[str]) -> list[str]:
+    """Return the namespaces that have all three pose topics, sorted."""
+    found: dict[str, set[str]] = {}
+    for topic in topics:
+        match = _POSE_RE.match(topic)
+        if match:
+            found.setdefault(match['ns'], set()).add(match['joint'])
+    return sorted(ns for ns, joints in found.items() if joints == set(JOINTS))
+
+
+def observed_arms_from_bag(path: Path | str, namespaces: Sequence[str] | None = None,
+                           start_ns: int | None = None, stop_ns: int | None = None
+                           ) -> dict[str, ObservedArm]:
+    """Read the observed arms of a pose bag (samples whose three joints share a stamp).
+
+    Parameters
+    ----------
+    path : pathlib.Path or str
+        Input bag.
+    namespaces : sequence of str, optional
+        Namespaces to read (default: every one with all three pose topics).
+    start_ns, stop_ns : int, optional
+        Keep stamps in ``[start_ns, stop_ns]``.
+
+    Raises
+    ------
+    ViewError
+        Missing or unreadable bag, an unknown namespace, or no namespace at all.
+
+    """
+    try:
+        streams = read_pose_bag(path)
+    except BagError as err:
+        raise ViewError(str(err)) from err
+    available = pose_namespaces(streams)
+    wanted = available if namespaces is None else ['/' + n.strip('/') for n in namespaces]
+    missing = [n for n in wanted if n not in available]
+    if missing or not wanted:
+        msg = (f'{path}: expected pose topics <ns>/{{shoulder,elbow,wrist}}/pose for '
+               f'{", ".join(missing) or "some namespace"}; the bag has namespaces: '
+               f'{", ".join(available) or "none"}')
+        raise ViewError(msg)
+    arms: dict[str, ObservedArm] = {}
+    for ns in wanted:
+        joint_streams = [streams[f'{ns}/{j}/pose'] for j in JOINTS]
+        common = joint_streams[0].stamps_ns
+        for stream in joint_streams[1:]:
+            common = np.intersect1d(common, stream.stamps_ns)
+        if start_ns is not None:
+            common = common[common >= start_ns]
+        if stop_ns is not None:
+            common = common[common <= stop_ns]
+        joints = []
+        for stream in joint_streams:
+            order = np.argsort(stream.stamps_ns, kind='stable')
+            index = order[np.searchsorted(stream.stamps_ns[order], common)]
+            joints.append(stream.positions_m[index])
+        arms[ns] = ObservedArm(ns, common, np.stack(joints, axis=1))
+    return arms
+
+
+def _cut(arm: ObservedArm, start_ns: int | None, stop_ns: int | None) -> ObservedArm:
+    keep = np.ones(arm.stamps_ns.size, dtype=bool)
+    if start_ns is not None:
+        keep &= arm.stamps_ns >= start_ns
+    if stop_ns is not None:
+        keep &= arm.stamps_ns <= stop_ns
+    return ObservedArm(arm.namespace, arm.stamps_ns[keep], arm.joints_m[keep])
+
+
+def _prediction_namespace(topic: str, tail: str) -> str | None:
+    suffix = '/prediction/' + tail
+    return topic[:-len(suffix)] if topic.endswith(suffix) and len(topic) > len(suffix) else None
+
+
+def predictions_from_bag(path: Path | str, namespaces: Sequence[str] | None = None
+                         ) -> dict[str, RecordedPredictions]:
+    """Read ``<ns>/prediction/distribution`` and ``<ns>/prediction/info`` of a recorded bag.
+
+    A message that fails validation is counted in ``bad`` and skipped.
+
+    Raises
+    ------
+    ViewError
+        Missing or unreadable bag.
+
+    """
+    from msg_adapters.json_messages import prediction_info_from_json
+
+    path = Path(path)
+    if not path.exists():
+        raise ViewError(f'{path}: expected a recorded predictions bag, not found')
+    wanted = None if namespaces is None else {'/' + n.strip('/') for n in namespaces}
+    typestore = jazzy_typestore()
+    result: dict[str, RecordedPredictions] = {}
+    try:
+        with Reader(path) as reader:
+            selected = []
+            for connection in reader.connections:
+                for tail in ('distribution', 'info'):
+                    ns = _prediction_namespace(connection.topic, tail)
+                    if ns is not None and (wanted is None or ns in wanted):
+                        selected.append(connection)
+                        result.setdefault(ns, RecordedPredictions())
+            for connection, log_ns, rawdata in reader.messages(connections=selected):
+                tail = connection.topic.rsplit('/', 1)[1]
+                ns = _prediction_namespace(connection.topic, tail)
+                entry = result[ns]
+                try:
+                    msg = typestore.deserialize_cdr(rawdata, connection.msgtype)
+                    if tail == 'distribution':
+                        stamp_s, _, t_s, means, cov, points = distribution_from_point_cloud(msg)
+                        stamp_ns = msg.header.stamp.sec * _NS_PER_S + msg.header.stamp.nanosec
+                        entry.predictions.append(RecordedPrediction(
+                            int(stamp_ns), int(log_ns), t_s, means, cov, points))
+                    else:
+                        info = prediction_info_from_json(msg.data)
+                        entry.infos.append(RecordedInfo(
+                            nanoseconds_from_seconds(info.stamp_s), info.phase,
+                            info.target_probabilities, info.status))
+                except (MessageError, ValueError, KeyError) as err:
+                    entry.bad += 1
+                    if entry.bad == 1:
+                        print(f'reach_rerun: warning: {connection.topic}: skipped a bad '
+                              f'message: {err}', file=sys.stderr)
+    except (ReaderError, OSError) as err:
+        raise ViewError(f'{path}: expected a readable rosbag2 bag: {err}') from err
+    for entry in result.values():
+        entry.predictions.sort(key=lambda p: p.stamp_ns)
+        entry.infos.sort(key=lambda i: i.stamp_ns)
+    return result
+
+
+# ----------------------------------------------------------------------------- logging
+
+
+def log_observed(recording: rr.RecordingStream, arm: ObservedArm, stats: ViewStats) -> None:
+    """Send the observed joints and arm strips of one namespace as columns."""
+    if arm.stamps_ns.size == 0:
+        return
+    base = entity_namespace(arm.namespace)
+    time, points, strips = arm_columns(arm.stamps_ns, arm.joints_m)
+    recording.send_columns(f'{base}/observed/joints', indexes=[time], columns=points)
+    recording.send_columns(f'{base}/observed/arm', indexes=[time], columns=strips)
+    stats.add(f'{base}/observed/joints', arm.stamps_ns.size)
+    stats.add(f'{base}/observed/arm', arm.stamps_ns.size)
+
+
+def prediction_columns(predictions: Sequence[RecordedPrediction], *,
+                       ellipsoid_stride: int = DEFAULT_ELLIPSOID_STRIDE,
+                       probability: float = DEFAULT_PROBABILITY) -> dict[str, Any]:
+    """Return ``{entity tail: columns}`` of predicted means and ellipsoids, one row each.
+
+    Tails: ``prediction/elbow_mean``, ``prediction/wrist_mean`` (LineStrips3D, one strip
+    per row) and ``prediction/ellipsoids`` (Ellipsoids3D, the ellipsoids of one prediction
+    per row); every prediction must track the elbow and the wrist.
+    """
+    out: dict[str, Any] = {}
+    n = len(predictions)
+    for point_id in MEAN_POINTS:
+        strips = [p.means_m[:, p.point(point_id)] for p in predictions]
+        out[f'prediction/{JOINTS[point_id]}_mean'] = rr.LineStrips3D.columns(
+            strips=strips, colors=np.tile(POINT_COLORS[point_id], (n, 1)),
+            radii=np.full(n, MEAN_RADIUS_M, np.float32))
+    parts = [ellipsoid_arrays(p.means_m, p.covariances_m2, p.points, stride=ellipsoid_stride,
+                              probability=probability) for p in predictions]
+    out['prediction/ellipsoids'] = rr.Ellipsoids3D.columns(
+        centers=np.concatenate([q[0] for q in parts]),
+        half_sizes=np.concatenate([q[1] for q in parts]),
+        quaternions=np.concatenate([q[2] for q in parts]),
+        colors=np.concatenate([q[3] for q in parts])).partition([len(q[0]) for q in parts])
+    return out
+
+
+def log_predictions(recording: rr.RecordingStream, namespace: str,
+                    recorded: RecordedPredictions, stats: ViewStats, *,
+                    ellipsoid_stride: int = DEFAULT_ELLIPSOID_STRIDE,
+                    every_n: int = 1, probability: float = DEFAULT_PROBABILITY) -> None:
+    """Send the predicted means, ellipsoids and info scalars of one namespace as columns."""
+    base = entity_namespace(namespace)
+    predictions = [p for p in recorded.predictions[::every_n]
+                   if all(q in p.points for q in MEAN_POINTS)]
+    if predictions:
+        time = _time_column([p.stamp_ns for p in predictions])
+        recording.log(f'{base}/prediction/ellipsoids', rr.Ellipsoids3D.from_fields(
+            fill_mode='solid'), static=True)
+        for tail, columns in prediction_columns(
+                predictions, ellipsoid_stride=ellipsoid_stride,
+                probability=probability).items():
+            recording.send_columns(f'{base}/{tail}', indexes=[time], columns=columns)
+            stats.add(f'{base}/{tail}', len(predictions))
+    infos = recorded.infos
+    if not infos:
+        return
+    stamps = np.array([i.stamp_ns for i in infos], dtype=np.int64)
+    series = {'info/phase': np.array([np.nan if i.phase is None else i.phase for i in infos])}
+    n_targets = max(len(i.target_probabilities) for i in infos)
+    for target in range(n_targets):
+        series[f'info/target_probability/{target}'] = np.array(
+            [i.target_probabilities[target] if target < len(i.target_probabilities)
+             else np.nan for i in infos])
+    for tail, values in series.items():
+        keep = np.isfinite(values)
+        if keep.any():
+            recording.send_columns(f'{base}/{tail}', indexes=[_time_column(stamps[keep])],
+                                   columns=rr.Scalars.columns(scalars=values[keep]))
+            stats.add(f'{base}/{tail}', int(keep.sum()))
+
+
+def build_view(recording: rr.RecordingStream, input_bag: Path | str,
+               predictions_bag: Path | str | None = None,
+               namespaces: Sequence[str] | None = None, *, start_ns: int | None = None,
+               stop_ns: int | None = None, ellipsoid_stride: int = DEFAULT_ELLIPSOID_STRIDE,
+               every_n: int = 1, arms: dict[str, ObservedArm] | None = None,
+               recorded: dict[str, RecordedPredictions] | None = None) -> ViewStats:
+    """Log the observed arms and (optionally) the recorded predictions to ``recording``.
+
+    ``arms`` and ``recorded`` (as :func:`observed_arms_from_bag` and
+    :func:`predictions_from_bag` return them) skip reading the bags again; the observations
+    are cut to ``[start_ns, stop_ns]`` either way.
+    """
+    if every_n < 1:
+        raise ViewError(f'--every-n: expected >= 1, got {every_n}')
+    if ellipsoid_stride < 1:
+        raise ViewError(f'--ellipsoid-stride: expected >= 1, got {ellipsoid_stride}')
+    if arms is None:
+        arms = observed_arms_from_bag(input_bag, namespaces, start_ns, stop_ns)
+    else:
+        arms = {ns: _cut(arm, start_ns, stop_ns) for ns, arm in arms.items()}
+    stats = ViewStats()
+    recording.log('/', rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    for arm in arms.values():
+        log_observed(recording, arm, stats)
+    if recorded is None and predictions_bag is not None:
+        recorded = predictions_from_bag(predictions_bag, list(arms))
+    if recorded is not None:
+        for namespace, entry in sorted(recorded.items()):
+            log_predictions(recording, namespace, entry, stats,
+                            ellipsoid_stride=ellipsoid_stride, every_n=every_n)
+    return stats
+
+
+def write_rrd(output: Path | str, input_bag: Path | str,
+              predictions_bag: Path | str | None = None,
+              namespaces: Sequence[str] | None = None, **options) -> ViewStats:
+    """Write the view into an ``.rrd`` file (atomically: temporary sibling, fsync, rename).
+
+    ``options`` go to :func:`build_view`.
+    """
+    output = Path(output)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f'.{output.name}.', suffix='.tmp',
+                                    dir=output.parent)
+    os.close(fd)
+    tmp = Path(tmp_name)
+    recording = rr.RecordingStream(APPLICATION_ID)
+    try:
+        recording.save(tmp)
+        stats = build_view(recording, input_bag, predictions_bag, namespaces, **options)
+        recording.flush()
+        recording.disconnect()
+        with tmp.open('rb') as stream:
+            os.fsync(stream.fileno())
+        tmp.chmod(0o644)
+        tmp.replace(output)
+    except BaseException:
+        recording.disconnect()
+        tmp.unlink(missing_ok=True)
+        raise
+    stats.path = output
+    return stats
+
+
+def rrd_entity_rows(path: Path | str) -> dict[str, int]:
+    """Read an ``.rrd`` back (rerun.chunk.RrdReader) and return rows per entity path.
+
+    Entity paths are given without the leading ``/``; static rows (view coordinates, the
+    ellipsoids' fill mode) and Rerun's own ``__properties`` are left out.
+    """
+    from rerun.chunk import RrdReader
+
+    store = RrdReader(str(path)).stream().collect()
+    rows: dict[str, int] = {}
+    for line in store.summary().splitlines():
+        parts = line.split()
+        if len(parts) < 2 or not parts[1].startswith('rows='):
+            continue
+        entity = parts[0].lstrip('/')
+        if entity.startswith('__') or 'static=True' in parts:
+            continue
+        rows[entity] = rows.get(entity, 0) + int(parts[1].split('=', 1)[1])
+    return rows
+
+
+# ----------------------------------------------------------------------------- command line
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the command-line parser."""
+    parser = argparse.ArgumentParser(
+        prog='reach_rerun',
+        description='Log observed arms (from a pose bag) and recorded predictions (means, '
+                    'covariance ellipsoids, target probabilities, phase) to Rerun on the '
+                    'header-stamp timeline; save an .rrd or spawn a viewer.')
+    parser.add_argument('bag', type=Path, nargs='?', default=None,
+                        help='input pose bag (default: the bundled bags/ue_adl_adl003_adl008)')
+    parser.add_argument('--predictions', type=Path, default=None, metavar='BAG',
+                        help='recorded predictions bag (reach_record / reach_pipeline '
+                             'OUT/predictions); default: observations only')
+    parser.add_argument('--namespaces', nargs='+', default=None, metavar='NS',
+                        help='namespaces to show (default: every one in the input bag)')
+    parser.add_argument('--start-offset-s', type=float, default=0.0, metavar='S',
+                        help="skip S s of observations after the bag's first stamp")
+    parser.add_argument('--duration-s', type=float, default=None, metavar='S',
+                        help='show at most S s of observations after the offset')
+    parser.add_argument('--ellipsoid-stride', type=int, default=DEFAULT_ELLIPSOID_STRIDE,
+                        metavar='K', help='ellipsoids at every K-th predicted step (default 5)')
+    parser.add_argument('--every-n', type=int, default=1, metavar='N',
+                        help='log every N-th prediction (default: 1 = all)')
+    sink = parser.add_mutually_exclusive_group()
+    sink.add_argument('--save', type=Path, default=None, metavar='FILE.rrd',
+                      help='write an .rrd file (headless)')
+    sink.add_argument('--spawn', action='store_true', help='spawn a Rerun viewer')
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command; return 0 on success, 2 on an error."""
+    args = build_parser().parse_args(argv)
+    if args.save is None and not args.spawn:
+        print('reach_rerun: error: expected --save FILE.rrd or --spawn', file=sys.stderr)
+        return 2
+    if args.bag is None:
+        from reach_tools.arm_report import default_bag_path
+        args.bag = default_bag_path()
+    try:
+        start_ns = stop_ns = None
+        if args.start_offset_s > 0.0 or args.duration_s is not None:
+            with Reader(args.bag) as reader:
+                first_ns = int(reader.start_time)
+            start_ns = first_ns + nanoseconds_from_seconds(args.start_offset_s)
+            if args.duration_s is not None:
+                stop_ns = start_ns + nanoseconds_from_seconds(args.duration_s)
+        options = dict(start_ns=start_ns, stop_ns=stop_ns,
+                       ellipsoid_stride=args.ellipsoid_stride, every_n=args.every_n)
+        if args.save is not None:
+            stats = write_rrd(args.save, args.bag, args.predictions, args.namespaces, **options)
+        else:
+            recording = rr.RecordingStream(APPLICATION_ID)
+            recording.spawn()
+            stats = build_view(recording, args.bag, args.predictions, args.namespaces,
+                               **options)
+            recording.flush()
+    except (ViewError, ReaderError, OSError) as err:
+        print(f'reach_rerun: error: {err}', file=sys.stderr)
+        return 2
+    total = sum(stats.rows.values())
+    where = f' -> {stats.path}' if stats.path else ' -> viewer'
+    print(f'reach_rerun: {total} rows on {len(stats.rows)} entities{where}')
+    for entity, rows in sorted(stats.rows.items()):
+        print(f'  {entity}: {rows}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

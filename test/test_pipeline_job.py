@@ -1,0 +1,117 @@
+"""The end-to-end main job on a real excerpt: nodes, recorder and replay as processes.
+
+``reach_pipeline`` on the bundled bag, ADL008's right arm only, up to the end of its third
+trial (about 13 s of bag time at rate 1): the summary has finite accuracy and latency
+figures, the recorded bag reads back with rosbags and with the MCAP library's ROS 2
+decoder, and the Rerun file holds the predictions.
+"""
+
+import json
+import math
+import os
+from pathlib import Path
+import subprocess
+import sys
+
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+import pytest
+from rosbags.rosbag2 import Reader
+
+from reach_tools.rerun_view import rrd_entity_rows
+
+BAG = Path(__file__).resolve().parents[1] / 'bags' / 'ue_adl_adl003_adl008'
+NAMESPACE = '/adl008/right'
+
+
+def run_job(*args, timeout=150):
+    return subprocess.run([sys.executable, '-m', 'reach_tools.pipeline_job', *args],
+                          env=dict(os.environ), capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def finite(value):
+    return isinstance(value, (int, float)) and math.isfinite(value)
+
+
+@pytest.fixture(scope='module')
+def job(tmp_path_factory):
+    out = tmp_path_factory.mktemp('pipeline') / 'out'
+    result = run_job(str(BAG), '--out', str(out), '--namespaces', NAMESPACE,
+                     '--max-trials', '3', '--ioc-wait-s', '0', '--progress-interval-s', '2')
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    return out, result.stdout
+
+
+def test_summary_has_finite_accuracy_and_latency(job):
+    out, stdout = job
+    for step in range(1, 7):
+        assert f'step {step}/6' in stdout
+    assert 'replay: done' in stdout and '## Accuracy' in stdout
+    summary = json.loads((out / 'summary.json').read_text())
+    assert summary['schema'] == 'reach_pipeline/1'
+    assert summary['exit_codes'] == {'reach_bringup': 0, 'reach_record': 0}
+    assert summary['tail']['predictors_idle'] is True
+    assert [t['trial'] for t in summary['accuracy']['trials']] == ['FR1', 'FR2', 'FR3']
+    pooled = summary['accuracy']['pooled']['all']['30%']
+    # FR1 is the first movement of the arm: no target is known yet, nothing is predicted.
+    assert pooled['predicted'] == pooled['k>=2 both'] == 2
+    for key in ('ours_k>=2.wrist_dtw_cm', 'ours_k>=2.wrist_rmse_cm',
+                'minjerk_mean_end_k>=2.wrist_dtw_cm', 'ours_k>=2.elbow_dtw_cm'):
+        assert finite(pooled[key]) and 0.0 < pooled[key] < 10.0, key
+    fr2 = summary['accuracy']['trials'][1]['30%']
+    assert 0.0 <= fr2['delay_after_cut_ms'] < 50.0
+    latency = summary['latency']['per_namespace'][NAMESPACE]
+    assert latency['predictions_recorded'] == latency['predictions_node'] > 100
+    assert latency['end_to_end']['n'] == latency['predictions_recorded']
+    assert latency['end_to_end_unmatched'] == 0
+    assert 0.0 < latency['end_to_end']['p50_ms'] <= latency['end_to_end']['p99_ms'] < 1000.0
+    assert finite(latency['node_p50_ms']) and finite(latency['node_p99_ms'])
+    assert latency['dropped'] == {}
+    assert summary['model_round_trip']['converged_messages'] == 0
+    assert (out / 'summary.md').read_text().startswith('# reach_pipeline summary')
+
+
+def test_recorded_bag_reads_back_with_rosbags_and_mcap(job):
+    out, _ = job
+    summary = json.loads((out / 'summary.json').read_text())
+    n_predictions = summary['latency']['per_namespace'][NAMESPACE]['predictions_recorded']
+    with Reader(out / 'predictions') as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+    assert counts[f'{NAMESPACE}/prediction/distribution'] == n_predictions
+    assert counts[f'{NAMESPACE}/prediction/info'] == n_predictions
+    assert counts['/clock'] == summary['replay']['clock_messages'] > 500
+    assert counts['/diagnostics'] > 5
+    files = sorted((out / 'predictions').glob('*.mcap'))
+    assert len(files) == 1
+    decoded = {}
+    with files[0].open('rb') as stream:
+        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+        for _, channel, _, ros_msg in reader.iter_decoded_messages(
+                topics=[f'{NAMESPACE}/prediction/distribution', '/clock']):
+            decoded[channel.topic] = decoded.get(channel.topic, 0) + 1
+            if channel.topic.endswith('distribution'):
+                assert ros_msg.header.frame_id == 'world' and ros_msg.width > 0
+    assert decoded == {f'{NAMESPACE}/prediction/distribution': n_predictions,
+                       '/clock': counts['/clock']}
+
+
+def test_rrd_holds_observations_and_predictions(job):
+    out, _ = job
+    summary = json.loads((out / 'summary.json').read_text())
+    n_predictions = summary['latency']['per_namespace'][NAMESPACE]['predictions_recorded']
+    rows = rrd_entity_rows(out / 'pipeline.rrd')
+    assert rows['adl008/right/prediction/wrist_mean'] == n_predictions
+    assert rows['adl008/right/prediction/ellipsoids'] == n_predictions
+    # one /clock per replayed stamp, and every replayed sample has all three joints
+    assert rows['adl008/right/observed/arm'] == summary['replay']['clock_messages']
+    assert not any(k.startswith('adl003') for k in rows)
+
+
+def test_clear_errors_before_anything_starts(tmp_path):
+    result = run_job(str(tmp_path / 'no_bag'), '--out', str(tmp_path / 'out'), timeout=60)
+    assert result.returncode == 2 and 'not found' in result.stderr
+    result = run_job(str(BAG), '--out', str(tmp_path / 'out'), '--namespaces', '/nobody',
+                     timeout=60)
+    assert result.returncode == 2 and '/nobody not in the bag' in result.stderr
+    assert not (tmp_path / 'out').exists()

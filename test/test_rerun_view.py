@@ -1,0 +1,153 @@
+"""Rerun view: pure archetype helpers, and an .rrd of a real excerpt read back.
+
+The predictions bag of the excerpt is made by the real predictor core (seeding off, so it
+runs in a second) on the bundled bag's ADL008 right arm (FR1-FR3), converted with the
+real message adapters and written with rosbags, as ``reach_record`` writes it; no ROS
+graph is needed.
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rclpy.serialization import serialize_message
+from rosbags.rosbag2 import StoragePlugin, Writer
+from scipy.spatial.transform import Rotation
+from threadpoolctl import threadpool_limits
+
+from hybrid_predictor.pipeline import PredictorConfig, PredictorCore, SeedingConfig
+from ioc_worker.arm_model import arm_params_from_anthropometry
+from msg_adapters.bag_io import jazzy_typestore, read_pose_bag
+from msg_adapters.conversions import CHI2_3_95, point_cloud_from_distribution
+from msg_adapters.json_messages import PredictionInfo, string_from_prediction_info
+from reach_tools import rerun_view
+from reach_tools.rerun_view import (
+    ellipsoid_axes_from_covariances, ellipsoids_from_prediction, observed_arms_from_bag,
+    predictions_from_bag, rrd_entity_rows, ViewError, write_rrd,
+)
+
+BAG = Path(__file__).resolve().parents[1] / 'bags' / 'ue_adl_adl003_adl008'
+NAMESPACE = '/adl008/right'
+JOINTS = ('shoulder', 'elbow', 'wrist')
+NS = 1_000_000_000
+
+
+def test_ellipsoid_axes_rebuild_the_covariance():
+    rotation = Rotation.from_euler('xyz', [0.3, -0.7, 1.1]).as_matrix()
+    variances = np.array([1e-6, 4e-6, 9e-6])
+    cov = rotation @ np.diag(variances) @ rotation.T
+    half, quats = ellipsoid_axes_from_covariances(np.stack([cov, np.diag(variances)]))
+    np.testing.assert_allclose(half[0], np.sqrt(CHI2_3_95 * variances), rtol=1e-9)
+    for h, q, c in zip(half, quats, (cov, np.diag(variances))):
+        r = Rotation.from_quat(q).as_matrix()
+        assert np.linalg.det(r) == pytest.approx(1.0)
+        np.testing.assert_allclose(r @ np.diag(h ** 2 / CHI2_3_95) @ r.T, c, atol=1e-15)
+    with pytest.raises(ValueError, match='shape'):
+        ellipsoid_axes_from_covariances(np.eye(3))
+    with pytest.raises(ValueError, match='finite'):
+        ellipsoid_axes_from_covariances(np.full((1, 3, 3), np.nan))
+
+
+def test_ellipsoids_every_fifth_step_of_elbow_and_wrist():
+    n_steps = 23
+    means = np.random.default_rng(0).normal(size=(n_steps, 3, 3))
+    cov = np.tile(np.eye(3) * 1e-4, (n_steps, 3, 1, 1))
+    ellipsoids = ellipsoids_from_prediction(means, cov, (0, 1, 2), stride=5)
+    centers = np.asarray(ellipsoids.centers.as_arrow_array().to_pylist())
+    # steps 0, 5, 10, 15, 20 and the last (22), elbow then wrist at each
+    expected = means[[0, 5, 10, 15, 20, 22]][:, [1, 2]].reshape(-1, 3)
+    np.testing.assert_allclose(centers, expected, rtol=1e-6)
+    with pytest.raises(ValueError, match='stride'):
+        ellipsoids_from_prediction(means, cov, (0, 1, 2), stride=0)
+
+
+def _write_predictions_bag(path, stop_ns):
+    """Run the real core on the excerpt; write distribution + info as reach_record does."""
+    streams = read_pose_bag(BAG, topics=[f'{NAMESPACE}/{j}/pose' for j in JOINTS])
+    shoulder, elbow, wrist = (streams[f'{NAMESPACE}/{j}/pose'] for j in JOINTS)
+    keep = shoulder.stamps_ns <= stop_ns
+    core = PredictorCore('adl008', 'R', arm_params_from_anthropometry(1.75, 75.0, 'M'),
+                         PredictorConfig(seeding=SeedingConfig(enabled=False)))
+    typestore = jazzy_typestore()
+    writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    cloud_conn = writer.add_connection(f'{NAMESPACE}/prediction/distribution',
+                                       'sensor_msgs/msg/PointCloud2', typestore=typestore)
+    info_conn = writer.add_connection(f'{NAMESPACE}/prediction/info', 'std_msgs/msg/String',
+                                      typestore=typestore)
+    n = 0
+    with threadpool_limits(1):
+        for i in np.flatnonzero(keep):
+            stamp_ns = int(shoulder.stamps_ns[i])
+            out = core.push_sample(stamp_ns / NS, shoulder.positions_m[i], elbow.positions_m[i],
+                                   wrist.positions_m[i])
+            if out is None:
+                continue
+            cloud = point_cloud_from_distribution(out.stamp_s, 'world', out.t_s, out.means_m,
+                                                  out.covariances_m2)
+            info = string_from_prediction_info(PredictionInfo(
+                'adl008', out.movement_id, out.phase,
+                tuple(float(p) for p in out.target_probabilities), out.model_version,
+                out.status, out.stamp_s))
+            writer.write(cloud_conn, stamp_ns + 3_000_000, serialize_message(cloud))
+            writer.write(info_conn, stamp_ns + 3_000_000, serialize_message(info))
+            n += 1
+    core.close()
+    writer.close()
+    return n
+
+
+@pytest.fixture(scope='module')
+def excerpt(tmp_path_factory):
+    arms = observed_arms_from_bag(BAG, [NAMESPACE])
+    start_ns = int(arms[NAMESPACE].stamps_ns[0])
+    stop_ns = start_ns + 13 * NS   # FR1-FR3 of ADL008's right arm
+    bag = tmp_path_factory.mktemp('rerun') / 'predictions'
+    n_predictions = _write_predictions_bag(bag, stop_ns)
+    return bag, start_ns, stop_ns, n_predictions
+
+
+def test_rrd_of_a_real_excerpt_reads_back_with_its_entities(excerpt, tmp_path):
+    bag, start_ns, stop_ns, n_predictions = excerpt
+    assert n_predictions > 50
+    recorded = predictions_from_bag(bag)
+    assert list(recorded) == [NAMESPACE]
+    assert len(recorded[NAMESPACE].predictions) == n_predictions
+    assert recorded[NAMESPACE].bad == 0
+    out = tmp_path / 'view.rrd'
+    stats = write_rrd(out, BAG, bag, [NAMESPACE], start_ns=start_ns, stop_ns=stop_ns,
+                      ellipsoid_stride=5)
+    assert out.read_bytes()[:4] == b'RRF2'
+    assert not list(tmp_path.glob('.*.tmp'))
+    n_samples = int(np.sum((read_pose_bag(BAG, [f'{NAMESPACE}/wrist/pose'])
+                            [f'{NAMESPACE}/wrist/pose'].stamps_ns <= stop_ns)))
+    rows = rrd_entity_rows(out)
+    base = NAMESPACE.strip('/')
+    assert rows[f'{base}/observed/joints'] == rows[f'{base}/observed/arm'] == n_samples
+    for name in ('elbow_mean', 'wrist_mean', 'ellipsoids'):
+        assert rows[f'{base}/prediction/{name}'] == n_predictions
+    assert rows[f'{base}/info/phase'] == n_predictions
+    assert rows[f'{base}/info/target_probability/0'] > 0
+    assert {k: v for k, v in rows.items() if k} == stats.rows
+
+
+def test_every_n_thins_the_predictions_and_errors_are_clear(excerpt, tmp_path):
+    bag, start_ns, stop_ns, n_predictions = excerpt
+    stats = write_rrd(tmp_path / 'thin.rrd', BAG, bag, [NAMESPACE], start_ns=start_ns,
+                      stop_ns=stop_ns, every_n=4)
+    assert stats.rows['adl008/right/prediction/ellipsoids'] == (n_predictions + 3) // 4
+    with pytest.raises(ViewError, match='not found'):
+        write_rrd(tmp_path / 'x.rrd', BAG, tmp_path / 'missing', [NAMESPACE])
+    with pytest.raises(ViewError, match='/nobody'):
+        write_rrd(tmp_path / 'x.rrd', BAG, None, ['/nobody'])
+    assert not (tmp_path / 'x.rrd').exists()
+    assert rerun_view.main(['--save', str(tmp_path / 'y.rrd'), str(tmp_path / 'no_bag')]) == 2
+
+
+def test_command_line_saves_observations(tmp_path, capsys):
+    out = tmp_path / 'obs.rrd'
+    assert rerun_view.main([str(BAG), '--namespaces', NAMESPACE, '--start-offset-s', '27',
+                            '--duration-s', '2', '--save', str(out)]) == 0
+    assert 'adl008/right/observed/arm' in capsys.readouterr().out
+    rows = rrd_entity_rows(out)
+    assert 150 <= rows['adl008/right/observed/arm'] <= 201
