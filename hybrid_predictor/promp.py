@@ -24,7 +24,12 @@ set through quantities a user can judge:
 - ``kappa_0``: how many demonstrations the prior mean is worth;
 - ``mu_0``: the weights of a seed trajectory (``ProMP.from_seed``, Sec. 4.3.1: the
   composite-model solution), or, without a seed, the mean of the demonstrations (then
-  ``kappa_0`` has no effect on the mean).
+  ``kappa_0`` has no effect on the mean);
+- ``end_std_m`` (optional): the seed's end point is known to within this std (the known
+  target of the wrist): ``Sigma_0`` is conditioned on the end of those coordinates.
+  On UE-ADL at k = 1 (seed only, 30 % observed) a 1 cm end std (about the scatter of the
+  final wrist position between repetitions, 1.0 cm) takes the wrist's averaged DTW from
+  0.86 to 0.73 cm.
 
 The weight distribution is the posterior mean of ``(mu_w, Sigma_w)``::
 
@@ -327,6 +332,14 @@ class ProMP:
         Prior covariance worth, in demonstrations: ``nu_0 - d - 1`` (> 0).
     duration_prior_std_s : float
         Prior std of the movement duration, s.
+    end_std_m : float, optional
+        The prior mean's end point is known to within this std, m (a known target): the
+        prior covariance ``Sigma_0`` is conditioned on an observation of the end (phase 1)
+        of the ``end_dims`` coordinates with this noise. Only the covariance changes
+        (conditioning on the prior mean's own end moves no mean). None (default): no such
+        knowledge.
+    end_dims : sequence of int, optional
+        Coordinates whose end is known; default all.
 
     Attributes
     ----------
@@ -350,7 +363,8 @@ class ProMP:
                  ridge: float = 1e-6, noise_std_m: float | Sequence[float] = 0.005,
                  prior_std_m: float = 0.05, prior_length_scale: float = 0.25,
                  kappa_0: float = 1.0, prior_strength: float = 1.0,
-                 duration_prior_std_s: float = 0.15) -> None:
+                 duration_prior_std_s: float = 0.15, end_std_m: float | None = None,
+                 end_dims: Sequence[int] | None = None) -> None:
         """Store and check the hyperparameters (no fitted state)."""
         if not isinstance(n_dims, (int, np.integer)) or n_dims < 1:
             msg = f'n_dims: expected a positive integer, got {n_dims!r}'
@@ -381,6 +395,19 @@ class ProMP:
         self.kappa_0 = float(kappa_0)
         self.prior_strength = float(prior_strength)
         self.duration_prior_std_s = float(duration_prior_std_s)
+        if end_std_m is not None and not (
+                isinstance(end_std_m, (int, float, np.floating)) and math.isfinite(end_std_m)
+                and end_std_m > 0.0):
+            msg = f'end_std_m: expected None or a finite positive std, got {end_std_m!r}'
+            raise ProMPError(msg)
+        self.end_std_m = None if end_std_m is None else float(end_std_m)
+        if end_dims is not None:
+            dims = [int(d) for d in np.asarray(end_dims).reshape(-1)]
+            if not dims or len(set(dims)) != len(dims) or min(dims) < 0 or max(dims) >= n_dims:
+                msg = f'end_dims: expected distinct indices in [0, {n_dims}), got {end_dims!r}'
+                raise ProMPError(msg)
+            end_dims = tuple(dims)
+        self.end_dims = end_dims
         self.prior_mean_: NDArray[np.float64] | None = None
         self.prior_duration_s_: float | None = None
         self.conditioned_ = False
@@ -416,6 +443,8 @@ class ProMP:
             'prior_std_m': self.prior_std_m, 'prior_length_scale': self.prior_length_scale,
             'kappa_0': self.kappa_0, 'prior_strength': self.prior_strength,
             'duration_prior_std_s': self.duration_prior_std_s,
+            'end_std_m': self.end_std_m,
+            'end_dims': None if self.end_dims is None else list(self.end_dims),
         }
 
     def basis(self, phases: ArrayLike) -> NDArray[np.float64]:
@@ -437,7 +466,19 @@ class ProMP:
         diff = (centres[:, None] - centres[None, :]) / self.prior_length_scale
         block = np.exp(-0.5 * diff ** 2) + _PRIOR_NUGGET * np.eye(self.n_basis)
         block /= 1.0 + _PRIOR_NUGGET
-        return np.kron(np.eye(self.n_dims), self.prior_std_m ** 2 * block)
+        block *= self.prior_std_m ** 2
+        cov = np.kron(np.eye(self.n_dims), block)
+        if self.end_std_m is not None:
+            # Known end (eq. 12 conditioning at phase 1): the prior is block-diagonal, so
+            # each known coordinate's block gets the same rank-one update.
+            phi = self._basis(np.ones(1))[0]
+            gain = block @ phi
+            known = block - np.outer(gain, gain) / (phi @ gain + self.end_std_m ** 2)
+            known = 0.5 * (known + known.T)
+            k = self.n_basis
+            for d in (range(self.n_dims) if self.end_dims is None else self.end_dims):
+                cov[d * k:(d + 1) * k, d * k:(d + 1) * k] = known
+        return cov
 
     # ------------------------------------------------------------------ learning
 

@@ -327,3 +327,34 @@ def test_validation_messages():
         model.condition_position([0.1], [[0.0]], dims=[6])
     with pytest.raises(ProMPError, match="method: expected 'information' or 'standard'"):
         model.condition_position([0.1], BASE[:1], method='kalman')
+
+
+def test_known_end_tightens_the_prior_there_only_and_survives_json():
+    model = ProMP.from_seed(BASE, 0.8, prior_std_m=0.05, end_std_m=0.005, end_dims=[3, 4, 5])
+    std = np.sqrt(model.var_trajectory(np.array([0.0, 0.5, 1.0])))
+    # Wrist-like coordinates 3..5: about 5 mm at the end (the known end), wide elsewhere.
+    assert np.all(std[2, 3:] < 0.007) and np.all(std[0, 3:] > 0.04)
+    np.testing.assert_allclose(std[:, :3], 0.05, rtol=0.1)  # the others untouched
+    # The mean is the seed's (conditioning on its own end moves nothing).
+    plain = ProMP.from_seed(BASE, 0.8, prior_std_m=0.05)
+    np.testing.assert_allclose(model.weight_mean_, plain.weight_mean_)
+    # The prefix no longer drags the known end: condition both on an offset prefix.
+    offset = BASE[:60] + 0.03
+    seed_end = plain.mean_trajectory(np.ones(1))[0, 3:]
+    end_known = model.condition_position(PHASES[:60], offset).mean_trajectory(np.ones(1))
+    end_free = plain.condition_position(PHASES[:60], offset).mean_trajectory(np.ones(1))
+    shift_known = np.abs(end_known[0, 3:] - seed_end)
+    shift_free = np.abs(end_free[0, 3:] - seed_end)
+    assert np.all(shift_free > 0.005) and np.all(shift_known < 0.5 * shift_free)
+    back = ProMP.from_dict(json.loads(json.dumps(model.to_dict())))
+    np.testing.assert_allclose(back.weight_cov_, model.weight_cov_)
+    assert back.end_dims == (3, 4, 5) and back.end_std_m == 0.005
+    # States written before end_std_m existed still load.
+    state = plain.to_dict()
+    for key in ('end_std_m', 'end_dims'):
+        del state['hyperparameters'][key]
+    assert ProMP.from_dict(state).end_std_m is None
+    with pytest.raises(ProMPError, match='end_std_m'):
+        ProMP(6, end_std_m=0.0)
+    with pytest.raises(ProMPError, match='end_dims'):
+        ProMP(6, end_dims=[6])
