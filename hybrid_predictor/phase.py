@@ -27,6 +27,26 @@ in 82% with 1.0 (untempered, overconfident). Note also what the data allow: the 
 error after 30% is about that of the prior alone (mean absolute 0.11 s), after 50% it drops
 to 0.09 s; the shape of a prefix says little about how long the slow approach to the
 target will last.
+
+Minimum-jerk completion (``minimum_jerk_kappa`` > 0): the predicted mean is the
+moment-matched mixture of the conditioned ProMP's roll-out and a minimum-jerk completion
+(Flash & Hogan) from the observed state now (last sample; velocity from a quadratic over
+the last ``state_n_fit`` samples; zero acceleration) to the conditioned ProMP's end point
+over the estimated remaining duration. The completion is a shape prior worth
+``minimum_jerk_kappa`` demonstrations, so its weight is ``beta = kappa / (kappa + n)``
+with ``n`` the ProMP's stored demonstrations: 1 for a bare seed (the shape is the
+composite model's, which misses real reaches by more than minimum jerk does, see
+:mod:`hybrid_predictor.seeding`), falling as the ProMP learns the person's shape. The
+covariance adds the spread of the two members, ``beta (1 - beta) (m_mj - m_promp)^2``.
+Measured on UE-ADL (30 % observed, :mod:`hybrid_predictor.evaluation`): kappa = 1 chosen
+on ADL001-ADL004 (0.3, 0.6, 1, 2 tried: wrist DTW k >= 2 0.78, 0.76, 0.755, 0.76 cm
+against 0.82 cm without).
+
+Calibration (:class:`CovarianceCalibrator`): the predicted covariances of a ProMP learned
+from a few movements are too wide (about 0.9 of the observed points inside the nominal
+50 % ellipsoids). The calibrator learns one scale of the predictive covariance from the
+normalised innovations of the person's earlier predictions (online: the observed
+remainder of each finished movement against what was predicted for it).
 """
 
 from __future__ import annotations
@@ -38,7 +58,9 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg.lapack import dtrtrs
+from scipy.stats import chi2
 
+from hybrid_predictor.baselines import minimum_jerk_profile
 from hybrid_predictor.errors import PhaseEstimationError
 from hybrid_predictor.promp import (
     add_observation_information, group_blocks, inverse_from_cholesky, ProMP,
@@ -103,6 +125,8 @@ class Prediction:
         for a mixture prediction.
     conditioned : ProMP
         The ProMP conditioned on the prefix at the MAP candidate's phases.
+    minimum_jerk_weight : float
+        Weight ``beta`` of the minimum-jerk completion in ``mean_m`` (0: the ProMP alone).
 
     """
 
@@ -112,6 +136,7 @@ class Prediction:
     cov_blocks_m2: NDArray[np.float64]
     duration_s: float
     conditioned: ProMP
+    minimum_jerk_weight: float = 0.0
 
 
 class PhaseEstimator:
@@ -138,6 +163,11 @@ class PhaseEstimator:
     min_step_s : float
         Length of the predicted horizon once the movement has reached its predicted end
         (so that predicted times stay strictly increasing), s.
+    minimum_jerk_kappa : float
+        Worth of the minimum-jerk completion in demonstrations (>= 0; 0 = off, the
+        default; see the module docstring).
+    state_n_fit : int
+        Newest samples of the velocity fit of the minimum-jerk completion (>= 3).
 
     """
 
@@ -145,7 +175,8 @@ class PhaseEstimator:
                  dims: Sequence[int] | None = None, n_candidates: int = 15,
                  span_sd: float = 3.0, min_duration_s: float = 0.1,
                  noise_std_m: float | Sequence[float] | None = None,
-                 evidence_weight: float = 0.1, min_step_s: float = 0.01) -> None:
+                 evidence_weight: float = 0.1, min_step_s: float = 0.01,
+                 minimum_jerk_kappa: float = 0.0, state_n_fit: int = 9) -> None:
         """Set up the candidate grid and empty sufficient statistics."""
         if not isinstance(promp, ProMP) or not hasattr(promp, 'weight_mean_'):
             msg = f'promp: expected a fitted ProMP, got {type(promp).__name__}'
@@ -166,6 +197,15 @@ class PhaseEstimator:
         if not isinstance(n_candidates, (int, np.integer)) or n_candidates < 2:
             msg = f'n_candidates: expected an integer >= 2, got {n_candidates!r}'
             raise PhaseEstimationError(msg)
+        if not (isinstance(minimum_jerk_kappa, (int, float, np.floating))
+                and math.isfinite(minimum_jerk_kappa) and minimum_jerk_kappa >= 0.0):
+            msg = f'minimum_jerk_kappa: expected a finite value >= 0, got {minimum_jerk_kappa!r}'
+            raise PhaseEstimationError(msg)
+        if not isinstance(state_n_fit, (int, np.integer)) or state_n_fit < 3:
+            msg = f'state_n_fit: expected an integer >= 3, got {state_n_fit!r}'
+            raise PhaseEstimationError(msg)
+        self.minimum_jerk_kappa = float(minimum_jerk_kappa)
+        self.state_n_fit = int(state_n_fit)
         self.promp = promp
         self.onset_time_s = float(onset_time_s)
         self.dims = (np.arange(promp.n_dims) if dims is None
@@ -195,6 +235,9 @@ class PhaseEstimator:
         self._weighted_sq = 0.0
         self._n_samples = 0
         self._elapsed_s = -math.inf
+        # The newest samples (elapsed times, observed coordinates) for the state at "now".
+        self._recent_t = np.empty(0)
+        self._recent_y = np.empty((0, self.dims.size))
         precision, precision_mean = promp.weight_precision()
         self._precision = precision
         self._precision_mean = precision_mean
@@ -258,6 +301,10 @@ class PhaseEstimator:
         self._weighted_sq += float(np.sum(positions ** 2 * self._inv_var))
         self._n_samples += times.size
         self._elapsed_s = float(elapsed[-1])
+        if self.minimum_jerk_kappa > 0.0:
+            keep = self.state_n_fit
+            self._recent_t = np.concatenate([self._recent_t, elapsed])[-keep:]
+            self._recent_y = np.concatenate([self._recent_y, positions])[-keep:]
         self._cache = None
 
     def _evaluate(self) -> tuple[PhaseEstimate, NDArray[np.float64], NDArray[np.float64]]:
@@ -351,8 +398,9 @@ class PhaseEstimator:
         phases = np.minimum(times / duration, 1.0)
         if not mixture:
             mean, blocks = conditioned.rollout(phases, group_size)
-            return Prediction(times_s=times, phases=phases, mean_m=mean, cov_blocks_m2=blocks,
-                              duration_s=duration, conditioned=conditioned)
+            return self._blend(Prediction(times_s=times, phases=phases, mean_m=mean,
+                                          cov_blocks_m2=blocks, duration_s=duration,
+                                          conditioned=conditioned), now, group_size)
         if self.promp.n_dims % group_size:
             msg = f'group_size: expected a divisor of {self.promp.n_dims}, got {group_size}'
             raise PhaseEstimationError(msg)
@@ -369,9 +417,106 @@ class PhaseEstimator:
             second += weight * (member.cov_blocks_from_basis(phi)
                                 + member_mean[:, :, None] * member_mean[:, None, :])
         full = second - mean[:, :, None] * mean[:, None, :]
-        return Prediction(times_s=times, phases=phases, mean_m=mean,
-                          cov_blocks_m2=group_blocks(full, group_size), duration_s=duration,
-                          conditioned=conditioned)
+        return self._blend(Prediction(times_s=times, phases=phases, mean_m=mean,
+                                      cov_blocks_m2=group_blocks(full, group_size),
+                                      duration_s=duration, conditioned=conditioned),
+                           now, group_size)
+
+    def minimum_jerk_weight(self) -> float:
+        """Return ``beta = kappa / (kappa + n_demos)`` of the completion (0 when off)."""
+        if self.minimum_jerk_kappa <= 0.0:
+            return 0.0
+        n_demos = int(getattr(self.promp, 'demo_weights_', np.empty((0, 0))).shape[0])
+        return self.minimum_jerk_kappa / (self.minimum_jerk_kappa + n_demos)
+
+    def state_now(self, conditioned: ProMP, duration_s: float
+                  ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Position and velocity of every ProMP coordinate at the newest sample.
+
+        Observed coordinates: the newest sample and the slope of a least-squares quadratic
+        over the last ``state_n_fit`` samples (linear for two, zero for one). The others:
+        the conditioned ProMP's mean and its time derivative at the current phase.
+
+        Returns
+        -------
+        position_m, velocity_mps : numpy.ndarray, each shape (D,)
+
+        """
+        now = max(self._elapsed_s, 0.0)
+        step = 1e-4
+        z = np.clip(now / duration_s + np.array([-step, 0.0, step]), 0.0, 1.0)
+        around = conditioned.mean_trajectory(z)
+        position = around[1].copy()
+        span = max(float(z[2] - z[0]), 1e-12)
+        velocity = (around[2] - around[0]) / (span * duration_s)
+        if self._recent_t.size:
+            position[self.dims] = self._recent_y[-1]
+            if self._recent_t.size >= 2 and self._recent_t[-1] > self._recent_t[0]:
+                t = self._recent_t - self._recent_t[-1]
+                degree = 2 if t.size >= 3 else 1
+                coeffs = np.polynomial.polynomial.polyfit(t, self._recent_y, degree)
+                velocity[self.dims] = coeffs[1]
+            else:
+                velocity[self.dims] = 0.0
+        return position, velocity
+
+    def _blend(self, prediction: Prediction, now: float, group_size: int) -> Prediction:
+        """Mix the ProMP roll-out with the minimum-jerk completion (module docstring)."""
+        mean, blocks, beta = self.complete_minimum_jerk(
+            prediction.times_s, prediction.mean_m, prediction.cov_blocks_m2,
+            prediction.conditioned, prediction.duration_s, group_size)
+        if beta <= 0.0:
+            return prediction
+        return Prediction(times_s=prediction.times_s, phases=prediction.phases, mean_m=mean,
+                          cov_blocks_m2=blocks, duration_s=prediction.duration_s,
+                          conditioned=prediction.conditioned, minimum_jerk_weight=beta)
+
+    def complete_minimum_jerk(self, times_s: NDArray[np.float64], mean_m: NDArray[np.float64],
+                              cov_blocks_m2: NDArray[np.float64], conditioned: ProMP,
+                              duration_s: float, group_size: int = 3
+                              ) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
+        """Mix a roll-out of ``conditioned`` with the minimum-jerk completion.
+
+        For callers that roll the conditioned ProMP out on their own time axis (e.g. the
+        pipeline's mixture over targets): the completion runs from the state at the newest
+        sample (:meth:`state_now`) to ``conditioned``'s end point, arriving at the last of
+        ``times_s`` (the predicted end); see the module docstring for the weight.
+
+        Parameters
+        ----------
+        times_s : numpy.ndarray, shape (n,)
+            Times of the roll-out since the onset, s, after the newest sample.
+        mean_m : numpy.ndarray, shape (n, D)
+        cov_blocks_m2 : numpy.ndarray, shape (n, D // g, g, g)
+        conditioned : ProMP
+            The ProMP conditioned on the prefix (``Prediction.conditioned``).
+        duration_s : float
+            The duration the roll-out's phases were computed with, s.
+        group_size : int
+
+        Returns
+        -------
+        mean_m, cov_blocks_m2 : numpy.ndarray
+            The mixture (the inputs themselves when the weight is 0).
+        beta : float
+            Weight of the completion.
+
+        """
+        beta = self.minimum_jerk_weight()
+        if beta <= 0.0:
+            return mean_m, cov_blocks_m2, 0.0
+        now = max(self._elapsed_s, 0.0)
+        position, velocity = self.state_now(conditioned, duration_s)
+        end = conditioned.mean_trajectory(np.ones(1))[0]
+        remaining = max(float(times_s[-1]) - now, self.min_step_s)
+        completion = minimum_jerk_profile(position, velocity, np.zeros_like(position), end,
+                                          remaining, np.asarray(times_s) - now)
+        diff = completion - mean_m
+        mean = (1.0 - beta) * mean_m + beta * completion
+        grouped = diff.reshape(diff.shape[0], -1, group_size)
+        spread = grouped[..., :, None] * grouped[..., None, :]
+        blocks = cov_blocks_m2 + beta * (1.0 - beta) * spread
+        return mean, blocks, beta
 
     def _conditioned(self, lower: NDArray[np.float64],
                      whitened: NDArray[np.float64]) -> ProMP:
@@ -384,3 +529,99 @@ class PhaseEstimator:
         self.add_sample(time_s, position_m)
         prediction = self.predict(n_steps)
         return self.estimate(), prediction
+
+
+class CovarianceCalibrator:
+    """One scale of the predicted covariances, learned from earlier innovations (online).
+
+    After each finished movement the caller hands over the squared Mahalanobis distances
+    ``d_i^2 = e_i^T C_i^-1 e_i`` of the observed points against the UNSCALED predicted
+    covariances ``C_i`` (``e_i`` the error of the predicted mean). A calibrated ``C``
+    gives ``d^2 ~ chi^2(dof)``; the movement's scale is the one that puts the ``level``
+    quantile of its ``d^2`` where the chi-square puts it::
+
+        s_j = quantile(d^2, level) / chi2.ppf(level, dof)
+
+    and the scale used for the next predictions is the geometric mean of the movements'
+    scales shrunk towards ``prior_scale`` with ``prior_count`` pseudo-movements::
+
+        log s = (prior_count log prior_scale + sum_j log s_j) / (prior_count + n)
+
+    The ``level`` quantile is fitted, not the mean of ``d^2``: the errors of one movement
+    are correlated over time (a missed end point shifts the whole remainder), so their
+    distribution has heavy tails, and one scale cannot put both the 50 % and the 95 %
+    fractions on target; the mean of ``d^2`` would be dominated by the tails. See
+    :mod:`hybrid_predictor.evaluation` for the level used and what it gives.
+
+    Parameters
+    ----------
+    level : float
+        Quantile matched per movement, in (0, 1).
+    prior_scale : float
+        Scale before any movement (> 0; 1 = the model's own covariance).
+    prior_count : float
+        Worth of ``prior_scale`` in movements (> 0).
+    dof : int
+        Dimension of each point (3 for xyz).
+    min_points : int
+        Movements with fewer finite distances are ignored.
+
+    Attributes
+    ----------
+    scales_ : list of float
+        Per-movement scales ``s_j`` so far.
+
+    """
+
+    def __init__(self, level: float = 0.5, prior_scale: float = 1.0,
+                 prior_count: float = 1.0, dof: int = 3, min_points: int = 5) -> None:
+        """Check and store the rule's parameters."""
+        for name, value in (('level', level), ('prior_scale', prior_scale),
+                            ('prior_count', prior_count)):
+            if not (isinstance(value, (int, float, np.floating)) and math.isfinite(value)
+                    and value > 0.0):
+                msg = f'{name}: expected a finite positive number, got {value!r}'
+                raise PhaseEstimationError(msg)
+        if not level < 1.0:
+            msg = f'level: expected a value in (0, 1), got {level!r}'
+            raise PhaseEstimationError(msg)
+        if not isinstance(dof, (int, np.integer)) or dof < 1:
+            msg = f'dof: expected a positive integer, got {dof!r}'
+            raise PhaseEstimationError(msg)
+        if not isinstance(min_points, (int, np.integer)) or min_points < 1:
+            msg = f'min_points: expected a positive integer, got {min_points!r}'
+            raise PhaseEstimationError(msg)
+        self.level = float(level)
+        self.prior_scale = float(prior_scale)
+        self.prior_count = float(prior_count)
+        self.dof = int(dof)
+        self.min_points = int(min_points)
+        self._reference = float(chi2.ppf(self.level, self.dof))
+        self.scales_: list[float] = []
+
+    def add(self, mahalanobis_sq: ArrayLike) -> float | None:
+        """Add one finished movement's squared distances; return its scale (None: ignored).
+
+        Parameters
+        ----------
+        mahalanobis_sq : array_like
+            ``d^2`` of its observed points against the unscaled predictions (any shape;
+            non-finite values are dropped).
+
+        """
+        values = np.asarray(mahalanobis_sq, dtype=np.float64).reshape(-1)
+        values = values[np.isfinite(values)]
+        if values.size < self.min_points:
+            return None
+        if np.any(values < 0.0):
+            msg = 'mahalanobis_sq: expected non-negative squared distances, got a negative one'
+            raise PhaseEstimationError(msg)
+        scale = max(float(np.quantile(values, self.level)) / self._reference, 1e-6)
+        self.scales_.append(scale)
+        return scale
+
+    def scale(self) -> float:
+        """Return the covariance scale for the next prediction."""
+        logs = np.log(np.asarray(self.scales_, dtype=np.float64))
+        total = self.prior_count * math.log(self.prior_scale) + float(np.sum(logs))
+        return float(math.exp(total / (self.prior_count + logs.size)))

@@ -2,9 +2,10 @@
 
 import numpy as np
 import pytest
+from scipy.stats import chi2
 
 from hybrid_predictor.errors import PhaseEstimationError
-from hybrid_predictor.phase import PhaseEstimator
+from hybrid_predictor.phase import CovarianceCalibrator, PhaseEstimator
 from hybrid_predictor.promp import ProMP
 from ioc_worker.ue_adl import default_dataset_root, load_person
 
@@ -230,3 +231,64 @@ def test_real_trial_remaining_duration_and_wrist_path(adl003_forward_right, test
     rmse_cv = np.sqrt(np.mean(np.sum((extrapolated - actual) ** 2, axis=1)))
     assert rmse_promp < 0.25 * rmse_cv
     assert rmse_promp < 0.015
+
+
+def test_minimum_jerk_completion_weight_and_exactness():
+    # A bare seed (no demonstration) that is wrong in shape but right at the end: with
+    # kappa > 0 the completion takes over (beta = 1), and on a true minimum-jerk reach
+    # it continues from the observed state to the seed's end.
+    rng = np.random.default_rng(4)
+    times, truth = reach(1.0, START, END, rng, noise_m=0.0)
+    line = START + (END - START) * np.linspace(0.0, 1.0, 101)[:, None]  # constant speed
+    seed = ProMP.from_seed(line, 1.0, prior_std_m=0.03, end_std_m=0.002)
+    cut = 30
+    errors = {}
+    for kappa in (0.0, 1.0):
+        estimator = PhaseEstimator(seed, 0.0, minimum_jerk_kappa=kappa, evidence_weight=1.0)
+        estimator.add_samples(times[:cut + 1], truth[:cut + 1])
+        prediction = estimator.predict(50)
+        expected = np.interp(prediction.times_s, times, np.arange(times.size))
+        observed = np.stack([np.interp(expected, np.arange(times.size), truth[:, d])
+                             for d in range(6)], axis=1)
+        errors[kappa] = float(np.max(np.abs(prediction.mean_m - observed)))
+        assert prediction.minimum_jerk_weight == kappa
+    assert errors[1.0] < 0.5 * errors[0.0]
+    # beta = kappa / (kappa + n): one demonstration halves it.
+    learned = seed.update(times, truth)
+    estimator = PhaseEstimator(learned, 0.0, minimum_jerk_kappa=1.0)
+    estimator.add_samples(times[:cut + 1], truth[:cut + 1])
+    prediction = estimator.predict(20)
+    assert prediction.minimum_jerk_weight == pytest.approx(0.5)
+    plain = PhaseEstimator(learned, 0.0)
+    plain.add_samples(times[:cut + 1], truth[:cut + 1])
+    base = plain.predict(20)
+    # The mixture's covariance is never smaller than the ProMP's.
+    assert np.all(np.linalg.eigvalsh(prediction.cov_blocks_m2 - base.cov_blocks_m2) > -1e-12)
+    with pytest.raises(PhaseEstimationError, match='minimum_jerk_kappa'):
+        PhaseEstimator(learned, 0.0, minimum_jerk_kappa=-1.0)
+
+
+def test_calibration_scale_moves_the_fraction_inside_towards_the_nominal_level():
+    # Predictions whose covariance is 4x too wide (true errors 1 cm std, predicted 2 cm):
+    # after a few movements the learned scale is near 1/4 and the fraction inside the
+    # 50 % ellipsoid goes from about 0.98 to about 0.5, the 95 % one to about 0.95.
+    rng = np.random.default_rng(5)
+    true_std, predicted_cov = 0.01, (0.02 ** 2) * np.eye(3)
+    calibrator = CovarianceCalibrator(level=0.5, prior_count=0.5)
+    inside = []
+    for _ in range(6):
+        errors = true_std * rng.normal(size=(80, 3))
+        scale = calibrator.scale()
+        d2_scaled = np.sum(errors ** 2, axis=1) / (scale * predicted_cov[0, 0])
+        inside.append((np.mean(d2_scaled <= chi2.ppf(0.5, 3)),
+                       np.mean(d2_scaled <= chi2.ppf(0.95, 3))))
+        calibrator.add(scale * d2_scaled)  # the unscaled distances
+    assert calibrator.scale() == pytest.approx(0.25, rel=0.15)
+    assert inside[0][0] > 0.9
+    assert abs(np.mean([i[0] for i in inside[2:]]) - 0.5) < 0.08
+    assert abs(np.mean([i[1] for i in inside[2:]]) - 0.95) < 0.04
+    assert calibrator.add([1.0, 2.0]) is None  # too few points: ignored
+    with pytest.raises(PhaseEstimationError, match='level'):
+        CovarianceCalibrator(level=1.0)
+    with pytest.raises(PhaseEstimationError, match='non-negative'):
+        calibrator.add(-np.ones(10))
