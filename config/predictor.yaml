@@ -205,6 +205,13 @@
         # path; even TC against the paper's start weights differs by 2 mm RMS), negligible next
         # to what the model lacks, hence off by default.
         spread_samples: 0
+        # The target is known: the ProMP prior is tightened at the wrist's end to this std around
+        # the target (``ProMP(end_std_m=..., end_dims=wrist)``), m. 0.01: about the scatter of
+        # the final wrist position between repetitions of a UE-ADL task (1.0 cm mean distance
+        # from the earlier repetitions' mean end); a prior 3-10 cm wide there lets the
+        # conditioning on the prefix drag the predicted end away from a target that is known.
+        # None: the end is as uncertain as the rest of the seed.
+        target_std_m: 0.01
         # Scale factors S of eq. 6 for the task (five single-cost OCPs, balancing form, as the
         # IOC uses them); False takes S = 1 (faster, but alpha then means something else than in
         # the IOC).

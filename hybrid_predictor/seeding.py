@@ -98,6 +98,8 @@ from ioc_worker.person_model import PersonModel, posture_inputs
 
 # Number of the ProMP's coordinates: shoulder, elbow, wrist xyz (PointCloud2 points 0-2).
 SEED_DIMS = 9
+# The wrist's coordinates among them (the known target is a wrist position).
+WRIST_DIMS = (6, 7, 8)
 OUT_OF_REACH_POLICIES = ('lean', 'clamp', 'raise')
 # Distance tolerance of the reachability test (floating-point slack of |p|), m.
 _REACH_TOL_M = 1e-9
@@ -202,6 +204,13 @@ class SeedConfig:
         RMS), negligible next to what the model lacks, hence off by default.
     spread_random_state : int
         Seed of the weight samples.
+    target_std_m : float or None
+        The target is known: the ProMP prior is tightened at the wrist's end to this std
+        around the target (``ProMP(end_std_m=..., end_dims=wrist)``), m. 0.01: about the
+        scatter of the final wrist position between repetitions of a UE-ADL task (1.0 cm
+        mean distance from the earlier repetitions' mean end); a prior 3-10 cm wide there
+        lets the conditioning on the prefix drag the predicted end away from a target that
+        is known. None: the end is as uncertain as the rest of the seed.
     """
 
     prior_std_m: float = 0.1
@@ -218,6 +227,7 @@ class SeedConfig:
     promp_options: tuple[tuple[str, Any], ...] = ()
     spread_samples: int = 0
     spread_random_state: int = 0
+    target_std_m: float | None = 0.01
 
     def __post_init__(self) -> None:
         """Check the ranges of the settings."""
@@ -229,6 +239,12 @@ class SeedConfig:
             raise SeedingError(msg)
         if self.n_samples < 2:
             msg = f'n_samples: expected >= 2, got {self.n_samples!r}'
+            raise SeedingError(msg)
+        if self.target_std_m is not None and not (
+                isinstance(self.target_std_m, (int, float)) and math.isfinite(self.target_std_m)
+                and self.target_std_m > 0.0):
+            msg = ('target_std_m: expected None or a finite positive std, got '
+                   f'{self.target_std_m!r}')
             raise SeedingError(msg)
         weights = np.asarray(self.default_weights, dtype=float)
         if (weights.shape != (len(BASIC_COSTS),) or not np.all(np.isfinite(weights))
@@ -721,8 +737,12 @@ class CompositeModelSeeder:
                                          positions, t_s, start, shoulder_end, side)
             solve_time += time.perf_counter() - spread_started
         prior_std = math.hypot(cfg.prior_std_m, spread)
+        options = dict(cfg.promp_options)
+        if cfg.target_std_m is not None:
+            options.setdefault('end_std_m', cfg.target_std_m)
+            options.setdefault('end_dims', WRIST_DIMS)
         promp = ProMP.from_seed(positions, duration, prior_std_m=prior_std,
-                                n_basis=cfg.n_basis, **dict(cfg.promp_options))
+                                n_basis=cfg.n_basis, **options)
         return Seed(
             promp=promp, q_start_rad=q_start, q_end_rad=q_end, alpha=alpha,
             duration_s=duration, duration_source=source, t_s=t_s, positions_m=positions,

@@ -290,3 +290,15 @@ def test_real_seed_is_close_to_the_observed_reach_and_to_minimum_jerk(real_seeds
         min_jerk_dtw = averaged_dtw(min_jerk, observed[:, 6:9])
         assert seed_dtw < SEED_DTW_BOUND_M, key
         assert seed_dtw / min_jerk_dtw <= MIN_JERK_RATIO_BOUND, key
+
+
+def test_real_seed_prior_is_tight_at_the_known_target_only(real_seeds):
+    # SeedConfig.target_std_m (1 cm): the wrist's prior std at the end is about 1 cm, the
+    # rest of the prior (and the elbow's end) keeps prior_std_m (10 cm).
+    for seed, _, _ in real_seeds.values():
+        std = np.sqrt(seed.promp.var_trajectory(np.array([0.0, 0.5, 1.0])))
+        assert np.all(std[2, 6:9] < 0.012), std[2]
+        assert np.all(std[2, 3:6] > 0.08) and np.all(std[1] > 0.08)
+        assert seed.promp.end_dims == (6, 7, 8)
+    with pytest.raises(SeedingError, match='target_std_m'):
+        SeedConfig(target_std_m=-0.01)
