@@ -2,7 +2,8 @@
 
 1. Per sample during a real trial: add the sample to the phase estimator, estimate the
    duration, predict the remaining elbow + wrist motion (100 steps, mean + 3x3 blocks);
-   median and p99 over the samples of the reach.
+   median and p99 over the samples of the reach; without and with the minimum-jerk
+   completion (``OursConfig.minimum_jerk_kappa``), and their ratio (same process).
 2. Condition a 9-coordinate ProMP on the 30 % prefix of elbow and wrist (known phases)
    and roll out 100 future steps of elbow and wrist: median and p99 over repeats.
 3. One whole ``predict_ours`` call at 30 % (estimator built from scratch, batch prefix).
@@ -44,20 +45,27 @@ def main():
           f'{promp.n_dims} coordinates x {promp.n_basis} basis, {len(dims)} observed, '
           f'{config.n_candidates} candidate durations')
     with threadpool_limits(1):
-        estimator = PhaseEstimator(promp, 0.0, dims=dims, n_candidates=config.n_candidates,
-                                   span_sd=config.span_sd,
-                                   evidence_weight=config.evidence_weight)
-        per_sample, add_only = [], []
-        for i in range(trial.t_s.size - 1):
-            start = time.perf_counter()
-            estimator.add_sample(float(trial.t_s[i]), observed[i])
-            middle = time.perf_counter()
-            estimator.estimate()
-            estimator.predict(N_FUTURE)
-            per_sample.append(time.perf_counter() - start)
-            add_only.append(middle - start)
-        print(f'per sample: add + estimate + predict {N_FUTURE} steps  {stats_ms(per_sample)}')
-        print(f'            of which add_sample                  {stats_ms(add_only)}')
+        medians = {}
+        for kappa in (0.0, config.minimum_jerk_kappa):
+            estimator = PhaseEstimator(promp, 0.0, dims=dims, n_candidates=config.n_candidates,
+                                       span_sd=config.span_sd,
+                                       evidence_weight=config.evidence_weight,
+                                       minimum_jerk_kappa=kappa)
+            per_sample, add_only = [], []
+            for i in range(trial.t_s.size - 1):
+                start = time.perf_counter()
+                estimator.add_sample(float(trial.t_s[i]), observed[i])
+                middle = time.perf_counter()
+                estimator.estimate()
+                estimator.predict(N_FUTURE)
+                per_sample.append(time.perf_counter() - start)
+                add_only.append(middle - start)
+            medians[kappa] = float(np.median(per_sample))
+            print(f'per sample (minimum_jerk_kappa {kappa:g}): add + estimate + predict '
+                  f'{N_FUTURE} steps  {stats_ms(per_sample)}')
+            print(f'            of which add_sample                  {stats_ms(add_only)}')
+        print(f'minimum-jerk completion / ProMP alone, median per sample: '
+              f'{medians[config.minimum_jerk_kappa] / medians[0.0]:.2f}')
 
         cut = trial.cut_index(0.3)
         phases = trial.t_s[:cut + 1] / trial.duration_s

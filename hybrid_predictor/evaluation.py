@@ -25,10 +25,15 @@ Protocol (per subject, arm and task, trials in recorded order, k = 1..5):
 
 Ours ("hybrid"): a 9-coordinate ProMP (shoulder, elbow, wrist, world frame) per subject,
 arm and task, seeded at k = 1 by a pluggable seed function (the composite model with the
-trial's final wrist position as the known target, Sec. 4.3.1, or a stand-in), conditioned
-on the prefix of all three points with the duration estimated online by
+trial's final wrist position as the known target, Sec. 4.3.1, or a stand-in; the prior is
+tightened to 1 cm at the wrist's end, ``OursConfig.target_std_m``), conditioned on the
+prefix of elbow and wrist with the duration estimated online by
 :class:`hybrid_predictor.phase.PhaseEstimator` (the onset is known; the fraction observed
-is not given to it).
+is not given to it); its mean is mixed with a minimum-jerk completion from the observed
+state to the ProMP's end point, weight ``1 / (1 + n)`` after ``n`` learned trials
+(``OursConfig.minimum_jerk_kappa``); its covariance is scaled by a calibration learned
+online from the sequence's earlier predictions (:class:`~hybrid_predictor.phase.
+CovarianceCalibrator`, one per scored point and fraction).
 
 Baselines (k >= 2, trained on the earlier trials of the same sequence): see
 :mod:`hybrid_predictor.baselines`. ``constant_velocity`` runs over the true remaining
@@ -55,12 +60,26 @@ fitted acceleration 0.95 / 0.56 cm), the template translated onto the observed p
 the cut, the library ProMP conditioned with a 1 mm observation std.
 
 Measured with the composite-model seed (``reach_evaluate``, all 8 subjects, 30 %,
-k = 2..5): ours wrist 0.79 cm DTW / 1.20 cm RMSE, elbow 0.64 / 1.16 cm, 95 % coverage
-0.98 / 0.99 (over-dispersed: 0.89 inside the nominal 50 % ellipsoids); on the held-out
-ADL005-ADL008 wrist 0.76 / 1.17 cm, elbow 0.61 / 1.09 cm. Per k the wrist error is 0.95 cm
-at k = 2 (one trial learned) and 0.71-0.76 cm for k = 3..5. At k = 1 (seed only) wrist
-0.86 cm against 0.68 cm for minimum jerk to the same target over the duration model's
-remaining time. Alternating targets (k >= 2) right at 10/20/30 %: 56/92/99 %.
+k = 2..5): ours wrist 0.73 cm DTW / 1.12 cm RMSE, elbow 0.63 / 1.13 cm, 95 % coverage
+0.89 / 0.92, inside the 50 % ellipsoids 0.61 / 0.70; on the held-out ADL005-ADL008 wrist
+0.71 / 1.13 cm, elbow 0.60 / 1.07 cm, coverage 0.92 / 0.93. Per k the wrist error is
+0.84 cm at k = 2 (one trial learned) and 0.68-0.72 cm for k = 3..5. At k = 1 (seed only)
+wrist 0.55 cm against 0.68 cm for minimum jerk to the same target over the duration
+model's remaining time. Alternating targets (k >= 2) right at 10/20/30 %: 56/92/99 %.
+Before the known end, the minimum-jerk mixture and the calibration (issue 5): wrist
+0.79 / 1.20 cm, elbow 0.64 / 1.16 cm, coverage 0.98 / 0.99, inside 50 % 0.89 / 0.90,
+k = 1 wrist 0.86 cm.
+
+Where the remaining error comes from (diagnostics on the same protocol, k = 2..5): the
+end point. Told the true final wrist position (an oracle, conditioned at phase 1), the
+ProMP's wrist error falls from 0.79 to 0.55 cm, while the true duration changes nothing
+(0.79 cm; 0.74 cm with the mixture). The predicted end misses the true one by 1.03 cm,
+exactly as much as the mean of the earlier trials' ends (1.03 cm); no quantity of the
+prefix tried predicts the offset (start posture, position and velocity at the cut,
+linear fits on ADL001-ADL004 gain nothing on ADL005-ADL008).
+The calibration cannot put both levels on target: the errors of a trial are correlated
+over its remainder (a missed end shifts all of it), so a scale that puts 50 % of the
+points inside the 50 % ellipsoids leaves 0.82-0.86 inside the 95 % ones.
 
 Pure code: numpy, scipy (no ROS). Plots and files: :mod:`reach_tools.evaluate`.
 """
@@ -82,7 +101,7 @@ from hybrid_predictor.baselines import (
     PointPrediction, template_prediction,
 )
 from hybrid_predictor.errors import EvaluationError
-from hybrid_predictor.phase import PhaseEstimator
+from hybrid_predictor.phase import CovarianceCalibrator, PhaseEstimator
 from hybrid_predictor.promp import kl_divergence, ProMP
 from hybrid_predictor.targets import TargetConfig, TargetPosterior
 from ioc_worker.dtw import averaged_dtw
@@ -93,6 +112,8 @@ POINTS = ('shoulder', 'elbow', 'wrist')
 # Points whose prediction is scored (indices into POINTS).
 SCORED_POINTS = ('elbow', 'wrist')
 _SCORED = (1, 2)
+# The wrist's ProMP coordinates (the known target of the seed is a wrist position).
+WRIST_DIMS = (6, 7, 8)
 OURS = 'ours'
 BASELINES = ('constant_velocity', 'minjerk_mean_end', 'template', 'mp_promp',
              'minjerk_true_end', 'minjerk_known_target')
@@ -201,6 +222,17 @@ class OursConfig:
     ``prior_strength`` (0.2, 0.3 no better), ``prior_length_scale`` (0.5 worse),
     ``duration_prior_std_s`` (0.3 no better), ``mixture`` (no better).
 
+    Issue 5 (composite seed, chosen on ADL001-ADL004, reported on all and on
+    ADL005-ADL008 in the module docstring): ``target_std_m`` 0.01 (not tuned: the
+    scatter of the final wrist position between repetitions, 1.0 cm), k = 1 wrist DTW
+    0.73 -> 0.63 cm on ADL001-ADL004; ``minimum_jerk_kappa`` 1 (0.3, 0.6, 1, 2: wrist
+    DTW k >= 2 0.78, 0.76, 0.755, 0.76 cm, 0.82 without; k = 1 0.56 cm); calibration
+    level 0.5 with ``calibration_prior_count`` 0.5 and no innovations of the bare seed,
+    the setting with the smallest ``|in50 - 0.5|`` summed over elbow and wrist whose 95 %
+    coverage stayed within 0.85-0.99 (counts 0.5 and 1, with and without the seed, prior
+    scales 0.3, 0.4, 1: a population prior scale of 0.3-0.4 puts the 50 % fraction on
+    0.47-0.51 but the 95 % coverage to 0.78-0.82).
+
     Attributes
     ----------
     n_basis : int
@@ -225,6 +257,27 @@ class OursConfig:
         Moment-matched mixture over durations instead of the MAP duration.
     observed_points : tuple of str
         Points of the prefix the ProMP is conditioned on.
+    target_std_m : float or None
+        The seed's wrist end is known to within this std (the known target,
+        ``SeedConfig.target_std_m``), m; None: as wide as the rest of the prior.
+    minimum_jerk_kappa : float
+        Worth of the minimum-jerk completion in demonstrations
+        (:class:`~hybrid_predictor.phase.PhaseEstimator`); 0 = the ProMP alone.
+    calibrate : bool
+        Scale the predicted covariances by a :class:`~hybrid_predictor.phase.
+        CovarianceCalibrator` learned from the sequence's earlier predictions (one per
+        scored point and fraction observed; online: each trial's innovations are added
+        after it was predicted and observed).
+    calibration_level : float
+        Quantile of the calibrator.
+    calibration_prior_scale : float
+        Scale before any learned innovation.
+    calibration_prior_count : float
+        Worth of ``calibration_prior_scale`` in trials.
+    calibrate_from_seed : bool
+        Also learn the scale from the predictions of the bare seed (k = 1). Off: the
+        seed's errors (elbow 2.9 cm averaged DTW at k = 1, the model has no shoulder roll)
+        say little about those of a ProMP learned from the person's reaches.
 
     """
 
@@ -240,6 +293,13 @@ class OursConfig:
     span_sd: float = 3.0
     mixture: bool = False
     observed_points: tuple[str, ...] = SCORED_POINTS
+    target_std_m: float | None = 0.01
+    minimum_jerk_kappa: float = 1.0
+    calibrate: bool = True
+    calibration_level: float = 0.5
+    calibration_prior_scale: float = 1.0
+    calibration_prior_count: float = 0.5
+    calibrate_from_seed: bool = False
 
     def __post_init__(self) -> None:
         """Check the observed points (the ProMP and estimator check the numbers)."""
@@ -344,8 +404,11 @@ def straight_line_seed(trial: ReachTrial, config: OursConfig, duration_s: float 
     tau = np.linspace(0.0, duration_s, n_samples)
     zeros = np.zeros_like(start)
     path = minimum_jerk_profile(start, zeros, zeros, end, duration_s, tau)
+    options = config.promp_kwargs()
+    if config.target_std_m is not None:
+        options.update(end_std_m=config.target_std_m, end_dims=WRIST_DIMS)
     return ProMP.from_seed(path.reshape(n_samples, 9), duration_s,
-                           prior_std_m=config.prior_std_m, **config.promp_kwargs())
+                           prior_std_m=config.prior_std_m, **options)
 
 
 class CompositeSeed:
@@ -388,7 +451,8 @@ class CompositeSeed:
             options = config.promp_kwargs()
             options.pop('n_basis')
             seed_config = SeedConfig(prior_std_m=config.prior_std_m, n_basis=config.n_basis,
-                                     promp_options=tuple(sorted(options.items())))
+                                     promp_options=tuple(sorted(options.items())),
+                                     target_std_m=config.target_std_m)
             self._seeders[key] = CompositeModelSeeder(arm, config=seed_config)
         start = trial.joints_m[0]
         seed = self._seeders[key].seed(start[0], start[1], start[2], trial.joints_m[-1, 2],
@@ -397,7 +461,8 @@ class CompositeSeed:
 
 
 def predict_ours(promp: ProMP, trial: ReachTrial, cut: int, config: OursConfig,
-                 dt_s: float = 0.01) -> tuple[PointPrediction, float]:
+                 dt_s: float = 0.01, cov_scale: float | Sequence[float] = 1.0
+                 ) -> tuple[PointPrediction, float]:
     """Predict the remaining elbow and wrist motion with the phase-estimated ProMP.
 
     Parameters
@@ -410,18 +475,22 @@ def predict_ours(promp: ProMP, trial: ReachTrial, cut: int, config: OursConfig,
     config : OursConfig
     dt_s : float
         Approximate step of the roll-out, s.
+    cov_scale : float or sequence of float
+        Calibration scale of the predicted covariance (movement and noise), one for all
+        or one per scored point (elbow, wrist).
 
     Returns
     -------
     prediction : PointPrediction
-        Elbow and wrist, ``cov_m2`` including the observation noise.
+        Elbow and wrist, ``cov_m2`` including the observation noise, times ``cov_scale``.
     duration_s : float
         Estimated duration of the movement, s.
 
     """
     dims = [3 * POINTS.index(p) + i for p in config.observed_points for i in range(3)]
     estimator = PhaseEstimator(promp, 0.0, dims=dims, n_candidates=config.n_candidates,
-                               span_sd=config.span_sd, evidence_weight=config.evidence_weight)
+                               span_sd=config.span_sd, evidence_weight=config.evidence_weight,
+                               minimum_jerk_kappa=config.minimum_jerk_kappa)
     estimator.add_samples(trial.t_s[:cut + 1], trial.flat_m[:cut + 1][:, dims])
     estimate = estimator.estimate()
     duration = estimate.duration_mean_s if config.mixture else estimate.duration_map_s
@@ -430,7 +499,9 @@ def predict_ours(promp: ProMP, trial: ReachTrial, cut: int, config: OursConfig,
     mean = prediction.mean_m.reshape(-1, 3, 3)[:, _SCORED]
     cov = prediction.cov_blocks_m2[:, _SCORED]
     noise = promp.noise_std_per_dim_m.reshape(3, 3)[_SCORED, :]
-    cov = cov + noise[None, :, :, None] ** 2 * np.eye(3)[None, None]
+    scale = np.broadcast_to(np.asarray(cov_scale, dtype=np.float64), (len(_SCORED),))
+    cov = scale[None, :, None, None] * (cov + noise[None, :, :, None] ** 2
+                                        * np.eye(3)[None, None])
     return PointPrediction(prediction.times_s, mean, cov), float(prediction.duration_s)
 
 
@@ -452,6 +523,23 @@ def aligned_prediction(prediction: PointPrediction, times_s: NDArray[np.float64]
     return out.reshape((times_s.size,) + prediction.mean_m.shape[1:])
 
 
+def mahalanobis_sq(prediction: PointPrediction, times_s: NDArray[np.float64],
+                   observed_m: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Squared Mahalanobis distances of observed points from a prediction, (T, P).
+
+    The covariance at an observed time is that of the first predicted step not before it
+    (the last step beyond the predicted end); the mean is interpolated as for the RMSE.
+    """
+    if prediction.cov_m2 is None:
+        msg = 'coverage: expected a prediction with a covariance, got None'
+        raise EvaluationError(msg)
+    index = np.clip(np.searchsorted(prediction.times_s, times_s), 0,
+                    prediction.times_s.size - 1)
+    diff = observed_m - aligned_prediction(prediction, times_s)
+    cov = prediction.cov_m2[index]
+    return np.einsum('tpi,tpi->tp', diff, np.linalg.solve(cov, diff[..., None])[..., 0])
+
+
 def coverage(prediction: PointPrediction, times_s: NDArray[np.float64],
              observed_m: NDArray[np.float64],
              level: float | Sequence[float] = 0.95) -> NDArray[np.float64]:
@@ -465,15 +553,7 @@ def coverage(prediction: PointPrediction, times_s: NDArray[np.float64],
     numpy.ndarray, shape (P,) for one level, (len(level), P) for several
 
     """
-    if prediction.cov_m2 is None:
-        msg = 'coverage: expected a prediction with a covariance, got None'
-        raise EvaluationError(msg)
-    index = np.clip(np.searchsorted(prediction.times_s, times_s), 0,
-                    prediction.times_s.size - 1)
-    mean = aligned_prediction(prediction, times_s)
-    diff = observed_m - mean
-    cov = prediction.cov_m2[index]
-    maha = np.einsum('tpi,tpi->tp', diff, np.linalg.solve(cov, diff[..., None])[..., 0])
+    maha = mahalanobis_sq(prediction, times_s, observed_m)
     levels = np.atleast_1d(np.asarray(level, dtype=np.float64))
     inside = maha[None] <= chi2.ppf(levels, 3)[:, None, None]
     fractions = np.mean(inside, axis=1)
@@ -603,13 +683,26 @@ def evaluate_sequence(trials: Sequence[ReachTrial], seed_fn: SeedFunction,
         raise EvaluationError(msg)
     promp = seed_fn(trials[0], config.ours)
     meta = {'subject': trials[0].subject, 'side': trials[0].side, 'task': trials[0].task}
+    ours = config.ours
+    calibrators = {fraction: [CovarianceCalibrator(ours.calibration_level,
+                                                   prior_scale=ours.calibration_prior_scale,
+                                                   prior_count=ours.calibration_prior_count)
+                              for _ in _SCORED] for fraction in config.fractions}
     for position, trial in enumerate(trials):
         earlier = trials[:position]
         for fraction in config.fractions:
             cut = trial.cut_index(fraction)
             for method in config.methods:
                 if method == OURS:
-                    prediction, _ = predict_ours(promp, trial, cut, config.ours, config.dt_s)
+                    per_point = calibrators[fraction]
+                    scale = [c.scale() if ours.calibrate else 1.0 for c in per_point]
+                    prediction, _ = predict_ours(promp, trial, cut, ours, config.dt_s, scale)
+                    # Online: this trial's innovations calibrate the later trials only.
+                    maha = mahalanobis_sq(prediction, trial.t_s[cut + 1:],
+                                          trial.joints_m[cut + 1:][:, _SCORED])
+                    for p, calibrator in enumerate(per_point):
+                        if promp.n_demos_ > 0 or ours.calibrate_from_seed:
+                            calibrator.add(scale[p] * maha[:, p])
                 elif earlier or method in _NO_HISTORY:
                     prediction = predict_baseline(method, earlier, trial, cut, fraction,
                                                   config)
@@ -618,6 +711,8 @@ def evaluate_sequence(trials: Sequence[ReachTrial], seed_fn: SeedFunction,
                 record = dict(meta, k=trial.index, fraction=float(fraction), method=method,
                               predicted_end_s=prediction.end_time_s,
                               true_end_s=trial.duration_s)
+                if method == OURS:
+                    record['cov_scale'] = scale
                 record.update(score(prediction, trial, cut, config.coverage_level))
                 result.records.append(record)
         new = promp.update(trial.t_s, trial.flat_m)
@@ -765,7 +860,11 @@ def _mean(values: Iterable[float]) -> float | None:
 
 def pooled(records: Sequence[Mapping[str, Any]], method: str, fraction: float,
            ks: Iterable[int]) -> dict[str, Any]:
-    """Pooled means over the matching records: per scored point DTW, RMSE, coverage, n."""
+    """Pooled means over the matching records: per scored point DTW, RMSE, coverage, n.
+
+    ``inside_50`` is the mean fraction of observed points inside the predicted 50 %
+    ellipsoids (None without a covariance): 0.5 when calibrated.
+    """
     ks = set(ks)
     rows = [r for r in records if r['method'] == method and r['k'] in ks
             and math.isclose(r['fraction'], fraction)]
@@ -774,7 +873,9 @@ def pooled(records: Sequence[Mapping[str, Any]], method: str, fraction: float,
         out[point] = {
             'dtw_cm': _mean(r['dtw_cm'][p] for r in rows),
             'rmse_cm': _mean(r['rmse_cm'][p] for r in rows),
-            'coverage': _mean(r['coverage'][p] if r['coverage'] else None for r in rows)}
+            'coverage': _mean(r['coverage'][p] if r['coverage'] else None for r in rows),
+            'inside_50': _mean(r['calibration']['0.5'][p] if r.get('calibration') else None
+                               for r in rows)}
     return out
 
 
@@ -818,9 +919,10 @@ def summarise(result: EvaluationResult) -> dict[str, Any]:
 def format_table(summary: Mapping[str, Any]) -> str:
     """Format the pooled table (k >= 2, the main fraction) as markdown."""
     lines = [f'Pooled over trials k >= 2, {int(round(100 * summary["main_fraction"]))} % '
-             'observed (cm; coverage = fraction inside the 95 % ellipsoids)', '',
+             'observed (cm; cov = fraction inside the 95 % ellipsoids, in50 = inside the '
+             '50 % ones)', '',
              '| method | n | wrist DTW | wrist RMSE | elbow DTW | elbow RMSE | wrist cov | '
-             'elbow cov |', '|---|---|---|---|---|---|---|---|']
+             'elbow cov | wrist in50 | elbow in50 |', '|---|---|---|---|---|---|---|---|---|---|']
 
     def cell(value: float | None, digits: int = 2) -> str:
         return '-' if value is None else f'{value:.{digits}f}'
@@ -829,7 +931,8 @@ def format_table(summary: Mapping[str, Any]) -> str:
         w, e = row['wrist'], row['elbow']
         lines.append(f'| {method} | {row["n"]} | {cell(w["dtw_cm"])} | {cell(w["rmse_cm"])} | '
                      f'{cell(e["dtw_cm"])} | {cell(e["rmse_cm"])} | '
-                     f'{cell(w["coverage"])} | {cell(e["coverage"])} |')
+                     f'{cell(w["coverage"])} | {cell(e["coverage"])} | '
+                     f'{cell(w.get("inside_50"))} | {cell(e.get("inside_50"))} |')
     if summary.get('k1'):
         lines += ['', 'k = 1 (ours from the seed only; minimum jerk to the true end over the '
                   'true remaining duration, and to the known target over the duration '

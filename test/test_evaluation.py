@@ -1,5 +1,6 @@
 """Tests of the prediction experiment (hybrid_predictor.evaluation, baselines, reach_evaluate)."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -195,3 +196,29 @@ def test_the_bundled_bag_gives_the_same_errors_as_the_csv_dataset():
     for a, b in zip(*results):
         np.testing.assert_allclose(a['dtw_cm'], b['dtw_cm'], atol=1e-9)
         np.testing.assert_allclose(a['rmse_cm'], b['rmse_cm'], atol=1e-9)
+
+
+def test_calibration_is_online_and_moves_the_50_percent_fraction_towards_one_half():
+    sequences = evaluation.load_sequences(default_dataset_root(), SUBSET)
+    key = sorted(sequences)[0]
+    config = evaluation.EvaluationConfig(fractions=(0.3,), methods=('ours',))
+    full = evaluation.evaluate({key: sequences[key]}, config=config, targets=False).records
+    # Online: the first three trials alone give the same predictions (a trial's
+    # innovations only reach later trials) ...
+    short = evaluation.evaluate({key: sequences[key][:3]}, config=config,
+                                targets=False).records
+    for a, b in zip(short, full[:3]):
+        assert a['cov_scale'] == b['cov_scale']
+        np.testing.assert_allclose(a['calibration']['0.5'], b['calibration']['0.5'])
+    # ... the seed's and the first learned prediction keep scale 1 (nothing learned yet).
+    assert full[0]['cov_scale'] == full[1]['cov_scale'] == [1.0, 1.0]
+    assert all(s < 1.0 for r in full[2:] for s in r['cov_scale'])
+    # Without calibration the ellipsoids are too wide; with it closer to nominal.
+    off = dataclasses.replace(config, ours=dataclasses.replace(config.ours, calibrate=False))
+    raw = evaluation.evaluate(sequences, config=off, targets=False)
+    calibrated = evaluation.evaluate(sequences, config=config, targets=False)
+    rows = [evaluation.pooled(r.records, 'ours', 0.3, [3, 4, 5])['wrist']
+            for r in (raw, calibrated)]
+    assert rows[0]['inside_50'] > 0.8
+    assert abs(rows[1]['inside_50'] - 0.5) < abs(rows[0]['inside_50'] - 0.5) - 0.1
+    assert 0.8 < rows[1]['coverage'] < rows[0]['coverage']
