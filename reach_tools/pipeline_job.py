@@ -88,7 +88,7 @@ from msg_adapters.errors import MessageError
 from reach_tools.replay import BagReplayer, ReplayOptions
 from reach_tools.rerun_view import (
     observed_arms_from_bag, ObservedArm, pose_namespaces, predictions_from_bag,
-    RecordedPrediction, ViewError, write_rrd,
+    RecordedPrediction, RecordedPredictions, ViewError, write_rrd,
 )
 from reach_tools.ros_common import (
     CLOCK_TOPIC, CLOCK_TYPE, CONVERGED_QOS, INFO_QOS, init_context, models_qos, NS_PER_S,
@@ -151,6 +151,7 @@ class Plan:
     progress_interval_s: float
     rrd: bool
     predictor_args: tuple[str, ...] = ()
+    loops: int = 1
 
     @property
     def models(self) -> Path:
@@ -246,6 +247,8 @@ def make_plan(args: argparse.Namespace) -> Plan:
         stop_ns = None
     if stop_ns is not None:
         trials = [t for t in trials if t.last_stamp_ns <= stop_ns]
+    if args.loops < 1:
+        raise PipelineError(f'--loops: expected >= 1, got {args.loops}')
     for name in ('ioc_wait_s', 'ready_timeout_s', 'tail_timeout_s'):
         if not getattr(args, name) >= 0.0:
             raise PipelineError(f'--{name.replace("_", "-")}: expected >= 0')
@@ -256,7 +259,7 @@ def make_plan(args: argparse.Namespace) -> Plan:
                 ready_timeout_s=float(args.ready_timeout_s),
                 tail_timeout_s=float(args.tail_timeout_s),
                 progress_interval_s=float(args.progress_interval_s), rrd=not args.no_rrd,
-                predictor_args=tuple(args.predictor_arg))
+                predictor_args=tuple(args.predictor_arg), loops=int(args.loops))
 
 
 def record_topics(namespaces: Sequence[str]) -> list[str]:
@@ -495,6 +498,7 @@ def run_live(plan: Plan, stopper: StopOnSignal) -> RunResult:
             replayer = BagReplayer(replay_node, ReplayOptions(
                 bag=plan.bag, rate=plan.rate, duration_s=plan.duration_s,
                 start_offset_s=(plan.start_ns - plan.bag_start_ns) / NS_PER_S,
+                loop=plan.loops > 1, max_loops=plan.loops,
                 topics=tuple(f'{ns}/*/pose' for ns in plan.namespaces),
                 wait_for_subscribers=1, wait_timeout_s=plan.ready_timeout_s,
                 progress_interval_s=plan.progress_interval_s), stopper.event)
@@ -758,42 +762,98 @@ def read_recording(path: Path) -> dict[str, Any]:
                                    'received_ns': int(log_ns)})
                 except MessageError:
                     bad += 1
-    order = np.argsort(np.asarray(clock_value, dtype=np.int64), kind='stable')
-    return {'clock_value_ns': np.asarray(clock_value, dtype=np.int64)[order],
-            'clock_recv_ns': np.asarray(clock_recv, dtype=np.int64)[order],
+    return {'clock_value_ns': np.asarray(clock_value, dtype=np.int64),
+            'clock_recv_ns': np.asarray(clock_recv, dtype=np.int64),
             'diagnostics': diagnostics, 'converged': converged, 'models': models,
             'counts': counts, 'bad': bad}
 
 
-def latency(plan: Plan, recorded: dict[str, Any], recording: dict[str, Any]
-            ) -> dict[str, Any]:
+class LoopClock:
+    """The recorded ``/clock`` split into replay loops (at each jump back of its value).
+
+    Per loop the values (sorted) and the recorder's receive times of each ``/clock``; a
+    message with header stamp ``s`` received at ``r`` belongs to the latest loop whose
+    ``/clock`` carried ``s`` (within :data:`CLOCK_MATCH_NS`, the node's stamps went through
+    float seconds) and was received before ``r``: a prediction cannot arrive before the
+    poses it used, and it arrives long before the next loop plays the same stamp again.
+    """
+
+    def __init__(self, values_ns: np.ndarray, recv_ns: np.ndarray) -> None:
+        """Split the ``/clock`` messages (in receive order) into loops."""
+        values = np.asarray(values_ns, dtype=np.int64)
+        recv = np.asarray(recv_ns, dtype=np.int64)
+        loop_id = np.r_[0, np.cumsum(np.diff(values) < 0)] if values.size else values
+        self.loops = []
+        for loop in range(int(loop_id[-1]) + 1 if values.size else 0):
+            mask = loop_id == loop
+            order = np.argsort(values[mask], kind='stable')
+            self.loops.append((values[mask][order], recv[mask][order]))
+
+    def match(self, stamp_ns: int, receive_ns: int) -> tuple[int, int] | None:
+        """Return (loop index, receive time of that loop's /clock) or None."""
+        for loop in range(len(self.loops) - 1, -1, -1):
+            values, recv = self.loops[loop]
+            i = int(np.searchsorted(values, stamp_ns))
+            near = [j for j in (i - 1, i) if 0 <= j < values.size]
+            if not near:
+                continue
+            j = min(near, key=lambda j: abs(int(values[j]) - stamp_ns))
+            if abs(int(values[j]) - stamp_ns) <= CLOCK_MATCH_NS and recv[j] <= receive_ns:
+                return loop, int(recv[j])
+        return None
+
+
+def split_loops(recorded: dict[str, RecordedPredictions], clock: LoopClock
+                ) -> tuple[list[dict[str, RecordedPredictions]], dict[str, list[float]],
+                           dict[str, int]]:
+    """Assign predictions and infos to replay loops; end-to-end latencies on the way.
+
+    Returns
+    -------
+    by_loop : list of dict
+        Per loop, per namespace, its predictions and infos (sorted by stamp).
+    end_to_end_ms : dict of str to list of float
+        Per namespace, receive time of each matched prediction minus that of its /clock.
+    unmatched : dict of str to int
+        Per namespace, predictions whose stamp no /clock carried before their arrival.
+
+    """
+    n_loops = max(1, len(clock.loops))
+    by_loop = [{ns: RecordedPredictions() for ns in recorded} for _ in range(n_loops)]
+    e2e: dict[str, list[float]] = {ns: [] for ns in recorded}
+    unmatched = {ns: 0 for ns in recorded}
+    for ns, entry in recorded.items():
+        for p in entry.predictions:
+            found = clock.match(p.stamp_ns, p.receive_ns)
+            if found is None:
+                unmatched[ns] += 1
+                continue
+            by_loop[found[0]][ns].predictions.append(p)
+            e2e[ns].append((p.receive_ns - found[1]) / 1e6)
+        for info in entry.infos:
+            found = clock.match(info.stamp_ns, info.receive_ns)
+            if found is not None:
+                by_loop[found[0]][ns].infos.append(info)
+        for loop in by_loop:
+            loop[ns].predictions.sort(key=lambda p: p.stamp_ns)
+            loop[ns].infos.sort(key=lambda i: i.stamp_ns)
+    return by_loop, e2e, unmatched
+
+
+def latency(plan: Plan, recorded: dict[str, RecordedPredictions], recording: dict[str, Any],
+            e2e: dict[str, list[float]], unmatched: dict[str, int]) -> dict[str, Any]:
     """End-to-end latency from the recording and the nodes' own figures (module docs)."""
-    values, recv = recording['clock_value_ns'], recording['clock_recv_ns']
     per_ns: dict[str, Any] = {}
     pooled: list[float] = []
     for ns in plan.namespaces:
         entry = recorded.get(ns)
-        e2e = []
-        unmatched = 0
-        for p in (entry.predictions if entry is not None else []):
-            # The header stamp went through float seconds in the node: match the nearest
-            # /clock value within CLOCK_MATCH_NS.
-            i = int(np.searchsorted(values, p.stamp_ns))
-            near = [j for j in (i - 1, i) if 0 <= j < values.size]
-            if not near:
-                continue
-            j = min(near, key=lambda j: abs(int(values[j]) - p.stamp_ns))
-            if abs(int(values[j]) - p.stamp_ns) <= CLOCK_MATCH_NS:
-                e2e.append((p.receive_ns - int(recv[j])) / 1e6)
-            else:
-                unmatched += 1
-        pooled += e2e
+        pooled += e2e.get(ns, [])
         diag = recording['diagnostics'].get(f'{ns}/reach_predictor', {})
         dropped = {k[len('dropped.'):]: int(v) for k, v in diag.items()
                    if k.startswith('dropped.')}
         per_ns[ns] = {
-            'end_to_end': _percentiles(e2e),
-            'end_to_end_unmatched': unmatched,
+            'end_to_end': _percentiles(e2e.get(ns, [])),
+            'end_to_end_unmatched': unmatched.get(ns, 0),
             'node_p50_ms': float(diag['latency_ms.p50']) if 'latency_ms.p50' in diag else None,
             'node_p99_ms': float(diag['latency_ms.p99']) if 'latency_ms.p99' in diag else None,
             'predictions_node': int(diag['predictions']) if 'predictions' in diag else None,
@@ -861,6 +921,12 @@ def format_summary(summary: dict[str, Any]) -> str:
                 f'{_fmt(e[f"{BASELINE}_k>=2.elbow_rmse_cm"])} '
                 f'| {_fmt(e["ours_all.wrist_dtw_cm"])} / {_fmt(e["ours_all.wrist_rmse_cm"])} '
                 f'| {_fmt(e["ours_all.wrist_coverage"])} |')
+    if 'accuracy_first_loop' in summary:
+        lines += ['', f'The table is the last of {summary["loops_played"]} replay loops; the '
+                  'first loop, pooled (ours k >= 2 / ours all k, wrist DTW cm):']
+        for cut, e in summary['accuracy_first_loop']['all'].items():
+            lines.append(f'- {cut}: {_fmt(e["ours_k>=2.wrist_dtw_cm"])} / '
+                         f'{_fmt(e["ours_all.wrist_dtw_cm"])} ({e["predicted"]} predicted)')
     lat = summary['latency']
     lines += ['', '## Latency (ms)', '',
               'end-to-end = recorder receive of prediction/distribution - recorder receive '
@@ -926,23 +992,29 @@ def summarise(plan: Plan, run: RunResult) -> dict[str, Any]:
     arms = observed_arms_from_bag(plan.bag, plan.namespaces)
     recorded = predictions_from_bag(plan.predictions, plan.namespaces)
     recording = read_recording(plan.predictions)
+    by_loop, e2e, unmatched = split_loops(
+        recorded, LoopClock(recording['clock_value_ns'], recording['clock_recv_ns']))
+    last = by_loop[-1]
     summary: dict[str, Any] = {
         'schema': SCHEMA, 'bag': str(plan.bag), 'namespaces': list(plan.namespaces),
         'window': {'start_ns': plan.start_ns, 'stop_ns': plan.stop_ns},
         'replay': run.replay, 'tail': run.tail, 'exit_codes': run.exit_codes,
         'recorded_counts': recording['counts'],
         'bad_messages': recording['bad'] + sum(e.bad for e in recorded.values()),
-        'accuracy': accuracy(plan, arms, recorded),
-        'latency': latency(plan, recorded, recording),
+        'loops_played': len(by_loop),
+        'accuracy': accuracy(plan, arms, last),
+        'latency': latency(plan, recorded, recording, e2e, unmatched),
         'model_round_trip': model_round_trip(recording),
     }
+    if len(by_loop) > 1:
+        summary['accuracy_first_loop'] = accuracy(plan, arms, by_loop[0])['pooled']
     files = {'predictions': str(plan.predictions), 'summary_json': str(plan.out / 'summary.json'),
              'summary_md': str(plan.out / 'summary.md')}
     if plan.rrd:
         stop = plan.stop_ns
         stats = write_rrd(plan.out / 'pipeline.rrd', plan.bag, plan.predictions,
                           plan.namespaces, start_ns=plan.start_ns, stop_ns=stop, arms=arms,
-                          recorded=recorded)
+                          recorded=last)
         files['rrd'] = str(stats.path)
         summary['rrd_rows'] = stats.rows
     run.wall_s['summary'] = time.monotonic() - t0
@@ -981,6 +1053,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--max-trials', type=int, default=None, metavar='N',
                         help='replay up to the end of the N-th trial (trials.json) of the '
                              f'selected namespaces, plus {TRIAL_TAIL_S:g} s')
+    parser.add_argument('--loops', type=int, default=1, metavar='N',
+                        help='replay the window N times (/clock jumps back; the predictors '
+                             'keep what they learned, so after about 10 movements per target '
+                             'they converge and the IOC worker updates the person models); '
+                             'the accuracy is that of the last loop (default: 1)')
     parser.add_argument('--keep-models', action='store_true',
                         help='keep OUT/models from an earlier run (default: start fresh)')
     parser.add_argument('--ioc-wait-s', type=float, default=60.0, metavar='S',

@@ -127,6 +127,7 @@ class RecordedInfo:
     phase: float | None
     target_probabilities: tuple[float, ...]
     status: str
+    receive_ns: int = 0
 
 
 @dataclass
@@ -379,7 +380,9 @@ def predictions_from_bag(path: Path | str, namespaces: Sequence[str] | None = No
                          ) -> dict[str, RecordedPredictions]:
     """Read ``<ns>/prediction/distribution`` and ``<ns>/prediction/info`` of a recorded bag.
 
-    A message that fails validation is counted in ``bad`` and skipped.
+    A message that fails validation is counted in ``bad`` and skipped. Messages are in
+    the order the recorder received them (one predictor publishes in stamp order; a looped
+    replay starts again at earlier stamps).
 
     Raises
     ------
@@ -419,7 +422,7 @@ def predictions_from_bag(path: Path | str, namespaces: Sequence[str] | None = No
                         info = prediction_info_from_json(msg.data)
                         entry.infos.append(RecordedInfo(
                             nanoseconds_from_seconds(info.stamp_s), info.phase,
-                            info.target_probabilities, info.status))
+                            info.target_probabilities, info.status, int(log_ns)))
                 except (MessageError, ValueError, KeyError) as err:
                     entry.bad += 1
                     if entry.bad == 1:
@@ -428,8 +431,8 @@ def predictions_from_bag(path: Path | str, namespaces: Sequence[str] | None = No
     except (ReaderError, OSError) as err:
         raise ViewError(f'{path}: expected a readable rosbag2 bag: {err}') from err
     for entry in result.values():
-        entry.predictions.sort(key=lambda p: p.stamp_ns)
-        entry.infos.sort(key=lambda i: i.stamp_ns)
+        entry.predictions.sort(key=lambda p: (p.receive_ns, p.stamp_ns))
+        entry.infos.sort(key=lambda i: (i.receive_ns, i.stamp_ns))
     return result
 
 

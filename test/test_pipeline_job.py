@@ -15,6 +15,7 @@ import sys
 
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
+import numpy as np
 import pytest
 from rosbags.rosbag2 import Reader
 
@@ -22,6 +23,7 @@ from reach_tools.rerun_view import rrd_entity_rows
 
 BAG = Path(__file__).resolve().parents[1] / 'bags' / 'ue_adl_adl003_adl008'
 NAMESPACE = '/adl008/right'
+NS = 1_000_000_000
 
 
 def run_job(*args, timeout=150):
@@ -115,3 +117,19 @@ def test_clear_errors_before_anything_starts(tmp_path):
                      timeout=60)
     assert result.returncode == 2 and '/nobody not in the bag' in result.stderr
     assert not (tmp_path / 'out').exists()
+
+
+def test_loop_clock_assigns_a_late_prediction_to_its_own_loop():
+    from reach_tools.pipeline_job import LoopClock
+
+    stamps = np.arange(10) * 10_000_000 + 1_000 * NS
+    values = np.r_[stamps, stamps]
+    recv = np.arange(20) * 10_000_000 + 5 * NS    # loop 2 starts 100 ms after loop 1
+    clock = LoopClock(values, recv)
+    assert len(clock.loops) == 2
+    assert clock.match(int(stamps[5]) + 40, int(recv[5]) + 3_000_000) == (0, int(recv[5]))
+    assert clock.match(int(stamps[5]), int(recv[15]) + 1) == (1, int(recv[15]))
+    # the end of loop 1, received (late) while loop 2 plays its first stamps
+    assert clock.match(int(stamps[9]), int(recv[12])) == (0, int(recv[9]))
+    assert clock.match(int(stamps[5]) + 5_000_000, int(recv[19])) is None
+    assert clock.match(int(stamps[0]), int(recv[0]) - 1) is None
