@@ -243,6 +243,9 @@ def make_plan(args: argparse.Namespace) -> Plan:
         last = trials[min(args.max_trials, len(trials)) - 1].last_stamp_ns
         trial_stop = last + round(TRIAL_TAIL_S * NS_PER_S)
         stop_ns = trial_stop if stop_ns is None else min(stop_ns, trial_stop)
+    if stop_ns is None and trials:
+        # Bag time after the last trial of the selected namespaces holds none of their poses.
+        stop_ns = trials[-1].last_stamp_ns + round(TRIAL_TAIL_S * NS_PER_S)
     if stop_ns is not None and stop_ns >= end_ns:
         stop_ns = None
     if stop_ns is not None:
@@ -691,12 +694,15 @@ def _mean(values: list[float]) -> float | None:
 
 def pool_accuracy(rows: Sequence[dict[str, Any]],
                   namespaces: Sequence[str]) -> dict[str, Any]:
-    """Means over trials per namespace and pooled, per fraction, for both methods."""
+    """Means over trials per namespace, per task and pooled, per fraction, both methods."""
     metrics = ('wrist_dtw_cm', 'wrist_rmse_cm', 'elbow_dtw_cm', 'elbow_rmse_cm',
                'wrist_coverage')
     pooled: dict[str, Any] = {}
-    for scope in [*namespaces, 'all']:
-        scoped = [r for r in rows if scope in ('all', r['namespace'])]
+    tasks = sorted({r['task'] for r in rows})
+    scopes = {ns: [r for r in rows if r['namespace'] == ns] for ns in namespaces}
+    scopes.update({f'task {t}': [r for r in rows if r['task'] == t] for t in tasks})
+    scopes['all'] = list(rows)
+    for scope, scoped in scopes.items():
         pooled[scope] = {}
         for fraction in FRACTIONS:
             key = f'{round(fraction * 100)}%'
