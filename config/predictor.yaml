@@ -34,9 +34,16 @@
       min_segment_m: 0.05
       # Stamps closer than this are the same frame.
       tolerance_ns: 500000
+    coalesce:
+      # pose messages taken from the queues before predicting, so that one prediction covers
+      # every sample that arrived meanwhile; 0 = predict on every sample
+      max_messages: 300
     diagnostics:
       # diagnostics period, s
       period_s: 1.0
+    # 'events' (rclpy.experimental.EventsExecutor, the faster) or 'single'
+    # (SingleThreadedExecutor)
+    executor: 'events'
     # world frame of poses and outputs
     frame_id: 'world'
     markers:

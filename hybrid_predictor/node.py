@@ -23,8 +23,9 @@ from nav_msgs.msg import Path
 import numpy as np
 from rcl_interfaces.msg import ParameterDescriptor
 import rclpy
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import Executor, ExternalShutdownException
 from rclpy.executors import SingleThreadedExecutor
+from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
@@ -36,8 +37,8 @@ from hybrid_predictor.assembly import AssemblyConfig, JOINTS, SampleAssembler
 from hybrid_predictor.pipeline import PredictorConfig, PredictorCore
 from ioc_worker.arm_model import arm_params_from_anthropometry, check_side
 from msg_adapters.conversions import (
-    marker_array_from_distribution, nanoseconds_from_stamp, path_from_trajectory,
-    point_cloud_from_distribution, position_from_pose_stamped,
+    nanoseconds_from_stamp, point_cloud_from_distribution, position_from_pose_stamped,
+    serialized_marker_array_from_distribution, serialized_path_from_trajectory,
 )
 from msg_adapters.errors import MessageError
 from msg_adapters.json_messages import (
@@ -55,6 +56,11 @@ from reach_tools.ros_params import declare_config
 # other topics use the architecture table's profiles (reach_tools.ros_common).
 POSE_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT,
                       history=HistoryPolicy.KEEP_LAST)
+
+
+def _stamp_key(item: tuple[str, PoseStamped]) -> tuple[int, int]:
+    stamp = item[1].header.stamp
+    return (stamp.sec, stamp.nanosec)
 
 
 class PredictorNode(Node):
@@ -91,6 +97,13 @@ class PredictorNode(Node):
         max_persons = self._param('models.max_persons', 16,
                                   'depth of the latched models subscription')
         period = self._param('diagnostics.period_s', 1.0, 'diagnostics period, s')
+        self.coalesce_max = self._param(
+            'coalesce.max_messages', 300,
+            'pose messages taken from the queues before predicting, so that one prediction '
+            'covers every sample that arrived meanwhile; 0 = predict on every sample')
+        self.executor_kind = self._param(
+            'executor', 'events', "'events' (rclpy.experimental.EventsExecutor, the faster) "
+            "or 'single' (SingleThreadedExecutor)")
         self.assembly_config = declare_config(self, AssemblyConfig(), 'assembly.')
         config = declare_config(self, PredictorConfig())
         arm = arm_params_from_anthropometry(height, mass, sex, upper_arm_m=upper or None,
@@ -105,6 +118,8 @@ class PredictorNode(Node):
         self.dropped: Counter[str] = Counter()
         self.received: Counter[str] = Counter()
         self.latencies_s: deque[float] = deque(maxlen=2000)
+        self.stamp_ages_s: deque[float] = deque(maxlen=2000)
+        self.samples_coalesced = 0
         self.n_predictions = 0
         self._rate_window: dict[str, int] = Counter()
         self._last_diag = time.monotonic()
@@ -120,10 +135,11 @@ class PredictorNode(Node):
         self.info_pub = self.create_publisher(String, 'prediction/info', INFO_QOS)
         self.converged_pub = self.create_publisher(String, 'converged', CONVERGED_QOS)
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        for joint in JOINTS:
-            self.create_subscription(PoseStamped, f'{joint}/pose',
-                                     lambda msg, joint=joint: self._on_pose(joint, msg),
-                                     POSE_QOS)
+        self._pose_subscriptions = {
+            joint: self.create_subscription(
+                PoseStamped, f'{joint}/pose', lambda msg, joint=joint: self._on_pose(joint, msg),
+                POSE_QOS)
+            for joint in JOINTS}
         self.create_subscription(String, 'models', self._on_model, models_qos(max_persons))
         self.create_subscription(PoseArray, 'targets', self._on_targets, TARGETS_QOS)
         self.create_timer(period, self._publish_diagnostics)
@@ -144,6 +160,29 @@ class PredictorNode(Node):
 
     def _on_pose(self, joint: str, msg: PoseStamped) -> None:
         received = time.perf_counter()
+        if self.coalesce_max > 0:
+            # Assemble in stamp order: the queues are drained unevenly (one may be empty
+            # for a moment) and the assembler gives up frames that fall far behind.
+            messages = sorted([(joint, msg)] + self._drain(), key=_stamp_key)
+            samples = [s for j, m in messages for s in self._accept(j, m)]
+        else:
+            samples = self._accept(joint, msg)
+        # Every sample teaches the core (segmentation needs them all); only the newest
+        # is predicted on when several arrived while the previous prediction ran.
+        last = len(samples) - 1
+        for i, sample in enumerate(samples):
+            output = self.core.push_sample(sample.t_s, sample.shoulder_m, sample.elbow_m,
+                                           sample.wrist_m, predict=i == last)
+            if output is not None:
+                self._publish_prediction(output, sample.stamp_ns)
+                self.latencies_s.append(time.perf_counter() - received)
+        if last > 0:
+            self.samples_coalesced += last
+        for event in self.core.pop_events():
+            self._publish_converged(event)
+
+    def _accept(self, joint: str, msg: PoseStamped) -> list:
+        """Check and assemble one pose message; return the samples it completed."""
         self.received[joint] += 1
         self._rate_window[joint] += 1
         try:
@@ -151,28 +190,35 @@ class PredictorNode(Node):
             stamp_ns = nanoseconds_from_stamp(msg.header.stamp)
         except MessageError as err:
             self._drop('invalid_pose', str(err))
-            return
+            return []
         if frame_id != self.frame_id:
             self._drop('wrong_frame', f'{joint} in {frame_id!r}, expected {self.frame_id!r}')
-            return
+            return []
         result = self.assembler.add(joint, stamp_ns, position)
         if result.dropped:
-            # Reasons and semantics: hybrid_predictor.assembly (counted there, logged here).
-            self._drop(result.dropped, f'{joint} at stamp {stamp_ns} ns')
+            self.dropped[result.dropped] += 1
         if result.reset:
             self.core.reset('time_backwards')
             self.get_logger().info('time jumped backwards: transient state reset, '
                                    'learned models kept')
-        for sample in result.samples:
-            output = self.core.push_sample(sample.t_s, sample.shoulder_m, sample.elbow_m,
-                                           sample.wrist_m)
-            if output is not None:
-                self._publish_prediction(output)
-                self.latencies_s.append(time.perf_counter() - received)
-        for event in self.core.pop_events():
-            self._publish_converged(event)
+        return list(result.samples)
 
-    def _publish_prediction(self, output) -> None:
+    def _drain(self) -> list[tuple[str, PoseStamped]]:
+        """Take the pose messages already waiting (at most ``coalesce.max_messages``)."""
+        taken: list[tuple[str, PoseStamped]] = []
+        while len(taken) < self.coalesce_max:
+            before = len(taken)
+            for joint, subscription in self._pose_subscriptions.items():
+                with subscription.handle:
+                    message = subscription.handle.take_message(subscription.msg_type,
+                                                               subscription.raw)
+                if message is not None:
+                    taken.append((joint, message[0]))
+            if len(taken) == before:
+                break
+        return taken
+
+    def _publish_prediction(self, output, stamp_ns: int) -> None:
         try:
             cloud = point_cloud_from_distribution(output.stamp_s, self.frame_id, output.t_s,
                                                   output.means_m, output.covariances_m2)
@@ -181,13 +227,15 @@ class PredictorNode(Node):
             self._drop('invalid_prediction', str(err))
             return
         self.distribution_pub.publish(cloud)
-        self.wrist_path_pub.publish(path_from_trajectory(
+        # Paths and markers go out serialized (built from a per-shape CDR template): the
+        # rclpy message objects cost several ms per prediction.
+        self.wrist_path_pub.publish(serialized_path_from_trajectory(
             output.stamp_s, self.frame_id, output.t_s, output.means_m[:, 2]))
-        self.elbow_path_pub.publish(path_from_trajectory(
+        self.elbow_path_pub.publish(serialized_path_from_trajectory(
             output.stamp_s, self.frame_id, output.t_s, output.means_m[:, 1]))
         self.n_predictions += 1
         if self.n_predictions % max(1, self.markers_every) == 1 or self.markers_every <= 1:
-            self.markers_pub.publish(marker_array_from_distribution(
+            self.markers_pub.publish(serialized_marker_array_from_distribution(
                 output.stamp_s, self.frame_id, output.means_m, output.covariances_m2))
         info = PredictionInfo(
             person_id=self.person_id, movement_id=output.movement_id, phase=output.phase,
@@ -195,6 +243,7 @@ class PredictorNode(Node):
             model_version=output.model_version, status=output.status,
             stamp_s=output.stamp_s)
         self.info_pub.publish(string_from_prediction_info(info))
+        self.stamp_ages_s.append((time.time_ns() - stamp_ns) * 1e-9)
 
     def _publish_converged(self, event) -> None:
         means = np.stack([event.shoulder_m, event.elbow_m, event.wrist_m], axis=1)
@@ -242,11 +291,18 @@ class PredictorNode(Node):
         period = max(now - self._last_diag, 1e-9)
         self._last_diag = now
         values = {f'rate_hz.{j}': f'{self._rate_window[j] / period:.1f}' for j in JOINTS}
+        values.update({f'received.{j}': str(self.received[j]) for j in JOINTS})
         self._rate_window = Counter()
         if self.latencies_s:
             latency = np.array(self.latencies_s) * 1e3
             values['latency_ms.p50'] = f'{np.percentile(latency, 50):.3f}'
             values['latency_ms.p99'] = f'{np.percentile(latency, 99):.3f}'
+        if self.stamp_ages_s:
+            # Publish wall clock - header stamp: meaningful for wall-clock stamps only.
+            age = np.array(self.stamp_ages_s) * 1e3
+            values['stamp_age_ms.p50'] = f'{np.percentile(age, 50):.3f}'
+            values['stamp_age_ms.p99'] = f'{np.percentile(age, 99):.3f}'
+        values['samples_coalesced'] = str(self.samples_coalesced)
         for reason, count in sorted({**self.dropped, **self.assembler.dropped}.items()):
             values[f'dropped.{reason}'] = str(count)
         for key, count in sorted(self.core.stats.items()):
@@ -267,6 +323,16 @@ class PredictorNode(Node):
         super().destroy_node()
 
 
+def make_executor(kind: str) -> Executor:
+    """Return the executor named by the ``executor`` parameter."""
+    if kind == 'events':
+        return EventsExecutor()
+    if kind == 'single':
+        return SingleThreadedExecutor()
+    msg = f"executor: expected 'events' or 'single', got {kind!r}"
+    raise ValueError(msg)
+
+
 def main(args: list[str] | None = None) -> None:
     """Run the predictor node until shutdown (``--ros-args`` are honoured)."""
     # Small dense solves (ProMP conditioning) are fastest on one BLAS thread.
@@ -275,9 +341,15 @@ def main(args: list[str] | None = None) -> None:
     node = None
     try:
         node = PredictorNode()
-        executor = SingleThreadedExecutor()
+        executor = make_executor(node.executor_kind)
         executor.add_node(node)
-        executor.spin()
+        if node.executor_kind == 'events':
+            # EventsExecutor.spin() ran no callback at all here (rclpy 7.1.6, Fast DDS:
+            # not even a timer's); spin_once in a loop runs them all.
+            while node.context.ok():
+                executor.spin_once(timeout_sec=0.1)
+        else:
+            executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

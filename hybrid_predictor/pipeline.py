@@ -112,7 +112,9 @@ from numpy.typing import ArrayLike, NDArray
 from hybrid_predictor.errors import (
     PhaseEstimationError, PipelineError, ProMPError, TargetError,
 )
-from hybrid_predictor.phase import PhaseEstimator
+from hybrid_predictor.fast_path import (
+    FastPhaseEstimator, min_eigenvalue_below, rollout_point_blocks,
+)
 from hybrid_predictor.promp import ConvergenceMonitor, ProMP
 from hybrid_predictor.seeding import (
     CompositeModelSeeder, DurationModel, minimum_jerk_profile, SeedConfig,
@@ -520,7 +522,7 @@ class _Running:
     versions: list[int | None]
     times_s: list[float] = field(default_factory=list)
     positions_m: list[NDArray[np.float64]] = field(default_factory=list)
-    estimators: dict[int, PhaseEstimator] = field(default_factory=dict)
+    estimators: dict[int, FastPhaseEstimator] = field(default_factory=dict)
 
 
 class _InlineFailure(PipelineError):
@@ -750,7 +752,7 @@ class PredictorCore:
         self.close()
 
     def push_sample(self, t_s: float, shoulder_m: ArrayLike, elbow_m: ArrayLike,
-                    wrist_m: ArrayLike) -> StepOutput | None:
+                    wrist_m: ArrayLike, predict: bool = True) -> StepOutput | None:
         """Process one time-assembled sample; return the prediction, or None.
 
         Parameters
@@ -759,6 +761,11 @@ class PredictorCore:
             Acquisition stamp, s.
         shoulder_m, elbow_m, wrist_m : array_like, shape (3,)
             Joint centres, world frame, m; a non-finite value drops the sample.
+        predict : bool
+            False: learn from the sample (segmentation, phase statistics, models) but
+            predict nothing and return None (counted as ``coalesced``). For a caller that
+            has newer samples waiting: it predicts once, on the newest, with
+            :meth:`predict_latest` or a last ``push_sample``.
 
         Returns
         -------
@@ -792,10 +799,25 @@ class PredictorCore:
         for event in self.segmenter.push(t, posture[0], posture[1], posture[2]):
             self._handle(event, t)
         running = self._running
+        if running is not None and (not running.times_s or t > running.times_s[-1]):
+            self._add_sample(running, t, posture.reshape(9))
+        if not predict:
+            self._stats['coalesced'] += 1
+            return None
+        return self.predict_latest()
+
+    def predict_latest(self) -> StepOutput | None:
+        """Return the prediction for the newest accepted sample (as ``push_sample``).
+
+        None before any sample, between movements (unless ``prediction.publish_resting``)
+        and during a movement while no target is known (counted as ``no_target``).
+        """
+        if self._last_t is None:
+            return None
+        t = self._last_t
+        running = self._running
         if running is None:
             return self._resting(t) if self.config.prediction.publish_resting else None
-        if not running.times_s or t > running.times_s[-1]:
-            self._add_sample(running, t, posture.reshape(9))
         if not running.models:
             self._stats['no_target'] += 1
             return None
@@ -854,11 +876,11 @@ class PredictorCore:
         for estimator in running.estimators.values():
             estimator.add_sample(t, y)
 
-    def _estimator(self, running: _Running, index: int) -> PhaseEstimator:
+    def _estimator(self, running: _Running, index: int) -> FastPhaseEstimator:
         estimator = running.estimators.get(index)
         if estimator is None:
             cfg = self.config.prediction
-            estimator = PhaseEstimator(
+            estimator = FastPhaseEstimator(
                 running.models[index], running.onset_s, n_candidates=cfg.n_phase_candidates,
                 evidence_weight=cfg.phase_evidence_weight, min_step_s=cfg.min_horizon_s)
             estimator.add_samples(np.asarray(running.times_s), np.asarray(running.positions_m))
@@ -1051,9 +1073,9 @@ class PredictorCore:
             weights = probs[used] / probs[used].sum()
             conditioned, durations = [], []
             for index in used:
-                prediction = self._estimator(running, index).predict(1)
-                conditioned.append(prediction.conditioned)
-                durations.append(prediction.duration_s)
+                promp, duration_map = self._estimator(running, index).map_conditioned()
+                conditioned.append(promp)
+                durations.append(duration_map)
             elapsed = t - running.onset_s
             duration = float(weights @ np.asarray(durations))
             end = max(duration, elapsed + cfg.min_horizon_s)
@@ -1063,7 +1085,7 @@ class PredictorCore:
             means = np.empty((len(used), cfg.n_steps, 3, 3))
             covs = np.empty((len(used), cfg.n_steps, 3, 3, 3))
             for j, promp in enumerate(conditioned):
-                mean, blocks = promp.rollout(np.minimum(times / durations[j], 1.0), 3)
+                mean, blocks = rollout_point_blocks(promp, np.minimum(times / durations[j], 1.0))
                 means[j] = mean.reshape(cfg.n_steps, 3, 3)
                 covs[j] = blocks
             mean, cov = combine_predictions(weights, means, covs, 'mixture')
@@ -1118,7 +1140,7 @@ class PredictorCore:
             return 'nonfinite'
         if np.max(np.abs(mean)) > self.config.prediction.max_abs_position_m:
             return 'out_of_range'
-        if np.min(np.linalg.eigvalsh(cov)) < -1e-12:
+        if min_eigenvalue_below(cov, 1e-12):
             return 'covariance'
         return None
 

@@ -959,3 +959,203 @@ def _check_increasing(t: NDArray, name: str) -> None:
 def _unravel(flat_index: int, shape: tuple[int, ...]) -> tuple[int, ...]:
     """Return the multi-index of ``flat_index`` in ``shape`` as plain ints."""
     return tuple(int(i) for i in np.unravel_index(flat_index, shape)) if shape else ()
+
+
+# --------------------------------------------------------------------------- serialized
+#
+# Building rclpy message objects costs about 20 us a pose (more on a loaded machine): a
+# 50-pose Path several ms, a MarkerArray more. For the per-prediction outputs the node
+# publishes the serialized message instead (``Publisher.publish`` takes ``bytes``): the
+# CDR bytes of a message of the same shape are made once per shape by rclpy itself, with
+# a distinct sentinel in every field that changes; later messages copy those bytes and
+# write the new values at the sentinels' offsets with numpy. Only numbers change, so the
+# byte layout (string lengths, sequence sizes, alignment) is the template's.
+
+_DOUBLE_SENTINEL_BITS = 0x7FE1_2345_0000_0000
+_INT_SENTINEL = 0x5A5A_0000
+
+
+def _double_sentinel(i: int) -> float:
+    return float(np.array(_DOUBLE_SENTINEL_BITS + i, dtype=np.uint64).view(np.float64))
+
+
+def _int_sentinel(i: int) -> int:
+    return _INT_SENTINEL + i
+
+
+class _SerializedTemplate:
+    """CDR bytes of a message with the byte offsets of its sentinel doubles and ints."""
+
+    def __init__(self, msg: object, n_doubles: int, n_ints: int) -> None:
+        from rclpy.serialization import serialize_message
+        data = serialize_message(msg)
+        self.data = np.frombuffer(data, dtype=np.uint8)
+        offsets = []
+        for pattern in ([np.array(_DOUBLE_SENTINEL_BITS + i, dtype='<u8').tobytes()
+                         for i in range(n_doubles)]
+                        + [np.array(_int_sentinel(i), dtype='<u4').tobytes()
+                           for i in range(n_ints)]):
+            offset = data.find(pattern)
+            if offset < 0 or data.find(pattern, offset + 1) >= 0:
+                raise MessageError('serialized template: a sentinel was not found exactly '
+                                   'once (use the message builders instead)')
+            offsets.append(offset)
+        self.double_index = (np.asarray(offsets[:n_doubles], dtype=np.intp)[:, None]
+                             + np.arange(8))
+        self.int_index = (np.asarray(offsets[n_doubles:], dtype=np.intp)[:, None]
+                          + np.arange(4))
+
+    def fill(self, doubles: NDArray[np.float64], ints: NDArray[np.int64]) -> bytes:
+        out = self.data.copy()
+        out[self.double_index] = np.ascontiguousarray(doubles, dtype='<f8').view(
+            np.uint8).reshape(-1, 8)
+        out[self.int_index] = np.ascontiguousarray(ints, dtype='<u4').view(
+            np.uint8).reshape(-1, 4)
+        return out.tobytes()
+
+
+_TEMPLATES: dict[tuple, _SerializedTemplate] = {}
+_MAX_TEMPLATES = 64
+
+
+def _template(key: tuple, build) -> _SerializedTemplate:
+    template = _TEMPLATES.get(key)
+    if template is None:
+        if len(_TEMPLATES) >= _MAX_TEMPLATES:   # bounded: shapes rarely change
+            _TEMPLATES.clear()
+        template = _TEMPLATES[key] = _SerializedTemplate(*build())
+    return template
+
+
+def _stamp_ints(stamp_ns: NDArray[np.int64]) -> NDArray[np.int64]:
+    """(sec, nanosec) pairs of stamps in ns, flattened."""
+    secs, nanosecs = np.divmod(np.asarray(stamp_ns, dtype=np.int64), NS_PER_S)
+    return np.stack([secs, nanosecs], axis=-1).reshape(-1)
+
+
+def serialized_path_from_trajectory(stamp_s: float, frame_id: str, t_s: ArrayLike,
+                                    positions_m: ArrayLike) -> bytes:
+    """Return the serialized ``nav_msgs/Path`` that :func:`path_from_trajectory` builds.
+
+    Same parameters, checks and errors as :func:`path_from_trajectory`; for
+    ``Publisher.publish`` (about 6 times faster for 50 poses). Padding bytes may differ
+    from rclpy's own serialization; the deserialized messages are equal.
+    """
+    frame_id = check_frame_id(frame_id)
+    stamp_ns = nanoseconds_from_stamp(stamp_from_seconds(stamp_s))
+    t = check_step_times(t_s, min_steps=0)
+    positions = check_positions(positions_m)
+    if positions.shape[0] != t.shape[0]:
+        raise MessageError(
+            f'expected positions_m of shape ({t.shape[0]}, 3) (one per t_s), got '
+            f'{positions.shape}')
+    pose_ns = stamp_ns + np.round(t * NS_PER_S).astype(np.int64)
+    if pose_ns.size and int(pose_ns[-1]) > MAX_STAMP_NS:
+        raise StampError(f'expected pose stamps below 2**31 s, got {int(pose_ns[-1])} ns')
+    n = t.shape[0]
+
+    def build():
+        path = Path()
+        path.header.frame_id = frame_id
+        path.header.stamp.sec, path.header.stamp.nanosec = _int_sentinel(0), _int_sentinel(1)
+        for k in range(n):
+            pose = PoseStamped()
+            pose.header.frame_id = frame_id
+            pose.header.stamp.sec = _int_sentinel(2 + 2 * k)
+            pose.header.stamp.nanosec = _int_sentinel(3 + 2 * k)
+            point = pose.pose.position
+            point.x, point.y, point.z = (_double_sentinel(3 * k + i) for i in range(3))
+            pose.pose.orientation.w = 1.0
+            path.poses.append(pose)
+        return path, 3 * n, 2 + 2 * n
+
+    template = _template(('path', frame_id, n), build)
+    ints = _stamp_ints(np.concatenate([[stamp_ns], pose_ns]))
+    return template.fill(positions.reshape(-1), ints)
+
+
+def _quaternions_from_rotations(r: NDArray[np.float64]) -> NDArray[np.float64]:
+    """:func:`quaternion_from_rotation_matrix` of (n, 3, 3) rotations at once, (n, 4)."""
+    r00, r11, r22 = r[:, 0, 0], r[:, 1, 1], r[:, 2, 2]
+    squares = np.stack([1.0 + r00 - r11 - r22, 1.0 - r00 + r11 - r22,
+                        1.0 - r00 - r11 + r22, 1.0 + r00 + r11 + r22], axis=1)
+    largest = np.argmax(squares, axis=1)
+    s = 2.0 * np.sqrt(np.maximum(squares[np.arange(r.shape[0]), largest], 0.0))
+    with np.errstate(divide='ignore', invalid='ignore'):
+        candidates = np.stack([
+            np.stack([s / 4.0, (r[:, 0, 1] + r[:, 1, 0]) / s, (r[:, 0, 2] + r[:, 2, 0]) / s,
+                      (r[:, 2, 1] - r[:, 1, 2]) / s], axis=1),
+            np.stack([(r[:, 0, 1] + r[:, 1, 0]) / s, s / 4.0, (r[:, 1, 2] + r[:, 2, 1]) / s,
+                      (r[:, 0, 2] - r[:, 2, 0]) / s], axis=1),
+            np.stack([(r[:, 0, 2] + r[:, 2, 0]) / s, (r[:, 1, 2] + r[:, 2, 1]) / s, s / 4.0,
+                      (r[:, 1, 0] - r[:, 0, 1]) / s], axis=1),
+            np.stack([(r[:, 2, 1] - r[:, 1, 2]) / s, (r[:, 0, 2] - r[:, 2, 0]) / s,
+                      (r[:, 1, 0] - r[:, 0, 1]) / s, s / 4.0], axis=1)], axis=1)
+    quat = candidates[np.arange(r.shape[0]), largest]
+    quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+    return np.where(quat[:, 3:4] < 0.0, -quat, quat)
+
+
+def serialized_marker_array_from_distribution(
+        stamp_s: float, frame_id: str, means_m: ArrayLike, covariances_m2: ArrayLike,
+        points: Sequence[int] = DEFAULT_POINTS, *, ellipsoid_stride: int = 10,
+        probability: float = 0.95, line_width_m: float = 0.01, namespace: str = 'prediction',
+        delete_all: bool = True) -> bytes:
+    """Return the serialized MarkerArray that :func:`marker_array_from_distribution` builds.
+
+    Same parameters, checks, markers and values (quaternions computed for all ellipsoids
+    at once); for ``Publisher.publish``.
+    """
+    header = Header(stamp=stamp_from_seconds(stamp_s), frame_id=check_frame_id(frame_id))
+    ids = check_points(points)
+    means, cov = _check_means_and_covariances(means_m, covariances_m2, len(ids))
+    n_steps = means.shape[0]
+    if (isinstance(ellipsoid_stride, bool) or not isinstance(ellipsoid_stride, (int, np.integer))
+            or ellipsoid_stride < 1):
+        raise MessageError(f'expected an integer ellipsoid_stride >= 1, got {ellipsoid_stride!r}')
+    if not (math.isfinite(line_width_m) and line_width_m > 0.0):
+        raise MessageError(f'expected line_width_m > 0, got {line_width_m!r}')
+    steps = list(range(0, n_steps, int(ellipsoid_stride)))
+    if steps[-1] != n_steps - 1:
+        steps.append(n_steps - 1)
+    n_markers = int(delete_all) + len(ids) * (1 + len(steps))
+
+    def build():
+        msg = marker_array_from_distribution(
+            0.0, header.frame_id, np.zeros((n_steps, len(ids), 3)),
+            np.broadcast_to(np.eye(3), (n_steps, len(ids), 3, 3)), ids,
+            ellipsoid_stride=ellipsoid_stride, probability=probability,
+            line_width_m=line_width_m, namespace=namespace, delete_all=delete_all)
+        for m, marker in enumerate(msg.markers):
+            # The builder shares one Header between the markers: give each its own.
+            marker.header = Header(frame_id=header.frame_id, stamp=Time(
+                sec=_int_sentinel(2 * m), nanosec=_int_sentinel(2 * m + 1)))
+        i = 0
+        markers = msg.markers[int(delete_all):]
+        for j in range(len(ids)):
+            line = markers[j * (1 + len(steps))]
+            for point in line.points:
+                point.x, point.y, point.z = (_double_sentinel(i + c) for c in range(3))
+                i += 3
+            for sphere in markers[j * (1 + len(steps)) + 1:(j + 1) * (1 + len(steps))]:
+                p, q, s = sphere.pose.position, sphere.pose.orientation, sphere.scale
+                p.x, p.y, p.z, q.x, q.y, q.z, q.w, s.x, s.y, s.z = (
+                    _double_sentinel(i + c) for c in range(10))
+                i += 10
+        return msg, i, 2 * n_markers
+
+    key = ('markers', header.frame_id, n_steps, ids, tuple(steps), probability, line_width_m,
+           namespace, delete_all)
+    template = _template(key, build)
+    chosen = cov[steps]                                        # (S, P, 3, 3)
+    diameters, rotations = _ellipsoid_axes(
+        chosen.transpose(1, 0, 2, 3).reshape(-1, 3, 3), _chi2_3(probability))
+    quats = _quaternions_from_rotations(rotations)
+    n_points, n_ell = len(ids), len(steps)
+    sphere_values = np.concatenate([
+        means[steps].transpose(1, 0, 2).reshape(-1, 3), quats, diameters],
+        axis=1).reshape(n_points, n_ell * 10)
+    doubles = np.concatenate([means.transpose(1, 0, 2).reshape(n_points, -1), sphere_values],
+                             axis=1).reshape(-1)
+    stamp_ns = nanoseconds_from_stamp(header.stamp)
+    return template.fill(doubles, np.tile(_stamp_ints(np.array([stamp_ns])), n_markers))

@@ -455,7 +455,7 @@ def test_config_validation(arm):
 
 
 def test_prediction_failure_falls_back_finite_and_counted(arm, monkeypatch):
-    from hybrid_predictor import phase
+    from hybrid_predictor import fast_path
     from hybrid_predictor.errors import PhaseEstimationError
 
     def broken(self, *args, **kwargs):
@@ -464,7 +464,7 @@ def test_prediction_failure_falls_back_finite_and_counted(arm, monkeypatch):
     core = PredictorCore('p1', 'R', arm, targets=[TARGET], seeder=LineSeeder(),
                          executor=InlineExecutor())
     t, x = _synthetic_stream(1, TARGET)
-    monkeypatch.setattr(phase.PhaseEstimator, 'predict', broken)
+    monkeypatch.setattr(fast_path.FastPhaseEstimator, 'map_conditioned', broken)
     outputs = _feed(core, t, x)
     assert outputs and all(o.status == 'fallback' for o in outputs)
     assert core.stats['fallback:PhaseEstimationError'] == len(outputs)

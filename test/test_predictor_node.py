@@ -34,10 +34,14 @@ def wait_until(condition, timeout_s=30.0):
 
 
 @pytest.fixture()
-def ros():
+def ros(request):
+    # The feeder below publishes far faster than real time; coalescing (the default)
+    # would then predict only on the newest of each burst.
+    coalesce = getattr(request, 'param', 0)
     context = rclpy.Context()
     rclpy.init(context=context, args=['--ros-args', '-r', f'__ns:={NAMESPACE}',
-                                      '-p', 'diagnostics.period_s:=0.2'])
+                                      '-p', 'diagnostics.period_s:=0.2',
+                                      '-p', f'coalesce.max_messages:={coalesce}'])
     node = PredictorNode(context=context)
     feeder = Node('feeder', context=context, namespace=NAMESPACE)
     executor = SingleThreadedExecutor(context=context)
@@ -105,3 +109,37 @@ def test_real_reach_gives_finite_distributions_and_bad_input_is_dropped(ros):
     assert wait_until(lambda: any(
         kv.key == 'dropped.wrong_frame' for d in diagnostics for s in d.status
         for kv in s.values), 5.0)
+
+
+@pytest.mark.parametrize('ros', [300], indirect=True)
+def test_bursts_teach_every_sample_and_predict_on_the_newest(ros):
+    node, feeder = ros
+    streams = read_pose_bag(default_bag_path(),
+                            topics=[f'{NAMESPACE}/{j}/pose' for j in JOINTS])
+    publishers = {j: feeder.create_publisher(PoseStamped, f'{j}/pose', POSE_QOS)
+                  for j in JOINTS}
+    clouds = []
+    feeder.create_subscription(PointCloud2, 'prediction/distribution', clouds.append,
+                               QoSProfile(depth=1000, reliability=PREDICTION_QOS.reliability))
+    assert wait_until(lambda: all(p.get_subscription_count() for p in publishers.values())
+                      and node.distribution_pub.get_subscription_count())
+    # FR1 and FR2 in bursts of 20 frames (5x faster than the 100 Hz recording at least).
+    shoulder, elbow, wrist = (streams[f'{NAMESPACE}/{j}/pose'] for j in JOINTS)
+    n = 348 + 391
+    for i in range(n):
+        for joint, stream in zip(JOINTS, (shoulder, elbow, wrist)):
+            publishers[joint].publish(pose_stamped_from_position(
+                stream.stamps_ns[i] * 1e-9, stream.positions_m[i], 'world'))
+        if i % 20 == 19:
+            wait_until(lambda: sum(node.received.values()) >= 3 * (i + 1), 5.0)
+    assert wait_until(lambda: node.core.stats.get('samples', 0) >= n, 30.0), (
+        node.core.stats, dict(node.received), dict(node.dropped), node.assembler.dropped)
+    stats = node.core.stats
+    # Every frame reached the core (segmentation needs them all), both reaches were
+    # segmented, and predictions were coalesced onto fewer, newest samples.
+    assert stats['samples'] == n and stats['movements_ended'] >= 2, stats
+    assert node.samples_coalesced > 0 and stats['coalesced'] == node.samples_coalesced
+    assert 0 < len(clouds) == node.n_predictions < stats['samples'] - stats['coalesced'] + 1
+    for msg in clouds:
+        _, _, t_s, means, _, _ = distribution_from_point_cloud(msg)
+        assert np.all(np.isfinite(means)) and np.all(np.diff(t_s) > 0)

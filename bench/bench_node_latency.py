@@ -1,0 +1,337 @@
+"""Latency, CPU share and throughput of the predictor node over real DDS, three processes.
+
+Process 1: the predictor node, run as ``python -m hybrid_predictor.node --ros-args ...``
+(namespace ``/bench/right``, ADL003's arm). Process 2: a feeder that publishes the bundled
+bag's ``/adl003/right`` shoulder, elbow and wrist poses at ``--rate-hz`` per topic. The
+100 Hz recording is RESAMPLED (linear interpolation in recording time) to the rate and
+played at real speed, so the movements keep their real velocities and durations (the
+segmentation and the ProMP durations depend on them); the 2 s gaps between the bag's
+trials are shortened to 0.5 s. Every frame's three messages carry one header stamp = the
+wall clock just before the first of them is published. Process 3 (this one): a listener
+that stamps each ``prediction/distribution`` on receipt; latency = receive wall clock -
+``header.stamp`` (the acquisition time of the newest observation used), so it covers the
+transport in, assembly, the core, the message conversion, publishing and the transport
+out. It also reads the node's ``/diagnostics`` (samples received, assembled, dropped,
+predictions, coalesced samples, the node's own publish-time latency) and the node's CPU
+time (psutil).
+
+Run: ``.venv/bin/python bench/bench_node_latency.py [--rate-hz 250] [--duration-s 30]
+[--executor events|single] [--repeat 2]``. The machine is shared: every run is repeated
+(``--repeat``) and the figures are printed per run. A private ``ROS_DOMAIN_ID`` and
+``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` keep the traffic apart from other sessions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+import random
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+BAG = ROOT / 'bags' / 'ue_adl_adl003_adl008'
+SOURCE = '/adl003/right'
+NAMESPACE = '/bench/right'
+JOINTS = ('shoulder', 'elbow', 'wrist')
+GAP_S = 0.5
+
+
+def ros_environment() -> dict[str, str]:
+    """Return os.environ with a private domain id (kept if already set) and loopback only."""
+    env = dict(os.environ)
+    env.setdefault('ROS_DOMAIN_ID', str(random.randint(101, 200)))
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env['OPENBLAS_NUM_THREADS'] = '1'
+    return env
+
+
+def start_node(env: dict[str, str], executor: str, namespace: str = NAMESPACE,
+               extra: list[str] | None = None) -> subprocess.Popen:
+    """Start the predictor node process (ADL003's anthropometry, default config)."""
+    cmd = [sys.executable, '-m', 'hybrid_predictor.node', '--ros-args',
+           '-r', f'__ns:={namespace}', '-p', 'person_id:=adl003', '-p', 'side:=R',
+           '-p', f'executor:={executor}', '-p', 'diagnostics.period_s:=0.5',
+           '-p', 'arm.height_m:=1.8', '-p', 'arm.mass_kg:=80.0', '--log-level', 'warn']
+    return subprocess.Popen(cmd + list(extra or []), env=env, cwd=str(ROOT))
+
+
+def resampled_stream(rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
+    """Return the bag's stream resampled to ``rate_hz``: play times (s) and (n, 3, 3) m."""
+    from msg_adapters.bag_io import read_pose_bag
+    topics = [f'{SOURCE}/{j}/pose' for j in JOINTS]
+    streams = read_pose_bag(BAG, topics)
+    t = streams[topics[0]].stamps_ns * 1e-9
+    x = np.stack([streams[k].positions_m for k in topics], axis=1)
+    breaks = np.flatnonzero(np.diff(t) > 0.1) + 1
+    times, positions, offset = [], [], 0.0
+    for seg in np.split(np.arange(t.size), breaks):
+        ts, xs = t[seg] - t[seg[0]], x[seg]
+        grid = np.arange(0.0, ts[-1], 1.0 / rate_hz)
+        interp = np.stack([[np.interp(grid, ts, xs[:, p, c]) for c in range(3)]
+                           for p in range(3)]).transpose(2, 0, 1)
+        times.append(grid + offset)
+        positions.append(interp)
+        offset += ts[-1] + GAP_S
+    return np.concatenate(times), np.concatenate(positions)
+
+
+# ------------------------------------------------------------------------------ feeder
+
+
+def run_feeder(rate_hz: float, duration_s: float, namespace: str, start_s: float) -> None:
+    """Publish the resampled stream with wall-clock stamps; print a JSON summary."""
+    import rclpy
+    from geometry_msgs.msg import PoseStamped
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    times, positions = resampled_stream(rate_hz)
+    rclpy.init()
+    node = rclpy.create_node('bench_feeder')
+    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    pubs = [node.create_publisher(PoseStamped, f'{namespace}/{j}/pose', qos) for j in JOINTS]
+    deadline = time.monotonic() + 20.0
+    while any(p.get_subscription_count() == 0 for p in pubs) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.5)   # discovery settles both ways
+    msgs = [PoseStamped() for _ in JOINTS]
+    for m in msgs:
+        m.header.frame_id = 'world'
+        m.pose.orientation.w = 1.0
+    first = int(np.searchsorted(times, start_s))
+    # Play times from the first frame on, looping the stream (wall-clock stamps keep
+    # increasing across the loop).
+    play = np.concatenate([times[first:] - times[first],
+                           times + times[-1] - times[first] + GAP_S])
+    play = play[play <= duration_s]
+    order = np.concatenate([np.arange(first, times.size), np.arange(times.size)])
+    t0 = time.monotonic()
+    sent, skipped, k = 0, 0, 0
+    while k < play.size:
+        wait = t0 + play[k] - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+        elif wait < -0.5 / rate_hz:
+            # Over half a period late (the machine stalled): skip to the frame due now
+            # instead of publishing a burst of frames stamped a few us apart.
+            due = int(np.searchsorted(play, time.monotonic() - t0))
+            skipped += max(due - k, 0)
+            k = max(due, k)
+            if k >= play.size:
+                break
+        stamp_ns = time.time_ns()
+        sec, nanosec = divmod(stamp_ns, 1_000_000_000)
+        index = order[k]
+        for j, (pub, msg) in enumerate(zip(pubs, msgs)):
+            msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nanosec
+            p = positions[index, j]
+            msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (
+                float(p[0]), float(p[1]), float(p[2]))
+            pub.publish(msg)
+        sent += 1
+        k += 1
+    elapsed = time.monotonic() - t0
+    print(json.dumps({'frames_sent': sent, 'elapsed_s': elapsed,
+                      'rate_hz': sent / max(elapsed, 1e-9), 'skipped_frames': skipped}),
+          flush=True)
+    time.sleep(0.5)
+    node.destroy_node()
+    rclpy.try_shutdown()
+
+
+# ------------------------------------------------------------------------------ listener
+
+
+class Listener:
+    """Latency of ``prediction/distribution`` and the node's diagnostics, in this process."""
+
+    def __init__(self, namespace: str) -> None:
+        """Create a node in a private context with the two subscriptions."""
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.context import Context
+        from sensor_msgs.msg import PointCloud2
+
+        from reach_tools.ros_common import PREDICTION_QOS
+        self.context = Context()
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node('bench_listener', context=self.context)
+        self.namespace = namespace
+        self.latencies_ns: list[int] = []
+        self.receive_ns: list[int] = []
+        self.diagnostics: dict[str, str] = {}
+        self.node.create_subscription(PointCloud2, f'{namespace}/prediction/distribution',
+                                      self._on_cloud, PREDICTION_QOS)
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 10)
+        from rclpy.executors import SingleThreadedExecutor
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+
+    def _on_cloud(self, msg) -> None:
+        now = time.time_ns()
+        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        self.latencies_ns.append(now - stamp)
+        self.receive_ns.append(now)
+
+    def _on_diag(self, msg) -> None:
+        for status in msg.status:
+            if status.name.startswith(self.namespace.lstrip('/').replace('/', '.')) or \
+                    status.name.startswith(self.namespace):
+                self.diagnostics = {kv.key: kv.value for kv in status.values}
+
+    def spin_for(self, seconds: float) -> None:
+        """Spin the listener for a while."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def reset(self) -> None:
+        """Forget the latencies so far."""
+        self.latencies_ns, self.receive_ns = [], []
+
+    def close(self) -> None:
+        """Destroy the node and shut the private context down."""
+        import rclpy
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+def wait_for_node(listener: Listener, timeout_s: float = 60.0) -> bool:
+    """Wait until the node publishes its diagnostics (it is up and its topics exist)."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end and not listener.diagnostics:
+        listener.spin_for(0.2)
+    return bool(listener.diagnostics)
+
+
+def diag_int(diag: dict[str, str], key: str) -> int:
+    """Return an integer diagnostics value (0 when absent)."""
+    try:
+        return int(float(diag.get(key, '0')))
+    except ValueError:
+        return 0
+
+
+def feed(env: dict[str, str], listener: Listener, rate_hz: float, duration_s: float,
+         namespace: str, start_s: float = 0.0) -> dict:
+    """Run one feeder process to its end while the listener spins; return its summary."""
+    cmd = [sys.executable, str(Path(__file__).resolve()), '--role', 'feeder',
+           '--rate-hz', str(rate_hz), '--duration-s', str(duration_s),
+           '--namespace', namespace, '--start-s', str(start_s)]
+    feeder = subprocess.Popen(cmd, env=env, cwd=str(ROOT), stdout=subprocess.PIPE, text=True)
+    while feeder.poll() is None:
+        listener.spin_for(0.1)
+    out = feeder.stdout.read().strip().splitlines()
+    return json.loads(out[-1]) if out else {}
+
+
+def percentiles_ms(latencies_ns: list[int]) -> dict[str, float]:
+    """p50, p95, p99 and max of latencies, ms."""
+    if not latencies_ns:
+        return {}
+    lat = np.asarray(latencies_ns) * 1e-6
+    return {'p50': float(np.percentile(lat, 50)), 'p95': float(np.percentile(lat, 95)),
+            'p99': float(np.percentile(lat, 99)), 'max': float(lat.max()), 'n': int(lat.size)}
+
+
+def one_run(env: dict[str, str], executor: str, rate_hz: float, duration_s: float,
+            label: str) -> dict:
+    """Start a node, feed it for ``duration_s``, print and return the figures."""
+    import psutil
+    namespace = NAMESPACE
+    node = start_node(env, executor, namespace)
+    listener = Listener(namespace)
+    try:
+        if not wait_for_node(listener):
+            print(f'{label}: the node did not come up')
+            return {}
+        proc = psutil.Process(node.pid)
+        before = dict(listener.diagnostics)
+        cpu0, wall0 = proc.cpu_times(), time.monotonic()
+        listener.reset()
+        summary = feed(env, listener, rate_hz, duration_s, namespace)
+        cpu1, wall1 = proc.cpu_times(), time.monotonic()
+        listener.spin_for(1.5)   # the last diagnostics
+        after = listener.diagnostics
+        rss_mb = proc.memory_info().rss / 2**20
+    finally:
+        listener.close()
+        node.terminate()
+        try:
+            node.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            node.kill()
+    cpu_s = (cpu1.user + cpu1.system) - (cpu0.user + cpu0.system)
+    wall = wall1 - wall0
+    lat = percentiles_ms(listener.latencies_ns)
+    sent = summary.get('frames_sent', 0)
+    received = {j: diag_int(after, f'received.{j}') - diag_int(before, f'received.{j}')
+                for j in JOINTS}
+    samples = diag_int(after, 'core.samples') - diag_int(before, 'core.samples')
+    predictions = diag_int(after, 'predictions') - diag_int(before, 'predictions')
+    dropped = {k: v for k, v in after.items() if k.startswith('dropped.')}
+    result = {'label': label, 'executor': executor, 'rate_hz': rate_hz,
+              'feeder': summary, 'latency_ms': lat, 'cpu_share': cpu_s / wall,
+              'predictions_per_s_received': len(listener.latencies_ns) / wall,
+              'predictions_published': predictions, 'frames_sent': sent,
+              'received': received, 'samples_assembled': samples,
+              'samples_lost': sent - samples, 'dropped': dropped, 'rss_mb': rss_mb,
+              'node_latency_ms': {k: after[k] for k in after if 'latency' in k or 'age' in k},
+              'coalesced': diag_int(after, 'samples_coalesced'),
+              'seeds_applied': diag_int(after, 'core.seeds_applied')}
+    print_result(result)
+    return result
+
+
+def print_result(r: dict) -> None:
+    """Print one run's figures."""
+    lat = r['latency_ms']
+    f = r['feeder']
+    print(f"{r['label']}: executor {r['executor']}, {r['rate_hz']:.0f} Hz per topic "
+          f"(feeder: {f.get('rate_hz', 0):.1f} frames/s including the trial gaps, "
+          f"{f.get('skipped_frames', 0)} frames skipped when it ran late)")
+    if lat:
+        print(f"  stamp -> distribution received: p50 {lat['p50']:.2f} ms, p95 {lat['p95']:.2f}"
+              f" ms, p99 {lat['p99']:.2f} ms, max {lat['max']:.2f} ms (n = {lat['n']})")
+    else:
+        print('  no prediction received')
+    print(f"  predictor CPU share {100 * r['cpu_share']:.0f} % of one core; "
+          f"{r['predictions_per_s_received']:.1f} predictions/s received, "
+          f"{r['predictions_published']} published")
+    print(f"  frames sent {r['frames_sent']}, poses received {r['received']}, samples "
+          f"assembled {r['samples_assembled']} (lost {r['samples_lost']}), coalesced "
+          f"{r['coalesced']}, dropped {r['dropped'] or 'none'}")
+    print(f"  node's own latency (diagnostics, last window): {r['node_latency_ms']}; "
+          f"seeds applied {r['seeds_applied']}; RSS {r['rss_mb']:.0f} MB")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--role', choices=('bench', 'feeder'), default='bench')
+    parser.add_argument('--rate-hz', type=float, default=250.0)
+    parser.add_argument('--duration-s', type=float, default=30.0)
+    parser.add_argument('--executor', default='events', choices=('events', 'single'))
+    parser.add_argument('--repeat', type=int, default=2)
+    parser.add_argument('--namespace', default=NAMESPACE)
+    parser.add_argument('--start-s', type=float, default=0.0)
+    parser.add_argument('--json', type=Path, help='write the results here')
+    args = parser.parse_args()
+    if args.role == 'feeder':
+        run_feeder(args.rate_hz, args.duration_s, args.namespace, args.start_s)
+        return
+    env = ros_environment()
+    os.environ.update(env)
+    print(f'ROS_DOMAIN_ID={env["ROS_DOMAIN_ID"]}, load average {os.getloadavg()}')
+    results = [one_run(env, args.executor, args.rate_hz, args.duration_s, f'run {i + 1}')
+               for i in range(args.repeat)]
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1))
+
+
+if __name__ == '__main__':
+    main()
