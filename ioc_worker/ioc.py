@@ -297,7 +297,12 @@ class IocConfig:
     radii : tuple of float
         Initial trust-region radii, one run each.
     final_radius : float
-        COBYQA's final trust-region radius: the accuracy of the weights.
+        COBYQA's final trust-region radius: the accuracy of the free weights (in the
+        fixed-to-1 coordinates). Measured against 2e-3 (``bench/bench_ioc.py``, with the
+        other defaults): on six real reaches 264 instead of 280 lower-level solves per
+        IOC (medians), alpha* within 0.001 and D (eq. 8) within 1.3e-6 m; on the
+        noise-free synthetic reach of ``test/test_ioc.py`` 180 instead of 281 solves,
+        recovery error 0.020 instead of 0.013 (the test allows 0.03).
     max_ocp_per_run : int
         Budget of lower-level solves per run (restarts included).
     max_restarts : int
@@ -305,9 +310,25 @@ class IocConfig:
     bound_tol : float
         A free weight within this of 1 counts as "exceeding 1".
     parallel : bool
-        Run the radii in parallel worker processes (else one after another).
+        Run the radii in parallel worker processes, one per radius (else one after
+        another, as the worker node and the batch IOC do: they run several IOCs at once).
     identifiability_step : float
         Move of each weight (in the fixed-to-1 coordinates) for the sensitivity report.
+    restart : {'converged', 'on_bound'}
+        When a run restarts with another weight fixed: ``'converged'`` after COBYQA has
+        converged with a free weight at 1; ``'on_bound'`` as soon as a new best point of
+        the run puts a free weight at 1 that was below 1 at the run's start ("during the
+        optimization process, if any element is found larger than one", Sec. 3.2.3);
+        the last allowed run always converges.
+    search_tol : float or None
+        IPOPT tolerance of the lower-level solves during the upper-level search; None:
+        ``ocp.tol``. The result at alpha* and the identifiability report are always
+        solved with ``ocp.tol`` (warm started from the runs' optima). 1e-4 against 1e-8,
+        over one real run of 79 solves: 2.5 instead of 3.8 IPOPT iterations per solve
+        (-19 % CPU), D of the evaluated weights within 3.4e-9 m of the accurate values.
+    warm_single_costs : bool
+        Warm start the single-cost problems (for S, eq. 6) from the joint-jerk optimum
+        (see :meth:`ioc_worker.ocp.ReachingOcp.single_cost_optima`).
     ocp : OcpConfig
         Lower-level discretisation; compiled C code by default (four times faster than
         CasADi's virtual machine; built once and cached on disk, with a fallback when no
@@ -316,12 +337,15 @@ class IocConfig:
 
     start: tuple[float, ...] = PAPER_START
     radii: tuple[float, ...] = PAPER_RADII
-    final_radius: float = 2e-3
+    final_radius: float = 1e-2
     max_ocp_per_run: int = 150
     max_restarts: int = 2
     bound_tol: float = 1e-3
     parallel: bool = True
     identifiability_step: float = 0.1
+    search_tol: float | None = 1e-4
+    restart: str = 'converged'
+    warm_single_costs: bool = True
     ocp: OcpConfig = field(default_factory=lambda: OcpConfig(codegen=True))
 
 
@@ -386,20 +410,28 @@ class _Evaluator:
     single-cost problems (``OcpConfig.single_cost_regularization``, relative). A solve
     that still fails scores a penalty (ten times the worst distance seen) so that the
     upper level steps away instead of stopping.
+
+    Every solve is warm started from the solved weights nearest to the new ones (among
+    this evaluator's solves and those given to :meth:`add_warm_start`); results are
+    memoised by weight vector. ``tol`` is IPOPT's tolerance (None: the OCP's own).
     """
 
-    def __init__(self, ocp: ReachingOcp, reach: ObservedReach, scales: np.ndarray):
+    def __init__(self, ocp: ReachingOcp, reach: ObservedReach, scales: np.ndarray,
+                 tol: float | None = None):
         """Resample the observation to the OCP's nodes for the DTW of eq. 8."""
         self.ocp = ocp
         self.reach = reach
         self.scales = scales
+        self.tol = tol
         self.target = np.ascontiguousarray(
             resample(reach.t_s, reach.end_effector_m, ocp.n_intervals + 1))
         self.n_ocp = 0
         self.n_failed = 0
         self.worst = float(np.max(np.linalg.norm(self.target - self.target[0], axis=1)))
-        self.last: OcpSolution | None = None
         self.cache: dict[tuple, tuple[float, OcpSolution | None]] = {}
+        # Solved weights (rows) and their solutions, for the nearest warm start.
+        self._warm_alpha = np.empty((0, len(BASIC_COSTS)))
+        self._warm_solutions: list[OcpSolution] = []
 
     def weights(self, alpha5: np.ndarray) -> np.ndarray:
         """Return the OCP's 7 weights for 5 basic weights, regularised if degenerate."""
@@ -409,24 +441,34 @@ class _Evaluator:
         weights[jj] = max(weights[jj], floor)
         return weights
 
+    def add_warm_start(self, alpha5: np.ndarray, solution: OcpSolution) -> None:
+        """Offer a solution (of the same task) as a warm start for nearby weights."""
+        self._warm_alpha = np.vstack([self._warm_alpha, np.asarray(alpha5, dtype=float)])
+        self._warm_solutions.append(solution)
+
+    def _nearest(self, alpha5: np.ndarray) -> OcpSolution | None:
+        if not self._warm_solutions:
+            return None
+        distance = np.sum((self._warm_alpha - alpha5) ** 2, axis=1)
+        return self._warm_solutions[int(np.argmin(distance))]
+
     def solve(self, alpha5: np.ndarray) -> tuple[float, OcpSolution | None]:
         """Return D(t*_alpha, t_obs) (eq. 8) and the optimum, or a penalty and None."""
+        alpha5 = np.asarray(alpha5, dtype=float)
         key = tuple(np.round(alpha5, 12))
         if key in self.cache:
             return self.cache[key]
         self.n_ocp += 1
         reach = self.reach
-        weights = self.weights(np.asarray(alpha5, dtype=float))
+        weights = self.weights(alpha5)
         sol = None
         # Warm start from the solved weights nearest to these (COBYQA's interpolation
         # points jump by the trust radius; the last solve is often not the closest).
-        nearest = min(((np.sum((np.asarray(k) - alpha5) ** 2), v[1])
-                       for k, v in self.cache.items() if v[1] is not None),
-                      key=lambda item: item[0], default=(None, self.last))[1]
+        nearest = self._nearest(alpha5)
         for warm in (nearest, None) if nearest is not None else (None,):
             try:
                 sol = self.ocp.solve(reach.x_start, reach.x_end, reach.duration_s,
-                                     weights, self.scales, warm_start=warm)
+                                     weights, self.scales, warm_start=warm, tol=self.tol)
                 break
             except OcpSolveError:
                 continue
@@ -434,19 +476,28 @@ class _Evaluator:
             self.n_failed += 1
             value = 10.0 * self.worst
         else:
-            self.last = sol
+            self.add_warm_start(alpha5, sol)
             value = dtw_distance(sol.wrist_m, self.target)
             self.worst = max(self.worst, value)
         self.cache[key] = (value, sol)
         return value, sol
 
 
+class _BoundReached(Exception):
+    """Stops a COBYQA run early: its best point put a free weight at 1."""
+
+
+def _one_hot(name: str) -> np.ndarray:
+    return np.array([float(c == name) for c in BASIC_COSTS])
+
+
 def _full_alpha(free: np.ndarray, fixed_index: int) -> np.ndarray:
     return np.insert(np.asarray(free, dtype=float), fixed_index, 1.0)
 
 
-def _run_upper_level(evaluator: _Evaluator, config: IocConfig, radius: float) -> IocRun:
-    """One COBYQA run with the paper's restart rule."""
+def _run_upper_level(evaluator: _Evaluator, config: IocConfig, radius: float
+                     ) -> tuple[IocRun, OcpSolution | None]:
+    """One COBYQA run with the paper's restart rule; the run and its best optimum."""
     started = time.perf_counter()
     alpha = np.asarray(config.start, dtype=float)
     alpha = alpha / alpha.max()
@@ -454,26 +505,47 @@ def _run_upper_level(evaluator: _Evaluator, config: IocConfig, radius: float) ->
     fixed_names: list[str] = [BASIC_COSTS[fixed_index]]
     best: tuple[float, np.ndarray] | None = None
     budget = config.max_ocp_per_run
-    for _ in range(config.max_restarts + 1):
+    for attempt in range(config.max_restarts + 1):
         free0 = np.delete(alpha, fixed_index)
+        full0 = _full_alpha(np.clip(free0, 0.0, 1.0), fixed_index)
+        # Weights at the bound already at the start (the previously fixed one) do not
+        # count as newly "found larger than one" by an early restart.
+        watch = [i for i in range(len(full0))
+                 if i != fixed_index and full0[i] < 1.0 - config.bound_tol]
+        early = config.restart == 'on_bound' and attempt < config.max_restarts
+        state = {'best': np.inf, 'stop': None}
 
-        def objective(free, fixed_index=fixed_index):
-            return evaluator.solve(_full_alpha(np.clip(free, 0.0, 1.0), fixed_index))[0]
+        def objective(free, fixed_index=fixed_index, watch=watch, early=early,
+                      state=state):
+            full = _full_alpha(np.clip(free, 0.0, 1.0), fixed_index)
+            value = evaluator.solve(full)[0]
+            if value < state['best']:
+                if early and np.isfinite(state['best']) and any(
+                        full[i] >= 1.0 - config.bound_tol for i in watch):
+                    state['stop'] = (value, full)
+                    raise _BoundReached
+                state['best'] = value
+            return value
 
         remaining = budget - evaluator.n_ocp
         if remaining < 2 * len(free0) + 2:
             break
-        result = minimize(objective, free0, method='COBYQA',
-                          bounds=[(0.0, 1.0)] * len(free0),
-                          options={'initial_tr_radius': radius,
-                                   'final_tr_radius': config.final_radius,
-                                   'maxfev': remaining})
-        alpha = _full_alpha(np.clip(result.x, 0.0, 1.0), fixed_index)
-        value = float(result.fun)
+        try:
+            result = minimize(objective, free0, method='COBYQA',
+                              bounds=[(0.0, 1.0)] * len(free0),
+                              options={'initial_tr_radius': radius,
+                                       'final_tr_radius': config.final_radius,
+                                       'maxfev': remaining})
+            alpha = _full_alpha(np.clip(result.x, 0.0, 1.0), fixed_index)
+            value = float(result.fun)
+            candidates = range(len(alpha))
+        except _BoundReached:
+            value, alpha = state['stop']
+            candidates = watch
         if best is None or value < best[0]:
             best = (value, alpha.copy())
-        at_bound = [i for i, a in enumerate(alpha)
-                    if i != fixed_index and a >= 1.0 - config.bound_tol]
+        at_bound = [i for i in candidates
+                    if i != fixed_index and alpha[i] >= 1.0 - config.bound_tol]
         if not at_bound:
             break
         # The paper: a weight that exceeds 1 becomes the fixed one; rescale the rest.
@@ -484,9 +556,11 @@ def _run_upper_level(evaluator: _Evaluator, config: IocConfig, radius: float) ->
         msg = f'upper level made no evaluation within {budget} lower-level solves'
         raise IocError(msg)
     value, alpha = best
-    return IocRun(radius=radius, alpha=alpha / alpha.sum(), dtw_m=value,
-                  n_ocp=evaluator.n_ocp, fixed=tuple(fixed_names),
-                  wall_time_s=time.perf_counter() - started)
+    solution = evaluator.cache.get(tuple(np.round(alpha, 12)), (None, None))[1]
+    run = IocRun(radius=radius, alpha=alpha / alpha.sum(), dtw_m=value,
+                 n_ocp=evaluator.n_ocp, fixed=tuple(fixed_names),
+                 wall_time_s=time.perf_counter() - started)
+    return run, solution
 
 
 # Worker-process state: one OCP per process, built on first use.
@@ -501,9 +575,10 @@ def _worker_ocp(params: ArmParams, config: OcpConfig) -> ReachingOcp:
 
 
 def _worker_run(params: ArmParams, config: IocConfig, reach: ObservedReach,
-                scales: np.ndarray, radius: float) -> IocRun:
+                scales: np.ndarray, radius: float) -> tuple[IocRun, OcpSolution | None]:
     os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
-    evaluator = _Evaluator(_worker_ocp(params, config.ocp), reach, scales)
+    evaluator = _Evaluator(_worker_ocp(params, config.ocp), reach, scales,
+                           tol=config.search_tol)
     return _run_upper_level(evaluator, config, radius)
 
 
@@ -526,7 +601,9 @@ class InverseOptimalControl:
 
     def _executor(self) -> ProcessPoolExecutor:
         if self._pool is None:
-            workers = min(len(self.config.radii), os.cpu_count() or 1)
+            # One process per run even on fewer cores: three runs of similar length on two
+            # cores then end together after ~1.5 run times, not 2 (two, then the third).
+            workers = len(self.config.radii)
             self._pool = ProcessPoolExecutor(
                 max_workers=workers, mp_context=multiprocessing.get_context('spawn'))
         return self._pool
@@ -556,26 +633,35 @@ class InverseOptimalControl:
         # The single-cost optima give S (eq. 6) and are candidates themselves: a one-hot
         # alpha is a composite model too, so the result is never worse than the best
         # single cost, whatever local optimum the upper-level runs end in.
-        optima = self.ocp.single_cost_optima(reach.x_start, reach.x_end, reach.duration_s)
+        optima = self.ocp.single_cost_optima(reach.x_start, reach.x_end, reach.duration_s,
+                                             warm_start=self.config.warm_single_costs)
         scales = scale_factors_from_optima(optima, normalise=True)
         n_scale_solves = len(optima)
         if self.config.parallel and len(self.config.radii) > 1:
             pool = self._executor()
             futures = [pool.submit(_worker_run, self.params, self.config, reach, scales, r)
                        for r in self.config.radii]
-            runs = [f.result() for f in futures]
+            outcomes = [f.result() for f in futures]
         else:
-            runs = []
+            outcomes = []
             for radius in self.config.radii:
-                evaluator = _Evaluator(self.ocp, reach, scales)
-                runs.append(_run_upper_level(evaluator, self.config, radius))
+                evaluator = _Evaluator(self.ocp, reach, scales, tol=self.config.search_tol)
+                outcomes.append(_run_upper_level(evaluator, self.config, radius))
+        runs = [run for run, _ in outcomes]
+        # From here on the OCP's own tolerance: the result and the report are accurate
+        # solves, warm started from the runs' optima and the single-cost optima.
         evaluator = _Evaluator(self.ocp, reach, scales)
+        for run, run_solution in outcomes:
+            if run_solution is not None:
+                evaluator.add_warm_start(run.alpha / run.alpha.max(), run_solution)
+        for name, single in optima.items():
+            evaluator.add_warm_start(_one_hot(name), single)
         best = min(runs, key=lambda r: r.dtw_m)
         best_alpha = best.alpha / best.alpha.max()
         dtw_best, solution = evaluator.solve(best_alpha)
         for name, single in optima.items():
             if dtw_distance(single.wrist_m, evaluator.target) < dtw_best:
-                one_hot = np.array([float(c == name) for c in BASIC_COSTS])
+                one_hot = _one_hot(name)
                 value, candidate = evaluator.solve(one_hot)
                 if candidate is not None and value < dtw_best:
                     dtw_best, solution, best_alpha = value, candidate, one_hot

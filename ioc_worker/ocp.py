@@ -203,14 +203,16 @@ class OcpSolution:
         return np.hstack([self.q_rad, self.qd_rad_s, self.qdd_rad_s2])
 
 
-def _ipopt_options(config: OcpConfig, warm: bool, expand: bool) -> dict:
+def _ipopt_options(config: OcpConfig, warm: bool, expand: bool, tol: float | None = None
+                   ) -> dict:
+    tol = config.tol if tol is None else tol
     options = {
         'expand': expand,
         'ipopt.print_level': 0,
         'ipopt.sb': 'yes',
         'ipopt.linear_solver': 'mumps',
-        'ipopt.tol': config.tol,
-        'ipopt.constr_viol_tol': config.tol,
+        'ipopt.tol': tol,
+        'ipopt.constr_viol_tol': tol,
         'ipopt.max_iter': config.max_iter,
         'print_time': False,
     }
@@ -369,6 +371,8 @@ class ReachingOcp:
         self._n = n
         self._arm = arm_parameter_vector(self.params)
         self._integrands = integrand_function(config.smoothing)
+        # Mapped once: building the map on every solve cost ~0.2 ms of Python per solve.
+        self._integrands_nodes = self._integrands.map(n + 1)
         self._costs = discretised_cost_function(n, config.n_quadrature, config.smoothing)
         nlp = self._build_nlp()
         self._n_w = nlp['x'].shape[0]
@@ -379,6 +383,10 @@ class ReachingOcp:
                                   for k in range(n)])
         self._lbx_base, self._ubx_base = self._path_bounds()
 
+        self._nlp = nlp
+        # IPOPT solvers by (warm start, tolerance); the default tolerance's pair is built
+        # here, others (a looser search tolerance of the IOC) on first use.
+        self._solvers: dict[tuple[bool, float], ca.Function] = {}
         self.codegen_library: Path | None = None
         if config.codegen:
             try:
@@ -389,21 +397,32 @@ class ReachingOcp:
                               stacklevel=2)
         if self.codegen_library is not None:
             try:
-                library = str(self.codegen_library)
-                self._cold = ca.nlpsol('reach_ocp_cold', 'ipopt', library,
-                                       _ipopt_options(config, False, expand=False))
-                self._warm = ca.nlpsol('reach_ocp_warm', 'ipopt', library,
-                                       _ipopt_options(config, True, expand=False))
+                self._cold = self._solver(False, config.tol)
+                self._warm = self._solver(True, config.tol)
             except RuntimeError as error:
-                warnings.warn(f'cannot load the compiled OCP {library}, using the CasADi '
-                              f'virtual machine instead (slower): {error}', RuntimeWarning,
-                              stacklevel=2)
+                warnings.warn(f'cannot load the compiled OCP {self.codegen_library}, using '
+                              f'the CasADi virtual machine instead (slower): {error}',
+                              RuntimeWarning, stacklevel=2)
                 self.codegen_library = None
+                self._solvers.clear()
         if self.codegen_library is None:
-            self._cold = ca.nlpsol('reach_ocp_cold', 'ipopt', nlp,
-                                   _ipopt_options(config, False, expand=True))
-            self._warm = ca.nlpsol('reach_ocp_warm', 'ipopt', nlp,
-                                   _ipopt_options(config, True, expand=True))
+            self._cold = self._solver(False, config.tol)
+            self._warm = self._solver(True, config.tol)
+
+    def _solver(self, warm: bool, tol: float) -> ca.Function:
+        """Return the IPOPT solver for a start kind and tolerance (built once)."""
+        key = (warm, float(tol))
+        if key not in self._solvers:
+            name = f'reach_ocp_{"warm" if warm else "cold"}'
+            if self.codegen_library is not None:
+                self._solvers[key] = ca.nlpsol(
+                    name, 'ipopt', str(self.codegen_library),
+                    _ipopt_options(self.config, warm, expand=False, tol=tol))
+            else:
+                self._solvers[key] = ca.nlpsol(
+                    name, 'ipopt', self._nlp,
+                    _ipopt_options(self.config, warm, expand=True, tol=tol))
+        return self._solvers[key]
 
     def _build_nlp(self) -> dict:
         """Assemble the parametric NLP in MX, the interval costs mapped over the intervals.
@@ -485,7 +504,8 @@ class ReachingOcp:
     def solve(self, x_start, x_end, duration_s: float,
               weights: Mapping[str, float] | Sequence[float] | np.ndarray,
               scales: Mapping[str, float] | Sequence[float] | np.ndarray | None = None,
-              warm_start: OcpSolution | None = None) -> OcpSolution:
+              warm_start: OcpSolution | None = None, tol: float | None = None
+              ) -> OcpSolution:
         """Solve the OCP for one task and cost (eq. 3 with the cost of eq. 5).
 
         Parameters
@@ -503,6 +523,9 @@ class ReachingOcp:
             A previous solution of this ReachingOcp: its primal and dual values start
             IPOPT with the warm-start options. Without it the start is the joint-space
             quintic (:func:`quintic_guess`).
+        tol : float, optional
+            IPOPT ``tol`` and ``constr_viol_tol`` of this solve; default ``config.tol``
+            (the IOC's search solves use a looser one, see ``IocConfig.search_tol``).
 
         Returns
         -------
@@ -523,6 +546,10 @@ class ReachingOcp:
             msg = f'at least one weight must be positive, got {alpha}'
             raise OcpInputError(msg)
         scale = np.ones(N_COSTS) if scales is None else cost_vector(scales, 'scales')
+        tol = self.config.tol if tol is None else float(tol)
+        if not (math.isfinite(tol) and tol > 0.0):
+            msg = f'tol must be finite and > 0, got {tol!r}'
+            raise OcpInputError(msg)
         if np.any((alpha > 0.0) & (scale <= 0.0)):
             msg = f'costs with a positive weight need a positive scale, got S = {scale}'
             raise OcpInputError(msg)
@@ -537,11 +564,11 @@ class ReachingOcp:
                 msg = (f'warm_start must be an OcpSolution of an OCP with N = {self._n} '
                        f'intervals, got {type(warm_start).__name__}')
                 raise OcpInputError(msg)
-            solver = self._warm
+            solver = self._solver(True, tol)
             args.update(x0=warm_start.nlp_x, lam_x0=warm_start.nlp_lam_x,
                         lam_g0=warm_start.nlp_lam_g)
         else:
-            solver = self._cold
+            solver = self._solver(False, tol)
             args['x0'] = self._initial_guess(xs, xe, t_end)
 
         started = time.perf_counter()
@@ -571,7 +598,7 @@ class ReachingOcp:
         x_nodes = w[self._x_index]
         jerk = w[self._u_index]
         node_jerk = np.vstack([jerk, jerk[-1:]])
-        signals = self._integrands.map(self._n + 1)(
+        signals = self._integrands_nodes(
             x_nodes[:, 0:3].T, x_nodes[:, 3:6].T, x_nodes[:, 6:9].T, node_jerk.T, self._arm)
         costs = np.asarray(self._costs(x_nodes.T, jerk.T, t_end, self._arm)).ravel()
         return OcpSolution(
@@ -602,15 +629,28 @@ class ReachingOcp:
     # ----------------------------------------------------------------------------------
 
     def single_cost_optima(self, x_start, x_end, duration_s: float,
-                           costs: Sequence[str] = BASIC_COSTS) -> dict[str, OcpSolution]:
+                           costs: Sequence[str] = BASIC_COSTS, warm_start: bool = True
+                           ) -> dict[str, OcpSolution]:
         """Solve the single-cost OCP of each named cost (the x_i* of Sec. 3.2.2).
 
-        The joint-jerk optimum is solved first; geodesic and energy alone are degenerate
-        and get a joint-jerk regulariser of relative size
-        ``config.single_cost_regularization`` (measured on the joint-jerk optimum). All
-        are cold solves from the quintic guess. The torque alone ('Tor', not one of the
-        five) is singular in the jerk (chattering controls between the nodes); it is
-        solved as it is, without regulariser.
+        The joint-jerk optimum is solved first, cold from the quintic guess; geodesic and
+        energy alone are degenerate and get a joint-jerk regulariser of relative size
+        ``config.single_cost_regularization`` (measured on the joint-jerk optimum). The
+        torque alone ('Tor', not one of the five) is singular in the jerk (chattering
+        controls between the nodes); it is solved as it is, without regulariser.
+
+        Parameters
+        ----------
+        x_start, x_end : array_like, shape (9,) or (3,)
+        duration_s : float
+        costs : sequence of str
+        warm_start : bool
+            Start the other single-cost problems from the joint-jerk optimum (primal and
+            dual) instead of the quintic guess, with a cold solve if that fails. On six
+            real UE-ADL reaches (``bench/bench_ioc.py``) the energy problem took 97-132
+            IPOPT iterations cold and 6-17 warm; the resulting S differed by at most
+            1e-5 relative, the optima's wrists by at most 9 um; the five solves took
+            0.21 s instead of 0.64 s (medians).
 
         Returns
         -------
@@ -633,7 +673,16 @@ class ReachingOcp:
             if name in _DEGENERATE_ALONE:
                 ratio = base.cost_terms[name] / max(base.cost_terms['JJ'], 1e-300)
                 weights[jj] = self.config.single_cost_regularization * ratio
-            optima[name] = self.solve(x_start, x_end, duration_s, weights)
+            solution = None
+            if warm_start:
+                try:
+                    solution = self.solve(x_start, x_end, duration_s, weights,
+                                          warm_start=base)
+                except OcpSolveError:
+                    solution = None
+            if solution is None:
+                solution = self.solve(x_start, x_end, duration_s, weights)
+            optima[name] = solution
         return optima
 
     def scale_factors(self, x_start, x_end, duration_s: float,
