@@ -196,7 +196,8 @@ class PredictorNode(Node):
             return []
         result = self.assembler.add(joint, stamp_ns, position)
         if result.dropped:
-            self.dropped[result.dropped] += 1
+            # Reasons and semantics: hybrid_predictor.assembly (counted there, logged here).
+            self._drop(result.dropped, f'{joint} at stamp {stamp_ns} ns')
         if result.reset:
             self.core.reset('time_backwards')
             self.get_logger().info('time jumped backwards: transient state reset, '
