@@ -8,7 +8,8 @@ batch IOC run them) and in three parallel processes. Prints per case and as medi
 time, CPU time of this process (serial only: robust against other load), lower-level
 solves, and the differences of the results (alpha*, D of eq. 8, averaged DTW).
 
-Run: ``.venv/bin/python bench/bench_ioc.py [--cases 6] [--no-parallel]``.
+Run: ``.venv/bin/python bench/bench_ioc.py [--cases 6] [--no-parallel] [--restart on_bound]``
+(``--restart`` sets ``IocConfig.restart`` of the new settings).
 """
 
 import argparse
@@ -90,19 +91,22 @@ def main():
     parser.add_argument('--cases', type=int, default=6, help=f'reaches (<= {len(CASES)})')
     parser.add_argument('--no-parallel', action='store_true',
                         help='only the serial comparison')
+    parser.add_argument('--restart', choices=('converged', 'on_bound'), default=None,
+                        help='IocConfig.restart of the new settings (default: its default)')
     args = parser.parse_args()
+    new = {} if args.restart is None else {'restart': args.restart}
     info = load_subjects(default_dataset_root())['ADL003']
     params = arm_params_from_anthropometry(info.height_m, info.mass_kg, info.gender,
                                            upper_arm_m=info.upper_arm_m['R'],
                                            forearm_m=info.forearm_m['R'])
     cases = list(reaches(params, args.cases))
-    print(f'new defaults: {IocConfig()}')
+    print(f'new settings: {IocConfig(**new)}')
     modes = ('serial',) if args.no_parallel else ('serial', 'parallel')
     results = {}
     for mode in modes:
         parallel = mode == 'parallel'
         solvers = {'old': InverseOptimalControl(params, IocConfig(parallel=parallel, **OLD)),
-                   'new': InverseOptimalControl(params, IocConfig(parallel=parallel))}
+                   'new': InverseOptimalControl(params, IocConfig(parallel=parallel, **new))}
         try:
             # Warm-up: worker processes start and load the compiled OCP once.
             for ioc in solvers.values():

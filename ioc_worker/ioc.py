@@ -348,6 +348,16 @@ class IocConfig:
     warm_single_costs: bool = True
     ocp: OcpConfig = field(default_factory=lambda: OcpConfig(codegen=True))
 
+    def __post_init__(self) -> None:
+        """Check the options that would otherwise fail late or silently."""
+        if self.restart not in ('converged', 'on_bound'):
+            msg = f"restart must be 'converged' or 'on_bound', got {self.restart!r}"
+            raise IocError(msg)
+        if self.search_tol is not None and not (
+                np.isfinite(self.search_tol) and self.search_tol > 0.0):
+            msg = f'search_tol must be None or finite and > 0, got {self.search_tol!r}'
+            raise IocError(msg)
+
 
 @dataclass(frozen=True)
 class IocRun:

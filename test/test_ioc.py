@@ -73,6 +73,25 @@ def test_noisy_synthetic_wrist_reconstructed(ioc, params):
     assert rms < 1.5e-3
 
 
+@pytest.mark.parametrize('restart', ['converged', 'on_bound'])
+def test_weight_above_joint_jerk_restarts_the_run(params, restart):
+    # Torque change dominates: its weight reaches 1 (relative to the fixed joint jerk),
+    # so the run must restart with TC fixed (Sec. 3.2.3), either after convergence or
+    # as soon as a best point reaches the bound; both reproduce the observed reach.
+    truth = np.array([0.1, 0.2, 0.5, 0.1, 0.1])
+    config = IocConfig(parallel=False, radii=(0.3,), restart=restart)
+    with InverseOptimalControl(params, config) as solver:
+        syn = synthetic_observation(solver.ocp, X_START, X_END, 1.0, truth)
+        reach = observed_reach(syn['t_s'], syn['shoulder_m'], syn['elbow_m'],
+                               syn['wrist_m'], 'R', params, window=syn['window'])
+        result = solver.solve(reach)
+    assert result.runs[0].fixed[:2] == ('JJ', 'TC')
+    assert np.argmax(result.alpha) == BASIC_COSTS.index('TC')
+    assert result.averaged_dtw_m < 1e-4
+    # Measured: 77 solves in the run when restarting after convergence, 57 on the bound.
+    assert result.runs[0].n_ocp < {'converged': 90, 'on_bound': 70}[restart]
+
+
 def test_composite_beats_single_costs_on_synthetic(ioc, noise_free):
     _, reach, result = noise_free
     errors = compare_with_single_costs(ioc.ocp, reach, result)
@@ -97,3 +116,7 @@ def test_input_errors():
         basic_weights([0.1, -0.2, 0.3, 0.4, 0.5])
     with pytest.raises(IocError, match='no reach'):
         reach_window(np.arange(50) * 0.01, np.zeros((50, 3)))
+    with pytest.raises(IocError, match="restart must be 'converged' or 'on_bound'"):
+        IocConfig(restart='never')
+    with pytest.raises(IocError, match='search_tol must be None or finite and > 0'):
+        IocConfig(search_tol=0.0)

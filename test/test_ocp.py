@@ -164,6 +164,35 @@ def test_warm_start_needs_fewer_iterations(ocp):
     np.testing.assert_allclose(warm.q_rad, fresh.q_rad, atol=1e-6)
 
 
+def test_loose_tolerance_takes_fewer_iterations_and_stays_close(ocp):
+    # The IOC's search solves (IocConfig.search_tol): a looser IPOPT tolerance, warm
+    # started from other weights, ends within micrometres of the accurate optimum.
+    rng = np.random.default_rng(3)
+    previous = ocp.solve(Q_REST, TARGETS[1], 0.9, default_weights())
+    tight_iterations, loose_iterations = 0, 0
+    for _ in range(4):
+        weights = np.clip(default_weights() * (1.0 + 0.3 * rng.standard_normal(7)), 0, None)
+        tight = ocp.solve(Q_REST, TARGETS[1], 0.9, weights, warm_start=previous)
+        loose = ocp.solve(Q_REST, TARGETS[1], 0.9, weights, warm_start=previous, tol=1e-4)
+        tight_iterations += tight.iterations
+        loose_iterations += loose.iterations
+        assert np.max(np.abs(loose.wrist_m - tight.wrist_m)) < 1e-6
+    assert loose_iterations < tight_iterations
+
+
+def test_warm_single_cost_optima_give_the_same_scale_factors(ocp, single_optima):
+    cold = ocp.single_cost_optima(Q_REST, TARGETS[0], 1.0, warm_start=False)
+    warm = {name: single_optima[name] for name in BASIC_COSTS}
+    assert not any(cold[name].warm_started for name in BASIC_COSTS)
+    assert all(warm[name].warm_started for name in BASIC_COSTS if name != 'JJ')
+    np.testing.assert_allclose(scale_factors_from_optima(warm, normalise=True),
+                               scale_factors_from_optima(cold, normalise=True), rtol=1e-4)
+    for name in BASIC_COSTS:
+        np.testing.assert_allclose(warm[name].wrist_m, cold[name].wrist_m, atol=1e-4)
+    assert (sum(warm[name].iterations for name in BASIC_COSTS)
+            < sum(cold[name].iterations for name in BASIC_COSTS))
+
+
 def test_scale_factors_follow_eq_6(ocp, single_optima):
     scales = ocp.scale_factors(Q_REST, TARGETS[0], 1.0)
     assert scales.shape == (len(COST_NAMES),)
@@ -208,6 +237,7 @@ def test_infeasible_problem_raises_with_the_status(params):
     ({'scales': np.full(7, np.inf)}, 'scales must be finite'),
     ({'scales': np.zeros(7)}, 'positive weight need a positive scale'),
     ({'warm_start': 'previous'}, 'warm_start must be an OcpSolution'),
+    ({'tol': 0.0}, 'tol must be finite and > 0'),
 ])
 def test_invalid_input_raises(ocp, kwargs, match):
     args = {'x_start': Q_REST, 'x_end': TARGETS[0], 'duration_s': 1.0,
