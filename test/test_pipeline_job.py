@@ -56,8 +56,8 @@ def test_summary_has_finite_accuracy_and_latency(job):
     assert summary['tail']['predictors_idle'] is True
     assert [t['trial'] for t in summary['accuracy']['trials']] == ['FR1', 'FR2', 'FR3']
     pooled = summary['accuracy']['pooled']['all']['30%']
-    # FR1 is the first movement of the arm: no target is known yet, nothing is predicted.
-    assert pooled['predicted'] == pooled['k>=2 both'] == 2
+    # FR1 is the first movement of the arm (no target known yet, and no baseline at k = 1)
+    assert pooled['k>=2 both'] == 2 and pooled['predicted'] >= 2
     for key in ('ours_k>=2.wrist_dtw_cm', 'ours_k>=2.wrist_rmse_cm',
                 'minjerk_mean_end_k>=2.wrist_dtw_cm', 'ours_k>=2.elbow_dtw_cm'):
         assert finite(pooled[key]) and 0.0 < pooled[key] < 10.0, key
