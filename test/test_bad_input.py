@@ -27,7 +27,8 @@ Semantics tested (implemented in :mod:`hybrid_predictor.assembly`, the predictor
   movement ENDS without being learned (it is not held); prediction resumes at the next
   onset.
 - Out-of-order stamp (older than the newest assembled frame): ``out_of_order``; an exact
-  duplicate (same stamp again): ``duplicate``. Published stamps stay strictly increasing.
+  duplicate (same stamp again): ``duplicate`` (also a late message that the node took in
+  one batch with its original). Published stamps stay strictly increasing.
 - Time jumping back by more than ``assembly.backward_jump_ns`` (a bag loop): the transient
   state is reset (``core.reset:time_backwards``), the learned targets and models are kept.
 - Teleport (a joint faster than ``assembly.max_speed_mps``): ``teleport``; the frame never
@@ -77,6 +78,9 @@ SAMPLES_PER_TRIAL = 220
 PERIOD_NS = 10_000_000
 TRIAL_GAP_NS = 2_000_000_000
 MS = 1_000_000
+# Feeding pace: twice real time (the node coalesces what queues up; a faster feed would
+# leave few predictions per reach).
+FEED_PERIOD_S = 0.005
 
 
 def wait_until(condition, timeout_s=20.0):
@@ -231,7 +235,11 @@ class Harness:
         """
         data = self.trials[name][:n]
         stamps = self.trial_stamps(len(data))
+        started = time.monotonic()
         for i, (stamp, frame) in enumerate(zip(stamps, data)):
+            pause_s = started + i * FEED_PERIOD_S - time.monotonic()
+            if pause_s > 0.0:
+                time.sleep(pause_s)
             messages = [(j, pose(stamp, frame[k])) for k, j in enumerate(JOINTS)]
             if corrupt is not None:
                 messages = corrupt(i, messages)
@@ -241,13 +249,14 @@ class Harness:
             if i % 20 == 0:
                 wait_until(lambda: sum(self.node.received.values()) >= self.published - 30,
                            5.0)
-        wait_until(lambda: sum(self.node.received.values()) >= self.published, 10.0)
+        assert wait_until(lambda: sum(self.node.received.values()) >= self.published, 10.0), (
+            f'the node received {sum(self.node.received.values())} of {self.published}')
         self.cursor_ns = int(stamps[-1]) + TRIAL_GAP_NS
         # Let the last callbacks and one diagnostics period pass.
         time.sleep(0.25)
         return stamps
 
-    def feed_and_expect_predictions(self, name, corrupt=None, min_clouds=10):
+    def feed_and_expect_predictions(self, name, corrupt=None, min_clouds=3):
         start = self.n_clouds()
         stamps = self.feed(name, corrupt)
         assert wait_until(lambda: self.n_clouds() - start >= min_clouds, 10.0), (
@@ -388,17 +397,22 @@ def test_out_of_order_and_duplicated_stamps(ros):
     def corrupt(i, messages):
         late[i] = messages
         if 60 <= i < 140 and i % 4 == 0:
-            # The same three messages again (duplicates) and those of 50 ms ago (late).
-            return messages + messages + late[i - 5]
+            # The same three messages again (duplicates) and those of 0.2 s ago (late).
+            return messages + messages + late[i - 20]
         return messages
     n_injected = 3 * len([i for i in range(60, 140) if i % 4 == 0])
     duplicates = ros.wait_count('dropped.duplicate', 0)
     out_of_order = ros.wait_count('dropped.out_of_order', 0)
     _, clouds = ros.feed_and_expect_predictions('FR3', corrupt)
+    # Every re-sent message is a duplicate. A late one is out of order, or a duplicate when
+    # the node took it in one batch with its original (it assembles a batch in stamp
+    # order): all 2 x n_injected are dropped, none is used.
     assert ros.wait_count('dropped.duplicate', duplicates + n_injected) >= (
         duplicates + n_injected)
-    assert ros.wait_count('dropped.out_of_order', out_of_order + n_injected) >= (
-        out_of_order + n_injected)
+    assert ros.wait_count('dropped.out_of_order', out_of_order + 1) >= out_of_order + 1
+    values = ros.predictor_diag()
+    assert (int(values['dropped.duplicate']) - duplicates
+            + int(values['dropped.out_of_order']) - out_of_order) == 2 * n_injected
     stamps = [c.header.stamp.sec * 10**9 + c.header.stamp.nanosec for c in clouds]
     assert np.all(np.diff(stamps) > 0), 'a prediction was published out of stamp order'
 

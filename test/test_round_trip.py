@@ -290,7 +290,7 @@ def test_round_trip(tmp_path):
     output = Path(log_path).read_text()
     if failure is not None:
         raise AssertionError(f'{failure}\nbringup output:\n{output[-4000:]}') from failure
-    assert bringup.returncode == 0, output[-4000:]
+    assert bringup.returncode == 0, f'bringup exit code {bringup.returncode}:\n{output[-4000:]}'
     # The worker persisted the model it published.
     stored = json.loads((tmp_path / 'models' / f'{PERSON}.json').read_text())
     assert stored['schema'] == 'person_model/1' and stored['version'] >= 1
