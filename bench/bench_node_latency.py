@@ -16,9 +16,12 @@ predictions, coalesced samples, the node's own publish-time latency) and the nod
 time (psutil).
 
 Run: ``.venv/bin/python bench/bench_node_latency.py [--rate-hz 250] [--duration-s 30]
-[--executor events|single] [--repeat 2]``. The machine is shared: every run is repeated
-(``--repeat``) and the figures are printed per run. A private ``ROS_DOMAIN_ID`` and
-``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` keep the traffic apart from other sessions.
+[--executor events|single] [--repeat 2] [--baseline]``. The machine is shared: every run
+is repeated (``--repeat``) and the figures are printed per run; ``--baseline`` alternates
+each run with one of the node without coalescing, for a ratio at the same load. A
+private ``ROS_DOMAIN_ID`` and ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` keep the traffic
+apart from other sessions. Frames are at least half a period apart: a feeder that runs
+late skips frames instead of publishing a burst.
 """
 
 from __future__ import annotations
@@ -111,6 +114,7 @@ def run_feeder(rate_hz: float, duration_s: float, namespace: str, start_s: float
     order = np.concatenate([np.arange(first, times.size), np.arange(times.size)])
     t0 = time.monotonic()
     sent, skipped, k = 0, 0, 0
+    last_ns, min_spacing_ns = None, 10**18
     while k < play.size:
         wait = t0 + play[k] - time.monotonic()
         if wait > 0:
@@ -118,12 +122,21 @@ def run_feeder(rate_hz: float, duration_s: float, namespace: str, start_s: float
         elif wait < -0.5 / rate_hz:
             # Over half a period late (the machine stalled): skip to the frame due now
             # instead of publishing a burst of frames stamped a few us apart.
+            # (then wait for that frame's time: publishing it at once would stamp it a
+            # few us after the previous one).
             due = int(np.searchsorted(play, time.monotonic() - t0))
             skipped += max(due - k, 0)
-            k = max(due, k)
-            if k >= play.size:
-                break
+            k = max(due, k + 1)
+            continue
+        if last_ns is not None:
+            # Frames at least half a period apart, whatever the sleeps and skips did.
+            spacing = last_ns + 0.5e9 / rate_hz - time.time_ns()
+            if spacing > 0:
+                time.sleep(spacing * 1e-9)
         stamp_ns = time.time_ns()
+        if last_ns is not None:
+            min_spacing_ns = min(min_spacing_ns, stamp_ns - last_ns)
+        last_ns = stamp_ns
         sec, nanosec = divmod(stamp_ns, 1_000_000_000)
         index = order[k]
         for j, (pub, msg) in enumerate(zip(pubs, msgs)):
@@ -136,7 +149,8 @@ def run_feeder(rate_hz: float, duration_s: float, namespace: str, start_s: float
         k += 1
     elapsed = time.monotonic() - t0
     print(json.dumps({'frames_sent': sent, 'elapsed_s': elapsed,
-                      'rate_hz': sent / max(elapsed, 1e-9), 'skipped_frames': skipped}),
+                      'rate_hz': sent / max(elapsed, 1e-9), 'skipped_frames': skipped,
+                      'min_stamp_spacing_ms': min_spacing_ns * 1e-6}),
           flush=True)
     time.sleep(0.5)
     node.destroy_node()
@@ -240,11 +254,11 @@ def percentiles_ms(latencies_ns: list[int]) -> dict[str, float]:
 
 
 def one_run(env: dict[str, str], executor: str, rate_hz: float, duration_s: float,
-            label: str) -> dict:
+            label: str, node_args: list[str] | None = None) -> dict:
     """Start a node, feed it for ``duration_s``, print and return the figures."""
     import psutil
     namespace = NAMESPACE
-    node = start_node(env, executor, namespace)
+    node = start_node(env, executor, namespace, node_args)
     listener = Listener(namespace)
     try:
         if not wait_for_node(listener):
@@ -294,7 +308,8 @@ def print_result(r: dict) -> None:
     f = r['feeder']
     print(f"{r['label']}: executor {r['executor']}, {r['rate_hz']:.0f} Hz per topic "
           f"(feeder: {f.get('rate_hz', 0):.1f} frames/s including the trial gaps, "
-          f"{f.get('skipped_frames', 0)} frames skipped when it ran late)")
+          f"{f.get('skipped_frames', 0)} frames skipped when it ran late, stamps at least "
+          f"{f.get('min_stamp_spacing_ms', 0):.2f} ms apart)")
     if lat:
         print(f"  stamp -> distribution received: p50 {lat['p50']:.2f} ms, p95 {lat['p95']:.2f}"
               f" ms, p99 {lat['p99']:.2f} ms, max {lat['max']:.2f} ms (n = {lat['n']})")
@@ -319,6 +334,9 @@ def main() -> None:
     parser.add_argument('--repeat', type=int, default=2)
     parser.add_argument('--namespace', default=NAMESPACE)
     parser.add_argument('--start-s', type=float, default=0.0)
+    parser.add_argument('--baseline', action='store_true',
+                        help='after each run, one with coalesce.max_messages:=0 (predict on '
+                             'every sample: the node before coalescing)')
     parser.add_argument('--json', type=Path, help='write the results here')
     args = parser.parse_args()
     if args.role == 'feeder':
@@ -327,8 +345,14 @@ def main() -> None:
     env = ros_environment()
     os.environ.update(env)
     print(f'ROS_DOMAIN_ID={env["ROS_DOMAIN_ID"]}, load average {os.getloadavg()}')
-    results = [one_run(env, args.executor, args.rate_hz, args.duration_s, f'run {i + 1}')
-               for i in range(args.repeat)]
+    results = []
+    for i in range(args.repeat):
+        results.append(one_run(env, args.executor, args.rate_hz, args.duration_s,
+                               f'run {i + 1}'))
+        if args.baseline:
+            results.append(one_run(env, args.executor, args.rate_hz, args.duration_s,
+                                   f'run {i + 1}, baseline without coalescing',
+                                   ['-p', 'coalesce.max_messages:=0']))
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
 

@@ -7,8 +7,10 @@ learned models are kept). Seeds run synchronously (they are timed separately, se
 those of the per-sample path only. Printed:
 median, p99 and max of ``push_sample`` during movements and between movements, per policy
 and target evidence, and the wrist RMSE at 30 % of every movement whose target was known;
-last, the per-sample cost while the background seed thread is busy all the time (it shares
-the GIL and the two cores with the per-sample path). BLAS runs single-threaded, as in the
+then the per-sample cost while the background seed thread is busy all the time (it shares
+the GIL and the two cores with the per-sample path); last, the hot path against the
+general code it replaces (``hybrid_predictor.fast_path``, serialized paths and markers),
+interleaved in this process, medians and ratios. BLAS runs single-threaded, as in the
 product nodes.
 """
 
@@ -127,6 +129,67 @@ def run_with_busy_seeder(arm, t, x):
     print(f'  push_sample between movements: {summary_ms(resting)}')
 
 
+def compare_hot_path(t, x, movements):
+    """Median cost of each hot-path step against the general code, interleaved, ms."""
+    from hybrid_predictor.fast_path import (
+        FastPhaseEstimator, min_eigenvalue_below, rollout_point_blocks,
+    )
+    from hybrid_predictor.phase import PhaseEstimator
+    from hybrid_predictor.promp import ProMP
+    from msg_adapters.conversions import (
+        marker_array_from_distribution, path_from_trajectory,
+        serialized_marker_array_from_distribution, serialized_path_from_trajectory,
+    )
+
+    def demo(m):
+        return m.t_s - m.t_onset_s, np.concatenate([m.shoulder_m, m.elbow_m, m.wrist_m], axis=1)
+
+    promp = ProMP.from_seed(demo(movements[0])[1][::4], float(movements[0].duration_s),
+                            prior_std_m=0.1, n_basis=10, noise_std_m=0.005)
+    for m in movements[1:4]:
+        promp = promp.update(*demo(m))
+    times, y = demo(movements[4])
+    half = times.size // 2
+    slow, fast = (cls(promp, 0.0, n_candidates=9) for cls in (PhaseEstimator, FastPhaseEstimator))
+    for est in (slow, fast):
+        est.add_samples(times[:half], y[:half])
+    mean, blocks = promp.rollout(np.linspace(0.3, 1.0, 50), 3)
+    means = mean.reshape(50, 3, 3)
+    offsets = np.linspace(0.01, 0.7, 50)
+
+    def fresh(est):
+        est._cache = None
+        return est
+
+    pairs = [
+        ('add one sample', lambda: slow.add_samples(times[half:half + 1], y[half:half + 1]),
+         lambda: fast.add_sample(times[half], y[half])),
+        ('evaluate 9 candidates', lambda: fresh(slow).estimate(), lambda: fresh(fast).estimate()),
+        ('MAP conditioned ProMP', lambda: fresh(slow).predict(1),
+         lambda: fresh(fast).map_conditioned()),
+        ('roll-out, 50 steps', lambda: promp.rollout(np.linspace(0.3, 1.0, 50), 3),
+         lambda: rollout_point_blocks(promp, np.linspace(0.3, 1.0, 50))),
+        ('PSD check, 150 blocks', lambda: np.min(np.linalg.eigvalsh(blocks)) < -1e-12,
+         lambda: min_eigenvalue_below(blocks, 1e-12)),
+        ('wrist Path, 50 poses', lambda: path_from_trajectory(1.7e9, 'world', offsets,
+                                                              means[:, 2]),
+         lambda: serialized_path_from_trajectory(1.7e9, 'world', offsets, means[:, 2])),
+        ('MarkerArray', lambda: marker_array_from_distribution(1.7e9, 'world', means, blocks),
+         lambda: serialized_marker_array_from_distribution(1.7e9, 'world', means, blocks)),
+    ]
+    print('hot path against the general code (median of 7 x 20 calls, interleaved):')
+    for name, general, hot in pairs:
+        costs = {general: [], hot: []}
+        for _ in range(7):
+            for f in (general, hot):
+                started = time.perf_counter()
+                for _ in range(20):
+                    f()
+                costs[f].append((time.perf_counter() - started) / 20 * 1e3)
+        a, b = np.median(costs[general]), np.median(costs[hot])
+        print(f'  {name:24s} general {a:7.3f} ms, hot path {b:7.3f} ms, ratio {a / b:5.1f}')
+
+
 def main():
     info = load_subjects()['ADL003']
     arm = arm_params_from_anthropometry(info.height_m, info.mass_kg, info.gender,
@@ -142,6 +205,7 @@ def main():
             PredictorConfig(prediction=PredictionConfig(target_evidence='posterior')),
             arm, t, x, movements)
         run_with_busy_seeder(arm, t, x)
+        compare_hot_path(t, x, movements)
 
 
 if __name__ == '__main__':

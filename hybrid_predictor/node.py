@@ -7,6 +7,23 @@ back and published. Seeding new targets (GPR + OCP) runs on the core's backgroun
 so a late seed never blocks a prediction. A bad message is logged (throttled), counted in
 ``/diagnostics`` and dropped; the node goes on.
 
+Realtime path: when a pose arrives, the node first takes every pose message already
+waiting in the three queues (``coalesce.max_messages``), assembles them in stamp order and
+teaches the core every sample (segmentation and the phase statistics need them all), but
+predicts once, on the newest: when input comes faster than predictions can be computed,
+predictions are coalesced instead of queueing up (``samples_coalesced`` in the
+diagnostics). Paths and markers are published serialized (CDR templates filled by numpy,
+:func:`msg_adapters.conversions.serialized_path_from_trajectory`): building rclpy message
+objects cost more than the prediction itself. The executor is the EventsExecutor by default
+(``executor``), spun with ``spin_once`` in a loop: its ``spin()`` ran no callback at all
+here (rclpy 7.1.6, Fast DDS), not even a timer's; ``'single'`` selects the
+SingleThreadedExecutor. Measured with ``bench/bench_node_latency.py --baseline`` (3
+processes, 250 Hz per topic, 30 s, shared 2-core machine at load 6-8): stamp ->
+distribution received p50 6.0-6.3 ms, p99 20-46 ms, no input sample lost, 27-29 % of a
+core; the same node predicting on every sample (``coalesce.max_messages:=0``), alternated
+with it: p50 106-113 ms, p99 405-794 ms (the pose queues fill up), 53-298 frames lost. The
+SingleThreadedExecutor needs 53 % of a core for what the EventsExecutor does with 32 %.
+
 Topics (relative, so one namespace per person works, e.g. ``/adl003/right``): see
 ``config/predictor.yaml`` and the architecture page.
 """

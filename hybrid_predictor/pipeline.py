@@ -94,6 +94,15 @@ thread, default config, shared 2-core machine at load 3-9, so ranges)
     predicted mostly towards the forward target: the posterior at 30 % still leans to the
     target with five movements); on the bag's second loop (models kept) 1.4 cm mean over
     all ten movements against 2.9 cm on the first pass.
+    The hot path (:mod:`hybrid_predictor.fast_path`, same numbers to 1e-9) against the
+    general code, interleaved at load 6-8: adding a sample to a phase estimator 0.40 ->
+    0.06 ms, the PSD check of the output 0.39 -> 0.04 ms; the rest of the cost is the
+    candidates' Cholesky factorisations (9 of 90 x 90 per target and sample, about 1 ms
+    per target on an idle core), which the node's coalescing bounds instead.
+
+Coalescing: :meth:`PredictorCore.push_sample` with ``predict=False`` learns from a sample
+without predicting (``coalesced``); :meth:`PredictorCore.predict_latest` predicts on the
+newest. The node uses them when input arrives faster than it can predict.
 """
 
 from __future__ import annotations
@@ -992,9 +1001,23 @@ class PredictorCore:
         state.promp = promp
         state.monitor = monitor
         state.seeded = True
+        self._release_movements(state)
         state.seed_version = state.pending_version
         state.converged_sent = False
         self._stats['seeds_applied'] += 1
+
+    @staticmethod
+    def _release_movements(state: _TargetState) -> None:
+        """Forget a target's raw movements once its prior is final (bounded memory).
+
+        They are kept only to replay them onto a composite seed that is still to come
+        (Sec. 4.3.2); once the seed is applied, failed or never requested, the ProMP
+        posterior holds all they taught, and nothing reads them again. Without this, the
+        storage grew by about 30 kB per learned movement for as long as the node ran.
+        """
+        if state.final_prior and state.times_s:
+            state.times_s.clear()
+            state.positions_m.clear()
 
     def _learn(self, movement: Movement, t: float) -> None:
         self._sync_targets()
@@ -1017,6 +1040,7 @@ class PredictorCore:
         state.positions_m.append(positions)
         state.promp = promp
         self._stats['updates'] += 1
+        self._release_movements(state)
         try:
             converged = state.monitor.push(promp)
         except ProMPError as err:
