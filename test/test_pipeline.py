@@ -532,3 +532,20 @@ def test_faulty_stream_never_raises_nor_returns_nonfinite(arm):
         assert np.all(np.isfinite(out.means_m)) and np.all(np.isfinite(out.covariances_m2))
         assert np.all(np.isfinite(out.t_s)) and out.t_s[0] > 0.0
         assert np.all(np.diff(out.t_s) > 0.0)
+
+
+def test_raw_movements_kept_only_until_the_seed_is_applied(arm):
+    # Memory stays bounded over a long run: the raw movements wait for a late seed (to be
+    # replayed onto it) and are forgotten once the prior is final; the ProMP keeps them.
+    executor = ManualExecutor()
+    core = PredictorCore('p1', 'R', arm, targets=[TARGET], seeder=LineSeeder(),
+                         executor=executor)
+    t, x = _synthetic_stream(3, TARGET)
+    _feed(core, t, x)
+    state = core._states[0]
+    assert len(state.times_s) == len(state.positions_m) == 3
+    executor.run_all()
+    t2, x2 = _synthetic_stream(2, TARGET, start_t_s=t[-1] + 0.01)
+    _feed(core, t2, x2)
+    assert core.target_seeded(0) and core.target_promp(0).n_demos_ == 5
+    assert state.times_s == [] and state.positions_m == []
