@@ -20,22 +20,22 @@ test through ``--ros-args -p``: ``promp.kl_threshold:=1000.0`` (nats per weight;
 prior counts as converged. The IOC runs with the worker's defaults (``config/``).
 
 Accuracy (decoded ``prediction/distribution``): per trial, the wrist end point of the
-first distribution received that is stamped at or after 30 % of the reach (and before
-its end; onset and end from
-:func:`ioc_worker.ioc.reach_window` on the bag, the dataset's definition) against the
-observed wrist at the trial's last sample (trials.json ``last_stamp_ns``: the finger on the
-target). Measured in three runs (2-core machine shared with other work, load 5-7; ``-s``
-prints it): 8-9 of 10 trials predicted (FR1 only discovers the first target; under load
-the predictor coalesces samples and the listener may miss a distribution of a reach);
-FR2-FR5 0.6-1.9 cm; AR1 23.1 cm (its target is unknown until AR1 ends: predicted towards
-the forward target, 23 cm away), AR2 21.1-21.4 cm (at 30 % the posterior still leans to the
-forward target, which has five reaches), AR3 6.0-10.9, AR4 0.4, AR5 0.6-0.7 cm; median
-1.0-1.5 cm. Bounds, with margin: at least :data:`MIN_PREDICTED_TRIALS` trials predicted, at
-least :data:`MIN_CLOSE_FRACTION` of them within :data:`CLOSE_END_ERROR_M`, the median below
-:data:`MAX_MEDIAN_END_ERROR_M`, none beyond :data:`MAX_END_ERROR_M` (the distance between
-the two targets plus margin).
-Timing: about 60 s to the last prediction (bringup 11 s, IOC 14 s wall), 85 s in all (the
-stop waits for the IOC of the across target, which converges during part 2).
+first distribution received that is stamped at or after 30 % of the reach (and before its
+end; onset and end from :func:`ioc_worker.ioc.reach_window` on the bag, the dataset's
+definition) against the observed wrist at the trial's last sample (trials.json
+``last_stamp_ns``: the finger on the target). Measured in six runs (2-core machine shared
+with other work, load 4-7; ``-s`` prints it): 8-9 of 10 trials predicted (FR1 only
+discovers the first target; under load the predictor coalesces samples and the listener
+may miss a distribution of a reach); FR2-FR5 0.6-1.9 cm; AR1 23.0-23.2 cm (its target is
+unknown until AR1 ends: predicted towards the forward target, 23 cm away), AR2 19.2-21.5 cm
+(at 30 % the posterior still leans to the forward target, which has five reaches), AR3
+6.0-20.5, AR4 0.4-3.0, AR5 0.6-5.8 cm; median 1.0-1.9 cm. Bounds, with margin: at least
+:data:`MIN_PREDICTED_TRIALS` trials predicted, at least :data:`MIN_CLOSE_FRACTION` of them
+within :data:`CLOSE_END_ERROR_M`, the median below :data:`MAX_MEDIAN_END_ERROR_M`, none
+beyond :data:`MAX_END_ERROR_M` (the distance between the two targets plus margin).
+Timing: 35-60 s to the last prediction (bringup 3-16 s, IOC 6-17 s wall), then the test
+waits for the IOC of the across target (it converges during part 2) so that the stop is
+clean; 40-90 s in all.
 """
 
 import json
@@ -277,6 +277,10 @@ def test_round_trip(tmp_path):
         assert close >= MIN_CLOSE_FRACTION * len(errors), errors
         assert float(np.median(list(errors.values()))) < MAX_MEDIAN_END_ERROR_M, errors
         assert max(errors.values()) < MAX_END_ERROR_M, errors
+        # The across target converges too: let its IOC finish, so that the stop is clean
+        # (bringup exits 1 when it has to kill a node that does not stop in 20 s).
+        assert wait_until(lambda: listener.diag('IOC worker').get('queue_length') == '0',
+                          120.0), listener.diag('IOC worker')
     except AssertionError as err:
         failure = err
     finally:
