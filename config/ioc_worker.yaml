@@ -13,6 +13,9 @@
     autostart: true
     # How often finished jobs are collected and published, s.
     poll_period_s: 0.2
+    # Period of /diagnostics, s: queue_length, last_ioc_wall_time_s (duration of the last
+    # IOC), last_ioc_finished_wall_s (Unix time), last_ioc_age_s, last_dtw_m (eq. 8),
+    # last_averaged_dtw_m, job counts, model_version.<person>, dropped.<reason>.
     diagnostics_period_s: 1.0
     # Arm model of the persons (0.0 lengths = from the height).
     arm: {side: R, height_m: 1.75, mass_kg: 75.0, sex: M, upper_arm_m: 0.0, forearm_m: 0.0}
