@@ -13,6 +13,11 @@ restarted with that weight fixed to 1 instead; three runs with initial trust-reg
 0.15, 0.3 and 0.45 run in parallel processes and the best is kept; alpha* is normalised
 to sum to 1.
 
+Cost of one IOC: about 250-300 lower-level solves (three runs of 60-150, restarts
+included), each warm started from the nearest solved weights at a loose IPOPT tolerance
+(``IocConfig.search_tol``); alpha* and the identifiability report are solved again at the
+OCP's own tolerance. Figures old against new settings: ``bench/bench_ioc.py``.
+
 Scale factors S (eq. 6) are computed once per observed reach from the single-cost optima,
 in the balancing form (``S_i = J_JJ,max / J_i,max``, see
 :meth:`ioc_worker.ocp.ReachingOcp.scale_factors`), so that every ``S_i J_i`` spans the same
@@ -319,7 +324,12 @@ class IocConfig:
         converged with a free weight at 1; ``'on_bound'`` as soon as a new best point of
         the run puts a free weight at 1 that was below 1 at the run's start ("during the
         optimization process, if any element is found larger than one", Sec. 3.2.3);
-        the last allowed run always converges.
+        the last allowed run always converges. Measured on eight real reaches
+        (``bench/bench_ioc.py --cases 8 --restart on_bound``): 129-271 instead of
+        203-418 solves per IOC (medians 177, 267), D never more than ~1e-6 m worse (two
+        cases better by 8e-5 and 3e-4 m), but single runs end in worse local minima and
+        alpha* moves by up to 0.5 where D is flat (e.g. (TC, Enr) = (0.5, 0.5) ->
+        (1, 0)); hence not the default.
     search_tol : float or None
         IPOPT tolerance of the lower-level solves during the upper-level search; None:
         ``ocp.tol``. The result at alpha* and the identifiability report are always
