@@ -20,11 +20,14 @@ stamps (bag time, ns since the epoch). Entities per namespace ``<ns>`` (e.g.
 A prediction holds (latest-at) until the next one, so scrubbing the timeline shows the
 prediction that was current at that stamp. ``--save FILE.rrd`` writes a file (headless, the
 default of the main job; written to a temporary sibling and renamed); ``--spawn`` starts a
-viewer. The pure helpers (:func:`ellipsoid_axes_from_covariances`,
-:func:`ellipsoids_from_prediction`, ...) take numpy arrays and return Rerun archetypes;
-everything is sent as columns (``send_columns``), which made the full bundled run's view
-(13 568 samples, 3 307 predictions of 4 arms) 6.8 s instead of 45 s with one ``log`` per
-prediction (7.2 MB ``.rrd``). :func:`rrd_entity_rows` reads a file back with
+viewer. ``--live --namespaces NS ...`` subscribes to the live pose and prediction topics
+instead (:class:`LiveView`) and logs each message as it arrives.
+
+The pure helpers (:func:`ellipsoid_axes_from_covariances`, :func:`ellipsoids_from_prediction`,
+...) take numpy arrays and return Rerun archetypes. From bags everything is sent as
+columns (``send_columns``), which made the full bundled run's view (13 568 samples, 3 307
+predictions of 4 arms) 6.8 s instead of 45 s with one ``log`` per prediction (7.2 MB
+``.rrd``). :func:`rrd_entity_rows` reads a file back with
 ``rerun.chunk.RrdReader`` (rerun-sdk 0.41) and counts the rows per entity.
 """
 
@@ -593,6 +596,186 @@ def rrd_entity_rows(path: Path | str) -> dict[str, int]:
     return rows
 
 
+# ----------------------------------------------------------------------------- live
+
+
+class LiveView:
+    """Log poses and predictions of live topics to a recording as they arrive.
+
+    Per namespace: the three pose topics (BEST_EFFORT, depth 1000, so reliable and
+    best-effort publishers connect), ``prediction/distribution`` and ``prediction/info``
+    (RELIABLE). A sample is logged when all three joints of one stamp have arrived
+    (older incomplete stamps are dropped); a message that fails validation is counted in
+    ``bad`` and dropped. Callbacks run on the executor that spins ``node``.
+    """
+
+    def __init__(self, node, recording: rr.RecordingStream, namespaces: Sequence[str], *,
+                 ellipsoid_stride: int = DEFAULT_ELLIPSOID_STRIDE, every_n: int = 1) -> None:
+        """Create the subscriptions on ``node`` (an rclpy Node)."""
+        from geometry_msgs.msg import PoseStamped
+        from sensor_msgs.msg import PointCloud2
+        from std_msgs.msg import String
+
+        # Imported here, not in the callbacks: the first import of json_messages (it pulls
+        # in the person-model stack) inside a callback of the live view hung the process
+        # (measured: after the first prediction/info, no callback ran again).
+        from msg_adapters.conversions import nanoseconds_from_stamp, position_from_pose_stamped
+        from msg_adapters.json_messages import prediction_info_from_string
+        from reach_tools.ros_common import subscription_qos_for_topic
+
+        self._stamp_ns = nanoseconds_from_stamp
+        self._position = position_from_pose_stamped
+        self._info = prediction_info_from_string
+        self.recording = recording
+        self.stats = ViewStats()
+        self.bad = 0
+        self.ellipsoid_stride = ellipsoid_stride
+        self.every_n = max(1, every_n)
+        self._pending: dict[str, dict[int, dict[str, NDArray[np.float64]]]] = {}
+        self._n_predictions: dict[str, int] = {}
+        self.subscriptions = []
+        for ns in ('/' + n.strip('/') for n in namespaces):
+            self._pending[ns] = {}
+            self._n_predictions[ns] = 0
+            for joint in JOINTS:
+                topic = f'{ns}/{joint}/pose'
+                self.subscriptions.append(node.create_subscription(
+                    PoseStamped, topic, lambda m, ns=ns, j=joint: self.on_pose(ns, j, m),
+                    subscription_qos_for_topic(topic)))
+            for tail, kind, callback in (('distribution', PointCloud2, self.on_distribution),
+                                         ('info', String, self.on_info)):
+                topic = f'{ns}/prediction/{tail}'
+                self.subscriptions.append(node.create_subscription(
+                    kind, topic, lambda m, ns=ns, cb=callback: cb(ns, m),
+                    subscription_qos_for_topic(topic)))
+
+    def _at(self, stamp_ns: int) -> None:
+        self.recording.set_time(TIMELINE, timestamp=np.datetime64(int(stamp_ns), 'ns'))
+
+    def on_pose(self, namespace: str, joint: str, msg) -> None:
+        """Collect one joint; log the sample once its three joints are in."""
+        try:
+            _, position, _ = self._position(msg)
+            stamp_ns = self._stamp_ns(msg.header.stamp)
+        except MessageError:
+            self.bad += 1
+            return
+        pending = self._pending[namespace]
+        sample = pending.setdefault(stamp_ns, {})
+        sample[joint] = position
+        if len(sample) < len(JOINTS):
+            return
+        for older in [t for t in pending if t <= stamp_ns]:
+            del pending[older]
+        joints = np.stack([sample[j] for j in JOINTS])
+        base = entity_namespace(namespace)
+        self._at(stamp_ns)
+        self.recording.log(f'{base}/observed/joints',
+                           rr.Points3D(joints, colors=POINT_COLORS, radii=0.012))
+        self.recording.log(f'{base}/observed/arm',
+                           rr.LineStrips3D([joints], colors=[ARM_COLOR], radii=0.005))
+        self.stats.add(f'{base}/observed/joints')
+        self.stats.add(f'{base}/observed/arm')
+
+    def on_distribution(self, namespace: str, msg) -> None:
+        """Log the predicted means and ellipsoids of one ``prediction/distribution``."""
+        try:
+            _, _, t_s, means, cov, points = distribution_from_point_cloud(msg)
+        except MessageError:
+            self.bad += 1
+            return
+        if not all(p in points for p in MEAN_POINTS):
+            return
+        self._n_predictions[namespace] += 1
+        if (self._n_predictions[namespace] - 1) % self.every_n:
+            return
+        prediction = RecordedPrediction(self._stamp_ns(msg.header.stamp), 0, t_s,
+                                        means, cov, points)
+        base = entity_namespace(namespace)
+        self._at(prediction.stamp_ns)
+        for point_id in MEAN_POINTS:
+            name = f'{base}/prediction/{JOINTS[point_id]}_mean'
+            self.recording.log(name, rr.LineStrips3D(
+                [means[:, prediction.point(point_id)]], colors=[POINT_COLORS[point_id]],
+                radii=MEAN_RADIUS_M))
+            self.stats.add(name)
+        name = f'{base}/prediction/ellipsoids'
+        self.recording.log(name, ellipsoids_from_prediction(means, cov, points,
+                                                            stride=self.ellipsoid_stride))
+        self.stats.add(name)
+
+    def on_info(self, namespace: str, msg) -> None:
+        """Log the phase and target probabilities of one ``prediction/info``."""
+        try:
+            info = self._info(msg)
+        except MessageError:
+            self.bad += 1
+            return
+        base = entity_namespace(namespace)
+        self._at(nanoseconds_from_seconds(info.stamp_s))
+        if info.phase is not None:
+            self.recording.log(f'{base}/info/phase', rr.Scalars(info.phase))
+            self.stats.add(f'{base}/info/phase')
+        for target, probability in enumerate(info.target_probabilities):
+            name = f'{base}/info/target_probability/{target}'
+            self.recording.log(name, rr.Scalars(probability))
+            self.stats.add(name)
+
+
+def _live(node, args: argparse.Namespace, stopper) -> int:
+    """Run the live view until the duration is over or a signal; finalise the sink."""
+    import time
+
+    from reach_tools.ros_common import make_executor
+
+    recording = rr.RecordingStream(APPLICATION_ID)
+    tmp = None
+    if args.save is not None:
+        args.save.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp_name = tempfile.mkstemp(prefix=f'.{args.save.name}.', suffix='.tmp',
+                                        dir=args.save.parent)
+        os.close(fd)
+        tmp = Path(tmp_name)
+        recording.save(tmp)
+    else:
+        recording.spawn()
+    recording.log('/', rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    view = LiveView(node, recording, args.namespaces, ellipsoid_stride=args.ellipsoid_stride,
+                    every_n=args.every_n)
+    executor = make_executor(node.context, 'single')
+    executor.add_node(node)
+    deadline = (None if args.live_duration_s is None
+                else time.monotonic() + args.live_duration_s)
+    print(f'reach_rerun: live on {", ".join(args.namespaces)}'
+          + (f' for {args.live_duration_s:g} s' if deadline else ' until SIGINT/SIGTERM'),
+          flush=True)
+    try:
+        while not stopper.event.is_set() and node.context.ok():
+            if deadline is not None and time.monotonic() >= deadline:
+                break
+            executor.spin_once(timeout_sec=0.05)
+    finally:
+        executor.shutdown(timeout_sec=1.0)
+        recording.flush()
+        recording.disconnect()
+        if tmp is not None:
+            with tmp.open('rb') as stream:
+                os.fsync(stream.fileno())
+            tmp.chmod(0o644)
+            tmp.replace(args.save)
+    _print_stats(view.stats, args.save, view.bad)
+    return 0
+
+
+def _print_stats(stats: ViewStats, path: Path | None, bad: int = 0) -> None:
+    total = sum(stats.rows.values())
+    where = f' -> {path}' if path else ' -> viewer'
+    extra = f', {bad} bad message(s) dropped' if bad else ''
+    print(f'reach_rerun: {total} rows on {len(stats.rows)} entities{where}{extra}', flush=True)
+    for entity, rows in sorted(stats.rows.items()):
+        print(f'  {entity}: {rows}')
+
+
 # ----------------------------------------------------------------------------- command line
 
 
@@ -618,6 +801,11 @@ def build_parser() -> argparse.ArgumentParser:
                         metavar='K', help='ellipsoids at every K-th predicted step (default 5)')
     parser.add_argument('--every-n', type=int, default=1, metavar='N',
                         help='log every N-th prediction (default: 1 = all)')
+    parser.add_argument('--live', action='store_true',
+                        help='subscribe to live topics of --namespaces instead of reading bags '
+                             '(ROS arguments after --ros-args)')
+    parser.add_argument('--live-duration-s', type=float, default=None, metavar='S',
+                        help='with --live: stop after S s (default: until SIGINT/SIGTERM)')
     sink = parser.add_mutually_exclusive_group()
     sink.add_argument('--save', type=Path, default=None, metavar='FILE.rrd',
                       help='write an .rrd file (headless)')
@@ -627,10 +815,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command; return 0 on success, 2 on an error."""
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    from reach_tools.ros_common import split_ros_args
+
+    args = build_parser().parse_args(split_ros_args(argv)[0])
     if args.save is None and not args.spawn:
         print('reach_rerun: error: expected --save FILE.rrd or --spawn', file=sys.stderr)
         return 2
+    if args.live:
+        if not args.namespaces:
+            print('reach_rerun: error: --live needs --namespaces', file=sys.stderr)
+            return 2
+        from reach_tools.ros_common import run_tool
+
+        return run_tool('reach_rerun', ['reach_rerun', *argv], build_parser(), 'reach_rerun',
+                        _live)
     if args.bag is None:
         from reach_tools.arm_report import default_bag_path
         args.bag = default_bag_path()
@@ -655,11 +854,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ViewError, ReaderError, OSError) as err:
         print(f'reach_rerun: error: {err}', file=sys.stderr)
         return 2
-    total = sum(stats.rows.values())
-    where = f' -> {stats.path}' if stats.path else ' -> viewer'
-    print(f'reach_rerun: {total} rows on {len(stats.rows)} entities{where}')
-    for entity, rows in sorted(stats.rows.items()):
-        print(f'  {entity}: {rows}')
+    _print_stats(stats, stats.path)
     return 0
 
 

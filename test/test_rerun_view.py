@@ -7,9 +7,15 @@ graph is needed.
 """
 
 from pathlib import Path
+import signal
+import subprocess
+import sys
+import time
+import uuid
 
 import numpy as np
 import pytest
+from rclpy.duration import Duration
 from rclpy.serialization import serialize_message
 from rosbags.rosbag2 import StoragePlugin, Writer
 from scipy.spatial.transform import Rotation
@@ -18,7 +24,9 @@ from threadpoolctl import threadpool_limits
 from hybrid_predictor.pipeline import PredictorConfig, PredictorCore, SeedingConfig
 from ioc_worker.arm_model import arm_params_from_anthropometry
 from msg_adapters.bag_io import jazzy_typestore, read_pose_bag
-from msg_adapters.conversions import CHI2_3_95, point_cloud_from_distribution
+from msg_adapters.conversions import (
+    CHI2_3_95, point_cloud_from_distribution, pose_stamped_from_position,
+)
 from msg_adapters.json_messages import PredictionInfo, string_from_prediction_info
 from reach_tools import rerun_view
 from reach_tools.rerun_view import (
@@ -151,3 +159,61 @@ def test_command_line_saves_observations(tmp_path, capsys):
     assert 'adl008/right/observed/arm' in capsys.readouterr().out
     rows = rrd_entity_rows(out)
     assert 150 <= rows['adl008/right/observed/arm'] <= 201
+
+
+def test_live_view_logs_real_poses_and_predictions_from_topics(excerpt, tmp_path):
+    from geometry_msgs.msg import PoseStamped
+    import rclpy
+    from rclpy.node import Node
+    from sensor_msgs.msg import PointCloud2
+    from std_msgs.msg import String
+
+    from reach_tools.ros_common import INFO_QOS, PREDICTION_QOS, wait_until
+
+    bag, _, _, _ = excerpt
+    recorded = predictions_from_bag(bag)[NAMESPACE]
+    namespace = f'/live{uuid.uuid4().hex[:8]}/right'
+    out = tmp_path / 'live.rrd'
+    viewer = subprocess.Popen(
+        [sys.executable, '-m', 'reach_tools.rerun_view', '--live', '--namespaces', namespace,
+         '--save', str(out)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = Node('live_view_test', context=context)
+    n_samples, n_predictions = 150, 20
+    try:
+        poses = {j: node.create_publisher(PoseStamped, f'{namespace}/{j}/pose', 100)
+                 for j in JOINTS}
+        cloud_pub = node.create_publisher(PointCloud2, f'{namespace}/prediction/distribution',
+                                          PREDICTION_QOS)
+        info_pub = node.create_publisher(String, f'{namespace}/prediction/info', INFO_QOS)
+        publishers = [*poses.values(), cloud_pub, info_pub]
+        assert wait_until(lambda: all(p.get_subscription_count() for p in publishers), 30.0)
+        streams = read_pose_bag(BAG, topics=[f'{NAMESPACE}/{j}/pose' for j in JOINTS])
+        for i in range(n_samples):
+            for joint in JOINTS:
+                stream = streams[f'{NAMESPACE}/{joint}/pose']
+                poses[joint].publish(pose_stamped_from_position(
+                    stream.stamps_ns[i] / NS, stream.positions_m[i], 'world'))
+            time.sleep(0.004)
+        for p, info in zip(recorded.predictions[:n_predictions], recorded.infos):
+            cloud_pub.publish(point_cloud_from_distribution(p.stamp_ns / NS, 'world', p.t_s,
+                                                            p.means_m, p.covariances_m2))
+            info_pub.publish(string_from_prediction_info(PredictionInfo(
+                'adl008', 0, info.phase, info.target_probabilities, None, info.status,
+                info.stamp_ns / NS)))
+            time.sleep(0.01)   # the predictor's pace at 100 Hz (its publishers keep 2)
+        assert all(p.wait_for_all_acked(Duration(seconds=5)) for p in (cloud_pub, info_pub))
+        time.sleep(1.0)
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=context)
+        viewer.send_signal(signal.SIGINT)
+        output, _ = viewer.communicate(timeout=30)
+    assert viewer.returncode == 0, output
+    rows = rrd_entity_rows(out)
+    base = namespace.strip('/')
+    # poses are subscribed BEST_EFFORT (as the predictor does): allow a few losses
+    assert 0.9 * n_samples <= rows[f'{base}/observed/arm'] <= n_samples, output
+    for name in ('prediction/wrist_mean', 'prediction/ellipsoids', 'info/phase'):
+        assert rows[f'{base}/{name}'] == n_predictions, output
