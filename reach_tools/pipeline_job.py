@@ -1023,6 +1023,8 @@ def summarise(plan: Plan, run: RunResult) -> dict[str, Any]:
         'recorded_counts': recording['counts'],
         'bad_messages': recording['bad'] + sum(e.bad for e in recorded.values()),
         'loops_played': len(by_loop),
+        'predictions_per_loop': [{ns: len(e.predictions) for ns, e in sorted(loop.items())}
+                                 for loop in by_loop],
         'accuracy': accuracy(plan, arms, last),
         'latency': latency(plan, recorded, recording, e2e, unmatched),
         'model_round_trip': model_round_trip(recording),

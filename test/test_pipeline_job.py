@@ -1,9 +1,10 @@
 """The end-to-end main job on a real excerpt: nodes, recorder and replay as processes.
 
-``reach_pipeline`` on the bundled bag, ADL008's right arm only, up to the end of its third
-trial (about 13 s of bag time at rate 1): the summary has finite accuracy and latency
-figures, the recorded bag reads back with rosbags and with the MCAP library's ROS 2
-decoder, and the Rerun file holds the predictions.
+``reach_pipeline`` on the bundled bag, ADL008's right arm only, up to the end of its second
+trial (about 8.5 s of bag time at rate 1), played twice (``--loops 2``): the summary has
+finite accuracy and latency figures of the second loop, every recorded prediction is
+assigned to its loop, the recorded bag reads back with rosbags and with the MCAP
+library's ROS 2 decoder, and the Rerun file holds the last loop's predictions.
 """
 
 import json
@@ -40,7 +41,8 @@ def finite(value):
 def job(tmp_path_factory):
     out = tmp_path_factory.mktemp('pipeline') / 'out'
     result = run_job(str(BAG), '--out', str(out), '--namespaces', NAMESPACE,
-                     '--max-trials', '3', '--ioc-wait-s', '0', '--progress-interval-s', '2')
+                     '--max-trials', '2', '--loops', '2', '--ioc-wait-s', '0',
+                     '--progress-interval-s', '2')
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     return out, result.stdout
 
@@ -54,17 +56,25 @@ def test_summary_has_finite_accuracy_and_latency(job):
     assert summary['schema'] == 'reach_pipeline/1'
     assert summary['exit_codes'] == {'reach_bringup': 0, 'reach_record': 0}
     assert summary['tail']['predictors_idle'] is True
-    assert [t['trial'] for t in summary['accuracy']['trials']] == ['FR1', 'FR2', 'FR3']
+    assert [t['trial'] for t in summary['accuracy']['trials']] == ['FR1', 'FR2']
+    assert summary['loops_played'] == 2
+    per_loop = [loop[NAMESPACE] for loop in summary['predictions_per_loop']]
+    assert min(per_loop) > 30
     pooled = summary['accuracy']['pooled']['all']['30%']
-    # FR1 is the first movement of the arm (no target known yet, and no baseline at k = 1)
-    assert pooled['k>=2 both'] == 2 and pooled['predicted'] >= 2
+    # the second loop: the target is known from the first, so FR1 is predicted too
+    # (no baseline at k = 1)
+    assert pooled['predicted'] == 2 and pooled['k>=2 both'] == 1
+    # the first loop: FR1 was the first movement of the arm, no target known yet
+    assert summary['accuracy_first_loop']['all']['30%']['predicted'] == 1
     for key in ('ours_k>=2.wrist_dtw_cm', 'ours_k>=2.wrist_rmse_cm',
                 'minjerk_mean_end_k>=2.wrist_dtw_cm', 'ours_k>=2.elbow_dtw_cm'):
         assert finite(pooled[key]) and 0.0 < pooled[key] < 10.0, key
     fr2 = summary['accuracy']['trials'][1]['30%']
-    assert 0.0 <= fr2['delay_after_cut_ms'] < 50.0
+    # the node predicts on the newest of the poses queued behind a slow step (coalescing),
+    # so the first prediction at or after the cut may come a few samples later
+    assert 0.0 <= fr2['delay_after_cut_ms'] < 250.0
     latency = summary['latency']['per_namespace'][NAMESPACE]
-    assert latency['predictions_recorded'] == latency['predictions_node'] > 100
+    assert latency['predictions_recorded'] == latency['predictions_node'] == sum(per_loop)
     assert latency['end_to_end']['n'] == latency['predictions_recorded']
     assert latency['end_to_end_unmatched'] == 0
     assert 0.0 < latency['end_to_end']['p50_ms'] <= latency['end_to_end']['p99_ms'] < 1000.0
@@ -82,8 +92,8 @@ def test_recorded_bag_reads_back_with_rosbags_and_mcap(job):
         counts = {c.topic: c.msgcount for c in reader.connections}
     assert counts[f'{NAMESPACE}/prediction/distribution'] == n_predictions
     assert counts[f'{NAMESPACE}/prediction/info'] == n_predictions
-    assert counts['/clock'] == summary['replay']['clock_messages'] > 500
-    assert counts['/diagnostics'] > 5
+    assert counts['/clock'] == summary['replay']['clock_messages'] > 1000
+    assert counts['/diagnostics'] > 10
     files = sorted((out / 'predictions').glob('*.mcap'))
     assert len(files) == 1
     decoded = {}
@@ -101,21 +111,24 @@ def test_recorded_bag_reads_back_with_rosbags_and_mcap(job):
 def test_rrd_holds_observations_and_predictions(job):
     out, _ = job
     summary = json.loads((out / 'summary.json').read_text())
-    n_predictions = summary['latency']['per_namespace'][NAMESPACE]['predictions_recorded']
+    n_last_loop = summary['predictions_per_loop'][-1][NAMESPACE]
     rows = rrd_entity_rows(out / 'pipeline.rrd')
-    assert rows['adl008/right/prediction/wrist_mean'] == n_predictions
-    assert rows['adl008/right/prediction/ellipsoids'] == n_predictions
-    # one /clock per replayed stamp, and every replayed sample has all three joints
-    assert rows['adl008/right/observed/arm'] == summary['replay']['clock_messages']
+    assert rows['adl008/right/prediction/wrist_mean'] == n_last_loop
+    assert rows['adl008/right/prediction/ellipsoids'] == n_last_loop
+    # one /clock per replayed stamp and loop, and every sample has all three joints
+    assert 2 * rows['adl008/right/observed/arm'] == summary['replay']['clock_messages']
     assert not any(k.startswith('adl003') for k in rows)
 
 
-def test_clear_errors_before_anything_starts(tmp_path):
-    result = run_job(str(tmp_path / 'no_bag'), '--out', str(tmp_path / 'out'), timeout=60)
-    assert result.returncode == 2 and 'not found' in result.stderr
-    result = run_job(str(BAG), '--out', str(tmp_path / 'out'), '--namespaces', '/nobody',
-                     timeout=60)
-    assert result.returncode == 2 and '/nobody not in the bag' in result.stderr
+def test_clear_errors_before_anything_starts(tmp_path, capsys):
+    from reach_tools.pipeline_job import main
+
+    assert main([str(tmp_path / 'no_bag'), '--out', str(tmp_path / 'out')]) == 2
+    assert 'not found' in capsys.readouterr().err
+    assert main([str(BAG), '--out', str(tmp_path / 'out'), '--namespaces', '/nobody']) == 2
+    assert '/nobody not in the bag' in capsys.readouterr().err
+    assert main([str(BAG), '--out', str(tmp_path / 'out'), '--loops', '0']) == 2
+    assert '--loops' in capsys.readouterr().err
     assert not (tmp_path / 'out').exists()
 
 
