@@ -1072,7 +1072,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--namespaces', nargs='+', default=None, metavar='NS',
                         help='replay and predict only these namespaces (default: all in the bag)')
     parser.add_argument('--duration-s', type=float, default=None, metavar='S',
-                        help='replay at most S s of bag time from its start')
+                        help='replay at most S s of bag time from the first pose of the '
+                             'selected namespaces')
     parser.add_argument('--max-trials', type=int, default=None, metavar='N',
                         help='replay up to the end of the N-th trial (trials.json) of the '
                              f'selected namespaces, plus {TRIAL_TAIL_S:g} s')
