@@ -10,6 +10,15 @@ solves, and the differences of the results (alpha*, D of eq. 8, averaged DTW).
 
 Run: ``.venv/bin/python bench/bench_ioc.py [--cases 6] [--no-parallel] [--restart on_bound]``
 (``--restart`` sets ``IocConfig.restart`` of the new settings).
+
+Measured 2026-12-13, 6 cases, shared machine (load average 2.6-3.7 from other sessions):
+serial median 7.95 -> 6.15 s wall, CPU 7.92 -> 6.14 s (1.29x); parallel 5.60 -> 4.84 s
+(1.16x; median of per-case ratios 1.36x); 280 -> 264 solves; alpha* within 0.0008, D
+within 1.3e-6 m. Both columns already have the overhead fixes of the same commit (warm
+final solves, one process per run: 3 instead of 2 workers measured 4.13 -> 3.43 s); the
+code before it took a median 9.02 s CPU serial on 8 cases (8.45 s for ``OLD`` here).
+``--restart on_bound`` (8 cases, load ~5): CPU 8.78 -> 4.54 s (1.93x), see
+``IocConfig.restart`` for what it changes.
 """
 
 import argparse
