@@ -1,0 +1,215 @@
+"""Online accuracy of :class:`PredictorCore` on a real bag, without ROS (issues 4 and 5).
+
+Replays every namespace of a pose bag (default the bundled ``bags/ue_adl_adl003_adl008``)
+sample by sample through one :class:`~hybrid_predictor.pipeline.PredictorCore` per
+namespace, as the predictor node does: samples whose three joints share a stamp, in stamp
+order, ``t_s = stamp_ns * 1e-9``, the node's default arm (1.75 m, 75 kg, 'M'), the
+person id and side from the namespace, ``PredictorConfig()`` defaults (or ``--set``
+overrides), no targets configured. Seeds are computed when submitted but delivered only
+``--seed-delay-s`` of bag time later (the node's seed thread takes 0.6-1.8 s of wall time
+at replay rate 1). Every StepOutput is kept and scored exactly as the main job
+(:func:`reach_tools.pipeline_job.accuracy`: first prediction at or after the 30 % / 50 %
+cut of each ``trials.json`` reach window, averaged DTW and RMSE against the observed
+remainder, ``minjerk_mean_end`` baseline on k >= 2).
+
+Printed: per task and pooled, wrist and elbow DTW / RMSE (cm) at 30 % and 50 %, ours and
+the baseline on k >= 2; per trial the posterior probability of the true target (the
+discovered target nearest to the mean observed end point of the trial's task) at 30 %.
+
+Usage::
+
+    python bench/bench_online_accuracy.py [--bag DIR] [--namespaces NS ...]
+        [--set prediction.phase_evidence_weight=1.0 ...] [--seed-delay-s 1.0] [--per-trial]
+"""
+
+import argparse
+import ast
+from concurrent.futures import Executor, Future
+import dataclasses
+from pathlib import Path
+import time
+from types import SimpleNamespace
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from hybrid_predictor.pipeline import PredictorConfig, PredictorCore
+from ioc_worker.arm_model import arm_params_from_anthropometry
+from reach_tools.pipeline_job import (
+    _reach, accuracy, FRACTIONS, load_trials, prediction_at,
+)
+from reach_tools.rerun_view import observed_arms_from_bag, RecordedPrediction
+
+BAG = Path(__file__).resolve().parents[1] / 'bags' / 'ue_adl_adl003_adl008'
+
+
+class BagTimeExecutor(Executor):
+    """Run a task at submit; its future is done only ``delay_s`` of bag time later."""
+
+    def __init__(self, delay_s):
+        self.delay_s = delay_s
+        self.now_s = -np.inf
+        self._pending = []
+
+    def submit(self, fn, /, *args, **kwargs):
+        future = Future()
+        try:
+            result, error = fn(*args, **kwargs), None
+        except Exception as err:  # noqa: B902 - delivered through the future
+            result, error = None, err
+        self._pending.append((self.now_s + self.delay_s, future, result, error))
+        return future
+
+    def advance(self, now_s):
+        self.now_s = now_s
+        keep = []
+        for due, future, result, error in self._pending:
+            if due > now_s:
+                keep.append((due, future, result, error))
+            elif error is not None:
+                future.set_exception(error)
+            else:
+                future.set_result(result)
+        self._pending = keep
+
+
+def parse_value(text):
+    """Python literal (number, bool, None, tuple), else the string itself."""
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+
+
+def with_overrides(config, assignments):
+    """Return ``config`` with dotted ``group.name=value`` assignments applied."""
+    for item in assignments:
+        key, value = item.split('=', 1)
+        parts = key.split('.')
+
+        def apply(obj, path):
+            if len(path) == 1:
+                return dataclasses.replace(obj, **{path[0]: parse_value(value)})
+            return dataclasses.replace(obj, **{path[0]: apply(getattr(obj, path[0]), path[1:])})
+        config = apply(config, parts)
+    return config
+
+
+def run_namespace(arm_obs, namespace, config, seed_delay_s):
+    """Push every sample of one namespace; return recorded predictions, probs, core."""
+    parts = namespace.strip('/').split('/')
+    side = 'L' if parts[-1].lower() in ('left', 'l') else 'R'
+    arm = arm_params_from_anthropometry(1.75, 75.0, 'M')
+    executor = BagTimeExecutor(seed_delay_s)
+    core = PredictorCore(parts[0], side, arm, config, executor=executor)
+    recorded, probabilities, costs = [], {}, []
+    for stamp, joints in zip(arm_obs.stamps_ns, arm_obs.joints_m):
+        t = int(stamp) * 1e-9
+        executor.advance(t)
+        started = time.perf_counter()
+        out = core.push_sample(t, joints[0], joints[1], joints[2])
+        if out is None:
+            continue
+        costs.append(time.perf_counter() - started)
+        recorded.append(RecordedPrediction(int(stamp), 0, out.t_s.copy(), out.means_m.copy(),
+                                           out.covariances_m2.copy(), (0, 1, 2)))
+        probabilities[int(stamp)] = out.target_probabilities.copy()
+    core.close()
+    return recorded, probabilities, core, np.asarray(costs)
+
+
+def true_target_probabilities(trials, arms, recorded, probabilities, cores):
+    """Per trial: posterior of the true target at the 30 % cut (None if not known yet)."""
+    reaches = {t: _reach(arms[t.namespace], t) for t in trials}
+    ends = {}
+    for t, reach in reaches.items():
+        if reach is not None:
+            ends.setdefault((t.namespace, t.task), []).append(reach[0].joints_m[-1, 2])
+    rows = []
+    for truth in trials:
+        reach = reaches[truth]
+        if reach is None:
+            rows.append((truth, None))
+            continue
+        trial, stamps = reach
+        preds = recorded[truth.namespace].predictions
+        found = prediction_at(preds, [p.stamp_ns for p in preds],
+                              int(stamps[trial.cut_index(0.3)]), int(stamps[-2]))
+        targets = cores[truth.namespace].targets.positions_m
+        if found is None or not targets.shape[0]:
+            rows.append((truth, None))
+            continue
+        mean_end = np.mean(ends[(truth.namespace, truth.task)], axis=0)
+        index = int(np.argmin(np.linalg.norm(targets - mean_end, axis=1)))
+        probs = probabilities[truth.namespace][found.stamp_ns]
+        rows.append((truth, float(probs[index]) if index < probs.size else None))
+    return rows
+
+
+def fmt(value):
+    return '  -  ' if value is None else f'{value:5.2f}'
+
+
+def print_pooled(pooled, scopes):
+    metrics = ('wrist_dtw_cm', 'wrist_rmse_cm', 'elbow_dtw_cm', 'elbow_rmse_cm')
+    head = ' '.join(f'{m[:-3]:>17s}' for m in metrics)
+    print(f'{"scope":16s} {"f":4s} {"n":>3s} {head}   (ours / baseline, k >= 2)  ours all')
+    for scope in scopes:
+        for fraction in FRACTIONS:
+            key = f'{round(fraction * 100)}%'
+            e = pooled[scope][key]
+            cells = ' '.join(f'{fmt(e[f"ours_k>=2.{m}"])} / {fmt(e[f"minjerk_mean_end_k>=2.{m}"])}'
+                             f'  ' for m in metrics)
+            print(f'{scope:16s} {key:4s} {e["k>=2 both"]:3d} {cells}  '
+                  f'wrist dtw {fmt(e["ours_all.wrist_dtw_cm"])}')
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--bag', type=Path, default=BAG)
+    parser.add_argument('--namespaces', nargs='*', default=None)
+    parser.add_argument('--set', dest='overrides', action='append', default=[],
+                        metavar='GROUP.NAME=VALUE')
+    parser.add_argument('--seed-delay-s', type=float, default=1.0)
+    parser.add_argument('--per-trial', action='store_true')
+    args = parser.parse_args(argv)
+    config = with_overrides(PredictorConfig(), args.overrides)
+    trials = load_trials(args.bag / 'trials.json')
+    arms = observed_arms_from_bag(args.bag, args.namespaces)
+    namespaces = sorted(arms)
+    trials = [t for t in trials if t.namespace in arms]
+    recorded, probabilities, cores, costs = {}, {}, {}, []
+    started = time.perf_counter()
+    with threadpool_limits(1):
+        for ns in namespaces:
+            preds, probs, core, cost = run_namespace(arms[ns], ns, config, args.seed_delay_s)
+            recorded[ns] = SimpleNamespace(predictions=preds)
+            probabilities[ns], cores[ns] = probs, core
+            costs.append(cost)
+    elapsed = time.perf_counter() - started
+    plan = SimpleNamespace(trials=trials, namespaces=namespaces)
+    result = accuracy(plan, arms, recorded)
+    cost_ms = np.concatenate(costs) * 1e3
+    print(f'{args.bag.name}: {len(namespaces)} namespaces, {len(trials)} trials, '
+          f'overrides {args.overrides or "none"}, seed delay {args.seed_delay_s} s; '
+          f'{elapsed:.0f} s; push_sample with output median {np.median(cost_ms):.2f} ms, '
+          f'p99 {np.percentile(cost_ms, 99):.2f} ms')
+    rows = true_target_probabilities(trials, arms, recorded, probabilities, cores)
+    by_name = {(r['namespace'], r['trial']): r for r in result['trials']}
+    if args.per_trial:
+        for truth, p in rows:
+            row = by_name[(truth.namespace, truth.name)]
+            cell = row.get('30%', {}).get('ours') or {}
+            print(f'  {truth.namespace:16s} {truth.name:4s} P(true) at 30 % {fmt(p)}  '
+                  f'wrist dtw {fmt(cell.get("wrist_dtw_cm"))} cm')
+    for task in sorted({t.task for t in trials}):
+        values = [p for t, p in rows if t.task == task and t.k >= 2 and p is not None]
+        print(f'task {task}: P(true target) at 30 %, k >= 2: mean {np.mean(values):.2f}, '
+              f'< 0.5 in {sum(v < 0.5 for v in values)} of {len(values)}')
+    print_pooled(result['pooled'], [s for s in result['pooled'] if s.startswith('task')]
+                 + ['all'])
+    return result
+
+
+if __name__ == '__main__':
+    main()
