@@ -66,6 +66,12 @@
       min_horizon_s: 0.05
       # Targets below this posterior are left out of the mixture, in [0, 1).
       min_target_probability: 0.01
+      # Worth of the minimum-jerk completion in demonstrations (>= 0, 0 = off): each target's
+      # roll-out is mixed with a minimum-jerk completion from the observed state to its
+      # conditioned end, weight ``kappa / (kappa + n_demos)``
+      # (:meth:`~hybrid_predictor.phase.PhaseEstimator.complete_minimum_jerk`; 1 as chosen
+      # offline).
+      minimum_jerk_kappa: 1.0
       # Candidate durations of the phase estimator. Its batched Cholesky (one 90x90 per candidate
       # and target) is most of the per-sample cost; 9 instead of the estimator's 15 cut it by 40
       # % with the same errors on ADL003 R (mean wrist RMSE at 30 % 2.9 / 1.0 cm against 3.0 /
@@ -94,9 +100,23 @@
       # 0.5: 3.0 / 1.0 cm, 1.0: 2.8 / 0.6 cm. 1.0 is overconfident (P = 0.99 on the wrong target
       # for the second across reach), 0.5 keeps most of the gain.
       target_evidence_weight: 0.5
+      # Prior over the targets of the ``'phase'`` evidence at each movement onset. ``'uniform'``
+      # (default); ``'counts'``: past movements per target (:meth:`TargetSet.prior`), which
+      # favours the target reached most so far: when a person turns to a newly discovered target
+      # it starts at 1 : 5 after five reaches to the old one. Measured
+      # (``bench/bench_online_accuracy.py``, wrist DTW at 30 %, k >= 2, pooled; 'counts' /
+      # 'uniform'): bundled bag 0.77 / 0.67 cm, ADL001, 002, 004, 005 1.65 / 1.56 cm (P(true) <
+      # 0.5 in 5 / 4 of 64 reaches).
+      target_prior: 'uniform'
     promp:
       # Samples of the converged mean in a :class:`ConvergedEvent` (>= 2).
       converged_n_samples: 100
+      # Worth of the prior mean (fallback line or composite seed) in demonstrations
+      # (:class:`~hybrid_predictor.promp.ProMP`; handed to the default seeder through
+      # ``seeding.seed.promp_options`` unless that sets its own). 0.1 as in the offline
+      # evaluation (``OursConfig``): with 1 the ProMP of a target learned from one reach is
+      # halfway between that reach and the seed.
+      kappa_0: 0.1
       # Consecutive updates below the threshold for convergence.
       kl_n_consecutive: 3
       # KL per weight between successive posteriors below which an update counts as converged,
@@ -124,9 +144,9 @@
       fallback_elbow_ratio: 0.5
       # Samples of the fallback line handed to ``ProMP.from_seed`` (>= 2).
       fallback_n_samples: 51
-      # Prior std of the fallback ProMP around the minimum-jerk line, m (wider than the seed's
-      # 0.1 m: the line ignores the arm).
-      fallback_prior_std_m: 0.15
+      # Prior std of the fallback ProMP around the minimum-jerk line, m (as the seed's, see
+      # ``seed``).
+      fallback_prior_std_m: 0.03
       # Shoulder and elbow displacement of the fallback over the wrist displacement (0.23 is the
       # seeder's fitted shoulder lean; the elbow about halfway).
       fallback_shoulder_ratio: 0.23
@@ -194,8 +214,9 @@
         # Prior std of the ProMP around the seed, m. 0.1 m: the composite model carries no
         # variance (Sec. 4.3.1) and its seeds miss real reaches by 2-5 cm averaged DTW (see
         # ``test/test_seeding.py``), so two to five times that keeps the observations well inside
-        # the prior.
-        prior_std_m: 0.1
+        # the prior. The predictor core uses 0.03 (``SeedingConfig.seed``: the prefix evidence
+        # that compares targets needs equally wide priors).
+        prior_std_m: 0.03
         # Largest wrist-shoulder distance of the target posture over the arm's reach.
         reach_limit_ratio: 0.98
         # Shoulder displacement over the wrist displacement (see the module docstring).

@@ -67,6 +67,11 @@ class FastPhaseEstimator(PhaseEstimator):
         self._weighted_sq += float(y * y @ self._inv_var)
         self._n_samples += 1
         self._elapsed_s = elapsed
+        if self.minimum_jerk_kappa > 0.0:
+            # The newest samples for the minimum-jerk completion's state (as add_samples).
+            keep = self.state_n_fit - 1
+            self._recent_t = np.append(self._recent_t[-keep:], elapsed)
+            self._recent_y = np.concatenate([self._recent_y[-keep:], y[None, :]])
         self._cache = None
 
     def _evaluate(self) -> tuple[PhaseEstimate, NDArray[np.float64], NDArray[np.float64]]:

@@ -9,8 +9,8 @@ Per sample (the realtime path)
     The sample goes through :class:`~hybrid_predictor.segmentation.OnlineSegmenter`.
     During a movement the phase and duration are estimated per candidate target with its
     ProMP (:class:`~hybrid_predictor.phase.PhaseEstimator`, incremental, all nine
-    coordinates observed); the target posterior is the prior of past counts times each
-    target's tempered prefix likelihood marginalised over its duration grid
+    coordinates observed); the target posterior is the prior (``prediction.target_prior``)
+    times each target's tempered prefix likelihood marginalised over its duration grid
     (``prediction.target_evidence = 'phase'``, default) or
     :class:`~hybrid_predictor.targets.TargetPosterior` (``'posterior'``); each used
     target's ProMP is conditioned on the prefix and the rest of the movement is rolled out
@@ -35,7 +35,7 @@ Models per (person, target) and seeding (Sec. 4.3.1)
     line of the wrist from the movement's start posture to the target, with the shoulder and
     elbow moving along by ``seeding.fallback_shoulder_ratio`` and
     ``seeding.fallback_elbow_ratio`` of the wrist displacement, duration from the target's
-    previous movements or the distance model, wide prior ``seeding.fallback_prior_std_m``.
+    previous movements or the distance model, prior ``seeding.fallback_prior_std_m``.
     At the same time the composite-model seed (OCP, 0.3-1 s) is submitted to the injected
     ``executor`` (default one background thread); nothing on the per-sample path waits for
     it. Each call polls the finished futures (``Future.done``, no wait); a ready seed
@@ -110,6 +110,7 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Callable
 from concurrent.futures import Executor, Future, ThreadPoolExecutor
+import dataclasses
 from dataclasses import dataclass, field
 import math
 import threading
@@ -173,6 +174,12 @@ class ModelConfig:
         ``seeding.seed``).
     noise_std_m : float
         Observation noise of the fallback prior's ProMP, m.
+    kappa_0 : float
+        Worth of the prior mean (fallback line or composite seed) in demonstrations
+        (:class:`~hybrid_predictor.promp.ProMP`; handed to the default seeder through
+        ``seeding.seed.promp_options`` unless that sets its own). 0.1 as in the offline
+        evaluation (``OursConfig``): with 1 the ProMP of a target learned from one reach
+        is halfway between that reach and the seed.
     kl_threshold : float
         KL per weight between successive posteriors below which an update counts as
         converged, nats (:class:`~hybrid_predictor.promp.ConvergenceMonitor`).
@@ -185,6 +192,7 @@ class ModelConfig:
 
     n_basis: int = 10
     noise_std_m: float = 0.005
+    kappa_0: float = 0.1
     kl_threshold: float = 0.01
     kl_n_consecutive: int = 3
     converged_n_samples: int = 100
@@ -193,6 +201,7 @@ class ModelConfig:
         """Check every parameter; raise :class:`PipelineError` naming the first bad one."""
         _positive(self.n_basis, 'promp.n_basis', integer=True)
         _positive(self.noise_std_m, 'promp.noise_std_m')
+        _positive(self.kappa_0, 'promp.kappa_0')
         _positive(self.kl_threshold, 'promp.kl_threshold')
         _positive(self.kl_n_consecutive, 'promp.kl_n_consecutive', integer=True)
         _at_least_two(self.converged_n_samples, 'promp.converged_n_samples')
@@ -210,8 +219,8 @@ class SeedingConfig:
     enabled : bool
         Request composite-model seeds; False keeps the fallback prior for good.
     fallback_prior_std_m : float
-        Prior std of the fallback ProMP around the minimum-jerk line, m (wider than the
-        seed's 0.1 m: the line ignores the arm).
+        Prior std of the fallback ProMP around the minimum-jerk line, m (as the seed's,
+        see ``seed``).
     fallback_shoulder_ratio, fallback_elbow_ratio : float
         Shoulder and elbow displacement of the fallback over the wrist displacement (0.23
         is the seeder's fitted shoulder lean; the elbow about halfway).
@@ -223,18 +232,29 @@ class SeedingConfig:
         Seed and fallback durations = mean of the target's previous movements, if any.
     seed : SeedConfig
         Configuration of the default :class:`CompositeModelSeeder` (unused when a seeder
-        is injected).
+        is injected). Its ``prior_std_m`` is 0.03 here (the seeder's own default 0.1),
+        the setting of the offline evaluation (``OursConfig``). Why it matters online:
+        targets are compared by their ProMPs' prefix evidence, and the NIW posterior
+        covariance after n reaches is ``(Sigma_0 + S) / (1 + n)``, so with a 10 cm prior a
+        target learned from one reach stays about 7 cm wide while one learned from five
+        is about 4 cm wide; the wide model pays an Occam factor (its log-determinant in
+        the directions the prefix fixes) of tens of nats, more than a 30 % prefix
+        separates forward from across reaches. A newly discovered target then lost the
+        posterior to the old one (ADL003 R: P(across) 0.05 at 30 % of its second reach;
+        bundled bag, across reaches k >= 2: mean P(true) 0.51, wrist DTW 6.1 cm). With
+        3 cm (about the spread of repetitions plus the seed's error) P(true) is 0.96 and
+        the DTW 1.2 cm (``bench/bench_online_accuracy.py``).
 
     """
 
     enabled: bool = True
-    fallback_prior_std_m: float = 0.15
+    fallback_prior_std_m: float = 0.03
     fallback_shoulder_ratio: float = 0.23
     fallback_elbow_ratio: float = 0.5
     fallback_n_samples: int = 51
     duration: DurationModel = field(default_factory=DurationModel)
     use_previous_durations: bool = True
-    seed: SeedConfig = field(default_factory=SeedConfig)
+    seed: SeedConfig = field(default_factory=lambda: SeedConfig(prior_std_m=0.03))
 
     def __post_init__(self) -> None:
         """Check every parameter; raise :class:`PipelineError` naming the first bad one."""
@@ -281,6 +301,14 @@ class PredictionConfig:
         'phase' 0.3: 3.4 / 1.9 cm, 0.5: 3.0 / 1.0 cm, 1.0: 2.8 / 0.6 cm. 1.0 is
         overconfident (P = 0.99 on the wrong target for the second across reach), 0.5 keeps
         most of the gain.
+    target_prior : {'uniform', 'counts'}
+        Prior over the targets of the ``'phase'`` evidence at each movement onset.
+        ``'uniform'`` (default); ``'counts'``: past movements per target
+        (:meth:`TargetSet.prior`), which favours the target reached most so far: when a
+        person turns to a newly discovered target it starts at 1 : 5 after five reaches
+        to the old one. Measured (``bench/bench_online_accuracy.py``, wrist DTW at 30 %,
+        k >= 2, pooled; 'counts' / 'uniform'): bundled bag 0.77 / 0.67 cm, ADL001, 002,
+        004, 005 1.65 / 1.56 cm (P(true) < 0.5 in 5 / 4 of 64 reaches).
     min_target_probability : float
         Targets below this posterior are left out of the mixture, in [0, 1).
     max_mixture_targets : int
@@ -292,6 +320,12 @@ class PredictionConfig:
         1.0 cm against 3.0 / 1.0 cm, first / second pass).
     phase_evidence_weight : float
         Tempering of the phase estimator's likelihood, in (0, 1].
+    minimum_jerk_kappa : float
+        Worth of the minimum-jerk completion in demonstrations (>= 0, 0 = off): each
+        target's roll-out is mixed with a minimum-jerk completion from the observed state
+        to its conditioned end, weight ``kappa / (kappa + n_demos)``
+        (:meth:`~hybrid_predictor.phase.PhaseEstimator.complete_minimum_jerk`; 1 as chosen
+        offline).
     min_horizon_s : float
         Horizon once the predicted end has passed (keeps times strictly increasing), s.
     fallback_std_m : float
@@ -308,10 +342,12 @@ class PredictionConfig:
     n_steps: int = 50
     target_evidence: str = 'phase'
     target_evidence_weight: float = 0.5
+    target_prior: str = 'uniform'
     min_target_probability: float = 0.01
     max_mixture_targets: int = 3
     n_phase_candidates: int = 9
     phase_evidence_weight: float = 0.1
+    minimum_jerk_kappa: float = 1.0
     min_horizon_s: float = 0.05
     fallback_std_m: float = 0.1
     publish_resting: bool = False
@@ -330,6 +366,10 @@ class PredictionConfig:
             msg = (f"prediction.target_evidence: expected 'phase' or 'posterior', got "
                    f'{self.target_evidence!r}')
             raise PipelineError(msg)
+        if self.target_prior not in ('uniform', 'counts'):
+            msg = (f"prediction.target_prior: expected 'uniform' or 'counts', got "
+                   f'{self.target_prior!r}')
+            raise PipelineError(msg)
         for name in ('phase_evidence_weight', 'target_evidence_weight', 'min_horizon_s',
                      'fallback_std_m', 'resting_horizon_s', 'max_abs_position_m'):
             _positive(getattr(self, name), f'prediction.{name}')
@@ -338,6 +378,11 @@ class PredictionConfig:
                 msg = (f'prediction.{name}: expected a value in (0, 1], got '
                        f'{getattr(self, name)}')
                 raise PipelineError(msg)
+        kappa = self.minimum_jerk_kappa
+        if (isinstance(kappa, bool) or not isinstance(kappa, (int, float))
+                or not math.isfinite(kappa) or kappa < 0.0):
+            msg = f'prediction.minimum_jerk_kappa: expected a finite value >= 0, got {kappa!r}'
+            raise PipelineError(msg)
         p = self.min_target_probability
         if not (isinstance(p, (int, float)) and 0.0 <= p < 1.0):
             msg = f'prediction.min_target_probability: expected a value in [0, 1), got {p!r}'
@@ -866,9 +911,13 @@ class PredictorCore:
             observed = [_ObservedModel(m, self._observed_dims) for m in models]
             posterior = TargetPosterior.from_target_set(self.targets, observed)
             posterior.start(event.t_onset_s)
+        prior = None
+        if k:
+            prior = (self.targets.prior() if self.config.prediction.target_prior == 'counts'
+                     else np.full(k, 1.0 / k))
         running = _Running(
             movement_id=self._next_movement_id, onset_s=float(event.t_onset_s),
-            posterior=posterior, models=models, prior=self.targets.prior() if k else None,
+            posterior=posterior, models=models, prior=prior,
             seeded=[self._states[i].seeded for i in range(k)],
             versions=[self._states[i].seed_version for i in range(k)])
         self._next_movement_id += 1
@@ -891,7 +940,8 @@ class PredictorCore:
             cfg = self.config.prediction
             estimator = FastPhaseEstimator(
                 running.models[index], running.onset_s, n_candidates=cfg.n_phase_candidates,
-                evidence_weight=cfg.phase_evidence_weight, min_step_s=cfg.min_horizon_s)
+                evidence_weight=cfg.phase_evidence_weight, min_step_s=cfg.min_horizon_s,
+                minimum_jerk_kappa=float(cfg.minimum_jerk_kappa))
             estimator.add_samples(np.asarray(running.times_s), np.asarray(running.positions_m))
             running.estimators[index] = estimator
         return estimator
@@ -924,7 +974,8 @@ class PredictorCore:
                       start.wrist_m + s * displacement)
         return ProMP.from_seed(line, duration, prior_std_m=cfg.fallback_prior_std_m,
                                n_basis=self.config.promp.n_basis,
-                               noise_std_m=self.config.promp.noise_std_m)
+                               noise_std_m=self.config.promp.noise_std_m,
+                               kappa_0=self.config.promp.kappa_0)
 
     def _request_seed(self, state: _TargetState, target_m: NDArray[np.float64]) -> None:
         if self._closed:
@@ -956,11 +1007,19 @@ class PredictorCore:
             with self._seeder_lock:
                 if self._seeder is None:
                     self._seeder = CompositeModelSeeder(self.arm_params,
-                                                        config=self.config.seeding.seed)
+                                                        config=self._seed_config())
                 return self._seeder.seed(start.shoulder_m, start.elbow_m, start.wrist_m,
                                          target_m, self.side, person_model=person_model,
                                          previous_durations_s=durations)
         return run
+
+    def _seed_config(self) -> SeedConfig:
+        """``seeding.seed`` with ``promp.kappa_0`` unless its ``promp_options`` set one."""
+        seed = self.config.seeding.seed
+        if any(name == 'kappa_0' for name, _ in seed.promp_options):
+            return seed
+        options = seed.promp_options + (('kappa_0', self.config.promp.kappa_0),)
+        return dataclasses.replace(seed, promp_options=options)
 
     def _poll_seeds(self) -> None:
         for state in self._states.values():
@@ -1110,6 +1169,8 @@ class PredictorCore:
             covs = np.empty((len(used), cfg.n_steps, 3, 3, 3))
             for j, promp in enumerate(conditioned):
                 mean, blocks = rollout_point_blocks(promp, np.minimum(times / durations[j], 1.0))
+                mean, blocks, _ = self._estimator(running, used[j]).complete_minimum_jerk(
+                    times, mean, blocks, promp, durations[j])
                 means[j] = mean.reshape(cfg.n_steps, 3, 3)
                 covs[j] = blocks
             mean, cov = combine_predictions(weights, means, covs, 'mixture')

@@ -159,7 +159,8 @@ class SeedConfig:
         Prior std of the ProMP around the seed, m. 0.1 m: the composite model carries no
         variance (Sec. 4.3.1) and its seeds miss real reaches by 2-5 cm averaged DTW (see
         ``test/test_seeding.py``), so two to five times that keeps the observations
-        well inside the prior.
+        well inside the prior. The predictor core uses 0.03 (``SeedingConfig.seed``:
+        the prefix evidence that compares targets needs equally wide priors).
     n_basis : int
         ProMP basis functions per coordinate.
     n_samples : int

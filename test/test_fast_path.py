@@ -66,6 +66,28 @@ def test_fast_estimator_matches_phase_estimator(promp, reaches):
                                    rtol=0, atol=1e-12)
 
 
+def test_fast_estimator_minimum_jerk_completion_matches(promp, reaches):
+    """The per-sample add keeps the completion's recent state as add_samples does."""
+    t, x = reaches[2]
+    slow = PhaseEstimator(promp, 0.0, n_candidates=9, minimum_jerk_kappa=1.0)
+    fast = FastPhaseEstimator(promp, 0.0, n_candidates=9, minimum_jerk_kappa=1.0)
+    half = t.size // 3
+    slow.add_samples(t[:half], x[:half])
+    for i in range(half):
+        fast.add_sample(t[i], x[i])
+    np.testing.assert_array_equal(fast._recent_t, slow._recent_t)
+    np.testing.assert_array_equal(fast._recent_y, slow._recent_y)
+    conditioned, duration = fast.map_conditioned()
+    times = np.linspace(t[half - 1] + 0.01, duration, 20)
+    mean, blocks = rollout_point_blocks(conditioned, times / duration)
+    a = slow.complete_minimum_jerk(times, mean, blocks, conditioned, duration)
+    b = fast.complete_minimum_jerk(times, mean, blocks, conditioned, duration)
+    assert a[2] == b[2] == 1.0 / (1.0 + promp.n_demos_)
+    np.testing.assert_allclose(b[0], a[0], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(b[1], a[1], rtol=0, atol=1e-15)
+    assert not np.allclose(b[0], mean)   # the completion moved the mean
+
+
 def test_fast_estimator_rejects_bad_samples(promp):
     fast = FastPhaseEstimator(promp, 0.0)
     fast.add_sample(0.5, np.zeros(9))

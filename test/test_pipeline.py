@@ -21,7 +21,7 @@ from hybrid_predictor.pipeline import (
     STATUS_PREDICTING, STATUS_UNSEEDED,
 )
 from hybrid_predictor.promp import ProMP
-from hybrid_predictor.seeding import minimum_jerk_profile
+from hybrid_predictor.seeding import minimum_jerk_profile, SeedConfig
 from hybrid_predictor.segmentation import segment_recording
 from hybrid_predictor.targets import TargetConfig
 from ioc_worker.arm_model import arm_params_from_anthropometry, observe_joint_angles
@@ -209,15 +209,47 @@ def test_prediction_error_at_30_percent(run, stream):
     err_a = _errors(outputs, across[1:])
     print('\nwrist RMSE at 30 %, cm: F2-5', np.round(np.array(err_f) * 100, 2),
           'A2-5', np.round(np.array(err_a) * 100, 2))
-    # Forward reaches (posterior on F at 30 %): measured 1.6, 0.8, 1.0, 0.5 cm.
+    # Forward reaches (posterior on F at 30 %): measured 1.16, 0.61, 0.49, 0.79 cm.
     assert max(err_f) < RMSE_BOUND_M
-    # Across reaches: with 1-2 A movements against 5 F the posterior at 30 % still leans
-    # to F (measured P(A) 0.05 and 0.45 for AR2 and AR3: 10.4 and 6.5 cm); from AR4 on it
-    # is on A (0.88, 0.98): 1.8 and 0.7 cm.
-    assert max(err_a[2:]) < RMSE_BOUND_M
-    # Improves from the first to the last trials of a target.
-    assert err_f[-1] < err_f[0] and err_a[-1] < err_a[0]
-    assert np.mean(err_f[-2:]) < np.mean(err_f[:2]) and np.mean(err_a[-2:]) < np.mean(err_a[:2])
+    # Across reaches, the target newly discovered at AR1's end: measured 0.83, 0.90, 0.92,
+    # 0.87 cm (before the 3 cm seed prior and the uniform target prior: 10.4, 6.5, 1.8,
+    # 0.7 cm, the posterior at 30 % leaning to F for AR2 and AR3).
+    assert max(err_a) < RMSE_BOUND_M
+    assert np.mean(err_a) < 0.015
+    # Improves from the first to the last trials of the forward target.
+    assert err_f[-1] < err_f[0] and np.mean(err_f[-2:]) < np.mean(err_f[:2])
+
+
+def _probability_at(outputs, movement, target, fraction=FRACTION):
+    when = movement.t_onset_s + fraction * movement.duration_s
+    chosen = next(o for o in outputs
+                  if movement.t_onset_s <= o.stamp_s <= movement.t_end_s and o.stamp_s >= when)
+    return chosen.target_probabilities, chosen.most_likely_target
+
+
+def test_new_target_takes_the_posterior(run, stream, arm):
+    """After F1-5 and A1, the prefix of A2 (and A3) at 30 % puts A first (issue 4)."""
+    core, outputs = run
+    t, x, _ = stream
+    movements = _movements(t, x)
+    across = int(np.argmin(np.linalg.norm(core.targets.positions_m
+                                          - movements[5].wrist_m[-1], axis=1)))
+    assert across == 1   # discovered at the end of AR1, after the forward target 0
+    for movement in movements[6:8]:
+        probs, best = _probability_at(outputs, movement, across)
+        print('\nP at 30 %:', np.round(probs, 3))
+        assert best == across and probs[across] > 0.9   # measured 1.00, 1.00
+    # The cause: with the seeder's 10 cm prior (and the fallback's 15 cm) the across ProMP
+    # learned from one reach stays much wider than the forward one learned from five, and
+    # pays the larger Occam factor in the prefix evidence; with the count prior on top
+    # the old target keeps the posterior (measured P(A) 0.05).
+    old = PredictorConfig(
+        seeding=SeedingConfig(fallback_prior_std_m=0.15, seed=SeedConfig(prior_std_m=0.1)),
+        prediction=PredictionConfig(target_prior='counts'))
+    stop = int(np.searchsorted(t, movements[6].t_end_s)) + 1
+    with PredictorCore('adl003', 'R', arm, config=old, executor=InlineExecutor()) as before:
+        probs, best = _probability_at(_feed(before, t[:stop], x[:stop]), movements[6], across)
+    assert best != across and probs[across] < 0.5
 
 
 def test_time_jump_back_resets_and_keeps_models(run, stream):
@@ -235,7 +267,8 @@ def test_time_jump_back_resets_and_keeps_models(run, stream):
     after = _errors(again, movements[1:5] + movements[6:])
     print('\nmean wrist RMSE at 30 %, cm: first pass', round(np.mean(before) * 100, 2),
           'second pass', round(np.mean(after) * 100, 2))
-    # Measured 2.9 cm first pass, 1.0 cm second (every movement, the targets known).
+    # Measured 0.82 cm first pass, 0.51 cm second (every movement, the targets known;
+    # 2.9 / 1.0 cm before the fix of the new target's posterior).
     assert np.mean(after) <= np.mean(before)
     assert max(after) < RMSE_BOUND_M + 0.01
     # The first movement of the loop now predicts (its target is known).
