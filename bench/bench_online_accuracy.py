@@ -153,7 +153,8 @@ def fmt(value):
 def print_pooled(pooled, scopes):
     metrics = ('wrist_dtw_cm', 'wrist_rmse_cm', 'elbow_dtw_cm', 'elbow_rmse_cm')
     head = ' '.join(f'{m[:-3]:>17s}' for m in metrics)
-    print(f'{"scope":16s} {"f":4s} {"n":>3s} {head}   (ours / baseline, k >= 2)  ours all')
+    print(f'{"scope":16s} {"f":4s} {"n":>3s} {head}   (ours / baseline, k >= 2)  ours all, '
+          f'wrist coverage k >= 2')
     for scope in scopes:
         for fraction in FRACTIONS:
             key = f'{round(fraction * 100)}%'
@@ -161,7 +162,8 @@ def print_pooled(pooled, scopes):
             cells = ' '.join(f'{fmt(e[f"ours_k>=2.{m}"])} / {fmt(e[f"minjerk_mean_end_k>=2.{m}"])}'
                              f'  ' for m in metrics)
             print(f'{scope:16s} {key:4s} {e["k>=2 both"]:3d} {cells}  '
-                  f'wrist dtw {fmt(e["ours_all.wrist_dtw_cm"])}')
+                  f'wrist dtw {fmt(e["ours_all.wrist_dtw_cm"])}, 95 % coverage '
+                  f'{fmt(e["ours_k>=2.wrist_coverage"])}')
 
 
 def main(argv=None):

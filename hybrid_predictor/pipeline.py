@@ -88,12 +88,22 @@ thread, default config, shared 2-core machine at load 3-9, so ranges)
     0.6-1.8 s, the reason it runs on the executor; while the seed thread computes, it
     shares the GIL and the cores with the per-sample path: median 11.7 ms, p99 22 ms
     during movements (measured with a thread that seeds without pause; a real seed lasts
-    about a second per new target). Wrist RMSE at 30 % of a movement
-    (time-aligned, against the observed remainder): forward reaches with their target known
-    1.6, 0.8, 1.0, 0.5 cm; across reaches 10.4, 6.5, 1.8, 0.7 cm (the first two are
-    predicted mostly towards the forward target: the posterior at 30 % still leans to the
-    target with five movements); on the bag's second loop (models kept) 1.4 cm mean over
-    all ten movements against 2.9 cm on the first pass.
+    about a second per new target). The minimum-jerk mixture costs x1.21 in the median,
+    x1.06 at p99 (interleaved in one process against ``minimum_jerk_kappa = 0``).
+
+Accuracy (``bench/bench_online_accuracy.py``: every namespace of a bag through one core
+each, as the node feeds it, scored as ``reach_pipeline`` does; 30 % observed, k >= 2,
+wrist averaged DTW / RMSE, cm, against minimum jerk to the mean earlier end point)
+    Bundled bag (ADL003, ADL008, both arms): forward 0.51 / 0.93 (baseline 0.65 / 1.25),
+    across 0.83 / 1.22 (0.87 / 1.31), pooled 0.67 / 1.08 (0.76 / 1.28), wrist 95 %
+    coverage 0.96; before the fix of the new target's posterior (10 cm seed prior, 15 cm
+    fallback prior, count prior, ``kappa_0`` 1, no minimum-jerk mixture) across 6.12 /
+    7.57 and pooled 3.36 / 4.26, the P of the true target at 30 % 0.51 on the across
+    reaches. ADL001, ADL002, ADL004, ADL005 (a bag made with ``reach_make_bag``, not
+    used for any choice above but the ablations): pooled 1.56 / 2.00 (baseline 0.96 /
+    1.46), 3.95 / 4.69 before; what remains is the second task's reaches 2-3 of
+    ADL001 and ADL004 R, whose 30 % prefix the old target explains as well (P(true)
+    < 0.5 in 4 of 64 reaches).
     The hot path (:mod:`hybrid_predictor.fast_path`, same numbers to 1e-9) against the
     general code, interleaved at load 6-8: adding a sample to a phase estimator 0.40 ->
     0.06 ms, the PSD check of the output 0.39 -> 0.04 ms; the rest of the cost is the
