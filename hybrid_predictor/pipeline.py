@@ -100,7 +100,7 @@ wrist averaged DTW / RMSE, cm, against minimum jerk to the mean earlier end poin
     fallback prior, count prior, ``kappa_0`` 1, no minimum-jerk mixture) across 6.12 /
     7.57 and pooled 3.36 / 4.26, the P of the true target at 30 % 0.51 on the across
     reaches. ADL001, ADL002, ADL004, ADL005 (a bag made with ``reach_make_bag``, not
-    used for any choice above but the ablations): pooled 1.56 / 2.00 (baseline 0.96 /
+    used for any choice above but the ablations): pooled 1.56 / 1.99 (baseline 0.96 /
     1.46), 3.95 / 4.69 before; what remains is the second task's reaches 2-3 of
     ADL001 and ADL004 R, whose 30 % prefix the old target explains as well (P(true)
     < 0.5 in 4 of 64 reaches).
