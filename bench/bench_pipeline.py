@@ -10,8 +10,9 @@ and target evidence, and the wrist RMSE at 30 % of every movement whose target w
 then the per-sample cost while the background seed thread is busy all the time (it shares
 the GIL and the two cores with the per-sample path); last, the hot path against the
 general code it replaces (``hybrid_predictor.fast_path``, serialized paths and markers),
-interleaved in this process, medians and ratios. BLAS runs single-threaded, as in the
-product nodes.
+interleaved in this process, medians and ratios; and the cost of the minimum-jerk mixture
+(two cores, kappa 1 and 0, fed the same samples interleaved). BLAS runs single-threaded, as
+in the product nodes.
 """
 
 from concurrent.futures import Executor, Future
@@ -129,6 +130,33 @@ def run_with_busy_seeder(arm, t, x):
     print(f'  push_sample between movements: {summary_ms(resting)}')
 
 
+def compare_minimum_jerk(arm, t, x):
+    """Cost of the minimum-jerk mixture: two cores (kappa 1 and 0) fed interleaved."""
+    cores = {kappa: PredictorCore('adl003', 'R', arm, executor=InlineExecutor(),
+                                  config=PredictorConfig(prediction=PredictionConfig(
+                                      minimum_jerk_kappa=kappa)))
+             for kappa in (1.0, 0.0)}
+    costs = {kappa: [] for kappa in cores}
+    for loop in range(2):
+        for i in range(t.shape[0]):
+            order = list(cores.items()) if i % 2 else list(cores.items())[::-1]
+            for kappa, core in order:
+                requested = core.stats.get('seeds_requested', 0)
+                started = time.perf_counter()
+                out = core.push_sample(t[i], x[i, 0], x[i, 1], x[i, 2])
+                elapsed = time.perf_counter() - started
+                if (loop == 1 and out is not None
+                        and core.stats.get('seeds_requested', 0) == requested):
+                    costs[kappa].append(elapsed)
+    with_mj, without = np.asarray(costs[1.0]), np.asarray(costs[0.0])
+    print('minimum-jerk mixture (prediction.minimum_jerk_kappa 1 against 0, interleaved, '
+          'second pass):')
+    print(f'  kappa 1: {summary_ms(with_mj)}')
+    print(f'  kappa 0: {summary_ms(without)}')
+    print(f'  ratio: median {np.median(with_mj) / np.median(without):.2f}, p99 '
+          f'{np.percentile(with_mj, 99) / np.percentile(without, 99):.2f}')
+
+
 def compare_hot_path(t, x, movements):
     """Median cost of each hot-path step against the general code, interleaved, ms."""
     from hybrid_predictor.fast_path import (
@@ -205,6 +233,7 @@ def main():
             PredictorConfig(prediction=PredictionConfig(target_evidence='posterior')),
             arm, t, x, movements)
         run_with_busy_seeder(arm, t, x)
+        compare_minimum_jerk(arm, t, x)
         compare_hot_path(t, x, movements)
 
 

@@ -88,8 +88,9 @@ thread, default config, shared 2-core machine at load 3-9, so ranges)
     0.6-1.8 s, the reason it runs on the executor; while the seed thread computes, it
     shares the GIL and the cores with the per-sample path: median 11.7 ms, p99 22 ms
     during movements (measured with a thread that seeds without pause; a real seed lasts
-    about a second per new target). The minimum-jerk mixture costs x1.21 in the median,
-    x1.06 at p99 (interleaved in one process against ``minimum_jerk_kappa = 0``).
+    about a second per new target). The minimum-jerk mixture costs x1.18-1.21 in the
+    median, x1.06-1.20 at p99 (``bench_pipeline.py``: two cores, ``minimum_jerk_kappa`` 1
+    and 0, fed interleaved in one process; 3.2 against 2.7 ms median).
 
 Accuracy (``bench/bench_online_accuracy.py``: every namespace of a bag through one core
 each, as the node feeds it, scored as ``reach_pipeline`` does; 30 % observed, k >= 2,
