@@ -54,16 +54,17 @@ Latency, what is measured honestly here:
 through the recorded ``/clock`` (:class:`LoopClock`); the accuracy table is the last
 loop's, the first loop's pooled figures come next to it.
 
-Measured on the shared 2-core machine (load 3-7 from other work), ``./run_main.sh``: the
-whole bundled bag (4 arms, 40 reaches, 107 s) in 2 min 47 s (nodes up 28 s, replay 108 s,
-summary and ``.rrd`` 16 s); 3746 predictions, none lost between node and recorder, end to
-end p50 4.9 ms / p99 25 ms; at 30 %, k >= 2, wrist averaged DTW 0.54 cm for task F
-(baseline 0.61 cm), 6.0 cm for task A (baseline 0.87 cm: the predictor takes the new
-target for the known one until it has learned it), no convergence in one pass (5 reaches
-per target). ``--namespaces /adl003/right --loops 3``: 4 min 48 s; both targets converged
-after 8 movements, person-model versions 1 and 2 published (IOC 21.8 s) and used; third
-pass wrist DTW 0.63 cm / RMSE 0.75 cm against the baseline's 0.62 / 1.02 cm (first pass
-2.87 cm DTW).
+Measured on the shared 2-core machine, ``./run_main.sh`` (2026-12-13, after the online
+predictor's new-target fix): the whole bundled bag (4 arms, 40 reaches, 107 s) in 2 min 8 s
+(nodes up 7 s, replay 108 s, summary and ``.rrd`` 7 s); 4153 predictions, none lost
+between node and recorder, end to end p50 4.5 ms / p99 9.0 ms; at 30 %, k >= 2, wrist
+averaged DTW / RMSE 0.51 / 0.94 cm for task F (baseline 0.65 / 1.23 cm), 0.83 / 1.21 cm for
+task A (baseline 0.87 / 1.30 cm), pooled 0.67 / 1.08 cm (baseline 0.76 / 1.27 cm); elbow
+pooled 0.70 / 1.14 cm (baseline 0.56 / 1.07 cm); no convergence in one pass (5 reaches
+per target). Before that fix task A was 6.0 cm (a target learned from one reach lost the
+posterior to the older, tighter one). ``--namespaces /adl003/right --loops 3`` (measured
+before the fix): 4 min 48 s; both targets converged after 8 movements, person-model
+versions 1 and 2 published (IOC 21.8 s) and used.
 """
 
 from __future__ import annotations

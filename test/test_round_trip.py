@@ -19,23 +19,24 @@ test through ``--ros-args -p``: ``promp.kl_threshold:=1000.0`` (nats per weight;
 0.01) and ``promp.kl_n_consecutive:=1`` (default 3), so the first update after the seeded
 prior counts as converged. The IOC runs with the worker's defaults (``config/``).
 
-Accuracy (decoded ``prediction/distribution``): per trial, the wrist end point of the
-first distribution received that is stamped at or after 30 % of the reach (and before its
-end; onset and end from :func:`ioc_worker.ioc.reach_window` on the bag, the dataset's
+Accuracy (decoded ``prediction/distribution``): per trial, the wrist end point of the first
+distribution received that is stamped at or after 30 % of the reach (and before its end;
+onset and end from :func:`ioc_worker.ioc.reach_window` on the bag, the dataset's
 definition) against the observed wrist at the trial's last sample (trials.json
-``last_stamp_ns``: the finger on the target). Measured in six runs (2-core machine shared
-with other work, load 4-7; ``-s`` prints it): 8-9 of 10 trials predicted (FR1 only
-discovers the first target; under load the predictor coalesces samples and the listener
-may miss a distribution of a reach); FR2-FR5 0.6-1.9 cm; AR1 23.0-23.2 cm (its target is
-unknown until AR1 ends: predicted towards the forward target, 23 cm away), AR2 19.2-21.5 cm
-(at 30 % the posterior still leans to the forward target, which has five reaches), AR3
-6.0-20.5, AR4 0.4-3.0, AR5 0.6-5.8 cm; median 1.0-1.9 cm. Bounds, with margin: at least
+``last_stamp_ns``: the finger on the target). Measured in six runs before the online
+predictor's new-target fix (2-core machine shared with other work, load 4-7; ``-s`` prints
+it): 8-9 of 10 trials predicted (FR1 only discovers the first target; under load the
+predictor coalesces samples and the listener may miss a distribution of a reach); FR2-FR5
+0.6-1.9 cm; AR1 23.0-23.2 cm (its target is unknown until AR1 ends: predicted towards the
+forward target, 23 cm away), AR2 19.2-21.5 cm, AR3 6.0-20.5, AR4 0.4-3.0, AR5 0.6-5.8 cm;
+median 1.0-1.9 cm. After the fix (a new target's prior as tight as the evaluated one,
+uniform prior over targets): AR2 1.1 cm, AR3 0.7 cm. Bounds, with margin: at least
 :data:`MIN_PREDICTED_TRIALS` trials predicted, at least :data:`MIN_CLOSE_FRACTION` of them
 within :data:`CLOSE_END_ERROR_M`, the median below :data:`MAX_MEDIAN_END_ERROR_M`, none
-beyond :data:`MAX_END_ERROR_M` (the distance between the two targets plus margin).
-Timing: 35-60 s to the last prediction (bringup 3-16 s, IOC 6-17 s wall), then the test
-waits for the IOC of the across target (it converges during part 2) so that the stop is
-clean; 40-90 s in all.
+beyond :data:`MAX_END_ERROR_M` (the distance between the two targets plus margin). Timing:
+35-60 s to the last prediction (bringup 3-16 s, IOC 6-17 s wall), then the test waits for
+the IOC of the across target (it converges during part 2) so that the stop is clean; 40-90
+s in all.
 """
 
 import json
