@@ -325,11 +325,20 @@ class PhaseEstimator:
             msg = ('estimate: the posterior precision is not positive definite; increase '
                    'noise_std_m or check the ProMP')
             raise PhaseEstimationError(msg) from err
-        logdet_post = 2.0 * np.sum(np.log(np.diagonal(lower, axis1=1, axis2=2)), axis=1)
         # numpy has no batched triangular solve; LAPACK trtrs per candidate is ~5 us each.
         whitened = np.empty_like(eta)
         for c in range(n_cand):
             whitened[c] = dtrtrs(lower[c], eta[c], lower=1)[0]
+        return self._finish(lower, whitened)
+
+    def _finish(self, lower: NDArray[np.float64], whitened: NDArray[np.float64]
+                ) -> tuple[PhaseEstimate, NDArray[np.float64], NDArray[np.float64]]:
+        """Turn the per-candidate Cholesky factors and whitened vectors into the estimate.
+
+        Shared by this estimator and :class:`hybrid_predictor.fast_path.FastPhaseEstimator`,
+        which compute ``lower`` (posterior precision factors) and ``whitened`` differently.
+        """
+        logdet_post = 2.0 * np.sum(np.log(np.diagonal(lower, axis1=1, axis2=2)), axis=1)
         quad = self._weighted_sq + self._const - np.sum(whitened ** 2, axis=1)
         n_obs = self._n_samples * self.dims.size
         # Equation (12) integrated over the prefix, via the matrix determinant lemma.
