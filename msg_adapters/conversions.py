@@ -827,6 +827,29 @@ def _ellipsoid_axes(cov: NDArray[np.float64], chi2: float
     return diameters, eigenvectors
 
 
+def _marker_inputs(stamp_s: float, frame_id: str, means_m: ArrayLike, covariances_m2: ArrayLike,
+                   points: Sequence[int], ellipsoid_stride: int, line_width_m: float
+                   ) -> tuple[Header, tuple[int, ...], NDArray[np.float64],
+                              NDArray[np.float64], list[int]]:
+    """Check the marker arguments; return header, point ids, means, covariances, steps.
+
+    ``steps`` are the steps that get an ellipsoid: every ``ellipsoid_stride``-th and the last.
+    """
+    header = Header(stamp=stamp_from_seconds(stamp_s), frame_id=check_frame_id(frame_id))
+    ids = check_points(points)
+    means, cov = _check_means_and_covariances(means_m, covariances_m2, len(ids))
+    n_steps = means.shape[0]
+    if (isinstance(ellipsoid_stride, bool) or not isinstance(ellipsoid_stride, (int, np.integer))
+            or ellipsoid_stride < 1):
+        raise MessageError(f'expected an integer ellipsoid_stride >= 1, got {ellipsoid_stride!r}')
+    if not (math.isfinite(line_width_m) and line_width_m > 0.0):
+        raise MessageError(f'expected line_width_m > 0, got {line_width_m!r}')
+    steps = list(range(0, n_steps, int(ellipsoid_stride)))
+    if steps[-1] != n_steps - 1:
+        steps.append(n_steps - 1)
+    return header, ids, means, cov, steps
+
+
 def delete_all_marker_array() -> MarkerArray:
     """Return a MarkerArray holding one DELETEALL marker (clears a display's markers)."""
     return MarkerArray(markers=[Marker(action=Marker.DELETEALL)])
@@ -877,18 +900,8 @@ def marker_array_from_distribution(stamp_s: float, frame_id: str, means_m: Array
     delete_all : bool
         Put a DELETEALL marker first.
     """
-    header = Header(stamp=stamp_from_seconds(stamp_s), frame_id=check_frame_id(frame_id))
-    ids = check_points(points)
-    means, cov = _check_means_and_covariances(means_m, covariances_m2, len(ids))
-    n_steps = means.shape[0]
-    if (isinstance(ellipsoid_stride, bool) or not isinstance(ellipsoid_stride, (int, np.integer))
-            or ellipsoid_stride < 1):
-        raise MessageError(f'expected an integer ellipsoid_stride >= 1, got {ellipsoid_stride!r}')
-    if not (math.isfinite(line_width_m) and line_width_m > 0.0):
-        raise MessageError(f'expected line_width_m > 0, got {line_width_m!r}')
-    steps = list(range(0, n_steps, int(ellipsoid_stride)))
-    if steps[-1] != n_steps - 1:
-        steps.append(n_steps - 1)
+    header, ids, means, cov, steps = _marker_inputs(
+        stamp_s, frame_id, means_m, covariances_m2, points, ellipsoid_stride, line_width_m)
     chi2 = _chi2_3(probability)
     markers = [Marker(header=header, action=Marker.DELETEALL)] if delete_all else []
     for j, point in enumerate(ids):
@@ -1106,18 +1119,9 @@ def serialized_marker_array_from_distribution(
     Same parameters, checks, markers and values (quaternions computed for all ellipsoids
     at once); for ``Publisher.publish``.
     """
-    header = Header(stamp=stamp_from_seconds(stamp_s), frame_id=check_frame_id(frame_id))
-    ids = check_points(points)
-    means, cov = _check_means_and_covariances(means_m, covariances_m2, len(ids))
+    header, ids, means, cov, steps = _marker_inputs(
+        stamp_s, frame_id, means_m, covariances_m2, points, ellipsoid_stride, line_width_m)
     n_steps = means.shape[0]
-    if (isinstance(ellipsoid_stride, bool) or not isinstance(ellipsoid_stride, (int, np.integer))
-            or ellipsoid_stride < 1):
-        raise MessageError(f'expected an integer ellipsoid_stride >= 1, got {ellipsoid_stride!r}')
-    if not (math.isfinite(line_width_m) and line_width_m > 0.0):
-        raise MessageError(f'expected line_width_m > 0, got {line_width_m!r}')
-    steps = list(range(0, n_steps, int(ellipsoid_stride)))
-    if steps[-1] != n_steps - 1:
-        steps.append(n_steps - 1)
     n_markers = int(delete_all) + len(ids) * (1 + len(steps))
 
     def build():
