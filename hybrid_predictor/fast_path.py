@@ -30,7 +30,7 @@ from scipy.linalg.lapack import dpotrf, dtrtrs
 
 from hybrid_predictor.errors import PhaseEstimationError
 from hybrid_predictor.phase import PhaseEstimate, PhaseEstimator
-from hybrid_predictor.promp import add_observation_information, inverse_from_cholesky, ProMP
+from hybrid_predictor.promp import inverse_from_cholesky, ProMP
 
 
 class FastPhaseEstimator(PhaseEstimator):
@@ -78,14 +78,8 @@ class FastPhaseEstimator(PhaseEstimator):
         """Return the estimate, per candidate the Cholesky factor and ``L^-1 eta``."""
         if self._cache is not None:
             return self._cache
-        if self._n_samples == 0:
-            msg = 'estimate: expected at least one sample since the onset, got none'
-            raise PhaseEstimationError(msg)
+        lam, eta = self._posterior_information()
         n_cand = self.durations_s.size
-        lam = np.broadcast_to(self._precision, (n_cand,) + self._precision.shape).copy()
-        eta = np.broadcast_to(self._precision_mean, (n_cand, self._precision_mean.size)).copy()
-        add_observation_information(lam, eta, self._gram, self._proj, self.dims,
-                                    self._inv_var, self.promp.n_basis)
         lower = np.empty_like(lam)
         whitened = np.empty_like(eta)
         for c in range(n_cand):

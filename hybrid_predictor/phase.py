@@ -307,10 +307,12 @@ class PhaseEstimator:
             self._recent_y = np.concatenate([self._recent_y, positions])[-keep:]
         self._cache = None
 
-    def _evaluate(self) -> tuple[PhaseEstimate, NDArray[np.float64], NDArray[np.float64]]:
-        """Return the estimate, and per candidate the Cholesky factor and L^-1 eta."""
-        if self._cache is not None:
-            return self._cache
+    def _posterior_information(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Return per candidate duration the posterior precision and information vector.
+
+        Shared with :class:`hybrid_predictor.fast_path.FastPhaseEstimator`, which factors
+        them differently.
+        """
         if self._n_samples == 0:
             msg = 'estimate: expected at least one sample since the onset, got none'
             raise PhaseEstimationError(msg)
@@ -319,6 +321,14 @@ class PhaseEstimator:
         eta = np.broadcast_to(self._precision_mean, (n_cand, self._precision_mean.size)).copy()
         add_observation_information(lam, eta, self._gram, self._proj, self.dims,
                                     self._inv_var, self.promp.n_basis)
+        return lam, eta
+
+    def _evaluate(self) -> tuple[PhaseEstimate, NDArray[np.float64], NDArray[np.float64]]:
+        """Return the estimate, and per candidate the Cholesky factor and L^-1 eta."""
+        if self._cache is not None:
+            return self._cache
+        lam, eta = self._posterior_information()
+        n_cand = self.durations_s.size
         try:
             lower = np.linalg.cholesky(lam)
         except np.linalg.LinAlgError as err:
