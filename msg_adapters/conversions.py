@@ -639,6 +639,23 @@ def distribution_from_point_cloud(msg: PointCloud2) -> tuple[
 # --------------------------------------------------------------------------- Path
 
 
+def _path_inputs(stamp_s: float, frame_id: str, t_s: ArrayLike, positions_m: ArrayLike
+                 ) -> tuple[str, int, NDArray[np.float64], NDArray[np.int64]]:
+    """Check the path arguments; return frame id, header stamp, positions, pose stamps (ns)."""
+    frame_id = check_frame_id(frame_id)
+    stamp_ns = nanoseconds_from_stamp(stamp_from_seconds(stamp_s))
+    t = check_step_times(t_s, min_steps=0)
+    positions = check_positions(positions_m)
+    if positions.shape[0] != t.shape[0]:
+        raise MessageError(
+            f'expected positions_m of shape ({t.shape[0]}, 3) (one per t_s), got '
+            f'{positions.shape}')
+    pose_ns = stamp_ns + np.round(t * NS_PER_S).astype(np.int64)
+    if pose_ns.size and int(pose_ns[-1]) > MAX_STAMP_NS:
+        raise StampError(f'expected pose stamps below 2**31 s, got {int(pose_ns[-1])} ns')
+    return frame_id, stamp_ns, positions, pose_ns
+
+
 def path_from_trajectory(stamp_s: float, frame_id: str, t_s: ArrayLike,
                          positions_m: ArrayLike) -> Path:
     """Build a ``nav_msgs/Path`` of a predicted mean with absolute future stamps.
@@ -655,18 +672,8 @@ def path_from_trajectory(stamp_s: float, frame_id: str, t_s: ArrayLike,
     positions_m : array_like, shape (n, 3)
         Positions, m; orientations are identity. ``n = 0`` gives an empty path.
     """
-    frame_id = check_frame_id(frame_id)
+    frame_id, _, positions, pose_ns = _path_inputs(stamp_s, frame_id, t_s, positions_m)
     header = Header(stamp=stamp_from_seconds(stamp_s), frame_id=frame_id)
-    stamp_ns = nanoseconds_from_stamp(header.stamp)
-    t = check_step_times(t_s, min_steps=0)
-    positions = check_positions(positions_m)
-    if positions.shape[0] != t.shape[0]:
-        raise MessageError(
-            f'expected positions_m of shape ({t.shape[0]}, 3) (one per t_s), got '
-            f'{positions.shape}')
-    pose_ns = stamp_ns + np.round(t * NS_PER_S).astype(np.int64)
-    if pose_ns.size and int(pose_ns[-1]) > MAX_STAMP_NS:
-        raise StampError(f'expected pose stamps below 2**31 s, got {int(pose_ns[-1])} ns')
     poses = []
     # Filling default-constructed messages costs half of building them from keyword
     # sub-messages (about 20 us a pose on the dev machine).
@@ -1054,18 +1061,8 @@ def serialized_path_from_trajectory(stamp_s: float, frame_id: str, t_s: ArrayLik
     ``Publisher.publish`` (about 6 times faster for 50 poses). Padding bytes may differ
     from rclpy's own serialization; the deserialized messages are equal.
     """
-    frame_id = check_frame_id(frame_id)
-    stamp_ns = nanoseconds_from_stamp(stamp_from_seconds(stamp_s))
-    t = check_step_times(t_s, min_steps=0)
-    positions = check_positions(positions_m)
-    if positions.shape[0] != t.shape[0]:
-        raise MessageError(
-            f'expected positions_m of shape ({t.shape[0]}, 3) (one per t_s), got '
-            f'{positions.shape}')
-    pose_ns = stamp_ns + np.round(t * NS_PER_S).astype(np.int64)
-    if pose_ns.size and int(pose_ns[-1]) > MAX_STAMP_NS:
-        raise StampError(f'expected pose stamps below 2**31 s, got {int(pose_ns[-1])} ns')
-    n = t.shape[0]
+    frame_id, stamp_ns, positions, pose_ns = _path_inputs(stamp_s, frame_id, t_s, positions_m)
+    n = positions.shape[0]
 
     def build():
         path = Path()
