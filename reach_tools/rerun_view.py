@@ -18,10 +18,17 @@ stamps (bag time, ns since the epoch). Entities per namespace ``<ns>`` (e.g.
   ``prediction/info``.
 
 A prediction holds (latest-at) until the next one, so scrubbing the timeline shows the
-prediction that was current at that stamp. ``--save FILE.rrd`` writes a file (headless, the
-default of the main job; written to a temporary sibling and renamed); ``--spawn`` starts a
-viewer. ``--live --namespaces NS ...`` subscribes to the live pose and prediction topics
-instead (:class:`LiveView`) and logs each message as it arrives.
+prediction that was current at that stamp. Sinks: ``--save FILE.rrd`` writes a file
+(headless, the default of the main job; written to a temporary sibling and renamed);
+``--spawn`` starts the Rerun viewer of this environment (the ``rerun`` next to the
+interpreter, so an unactivated venv works) and streams to it: it needs a display
+(``DISPLAY`` or ``WAYLAND_DISPLAY``), without one the command says so and exits 2 before
+reading anything; ``--connect [URL]`` streams to a viewer or gRPC proxy that already runs
+(``rerun`` on a workstation, ``rerun --serve-grpc``, or ``rerun --save FILE.rrd`` as a
+recording sink; a bare port means ``rerun+http://127.0.0.1:PORT/proxy``); an unreachable
+one is an error (exit 2) after ``--connect-timeout-s``. ``--live --namespaces NS ...``
+subscribes to the live pose and prediction topics instead (:class:`LiveView`) and logs each
+message as it arrives.
 
 The pure helpers (:func:`ellipsoid_axes_from_covariances`, :func:`ellipsoids_from_prediction`,
 ...) take numpy arrays and return Rerun archetypes. From bags everything is sent as
@@ -738,7 +745,11 @@ def _live(node, args: argparse.Namespace, stopper) -> int:
         tmp = Path(tmp_name)
         recording.save(tmp)
     else:
-        recording.spawn()
+        try:
+            open_stream_sink(recording, args)
+        except ViewError as err:
+            print(f'reach_rerun: error: {err}', file=sys.stderr)
+            return 2
     recording.log('/', rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     view = LiveView(node, recording, args.namespaces, ellipsoid_stride=args.ellipsoid_stride,
                     every_n=args.every_n)
@@ -756,7 +767,11 @@ def _live(node, args: argparse.Namespace, stopper) -> int:
             executor.spin_once(timeout_sec=0.05)
     finally:
         executor.shutdown(timeout_sec=1.0)
-        recording.flush()
+        try:
+            recording.flush(timeout_sec=args.connect_timeout_s)
+        except RuntimeError as err:
+            print(f'reach_rerun: error: could not deliver to the viewer: {err}',
+                  file=sys.stderr)
         recording.disconnect()
         if tmp is not None:
             with tmp.open('rb') as stream:
@@ -765,6 +780,60 @@ def _live(node, args: argparse.Namespace, stopper) -> int:
             tmp.replace(args.save)
     _print_stats(view.stats, args.save, view.bad)
     return 0
+
+
+DEFAULT_VIEWER_PORT = 9876
+
+
+def viewer_url(value: str) -> str:
+    """Return the gRPC proxy URL of ``--connect``: a bare port expands to the local proxy."""
+    value = value.strip()
+    if value.isdigit():
+        port = int(value)
+        if not 0 < port < 65536:
+            raise ViewError(f'--connect: expected a port in 1..65535, got {value}')
+        return f'rerun+http://127.0.0.1:{port}/proxy'
+    if not re.match(r'^rerun(\+https?)?://[^/]+/proxy$', value):
+        raise ViewError('--connect: expected a port or a URL like '
+                        f'rerun+http://HOST:PORT/proxy, got {value!r}')
+    return value
+
+
+def viewer_executable() -> str:
+    """Return the Rerun viewer to spawn: the one installed next to this interpreter, or PATH's."""
+    import shutil
+
+    local = Path(sys.executable).with_name('rerun')
+    if local.is_file() and os.access(local, os.X_OK):
+        return str(local)
+    found = shutil.which('rerun')
+    if found is None:
+        raise ViewError('--spawn: no Rerun viewer found (rerun-sdk installs `rerun` next to '
+                        'the Python interpreter); use --save FILE.rrd or --connect URL')
+    return found
+
+
+def open_stream_sink(recording: rr.RecordingStream, args: argparse.Namespace) -> str:
+    """Point ``recording`` at ``--connect``'s proxy or at a spawned viewer; return the URL.
+
+    Raises
+    ------
+    ViewError
+        ``--spawn`` without a display or without a viewer executable; a malformed URL.
+
+    """
+    if args.connect is not None:
+        url = viewer_url(args.connect)
+        recording.connect_grpc(url)
+        return url
+    if sys.platform.startswith('linux') and not (os.environ.get('DISPLAY')
+                                                 or os.environ.get('WAYLAND_DISPLAY')):
+        raise ViewError('--spawn: no display (neither DISPLAY nor WAYLAND_DISPLAY is set), so '
+                        'a viewer cannot open a window here; use --save FILE.rrd, or run '
+                        '`rerun` where there is a display and stream to it with --connect '
+                        'rerun+http://HOST:9876/proxy')
+    rr.spawn(port=args.port, executable_path=viewer_executable(), recording=recording)
+    return f'rerun+http://127.0.0.1:{args.port}/proxy'
 
 
 def _print_stats(stats: ViewStats, path: Path | None, bad: int = 0) -> None:
@@ -809,7 +878,18 @@ def build_parser() -> argparse.ArgumentParser:
     sink = parser.add_mutually_exclusive_group()
     sink.add_argument('--save', type=Path, default=None, metavar='FILE.rrd',
                       help='write an .rrd file (headless)')
-    sink.add_argument('--spawn', action='store_true', help='spawn a Rerun viewer')
+    sink.add_argument('--spawn', action='store_true',
+                      help='spawn the Rerun viewer and stream to it (needs a display)')
+    sink.add_argument('--connect', nargs='?', const=str(DEFAULT_VIEWER_PORT), default=None,
+                      metavar='URL',
+                      help='stream to a running viewer or gRPC proxy: a port or '
+                           'rerun+http://HOST:PORT/proxy (default: the local viewer, '
+                           f'port {DEFAULT_VIEWER_PORT})')
+    parser.add_argument('--port', type=int, default=DEFAULT_VIEWER_PORT,
+                        help=f'with --spawn: the viewer\'s port (default {DEFAULT_VIEWER_PORT})')
+    parser.add_argument('--connect-timeout-s', type=float, default=10.0, metavar='S',
+                        help='with --spawn/--connect: give up delivering after S s '
+                             '(default 10)')
     return parser
 
 
@@ -819,8 +899,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     from reach_tools.ros_common import split_ros_args
 
     args = build_parser().parse_args(split_ros_args(argv)[0])
-    if args.save is None and not args.spawn:
-        print('reach_rerun: error: expected --save FILE.rrd or --spawn', file=sys.stderr)
+    if args.save is None and not args.spawn and args.connect is None:
+        print('reach_rerun: error: expected --save FILE.rrd, --spawn or --connect [URL]',
+              file=sys.stderr)
         return 2
     if args.live:
         if not args.namespaces:
@@ -847,10 +928,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             stats = write_rrd(args.save, args.bag, args.predictions, args.namespaces, **options)
         else:
             recording = rr.RecordingStream(APPLICATION_ID)
-            recording.spawn()
-            stats = build_view(recording, args.bag, args.predictions, args.namespaces,
-                               **options)
-            recording.flush()
+            url = open_stream_sink(recording, args)
+            try:
+                stats = build_view(recording, args.bag, args.predictions, args.namespaces,
+                                   **options)
+                recording.flush(timeout_sec=args.connect_timeout_s)
+            except RuntimeError as err:
+                raise ViewError(f'could not deliver to the viewer at {url}: {err}') from err
+            finally:
+                recording.disconnect()
     except (ViewError, ReaderError, OSError) as err:
         print(f'reach_rerun: error: {err}', file=sys.stderr)
         return 2

@@ -217,3 +217,61 @@ def test_live_view_logs_real_poses_and_predictions_from_topics(excerpt, tmp_path
     assert 0.9 * n_samples <= rows[f'{base}/observed/arm'] <= n_samples, output
     for name in ('prediction/wrist_mean', 'prediction/ellipsoids', 'info/phase'):
         assert rows[f'{base}/{name}'] == n_predictions, output
+
+
+def _free_port() -> int:
+    import socket
+    with socket.socket() as sock:
+        sock.bind(('127.0.0.1', 0))
+        return sock.getsockname()[1]
+
+
+def test_connect_streams_to_a_running_rerun_server(tmp_path):
+    """--connect delivers to a real Rerun gRPC server (``rerun --save``, the viewer's receiver)."""
+    port, out = _free_port(), tmp_path / 'received.rrd'
+    server = subprocess.Popen([str(Path(sys.executable).with_name('rerun')), '--port', str(port),
+                               '--save', str(out)],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        from reach_tools.ros_common import wait_until
+
+        assert wait_until(lambda: _listening(port), 20.0)
+        code = subprocess.run(
+            [sys.executable, '-m', 'reach_tools.rerun_view', str(BAG), '--namespaces', NAMESPACE,
+             '--start-offset-s', '27', '--duration-s', '2', '--connect', str(port)],
+            capture_output=True, text=True, timeout=120)
+        assert code.returncode == 0, code.stderr
+        assert '-> viewer' in code.stdout
+    finally:
+        server.send_signal(signal.SIGINT)
+        log, _ = server.communicate(timeout=30)
+    rows = rrd_entity_rows(out)
+    expected = rrd_entity_rows(_saved_excerpt(tmp_path))
+    assert rows == expected, log
+    assert 150 <= rows['adl008/right/observed/arm'] <= 201
+
+
+def _listening(port: int) -> bool:
+    import socket
+    with socket.socket() as sock:
+        return sock.connect_ex(('127.0.0.1', port)) == 0
+
+
+def _saved_excerpt(tmp_path: Path) -> Path:
+    out = tmp_path / 'saved.rrd'
+    assert rerun_view.main([str(BAG), '--namespaces', NAMESPACE, '--start-offset-s', '27',
+                            '--duration-s', '2', '--save', str(out)]) == 0
+    return out
+
+
+def test_spawn_without_a_display_and_bad_urls_are_clear_errors(monkeypatch, capsys):
+    monkeypatch.delenv('DISPLAY', raising=False)
+    monkeypatch.delenv('WAYLAND_DISPLAY', raising=False)
+    assert rerun_view.main([str(BAG), '--spawn']) == 2
+    assert 'no display' in capsys.readouterr().err
+    assert rerun_view.main([str(BAG), '--connect', 'http://example.org']) == 2
+    assert 'rerun+http://HOST:PORT/proxy' in capsys.readouterr().err
+    assert rerun_view.viewer_url('9876') == 'rerun+http://127.0.0.1:9876/proxy'
+    assert Path(rerun_view.viewer_executable()).name == 'rerun'
+    assert rerun_view.main([str(BAG)]) == 2
+    assert '--connect' in capsys.readouterr().err
