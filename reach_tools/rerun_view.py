@@ -886,7 +886,7 @@ def build_parser() -> argparse.ArgumentParser:
                            'rerun+http://HOST:PORT/proxy (default: the local viewer, '
                            f'port {DEFAULT_VIEWER_PORT})')
     parser.add_argument('--port', type=int, default=DEFAULT_VIEWER_PORT,
-                        help=f'with --spawn: the viewer\'s port (default {DEFAULT_VIEWER_PORT})')
+                        help=f'with --spawn: port of the viewer (default {DEFAULT_VIEWER_PORT})')
     parser.add_argument('--connect-timeout-s', type=float, default=10.0, metavar='S',
                         help='with --spawn/--connect: give up delivering after S s '
                              '(default 10)')
