@@ -100,6 +100,7 @@ from hybrid_predictor.baselines import (
     constant_velocity, minimum_jerk_from_state, minimum_jerk_profile, mp_promp_prediction,
     PointPrediction, template_prediction,
 )
+from hybrid_predictor.endpoint import condition_end, END_ESTIMATORS, estimate_end
 from hybrid_predictor.errors import EvaluationError
 from hybrid_predictor.phase import CovarianceCalibrator, PhaseEstimator
 from hybrid_predictor.promp import kl_divergence, ProMP
@@ -278,6 +279,15 @@ class OursConfig:
         Also learn the scale from the predictions of the bare seed (k = 1). Off: the
         seed's errors (elbow 2.9 cm averaged DTW at k = 1, the model has no shoulder roll)
         say little about those of a ProMP learned from the person's reaches.
+    end_estimator : str
+        ``'promp'``: the wrist's end is the conditioned ProMP's (the default); one of
+        :data:`hybrid_predictor.endpoint.END_ESTIMATORS`: before the prefix, the ProMP is
+        conditioned at phase 1 on that estimate from the earlier trials' final wrist
+        positions (:func:`~hybrid_predictor.endpoint.condition_end`; k >= 2 only).
+    end_decay : float
+        Decay of the ``'ewma'`` end estimator.
+    end_std_m : float
+        Std of the pinned end, m.
 
     """
 
@@ -300,9 +310,16 @@ class OursConfig:
     calibration_prior_scale: float = 1.0
     calibration_prior_count: float = 0.5
     calibrate_from_seed: bool = False
+    end_estimator: str = 'promp'
+    end_decay: float = 0.3
+    end_std_m: float = 0.003
 
     def __post_init__(self) -> None:
-        """Check the observed points (the ProMP and estimator check the numbers)."""
+        """Check the observed points and the end estimator (the ProMP checks the numbers)."""
+        if self.end_estimator not in ('promp',) + END_ESTIMATORS:
+            msg = (f"end_estimator: expected one of {('promp',) + END_ESTIMATORS!r}, got "
+                   f'{self.end_estimator!r}')
+            raise EvaluationError(msg)
         points = tuple(self.observed_points)
         unknown = [p for p in points if p not in POINTS]
         if not points or len(set(points)) != len(points) or unknown:
@@ -461,7 +478,8 @@ class CompositeSeed:
 
 
 def predict_ours(promp: ProMP, trial: ReachTrial, cut: int, config: OursConfig,
-                 dt_s: float = 0.01, cov_scale: float | Sequence[float] = 1.0
+                 dt_s: float = 0.01, cov_scale: float | Sequence[float] = 1.0,
+                 end_m: NDArray[np.float64] | None = None
                  ) -> tuple[PointPrediction, float]:
     """Predict the remaining elbow and wrist motion with the phase-estimated ProMP.
 
@@ -478,6 +496,9 @@ def predict_ours(promp: ProMP, trial: ReachTrial, cut: int, config: OursConfig,
     cov_scale : float or sequence of float
         Calibration scale of the predicted covariance (movement and noise), one for all
         or one per scored point (elbow, wrist).
+    end_m : numpy.ndarray, shape (3,), optional
+        Final wrist position to pin the ProMP's end on (std ``config.end_std_m``) before
+        the prefix is added; None: the ProMP's own end.
 
     Returns
     -------
@@ -488,6 +509,8 @@ def predict_ours(promp: ProMP, trial: ReachTrial, cut: int, config: OursConfig,
 
     """
     dims = [3 * POINTS.index(p) + i for p in config.observed_points for i in range(3)]
+    if end_m is not None:
+        promp = condition_end(promp, end_m, WRIST_DIMS, config.end_std_m)
     estimator = PhaseEstimator(promp, 0.0, dims=dims, n_candidates=config.n_candidates,
                                span_sd=config.span_sd, evidence_weight=config.evidence_weight,
                                minimum_jerk_kappa=config.minimum_jerk_kappa)
@@ -668,9 +691,26 @@ class EvaluationResult:
                 'kl': self.kl, 'targets': self.targets, 'summary': summarise(self)}
 
 
+# Diagnostics only (the bounds of the module docstring; reach_evaluate never sets one):
+# (earlier trials, current trial) -> the final wrist position ours pins its end on.
+EndFunction = Callable[[Sequence[ReachTrial], ReachTrial], NDArray[np.float64] | None]
+
+
+def ours_end(earlier: Sequence[ReachTrial], config: OursConfig) -> NDArray[np.float64] | None:
+    """Return the end ours pins (``config.end_estimator``) or None (the ProMP's own)."""
+    if config.end_estimator == 'promp' or not earlier:
+        return None
+    ends = np.array([t.joints_m[-1, 2] for t in earlier])
+    return estimate_end(ends, config.end_estimator, config.end_decay)
+
+
 def evaluate_sequence(trials: Sequence[ReachTrial], seed_fn: SeedFunction,
-                      config: EvaluationConfig, result: EvaluationResult) -> ProMP:
+                      config: EvaluationConfig, result: EvaluationResult, *,
+                      end_fn: EndFunction | None = None) -> ProMP:
     """Run the protocol on one sequence (trials k = 1.. in order); append to ``result``.
+
+    ``end_fn`` (diagnostics only) replaces ``config.ours.end_estimator``: it may read the
+    current trial (oracle bounds), which ours never does.
 
     Returns
     -------
@@ -690,13 +730,16 @@ def evaluate_sequence(trials: Sequence[ReachTrial], seed_fn: SeedFunction,
                               for _ in _SCORED] for fraction in config.fractions}
     for position, trial in enumerate(trials):
         earlier = trials[:position]
+        end = (ours_end(earlier, config.ours) if end_fn is None
+               else end_fn(earlier, trial))
         for fraction in config.fractions:
             cut = trial.cut_index(fraction)
             for method in config.methods:
                 if method == OURS:
                     per_point = calibrators[fraction]
                     scale = [c.scale() if ours.calibrate else 1.0 for c in per_point]
-                    prediction, _ = predict_ours(promp, trial, cut, ours, config.dt_s, scale)
+                    prediction, _ = predict_ours(promp, trial, cut, ours, config.dt_s, scale,
+                                                 end)
                     # Online: this trial's innovations calibrate the later trials only.
                     maha = mahalanobis_sq(prediction, trial.t_s[cut + 1:],
                                           trial.joints_m[cut + 1:][:, _SCORED])
@@ -795,7 +838,8 @@ def alternating_targets(sequences: Mapping[tuple[str, str, str], Sequence[ReachT
 def evaluate(sequences: Mapping[tuple[str, str, str], Sequence[ReachTrial]],
              seed_fn: SeedFunction = straight_line_seed,
              config: EvaluationConfig | None = None, *, targets: bool = True,
-             progress: Callable[[str], None] | None = None) -> EvaluationResult:
+             progress: Callable[[str], None] | None = None,
+             end_fn: EndFunction | None = None) -> EvaluationResult:
     """Run the whole experiment on sequences of trials (see the module docstring).
 
     Parameters
@@ -809,6 +853,8 @@ def evaluate(sequences: Mapping[tuple[str, str, str], Sequence[ReachTrial]],
         Also run the alternating-target variant.
     progress : callable, optional
         Called with a line of text after each sequence.
+    end_fn : callable, optional
+        Diagnostics only: the end ours pins (:func:`evaluate_sequence`).
 
     Returns
     -------
@@ -819,7 +865,7 @@ def evaluate(sequences: Mapping[tuple[str, str, str], Sequence[ReachTrial]],
     result = EvaluationResult(config=asdict(config),
                               seed=getattr(seed_fn, '__name__', type(seed_fn).__name__))
     for i, (key, trials) in enumerate(sorted(sequences.items())):
-        evaluate_sequence(trials, seed_fn, config, result)
+        evaluate_sequence(trials, seed_fn, config, result, end_fn=end_fn)
         if progress is not None:
             progress(f'[{i + 1}/{len(sequences)}] {" ".join(key)}: {len(trials)} trials')
     if targets:

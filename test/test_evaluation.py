@@ -222,3 +222,25 @@ def test_calibration_is_online_and_moves_the_50_percent_fraction_towards_one_hal
     assert rows[0]['inside_50'] > 0.8
     assert abs(rows[1]['inside_50'] - 0.5) < abs(rows[0]['inside_50'] - 0.5) - 0.1
     assert 0.8 < rows[1]['coverage'] < rows[0]['coverage']
+
+
+def test_the_end_estimator_pins_the_predicted_end_and_is_checked():
+    with pytest.raises(EvaluationError, match='end_estimator'):
+        evaluation.OursConfig(end_estimator='fingertip')
+    sequences = evaluation.load_sequences(default_dataset_root(), SUBSET)
+    trials = sequences[sorted(sequences)[0]]
+    config = evaluation.OursConfig(end_estimator='last')
+    promp = evaluation.straight_line_seed(trials[0], config)
+    for trial in trials[:2]:
+        promp = promp.update(trial.t_s, trial.flat_m)
+    assert evaluation.ours_end(trials[:0], config) is None
+    assert evaluation.ours_end(trials[:2], evaluation.OursConfig()) is None
+    end = evaluation.ours_end(trials[:2], config)
+    np.testing.assert_allclose(end, trials[1].joints_m[-1, 2])
+    target = end + np.array([0.0, 0.02, 0.0])  # 2 cm aside: the ProMP alone ends elsewhere
+    cut = trials[2].cut_index(0.3)
+    own, _ = evaluation.predict_ours(promp, trials[2], cut, config)
+    pinned, _ = evaluation.predict_ours(promp, trials[2], cut, config, end_m=target)
+    # Pinned with a 3 mm std, the prefix still pulls a little (about 5 mm of the 2 cm).
+    missed = [np.linalg.norm(p.mean_m[-1, 1] - target) for p in (own, pinned)]
+    assert missed[0] > 0.015 and missed[1] < 0.3 * missed[0]

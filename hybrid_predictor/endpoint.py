@@ -1,0 +1,256 @@
+"""End point of the coming reach from the person's earlier reaches of the same task.
+
+The hybrid predictor's remaining error on UE-ADL is the end point (issue 5,
+:mod:`hybrid_predictor.evaluation`): told the true final wrist position the wrist's
+averaged DTW at 30 % observed falls from 0.75 to 0.46 cm (ADL001-ADL004, k = 2..5). This
+module holds the end-point estimators that were measured against the plain mean of the
+earlier ends, the study that measured them (:func:`end_study`), and the conditioning that
+pins a ProMP's end on an estimate (:func:`condition_end`, used by
+``OursConfig.end_estimator``).
+
+Estimators of the k-th end from the ends ``e_1 .. e_{k-1}`` of the earlier trials (oldest
+first; online: the data storage of Sec. 4.3.2, the seed's known target is ``e_1``):
+
+- ``mean``: ``sum e_j / (k - 1)`` (what the ProMP's mean end converges to);
+- ``ewma``: exponentially weighted mean, weight ``decay ** (k - 1 - j)`` (recency);
+- ``last``: ``e_{k-1}``.
+
+What :func:`end_study` found (UE-ADL, 30 % observed, wrist, mean distance of the estimate
+from the true end over k = 2..5; ADL001-ADL004 / ADL005-ADL008, cm): mean 1.12 / 0.93,
+ewma (decay 0.3) 1.08 / 0.96, ewma 0.5 1.08 / 0.94, last 1.13 / 1.04, the seed's target
+alone 1.40 / 1.07; the end relative to the shoulder at the start (mapped back with the
+current start) 1.26 / 1.20, relative to the shoulder at the cut 1.33 / 1.14, relative to
+the start wrist 1.35 / 1.10, shrinkage of the mean towards these (weights 0.25-0.75) no
+better than the mean; the mean plus a gain times the offset of the wrist at the cut from
+the nearest point of the earlier paths (a spatial, timing-free deviation) 1.116 / 0.921 at
+gain 0.25, worse at 0.5. No estimator beats the mean on both halves by more than 0.01 cm:
+the repetitions' final wrist positions scatter like independent draws around a per-sequence
+mean (sd 0.4-0.9 cm per axis, no drift, no bias of the k-th end relative to the earlier
+ones along, across or above the reach direction), and no quantity of the prefix tried
+predicts the draw.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+import math
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from hybrid_predictor.errors import EvaluationError
+from hybrid_predictor.promp import ProMP
+
+END_ESTIMATORS = ('mean', 'ewma', 'last')
+
+
+class TrialLike(Protocol):
+    """What :func:`end_study` reads of a trial (an ``evaluation.ReachTrial``)."""
+
+    subject: str
+    t_s: NDArray[np.float64]
+    joints_m: NDArray[np.float64]
+
+    def cut_index(self, fraction: float) -> int:
+        """Return the last prefix sample for ``fraction`` of the window observed."""
+
+
+def check_ends(ends_m: ArrayLike, name: str = 'ends_m') -> NDArray[np.float64]:
+    """Return ``ends_m`` as a finite (n >= 1, D) float array or raise EvaluationError."""
+    ends = np.asarray(ends_m, dtype=np.float64)
+    if ends.ndim != 2 or ends.shape[0] < 1 or ends.shape[1] < 1:
+        msg = f'{name}: expected shape (n >= 1, D), got {ends.shape}'
+        raise EvaluationError(msg)
+    if not np.all(np.isfinite(ends)):
+        msg = f'{name}: expected finite values, got NaN or Inf'
+        raise EvaluationError(msg)
+    return ends
+
+
+def estimate_end(ends_m: ArrayLike, method: str = 'mean', decay: float = 0.3
+                 ) -> NDArray[np.float64]:
+    """Estimate the next reach's end from the earlier ends (module docstring).
+
+    Parameters
+    ----------
+    ends_m : array_like, shape (n, D)
+        End positions of the earlier reaches, oldest first, m.
+    method : {'mean', 'ewma', 'last'}
+    decay : float
+        Weight ratio between successive earlier ends for ``ewma``, in (0, 1]
+        (1 = the mean; towards 0 = the last end).
+
+    Returns
+    -------
+    numpy.ndarray, shape (D,)
+
+    """
+    ends = check_ends(ends_m)
+    if method == 'mean':
+        return ends.mean(axis=0)
+    if method == 'last':
+        return ends[-1].copy()
+    if method == 'ewma':
+        if not (isinstance(decay, (int, float, np.floating)) and 0.0 < decay <= 1.0):
+            msg = f'decay: expected a value in (0, 1], got {decay!r}'
+            raise EvaluationError(msg)
+        weights = float(decay) ** np.arange(ends.shape[0] - 1, -1, -1, dtype=np.float64)
+        return weights @ ends / weights.sum()
+    msg = f'method: expected one of {END_ESTIMATORS!r}, got {method!r}'
+    raise EvaluationError(msg)
+
+
+def spatial_offset(paths_m: Sequence[ArrayLike], point_m: ArrayLike) -> NDArray[np.float64]:
+    """Mean offset of ``point_m`` from the nearest point of each earlier path, m.
+
+    A deviation of the current reach from the earlier ones that needs no timing (the
+    phase at the cut is unknown online).
+
+    Parameters
+    ----------
+    paths_m : sequence of array_like, each shape (n_i, 3)
+    point_m : array_like, shape (3,)
+
+    Returns
+    -------
+    numpy.ndarray, shape (3,)
+
+    """
+    point = np.asarray(point_m, dtype=np.float64).reshape(-1)
+    if not paths_m:
+        msg = 'paths_m: expected at least one earlier path, got none'
+        raise EvaluationError(msg)
+    offsets = []
+    for path in paths_m:
+        path = check_ends(path, 'paths_m[i]')
+        if path.shape[1] != point.size:
+            msg = f'paths_m: expected {point.size} columns, got {path.shape[1]}'
+            raise EvaluationError(msg)
+        offsets.append(point - path[int(np.argmin(np.linalg.norm(path - point, axis=1)))])
+    return np.mean(offsets, axis=0)
+
+
+def condition_end(promp: ProMP, end_m: ArrayLike, dims: Sequence[int],
+                  end_std_m: float) -> ProMP:
+    """Return ``promp`` conditioned on its end (phase 1) at ``end_m`` (a pinned end).
+
+    Gaussian conditioning of the weights on one observation at phase 1 of the ``dims``
+    coordinates with noise ``end_std_m`` (eq. 10-11 with ``Sigma_y = end_std_m^2 I``).
+    The result keeps a read-only view of ``promp``'s stored demonstrations so that the
+    phase estimator's minimum-jerk weight ``kappa / (kappa + n)`` still counts them; it
+    is marked conditioned (``update`` is refused: update ``promp`` itself).
+
+    Parameters
+    ----------
+    promp : ProMP
+        A fitted ProMP.
+    end_m : array_like, shape (len(dims),)
+        The end to pin, m.
+    dims : sequence of int
+        Pinned coordinates.
+    end_std_m : float
+        Std of the pinned end, m (> 0).
+
+    Returns
+    -------
+    ProMP
+
+    """
+    if not (isinstance(end_std_m, (int, float, np.floating)) and math.isfinite(end_std_m)
+            and end_std_m > 0.0):
+        msg = f'end_std_m: expected a finite positive std, got {end_std_m!r}'
+        raise EvaluationError(msg)
+    dims = list(dims)
+    end = check_ends(np.asarray(end_m, dtype=np.float64).reshape(1, -1), 'end_m')
+    if end.shape[1] != len(dims):
+        msg = f'end_m: expected {len(dims)} values (one per dim), got {end.shape[1]}'
+        raise EvaluationError(msg)
+    pinned = promp.condition_position(np.ones(1), end, dims=dims, noise_std_m=float(end_std_m))
+    pinned.demo_weights_ = promp.demo_weights_
+    pinned.demo_durations_s_ = promp.demo_durations_s_
+    return pinned
+
+
+def _relative(ends: NDArray[np.float64], anchors: NDArray[np.float64],
+              anchor_now: NDArray[np.float64]) -> NDArray[np.float64]:
+    return (ends - anchors).mean(axis=0) + anchor_now
+
+
+def end_study(sequences: Mapping[Any, Sequence[TrialLike]], fraction: float = 0.3,
+              groups: Mapping[str, Iterable[str]] | None = None, point: int = 2,
+              decays: Sequence[float] = (0.3, 0.5, 0.7),
+              gains: Sequence[float] = (0.25, 0.5)) -> dict[str, dict[str, Any]]:
+    """Measure end-point estimators: predict each trial's end (k >= 2) from trials < k.
+
+    Pure numpy on the reach windows (no ProMP): the distance of each estimate from the
+    true final position of ``point`` (2 = wrist), cm, per group of subjects and per k.
+
+    Parameters
+    ----------
+    sequences : mapping
+        ``key -> trials k = 1..`` in recorded order (``evaluation.load_sequences``).
+    fraction : float
+        Fraction of the current trial observed (for the estimators that read the cut).
+    groups : mapping, optional
+        Group name -> subjects; default one group ``all``.
+    point : int
+        Scored point (0 shoulder, 1 elbow, 2 wrist).
+    decays : sequence of float
+        ``ewma`` decays to measure.
+    gains : sequence of float
+        Gains of the spatial-offset estimator (``mean + gain * spatial_offset``).
+
+    Returns
+    -------
+    dict
+        estimator -> group -> ``{'mean_cm': float, 'n': int, 'per_k': {k: cm}}``.
+
+    """
+    if groups is None:
+        groups = {'all': sorted({t.subject for trials in sequences.values() for t in trials})}
+    member = {s: g for g, subjects in groups.items() for s in subjects}
+    errors: dict[str, dict[str, list[tuple[int, float]]]] = {}
+    for trials in sequences.values():
+        for position in range(1, len(trials)):
+            current = trials[position]
+            group = member.get(current.subject)
+            if group is None:
+                continue
+            earlier = trials[:position]
+            cut = current.cut_index(fraction)
+            ends = np.array([t.joints_m[-1, point] for t in earlier])
+            start_shoulders = np.array([t.joints_m[0, 0] for t in earlier])
+            start_points = np.array([t.joints_m[0, point] for t in earlier])
+            cut_shoulders = np.array([t.joints_m[t.cut_index(fraction), 0] for t in earlier])
+            mean = ends.mean(axis=0)
+            estimates = {'mean': mean, 'last': ends[-1], 'seed': ends[0]}
+            for decay in decays:
+                estimates[f'ewma {decay:g}'] = estimate_end(ends, 'ewma', decay)
+            relative = {
+                'shoulder at start': _relative(ends, start_shoulders, current.joints_m[0, 0]),
+                'shoulder at cut': _relative(ends, cut_shoulders, current.joints_m[cut, 0]),
+                'start position': _relative(ends, start_points, current.joints_m[0, point])}
+            for name, value in relative.items():
+                estimates[f'relative to {name}'] = value
+                for weight in (0.25, 0.5):
+                    estimates[f'mean + {weight:g} (relative to {name} - mean)'] = (
+                        mean + weight * (value - mean))
+            offset = spatial_offset([t.joints_m[:, point] for t in earlier],
+                                    current.joints_m[cut, point])
+            for gain in gains:
+                estimates[f'mean + {gain:g} spatial offset at the cut'] = mean + gain * offset
+            truth = current.joints_m[-1, point]
+            for name, value in estimates.items():
+                errors.setdefault(name, {}).setdefault(group, []).append(
+                    (position + 1, 100.0 * float(np.linalg.norm(value - truth))))
+    out: dict[str, dict[str, Any]] = {}
+    for name, per_group in errors.items():
+        out[name] = {}
+        for group, rows in per_group.items():
+            table = np.array(rows)
+            out[name][group] = {
+                'mean_cm': float(table[:, 1].mean()), 'n': int(table.shape[0]),
+                'per_k': {int(k): float(table[table[:, 0] == k, 1].mean())
+                          for k in np.unique(table[:, 0])}}
+    return out
