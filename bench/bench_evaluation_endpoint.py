@@ -98,6 +98,10 @@ def part_ours(sequences, seed, fraction, subjects):
     ours = dataclasses.replace(base, end_estimator='ewma', end_decay=0.5)
     run_ours('end ewma (decay 0.5) std 3 mm', sequences, seed, fraction, ours,
              reference=reference)
+    # The best of parts ours and knobs on ADL001-ADL004, together.
+    ours = dataclasses.replace(base, end_estimator='ewma', duration_prior_std_s=0.25)
+    run_ours('end ewma 0.3 std 3 mm + duration_prior_std_s 0.25', sequences, seed, fraction,
+             ours, reference=reference)
     for std in (0.001, 0.003):
         ours = dataclasses.replace(base, end_std_m=std)
         run_ours(f'BOUND oracle end std {1000 * std:g} mm', sequences, seed, fraction, ours,

@@ -70,13 +70,26 @@ Before the known end, the minimum-jerk mixture and the calibration (issue 5): wr
 0.79 / 1.20 cm, elbow 0.64 / 1.16 cm, coverage 0.98 / 0.99, inside 50 % 0.89 / 0.90,
 k = 1 wrist 0.86 cm.
 
-Where the remaining error comes from (diagnostics on the same protocol, k = 2..5): the
-end point. Told the true final wrist position (an oracle, conditioned at phase 1), the
-ProMP's wrist error falls from 0.79 to 0.55 cm, while the true duration changes nothing
-(0.79 cm; 0.74 cm with the mixture). The predicted end misses the true one by 1.03 cm,
-exactly as much as the mean of the earlier trials' ends (1.03 cm); no quantity of the
-prefix tried predicts the offset (start posture, position and velocity at the cut,
-linear fits on ADL001-ADL004 gain nothing on ADL005-ADL008).
+Where the remaining error comes from (issue 5's end-point study,
+``bench/bench_evaluation_endpoint.py``, k = 2..5, 30 %, wrist; ADL001-ADL004 /
+ADL005-ADL008, default 0.755 / 0.711 cm): the end point. Pinned on the true final wrist
+position (an oracle, std 1 mm, ``evaluate(end_fn=...)``) ours falls to 0.455 / 0.516 cm
+(per k on ADL001-ADL004 0.48, 0.44, 0.56, 0.33), while the true duration changes nothing.
+The repetitions' final wrist positions scatter like independent draws around a per-sequence
+mean (sd 0.4-0.9 cm per axis; no drift, no bias of the k-th end along, across or
+above the reach direction), so no estimator of :mod:`hybrid_predictor.endpoint` beats the
+plain mean of the earlier ends on both halves (distance from the true end 1.12 / 0.93 cm;
+the best on ADL001-ADL004, ewma with decay 0.3, 1.08 / 0.96), and no quantity of the
+prefix tried predicts the draw (start posture, shoulder, position, velocity and heading
+at the cut, the timing-free offset from the earlier paths; linear fits on ADL001-ADL004
+gain nothing on ADL005-ADL008). Pinning ours' end on these estimates
+(``OursConfig.end_estimator``, std 3 / 10 mm): mean 0.758 / 0.753 and 0.702 / 0.704 cm,
+ewma (decay 0.3) 0.740 / 0.746 and 0.709 / 0.705, ewma 0.5 (3 mm) 0.743 and 0.705, last
+0.744 / 0.741 and 0.733 / 0.711. A bound, not a predictor: pinned on the mean of the
+sequence's four OTHER trials' ends (later ones included, std 1 mm) ours gives 0.698 /
+0.688 cm (k = 2: 0.71 / 0.80), so the issue's 0.70 cm is what a predictor that knew each
+sequence's mean end exactly would reach. At k = 2 the only end seen is the seed's target
+(the first trial's end, 1.38 cm from the second's on ADL001-ADL004), hence 0.84 cm there.
 The calibration cannot put both levels on target: the errors of a trial are correlated
 over its remainder (a missed end shifts all of it), so a scale that puts 50 % of the
 points inside the 50 % ellipsoids leaves 0.82-0.86 inside the 95 % ones.
@@ -234,6 +247,30 @@ class OursConfig:
     scales 0.3, 0.4, 1: a population prior scale of 0.3-0.4 puts the 50 % fraction on
     0.47-0.51 but the 95 % coverage to 0.78-0.82).
 
+    Issue 5, end point and the other ideas (wrist DTW on ADL001-ADL004, k >= 2, default
+    0.755 cm; ``bench/bench_evaluation_endpoint.py --parts ours,knobs``; the figures on
+    ADL005-ADL008 and the bounds in the module docstring): ``end_estimator`` kept at
+    ``'promp'``: pinning the end (mean, ewma 0.3 / 0.5, last; 3 and 10 mm) gives
+    0.740-0.758 cm, the best (ewma 0.3, 3 mm, 0.740, paired t 1.4 over 64 trials) puts
+    the wrist's 95 % coverage to 0.84, below the issue's 0.85; the best within it (last,
+    10 mm, 0.741, t 2.2) changes ADL005-ADL008 by 0.000 cm (0.711). One at a time:
+    ``kappa_0`` 0.03 / 0.3 0.762 / 0.752 (k = 2 0.86 / 0.82; elbow 0.613 / 0.720),
+    ``prior_std_m`` 0.02 / 0.045 0.756 / 0.764, ``prior_strength`` 0.5 / 2 0.761 / 0.749,
+    ``prior_length_scale`` 0.15 / 0.4 0.770 / 0.764, ``duration_prior_std_s`` 0.1 / 0.2 /
+    0.25 / 0.35 0.767 / 0.745 / 0.739 / 0.750 (a bumpy optimum), ``evidence_weight`` 0.3
+    / 0.5 0.786 / 0.765, ``mixture`` 0.760, ``minimum_jerk_kappa`` 0.5 / 2 0.763 /
+    0.759. With a throw-away variant of :func:`predict_ours` (not kept): a constant
+    minimum-jerk weight 0 / 0.3 / 0.5 / 0.7 / 1 0.816 / 0.753 / 0.746 / 0.769 / 0.843 cm
+    (k = 2, one trial learned, weight 0.5 by default: 0.96 / 0.83 / 0.83 / 0.90 / 1.05);
+    the weight along the remainder ``w(s)``, s = 0 at the cut, 1 at the end, times
+    2 (1 - s), 2 s, 3 (1 - s)^2: 0.758 / 0.774 / 0.762; the completion's acceleration at
+    the cut fitted / half fitted / the ProMP's instead of zero 0.808 / 0.777 / 0.754; its
+    velocity fit over 5 / 15 / 25 samples instead of 9 0.755 / 0.767 / 0.783; the
+    predicted duration times 0.9 / 1.1 0.762 / 0.752; the duration prior from the median
+    of the seed's and the demonstrations' durations 0.748. The best two together
+    (ewma 0.3 at 3 mm, ``duration_prior_std_s`` 0.25): 0.724 cm on ADL001-ADL004 but
+    0.714 on ADL005-ADL008 (default 0.711), RMSE 1.13 -> 1.18: not adopted.
+
     Attributes
     ----------
     n_basis : int
@@ -319,6 +356,12 @@ class OursConfig:
         if self.end_estimator not in ('promp',) + END_ESTIMATORS:
             msg = (f"end_estimator: expected one of {('promp',) + END_ESTIMATORS!r}, got "
                    f'{self.end_estimator!r}')
+            raise EvaluationError(msg)
+        if not 0.0 < self.end_decay <= 1.0:
+            msg = f'end_decay: expected a value in (0, 1], got {self.end_decay!r}'
+            raise EvaluationError(msg)
+        if not (math.isfinite(self.end_std_m) and self.end_std_m > 0.0):
+            msg = f'end_std_m: expected a finite positive std, got {self.end_std_m!r}'
             raise EvaluationError(msg)
         points = tuple(self.observed_points)
         unknown = [p for p in points if p not in POINTS]

@@ -31,6 +31,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from hybrid_predictor import evaluation as ev
+from hybrid_predictor.endpoint import END_ESTIMATORS
 from hybrid_predictor.errors import EvaluationError
 from ioc_worker.errors import DatasetError
 from ioc_worker.ue_adl import default_dataset_root, Trial, UE_ADL_RATE_HZ
@@ -298,6 +299,16 @@ def build_parser() -> argparse.ArgumentParser:
                         help='fraction of the pooled tables (default %(default)s)')
     parser.add_argument('--methods', default=','.join(ev.METHODS),
                         help='comma-separated methods (default %(default)s)')
+    parser.add_argument('--end-estimator', choices=('promp',) + END_ESTIMATORS,
+                        default=ev.OursConfig.end_estimator,
+                        help='end of the wrist of ours: that of the conditioned ProMP '
+                             '(promp) or pinned on an estimate from the final wrist '
+                             'positions of the earlier trials (see hybrid_predictor.endpoint; '
+                             'default %(default)s)')
+    parser.add_argument('--end-decay', type=float, default=ev.OursConfig.end_decay,
+                        help='decay of the ewma end estimator (default %(default)s)')
+    parser.add_argument('--end-std-m', type=float, default=ev.OursConfig.end_std_m,
+                        help='std of the pinned end, m (default %(default)s)')
     parser.add_argument('--no-targets', action='store_true',
                         help='skip the alternating-target variant')
     parser.add_argument('--no-plots', action='store_true', help='write no PNG files')
@@ -316,8 +327,10 @@ def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     try:
         fractions = tuple(float(f) for f in _split(args.fractions))
+        ours = ev.OursConfig(end_estimator=args.end_estimator, end_decay=args.end_decay,
+                             end_std_m=args.end_std_m)
         config = ev.EvaluationConfig(fractions=fractions, main_fraction=args.main_fraction,
-                                     methods=tuple(_split(args.methods)))
+                                     methods=tuple(_split(args.methods)), ours=ours)
         root = default_dataset_root() if args.dataset is None else args.dataset
         subjects = _split(args.subjects) or None
         print(f'loading {args.bag or root} ...', file=sys.stderr)

@@ -177,6 +177,8 @@ def test_reach_evaluate_rejects_a_bad_fraction(tmp_path, capsys):
 
     assert main(['--subjects', 'ADL003', '--fractions', '1.5', '--out', str(tmp_path)]) == 2
     assert 'expected values in (0, 1)' in capsys.readouterr().err
+    assert main(['--subjects', 'ADL003', '--end-std-m', '-1', '--out', str(tmp_path)]) == 2
+    assert 'end_std_m: expected a finite positive std' in capsys.readouterr().err
 
 
 def test_the_bundled_bag_gives_the_same_errors_as_the_csv_dataset():
@@ -227,6 +229,10 @@ def test_calibration_is_online_and_moves_the_50_percent_fraction_towards_one_hal
 def test_the_end_estimator_pins_the_predicted_end_and_is_checked():
     with pytest.raises(EvaluationError, match='end_estimator'):
         evaluation.OursConfig(end_estimator='fingertip')
+    with pytest.raises(EvaluationError, match='end_decay'):
+        evaluation.OursConfig(end_decay=1.5)
+    with pytest.raises(EvaluationError, match='end_std_m'):
+        evaluation.OursConfig(end_std_m=0.0)
     sequences = evaluation.load_sequences(default_dataset_root(), SUBSET)
     trials = sequences[sorted(sequences)[0]]
     config = evaluation.OursConfig(end_estimator='last')
