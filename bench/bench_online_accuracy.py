@@ -14,7 +14,11 @@ remainder, ``minjerk_mean_end`` baseline on k >= 2).
 
 Printed: per task and pooled, wrist and elbow DTW / RMSE (cm) at 30 % and 50 %, ours and
 the baseline on k >= 2; per trial the posterior probability of the true target (the
-discovered target nearest to the mean observed end point of the trial's task) at 30 %.
+discovered target nearest to the mean observed end point of the trial's task) at 30 %;
+the shoulder (not scored by the main job, and not observed by the phase estimator with
+``prediction.phase_observed_points`` elbow and wrist): time-aligned RMSE and the fraction
+of observed points inside the 95 % ellipsoid at 30 %, k >= 2, against holding the
+shoulder where it was at the cut.
 
 Usage::
 
@@ -31,6 +35,7 @@ import time
 from types import SimpleNamespace
 
 import numpy as np
+from scipy.stats import chi2
 from threadpoolctl import threadpool_limits
 
 from hybrid_predictor.pipeline import PredictorConfig, PredictorCore
@@ -146,6 +151,38 @@ def true_target_probabilities(trials, arms, recorded, probabilities, cores):
     return rows
 
 
+def shoulder_check(trials, arms, recorded, fraction=0.3):
+    """Shoulder at ``fraction``, k >= 2: RMSE ours and hold-at-cut (cm), 95 % coverage."""
+    ours, hold, inside = [], [], []
+    level = chi2.ppf(0.95, 3)
+    for truth in trials:
+        reach = _reach(arms[truth.namespace], truth)
+        if reach is None or truth.k < 2:
+            continue
+        trial, stamps = reach
+        preds = recorded[truth.namespace].predictions
+        cut = trial.cut_index(fraction)
+        found = prediction_at(preds, [p.stamp_ns for p in preds], int(stamps[cut]),
+                              int(stamps[-2]))
+        if found is None:
+            continue
+        now = int(np.searchsorted(stamps, found.stamp_ns, side='right')) - 1
+        times = (found.stamp_ns - int(stamps[0])) * 1e-9 + found.t_s
+        keep = times <= trial.t_s[-1]
+        if not np.any(keep):
+            continue
+        observed = np.stack([np.interp(times[keep], trial.t_s, trial.joints_m[:, 0, j])
+                             for j in range(3)], axis=1)
+        error = found.means_m[keep, 0] - observed
+        ours.append(np.sqrt(np.mean(np.sum(error ** 2, axis=1))))
+        held = observed - trial.joints_m[now, 0]
+        hold.append(np.sqrt(np.mean(np.sum(held ** 2, axis=1))))
+        cov = found.covariances_m2[keep, 0]
+        d2 = np.einsum('ni,nij,nj->n', error, np.linalg.inv(cov), error)
+        inside.append(np.mean(d2 <= level))
+    return 100 * np.mean(ours), 100 * np.mean(hold), np.mean(inside), len(ours)
+
+
 def fmt(value):
     return '  -  ' if value is None else f'{value:5.2f}'
 
@@ -210,6 +247,9 @@ def main(argv=None):
               f'< 0.5 in {sum(v < 0.5 for v in values)} of {len(values)}')
     print_pooled(result['pooled'], [s for s in result['pooled'] if s.startswith('task')]
                  + ['all'])
+    rmse, held, coverage, n = shoulder_check(trials, arms, recorded)
+    print(f'shoulder at 30 %, k >= 2 (n = {n}): RMSE {rmse:.2f} cm (held at the cut '
+          f'{held:.2f} cm), 95 % coverage {coverage:.2f}')
     return result
 
 

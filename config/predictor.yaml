@@ -82,6 +82,20 @@
       n_steps: 50
       # Tempering of the phase estimator's likelihood, in (0, 1].
       phase_evidence_weight: 0.1
+      # Points whose coordinates the phase estimator observes (its likelihood, the ``'phase'``
+      # target evidence and the conditioning, eq. 11); the others are predicted from the
+      # conditioned weights of these (exact Gaussian regression of their weights on the observed
+      # ones, :mod:`hybrid_predictor.fast_path`). ``('elbow', 'wrist')`` (default), as the
+      # offline evaluation's ``OursConfig.observed_points``: the estimator factorises 60 x 60
+      # instead of 90 x 90 posterior precisions, and the shoulder, which moves little, adds
+      # mostly marker noise to the evidence. Measured (``bench/bench_online_accuracy.py``, 30 %
+      # observed, k >= 2, pooled, cm; elbow and wrist / all three observed): bundled bag wrist
+      # DTW 0.63 / 0.67, elbow DTW 0.70 / 0.70, shoulder RMSE 0.67 / 0.51 (holding the shoulder
+      # where it is: 3.76); ADL001, 002, 004, 005 wrist DTW 1.40 / 1.56, elbow DTW 0.99 / 1.04,
+      # shoulder RMSE 0.98 / 0.73 (held: 3.47). The unobserved shoulder is a little worse, the
+      # scored points better. Per-sample cost during movements 1.85 / 2.41 ms median
+      # (``bench/bench_pipeline.py --only-base``, fed interleaved in one process).
+      phase_observed_points: ['elbow', 'wrist']
       # Return a ``'resting'`` output between movements instead of None.
       publish_resting: false
       # Horizon of a resting output, s.

@@ -5,10 +5,28 @@ Same numbers as the general code in :mod:`hybrid_predictor.promp` and
 
 - :class:`FastPhaseEstimator` adds one sample to the sufficient statistics with a handful
   of numpy calls (the general ``add_samples`` validates and reshapes, about 0.3 ms a call),
-  factorises the candidates' posterior precisions with LAPACK ``potrf`` one by one (numpy's
-  batched Cholesky copies and transposes every matrix: twice the time for 9 x 90 x 90),
-  and hands out the MAP candidate's conditioned weight distribution without building a
-  roll-out the caller does not use.
+  builds every candidate's posterior precision with one broadcast add (one basis shared by
+  all coordinates and a diagonal ``Sigma_y``: ``H^T R^-1 H = diag(r) (x) G_c``, ``G_c`` the
+  candidate's K x K Gram matrix), factorises them with LAPACK ``potrf`` in place, one by
+  one (numpy's batched Cholesky copies and transposes every matrix), and hands out the MAP
+  candidate's conditioned weight distribution without building a roll-out the caller does
+  not use.
+- Observing a subset of the coordinates (``dims``, e.g. elbow and wrist: 6 of 9), the
+  prefix likelihood (eq. 12 integrated over the prefix) depends only on the MARGINAL prior
+  of the observed coordinates' weights ``w_O ~ N(mu_O, Sigma_OO)``, so the estimator
+  factorises the (len(dims) K)^2 posterior precision of ``w_O`` (60 x 60 instead of
+  90 x 90, a third of the ``potrf`` cost). The weights of the unobserved coordinates
+  follow exactly by Gaussian regression on ``w_O`` (the observations are conditionally
+  independent of ``w_S`` given ``w_O``)::
+
+      w_S | w_O ~ N(mu_S + A (w_O - mu_O), Sigma_S|O),
+      A = Sigma_SO Sigma_OO^-1,   Sigma_S|O = Sigma_SS - A Sigma_OS
+
+  so the conditioned 9-D distribution (eq. 11 with ``H`` on the observed coordinates only)
+  is ``mean = [m_O, mu_S + A (m_O - mu_O)]``, ``cov = [[C_O, C_O A^T], [A C_O,
+  Sigma_S|O + A C_O A^T]]``: one extra small product, only for the MAP candidate.
+  :class:`~hybrid_predictor.phase.PhaseEstimator` with the same ``dims`` gives the same
+  numbers the general way (90 x 90 posterior, tests to 1e-9).
 - :func:`rollout_point_blocks` evaluates only the 3x3 covariance blocks of each point
   (eq. 12 without ``Sigma_y``): 27 of the 81 entries of every step's 9x9 covariance, as one
   GEMM of the per-step basis outer products with the block-diagonal part of ``Sigma_w``.
@@ -16,34 +34,169 @@ Same numbers as the general code in :mod:`hybrid_predictor.promp` and
 - :func:`min_eigenvalue_below` tests ``C + tol I`` for positive definiteness by the
   pivots of its LDL^T factorisation, vectorised over all 3x3 blocks (instead of
   ``numpy.linalg.eigvalsh`` on each).
+- The minimum-jerk completion (:meth:`FastPhaseEstimator.complete_minimum_jerk`) fits the
+  state's velocity in closed form (normal equations of the scaled quadratic, instead of
+  ``numpy.polynomial.polynomial.polyfit``) and evaluates the quintic as one product of
+  the time powers with its coefficients.
 
 Pure: numpy and scipy's LAPACK wrappers only.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 import math
+from typing import Any
+import weakref
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.linalg.lapack import dpotrf, dtrtrs
+from scipy.linalg import cho_factor, cho_solve
+from scipy.linalg.lapack import dpotrf, dpotri, dtrtrs
 
 from hybrid_predictor.errors import PhaseEstimationError
 from hybrid_predictor.phase import PhaseEstimate, PhaseEstimator
-from hybrid_predictor.promp import inverse_from_cholesky, ProMP
+from hybrid_predictor.promp import ProMP
+
+
+@dataclass(frozen=True, eq=False)
+class ObservedMarginal:
+    """The prior weight distribution split into observed (O) and unobserved (S) weights.
+
+    Attributes
+    ----------
+    obs_index : numpy.ndarray of int, shape (len(dims) * K,)
+        Weight indices of the observed coordinates, in the order of ``dims``.
+    hidden_index : numpy.ndarray of int, shape ((D - len(dims)) * K,)
+        Weight indices of the other coordinates, ascending.
+    precision : numpy.ndarray, shape (n_O, n_O)
+        ``Sigma_OO^-1`` (symmetrised).
+    precision_mean : numpy.ndarray, shape (n_O,)
+        ``Sigma_OO^-1 mu_O``.
+    const : float
+        ``log det Sigma_OO + mu_O^T Sigma_OO^-1 mu_O`` (the likelihood's constant).
+    obs_mean, hidden_mean : numpy.ndarray
+        ``mu_O`` and ``mu_S``.
+    regression : numpy.ndarray, shape (n_S, n_O)
+        ``A = Sigma_SO Sigma_OO^-1``.
+    residual_cov : numpy.ndarray, shape (n_S, n_S)
+        ``Sigma_S|O = Sigma_SS - A Sigma_OS`` (symmetrised).
+    natural_order : bool
+        ``obs_index`` is ascending and follows ``hidden_index`` (or there is no S), so the
+        full weight vector is ``[w_S, w_O]`` and the blocks are written with slices.
+
+    """
+
+    obs_index: NDArray[np.int64]
+    hidden_index: NDArray[np.int64]
+    precision: NDArray[np.float64]
+    precision_mean: NDArray[np.float64]
+    const: float
+    obs_mean: NDArray[np.float64]
+    hidden_mean: NDArray[np.float64]
+    regression: NDArray[np.float64]
+    residual_cov: NDArray[np.float64]
+    natural_order: bool
+
+
+# Per ProMP object: (weight_mean_, weight_cov_) it was computed from, and one marginal per
+# dims. Weak keys: conditioned copies (ProMP.with_weight_distribution) never inherit it.
+_MARGINALS: weakref.WeakKeyDictionary[ProMP, tuple[Any, Any, dict]] = weakref.WeakKeyDictionary()
+
+
+def observed_marginal(promp: ProMP, dims: ArrayLike) -> ObservedMarginal:
+    """Return the split of ``promp``'s weight distribution for observed ``dims`` (cached).
+
+    The cache is keyed by the ProMP object and checked against the identity of its
+    ``weight_mean_`` and ``weight_cov_`` arrays (a refit replaces them).
+
+    Parameters
+    ----------
+    promp : ProMP
+        Fitted.
+    dims : array_like of int
+        Distinct observed coordinates.
+
+    Raises
+    ------
+    PhaseEstimationError
+        ``Sigma_OO`` is not positive definite.
+
+    """
+    key = tuple(int(d) for d in np.asarray(dims).reshape(-1))
+    entry = _MARGINALS.get(promp)
+    if entry is None or entry[0] is not promp.weight_mean_ or entry[1] is not promp.weight_cov_:
+        entry = (promp.weight_mean_, promp.weight_cov_, {})
+        _MARGINALS[promp] = entry
+    cached = entry[2].get(key)
+    if cached is None:
+        cached = _split(promp, np.asarray(key, dtype=np.int64))
+        entry[2][key] = cached
+    return cached
+
+
+def _split(promp: ProMP, dims: NDArray[np.int64]) -> ObservedMarginal:
+    k = promp.n_basis
+    obs = (dims[:, None] * k + np.arange(k)[None, :]).reshape(-1)
+    hidden = np.setdiff1d(np.arange(promp.n_weights), obs)
+    mean, cov = promp.weight_mean_, promp.weight_cov_
+    natural = bool(np.all(np.diff(obs) == 1) and (hidden.size == 0 or obs[0] == hidden.size))
+    if hidden.size == 0 and np.array_equal(obs, np.arange(promp.n_weights)):
+        # All observed: the ProMP's own cached precision, as PhaseEstimator uses it.
+        precision, precision_mean = promp.weight_precision()
+    else:
+        try:
+            factor = cho_factor(cov[np.ix_(obs, obs)], lower=True, check_finite=False)
+        except np.linalg.LinAlgError as err:
+            msg = ('observed_marginal: the prior covariance of the observed weights is not '
+                   'positive definite; check the ProMP')
+            raise PhaseEstimationError(msg) from err
+        precision = cho_solve(factor, np.eye(obs.size), check_finite=False)
+        precision = 0.5 * (precision + precision.T)
+        precision_mean = precision @ mean[obs]
+    _, logdet_precision = np.linalg.slogdet(precision)
+    const = -logdet_precision + float(mean[obs] @ precision_mean)
+    if hidden.size:
+        # A = Sigma_SO Sigma_OO^-1; Sigma_S|O = Sigma_SS - A Sigma_OS (Schur complement).
+        regression = cov[np.ix_(hidden, obs)] @ precision
+        residual = cov[np.ix_(hidden, hidden)] - regression @ cov[np.ix_(obs, hidden)]
+        residual = 0.5 * (residual + residual.T)
+    else:
+        regression = np.empty((0, obs.size))
+        residual = np.empty((0, 0))
+    return ObservedMarginal(
+        obs_index=obs, hidden_index=hidden, precision=precision,
+        precision_mean=precision_mean, const=const, obs_mean=mean[obs].copy(),
+        hidden_mean=mean[hidden].copy(), regression=regression, residual_cov=residual,
+        natural_order=natural)
 
 
 class FastPhaseEstimator(PhaseEstimator):
     """:class:`PhaseEstimator` with a cheaper per-sample update and factorisation.
 
-    Same constructor, same results. :meth:`map_conditioned` replaces ``predict(1)`` for
-    callers that roll out on their own time grid.
+    Same constructor, same results (for any ``dims``; see the module docstring for how a
+    subset of observed coordinates is handled). :meth:`map_conditioned` replaces
+    ``predict(1)`` for callers that roll out on their own time grid.
     """
 
     def __init__(self, promp: ProMP, onset_time_s: float, **kwargs) -> None:
-        """Set up as :class:`PhaseEstimator`."""
+        """Set up as :class:`PhaseEstimator`, plus the observed coordinates' marginal."""
         super().__init__(promp, onset_time_s, **kwargs)
         self._inv_durations = 1.0 / self.durations_s
+        top = float(np.max(self.log_prior))
+        #: ``log_prior`` normalised over the grid (the pipeline's target evidence).
+        self.normalised_log_prior = self.log_prior - (
+            top + math.log(float(np.sum(np.exp(self.log_prior - top)))))
+        self._marginal = observed_marginal(promp, self.dims)
+        self._const = self._marginal.const
+        n_obs = self._marginal.obs_index.size
+        self._upper = np.triu(np.ones((n_obs, n_obs), dtype=bool))
+        # The candidates' bordered posterior precisions before any sample (see _evaluate).
+        self._bordered_prior = np.zeros((self.durations_s.size, n_obs + 1, n_obs + 1))
+        self._bordered_prior[:, :n_obs, :n_obs] = self._marginal.precision
+        self._bordered_prior[:, n_obs, n_obs] = 1e300
+        # Phase 1 (the conditioned end point) and the step of the state's derivative.
+        self._phi_end = promp._basis(np.ones(1))
 
     def add_sample(self, time_s: float, position_m: ArrayLike) -> None:
         """Add one sample (see :meth:`PhaseEstimator.add_sample`), with few numpy calls."""
@@ -75,25 +228,49 @@ class FastPhaseEstimator(PhaseEstimator):
         self._cache = None
 
     def _evaluate(self) -> tuple[PhaseEstimate, NDArray[np.float64], NDArray[np.float64]]:
-        """Return the estimate, per candidate the Cholesky factor and ``L^-1 eta``."""
+        """Return the estimate, per candidate the Cholesky factor and ``L^-1 eta``.
+
+        The factors are of the observed weights' posterior precision
+        ``Lambda_c = Sigma_OO^-1 + diag(r) (x) G_c`` (eq. 11 in information form), lower
+        triangle valid, upper triangle garbage.
+        """
         if self._cache is not None:
             return self._cache
-        lam, eta = self._posterior_information()
-        n_cand = self.durations_s.size
-        lower = np.empty_like(lam)
-        whitened = np.empty_like(eta)
+        if self._n_samples == 0:
+            msg = 'estimate: expected at least one sample since the onset, got none'
+            raise PhaseEstimationError(msg)
+        marginal = self._marginal
+        n_cand, k = self.durations_s.size, self.promp.n_basis
+        size = marginal.precision.shape[0]
+        # Per candidate the bordered matrix [[Lambda_c, .], [eta_c^T, s]] (lower triangle;
+        # C order): its Cholesky factor's last row is (L^-1 eta_c)^T, so one potrf gives
+        # the factor and the whitened information vector without a triangular solve.
+        # s = 1e300 keeps the last pivot positive whatever |L^-1 eta|^2 is; it is unused.
+        bordered = self._bordered_prior.copy()
+        # Lambda_c = Sigma_OO^-1 + diag(r) (x) G_c: the Gram matrices go onto the diagonal
+        # K x K blocks, all at once through a strided view of them, (C, len(dims), K, K).
+        step = bordered.itemsize
+        diagonal_blocks = np.lib.stride_tricks.as_strided(
+            bordered, shape=(n_cand, self.dims.size, k, k),
+            strides=((size + 1) ** 2 * step, k * (size + 2) * step, (size + 1) * step, step),
+            writeable=True)
+        diagonal_blocks += self._inv_var[:, None, None] * self._gram[:, None]
+        bordered[:, size, :size] = marginal.precision_mean + (
+            self._proj * self._inv_var).transpose(0, 2, 1).reshape(n_cand, size)
         for c in range(n_cand):
-            # lam[c] is symmetric: its C-order buffer is its own Fortran-order transpose,
-            # so potrf on lam[c].T factorises without a copy; the upper factor of the
-            # transpose is the lower factor of lam[c] (upper triangle left as garbage).
-            factor, info = dpotrf(lam[c].T, lower=0, clean=0, overwrite_a=1)
-            if info != 0:
+            # bordered[c] is symmetric where it matters: its C-order buffer read in Fortran
+            # order is its transpose, whose upper triangle is the lower one here, so potrf
+            # on bordered[c].T factorises in place; the upper factor U read in C order is
+            # the lower factor L = U^T (upper triangle left as garbage).
+            column_major = bordered[c].T
+            factor, info = dpotrf(column_major, lower=0, clean=0, overwrite_a=1)
+            if info != 0 and info <= size:
                 msg = ('estimate: the posterior precision is not positive definite; '
                        'increase noise_std_m or check the ProMP')
                 raise PhaseEstimationError(msg)
-            lower[c] = factor.T
-            whitened[c] = dtrtrs(lower[c], eta[c], lower=1)[0]
-        return self._finish(lower, whitened)
+            if factor is not column_major:   # not in place (never seen): copy back
+                bordered[c] = factor.T
+        return self._finish(bordered[:, :size, :size], bordered[:, size, :size])
 
     def map_conditioned(self) -> tuple[ProMP, float]:
         """Return the ProMP conditioned at the MAP duration's phases, and that duration.
@@ -103,10 +280,143 @@ class FastPhaseEstimator(PhaseEstimator):
         """
         estimate, lower, whitened = self._evaluate()
         best = int(np.argmax(estimate.posterior))
-        mean_w = dtrtrs(lower[best], whitened[best], lower=1, trans=1)[0]
-        conditioned = self.promp.with_weight_distribution(
-            mean_w, inverse_from_cholesky(lower[best]))
-        return conditioned, estimate.duration_map_s
+        return self._conditioned(lower[best], whitened[best]), estimate.duration_map_s
+
+    def _conditioned(self, lower: NDArray[np.float64],
+                     whitened: NDArray[np.float64]) -> ProMP:
+        """Return the ProMP conditioned on the prefix, all coordinates (eq. 11).
+
+        ``lower`` and ``whitened`` of one candidate from :meth:`_evaluate`; the unobserved
+        coordinates' weights by the regression of the module docstring.
+        """
+        upper = lower.T   # Fortran-contiguous view: Lambda = U^T U with U = L^T
+        mean_obs = dtrtrs(upper, whitened, lower=0, trans=0)[0]
+        inverse, info = dpotri(upper, lower=0)
+        if info != 0:
+            msg = 'conditioning: the posterior precision is singular; check the ProMP'
+            raise PhaseEstimationError(msg)
+        # potri fills the upper triangle only.
+        cov_obs = np.where(self._upper, inverse, inverse.T)
+        marginal = self._marginal
+        if marginal.hidden_index.size == 0:
+            if marginal.natural_order:
+                return self.promp.with_weight_distribution(mean_obs, cov_obs)
+            order = np.argsort(marginal.obs_index)
+            return self.promp.with_weight_distribution(mean_obs[order],
+                                                       cov_obs[np.ix_(order, order)])
+        a = marginal.regression
+        mean_hidden = marginal.hidden_mean + a @ (mean_obs - marginal.obs_mean)
+        cov_obs_hidden = cov_obs @ a.T
+        cov_hidden = marginal.residual_cov + a @ cov_obs_hidden
+        n_weights = self.promp.n_weights
+        mean = np.empty(n_weights)
+        cov = np.empty((n_weights, n_weights))
+        if marginal.natural_order:
+            h = marginal.hidden_index.size
+            mean[:h], mean[h:] = mean_hidden, mean_obs
+            cov[:h, :h] = cov_hidden
+            cov[h:, h:] = cov_obs
+            cov[h:, :h] = cov_obs_hidden
+            cov[:h, h:] = cov_obs_hidden.T
+        else:
+            obs, hidden = marginal.obs_index, marginal.hidden_index
+            mean[obs], mean[hidden] = mean_obs, mean_hidden
+            cov[np.ix_(obs, obs)] = cov_obs
+            cov[np.ix_(hidden, hidden)] = cov_hidden
+            cov[np.ix_(obs, hidden)] = cov_obs_hidden
+            cov[np.ix_(hidden, obs)] = cov_obs_hidden.T
+        return self.promp.with_weight_distribution(mean, cov)
+
+    def state_now(self, conditioned: ProMP, duration_s: float
+                  ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """As :meth:`PhaseEstimator.state_now`, with the velocity fit in closed form."""
+        now = max(self._elapsed_s, 0.0)
+        step = 1e-4
+        z = np.clip(now / duration_s + np.array([-step, 0.0, step]), 0.0, 1.0)
+        around = conditioned.mean_from_basis(conditioned._basis(z))
+        position = around[1].copy()
+        span = max(float(z[2] - z[0]), 1e-12)
+        velocity = (around[2] - around[0]) / (span * duration_s)
+        if self._recent_t.size:
+            position[self.dims] = self._recent_y[-1]
+            if self._recent_t.size >= 2 and self._recent_t[-1] > self._recent_t[0]:
+                velocity[self.dims] = _slope_at_last(self._recent_t, self._recent_y)
+            else:
+                velocity[self.dims] = 0.0
+        return position, velocity
+
+    def complete_minimum_jerk(self, times_s: NDArray[np.float64], mean_m: NDArray[np.float64],
+                              cov_blocks_m2: NDArray[np.float64], conditioned: ProMP,
+                              duration_s: float, group_size: int = 3
+                              ) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
+        """As :meth:`PhaseEstimator.complete_minimum_jerk`, with fewer numpy calls."""
+        beta = self.minimum_jerk_weight()
+        if beta <= 0.0:
+            return mean_m, cov_blocks_m2, 0.0
+        now = max(self._elapsed_s, 0.0)
+        position, velocity = self.state_now(conditioned, duration_s)
+        end = conditioned.mean_from_basis(self._phi_end)[0]
+        remaining = max(float(times_s[-1]) - now, self.min_step_s)
+        completion = minimum_jerk_from_state(position, velocity, end, remaining,
+                                             np.asarray(times_s) - now)
+        diff = completion - mean_m
+        mean = (1.0 - beta) * mean_m + beta * completion
+        grouped = diff.reshape(diff.shape[0], -1, group_size)
+        spread = grouped[..., :, None] * grouped[..., None, :]
+        blocks = cov_blocks_m2 + beta * (1.0 - beta) * spread
+        return mean, blocks, beta
+
+
+def _slope_at_last(t: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Slope at the newest sample of the least-squares quadratic (linear for two samples).
+
+    The fit of :meth:`PhaseEstimator.state_now` (``polyfit`` in time relative to the newest
+    sample), solved by the normal equations of the time scaled to [-1, 0], which keeps
+    them well conditioned (``polyfit`` scales its columns the same way).
+    """
+    rel = t - t[-1]
+    scale = -float(rel[0])
+    s = rel / scale
+    degree = 2 if t.size >= 3 else 1
+    vander = s[:, None] ** np.arange(degree + 1)
+    coeffs = np.linalg.solve(vander.T @ vander, vander.T @ y)
+    return coeffs[1] / scale
+
+
+def minimum_jerk_from_state(start_m: NDArray[np.float64], start_velocity_mps: NDArray[np.float64],
+                            end_m: NDArray[np.float64], duration_s: float,
+                            elapsed_s: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Minimum-jerk quintic from a position and velocity (zero acceleration) to rest at an end.
+
+    :func:`hybrid_predictor.baselines.minimum_jerk_profile` with zero start acceleration,
+    evaluated as one product of the powers of the clipped times with the coefficients.
+
+    Parameters
+    ----------
+    start_m, start_velocity_mps, end_m : numpy.ndarray, shape (D,)
+    duration_s : float
+        From the start state to the end point, s (> 0); beyond it the end is held.
+    elapsed_s : numpy.ndarray, shape (m,)
+        Times since the start state, s.
+
+    Returns
+    -------
+    numpy.ndarray, shape (m, D)
+
+    """
+    if not (duration_s > 0.0 and math.isfinite(duration_s)):
+        msg = f'duration_s: expected a finite positive duration, got {duration_s!r}'
+        raise PhaseEstimationError(msg)
+    big_t = float(duration_s)
+    tau = np.clip(elapsed_s, 0.0, big_t)
+    d = end_m - start_m - start_velocity_mps * big_t
+    dv = -start_velocity_mps
+    coeffs = np.empty((6, start_m.size))
+    coeffs[0], coeffs[1], coeffs[2] = start_m, start_velocity_mps, 0.0
+    coeffs[3] = (10.0 * d - 4.0 * dv * big_t) / big_t ** 3
+    coeffs[4] = (-15.0 * d + 7.0 * dv * big_t) / big_t ** 4
+    coeffs[5] = (6.0 * d - 3.0 * dv * big_t) / big_t ** 5
+    return (tau[:, None] ** np.arange(6)) @ coeffs
 
 
 def block_diagonal_weight_cov(promp: ProMP, group_size: int = 3) -> NDArray[np.float64]:

@@ -348,26 +348,28 @@ class PhaseEstimator:
         Shared by this estimator and :class:`hybrid_predictor.fast_path.FastPhaseEstimator`,
         which compute ``lower`` (posterior precision factors) and ``whitened`` differently.
         """
-        logdet_post = 2.0 * np.sum(np.log(np.diagonal(lower, axis1=1, axis2=2)), axis=1)
-        quad = self._weighted_sq + self._const - np.sum(whitened ** 2, axis=1)
+        logdet_post = 2.0 * np.log(np.diagonal(lower, axis1=1, axis2=2)).sum(axis=1)
+        quad = self._weighted_sq + self._const - np.einsum('ij,ij->i', whitened, whitened)
         n_obs = self._n_samples * self.dims.size
         # Equation (12) integrated over the prefix, via the matrix determinant lemma.
         log_lik = -0.5 * (n_obs * math.log(2.0 * math.pi)
                           + self._n_samples * self._logdet_noise_per_sample
                           + logdet_post + quad)
         log_post = self.evidence_weight * log_lik + self.log_prior
-        log_post -= log_post.max()
-        post = np.exp(log_post)
+        best = int(np.argmax(log_post))
+        post = np.exp(log_post - log_post[best])
         post /= post.sum()
-        best = int(np.argmax(post))
-        t_mean = float(post @ self.durations_s)
-        t_std = float(math.sqrt(max(post @ (self.durations_s - t_mean) ** 2, 0.0)))
+        durations = self.durations_s
+        t_mean = float(post @ durations)
+        spread = durations - t_mean
+        t_std = math.sqrt(max(float(post @ (spread * spread)), 0.0))
         elapsed = max(self._elapsed_s, 0.0)
+        t_best = float(durations[best])
         estimate = PhaseEstimate(
-            elapsed_s=self._elapsed_s, durations_s=self.durations_s, posterior=post,
-            log_likelihood=log_lik, duration_map_s=float(self.durations_s[best]),
+            elapsed_s=self._elapsed_s, durations_s=durations, posterior=post,
+            log_likelihood=log_lik, duration_map_s=t_best,
             duration_mean_s=t_mean, duration_std_s=t_std,
-            phase_map=min(elapsed / float(self.durations_s[best]), 1.0),
+            phase_map=min(elapsed / t_best, 1.0),
             phase_mean=min(elapsed / t_mean, 1.0), remaining_s=t_mean - self._elapsed_s,
             n_samples=self._n_samples)
         self._cache = (estimate, lower, whitened)

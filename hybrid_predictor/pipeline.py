@@ -331,6 +331,22 @@ class PredictionConfig:
         1.0 cm against 3.0 / 1.0 cm, first / second pass).
     phase_evidence_weight : float
         Tempering of the phase estimator's likelihood, in (0, 1].
+    phase_observed_points : tuple of str
+        Points whose coordinates the phase estimator observes (its likelihood, the
+        ``'phase'`` target evidence and the conditioning, eq. 11); the others are
+        predicted from the conditioned weights of these (exact Gaussian regression of
+        their weights on the observed ones, :mod:`hybrid_predictor.fast_path`).
+        ``('elbow', 'wrist')`` (default), as the offline evaluation's
+        ``OursConfig.observed_points``: the estimator factorises 60 x 60 instead of
+        90 x 90 posterior precisions, and the shoulder, which moves little, adds mostly
+        marker noise to the evidence. Measured (``bench/bench_online_accuracy.py``, 30 %
+        observed, k >= 2, pooled, cm; elbow and wrist / all three observed): bundled bag
+        wrist DTW 0.63 / 0.67, elbow DTW 0.70 / 0.70, shoulder RMSE 0.67 / 0.51 (holding
+        the shoulder where it is: 3.76); ADL001, 002, 004, 005 wrist DTW 1.40 / 1.56,
+        elbow DTW 0.99 / 1.04, shoulder RMSE 0.98 / 0.73 (held: 3.47). The unobserved
+        shoulder is a little worse, the scored points better. Per-sample cost during
+        movements 1.85 / 2.41 ms median (``bench/bench_pipeline.py --only-base``, fed
+        interleaved in one process).
     minimum_jerk_kappa : float
         Worth of the minimum-jerk completion in demonstrations (>= 0, 0 = off): each
         target's roll-out is mixed with a minimum-jerk completion from the observed state
@@ -358,6 +374,7 @@ class PredictionConfig:
     max_mixture_targets: int = 3
     n_phase_candidates: int = 9
     phase_evidence_weight: float = 0.1
+    phase_observed_points: tuple[str, ...] = ('elbow', 'wrist')
     minimum_jerk_kappa: float = 1.0
     min_horizon_s: float = 0.05
     fallback_std_m: float = 0.1
@@ -389,6 +406,12 @@ class PredictionConfig:
                 msg = (f'prediction.{name}: expected a value in (0, 1], got '
                        f'{getattr(self, name)}')
                 raise PipelineError(msg)
+        points = self.phase_observed_points
+        if (not isinstance(points, tuple) or not points or len(set(points)) != len(points)
+                or any(p not in _POINT_INDEX for p in points)):
+            msg = (f'prediction.phase_observed_points: expected a non-empty tuple of distinct '
+                   f'names among {POINTS}, got {points!r}')
+            raise PipelineError(msg)
         kappa = self.minimum_jerk_kappa
         if (isinstance(kappa, bool) or not isinstance(kappa, (int, float))
                 or not math.isfinite(kappa) or kappa < 0.0):
@@ -662,6 +685,9 @@ class PredictorCore:
                 raise PipelineError(f'targets: {err}') from err
         self._observed_dims = np.concatenate([
             np.arange(3) + 3 * _POINT_INDEX[p] for p in self.targets.config.observed_points])
+        self._phase_dims = np.concatenate([
+            np.arange(3) + 3 * _POINT_INDEX[p]
+            for p in self.config.prediction.phase_observed_points])
         self._seeder = seeder
         self._seeder_lock = threading.Lock()
         self._owns_executor = executor is None
@@ -942,18 +968,21 @@ class PredictorCore:
         running.positions_m.append(y)
         if running.posterior is not None:
             running.posterior.add_sample(t, y[0:3], y[3:6], y[6:9])
-        for estimator in running.estimators.values():
-            estimator.add_sample(t, y)
+        if running.estimators:
+            observed = y[self._phase_dims]
+            for estimator in running.estimators.values():
+                estimator.add_sample(t, observed)
 
     def _estimator(self, running: _Running, index: int) -> FastPhaseEstimator:
         estimator = running.estimators.get(index)
         if estimator is None:
             cfg = self.config.prediction
             estimator = FastPhaseEstimator(
-                running.models[index], running.onset_s, n_candidates=cfg.n_phase_candidates,
-                evidence_weight=cfg.phase_evidence_weight, min_step_s=cfg.min_horizon_s,
-                minimum_jerk_kappa=float(cfg.minimum_jerk_kappa))
-            estimator.add_samples(np.asarray(running.times_s), np.asarray(running.positions_m))
+                running.models[index], running.onset_s, dims=self._phase_dims,
+                n_candidates=cfg.n_phase_candidates, evidence_weight=cfg.phase_evidence_weight,
+                min_step_s=cfg.min_horizon_s, minimum_jerk_kappa=float(cfg.minimum_jerk_kappa))
+            estimator.add_samples(np.asarray(running.times_s),
+                                  np.asarray(running.positions_m)[:, self._phase_dims])
             running.estimators[index] = estimator
         return estimator
 
@@ -1184,7 +1213,12 @@ class PredictorCore:
                     times, mean, blocks, promp, durations[j])
                 means[j] = mean.reshape(cfg.n_steps, 3, 3)
                 covs[j] = blocks
-            mean, cov = combine_predictions(weights, means, covs, 'mixture')
+            if len(used) == 1:
+                # One target: the mixture is that target (combine_predictions would add
+                # and subtract m m^T, losing digits for nothing).
+                mean, cov = means[0], covs[0]
+            else:
+                mean, cov = combine_predictions(weights, means, covs, 'mixture')
             cov = 0.5 * (cov + np.swapaxes(cov, -1, -2))
             reason = self._invalid(offsets, mean, cov)
             if reason is not None:
@@ -1208,8 +1242,7 @@ class PredictorCore:
         for index in range(scores.size):
             estimator = self._estimator(running, index)
             log_lik = estimator.estimate().log_likelihood
-            log_prior = estimator.log_prior - _logsumexp(estimator.log_prior)
-            scores[index] = _logsumexp(weight * log_lik + log_prior)
+            scores[index] = _logsumexp(weight * log_lik + estimator.normalised_log_prior)
         with np.errstate(divide='ignore'):
             log_post = np.log(running.prior) + scores
         log_post = np.where(np.isfinite(log_post), log_post, -np.inf)

@@ -1,22 +1,28 @@
 """The hot path gives the general code's numbers: fast phase estimator, roll-out, outputs."""
 
+from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
 import numpy as np
 import pytest
 from rclpy.serialization import deserialize_message, serialize_message
+from sensor_msgs.msg import PointCloud2
 from visualization_msgs.msg import MarkerArray
 
+from hybrid_predictor.baselines import minimum_jerk_profile
 from hybrid_predictor.fast_path import (
-    FastPhaseEstimator, min_eigenvalue_below, rollout_point_blocks,
+    FastPhaseEstimator, min_eigenvalue_below, minimum_jerk_from_state, observed_marginal,
+    rollout_point_blocks,
 )
 from hybrid_predictor.phase import PhaseEstimator
 from hybrid_predictor.promp import ProMP
 from msg_adapters.bag_io import read_pose_bag
 from msg_adapters.conversions import (
-    marker_array_from_distribution, path_from_trajectory,
-    serialized_marker_array_from_distribution, serialized_path_from_trajectory,
+    distribution_from_point_cloud, marker_array_from_distribution, nanoseconds_from_stamp,
+    path_from_trajectory, point_cloud_from_distribution, pose_sample_from_serialized,
+    position_from_pose_stamped, serialized_marker_array_from_distribution,
+    serialized_path_from_trajectory, serialized_point_cloud_from_distribution,
 )
-from msg_adapters.errors import MessageError
+from msg_adapters.errors import MessageError, StampError
 from reach_tools.arm_report import default_bag_path
 
 JOINTS = ('shoulder', 'elbow', 'wrist')
@@ -42,10 +48,16 @@ def promp(reaches):
     return model.update(*reaches[1])
 
 
-def test_fast_estimator_matches_phase_estimator(promp, reaches):
+ELBOW_WRIST = [3, 4, 5, 6, 7, 8]
+
+
+@pytest.mark.parametrize('dims', [None, ELBOW_WRIST, [6, 7, 8, 0, 1, 2]])
+def test_fast_estimator_matches_phase_estimator(promp, reaches, dims):
+    """Same likelihoods, posterior and 9-D conditioned weights for any observed dims."""
     t, x = reaches[2]
-    slow = PhaseEstimator(promp, 0.0, n_candidates=9, evidence_weight=0.1)
-    fast = FastPhaseEstimator(promp, 0.0, n_candidates=9, evidence_weight=0.1)
+    x = x if dims is None else x[:, dims]
+    slow = PhaseEstimator(promp, 0.0, dims=dims, n_candidates=9, evidence_weight=0.1)
+    fast = FastPhaseEstimator(promp, 0.0, dims=dims, n_candidates=9, evidence_weight=0.1)
     slow.add_samples(t[:5], x[:5])
     fast.add_samples(t[:5], x[:5])
     for i in range(5, t.size // 2):
@@ -64,13 +76,62 @@ def test_fast_estimator_matches_phase_estimator(promp, reaches):
                                    rtol=0, atol=1e-9)
         np.testing.assert_allclose(conditioned.weight_cov_, reference.weight_cov_,
                                    rtol=0, atol=1e-12)
+        assert conditioned.weight_mean_.shape == (promp.n_weights,)
+    # predict() (roll-out and the mixture over candidates) goes through the same pieces.
+    for mixture in (False, True):
+        a, b = slow.predict(30, mixture=mixture), fast.predict(30, mixture=mixture)
+        np.testing.assert_allclose(b.mean_m, a.mean_m, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(b.cov_blocks_m2, a.cov_blocks_m2, rtol=0, atol=1e-12)
 
 
-def test_fast_estimator_minimum_jerk_completion_matches(promp, reaches):
+def test_marginal_conditioning_is_the_batch_conditioning_on_elbow_and_wrist(promp, reaches):
+    """The 60-D posterior plus the shoulder regression is eq. 11 on 6 of the 9 coordinates."""
+    t, x = reaches[2]
+    half = t.size // 2
+    fast = FastPhaseEstimator(promp, 0.0, dims=ELBOW_WRIST, n_candidates=9)
+    fast.add_samples(t[:half], x[:half, ELBOW_WRIST])
+    conditioned, duration = fast.map_conditioned()
+    batch = promp.condition_position(t[:half] / duration, x[:half, ELBOW_WRIST],
+                                     dims=ELBOW_WRIST)
+    np.testing.assert_allclose(conditioned.weight_mean_, batch.weight_mean_, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(conditioned.weight_cov_, batch.weight_cov_, rtol=0, atol=1e-12)
+    # The unobserved shoulder comes from the regression on the elbow and wrist weights
+    # (learned from two reaches here): it stays within 2 cm of the real shoulder over the
+    # prefix (1.25 cm; the prior mean 0.84 cm), as close as the observed wrist (1.16 cm).
+    mean = conditioned.mean_trajectory(t[:half] / duration)
+    assert np.linalg.norm(mean[:, :3] - x[:half, :3], axis=1).max() < 0.02
+    assert np.linalg.norm(mean[:, 6:] - x[:half, 6:], axis=1).max() < 0.02
+
+
+def test_observed_marginal_is_cached_per_model_and_refreshed_by_a_refit(promp, reaches):
+    first = observed_marginal(promp, ELBOW_WRIST)
+    assert observed_marginal(promp, ELBOW_WRIST) is first
+    cov = promp.weight_cov_[np.ix_(first.obs_index, first.obs_index)]
+    np.testing.assert_allclose(first.precision @ cov, np.eye(cov.shape[0]), atol=1e-8)
+    updated = promp.update(*reaches[2])
+    other = observed_marginal(updated, ELBOW_WRIST)
+    assert other is not first and not np.allclose(other.obs_mean, first.obs_mean)
+    assert observed_marginal(promp, ELBOW_WRIST) is first
+
+
+def test_minimum_jerk_from_state_is_the_baseline_quintic():
+    rng = np.random.default_rng(5)
+    start, velocity, end = rng.normal(size=(3, 9))
+    elapsed = np.linspace(-0.1, 1.4, 40)
+    expected = minimum_jerk_profile(start, velocity, np.zeros(9), end, 1.2, elapsed)
+    np.testing.assert_allclose(minimum_jerk_from_state(start, velocity, end, 1.2, elapsed),
+                               expected, rtol=0, atol=1e-12)
+    with pytest.raises(Exception, match='positive duration'):
+        minimum_jerk_from_state(start, velocity, end, 0.0, elapsed)
+
+
+@pytest.mark.parametrize('dims', [None, ELBOW_WRIST])
+def test_fast_estimator_minimum_jerk_completion_matches(promp, reaches, dims):
     """The per-sample add keeps the completion's recent state as add_samples does."""
     t, x = reaches[2]
-    slow = PhaseEstimator(promp, 0.0, n_candidates=9, minimum_jerk_kappa=1.0)
-    fast = FastPhaseEstimator(promp, 0.0, n_candidates=9, minimum_jerk_kappa=1.0)
+    x = x if dims is None else x[:, dims]
+    slow = PhaseEstimator(promp, 0.0, dims=dims, n_candidates=9, minimum_jerk_kappa=1.0)
+    fast = FastPhaseEstimator(promp, 0.0, dims=dims, n_candidates=9, minimum_jerk_kappa=1.0)
     half = t.size // 3
     slow.add_samples(t[:half], x[:half])
     for i in range(half):
@@ -166,3 +227,49 @@ def test_serialized_markers_are_the_marker_message():
                 np.testing.assert_allclose([a.x, a.y, a.z, getattr(a, 'w', 0.0)],
                                            [b.x, b.y, b.z, getattr(b, 'w', 0.0)],
                                            rtol=0, atol=1e-12)
+
+
+def test_serialized_point_cloud_is_the_distribution_message():
+    t = np.linspace(0.01, 0.8, 50)
+    means, cov = _distribution()
+    for stamp_s, frame in ((1797170229.061751, 'world'), (12.5, 'map_frame_x')):
+        reference = point_cloud_from_distribution(stamp_s, frame, t, means, cov)
+        data = serialized_point_cloud_from_distribution(stamp_s, frame, t, means, cov)
+        decoded = deserialize_message(data, PointCloud2)
+        # Equal but for padding bytes, which rclpy's serializer leaves as they were.
+        assert decoded == reference and len(data) == len(serialize_message(reference))
+        _, _, got_t, got_means, got_cov, _ = distribution_from_point_cloud(decoded)
+        np.testing.assert_allclose(got_means, means, rtol=0, atol=0)
+        np.testing.assert_allclose(got_cov, cov, rtol=0, atol=0)
+    bad = cov.copy()
+    bad[3, 1] = -bad[3, 1]   # not PSD: nothing invalid goes on the wire
+    with pytest.raises(MessageError, match='positive semi-definite'):
+        serialized_point_cloud_from_distribution(1.0, 'world', t, means, bad)
+
+
+def _pose(frame='world', sec=1797170229, nanosec=61751000, xyz=(0.1, -0.2, 1.3)):
+    msg = PoseStamped()
+    msg.header.frame_id = frame
+    msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nanosec
+    msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = xyz
+    msg.pose.orientation.w = 1.0
+    return msg
+
+
+def test_pose_sample_from_serialized_reads_what_the_message_holds():
+    for frame in ('world', 'w', 'map_frame_x', 'abcdefg'):   # every string padding
+        msg = _pose(frame)
+        stamp_ns, position, frame_id = pose_sample_from_serialized(serialize_message(msg))
+        _, expected, _ = position_from_pose_stamped(msg)
+        assert stamp_ns == nanoseconds_from_stamp(msg.header.stamp) and frame_id == frame
+        np.testing.assert_array_equal(position, expected)
+    with pytest.raises(MessageError, match='finite pose.position'):
+        pose_sample_from_serialized(serialize_message(_pose(xyz=(0.0, np.nan, 0.0))))
+    with pytest.raises(MessageError, match='frame_id'):
+        pose_sample_from_serialized(serialize_message(_pose(frame='')))
+    with pytest.raises(StampError, match='sec >= 0'):
+        pose_sample_from_serialized(serialize_message(_pose(sec=-3)))
+    data = serialize_message(_pose())
+    for broken in (data[:40], b'\x00\x00' + data[2:], b'', 'text'):
+        with pytest.raises(MessageError):
+            pose_sample_from_serialized(broken)
