@@ -16,7 +16,8 @@ predictions, coalesced samples, the node's own publish-time latency) and the nod
 time (psutil).
 
 Run: ``.venv/bin/python bench/bench_node_latency.py [--rate-hz 250] [--duration-s 30]
-[--executor events|single] [--repeat 2] [--baseline]``. The machine is shared: every run
+[--executor events|single] [--repeat 2] [--baseline] [--node-arg NAME:=VALUE ...]``.
+The machine is shared: every run
 is repeated (``--repeat``) and the figures are printed per run; ``--baseline`` alternates
 each run with one of the node without coalescing, for a ratio at the same load. A
 private ``ROS_DOMAIN_ID`` and ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` keep the traffic
@@ -43,6 +44,8 @@ SOURCE = '/adl003/right'
 NAMESPACE = '/bench/right'
 JOINTS = ('shoulder', 'elbow', 'wrist')
 GAP_S = 0.5
+RESTING_HORIZON_S = 0.5   # the node's default prediction.resting_horizon_s
+RESTING_STD_M = 0.005     # its promp.noise_std_m, the resting outputs' std
 
 
 def ros_environment() -> dict[str, str]:
@@ -177,6 +180,7 @@ class Listener:
         self.namespace = namespace
         self.latencies_ns: list[int] = []
         self.receive_ns: list[int] = []
+        self.resting: list[bool] = []
         self.diagnostics: dict[str, str] = {}
         self.node.create_subscription(PointCloud2, f'{namespace}/prediction/distribution',
                                       self._on_cloud, PREDICTION_QOS)
@@ -190,6 +194,13 @@ class Listener:
         stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
         self.latencies_ns.append(now - stamp)
         self.receive_ns.append(now)
+        # A resting output (prediction.publish_resting) holds the posture with the
+        # observation noise (0.005 m) for 0.5 s: the same path without the prediction.
+        from msg_adapters.conversions import DISTRIBUTION_DTYPE
+        cloud = np.frombuffer(bytes(msg.data), dtype=DISTRIBUTION_DTYPE)
+        self.resting.append(bool(cloud['t'][-1] == np.float32(RESTING_HORIZON_S)
+                                 and cloud['cxx'][0] == RESTING_STD_M ** 2
+                                 and cloud['cxy'][0] == 0.0))
 
     def _on_diag(self, msg) -> None:
         for status in msg.status:
@@ -205,7 +216,7 @@ class Listener:
 
     def reset(self) -> None:
         """Forget the latencies so far."""
-        self.latencies_ns, self.receive_ns = [], []
+        self.latencies_ns, self.receive_ns, self.resting = [], [], []
 
     def close(self) -> None:
         """Destroy the node and shut the private context down."""
@@ -282,7 +293,10 @@ def one_run(env: dict[str, str], executor: str, rate_hz: float, duration_s: floa
             node.kill()
     cpu_s = (cpu1.user + cpu1.system) - (cpu0.user + cpu0.system)
     wall = wall1 - wall0
-    lat = percentiles_ms(listener.latencies_ns)
+    resting = np.asarray(listener.resting, dtype=bool)
+    latencies = np.asarray(listener.latencies_ns)
+    lat = percentiles_ms(list(latencies[~resting]))
+    lat_resting = percentiles_ms(list(latencies[resting]))
     sent = summary.get('frames_sent', 0)
     received = {j: diag_int(after, f'received.{j}') - diag_int(before, f'received.{j}')
                 for j in JOINTS}
@@ -290,12 +304,13 @@ def one_run(env: dict[str, str], executor: str, rate_hz: float, duration_s: floa
     predictions = diag_int(after, 'predictions') - diag_int(before, 'predictions')
     dropped = {k: v for k, v in after.items() if k.startswith('dropped.')}
     result = {'label': label, 'executor': executor, 'rate_hz': rate_hz,
-              'feeder': summary, 'latency_ms': lat, 'cpu_share': cpu_s / wall,
+              'feeder': summary, 'latency_ms': lat, 'resting_latency_ms': lat_resting,
+              'cpu_share': cpu_s / wall,
               'predictions_per_s_received': len(listener.latencies_ns) / wall,
               'predictions_published': predictions, 'frames_sent': sent,
               'received': received, 'samples_assembled': samples,
               'samples_lost': sent - samples, 'dropped': dropped, 'rss_mb': rss_mb,
-              'node_latency_ms': {k: after[k] for k in after if 'latency' in k or 'age' in k},
+              'node_latency_ms': {k: after[k] for k in after if '_ms.' in k},
               'coalesced': diag_int(after, 'samples_coalesced'),
               'seeds_applied': diag_int(after, 'core.seeds_applied')}
     print_result(result)
@@ -315,6 +330,11 @@ def print_result(r: dict) -> None:
               f" ms, p99 {lat['p99']:.2f} ms, max {lat['max']:.2f} ms (n = {lat['n']})")
     else:
         print('  no prediction received')
+    rest = r.get('resting_latency_ms')
+    if rest:
+        print(f'  resting outputs (prediction.publish_resting: the same path without the '
+              f"prediction): p50 {rest['p50']:.2f} ms, p95 {rest['p95']:.2f} ms, p99 "
+              f"{rest['p99']:.2f} ms (n = {rest['n']})")
     print(f"  predictor CPU share {100 * r['cpu_share']:.0f} % of one core; "
           f"{r['predictions_per_s_received']:.1f} predictions/s received, "
           f"{r['predictions_published']} published")
@@ -337,6 +357,10 @@ def main() -> None:
     parser.add_argument('--baseline', action='store_true',
                         help='after each run, one with coalesce.max_messages:=0 (predict on '
                              'every sample: the node before coalescing)')
+    parser.add_argument('--node-arg', dest='node_args', action='append', default=[],
+                        metavar='NAME:=VALUE',
+                        help='extra node parameter of every run (repeatable), e.g. '
+                             'seeding.enabled:=false')
     parser.add_argument('--json', type=Path, help='write the results here')
     args = parser.parse_args()
     if args.role == 'feeder':
@@ -346,13 +370,15 @@ def main() -> None:
     os.environ.update(env)
     print(f'ROS_DOMAIN_ID={env["ROS_DOMAIN_ID"]}, load average {os.getloadavg()}')
     results = []
+    extra = [arg for value in args.node_args for arg in ('-p', value)]
     for i in range(args.repeat):
         results.append(one_run(env, args.executor, args.rate_hz, args.duration_s,
-                               f'run {i + 1}'))
+                               f'run {i + 1}', extra))
         if args.baseline:
             results.append(one_run(env, args.executor, args.rate_hz, args.duration_s,
                                    f'run {i + 1}, baseline without coalescing',
-                                   ['-p', 'coalesce.max_messages:=0']))
+                                   extra + ['-p', 'coalesce.max_messages:=0']))
+        print(f'  load average after the run {os.getloadavg()}')
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
 

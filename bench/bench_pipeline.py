@@ -11,12 +11,23 @@ then the per-sample cost while the background seed thread is busy all the time (
 the GIL and the two cores with the per-sample path); last, the hot path against the
 general code it replaces (``hybrid_predictor.fast_path``, serialized paths and markers),
 interleaved in this process, medians and ratios; and the cost of the minimum-jerk mixture
-(two cores, kappa 1 and 0, fed the same samples interleaved). BLAS runs single-threaded, as
-in the product nodes.
+(two cores, kappa 1 and 0, fed the same samples interleaved); and the per-sample cost of
+the hot path before the issue-4 work (commit ``BASE_COMMIT``: 90 x 90 candidate
+precisions, explicit inverse, ``polyfit``; its ``pipeline``, ``phase`` and ``fast_path``
+modules loaded from git under another package name) against today's, fed the same samples
+interleaved in this process: the default (elbow and wrist observed) and with all nine
+coordinates observed (the base's model, whose outputs must equal the base's). BLAS runs
+single-threaded, as in the product nodes. ``--only-base`` runs that last comparison alone
+(about a minute).
 """
 
+import argparse
 from concurrent.futures import Executor, Future
+import importlib.util
 from pathlib import Path
+import subprocess
+import sys
+import tempfile
 import threading
 import time
 
@@ -31,8 +42,11 @@ from ioc_worker.arm_model import arm_params_from_anthropometry
 from ioc_worker.ue_adl import load_subjects
 from msg_adapters.bag_io import read_pose_bag
 
-BAG = Path(__file__).resolve().parents[1] / 'bags' / 'ue_adl_adl003_adl008'
+ROOT = Path(__file__).resolve().parents[1]
+BAG = ROOT / 'bags' / 'ue_adl_adl003_adl008'
 NAMESPACE = '/adl003/right'
+BASE_COMMIT = 'b77a4ef'
+BASE_MODULES = ('phase', 'fast_path', 'pipeline')
 
 
 class InlineExecutor(Executor):
@@ -157,6 +171,70 @@ def compare_minimum_jerk(arm, t, x):
           f'{np.percentile(with_mj, 99) / np.percentile(without, 99):.2f}')
 
 
+def load_base_pipeline(directory):
+    """Import ``BASE_COMMIT``'s pipeline (with its phase and fast_path) as ``base_hp``."""
+    package = Path(directory) / 'base_hp'
+    package.mkdir()
+    (package / '__init__.py').write_text('')
+    for name in BASE_MODULES:
+        source = subprocess.run(
+            ['git', 'show', f'{BASE_COMMIT}:hybrid_predictor/{name}.py'], cwd=ROOT,
+            check=True, capture_output=True, text=True).stdout
+        for other in BASE_MODULES:
+            source = source.replace(f'hybrid_predictor.{other} ', f'base_hp.{other} ')
+        (package / f'{name}.py').write_text(source)
+    sys.path.insert(0, str(directory))
+    spec = importlib.util.find_spec('base_hp.pipeline')
+    module = importlib.util.module_from_spec(spec)
+    sys.modules['base_hp.pipeline'] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def compare_with_base(arm, t, x):
+    """Per-sample cost before (BASE_COMMIT) and now: three cores fed interleaved."""
+    with tempfile.TemporaryDirectory() as directory:
+        base = load_base_pipeline(directory)
+        all_nine = PredictorConfig(prediction=PredictionConfig(
+            phase_observed_points=('shoulder', 'elbow', 'wrist')))
+        cores = {
+            'base': base.PredictorCore('adl003', 'R', arm, executor=InlineExecutor()),
+            'now, elbow and wrist observed (default)':
+                PredictorCore('adl003', 'R', arm, executor=InlineExecutor()),
+            'now, all nine observed': PredictorCore('adl003', 'R', arm, config=all_nine,
+                                                    executor=InlineExecutor()),
+        }
+        costs = {name: [] for name in cores}
+        outputs = {name: [] for name in cores}
+        names = list(cores)
+        for loop in range(2):
+            for i in range(t.shape[0]):
+                shift = i % len(names)   # rotate who goes first (cache, turbo)
+                for name in names[shift:] + names[:shift]:
+                    core = cores[name]
+                    requested = core.stats.get('seeds_requested', 0)
+                    started = time.perf_counter()
+                    out = core.push_sample(t[i], x[i, 0], x[i, 1], x[i, 2])
+                    elapsed = time.perf_counter() - started
+                    if (loop == 1 and out is not None
+                            and core.stats.get('seeds_requested', 0) == requested):
+                        costs[name].append(elapsed)
+                        outputs[name].append(out)
+    print(f'per-sample cost during movements, base ({BASE_COMMIT}) against now, fed '
+          f'interleaved, second pass (two targets known):')
+    reference = np.asarray(costs['base'])
+    for name in names:
+        values = np.asarray(costs[name])
+        print(f'  {name:40s} {summary_ms(values)}; base / this: median '
+              f'{np.median(reference) / np.median(values):.2f}, p99 '
+              f'{np.percentile(reference, 99) / np.percentile(values, 99):.2f}')
+    same = [max(float(np.max(np.abs(a.means_m - b.means_m))),
+                float(np.max(np.abs(a.covariances_m2 - b.covariances_m2))))
+            for a, b in zip(outputs['base'], outputs['now, all nine observed'])]
+    print(f'  all nine observed against the base: max |difference| of means and '
+          f'covariances {max(same):.2e} over {len(same)} outputs')
+
+
 def compare_hot_path(t, x, movements):
     """Median cost of each hot-path step against the general code, interleaved, ms."""
     from hybrid_predictor.fast_path import (
@@ -219,6 +297,10 @@ def compare_hot_path(t, x, movements):
 
 
 def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--only-base', action='store_true',
+                        help='only the comparison with the base commit')
+    args = parser.parse_args()
     info = load_subjects()['ADL003']
     arm = arm_params_from_anthropometry(info.height_m, info.mass_kg, info.gender,
                                         info.upper_arm_m['R'], info.forearm_m['R'])
@@ -226,6 +308,9 @@ def main():
     movements = segment_recording(t, x[:, 0], x[:, 1], x[:, 2])
     print(f'{NAMESPACE}: {t.shape[0]} samples, {len(movements)} movements')
     with threadpool_limits(1):
+        if args.only_base:
+            compare_with_base(arm, t, x)
+            return
         run('mixture, phase evidence (default)', PredictorConfig(), arm, t, x, movements)
         run('most likely, phase evidence',
             PredictorConfig(targets=TargetConfig(policy='most_likely')), arm, t, x, movements)
@@ -235,6 +320,7 @@ def main():
         run_with_busy_seeder(arm, t, x)
         compare_minimum_jerk(arm, t, x)
         compare_hot_path(t, x, movements)
+        compare_with_base(arm, t, x)
 
 
 if __name__ == '__main__':

@@ -31,6 +31,7 @@ Topics (relative, so one namespace per person works, e.g. ``/adl003/right``): se
 from __future__ import annotations
 
 from collections import Counter, deque
+import gc
 import sys
 import time
 
@@ -54,8 +55,8 @@ from hybrid_predictor.assembly import AssemblyConfig, JOINTS, SampleAssembler
 from hybrid_predictor.pipeline import PredictorConfig, PredictorCore
 from ioc_worker.arm_model import arm_params_from_anthropometry, check_side
 from msg_adapters.conversions import (
-    nanoseconds_from_stamp, point_cloud_from_distribution, position_from_pose_stamped,
-    serialized_marker_array_from_distribution, serialized_path_from_trajectory,
+    pose_sample_from_serialized, serialized_marker_array_from_distribution,
+    serialized_path_from_trajectory, serialized_point_cloud_from_distribution,
 )
 from msg_adapters.errors import MessageError
 from msg_adapters.json_messages import (
@@ -71,13 +72,16 @@ from reach_tools.ros_params import declare_config
 # architecture names depth 10; measured here, depth 10 loses samples when the machine
 # stalls for 100 ms, so the queue is deeper (stamps, not counts, time everything). The
 # other topics use the architecture table's profiles (reach_tools.ros_common).
+# Most path / marker / info messages waiting behind the distributions (the oldest are
+# dropped, counted as secondary_dropped; about 15 predictions' worth).
+_MAX_SECONDARY = 64
+
 POSE_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT,
                       history=HistoryPolicy.KEEP_LAST)
 
 
-def _stamp_key(item: tuple[str, PoseStamped]) -> tuple[int, int]:
-    stamp = item[1].header.stamp
-    return (stamp.sec, stamp.nanosec)
+def _stamp_of(pose: tuple[str, int, np.ndarray]) -> int:
+    return pose[1]
 
 
 class PredictorNode(Node):
@@ -135,6 +139,12 @@ class PredictorNode(Node):
         self.dropped: Counter[str] = Counter()
         self.received: Counter[str] = Counter()
         self.latencies_s: deque[float] = deque(maxlen=2000)
+        # Per prediction: the core's push_sample, the conversion and publishing (wall
+        # clock), and the callback's CPU time (thread time: what is left of the latency
+        # beyond it is waiting for a core the machine gave to someone else).
+        self.core_s: deque[float] = deque(maxlen=2000)
+        self.publish_s: deque[float] = deque(maxlen=2000)
+        self.callback_cpu_s: deque[float] = deque(maxlen=2000)
         self.stamp_ages_s: deque[float] = deque(maxlen=2000)
         self.samples_coalesced = 0
         self.n_predictions = 0
@@ -154,12 +164,16 @@ class PredictorNode(Node):
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self._pose_subscriptions = {
             joint: self.create_subscription(
-                PoseStamped, f'{joint}/pose', lambda msg, joint=joint: self._on_pose(joint, msg),
-                POSE_QOS)
+                PoseStamped, f'{joint}/pose', lambda data, joint=joint: self._on_pose(joint, data),
+                POSE_QOS, raw=True)
             for joint in JOINTS}
         self.create_subscription(String, 'models', self._on_model, models_qos(max_persons))
         self.create_subscription(PoseArray, 'targets', self._on_targets, TARGETS_QOS)
         self.create_timer(period, self._publish_diagnostics)
+        self._secondary: deque = deque()
+        self.secondary_dropped = 0
+        self._secondary_timer = self.create_timer(0.0, self._publish_next_secondary,
+                                                  autostart=False)
         self.get_logger().info(
             f'predicting person {self.person_id!r} ({self.side} arm) in frame '
             f'{self.frame_id!r}; {0 if known is None else len(known)} known targets')
@@ -175,42 +189,55 @@ class PredictorNode(Node):
 
     # ------------------------------------------------------------------ callbacks
 
-    def _on_pose(self, joint: str, msg: PoseStamped) -> None:
+    def _on_pose(self, joint: str, data: bytes) -> None:
         received = time.perf_counter()
+        cpu_start = time.thread_time()
         if self.coalesce_max > 0:
             # Assemble in stamp order: the queues are drained unevenly (one may be empty
             # for a moment) and the assembler gives up frames that fall far behind.
-            messages = sorted([(joint, msg)] + self._drain(), key=_stamp_key)
-            samples = [s for j, m in messages for s in self._accept(j, m)]
+            poses = [p for p in (self._parse(j, d) for j, d in [(joint, data)] + self._drain())
+                     if p is not None]
+            poses.sort(key=_stamp_of)
+            samples = [s for pose in poses for s in self._accept(*pose)]
         else:
-            samples = self._accept(joint, msg)
+            pose = self._parse(joint, data)
+            samples = [] if pose is None else self._accept(*pose)
         # Every sample teaches the core (segmentation needs them all); only the newest
         # is predicted on when several arrived while the previous prediction ran.
         last = len(samples) - 1
         for i, sample in enumerate(samples):
+            started = time.perf_counter()
             output = self.core.push_sample(sample.t_s, sample.shoulder_m, sample.elbow_m,
                                            sample.wrist_m, predict=i == last)
             if output is not None:
+                predicted = time.perf_counter()
                 self._publish_prediction(output, sample.stamp_ns)
-                self.latencies_s.append(time.perf_counter() - received)
+                done = time.perf_counter()
+                self.latencies_s.append(done - received)
+                self.core_s.append(predicted - started)
+                self.publish_s.append(done - predicted)
+                self.callback_cpu_s.append(time.thread_time() - cpu_start)
         if last > 0:
             self.samples_coalesced += last
         for event in self.core.pop_events():
             self._publish_converged(event)
 
-    def _accept(self, joint: str, msg: PoseStamped) -> list:
-        """Check and assemble one pose message; return the samples it completed."""
+    def _parse(self, joint: str, data: bytes) -> tuple[str, int, np.ndarray] | None:
+        """Check one serialized pose message; return (joint, stamp ns, position) or None."""
         self.received[joint] += 1
         self._rate_window[joint] += 1
         try:
-            _, position, frame_id = position_from_pose_stamped(msg)
-            stamp_ns = nanoseconds_from_stamp(msg.header.stamp)
+            stamp_ns, position, frame_id = pose_sample_from_serialized(data)
         except MessageError as err:
             self._drop('invalid_pose', str(err))
-            return []
+            return None
         if frame_id != self.frame_id:
             self._drop('wrong_frame', f'{joint} in {frame_id!r}, expected {self.frame_id!r}')
-            return []
+            return None
+        return joint, stamp_ns, position
+
+    def _accept(self, joint: str, stamp_ns: int, position: np.ndarray) -> list:
+        """Assemble one checked pose; return the samples it completed."""
         result = self.assembler.add(joint, stamp_ns, position)
         if result.dropped:
             # Reasons and semantics: hybrid_predictor.assembly (counted there, logged here).
@@ -221,9 +248,9 @@ class PredictorNode(Node):
                                    'learned models kept')
         return list(result.samples)
 
-    def _drain(self) -> list[tuple[str, PoseStamped]]:
+    def _drain(self) -> list[tuple[str, bytes]]:
         """Take the pose messages already waiting (at most ``coalesce.max_messages``)."""
-        taken: list[tuple[str, PoseStamped]] = []
+        taken: list[tuple[str, bytes]] = []
         while len(taken) < self.coalesce_max:
             before = len(taken)
             for joint, subscription in self._pose_subscriptions.items():
@@ -238,30 +265,54 @@ class PredictorNode(Node):
 
     def _publish_prediction(self, output, stamp_ns: int) -> None:
         try:
-            cloud = point_cloud_from_distribution(output.stamp_s, self.frame_id, output.t_s,
-                                                  output.means_m, output.covariances_m2)
+            cloud = serialized_point_cloud_from_distribution(
+                output.stamp_s, self.frame_id, output.t_s, output.means_m,
+                output.covariances_m2)
         except MessageError as err:
             # The core validates its outputs; this guards the wire against NaN anyway.
             self._drop('invalid_prediction', str(err))
             return
         self.distribution_pub.publish(cloud)
-        # Paths and markers go out serialized (built from a per-shape CDR template): the
-        # rclpy message objects cost several ms per prediction.
-        self.wrist_path_pub.publish(serialized_path_from_trajectory(
-            output.stamp_s, self.frame_id, output.t_s, output.means_m[:, 2]))
-        self.elbow_path_pub.publish(serialized_path_from_trajectory(
-            output.stamp_s, self.frame_id, output.t_s, output.means_m[:, 1]))
-        self.n_predictions += 1
-        if self.n_predictions % max(1, self.markers_every) == 1 or self.markers_every <= 1:
-            self.markers_pub.publish(serialized_marker_array_from_distribution(
-                output.stamp_s, self.frame_id, output.means_m, output.covariances_m2))
-        info = PredictionInfo(
-            person_id=self.person_id, movement_id=output.movement_id, phase=output.phase,
-            target_probabilities=tuple(float(p) for p in output.target_probabilities),
-            model_version=output.model_version, status=output.status,
-            stamp_s=output.stamp_s)
-        self.info_pub.publish(string_from_prediction_info(info))
         self.stamp_ages_s.append((time.time_ns() - stamp_ns) * 1e-9)
+        self.n_predictions += 1
+        # The rest of the prediction's topics go out one per executor event (see
+        # _publish_next_secondary): a pose that arrives meanwhile is handled first.
+        self._secondary.append(lambda: self.wrist_path_pub.publish(
+            serialized_path_from_trajectory(output.stamp_s, self.frame_id, output.t_s,
+                                            output.means_m[:, 2])))
+        self._secondary.append(lambda: self.elbow_path_pub.publish(
+            serialized_path_from_trajectory(output.stamp_s, self.frame_id, output.t_s,
+                                            output.means_m[:, 1])))
+        if self.n_predictions % max(1, self.markers_every) == 1 or self.markers_every <= 1:
+            self._secondary.append(lambda: self.markers_pub.publish(
+                serialized_marker_array_from_distribution(
+                    output.stamp_s, self.frame_id, output.means_m, output.covariances_m2)))
+        self._secondary.append(lambda: self.info_pub.publish(
+            string_from_prediction_info(PredictionInfo(
+                person_id=self.person_id, movement_id=output.movement_id, phase=output.phase,
+                target_probabilities=tuple(float(p) for p in output.target_probabilities),
+                model_version=output.model_version, status=output.status,
+                stamp_s=output.stamp_s))))
+        while len(self._secondary) > _MAX_SECONDARY:
+            self._secondary.popleft()
+            self.secondary_dropped += 1
+        if self._secondary_timer.is_canceled():
+            self._secondary_timer.reset()
+
+    def _publish_next_secondary(self) -> None:
+        """Publish one waiting path, marker array or info message (a zero-period timer).
+
+        Paths and markers go out serialized (built from a per-shape CDR template: the
+        rclpy message objects cost several ms per prediction), after the distribution and
+        one per timer event: the executor queues events in arrival order, so a pose that
+        arrived while one was built is handled before the next, and the secondary topics
+        never delay a distribution by more than one of them (a marker array, the largest,
+        about 0.6 ms).
+        """
+        if self._secondary:
+            self._secondary.popleft()()
+        if not self._secondary:
+            self._secondary_timer.cancel()
 
     def _publish_converged(self, event) -> None:
         means = np.stack([event.shoulder_m, event.elbow_m, event.wrist_m], axis=1)
@@ -311,16 +362,20 @@ class PredictorNode(Node):
         values = {f'rate_hz.{j}': f'{self._rate_window[j] / period:.1f}' for j in JOINTS}
         values.update({f'received.{j}': str(self.received[j]) for j in JOINTS})
         self._rate_window = Counter()
-        if self.latencies_s:
-            latency = np.array(self.latencies_s) * 1e3
-            values['latency_ms.p50'] = f'{np.percentile(latency, 50):.3f}'
-            values['latency_ms.p99'] = f'{np.percentile(latency, 99):.3f}'
+        for name, window in (('latency_ms', self.latencies_s), ('core_ms', self.core_s),
+                             ('publish_ms', self.publish_s),
+                             ('callback_cpu_ms', self.callback_cpu_s)):
+            if window:
+                values_ms = np.array(window) * 1e3
+                values[f'{name}.p50'] = f'{np.percentile(values_ms, 50):.3f}'
+                values[f'{name}.p99'] = f'{np.percentile(values_ms, 99):.3f}'
         if self.stamp_ages_s:
             # Publish wall clock - header stamp: meaningful for wall-clock stamps only.
             age = np.array(self.stamp_ages_s) * 1e3
             values['stamp_age_ms.p50'] = f'{np.percentile(age, 50):.3f}'
             values['stamp_age_ms.p99'] = f'{np.percentile(age, 99):.3f}'
         values['samples_coalesced'] = str(self.samples_coalesced)
+        values['secondary_dropped'] = str(self.secondary_dropped)
         for reason, count in sorted({**self.dropped, **self.assembler.dropped}.items()):
             values[f'dropped.{reason}'] = str(count)
         for key, count in sorted(self.core.stats.items()):
@@ -339,6 +394,18 @@ class PredictorNode(Node):
         """Stop the core's background seeding, then destroy the node."""
         self.core.close()
         super().destroy_node()
+
+
+def freeze_start_up_objects() -> None:
+    """Move every object alive after start-up out of the cyclic garbage collector's reach.
+
+    The modules, the node and the core's models (hundreds of thousands of objects: rclpy,
+    numpy, scipy, casadi) never die; without this every full collection walks them all
+    (tens of ms inside a pose callback, a p99 outlier). ``gc.freeze`` after one collection
+    leaves the collector only the objects created since (Python docs, ``gc.freeze``).
+    """
+    gc.collect()
+    gc.freeze()
 
 
 def make_executor(kind: str) -> Executor:
@@ -361,6 +428,7 @@ def main(args: list[str] | None = None) -> None:
         node = PredictorNode()
         executor = make_executor(node.executor_kind)
         executor.add_node(node)
+        freeze_start_up_objects()
         if node.executor_kind == 'events':
             # EventsExecutor.spin() ran no callback at all here (rclpy 7.1.6, Fast DDS:
             # not even a timer's); spin_once in a loop runs them all.

@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import array
 import math
+import struct
 from typing import Sequence
 
 from builtin_interfaces.msg import Time
@@ -416,6 +417,62 @@ def position_from_pose_stamped(msg: PoseStamped) -> tuple[float, NDArray[np.floa
     return t_s, position, frame_id
 
 
+# CDR (XCDR1, little endian) of geometry_msgs/PoseStamped: a 4-byte encapsulation header,
+# then header.stamp (int32 sec, uint32 nanosec), header.frame_id (uint32 length with the
+# NUL, the bytes), padding to 8 (counted from the end of the encapsulation header), then
+# pose.position x, y, z and pose.orientation x, y, z, w (doubles).
+_CDR_LE = b'\x00\x01'
+_POSE_HEAD = struct.Struct('<iII')
+_POSE_POSITION = struct.Struct('<3d')
+
+
+def pose_sample_from_serialized(data: bytes) -> tuple[int, NDArray[np.float64], str]:
+    """Read one position sample from a SERIALIZED ``geometry_msgs/PoseStamped``.
+
+    What :func:`position_from_pose_stamped` reads, with the same checks, straight from the
+    CDR bytes a raw subscription hands over (``create_subscription(..., raw=True)``):
+    building the rclpy message object costs more than the rest of the sample's path.
+
+    Returns
+    -------
+    stamp_ns : int
+        Header stamp, ns.
+    position_m : numpy.ndarray, shape (3,), float64
+        Position, m.
+    frame_id : str
+        Header frame id.
+
+    Raises
+    ------
+    MessageError
+        Not little-endian CDR of a PoseStamped (truncated, bad string), an empty frame id,
+        a bad stamp (:class:`StampError`) or a non-finite position.
+    """
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise MessageError(f'expected serialized bytes, got {type(data).__name__}')
+    if len(data) < 16 + 56 or bytes(data[:2]) != _CDR_LE:
+        raise MessageError(f'expected a little-endian CDR PoseStamped, got {len(data)} bytes '
+                           f'starting {bytes(data[:4])!r}')
+    sec, nanosec, length = _POSE_HEAD.unpack_from(data, 4)
+    end = 16 + length
+    body = 4 + -(-(end - 4) // 8) * 8
+    if length < 1 or body + 56 > len(data) or data[end - 1] != 0:
+        raise MessageError(f'expected a PoseStamped, got {len(data)} bytes with a frame id '
+                           f'of {length} bytes')
+    try:
+        frame_id = bytes(data[16:end - 1]).decode('utf-8')
+    except UnicodeDecodeError as err:
+        raise MessageError(f'expected a UTF-8 frame_id, got {err}') from err
+    check_frame_id(frame_id)
+    if sec < 0:
+        raise StampError(f'expected stamp.sec >= 0, got {sec}')
+    if nanosec >= NS_PER_S:
+        raise StampError(f'expected stamp.nanosec < {NS_PER_S}, got {nanosec}')
+    position = np.array(_POSE_POSITION.unpack_from(data, body), dtype=np.float64)
+    _check_finite(position, 'pose.position')
+    return sec * NS_PER_S + nanosec, position, frame_id
+
+
 def pose_stamped_from_position(t_s: float, position_m: ArrayLike, frame_id: str) -> PoseStamped:
     """Build a ``geometry_msgs/PoseStamped`` at a position with identity orientation.
 
@@ -479,6 +536,28 @@ def point_cloud_from_distribution(stamp_s: float, frame_id: str, t_s: ArrayLike,
         On NaN or Inf, wrong shapes, ``t`` not increasing, non-symmetric or non-PSD
         covariances, bad points, stamp or frame id. Nothing invalid is ever packed.
     """
+    header, records = _distribution_records(stamp_s, frame_id, t_s, means_m, covariances_m2,
+                                            points)
+    width = records.shape[0]
+    data = array.array('B')
+    data.frombytes(records.tobytes())
+    msg = PointCloud2(
+        header=header, height=1, width=width, fields=_distribution_fields(),
+        is_bigendian=False, point_step=DISTRIBUTION_POINT_STEP,
+        row_step=DISTRIBUTION_POINT_STEP * width, is_dense=True)
+    msg.data = data
+    return msg
+
+
+def _distribution_fields() -> list[PointField]:
+    return [PointField(name=name, offset=offset, datatype=datatype, count=1)
+            for name, datatype, offset, _ in DISTRIBUTION_FIELDS]
+
+
+def _distribution_records(stamp_s: float, frame_id: str, t_s: ArrayLike, means_m: ArrayLike,
+                          covariances_m2: ArrayLike, points: Sequence[int]
+                          ) -> tuple[Header, NDArray[np.float64]]:
+    """Check a distribution; return the header and the records, (width, 10) float64."""
     header = Header(stamp=stamp_from_seconds(stamp_s), frame_id=check_frame_id(frame_id))
     t, means, cov, ids = check_distribution(t_s, means_m, covariances_m2, points)
     t32 = t.astype(np.float32)
@@ -493,16 +572,44 @@ def point_cloud_from_distribution(stamp_s: float, frame_id: str, t_s: ArrayLike,
     cloud = records.view(DISTRIBUTION_DTYPE)[:, 0]
     cloud['t'] = np.repeat(t32, n_points)
     cloud['point'] = np.tile(np.asarray(ids, dtype=np.uint8), n_steps)
-    data = array.array('B')
-    data.frombytes(records.tobytes())
-    msg = PointCloud2(
-        header=header, height=1, width=width,
-        fields=[PointField(name=name, offset=offset, datatype=datatype, count=1)
-                for name, datatype, offset, _ in DISTRIBUTION_FIELDS],
-        is_bigendian=False, point_step=DISTRIBUTION_POINT_STEP,
-        row_step=DISTRIBUTION_POINT_STEP * width, is_dense=True)
-    msg.data = data
-    return msg
+    return header, records
+
+
+def serialized_point_cloud_from_distribution(stamp_s: float, frame_id: str, t_s: ArrayLike,
+                                             means_m: ArrayLike, covariances_m2: ArrayLike,
+                                             points: Sequence[int] = DEFAULT_POINTS) -> bytes:
+    """Return the serialized PointCloud2 that :func:`point_cloud_from_distribution` builds.
+
+    Same parameters, checks and errors; for ``Publisher.publish`` (the message object's
+    ten ``PointField`` and its data array cost more than the numbers). The CDR bytes come
+    from a template per frame id and width: the stamp and the data block are written in.
+    """
+    header, records = _distribution_records(stamp_s, frame_id, t_s, means_m, covariances_m2,
+                                            points)
+    width = records.shape[0]
+
+    def build():
+        msg = PointCloud2(
+            header=Header(frame_id=header.frame_id,
+                          stamp=Time(sec=_int_sentinel(0), nanosec=_int_sentinel(1))),
+            height=1, width=width, fields=_distribution_fields(), is_bigendian=False,
+            point_step=DISTRIBUTION_POINT_STEP, row_step=DISTRIBUTION_POINT_STEP * width,
+            is_dense=True)
+        # The first record's x marks where the data block starts (8 bytes into it).
+        marker = np.zeros((width, DISTRIBUTION_POINT_STEP // 8), dtype='<f8')
+        marker[0, 1] = _double_sentinel(0)
+        data = array.array('B')
+        data.frombytes(marker.tobytes())
+        msg.data = data
+        return msg, 1, 2
+
+    template = _template(('cloud', header.frame_id, width), build)
+    start = int(template.double_index[0, 0]) - 8
+    out = template.data.copy()
+    out[template.int_index] = np.array([header.stamp.sec, header.stamp.nanosec],
+                                       dtype='<u4').view(np.uint8).reshape(-1, 4)
+    out[start:start + records.nbytes] = records.view(np.uint8).reshape(-1)
+    return out.tobytes()
 
 
 def check_distribution_layout(msg: PointCloud2) -> None:
