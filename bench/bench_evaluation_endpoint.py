@@ -16,9 +16,15 @@ i.e. the best a perfect estimate of the sequence's mean end could do.
 
 Part 3 (``knobs``): the other OursConfig settings of the issue's list, one at a time.
 
+Part 4 (``ridge``, a second): whether the whole prefix predicts the end's offset from the
+mean earlier end: ridge regression, pooled over the tuning subjects, on the deviation of
+shoulder, elbow and wrist from the earlier trials at 6 times up to the cut; measured:
+worse than the mean at every lambda, tending to it for large ones (tune leave-one-out /
+held 1.36 / 1.31 cm at lambda 1, 1.13 / 0.94 at 1000; the mean 1.12 / 0.93).
+
 Usage::
 
-    python bench/bench_evaluation_endpoint.py [--parts end,ours,knobs]
+    python bench/bench_evaluation_endpoint.py [--parts end,ridge,ours,knobs]
         [--subjects ADL001,ADL002,ADL003,ADL004] [--fraction 0.3]
 """
 
@@ -47,6 +53,47 @@ def part_end(sequences, fraction):
         per_k = ' '.join(f'{v:.2f}' for v in tune['per_k'].values()) if tune else ''
         print(f'{name:58s} {tune["mean_cm"] if tune else float("nan"):6.3f} '
               f'{held["mean_cm"] if held else float("nan"):6.3f}   {per_k}')
+
+
+def _at(trial, times_s):
+    flat = trial.joints_m.reshape(-1, 9)
+    return np.stack([np.interp(times_s, trial.t_s, flat[:, j]) for j in range(9)], axis=1)
+
+
+def part_ridge(sequences, fraction, n_times=6):
+    """Ridge regression of the end offset on the whole prefix (pooled over subjects)."""
+    rows = {'tune': [], 'held': []}
+    for trials in sequences.values():
+        for position in range(1, len(trials)):
+            current, earlier = trials[position], trials[:position]
+            group = 'tune' if current.subject in TUNE else 'held'
+            times = np.linspace(0.0, current.t_s[current.cut_index(fraction)], n_times)
+            # Deviation of every joint from the earlier trials' mean at the same times.
+            deviation = _at(current, times) - np.mean([_at(t, times) for t in earlier], 0)
+            ends = np.array([t.joints_m[-1, 2] for t in earlier])
+            rows[group].append((deviation.ravel(), current.joints_m[-1, 2] - ends.mean(0)))
+    x_tune, y_tune = (np.array(v) for v in zip(*rows['tune']))
+    x_held, y_held = (np.array(v) for v in zip(*rows['held']))
+    centre, scale = x_tune.mean(0), x_tune.std(0) + 1e-12
+    z_tune, z_held = (x_tune - centre) / scale, (x_held - centre) / scale
+    print(f'\nRidge regression of the end offset from the mean earlier end on the prefix '
+          f'(deviation of shoulder, elbow, wrist from the earlier trials at {n_times} times '
+          f'up to the cut, {z_tune.shape[1]} features), fitted on ADL001-ADL004: mean '
+          'distance from the true end, cm (tune: leave-one-out)')
+    print(f'{"lambda":>8s} {"tune":>6s} {"held":>6s}')
+    print(f'{"mean":>8s} {100 * np.linalg.norm(y_tune, axis=1).mean():6.3f} '
+          f'{100 * np.linalg.norm(y_held, axis=1).mean():6.3f}')
+    for lam in (1.0, 10.0, 100.0, 1000.0, 3000.0):
+        loo = []
+        for i in range(z_tune.shape[0]):
+            keep = np.arange(z_tune.shape[0]) != i
+            gram = z_tune[keep].T @ z_tune[keep] + lam * np.eye(z_tune.shape[1])
+            weights = np.linalg.solve(gram, z_tune[keep].T @ y_tune[keep])
+            loo.append(np.linalg.norm(y_tune[i] - z_tune[i] @ weights))
+        gram = z_tune.T @ z_tune + lam * np.eye(z_tune.shape[1])
+        weights = np.linalg.solve(gram, z_tune.T @ y_tune)
+        held = np.linalg.norm(y_held - z_held @ weights, axis=1).mean()
+        print(f'{lam:8g} {100 * np.mean(loo):6.3f} {100 * held:6.3f}')
 
 
 def run_ours(name, sequences, seed, fraction, ours, end_fn=None, reference=None):
@@ -128,7 +175,8 @@ def part_knobs(sequences, seed, fraction, subjects):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument('--parts', default='end,ours', help='comma-separated: end, ours, knobs')
+    parser.add_argument('--parts', default='end,ridge,ours',
+                        help='comma-separated: end, ridge, ours, knobs')
     parser.add_argument('--subjects', default=','.join(TUNE),
                         help='subjects of parts ours and knobs (default the tuning ones)')
     parser.add_argument('--fraction', type=float, default=0.3)
@@ -140,6 +188,8 @@ def main():
         everything = ev.load_sequences(root)
         if 'end' in parts:
             part_end(everything, args.fraction)
+        if 'ridge' in parts:
+            part_ridge(everything, args.fraction)
         chosen = {k: v for k, v in everything.items() if k[0] in subjects}
         seed = ev.CompositeSeed(root)
         if 'ours' in parts:

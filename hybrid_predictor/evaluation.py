@@ -75,21 +75,22 @@ Where the remaining error comes from (issue 5's end-point study,
 ADL005-ADL008, default 0.755 / 0.711 cm): the end point. Pinned on the true final wrist
 position (an oracle, std 1 mm, ``evaluate(end_fn=...)``) ours falls to 0.455 / 0.516 cm
 (per k on ADL001-ADL004 0.48, 0.44, 0.56, 0.33), while the true duration changes nothing.
-The repetitions' final wrist positions scatter like independent draws around a per-sequence
-mean (sd 0.4-0.9 cm per axis; no drift, no bias of the k-th end along, across or
-above the reach direction), so no estimator of :mod:`hybrid_predictor.endpoint` beats the
-plain mean of the earlier ends on both halves (distance from the true end 1.12 / 0.93 cm;
-the best on ADL001-ADL004, ewma with decay 0.3, 1.08 / 0.96), and no quantity of the
-prefix tried predicts the draw (start posture, shoulder, position, velocity and heading
-at the cut, the timing-free offset from the earlier paths; linear fits on ADL001-ADL004
-gain nothing on ADL005-ADL008). Pinning ours' end on these estimates
-(``OursConfig.end_estimator``, std 3 / 10 mm): mean 0.758 / 0.753 and 0.702 / 0.704 cm,
-ewma (decay 0.3) 0.740 / 0.746 and 0.709 / 0.705, ewma 0.5 (3 mm) 0.743 and 0.705, last
-0.744 / 0.741 and 0.733 / 0.711. A bound, not a predictor: pinned on the mean of the
-sequence's four OTHER trials' ends (later ones included, std 1 mm) ours gives 0.698 /
-0.688 cm (k = 2: 0.71 / 0.80), so the issue's 0.70 cm is what a predictor that knew each
-sequence's mean end exactly would reach. At k = 2 the only end seen is the seed's target
-(the first trial's end, 1.38 cm from the second's on ADL001-ADL004), hence 0.84 cm there.
+The repetitions' final wrist positions scatter like independent draws around a
+per-sequence mean (sd 0.4-0.9 cm per axis; no drift, no bias of the k-th end along,
+across or above the reach direction), so no estimator of :mod:`hybrid_predictor.endpoint`
+beats the plain mean of the earlier ends on both halves (distance from the true end 1.12
+/ 0.93 cm; the best on ADL001-ADL004, ewma with decay 0.3, 1.08 / 0.96), and no quantity
+of the prefix tried predicts the draw (start posture, shoulder, position, velocity and
+heading at the cut, the timing-free offset from the earlier paths; linear fits on
+ADL001-ADL004, also a ridge regression on the whole prefix, gain nothing on
+ADL005-ADL008). Pinning ours' end on these estimates (``OursConfig.end_estimator``, std 3
+/ 10 mm): mean 0.758 / 0.753 and 0.702 / 0.704 cm, ewma (decay 0.3) 0.740 / 0.746 and
+0.709 / 0.705, ewma 0.5 (3 mm) 0.743 and 0.705, last 0.744 / 0.741 and 0.733 / 0.711. A
+bound, not a predictor: pinned on the mean of the sequence's four OTHER trials' ends
+(later ones included, std 1 mm) ours gives 0.698 / 0.688 cm (k = 2: 0.71 / 0.80), so the
+issue's 0.70 cm is what a predictor that knew each sequence's mean end exactly would
+reach. At k = 2 the only end seen is the seed's target (the first trial's end, 1.38 cm
+from the second's on ADL001-ADL004), hence 0.84 cm there.
 The calibration cannot put both levels on target: the errors of a trial are correlated
 over its remainder (a missed end shifts all of it), so a scale that puts 50 % of the
 points inside the 50 % ellipsoids leaves 0.82-0.86 inside the 95 % ones.
