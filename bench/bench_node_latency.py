@@ -58,13 +58,17 @@ def ros_environment() -> dict[str, str]:
 
 
 def start_node(env: dict[str, str], executor: str, namespace: str = NAMESPACE,
-               extra: list[str] | None = None) -> subprocess.Popen:
-    """Start the predictor node process (ADL003's anthropometry, default config)."""
+               extra: list[str] | None = None, tree: Path | None = None) -> subprocess.Popen:
+    """Start the predictor node process (ADL003's anthropometry, default config).
+
+    ``tree``: run the node of another source tree (``python -m`` puts the working
+    directory first on ``sys.path``, so its packages shadow the installed ones).
+    """
     cmd = [sys.executable, '-m', 'hybrid_predictor.node', '--ros-args',
            '-r', f'__ns:={namespace}', '-p', 'person_id:=adl003', '-p', 'side:=R',
            '-p', f'executor:={executor}', '-p', 'diagnostics.period_s:=0.5',
            '-p', 'arm.height_m:=1.8', '-p', 'arm.mass_kg:=80.0', '--log-level', 'warn']
-    return subprocess.Popen(cmd + list(extra or []), env=env, cwd=str(ROOT))
+    return subprocess.Popen(cmd + list(extra or []), env=env, cwd=str(tree or ROOT))
 
 
 def resampled_stream(rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
@@ -265,11 +269,11 @@ def percentiles_ms(latencies_ns: list[int]) -> dict[str, float]:
 
 
 def one_run(env: dict[str, str], executor: str, rate_hz: float, duration_s: float,
-            label: str, node_args: list[str] | None = None) -> dict:
+            label: str, node_args: list[str] | None = None, tree: Path | None = None) -> dict:
     """Start a node, feed it for ``duration_s``, print and return the figures."""
     import psutil
     namespace = NAMESPACE
-    node = start_node(env, executor, namespace, node_args)
+    node = start_node(env, executor, namespace, node_args, tree)
     listener = Listener(namespace)
     try:
         if not wait_for_node(listener):
@@ -361,6 +365,10 @@ def main() -> None:
                         metavar='NAME:=VALUE',
                         help='extra node parameter of every run (repeatable), e.g. '
                              'seeding.enabled:=false')
+    parser.add_argument('--compare-tree', type=Path, default=None,
+                        help='after each run, one with the node of this source tree (e.g. '
+                             '`git archive COMMIT | tar -x -C DIR`), for a ratio at the same '
+                             'load')
     parser.add_argument('--json', type=Path, help='write the results here')
     args = parser.parse_args()
     if args.role == 'feeder':
@@ -374,6 +382,10 @@ def main() -> None:
     for i in range(args.repeat):
         results.append(one_run(env, args.executor, args.rate_hz, args.duration_s,
                                f'run {i + 1}', extra))
+        if args.compare_tree is not None:
+            results.append(one_run(env, args.executor, args.rate_hz, args.duration_s,
+                                   f'run {i + 1}, node of {args.compare_tree}', extra,
+                                   args.compare_tree))
         if args.baseline:
             results.append(one_run(env, args.executor, args.rate_hz, args.duration_s,
                                    f'run {i + 1}, baseline without coalescing',

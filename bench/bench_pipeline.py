@@ -259,6 +259,15 @@ def compare_hot_path(t, x, movements):
     slow, fast = (cls(promp, 0.0, n_candidates=9) for cls in (PhaseEstimator, FastPhaseEstimator))
     for est in (slow, fast):
         est.add_samples(times[:half], y[:half])
+    # Elbow and wrist observed (prediction.phase_observed_points, the pipeline's default).
+    dims = list(range(3, 9))
+    slow6, fast6 = (cls(promp, 0.0, n_candidates=9, dims=dims, minimum_jerk_kappa=1.0)
+                    for cls in (PhaseEstimator, FastPhaseEstimator))
+    for est in (slow6, fast6):
+        est.add_samples(times[:half], y[:half, dims])
+    conditioned, duration = fast6.map_conditioned()
+    grid = np.linspace(times[half - 1] + 0.01, duration, 50)
+    grid_mean, grid_blocks = rollout_point_blocks(conditioned, grid / duration)
     mean, blocks = promp.rollout(np.linspace(0.3, 1.0, 50), 3)
     means = mean.reshape(50, 3, 3)
     offsets = np.linspace(0.01, 0.7, 50)
@@ -273,6 +282,15 @@ def compare_hot_path(t, x, movements):
         ('evaluate 9 candidates', lambda: fresh(slow).estimate(), lambda: fresh(fast).estimate()),
         ('MAP conditioned ProMP', lambda: fresh(slow).predict(1),
          lambda: fresh(fast).map_conditioned()),
+        ('evaluate, elbow+wrist', lambda: fresh(slow6).estimate(),
+         lambda: fresh(fast6).estimate()),
+        ('MAP cond., elbow+wrist', lambda: fresh(slow6).predict(1),
+         lambda: fresh(fast6).map_conditioned()),
+        ('minimum-jerk completion',
+         lambda: slow6.complete_minimum_jerk(grid, grid_mean, grid_blocks, conditioned,
+                                             duration),
+         lambda: fast6.complete_minimum_jerk(grid, grid_mean, grid_blocks, conditioned,
+                                             duration)),
         ('roll-out, 50 steps', lambda: promp.rollout(np.linspace(0.3, 1.0, 50), 3),
          lambda: rollout_point_blocks(promp, np.linspace(0.3, 1.0, 50))),
         ('PSD check, 150 blocks', lambda: np.min(np.linalg.eigvalsh(blocks)) < -1e-12,

@@ -84,6 +84,11 @@ class ObservedMarginal:
     natural_order : bool
         ``obs_index`` is ascending and follows ``hidden_index`` (or there is no S), so the
         full weight vector is ``[w_S, w_O]`` and the blocks are written with slices.
+    bordered_prior : numpy.ndarray, shape (n_O + 1, n_O + 1)
+        ``[[Sigma_OO^-1, 0], [0, 1e300]]``, what every candidate's bordered posterior
+        precision starts from (:meth:`FastPhaseEstimator._evaluate`).
+    upper : numpy.ndarray of bool, shape (n_O, n_O)
+        Mask of the upper triangle (to mirror ``potri``'s output).
 
     """
 
@@ -97,6 +102,8 @@ class ObservedMarginal:
     regression: NDArray[np.float64]
     residual_cov: NDArray[np.float64]
     natural_order: bool
+    bordered_prior: NDArray[np.float64]
+    upper: NDArray[np.bool_]
 
 
 # Per ProMP object: (weight_mean_, weight_cov_) it was computed from, and one marginal per
@@ -164,11 +171,15 @@ def _split(promp: ProMP, dims: NDArray[np.int64]) -> ObservedMarginal:
     else:
         regression = np.empty((0, obs.size))
         residual = np.empty((0, 0))
+    bordered = np.zeros((obs.size + 1, obs.size + 1))
+    bordered[:obs.size, :obs.size] = precision
+    bordered[obs.size, obs.size] = 1e300
     return ObservedMarginal(
         obs_index=obs, hidden_index=hidden, precision=precision,
         precision_mean=precision_mean, const=const, obs_mean=mean[obs].copy(),
         hidden_mean=mean[hidden].copy(), regression=regression, residual_cov=residual,
-        natural_order=natural)
+        natural_order=natural, bordered_prior=bordered,
+        upper=np.triu(np.ones((obs.size, obs.size), dtype=bool)))
 
 
 class FastPhaseEstimator(PhaseEstimator):
@@ -187,16 +198,13 @@ class FastPhaseEstimator(PhaseEstimator):
         #: ``log_prior`` normalised over the grid (the pipeline's target evidence).
         self.normalised_log_prior = self.log_prior - (
             top + math.log(float(np.sum(np.exp(self.log_prior - top)))))
-        self._marginal = observed_marginal(promp, self.dims)
-        self._const = self._marginal.const
-        n_obs = self._marginal.obs_index.size
-        self._upper = np.triu(np.ones((n_obs, n_obs), dtype=bool))
-        # The candidates' bordered posterior precisions before any sample (see _evaluate).
-        self._bordered_prior = np.zeros((self.durations_s.size, n_obs + 1, n_obs + 1))
-        self._bordered_prior[:, :n_obs, :n_obs] = self._marginal.precision
-        self._bordered_prior[:, n_obs, n_obs] = 1e300
         # Phase 1 (the conditioned end point) and the step of the state's derivative.
         self._phi_end = promp._basis(np.ones(1))
+
+    def _set_prior_information(self) -> None:
+        """Use the observed coordinates' marginal (cached per ProMP, no 90-D work)."""
+        self._marginal = observed_marginal(self.promp, self.dims)
+        self._const = self._marginal.const
 
     def add_sample(self, time_s: float, position_m: ArrayLike) -> None:
         """Add one sample (see :meth:`PhaseEstimator.add_sample`), with few numpy calls."""
@@ -246,7 +254,8 @@ class FastPhaseEstimator(PhaseEstimator):
         # C order): its Cholesky factor's last row is (L^-1 eta_c)^T, so one potrf gives
         # the factor and the whitened information vector without a triangular solve.
         # s = 1e300 keeps the last pivot positive whatever |L^-1 eta|^2 is; it is unused.
-        bordered = self._bordered_prior.copy()
+        bordered = np.empty((n_cand, size + 1, size + 1))
+        bordered[...] = marginal.bordered_prior
         # Lambda_c = Sigma_OO^-1 + diag(r) (x) G_c: the Gram matrices go onto the diagonal
         # K x K blocks, all at once through a strided view of them, (C, len(dims), K, K).
         step = bordered.itemsize
@@ -296,7 +305,7 @@ class FastPhaseEstimator(PhaseEstimator):
             msg = 'conditioning: the posterior precision is singular; check the ProMP'
             raise PhaseEstimationError(msg)
         # potri fills the upper triangle only.
-        cov_obs = np.where(self._upper, inverse, inverse.T)
+        cov_obs = np.where(self._marginal.upper, inverse, inverse.T)
         marginal = self._marginal
         if marginal.hidden_index.size == 0:
             if marginal.natural_order:
@@ -372,15 +381,22 @@ def _slope_at_last(t: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np
 
     The fit of :meth:`PhaseEstimator.state_now` (``polyfit`` in time relative to the newest
     sample), solved by the normal equations of the time scaled to [-1, 0], which keeps
-    them well conditioned (``polyfit`` scales its columns the same way).
+    them well conditioned (``polyfit`` scales its columns the same way); the slope is the
+    middle row of their inverse (cofactors) times the moments of ``y``.
     """
     rel = t - t[-1]
     scale = -float(rel[0])
     s = rel / scale
-    degree = 2 if t.size >= 3 else 1
-    vander = s[:, None] ** np.arange(degree + 1)
-    coeffs = np.linalg.solve(vander.T @ vander, vander.T @ y)
-    return coeffs[1] / scale
+    if t.size < 3:
+        return (y[-1] - y[0]) / (t[-1] - t[0])
+    s2 = s * s
+    m0, m1, m2 = float(t.size), float(s.sum()), float(s2.sum())
+    m3, m4 = float(s2 @ s), float(s2 @ s2)
+    moments = np.stack([y.sum(axis=0), s @ y, s2 @ y])   # (3, D)
+    # Middle row of the inverse of [[m0, m1, m2], [m1, m2, m3], [m2, m3, m4]] (symmetric).
+    c10, c11, c12 = -(m1 * m4 - m2 * m3), m0 * m4 - m2 * m2, -(m0 * m3 - m1 * m2)
+    det = m0 * (m2 * m4 - m3 * m3) + m1 * c10 + m2 * (m1 * m3 - m2 * m2)
+    return (np.array([c10, c11, c12]) @ moments) / (det * scale)
 
 
 def minimum_jerk_from_state(start_m: NDArray[np.float64], start_velocity_mps: NDArray[np.float64],
@@ -408,7 +424,7 @@ def minimum_jerk_from_state(start_m: NDArray[np.float64], start_velocity_mps: ND
         msg = f'duration_s: expected a finite positive duration, got {duration_s!r}'
         raise PhaseEstimationError(msg)
     big_t = float(duration_s)
-    tau = np.clip(elapsed_s, 0.0, big_t)
+    tau = np.minimum(np.maximum(elapsed_s, 0.0), big_t)
     d = end_m - start_m - start_velocity_mps * big_t
     dv = -start_velocity_mps
     coeffs = np.empty((6, start_m.size))
@@ -416,7 +432,7 @@ def minimum_jerk_from_state(start_m: NDArray[np.float64], start_velocity_mps: ND
     coeffs[3] = (10.0 * d - 4.0 * dv * big_t) / big_t ** 3
     coeffs[4] = (-15.0 * d + 7.0 * dv * big_t) / big_t ** 4
     coeffs[5] = (6.0 * d - 3.0 * dv * big_t) / big_t ** 5
-    return (tau[:, None] ** np.arange(6)) @ coeffs
+    return np.vander(tau, 6, increasing=True) @ coeffs
 
 
 def block_diagonal_weight_cov(promp: ProMP, group_size: int = 3) -> NDArray[np.float64]:

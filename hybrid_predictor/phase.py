@@ -238,14 +238,22 @@ class PhaseEstimator:
         # The newest samples (elapsed times, observed coordinates) for the state at "now".
         self._recent_t = np.empty(0)
         self._recent_y = np.empty((0, self.dims.size))
-        precision, precision_mean = promp.weight_precision()
+        self._set_prior_information()
+        self._logdet_noise_per_sample = float(np.sum(np.log(self.noise_std_m ** 2)))
+        self._cache: tuple[PhaseEstimate, NDArray[np.float64], NDArray[np.float64]] | None = None
+
+    def _set_prior_information(self) -> None:
+        """Store ``Sigma_w^-1``, ``Sigma_w^-1 mu_w`` and the likelihood's constant.
+
+        :class:`hybrid_predictor.fast_path.FastPhaseEstimator` stores those of the
+        observed coordinates' marginal instead.
+        """
+        precision, precision_mean = self.promp.weight_precision()
         self._precision = precision
         self._precision_mean = precision_mean
         # Constant part of the log-likelihood: log det Sigma_w + mu^T Sigma_w^-1 mu.
         sign, logdet_precision = np.linalg.slogdet(precision)
-        self._const = -logdet_precision + float(promp.weight_mean_ @ precision_mean)
-        self._logdet_noise_per_sample = float(np.sum(np.log(self.noise_std_m ** 2)))
-        self._cache: tuple[PhaseEstimate, NDArray[np.float64], NDArray[np.float64]] | None = None
+        self._const = -logdet_precision + float(self.promp.weight_mean_ @ precision_mean)
 
     @property
     def n_samples(self) -> int:

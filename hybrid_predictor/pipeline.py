@@ -134,7 +134,7 @@ from hybrid_predictor.errors import (
     PhaseEstimationError, PipelineError, ProMPError, TargetError,
 )
 from hybrid_predictor.fast_path import (
-    FastPhaseEstimator, min_eigenvalue_below, rollout_point_blocks,
+    FastPhaseEstimator, min_eigenvalue_below, observed_marginal, rollout_point_blocks,
 )
 from hybrid_predictor.promp import ConvergenceMonitor, ProMP
 from hybrid_predictor.seeding import (
@@ -996,6 +996,7 @@ class PredictorCore:
         monitor.push(promp)
         state = _TargetState(target_id=index, promp=promp, monitor=monitor, start=start)
         self._states[index] = state
+        self._prepare_estimation(promp)
         if self.config.seeding.enabled:
             self._request_seed(state, target)
         return state
@@ -1098,12 +1099,24 @@ class PredictorCore:
             self._stats['seed_failed:replay'] += 1
             return
         state.promp = promp
+        self._prepare_estimation(promp)
         state.monitor = monitor
         state.seeded = True
         self._release_movements(state)
         state.seed_version = state.pending_version
         state.converged_sent = False
         self._stats['seeds_applied'] += 1
+
+    def _prepare_estimation(self, promp: ProMP) -> None:
+        """Split a new ProMP's weights for the phase estimator (observed_marginal) now.
+
+        When a model changes, not at the first prediction of the next movement, where it
+        cost about a millisecond per target.
+        """
+        try:
+            observed_marginal(promp, self._phase_dims)
+        except PhaseEstimationError:
+            pass   # raised again, and handled, where the estimator is built
 
     @staticmethod
     def _release_movements(state: _TargetState) -> None:
@@ -1138,6 +1151,7 @@ class PredictorCore:
         state.times_s.append(times)
         state.positions_m.append(positions)
         state.promp = promp
+        self._prepare_estimation(promp)
         self._stats['updates'] += 1
         self._release_movements(state)
         try:

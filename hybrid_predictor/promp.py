@@ -220,7 +220,8 @@ def _basis_unchecked(z: NDArray[np.float64], centres: NDArray[np.float64],
                      inv_width: float) -> NDArray[np.float64]:
     # The hot path of online prediction: as few numpy calls as possible. With width >=
     # spacing / 20 the nearest centre's exponent is >= -50, so no max-shift is needed.
-    activations = np.subtract.outer(np.clip(z, 0.0, 1.0), centres)
+    # minimum(maximum()) is np.clip without its dispatch overhead (same values).
+    activations = np.subtract.outer(np.minimum(np.maximum(z, 0.0), 1.0), centres)
     activations *= activations
     activations *= -0.5 * inv_width * inv_width
     np.exp(activations, out=activations)
