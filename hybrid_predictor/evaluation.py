@@ -90,7 +90,13 @@ bound, not a predictor: pinned on the mean of the sequence's four OTHER trials' 
 (later ones included, std 1 mm) ours gives 0.698 / 0.688 cm (k = 2: 0.71 / 0.80), so the
 issue's 0.70 cm is what a predictor that knew each sequence's mean end exactly would
 reach. At k = 2 the only end seen is the seed's target (the first trial's end, 1.38 cm
-from the second's on ADL001-ADL004), hence 0.84 cm there.
+from the second's on ADL001-ADL004), hence 0.84 cm there. A protocol observation, not a
+change: two of the 160 reach windows (ADL001 FR1, ADL002 FL1, both first trials, so both
+seeds' targets) span a second movement after a pause (onset of the first speed run to the
+offset of the last, the dataset README's definition; ADL002 FL1 2.69 s where its reach
+lasts 0.70 s); cut to the movement around the speed peak (runs less than 0.2 s apart
+merged; measured with a throw-away script) ours gives 0.732 instead of 0.755 cm on
+ADL001-ADL004 (k = 2 0.74 instead of 0.83), none of ADL005-ADL008 is affected.
 The calibration cannot put both levels on target: the errors of a trial are correlated
 over its remainder (a missed end shifts all of it), so a scale that puts 50 % of the
 points inside the 50 % ellipsoids leaves 0.82-0.86 inside the 95 % ones.
