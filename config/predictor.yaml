@@ -141,6 +141,9 @@
       n_basis: 10
       # Observation noise of the fallback prior's ProMP, m.
       noise_std_m: 0.005
+    # 'process' (composite-model seeds in one spawned worker process, so that a seed never holds
+    # this process's GIL; started with the node) or 'thread' (the core's background thread)
+    seed_executor: 'process'
     seeding:
       duration:
         # ``a``.

@@ -31,7 +31,9 @@ Topics (relative, so one namespace per person works, e.g. ``/adl003/right``): se
 from __future__ import annotations
 
 from collections import Counter, deque
+from concurrent.futures import ProcessPoolExecutor
 import gc
+import multiprocessing
 import sys
 import time
 
@@ -125,13 +127,21 @@ class PredictorNode(Node):
         self.executor_kind = self._param(
             'executor', 'events', "'events' (rclpy.experimental.EventsExecutor, the faster) "
             "or 'single' (SingleThreadedExecutor)")
+        self.seed_executor_kind = self._param(
+            'seed_executor', 'process',
+            "'process' (composite-model seeds in one spawned worker process, so that a seed "
+            "never holds this process's GIL; started with the node) or 'thread' (the "
+            "core's background thread)")
         self.assembly_config = declare_config(self, AssemblyConfig(), 'assembly.')
         config = declare_config(self, PredictorConfig())
         arm = arm_params_from_anthropometry(height, mass, sex, upper_arm_m=upper or None,
                                             forearm_m=fore or None)
         known = np.asarray(targets, dtype=float)
         known = known.reshape(-1, 3) if known.size >= 3 and known.size % 3 == 0 else None
-        self.core = PredictorCore(self.person_id, self.side, arm, config, targets=known)
+        self._seed_pool = make_seed_executor(self.seed_executor_kind)
+        self.core = PredictorCore(self.person_id, self.side, arm, config, targets=known,
+                                  executor=self._seed_pool)
+        self.core.warm_up_seeder()
         # Implausible arms are judged against this person's arm model (assembly docs).
         self.assembler = SampleAssembler(self.assembly_config,
                                          expected_lengths_m=arm.lengths_m)
@@ -391,8 +401,10 @@ class PredictorNode(Node):
         self.diagnostics_pub.publish(array)
 
     def destroy_node(self) -> None:
-        """Stop the core's background seeding, then destroy the node."""
+        """Stop the core's background seeding (and its worker process), then destroy."""
         self.core.close()
+        if self._seed_pool is not None:
+            self._seed_pool.shutdown(wait=False, cancel_futures=True)
         super().destroy_node()
 
 
@@ -406,6 +418,22 @@ def freeze_start_up_objects() -> None:
     """
     gc.collect()
     gc.freeze()
+
+
+def make_seed_executor(kind: str) -> ProcessPoolExecutor | None:
+    """Return the seed executor named by ``seed_executor`` (None: the core's thread).
+
+    A seed computed in a thread holds the GIL for most of its 0.2-1 s: with a thread
+    seeding without pause the core's push_sample took a median 3.7 instead of 1.8 ms
+    (``bench/bench_pipeline.py``, busy-seeder case). A worker process shares no GIL; it is
+    spawned (not forked: this process runs DDS threads) and costs about 150 MB.
+    """
+    if kind == 'process':
+        return ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context('spawn'))
+    if kind == 'thread':
+        return None
+    msg = f"seed_executor: expected 'process' or 'thread', got {kind!r}"
+    raise ValueError(msg)
 
 
 def make_executor(kind: str) -> Executor:

@@ -75,7 +75,11 @@ Resets
     (``dropped_nonfinite``), duplicate stamps ignored (``duplicates``).
 
 Threads: all methods are to be called from one thread (the node's callback); the only other
-thread is the seed executor, which touches nothing but the seeder (under a lock). BLAS: run
+thread is the seed executor, which touches nothing but the seeder (under a lock). With a
+:class:`concurrent.futures.ProcessPoolExecutor` injected (the node's default,
+``seed_executor``) and the default seeder, the seeds run in its worker process instead
+(:func:`seed_in_worker`, one seeder kept per worker): a seed computed in a thread holds the
+GIL for most of its 0.2-1 s and about doubles the per-sample cost meanwhile. BLAS: run
 with one OpenBLAS thread (``OPENBLAS_NUM_THREADS=1`` or ``threadpoolctl``); the small
 Cholesky factorisations of the phase estimation are about 50x slower with two threads on
 the 2-core machines.
@@ -120,10 +124,11 @@ from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Callable
-from concurrent.futures import Executor, Future, ThreadPoolExecutor
+from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
 import dataclasses
 from dataclasses import dataclass, field
 import math
+import pickle
 import threading
 from typing import Any
 
@@ -622,6 +627,35 @@ def _logsumexp(values: NDArray[np.float64]) -> float:
     return top + math.log(float(np.sum(np.exp(values - top))))
 
 
+# The seeder of this process when it is a seed worker: [(key, seeder)].
+_WORKER_SEEDER: list[tuple[bytes, CompositeModelSeeder]] = []
+
+
+def worker_seeder(arm_params: ArmParams, config: SeedConfig) -> CompositeModelSeeder:
+    """Return this process's seeder for an arm and config, built on first use and kept.
+
+    For seed workers (:func:`seed_in_worker`, :func:`prepare_worker_seeder`).
+    """
+    key = pickle.dumps((arm_params, config))
+    if not _WORKER_SEEDER or _WORKER_SEEDER[0][0] != key:
+        _WORKER_SEEDER[:] = [(key, CompositeModelSeeder(arm_params, config=config))]
+    return _WORKER_SEEDER[0][1]
+
+
+def prepare_worker_seeder(arm_params: ArmParams, config: SeedConfig) -> None:
+    """Build a worker's seeder (imports, OCP set-up) ahead of its first seed (picklable)."""
+    worker_seeder(arm_params, config)
+
+
+def seed_in_worker(arm_params: ArmParams, config: SeedConfig, start: Posture,
+                   target_m: NDArray[np.float64], side: str, person_model: Any,
+                   durations: list[float] | None) -> Any:
+    """Compute one composite-model seed in an executor's worker process (picklable task)."""
+    return worker_seeder(arm_params, config).seed(
+        start.shoulder_m, start.elbow_m, start.wrist_m, target_m, side,
+        person_model=person_model, previous_durations_s=durations)
+
+
 def _stack(shoulder: NDArray, elbow: NDArray, wrist: NDArray) -> NDArray[np.float64]:
     return np.concatenate([shoulder, elbow, wrist], axis=-1)
 
@@ -827,6 +861,19 @@ class PredictorCore:
         self._last_t = None
         self._stats[f'reset:{reason}'] += 1
 
+    def warm_up_seeder(self) -> Future | None:
+        """Build the default seeder in an injected process pool's worker now.
+
+        With a :class:`~concurrent.futures.ProcessPoolExecutor` and the default seeder, the
+        worker's imports and the OCP set-up (a few seconds) then happen at start-up, not
+        at the first new target. Returns the future (None when there is nothing to do).
+        """
+        if (self._seeder is not None or self._closed or not self.config.seeding.enabled
+                or not isinstance(self._executor, ProcessPoolExecutor)):
+            return None
+        return self._executor.submit(prepare_worker_seeder, self.arm_params,
+                                     self._seed_config())
+
     def close(self) -> None:
         """Stop requesting seeds; shut down an owned executor (pending seeds are cancelled)."""
         self._closed = True
@@ -1030,11 +1077,17 @@ class PredictorCore:
         start = state.start
         person_model = self.person_model
         version = None if person_model is None else int(person_model.version)
-        task = self._seed_task(start, target_m.copy(), person_model, durations)
         try:
-            state.future = self._executor.submit(task)
-        except RuntimeError as err:
-            # An injected executor that was shut down: keep the fallback prior.
+            if self._seeder is None and isinstance(self._executor, ProcessPoolExecutor):
+                state.future = self._executor.submit(
+                    seed_in_worker, self.arm_params, self._seed_config(), start,
+                    target_m.copy(), self.side, person_model, durations)
+            else:
+                state.future = self._executor.submit(
+                    self._seed_task(start, target_m.copy(), person_model, durations))
+        except (RuntimeError, pickle.PicklingError) as err:
+            # An injected executor that was shut down (or a person model that cannot go
+            # to a worker process): keep the fallback prior.
             state.seed_error = f'{type(err).__name__}: {err}'
             self._stats['seed_failed:executor'] += 1
             return

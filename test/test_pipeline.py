@@ -6,10 +6,12 @@ there (deterministic: a seed is ready at the next sample); the non-blocking beha
 tested separately with an executor that runs nothing until the test releases it.
 """
 
-from concurrent.futures import Executor, Future
+from concurrent.futures import Executor, Future, ProcessPoolExecutor
 import json
+import multiprocessing
 from pathlib import Path
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -158,6 +160,34 @@ def _errors(outputs, movements):
 
 
 # ------------------------------------------------------------------ real stream
+
+
+def test_seeds_in_a_spawned_worker_process_give_the_inline_models(run, arm, stream):
+    """The node's seed executor: the seeds run in a worker process, the models are the same.
+
+    The seeds arrive later than inline (the movements meanwhile are replayed onto them,
+    Sec. 4.3.2), so the final ProMPs equal the inline run's.
+    """
+    inline_core, _ = run
+    t, x, _ = stream
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context('spawn')) as pool:
+        core = PredictorCore('adl003', 'R', arm, executor=pool)
+        assert core.warm_up_seeder().result(timeout=120) is None
+        _feed(core, t, x)
+        deadline, k = time.monotonic() + 60.0, 0
+        while core.pending_seeds() and time.monotonic() < deadline:
+            time.sleep(0.05)
+            k += 1
+            core.push_sample(t[-1] + 0.01 * k, x[-1, 0], x[-1, 1], x[-1, 2])
+        stats = core.stats
+        core.close()
+    assert stats['seeds_requested'] == 2 and stats['seeds_applied'] == 2
+    assert not any(key.startswith('seed_failed') for key in stats)
+    for target in (0, 1):
+        assert core.target_seeded(target)
+        np.testing.assert_allclose(core.target_promp(target).weight_mean_,
+                                   inline_core.target_promp(target).weight_mean_,
+                                   rtol=0, atol=1e-9)
 
 
 def test_one_movement_per_trial_two_targets_each_seeded(run, stream):
