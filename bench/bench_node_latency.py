@@ -16,13 +16,23 @@ predictions, coalesced samples, the node's own publish-time latency) and the nod
 time (psutil).
 
 Run: ``.venv/bin/python bench/bench_node_latency.py [--rate-hz 250] [--duration-s 30]
-[--executor events|single] [--repeat 2] [--baseline] [--node-arg NAME:=VALUE ...]``.
-The machine is shared: every run
-is repeated (``--repeat``) and the figures are printed per run; ``--baseline`` alternates
-each run with one of the node without coalescing, for a ratio at the same load. A
-private ``ROS_DOMAIN_ID`` and ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` keep the traffic
-apart from other sessions. Frames are at least half a period apart: a feeder that runs
-late skips frames instead of publishing a burst.
+[--executor events|single] [--repeat 2] [--baseline] [--node-arg NAME:=VALUE ...]
+[--compare-tree DIR]``. The machine is shared: every run is repeated (``--repeat``) and
+the figures are printed per run, with the load average after it; ``--baseline``
+alternates each run with one of the node without coalescing, ``--compare-tree DIR`` with
+the node of another source tree (``git archive b77a4ef | tar -x -C DIR``: the node before
+the issue-4 hot path), for ratios at the same load. With ``--node-arg
+prediction.publish_resting:=true`` the listener also sorts out the resting outputs
+(posture held for 0.5 s with the 5 mm noise) and prints their latency apart: the same path
+without the prediction's maths, i.e. the floor that transport, assembly, publishing and
+scheduling leave. A private ``ROS_DOMAIN_ID`` and ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``
+keep the traffic apart from other sessions. Frames are at least half a period apart: a
+feeder that runs late skips frames instead of publishing a burst.
+
+Measured (load 0.6-0.7, ``--repeat 2 --compare-tree``): p50 2.89 / 2.81 ms, p95 4.27 /
+3.87 ms, p99 5.37 / 6.36 ms, 27-28 % of a core (node of b77a4ef, alternated: p50 4.97 /
+4.76, p95 8.45 / 8.73, p99 9.30 / 9.98 ms, 38-40 %); resting outputs p50 1.41, p95 2.35,
+p99 3.28 ms. See :mod:`hybrid_predictor.node`.
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ the GIL and the two cores with the per-sample path); last, the hot path against 
 general code it replaces (``hybrid_predictor.fast_path``, serialized paths and markers),
 interleaved in this process, medians and ratios; and the cost of the minimum-jerk mixture
 (two cores, kappa 1 and 0, fed the same samples interleaved); and the per-sample cost of
-the hot path before the issue-4 work (commit ``BASE_COMMIT``: 90 x 90 candidate
+the hot path before the issue-4 work (commit b77a4ef, ``BASE_COMMIT``: 90 x 90 candidate
 precisions, explicit inverse, ``polyfit``; its ``pipeline``, ``phase`` and ``fast_path``
 modules loaded from git under another package name) against today's, fed the same samples
 interleaved in this process: the default (elbow and wrist observed) and with all nine

@@ -101,7 +101,7 @@
       # Horizon of a resting output, s.
       resting_horizon_s: 0.5
       # Evidence of the targets. ``'phase'`` (default): each target's prefix likelihood under its
-      # ProMP (absolute positions of all nine coordinates), marginalised over the phase
+      # ProMP (absolute positions of ``phase_observed_points``), marginalised over the phase
       # estimator's duration grid with the grid's normalised duration prior, tempered by
       # ``target_evidence_weight``; the estimators are the ones the roll-out uses, so every
       # target is estimated on every sample. ``'posterior'``: :class:`TargetPosterior` (start-

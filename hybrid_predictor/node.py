@@ -3,26 +3,45 @@
 A thin shell around :class:`hybrid_predictor.pipeline.PredictorCore`: parameters are
 declared once and frozen into the core's config, pose messages are converted by
 ``msg_adapters``, assembled by stamp, pushed through the core, and its outputs converted
-back and published. Seeding new targets (GPR + OCP) runs on the core's background thread,
-so a late seed never blocks a prediction. A bad message is logged (throttled), counted in
-``/diagnostics`` and dropped; the node goes on.
+back and published. Seeding new targets (GPR + OCP) runs in a spawned worker process by
+default (``seed_executor``; ``'thread'``: the core's background thread), so a late seed
+never blocks a prediction and never holds this process's GIL. A bad message is logged
+(throttled), counted in ``/diagnostics`` and dropped; the node goes on.
 
-Realtime path: when a pose arrives, the node first takes every pose message already
-waiting in the three queues (``coalesce.max_messages``), assembles them in stamp order and
-teaches the core every sample (segmentation and the phase statistics need them all), but
-predicts once, on the newest: when input comes faster than predictions can be computed,
-predictions are coalesced instead of queueing up (``samples_coalesced`` in the
-diagnostics). Paths and markers are published serialized (CDR templates filled by numpy,
-:func:`msg_adapters.conversions.serialized_path_from_trajectory`): building rclpy message
-objects cost more than the prediction itself. The executor is the EventsExecutor by default
-(``executor``), spun with ``spin_once`` in a loop: its ``spin()`` ran no callback at all
-here (rclpy 7.1.6, Fast DDS), not even a timer's; ``'single'`` selects the
-SingleThreadedExecutor. Measured with ``bench/bench_node_latency.py --baseline`` (3
-processes, 250 Hz per topic, 30 s, shared 2-core machine at load 6-8): stamp ->
-distribution received p50 6.0-6.3 ms, p99 20-46 ms, no input sample lost, 27-29 % of a
-core; the same node predicting on every sample (``coalesce.max_messages:=0``), alternated
-with it: p50 106-113 ms, p99 405-794 ms (the pose queues fill up), 53-298 frames lost. The
-SingleThreadedExecutor needs 53 % of a core for what the EventsExecutor does with 32 %.
+Realtime path: the pose subscriptions are raw (CDR bytes, parsed by
+:func:`msg_adapters.conversions.pose_sample_from_serialized`: the rclpy message objects
+cost more than the rest of a sample's path). When a pose arrives, the node first takes
+every pose message already waiting in the three queues (``coalesce.max_messages``),
+assembles them in stamp order and teaches the core every sample (segmentation and the
+phase statistics need them all), but predicts once, on the newest: when input comes faster
+than predictions can be computed, predictions are coalesced instead of queueing up
+(``samples_coalesced`` in the diagnostics). The distribution goes out first, serialized
+(:func:`msg_adapters.conversions.serialized_point_cloud_from_distribution`); the paths,
+markers and info follow one per executor event (a zero-period timer), so that a pose that
+arrives meanwhile is handled before them. All objects alive after start-up are frozen out
+of the garbage collector (a full collection of them took 36 ms). The diagnostics report,
+per prediction, the core's time, the publishing time and the callback's CPU time
+(``core_ms``, ``publish_ms``, ``callback_cpu_ms``, p50 and p99). The executor is the
+EventsExecutor by default (``executor``), spun with ``spin_once`` in a loop: its
+``spin()`` ran no callback at all here (rclpy 7.1.6, Fast DDS), not even a timer's;
+``'single'`` selects the SingleThreadedExecutor.
+
+Measured with ``bench/bench_node_latency.py --repeat 2 --compare-tree DIR`` (3 processes,
+250 Hz per topic, 30 s, the shared 2-core machine at load 0.6-0.7; DIR = commit b77a4ef,
+the node before this path, run alternately at the same load): stamp -> distribution
+received p50 2.89 / 2.81 ms, p95 4.27 / 3.87 ms, p99 5.37 / 6.36 ms, 27-28 % of a core,
+no input sample lost (before: p50 4.97 / 4.76, p95 8.45 / 8.73, p99 9.30 / 9.98 ms,
+38-40 %); in the node, core p50 1.5 ms, p99 2.9 ms, publishing 0.33 / 0.53 ms, callback
+CPU time 2.0 / 3.6 ms. The same path without the prediction (the resting outputs of
+``prediction.publish_resting``, same run conditions): p50 1.41, p95 2.35, p99 3.28 ms, the
+floor that transport, assembly, publishing and scheduling leave; at load 2-2.5 (other
+sessions busy) that floor was p99 7.2 ms and the predictions' p99 8.3-8.6 ms. The 4 ms p99
+of issue 4 is therefore not met: on top of a 3.3 ms transport floor the prediction's own
+p99 (about 2.9 ms: two targets rolled out, or the first prediction of a movement building
+both estimators) would have to shrink to under a millisecond. Older figures (load 6-8):
+predicting on every sample (``coalesce.max_messages:=0``) p50 106-113 ms, p99 405-794 ms
+(the pose queues fill up); the SingleThreadedExecutor needed 53 % of a core for what the
+EventsExecutor did with 32 %.
 
 Topics (relative, so one namespace per person works, e.g. ``/adl003/right``): see
 ``config/predictor.yaml`` and the architecture page.

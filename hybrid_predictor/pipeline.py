@@ -6,13 +6,13 @@ time-assembled sample (shoulder, elbow, wrist, world frame) per call of
 :meth:`PredictorCore.pop_events` for ``converged/1`` messages. No ROS, no messages.
 
 Per sample (the realtime path)
-    The sample goes through :class:`~hybrid_predictor.segmentation.OnlineSegmenter`.
-    During a movement the phase and duration are estimated per candidate target with its
-    ProMP (:class:`~hybrid_predictor.phase.PhaseEstimator`, incremental, all nine
-    coordinates observed); the target posterior is the prior (``prediction.target_prior``)
-    times each target's tempered prefix likelihood marginalised over its duration grid
-    (``prediction.target_evidence = 'phase'``, default) or
-    :class:`~hybrid_predictor.targets.TargetPosterior` (``'posterior'``); each used
+    The sample goes through :class:`~hybrid_predictor.segmentation.OnlineSegmenter`. During
+    a movement the phase and duration are estimated per candidate target with its ProMP
+    (:class:`~hybrid_predictor.phase.PhaseEstimator`, incremental, elbow and wrist
+    observed, ``prediction.phase_observed_points``); the target posterior is the prior
+    (``prediction.target_prior``) times each target's tempered prefix likelihood
+    marginalised over its duration grid (``prediction.target_evidence = 'phase'``, default)
+    or :class:`~hybrid_predictor.targets.TargetPosterior` (``'posterior'``); each used
     target's ProMP is conditioned on the prefix and the rest of the movement is rolled out
     on ``prediction.n_steps`` steps up to the predicted end: mean and 3x3 covariance of
     shoulder, elbow and wrist. Before the first target exists nothing is predicted.
@@ -94,26 +94,37 @@ thread, default config, shared 2-core machine at load 3-9, so ranges)
     during movements (measured with a thread that seeds without pause; a real seed lasts
     about a second per new target). The minimum-jerk mixture costs x1.18-1.21 in the
     median, x1.06-1.20 at p99 (``bench_pipeline.py``: two cores, ``minimum_jerk_kappa`` 1
-    and 0, fed interleaved in one process; 3.2 against 2.7 ms median).
+    and 0, fed interleaved in one process; 3.2 against 2.7 ms median). These figures are
+    from before the issue-4 work on the hot path (commit b77a4ef); after it, the same
+    stream fed interleaved into that commit's core and today's (``bench_pipeline.py
+    --only-base``, load 1.6-2): median 3.23 -> 1.80 ms (x1.80), p99 4.68 -> 3.19 ms
+    (x1.47); with all nine coordinates observed 2.32 / 3.48 ms and outputs equal to the
+    old core's to 2.3e-14. What is left per sample with two targets (about 1.7 ms): the
+    two estimators' 9 bordered 61 x 61 Cholesky factorisations (about 0.2 ms per target)
+    and their bookkeeping (0.15 ms), the MAP conditioning (0.1 ms), roll-out (0.1 ms) and
+    minimum-jerk completion (0.13 ms) of each used target, the output checks and the
+    segmentation (0.1 ms each); the first prediction of a movement builds the estimators
+    (3.2 ms in all), a sample with two used targets costs 2.3 ms.
 
 Accuracy (``bench/bench_online_accuracy.py``: every namespace of a bag through one core
 each, as the node feeds it, scored as ``reach_pipeline`` does; 30 % observed, k >= 2,
 wrist averaged DTW / RMSE, cm, against minimum jerk to the mean earlier end point)
     Bundled bag (ADL003, ADL008, both arms): forward 0.51 / 0.93 (baseline 0.65 / 1.25),
-    across 0.83 / 1.22 (0.87 / 1.31), pooled 0.67 / 1.08 (0.76 / 1.28), wrist 95 %
-    coverage 0.96; before the fix of the new target's posterior (10 cm seed prior, 15 cm
-    fallback prior, count prior, ``kappa_0`` 1, no minimum-jerk mixture) across 6.12 /
-    7.57 and pooled 3.36 / 4.26, the P of the true target at 30 % 0.51 on the across
-    reaches. ADL001, ADL002, ADL004, ADL005 (a bag made with ``reach_make_bag``, not
-    used for any choice above but the ablations): pooled 1.56 / 1.99 (baseline 0.96 /
-    1.46), 3.95 / 4.69 before; what remains is the second task's reaches 2-3 of
-    ADL001 and ADL004 R, whose 30 % prefix the old target explains as well (P(true)
-    < 0.5 in 4 of 64 reaches).
+    across 0.75 / 1.11 (0.87 / 1.31), pooled 0.63 / 1.02 (0.76 / 1.28), wrist 95 % coverage
+    0.96 (with all nine coordinates observed by the phase estimator, before
+    ``prediction.phase_observed_points``: across 0.83 / 1.22, pooled 0.67 / 1.08); before
+    the fix of the new target's posterior (10 cm seed prior, 15 cm fallback prior, count
+    prior, ``kappa_0`` 1, no minimum-jerk mixture) across 6.12 / 7.57 and pooled 3.36 /
+    4.26, the P of the true target at 30 % 0.51 on the across reaches. ADL001, ADL002,
+    ADL004, ADL005 (a bag made with ``reach_make_bag``, not used for any choice above but
+    the ablations): pooled 1.40 / 1.82 (baseline 0.96 / 1.46; 1.56 / 1.99 with all nine
+    observed), 3.95 / 4.69 before; what remains is the second task's reaches 2-3 of ADL001
+    and ADL004 R, whose 30 % prefix the old target explains as well (P(true) < 0.5 in 4 of
+    64 reaches).
     The hot path (:mod:`hybrid_predictor.fast_path`, same numbers to 1e-9) against the
     general code, interleaved at load 6-8: adding a sample to a phase estimator 0.40 ->
-    0.06 ms, the PSD check of the output 0.39 -> 0.04 ms; the rest of the cost is the
-    candidates' Cholesky factorisations (9 of 90 x 90 per target and sample, about 1 ms
-    per target on an idle core), which the node's coalescing bounds instead.
+    0.06 ms, the PSD check of the output 0.39 -> 0.04 ms (per-step table:
+    ``bench_pipeline.py``, last blocks).
 
 Coalescing: :meth:`PredictorCore.push_sample` with ``predict=False`` learns from a sample
 without predicting (``coalesced``); :meth:`PredictorCore.predict_latest` predicts on the
@@ -304,7 +315,7 @@ class PredictionConfig:
         the predicted end.
     target_evidence : {'phase', 'posterior'}
         Evidence of the targets. ``'phase'`` (default): each target's prefix likelihood
-        under its ProMP (absolute positions of all nine coordinates), marginalised over
+        under its ProMP (absolute positions of ``phase_observed_points``), marginalised over
         the phase estimator's duration grid with the grid's normalised duration prior,
         tempered by ``target_evidence_weight``; the estimators are the ones the roll-out
         uses, so every target is estimated on every sample. ``'posterior'``:
