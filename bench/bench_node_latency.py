@@ -29,10 +29,10 @@ scheduling leave. A private ``ROS_DOMAIN_ID`` and ``ROS_AUTOMATIC_DISCOVERY_RANG
 keep the traffic apart from other sessions. Frames are at least half a period apart: a
 feeder that runs late skips frames instead of publishing a burst.
 
-Measured (load 0.6-0.7, ``--repeat 2 --compare-tree``): p50 2.89 / 2.81 ms, p95 4.27 /
-3.87 ms, p99 5.37 / 6.36 ms, 27-28 % of a core (node of b77a4ef, alternated: p50 4.97 /
-4.76, p95 8.45 / 8.73, p99 9.30 / 9.98 ms, 38-40 %); resting outputs p50 1.41, p95 2.35,
-p99 3.28 ms. See :mod:`hybrid_predictor.node`.
+Measured (load 0.5-1.0, ``--repeat 2 --compare-tree``): p50 2.92 / 2.98 ms, p95 3.96 /
+4.39 ms, p99 5.78 / 6.07 ms, 26 % of a core (node of b77a4ef, alternated: p50 5.99 / 6.13,
+p95 9.64 / 9.15, p99 10.49 / 9.95 ms, 41 %); resting outputs p50 1.4-2.0, p95 2.4-3.0,
+p99 3.3-3.8 ms. See :mod:`hybrid_predictor.node`.
 """
 
 from __future__ import annotations
@@ -326,6 +326,7 @@ def one_run(env: dict[str, str], executor: str, rate_hz: float, duration_s: floa
               'samples_lost': sent - samples, 'dropped': dropped, 'rss_mb': rss_mb,
               'node_latency_ms': {k: after[k] for k in after if '_ms.' in k},
               'coalesced': diag_int(after, 'samples_coalesced'),
+              'secondary_flushed': diag_int(after, 'secondary_flushed'),
               'seeds_applied': diag_int(after, 'core.seeds_applied')}
     print_result(result)
     return result
@@ -354,7 +355,8 @@ def print_result(r: dict) -> None:
           f"{r['predictions_published']} published")
     print(f"  frames sent {r['frames_sent']}, poses received {r['received']}, samples "
           f"assembled {r['samples_assembled']} (lost {r['samples_lost']}), coalesced "
-          f"{r['coalesced']}, dropped {r['dropped'] or 'none'}")
+          f"{r['coalesced']}, dropped {r['dropped'] or 'none'}, secondary messages flushed "
+          f"with the next distribution {r.get('secondary_flushed', 0)}")
     print(f"  node's own latency (diagnostics, last window): {r['node_latency_ms']}; "
           f"seeds applied {r['seeds_applied']}; RSS {r['rss_mb']:.0f} MB")
 

@@ -27,21 +27,22 @@ EventsExecutor by default (``executor``), spun with ``spin_once`` in a loop: its
 ``'single'`` selects the SingleThreadedExecutor.
 
 Measured with ``bench/bench_node_latency.py --repeat 2 --compare-tree DIR`` (3 processes,
-250 Hz per topic, 30 s, the shared 2-core machine at load 0.6-0.7; DIR = commit b77a4ef,
+250 Hz per topic, 30 s, the shared 2-core machine at load 0.5-1.0; DIR = commit b77a4ef,
 the node before this path, run alternately at the same load): stamp -> distribution
-received p50 2.89 / 2.81 ms, p95 4.27 / 3.87 ms, p99 5.37 / 6.36 ms, 27-28 % of a core,
-no input sample lost (before: p50 4.97 / 4.76, p95 8.45 / 8.73, p99 9.30 / 9.98 ms,
-38-40 %); in the node, core p50 1.5 ms, p99 2.9 ms, publishing 0.33 / 0.53 ms, callback
-CPU time 2.0 / 3.6 ms. The same path without the prediction (the resting outputs of
-``prediction.publish_resting``, same run conditions): p50 1.41, p95 2.35, p99 3.28 ms, the
-floor that transport, assembly, publishing and scheduling leave; at load 2-2.5 (other
-sessions busy) that floor was p99 7.2 ms and the predictions' p99 8.3-8.6 ms. The 4 ms p99
-of issue 4 is therefore not met: on top of a 3.3 ms transport floor the prediction's own
-p99 (about 2.9 ms: two targets rolled out, or the first prediction of a movement building
-both estimators) would have to shrink to under a millisecond. Older figures (load 6-8):
-predicting on every sample (``coalesce.max_messages:=0``) p50 106-113 ms, p99 405-794 ms
-(the pose queues fill up); the SingleThreadedExecutor needed 53 % of a core for what the
-EventsExecutor did with 32 %.
+received p50 2.92 / 2.98 ms, p95 3.96 / 4.39 ms, p99 5.78 / 6.07 ms, 26 % of a core, no
+input sample lost (before: p50 5.99 / 6.13, p95 9.64 / 9.15, p99 10.49 / 9.95 ms, 41 %);
+in the node, core p50 1.6 ms, p99 2.7 ms, publishing 0.34 / 0.9-1.0 ms, callback CPU time
+2.2 / 3.7-4.1 ms; 220 of about 6500 secondary messages per run went out right after the
+next distribution instead of from the timer. The same path without the prediction (the resting outputs of
+``prediction.publish_resting``): p50 1.4-2.0, p95 2.4-3.0, p99 3.3-3.8 ms, the floor that
+transport, assembly, publishing and scheduling leave; at load 2-2.5 (other sessions busy)
+that floor was p99 7.2 ms and the predictions' p99 8.3-8.6 ms. The 4 ms p99 of issue 4 is
+therefore not met: on top of a 3.3-3.8 ms floor the prediction's own p99 (2.7-2.9 ms: a
+sample with two targets rolled out, 2.3 ms, or the first prediction of a movement, which
+builds both estimators, 3.2 ms) would have to shrink to well under a millisecond. Older
+figures (load 6-8): predicting on every sample (``coalesce.max_messages:=0``) p50 106-113
+ms, p99 405-794 ms (the pose queues fill up); the SingleThreadedExecutor needed 53 % of a
+core for what the EventsExecutor did with 32 %.
 
 Topics (relative, so one namespace per person works, e.g. ``/adl003/right``): see
 ``config/predictor.yaml`` and the architecture page.
@@ -93,9 +94,8 @@ from reach_tools.ros_params import declare_config
 # architecture names depth 10; measured here, depth 10 loses samples when the machine
 # stalls for 100 ms, so the queue is deeper (stamps, not counts, time everything). The
 # other topics use the architecture table's profiles (reach_tools.ros_common).
-# Most path / marker / info messages waiting behind the distributions (the oldest are
-# dropped, counted as secondary_dropped; about 15 predictions' worth).
-_MAX_SECONDARY = 64
+# Longest slice of path / marker / info publishing per executor event, s.
+_SECONDARY_SLICE_S = 0.0005
 
 POSE_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT,
                       history=HistoryPolicy.KEEP_LAST)
@@ -200,7 +200,7 @@ class PredictorNode(Node):
         self.create_subscription(PoseArray, 'targets', self._on_targets, TARGETS_QOS)
         self.create_timer(period, self._publish_diagnostics)
         self._secondary: deque = deque()
-        self.secondary_dropped = 0
+        self.secondary_flushed = 0
         self._secondary_timer = self.create_timer(0.0, self._publish_next_secondary,
                                                   autostart=False)
         self.get_logger().info(
@@ -304,7 +304,13 @@ class PredictorNode(Node):
         self.distribution_pub.publish(cloud)
         self.stamp_ages_s.append((time.time_ns() - stamp_ns) * 1e-9)
         self.n_predictions += 1
-        # The rest of the prediction's topics go out one per executor event (see
+        if self._secondary:
+            # The previous prediction's topics are still waiting (the executor served
+            # poses first): out with them now, still after this distribution.
+            self.secondary_flushed += len(self._secondary)
+            while self._secondary:
+                self._secondary.popleft()()
+        # The rest of this prediction's topics go out from a zero-period timer (see
         # _publish_next_secondary): a pose that arrives meanwhile is handled first.
         self._secondary.append(lambda: self.wrist_path_pub.publish(
             serialized_path_from_trajectory(output.stamp_s, self.frame_id, output.t_s,
@@ -322,23 +328,23 @@ class PredictorNode(Node):
                 target_probabilities=tuple(float(p) for p in output.target_probabilities),
                 model_version=output.model_version, status=output.status,
                 stamp_s=output.stamp_s))))
-        while len(self._secondary) > _MAX_SECONDARY:
-            self._secondary.popleft()
-            self.secondary_dropped += 1
         if self._secondary_timer.is_canceled():
             self._secondary_timer.reset()
 
     def _publish_next_secondary(self) -> None:
-        """Publish one waiting path, marker array or info message (a zero-period timer).
+        """Publish the waiting paths, markers and info (a zero-period timer's callback).
 
         Paths and markers go out serialized (built from a per-shape CDR template: the
-        rclpy message objects cost several ms per prediction), after the distribution and
-        one per timer event: the executor queues events in arrival order, so a pose that
-        arrived while one was built is handled before the next, and the secondary topics
-        never delay a distribution by more than one of them (a marker array, the largest,
-        about 0.6 ms).
+        rclpy message objects cost several ms per prediction), after the distribution,
+        in slices of about ``_SECONDARY_SLICE_S``: the EventsExecutor queues events in
+        arrival order, so a pose that arrived during a slice is handled before the next
+        one, and the secondary topics delay a distribution by at most one slice (plus one
+        marker array, the largest message, about 0.6 ms). What is still waiting when the
+        next prediction is ready goes out right after its distribution (counted as
+        ``secondary_flushed``; an executor that serves subscriptions before timers).
         """
-        if self._secondary:
+        deadline = time.perf_counter() + _SECONDARY_SLICE_S
+        while self._secondary and time.perf_counter() < deadline:
             self._secondary.popleft()()
         if not self._secondary:
             self._secondary_timer.cancel()
@@ -404,7 +410,7 @@ class PredictorNode(Node):
             values['stamp_age_ms.p50'] = f'{np.percentile(age, 50):.3f}'
             values['stamp_age_ms.p99'] = f'{np.percentile(age, 99):.3f}'
         values['samples_coalesced'] = str(self.samples_coalesced)
-        values['secondary_dropped'] = str(self.secondary_dropped)
+        values['secondary_flushed'] = str(self.secondary_flushed)
         for reason, count in sorted({**self.dropped, **self.assembler.dropped}.items()):
             values[f'dropped.{reason}'] = str(count)
         for key, count in sorted(self.core.stats.items()):

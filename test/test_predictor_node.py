@@ -5,6 +5,7 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Path
 import numpy as np
 import pytest
 import rclpy
@@ -13,6 +14,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import String
+from visualization_msgs.msg import MarkerArray
 
 from hybrid_predictor.node import POSE_QOS, PREDICTION_QOS, PredictorNode
 from msg_adapters.bag_io import read_pose_bag
@@ -68,6 +70,12 @@ def test_real_reach_gives_finite_distributions_and_bad_input_is_dropped(ros):
                                QoSProfile(depth=1000, reliability=PREDICTION_QOS.reliability))
     feeder.create_subscription(String, 'prediction/info', infos.append, 1000)
     feeder.create_subscription(DiagnosticArray, '/diagnostics', diagnostics.append, 10)
+    # The secondary topics, published after each distribution, one per executor event.
+    wrist_paths, elbow_paths, markers = [], [], []
+    deep = QoSProfile(depth=1000, reliability=PREDICTION_QOS.reliability)
+    feeder.create_subscription(Path, 'prediction/wrist_path', wrist_paths.append, deep)
+    feeder.create_subscription(Path, 'prediction/elbow_path', elbow_paths.append, deep)
+    feeder.create_subscription(MarkerArray, 'prediction/markers', markers.append, deep)
     models = feeder.create_publisher(String, 'models', QoSProfile(
         depth=16, reliability=ReliabilityPolicy.RELIABLE,
         durability=DurabilityPolicy.TRANSIENT_LOCAL))
@@ -106,6 +114,16 @@ def test_real_reach_gives_finite_distributions_and_bad_input_is_dropped(ros):
         assert np.all(np.linalg.norm(means[:, 2] - means[:, 0], axis=1) < 1.0)
     info = prediction_info_from_string(infos[-1])
     assert info.person_id == 'adl003' and info.movement_id == 1
+    # Every distribution got its paths and info, every 5th its markers, in order.
+    n_pred = node.n_predictions
+    assert wait_until(lambda: len(wrist_paths) == len(elbow_paths) == len(infos) == n_pred
+                      and len(markers) == (n_pred + 4) // 5, 10.0), (
+        n_pred, len(wrist_paths), len(elbow_paths), len(infos), len(markers),
+        node.secondary_flushed)
+    assert len(clouds) == n_pred
+    for cloud, wrist_path in zip(clouds, wrist_paths):
+        assert wrist_path.header.stamp == cloud.header.stamp
+        assert len(wrist_path.poses) == cloud.width // 3
     assert wait_until(lambda: any(
         kv.key == 'dropped.wrong_frame' for d in diagnostics for s in d.status
         for kv in s.values), 5.0)
