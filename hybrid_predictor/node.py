@@ -33,8 +33,8 @@ received p50 2.92 / 2.98 ms, p95 3.96 / 4.39 ms, p99 5.78 / 6.07 ms, 26 % of a c
 input sample lost (before: p50 5.99 / 6.13, p95 9.64 / 9.15, p99 10.49 / 9.95 ms, 41 %);
 in the node, core p50 1.6 ms, p99 2.7 ms, publishing 0.34 / 0.9-1.0 ms, callback CPU time
 2.2 / 3.7-4.1 ms; 220 of about 6500 secondary messages per run went out right after the
-next distribution instead of from the timer. The same path without the prediction (the resting outputs of
-``prediction.publish_resting``): p50 1.4-2.0, p95 2.4-3.0, p99 3.3-3.8 ms, the floor that
+next distribution instead of from the timer. The same path without the prediction (the
+resting outputs of ``prediction.publish_resting``): p50 1.4-2.0, p95 2.4-3.0, p99 3.3-3.8 ms, the floor that
 transport, assembly, publishing and scheduling leave; at load 2-2.5 (other sessions busy)
 that floor was p99 7.2 ms and the predictions' p99 8.3-8.6 ms. The 4 ms p99 of issue 4 is
 therefore not met: on top of a 3.3-3.8 ms floor the prediction's own p99 (2.7-2.9 ms: a
