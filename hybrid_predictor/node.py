@@ -30,19 +30,19 @@ Measured with ``bench/bench_node_latency.py --repeat 2 --compare-tree DIR`` (3 p
 250 Hz per topic, 30 s, the shared 2-core machine at load 0.5-1.0; DIR = commit b77a4ef,
 the node before this path, run alternately at the same load): stamp -> distribution
 received p50 2.92 / 2.98 ms, p95 3.96 / 4.39 ms, p99 5.78 / 6.07 ms, 26 % of a core, no
-input sample lost (before: p50 5.99 / 6.13, p95 9.64 / 9.15, p99 10.49 / 9.95 ms, 41 %);
-in the node, core p50 1.6 ms, p99 2.7 ms, publishing 0.34 / 0.9-1.0 ms, callback CPU time
-2.2 / 3.7-4.1 ms; 220 of about 6500 secondary messages per run went out right after the
-next distribution instead of from the timer. The same path without the prediction (the
-resting outputs of ``prediction.publish_resting``): p50 1.4-2.0, p95 2.4-3.0, p99 3.3-3.8 ms, the floor that
-transport, assembly, publishing and scheduling leave; at load 2-2.5 (other sessions busy)
-that floor was p99 7.2 ms and the predictions' p99 8.3-8.6 ms. The 4 ms p99 of issue 4 is
-therefore not met: on top of a 3.3-3.8 ms floor the prediction's own p99 (2.7-2.9 ms: a
-sample with two targets rolled out, 2.3 ms, or the first prediction of a movement, which
-builds both estimators, 3.2 ms) would have to shrink to well under a millisecond. Older
-figures (load 6-8): predicting on every sample (``coalesce.max_messages:=0``) p50 106-113
-ms, p99 405-794 ms (the pose queues fill up); the SingleThreadedExecutor needed 53 % of a
-core for what the EventsExecutor did with 32 %.
+input sample lost (before: p50 5.99 / 6.13, p95 9.64 / 9.15, p99 10.49 / 9.95 ms, 41 %); in
+the node, core p50 1.6 ms, p99 2.7 ms, publishing 0.34 / 0.9-1.0 ms, callback CPU time 2.2
+/ 3.7-4.1 ms; 220 of about 6500 secondary messages per run went out right after the next
+distribution instead of from the timer. The same path without the prediction (the resting
+outputs of ``prediction.publish_resting``): p50 1.4-2.0, p95 2.4-3.0, p99 3.3-3.8 ms, the
+floor that transport, assembly, publishing and scheduling leave; at load 2-2.5 (other
+sessions busy) that floor was p99 7.2 ms and the predictions' p99 8.3-8.6 ms. The 4 ms p99
+of issue 4 is therefore not met: on top of a 3.3-3.8 ms floor the prediction's own p99
+(2.7-2.9 ms: a sample with two targets rolled out, 2.3 ms, or the first prediction of a
+movement, which builds both estimators, 3.2 ms) would have to shrink to well under a
+millisecond. Older figures (load 6-8): predicting on every sample
+(``coalesce.max_messages:=0``) p50 106-113 ms, p99 405-794 ms (the pose queues fill up);
+the SingleThreadedExecutor needed 53 % of a core for what the EventsExecutor did with 32 %.
 
 Topics (relative, so one namespace per person works, e.g. ``/adl003/right``): see
 ``config/predictor.yaml`` and the architecture page.
