@@ -114,6 +114,15 @@
       # 0.5: 3.0 / 1.0 cm, 1.0: 2.8 / 0.6 cm. 1.0 is overconfident (P = 0.99 on the wrong target
       # for the second across reach), 0.5 keeps most of the gain.
       target_evidence_weight: 0.5
+      # The ``'phase'`` evidence is conditional on the onset posture: each target's prefix log-
+      # likelihood minus that of the samples in the first ``target_onset_window_s`` after onset
+      # (:func:`onset_log_density`), i.e. log p(rest of the prefix | onset samples, target).
+      # Where the arm starts is not evidence of where it goes (tasks recorded in blocks share a
+      # start posture with the previous block's target); 0 = absolute evidence. Measured
+      # (``bench/bench_online_accuracy.py``, wrist DTW at 30 %, k >= 2, pooled, ours / baseline;
+      # 0 -> 0.01 -> 0.05 s): bundled bag 0.63 -> 0.62 -> 0.62 cm (0.76); ADL001, 002, 004, 005
+      # 1.40 -> 1.20 -> 1.16 cm (0.96; P(true) < 0.5 in 4 -> 2 -> 1 of 64 reaches).
+      target_onset_window_s: 0.05
       # Prior over the targets of the ``'phase'`` evidence at each movement onset. ``'uniform'``
       # (default); ``'counts'``: past movements per target (:meth:`TargetSet.prior`), which
       # favours the target reached most so far: when a person turns to a newly discovered target

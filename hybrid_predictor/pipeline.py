@@ -145,6 +145,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.linalg import solve_triangular
 
 from hybrid_predictor.errors import (
     PhaseEstimationError, PipelineError, ProMPError, TargetError,
@@ -336,6 +337,16 @@ class PredictionConfig:
         to the old one. Measured (``bench/bench_online_accuracy.py``, wrist DTW at 30 %,
         k >= 2, pooled; 'counts' / 'uniform'): bundled bag 0.77 / 0.67 cm, ADL001, 002,
         004, 005 1.65 / 1.56 cm (P(true) < 0.5 in 5 / 4 of 64 reaches).
+    target_onset_window_s : float
+        The ``'phase'`` evidence is conditional on the onset posture: each target's prefix
+        log-likelihood minus that of the samples in the first ``target_onset_window_s``
+        after onset (:func:`onset_log_density`), i.e. log p(rest of the prefix | onset
+        samples, target). Where the arm starts is not evidence of where it goes (tasks
+        recorded in blocks share a start posture with the previous block's target); 0 =
+        absolute evidence. Measured (``bench/bench_online_accuracy.py``, wrist DTW at 30 %,
+        k >= 2, pooled, ours / baseline; 0 -> 0.01 -> 0.05 s): bundled bag 0.63 -> 0.62 ->
+        0.62 cm (0.76); ADL001, 002, 004, 005 1.40 -> 1.20 -> 1.16 cm (0.96; P(true) < 0.5
+        in 4 -> 2 -> 1 of 64 reaches).
     min_target_probability : float
         Targets below this posterior are left out of the mixture, in [0, 1).
     max_mixture_targets : int
@@ -386,6 +397,7 @@ class PredictionConfig:
     target_evidence: str = 'phase'
     target_evidence_weight: float = 0.5
     target_prior: str = 'uniform'
+    target_onset_window_s: float = 0.05
     min_target_probability: float = 0.01
     max_mixture_targets: int = 3
     n_phase_candidates: int = 9
@@ -417,6 +429,12 @@ class PredictionConfig:
         for name in ('phase_evidence_weight', 'target_evidence_weight', 'min_horizon_s',
                      'fallback_std_m', 'resting_horizon_s', 'max_abs_position_m'):
             _positive(getattr(self, name), f'prediction.{name}')
+        window = self.target_onset_window_s
+        if (isinstance(window, bool) or not isinstance(window, (int, float))
+                or not math.isfinite(window) or window < 0.0):
+            msg = (f'prediction.target_onset_window_s: expected a finite value >= 0, got '
+                   f'{window!r}')
+            raise PipelineError(msg)
         for name in ('phase_evidence_weight', 'target_evidence_weight'):
             if getattr(self, name) > 1.0:
                 msg = (f'prediction.{name}: expected a value in (0, 1], got '
@@ -627,10 +645,37 @@ class _Running:
     times_s: list[float] = field(default_factory=list)
     positions_m: list[NDArray[np.float64]] = field(default_factory=list)
     estimators: dict[int, FastPhaseEstimator] = field(default_factory=dict)
+    onset_log_density: dict[int, float] = field(default_factory=dict)
 
 
 class _InlineFailure(PipelineError):
     """Internal marker: a prediction step produced an unusable result."""
+
+
+def onset_log_density(promp: ProMP, elapsed_s: ArrayLike, positions_m: ArrayLike,
+                      dims: ArrayLike, noise_std_m: ArrayLike, duration_s: float) -> float:
+    """``log N(y | H mu_w, H Sigma_w H^T + Sigma_y)`` of a few onset samples (eq. 12).
+
+    The marginal of the observed coordinates ``dims`` of the ProMP at the phases
+    ``elapsed_s / duration_s``, evaluated in observation space: O((m * len(dims))^3),
+    cheaper than the information form of :meth:`ProMP.log_marginal_likelihood` for the
+    handful of samples of an onset window (0.03 against 0.45 ms for 5 samples of 6
+    coordinates). One duration for all candidates: the onset sits near phase 0 for each.
+    """
+    phi = promp.basis(np.clip(np.asarray(elapsed_s, dtype=np.float64) / duration_s, 0.0, 1.0))
+    dims = np.asarray(dims)
+    k = promp.n_basis
+    mean_w = promp.weight_mean_.reshape(promp.n_dims, k)[dims]
+    cov_w = promp.weight_cov_.reshape(promp.n_dims, k, promp.n_dims, k)[dims][:, :, dims]
+    y = np.asarray(positions_m, dtype=np.float64)
+    residual = (y - phi @ mean_w.T).reshape(-1)
+    m, d = y.shape
+    cov = np.einsum('ik,akbl,jl->iajb', phi, cov_w, phi).reshape(m * d, m * d)
+    cov[np.diag_indices_from(cov)] += np.tile(np.asarray(noise_std_m) ** 2, m)
+    lower = np.linalg.cholesky(cov)
+    white = solve_triangular(lower, residual, lower=True)
+    return float(-0.5 * (white @ white) - np.sum(np.log(np.diag(lower)))
+                 - 0.5 * residual.size * math.log(2.0 * math.pi))
 
 
 def _logsumexp(values: NDArray[np.float64]) -> float:
@@ -1319,7 +1364,8 @@ class PredictorCore:
         scores = np.empty(len(running.models))
         for index in range(scores.size):
             estimator = self._estimator(running, index)
-            log_lik = estimator.estimate().log_likelihood
+            log_lik = estimator.estimate().log_likelihood - self._onset_log_density(
+                running, index, estimator)
             scores[index] = _logsumexp(weight * log_lik + estimator.normalised_log_prior)
         with np.errstate(divide='ignore'):
             log_post = np.log(running.prior) + scores
@@ -1328,6 +1374,29 @@ class PredictorCore:
             return running.prior.copy()
         post = np.exp(log_post - np.max(log_post))
         return post / post.sum()
+
+    def _onset_log_density(self, running: _Running, index: int,
+                           estimator: FastPhaseEstimator) -> float:
+        """Log density of the onset samples under target ``index`` (0 when switched off).
+
+        Cached per movement and target once the onset window is complete; before that it
+        covers the samples so far (so the evidence is 0 until the window has passed).
+        """
+        window = self.config.prediction.target_onset_window_s
+        if window <= 0.0:
+            return 0.0
+        cached = running.onset_log_density.get(index)
+        if cached is not None:
+            return cached
+        elapsed = np.asarray(running.times_s) - running.onset_s
+        n_onset = max(int(np.searchsorted(elapsed, window, side='left')), 1)
+        positions = np.asarray(running.positions_m[:n_onset])[:, estimator.dims]
+        value = onset_log_density(running.models[index], elapsed[:n_onset], positions,
+                                  estimator.dims, estimator.noise_std_m,
+                                  float(np.median(estimator.durations_s)))
+        if n_onset < elapsed.size:
+            running.onset_log_density[index] = value
+        return value
 
     def _used_targets(self, probs: NDArray[np.float64], best: int) -> list[int]:
         if self.targets.config.policy == 'most_likely':

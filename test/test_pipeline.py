@@ -19,8 +19,8 @@ from threadpoolctl import threadpool_limits
 
 from hybrid_predictor.errors import PipelineError
 from hybrid_predictor.pipeline import (
-    ModelConfig, PredictionConfig, PredictorConfig, PredictorCore, SeedingConfig,
-    STATUS_PREDICTING, STATUS_UNSEEDED,
+    ModelConfig, onset_log_density, PredictionConfig, PredictorConfig, PredictorCore,
+    SeedingConfig, STATUS_PREDICTING, STATUS_UNSEEDED,
 )
 from hybrid_predictor.promp import ProMP
 from hybrid_predictor.seeding import minimum_jerk_profile, SeedConfig
@@ -272,10 +272,10 @@ def test_new_target_takes_the_posterior(run, stream, arm):
     # The cause: with the seeder's 10 cm prior (and the fallback's 15 cm) the across ProMP
     # learned from one reach stays much wider than the forward one learned from five, and
     # pays the larger Occam factor in the prefix evidence; with the count prior on top
-    # the old target keeps the posterior (measured P(A) 0.05).
+    # the old target keeps the posterior (measured P(A) 0.05; absolute evidence, as then).
     old = PredictorConfig(
         seeding=SeedingConfig(fallback_prior_std_m=0.15, seed=SeedConfig(prior_std_m=0.1)),
-        prediction=PredictionConfig(target_prior='counts'))
+        prediction=PredictionConfig(target_prior='counts', target_onset_window_s=0.0))
     stop = int(np.searchsorted(t, movements[6].t_end_s)) + 1
     with PredictorCore('adl003', 'R', arm, config=old, executor=InlineExecutor()) as before:
         probs, best = _probability_at(_feed(before, t[:stop], x[:stop]), movements[6], across)
@@ -499,6 +499,8 @@ def test_config_validation(arm):
         PredictionConfig(n_steps=0)
     with pytest.raises(PipelineError, match='seeding.fallback_elbow_ratio'):
         SeedingConfig(fallback_elbow_ratio=2.0)
+    with pytest.raises(PipelineError, match='prediction.target_onset_window_s'):
+        PredictionConfig(target_onset_window_s=-0.1)
     with pytest.raises(PipelineError, match=r'converged_n_samples: expected an integer >= 2'):
         ModelConfig(converged_n_samples=1)
     with pytest.raises(PipelineError, match='promp.kl_threshold'):
@@ -612,3 +614,20 @@ def test_raw_movements_kept_only_until_the_seed_is_applied(arm):
     _feed(core, t2, x2)
     assert core.target_seeded(0) and core.target_promp(0).n_demos_ == 5
     assert state.times_s == [] and state.positions_m == []
+
+
+def test_onset_log_density_is_the_marginal_likelihood_of_the_onset_samples():
+    """The observation-space density equals the ProMP's information-form one (eq. 12)."""
+    rng = np.random.default_rng(3)
+    t = np.linspace(0.0, 1.0, 100)
+    path = 0.1 * np.stack([np.sin((k + 1) * t) for k in range(9)], axis=1)
+    promp = ProMP.from_seed(path, 1.2, prior_std_m=0.03)
+    dims = np.arange(3, 9)
+    noise = np.full(dims.size, 0.004)
+    elapsed = np.arange(5) * 0.01
+    y = path[:5, 3:9] + rng.normal(0.0, 0.003, (5, 6))
+    expected = promp.log_marginal_likelihood(elapsed / 0.9, y, dims=dims, noise_std_m=0.004)
+    got = onset_log_density(promp, elapsed, y, dims, noise, 0.9)
+    assert got == pytest.approx(expected, rel=1e-10, abs=1e-8)
+    far = onset_log_density(promp, elapsed, y + 0.2, dims, noise, 0.9)
+    assert far < got - 10.0
