@@ -144,31 +144,31 @@ def run_with_busy_seeder(arm, t, x):
     print(f'  push_sample between movements: {summary_ms(resting)}')
 
 
-def compare_minimum_jerk(arm, t, x):
-    """Cost of the minimum-jerk mixture: two cores (kappa 1 and 0) fed interleaved."""
-    cores = {kappa: PredictorCore('adl003', 'R', arm, executor=InlineExecutor(),
+def compare_setting(arm, t, x, name, values, note=''):
+    """Cost of one ``prediction.<name>``: two cores (``values``) fed the same samples interleaved."""
+    cores = {value: PredictorCore('adl003', 'R', arm, executor=InlineExecutor(),
                                   config=PredictorConfig(prediction=PredictionConfig(
-                                      minimum_jerk_kappa=kappa)))
-             for kappa in (1.0, 0.0)}
-    costs = {kappa: [] for kappa in cores}
+                                      **{name: value})))
+             for value in values}
+    costs = {value: [] for value in cores}
     for loop in range(2):
         for i in range(t.shape[0]):
             order = list(cores.items()) if i % 2 else list(cores.items())[::-1]
-            for kappa, core in order:
+            for value, core in order:
                 requested = core.stats.get('seeds_requested', 0)
                 started = time.perf_counter()
                 out = core.push_sample(t[i], x[i, 0], x[i, 1], x[i, 2])
                 elapsed = time.perf_counter() - started
                 if (loop == 1 and out is not None
                         and core.stats.get('seeds_requested', 0) == requested):
-                    costs[kappa].append(elapsed)
-    with_mj, without = np.asarray(costs[1.0]), np.asarray(costs[0.0])
-    print('minimum-jerk mixture (prediction.minimum_jerk_kappa 1 against 0, interleaved, '
+                    costs[value].append(elapsed)
+    new, old = (np.asarray(costs[v]) for v in values)
+    print(f'{note or name} (prediction.{name} {values[0]} against {values[1]}, interleaved, '
           'second pass):')
-    print(f'  kappa 1: {summary_ms(with_mj)}')
-    print(f'  kappa 0: {summary_ms(without)}')
-    print(f'  ratio: median {np.median(with_mj) / np.median(without):.2f}, p99 '
-          f'{np.percentile(with_mj, 99) / np.percentile(without, 99):.2f}')
+    print(f'  {values[0]}: {summary_ms(new)}')
+    print(f'  {values[1]}: {summary_ms(old)}')
+    print(f'  ratio: median {np.median(new) / np.median(old):.2f}, p99 '
+          f'{np.percentile(new, 99) / np.percentile(old, 99):.2f}')
 
 
 def load_base_pipeline(directory):
@@ -318,6 +318,8 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--only-base', action='store_true',
                         help='only the comparison with the base commit')
+    parser.add_argument('--only-settings', action='store_true',
+                        help='only the interleaved comparisons of single settings')
     args = parser.parse_args()
     info = load_subjects()['ADL003']
     arm = arm_params_from_anthropometry(info.height_m, info.mass_kg, info.gender,
@@ -329,6 +331,11 @@ def main():
         if args.only_base:
             compare_with_base(arm, t, x)
             return
+        if args.only_settings:
+            compare_setting(arm, t, x, 'minimum_jerk_kappa', (1.0, 0.0), 'minimum-jerk mixture')
+            compare_setting(arm, t, x, 'target_onset_window_s', (0.05, 0.0),
+                            'target evidence conditional on the onset')
+            return
         run('mixture, phase evidence (default)', PredictorConfig(), arm, t, x, movements)
         run('most likely, phase evidence',
             PredictorConfig(targets=TargetConfig(policy='most_likely')), arm, t, x, movements)
@@ -336,7 +343,9 @@ def main():
             PredictorConfig(prediction=PredictionConfig(target_evidence='posterior')),
             arm, t, x, movements)
         run_with_busy_seeder(arm, t, x)
-        compare_minimum_jerk(arm, t, x)
+        compare_setting(arm, t, x, 'minimum_jerk_kappa', (1.0, 0.0), 'minimum-jerk mixture')
+        compare_setting(arm, t, x, 'target_onset_window_s', (0.05, 0.0),
+                        'target evidence conditional on the onset')
         compare_hot_path(t, x, movements)
         compare_with_base(arm, t, x)
 
