@@ -145,7 +145,7 @@ def run_with_busy_seeder(arm, t, x):
 
 
 def compare_setting(arm, t, x, name, values, note=''):
-    """Cost of one ``prediction.<name>``: two cores (``values``) fed the same samples interleaved."""
+    """Cost of one ``prediction.<name>``: two cores (``values``) fed the same samples."""
     cores = {value: PredictorCore('adl003', 'R', arm, executor=InlineExecutor(),
                                   config=PredictorConfig(prediction=PredictionConfig(
                                       **{name: value})))
