@@ -235,11 +235,13 @@ def test_connect_streams_to_a_running_rerun_server(tmp_path):
     try:
         from reach_tools.ros_common import wait_until
 
-        assert wait_until(lambda: _listening(port), 20.0)
+        # generous waits: the shared 2-core machine can be slow to start the server
+        assert wait_until(lambda: _listening(port), 60.0)
         code = subprocess.run(
             [sys.executable, '-m', 'reach_tools.rerun_view', str(BAG), '--namespaces', NAMESPACE,
-             '--start-offset-s', '27', '--duration-s', '2', '--connect', str(port)],
-            capture_output=True, text=True, timeout=120)
+             '--start-offset-s', '27', '--duration-s', '2', '--connect', str(port),
+             '--connect-timeout-s', '60'],
+            capture_output=True, text=True, timeout=180)
         assert code.returncode == 0, code.stderr
         assert '-> viewer' in code.stdout
     finally:
