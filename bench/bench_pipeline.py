@@ -144,24 +144,38 @@ def run_with_busy_seeder(arm, t, x):
     print(f'  push_sample between movements: {summary_ms(resting)}')
 
 
-def compare_setting(arm, t, x, name, values, note=''):
-    """Cost of one ``prediction.<name>``: two cores (``values``) fed the same samples."""
-    cores = {value: PredictorCore('adl003', 'R', arm, executor=InlineExecutor(),
-                                  config=PredictorConfig(prediction=PredictionConfig(
-                                      **{name: value})))
-             for value in values}
-    costs = {value: [] for value in cores}
+def feed_interleaved(cores, t, x):
+    """Feed the stream twice to every core, sample by sample, rotating who goes first.
+
+    Returns the second pass's per-sample costs (s) and outputs per core, leaving out the
+    calls that requested a seed (they run it inline here).
+    """
+    costs = {name: [] for name in cores}
+    outputs = {name: [] for name in cores}
+    names = list(cores)
     for loop in range(2):
         for i in range(t.shape[0]):
-            order = list(cores.items()) if i % 2 else list(cores.items())[::-1]
-            for value, core in order:
+            shift = i % len(names)   # rotate who goes first (cache, turbo)
+            for name in names[shift:] + names[:shift]:
+                core = cores[name]
                 requested = core.stats.get('seeds_requested', 0)
                 started = time.perf_counter()
                 out = core.push_sample(t[i], x[i, 0], x[i, 1], x[i, 2])
                 elapsed = time.perf_counter() - started
                 if (loop == 1 and out is not None
                         and core.stats.get('seeds_requested', 0) == requested):
-                    costs[value].append(elapsed)
+                    costs[name].append(elapsed)
+                    outputs[name].append(out)
+    return costs, outputs
+
+
+def compare_setting(arm, t, x, name, values, note=''):
+    """Cost of one ``prediction.<name>``: two cores (``values``) fed the same samples."""
+    cores = {value: PredictorCore('adl003', 'R', arm, executor=InlineExecutor(),
+                                  config=PredictorConfig(prediction=PredictionConfig(
+                                      **{name: value})))
+             for value in values}
+    costs, _ = feed_interleaved(cores, t, x)
     new, old = (np.asarray(costs[v]) for v in values)
     print(f'{note or name} (prediction.{name} {values[0]} against {values[1]}, interleaved, '
           'second pass):')
@@ -204,22 +218,8 @@ def compare_with_base(arm, t, x):
             'now, all nine observed': PredictorCore('adl003', 'R', arm, config=all_nine,
                                                     executor=InlineExecutor()),
         }
-        costs = {name: [] for name in cores}
-        outputs = {name: [] for name in cores}
+        costs, outputs = feed_interleaved(cores, t, x)
         names = list(cores)
-        for loop in range(2):
-            for i in range(t.shape[0]):
-                shift = i % len(names)   # rotate who goes first (cache, turbo)
-                for name in names[shift:] + names[:shift]:
-                    core = cores[name]
-                    requested = core.stats.get('seeds_requested', 0)
-                    started = time.perf_counter()
-                    out = core.push_sample(t[i], x[i, 0], x[i, 1], x[i, 2])
-                    elapsed = time.perf_counter() - started
-                    if (loop == 1 and out is not None
-                            and core.stats.get('seeds_requested', 0) == requested):
-                        costs[name].append(elapsed)
-                        outputs[name].append(out)
     print(f'per-sample cost during movements, base ({BASE_COMMIT}) against now, fed '
           f'interleaved, second pass (two targets known):')
     reference = np.asarray(costs['base'])
