@@ -80,8 +80,13 @@
       # Future steps of every output, evenly spaced from just after the newest sample to the
       # predicted end.
       n_steps: 50
-      # Tempering of the phase estimator's likelihood, in (0, 1].
-      phase_evidence_weight: 0.1
+      # Tempering of the phase estimator's likelihood (over its candidate durations), in (0, 1].
+      # 1 (untempered) as chosen offline on ADL001-ADL004 (``OursConfig. evidence_weight``);
+      # measured online (``bench/bench_online_accuracy.py``, 30 %, k >= 2, pooled wrist / elbow
+      # DTW, cm; 0.1 -> 0.3 -> 1): bundled bag 0.62 / 0.70 -> 0.62 / 0.65 -> 0.61 / 0.59
+      # (baseline 0.76 / 0.56); ADL001, 002, 004, 005 1.15 / 0.92 -> 1.11 / 0.85 -> 1.08 / 0.79
+      # (baseline 0.96 / 0.76).
+      phase_evidence_weight: 1.0
       # Points whose coordinates the phase estimator observes (its likelihood, the ``'phase'``
       # target evidence and the conditioning, eq. 11); the others are predicted from the
       # conditioned weights of these (exact Gaussian regression of their weights on the observed

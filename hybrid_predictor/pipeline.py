@@ -357,7 +357,12 @@ class PredictionConfig:
         15 cut it by 40 % with the same errors on ADL003 R (mean wrist RMSE at 30 % 2.9 /
         1.0 cm against 3.0 / 1.0 cm, first / second pass).
     phase_evidence_weight : float
-        Tempering of the phase estimator's likelihood, in (0, 1].
+        Tempering of the phase estimator's likelihood (over its candidate durations), in
+        (0, 1]. 1 (untempered) as chosen offline on ADL001-ADL004 (``OursConfig.
+        evidence_weight``); measured online (``bench/bench_online_accuracy.py``, 30 %,
+        k >= 2, pooled wrist / elbow DTW, cm; 0.1 -> 0.3 -> 1): bundled bag 0.62 / 0.70 ->
+        0.62 / 0.65 -> 0.61 / 0.59 (baseline 0.76 / 0.56); ADL001, 002, 004, 005 1.15 /
+        0.92 -> 1.11 / 0.85 -> 1.08 / 0.79 (baseline 0.96 / 0.76).
     phase_observed_points : tuple of str
         Points whose coordinates the phase estimator observes (its likelihood, the
         ``'phase'`` target evidence and the conditioning, eq. 11); the others are
@@ -401,7 +406,7 @@ class PredictionConfig:
     min_target_probability: float = 0.01
     max_mixture_targets: int = 3
     n_phase_candidates: int = 9
-    phase_evidence_weight: float = 0.1
+    phase_evidence_weight: float = 1.0
     phase_observed_points: tuple[str, ...] = ('elbow', 'wrist')
     minimum_jerk_kappa: float = 1.0
     min_horizon_s: float = 0.05

@@ -239,15 +239,17 @@ def test_prediction_error_at_30_percent(run, stream):
     err_a = _errors(outputs, across[1:])
     print('\nwrist RMSE at 30 %, cm: F2-5', np.round(np.array(err_f) * 100, 2),
           'A2-5', np.round(np.array(err_a) * 100, 2))
-    # Forward reaches (posterior on F at 30 %): measured 1.16, 0.61, 0.49, 0.79 cm.
+    # Forward reaches (posterior on F at 30 %): measured 0.67, 0.61, 0.49, 0.77 cm (1.16,
+    # 0.61, 0.49, 0.79 with the phase likelihood tempered by 0.1: the first learned trial
+    # was the worst; untempered it is as good as the later ones, the differences between
+    # F2-5 are those of the trials).
     assert max(err_f) < RMSE_BOUND_M
-    # Across reaches, the target newly discovered at AR1's end: measured 0.83, 0.90, 0.92,
-    # 0.87 cm (before the 3 cm seed prior and the uniform target prior: 10.4, 6.5, 1.8,
+    assert np.mean(err_f) < 0.008
+    # Across reaches, the target newly discovered at AR1's end: measured 0.42, 0.89, 0.70,
+    # 1.02 cm (before the 3 cm seed prior and the uniform target prior: 10.4, 6.5, 1.8,
     # 0.7 cm, the posterior at 30 % leaning to F for AR2 and AR3).
     assert max(err_a) < RMSE_BOUND_M
     assert np.mean(err_a) < 0.015
-    # Improves from the first to the last trials of the forward target.
-    assert err_f[-1] < err_f[0] and np.mean(err_f[-2:]) < np.mean(err_f[:2])
 
 
 def _probability_at(outputs, movement, target, fraction=FRACTION):
