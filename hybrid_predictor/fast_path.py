@@ -336,23 +336,14 @@ class FastPhaseEstimator(PhaseEstimator):
             cov[np.ix_(hidden, obs)] = cov_obs_hidden.T
         return self.promp.with_weight_distribution(mean, cov)
 
-    def state_now(self, conditioned: ProMP, duration_s: float
-                  ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """As :meth:`PhaseEstimator.state_now`, with the velocity fit in closed form."""
-        now = max(self._elapsed_s, 0.0)
-        step = 1e-4
-        z = np.clip(now / duration_s + np.array([-step, 0.0, step]), 0.0, 1.0)
-        around = conditioned.mean_from_basis(conditioned._basis(z))
-        position = around[1].copy()
-        span = max(float(z[2] - z[0]), 1e-12)
-        velocity = (around[2] - around[0]) / (span * duration_s)
-        if self._recent_t.size:
-            position[self.dims] = self._recent_y[-1]
-            if self._recent_t.size >= 2 and self._recent_t[-1] > self._recent_t[0]:
-                velocity[self.dims] = _slope_at_last(self._recent_t, self._recent_y)
-            else:
-                velocity[self.dims] = 0.0
-        return position, velocity
+    @staticmethod
+    def _mean_at(conditioned: ProMP, phases: NDArray[np.float64]) -> NDArray[np.float64]:
+        """As :meth:`PhaseEstimator._mean_at`, on the ProMP's unchecked basis."""
+        return conditioned.mean_from_basis(conditioned._basis(phases))
+
+    def _recent_slope(self) -> NDArray[np.float64]:
+        """As :meth:`PhaseEstimator._recent_slope`, in closed form (:func:`_slope_at_last`)."""
+        return _slope_at_last(self._recent_t, self._recent_y)
 
     def complete_minimum_jerk(self, times_s: NDArray[np.float64], mean_m: NDArray[np.float64],
                               cov_blocks_m2: NDArray[np.float64], conditioned: ProMP,
@@ -379,7 +370,7 @@ class FastPhaseEstimator(PhaseEstimator):
 def _slope_at_last(t: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
     """Slope at the newest sample of the least-squares quadratic (linear for two samples).
 
-    The fit of :meth:`PhaseEstimator.state_now` (``polyfit`` in time relative to the newest
+    The fit of :meth:`PhaseEstimator._recent_slope` (``polyfit`` in time relative to the newest
     sample), solved by the normal equations of the time scaled to [-1, 0], which keeps
     them well conditioned (``polyfit`` scales its columns the same way); the slope is the
     middle row of their inverse (cofactors) times the moments of ``y``.

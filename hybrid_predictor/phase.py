@@ -474,20 +474,31 @@ class PhaseEstimator:
         now = max(self._elapsed_s, 0.0)
         step = 1e-4
         z = np.clip(now / duration_s + np.array([-step, 0.0, step]), 0.0, 1.0)
-        around = conditioned.mean_trajectory(z)
+        around = self._mean_at(conditioned, z)
         position = around[1].copy()
         span = max(float(z[2] - z[0]), 1e-12)
         velocity = (around[2] - around[0]) / (span * duration_s)
         if self._recent_t.size:
             position[self.dims] = self._recent_y[-1]
             if self._recent_t.size >= 2 and self._recent_t[-1] > self._recent_t[0]:
-                t = self._recent_t - self._recent_t[-1]
-                degree = 2 if t.size >= 3 else 1
-                coeffs = np.polynomial.polynomial.polyfit(t, self._recent_y, degree)
-                velocity[self.dims] = coeffs[1]
+                velocity[self.dims] = self._recent_slope()
             else:
                 velocity[self.dims] = 0.0
         return position, velocity
+
+    @staticmethod
+    def _mean_at(conditioned: ProMP, phases: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Mean of every coordinate at ``phases`` (:meth:`state_now`'s ProMP part)."""
+        return conditioned.mean_trajectory(phases)
+
+    def _recent_slope(self) -> NDArray[np.float64]:
+        """Slope at the newest sample of a least-squares quadratic over the recent samples.
+
+        Linear for two samples; the time is taken relative to the newest one.
+        """
+        t = self._recent_t - self._recent_t[-1]
+        degree = 2 if t.size >= 3 else 1
+        return np.polynomial.polynomial.polyfit(t, self._recent_y, degree)[1]
 
     def _blend(self, prediction: Prediction, now: float, group_size: int) -> Prediction:
         """Mix the ProMP roll-out with the minimum-jerk completion (module docstring)."""
