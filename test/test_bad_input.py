@@ -70,6 +70,7 @@ from msg_adapters.conversions import distribution_from_point_cloud, stamp_from_n
 from msg_adapters.json_messages import prediction_info_from_string
 from reach_tools.arm_report import default_bag_path
 from reach_tools.ros_common import CONVERGED_QOS, INFO_QOS, models_qos
+from reach_tools.ros_common import wait_until as ros_wait_until
 
 NAMESPACE = '/adl003/right'
 PERSON = 'adl003'
@@ -84,12 +85,7 @@ FEED_PERIOD_S = 0.005
 
 
 def wait_until(condition, timeout_s=20.0):
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.02)
-    return True
+    return ros_wait_until(condition, timeout_s)
 
 
 def pose(stamp_ns, position, frame_id='world'):

@@ -19,18 +19,10 @@ from hybrid_predictor.node import POSE_QOS
 from msg_adapters.bag_io import read_pose_bag
 from msg_adapters.conversions import distribution_from_point_cloud, pose_stamped_from_position
 from reach_tools.arm_report import default_bag_path
+from reach_tools.ros_common import wait_until
 
 NAMESPACE = '/adl008/right'
 JOINTS = ('shoulder', 'elbow', 'wrist')
-
-
-def wait_until(condition, timeout_s):
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.05)
-    return True
 
 
 def test_bringup_predicts_real_poses_and_stops_cleanly(tmp_path):

@@ -1,7 +1,6 @@
 """The predictor node in-process over DDS: real poses in, distributions out, bad input."""
 
 import threading
-import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
@@ -21,18 +20,14 @@ from msg_adapters.bag_io import read_pose_bag
 from msg_adapters.conversions import distribution_from_point_cloud, pose_stamped_from_position
 from msg_adapters.json_messages import prediction_info_from_string
 from reach_tools.arm_report import default_bag_path
+from reach_tools.ros_common import wait_until as ros_wait_until
 
 NAMESPACE = '/adl003/right'
 JOINTS = ('shoulder', 'elbow', 'wrist')
 
 
 def wait_until(condition, timeout_s=30.0):
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.02)
-    return True
+    return ros_wait_until(condition, timeout_s)
 
 
 @pytest.fixture()

@@ -64,7 +64,7 @@ from msg_adapters.json_messages import (
     converged_from_string, person_model_dict_from_json, prediction_info_from_string,
 )
 from reach_tools.arm_report import default_bag_path
-from reach_tools.ros_common import CONVERGED_QOS, models_qos
+from reach_tools.ros_common import CONVERGED_QOS, models_qos, wait_until
 
 NAMESPACE = '/adl003/right'
 PERSON = 'adl003'
@@ -76,15 +76,6 @@ MIN_CLOSE_FRACTION = 0.6
 MAX_END_ERROR_M = 0.35
 MAX_MEDIAN_END_ERROR_M = 0.05
 LOOSE_CONVERGENCE = ['promp.kl_threshold:=1000.0', 'promp.kl_n_consecutive:=1']
-
-
-def wait_until(condition, timeout_s):
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.05)
-    return True
 
 
 def stamp_ns(msg):
