@@ -49,13 +49,13 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
+from ioc_worker_params import ioc_worker_overrides
 import numpy as np
 import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import String
@@ -124,7 +124,8 @@ class Harness:
             '-p', 'diagnostics.period_s:=0.2'])
         self.node = PredictorNode(context=self.context)
         self.worker = IocWorkerNode(context=self.context, namespace='/',
-                                    parameter_overrides=worker_overrides(model_dir))
+                                    parameter_overrides=ioc_worker_overrides(
+                                        model_dir, model_dir.parent / 'population.json'))
         self.probe = Node('bad_input_probe', context=self.context, namespace=NAMESPACE)
         self.executor = SingleThreadedExecutor(context=self.context)
         for node in (self.node, self.worker, self.probe):
@@ -259,20 +260,6 @@ class Harness:
             f'no predictions on {name}: {self.node.core.stats} {dict(self.node.dropped)}')
         self.check_all_clouds_finite()
         return stamps, self.clouds_since(start)
-
-
-def worker_overrides(model_dir):
-    population = model_dir.parent / 'population.json'
-    return [Parameter('model_dir', value=str(model_dir)),
-            Parameter('population_model_path', value=str(population)),
-            Parameter('max_persons', value=4),
-            Parameter('ioc.n_intervals', value=20),
-            Parameter('ioc.radii', Parameter.Type.DOUBLE_ARRAY, [0.3]),
-            Parameter('poll_period_s', value=0.05),
-            Parameter('diagnostics_period_s', value=0.2),
-            Parameter('arm.height_m', value=1.8), Parameter('arm.mass_kg', value=100.0),
-            Parameter('arm.upper_arm_m', value=0.3108),
-            Parameter('arm.forearm_m', value=0.2903)]
 
 
 POPULATION_X = np.array([[1.5, 0.1, 1.4, 1.5, 0.6, 0.8], [1.9, 0.3, 1.2, 1.7, 0.5, 0.9],

@@ -7,6 +7,7 @@ import os
 import signal
 import time
 
+from ioc_worker_params import ioc_worker_overrides
 import numpy as np
 import pytest
 
@@ -247,19 +248,6 @@ def test_population_from_file(tmp_path):
 # --------------------------------------------------------------------------- node
 
 
-def node_overrides(model_dir):
-    from rclpy.parameter import Parameter
-    return [Parameter('model_dir', value=str(model_dir)),
-            Parameter('max_persons', value=4),
-            Parameter('ioc.n_intervals', value=20),
-            Parameter('ioc.radii', Parameter.Type.DOUBLE_ARRAY, [0.3]),
-            Parameter('poll_period_s', value=0.05),
-            Parameter('diagnostics_period_s', value=0.2),
-            Parameter('arm.height_m', value=1.8), Parameter('arm.mass_kg', value=100.0),
-            Parameter('arm.upper_arm_m', value=0.3108),
-            Parameter('arm.forearm_m', value=0.2903)]
-
-
 class RosHarness:
     """An own context, executor and probe node; spin until a condition, bounded."""
 
@@ -304,7 +292,7 @@ def test_node_learns_publishes_latched_and_republishes_after_restart(tmp_path, a
     node = None
     try:
         node = IocWorkerNode(context=ros.context,
-                             parameter_overrides=node_overrides(tmp_path))
+                             parameter_overrides=ioc_worker_overrides(tmp_path))
         ros.executor.add_node(node)
         assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
         assert node.trigger_activate() == TransitionCallbackReturn.SUCCESS
@@ -359,7 +347,7 @@ def test_node_learns_publishes_latched_and_republishes_after_restart(tmp_path, a
 
         # A new instance on the same store republishes the model at activation.
         node = IocWorkerNode(context=ros.context,
-                             parameter_overrides=node_overrides(tmp_path))
+                             parameter_overrides=ioc_worker_overrides(tmp_path))
         ros.executor.add_node(node)
         assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
         assert node.trigger_activate() == TransitionCallbackReturn.SUCCESS
