@@ -193,6 +193,8 @@ class Listener:
         self.node = rclpy.create_node('bench_listener', context=self.context)
         self.namespace = namespace
         self.latencies_ns: list[int] = []
+        self.published_ns: list[int] = []
+        self.delivered_ns: list[int] = []
         self.receive_ns: list[int] = []
         self.resting: list[bool] = []
         self.diagnostics: dict[str, str] = {}
@@ -203,10 +205,15 @@ class Listener:
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
 
-    def _on_cloud(self, msg) -> None:
+    def _on_cloud(self, msg, info) -> None:
         now = time.time_ns()
         stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
         self.latencies_ns.append(now - stamp)
+        # The middleware's own stamps (system clock, the same clock as header.stamp on one
+        # machine): source = when the node's publisher wrote the sample, received = when
+        # this process's DDS reader got it, before this executor ran the callback.
+        self.published_ns.append(int(info['source_timestamp']) - stamp)
+        self.delivered_ns.append(int(info['received_timestamp']) - stamp)
         self.receive_ns.append(now)
         # A resting output (prediction.publish_resting) holds the posture with the
         # observation noise (0.005 m) for 0.5 s: the same path without the prediction.
@@ -231,6 +238,7 @@ class Listener:
     def reset(self) -> None:
         """Forget the latencies so far."""
         self.latencies_ns, self.receive_ns, self.resting = [], [], []
+        self.published_ns, self.delivered_ns = [], []
 
     def close(self) -> None:
         """Destroy the node and shut the private context down."""
@@ -292,6 +300,7 @@ def one_run(env: dict[str, str], executor: str, rate_hz: float, duration_s: floa
         proc = psutil.Process(node.pid)
         before = dict(listener.diagnostics)
         cpu0, wall0 = proc.cpu_times(), time.monotonic()
+        wall_start_ns = time.time_ns()
         listener.reset()
         summary = feed(env, listener, rate_hz, duration_s, namespace)
         cpu1, wall1 = proc.cpu_times(), time.monotonic()
@@ -311,6 +320,8 @@ def one_run(env: dict[str, str], executor: str, rate_hz: float, duration_s: floa
     latencies = np.asarray(listener.latencies_ns)
     lat = percentiles_ms(list(latencies[~resting]))
     lat_resting = percentiles_ms(list(latencies[resting]))
+    published = np.asarray(listener.published_ns)
+    delivered = np.asarray(listener.delivered_ns)
     sent = summary.get('frames_sent', 0)
     received = {j: diag_int(after, f'received.{j}') - diag_int(before, f'received.{j}')
                 for j in JOINTS}
@@ -319,6 +330,9 @@ def one_run(env: dict[str, str], executor: str, rate_hz: float, duration_s: floa
     dropped = {k: v for k, v in after.items() if k.startswith('dropped.')}
     result = {'label': label, 'executor': executor, 'rate_hz': rate_hz,
               'feeder': summary, 'latency_ms': lat, 'resting_latency_ms': lat_resting,
+              'published_latency_ms': percentiles_ms(list(published[~resting])),
+              'delivered_latency_ms': percentiles_ms(list(delivered[~resting])),
+              'resting_published_latency_ms': percentiles_ms(list(published[resting])),
               'cpu_share': cpu_s / wall,
               'predictions_per_s_received': len(listener.latencies_ns) / wall,
               'predictions_published': predictions, 'frames_sent': sent,
@@ -327,7 +341,12 @@ def one_run(env: dict[str, str], executor: str, rate_hz: float, duration_s: floa
               'node_latency_ms': {k: after[k] for k in after if '_ms.' in k},
               'coalesced': diag_int(after, 'samples_coalesced'),
               'secondary_flushed': diag_int(after, 'secondary_flushed'),
-              'seeds_applied': diag_int(after, 'core.seeds_applied')}
+              'seeds_applied': diag_int(after, 'core.seeds_applied'),
+              # per prediction, for a look at where the tail falls (--json)
+              'series': {'receive_s': ((np.asarray(listener.receive_ns) - wall_start_ns)
+                                       * 1e-9).round(4).tolist(),
+                         'published_ms': (published * 1e-6).round(3).tolist(),
+                         'resting': resting.tolist()}}
     print_result(result)
     return result
 
@@ -341,15 +360,21 @@ def print_result(r: dict) -> None:
           f"{f.get('skipped_frames', 0)} frames skipped when it ran late, stamps at least "
           f"{f.get('min_stamp_spacing_ms', 0):.2f} ms apart)")
     if lat:
-        print(f"  stamp -> distribution received: p50 {lat['p50']:.2f} ms, p95 {lat['p95']:.2f}"
-              f" ms, p99 {lat['p99']:.2f} ms, max {lat['max']:.2f} ms (n = {lat['n']})")
+        pub, dlv = r['published_latency_ms'], r['delivered_latency_ms']
+        for what, q in (("published (DDS source stamp of the node's write)", pub),
+                        ('delivered (DDS receive stamp in the listener)', dlv),
+                        ('received (listener callback)', lat)):
+            print(f"  stamp -> distribution {what}: p50 {q['p50']:.2f} ms, p95 "
+                  f"{q['p95']:.2f} ms, p99 {q['p99']:.2f} ms, max {q['max']:.2f} ms "
+                  f"(n = {q['n']})")
     else:
         print('  no prediction received')
     rest = r.get('resting_latency_ms')
     if rest:
         print(f'  resting outputs (prediction.publish_resting: the same path without the '
               f"prediction): p50 {rest['p50']:.2f} ms, p95 {rest['p95']:.2f} ms, p99 "
-              f"{rest['p99']:.2f} ms (n = {rest['n']})")
+              f"{rest['p99']:.2f} ms (n = {rest['n']}); published p99 "
+              f"{r['resting_published_latency_ms'].get('p99', float('nan')):.2f} ms")
     print(f"  predictor CPU share {100 * r['cpu_share']:.0f} % of one core; "
           f"{r['predictions_per_s_received']:.1f} predictions/s received, "
           f"{r['predictions_published']} published")
@@ -381,6 +406,10 @@ def main() -> None:
                         help='after each run, one with the node of this source tree (e.g. '
                              '`git archive COMMIT | tar -x -C DIR`), for a ratio at the same '
                              'load')
+    parser.add_argument('--compare-arg', dest='compare_args', action='append', default=[],
+                        metavar='NAME:=VALUE',
+                        help='after each run, one with these node parameters added '
+                             '(repeatable), for a ratio at the same load')
     parser.add_argument('--json', type=Path, help='write the results here')
     args = parser.parse_args()
     if args.role == 'feeder':
@@ -398,6 +427,10 @@ def main() -> None:
             results.append(one_run(env, args.executor, args.rate_hz, args.duration_s,
                                    f'run {i + 1}, node of {args.compare_tree}', extra,
                                    args.compare_tree))
+        if args.compare_args:
+            results.append(one_run(env, args.executor, args.rate_hz, args.duration_s,
+                                   f"run {i + 1}, with {' '.join(args.compare_args)}",
+                                   extra + [a for v in args.compare_args for a in ('-p', v)]))
         if args.baseline:
             results.append(one_run(env, args.executor, args.rate_hz, args.duration_s,
                                    f'run {i + 1}, baseline without coalescing',
