@@ -7,6 +7,9 @@
     max_persons: 64
     # Worker processes running IOC jobs.
     workers: 1
+    # Niceness added to the worker processes (0-19; 0 = same priority as this node): an IOC
+    # runs for seconds to minutes and must not take a core from the predictor beside it.
+    worker_nice: 10
     # Optional population model (person_model/1 file or WeightGpr JSON); '' = prior only.
     population_model_path: ''
     # Configure and activate at start.

@@ -136,6 +136,16 @@
       # 'uniform'): bundled bag 0.77 / 0.67 cm, ADL001, 002, 004, 005 1.65 / 1.56 cm (P(true) <
       # 0.5 in 5 / 4 of 64 reaches).
       target_prior: 'uniform'
+      # Samples between two estimates of a pruned target (staggered over the targets).
+      target_prune_check_every: 10
+      # With the ``'phase'`` evidence, a target whose posterior falls below this (and is not the
+      # most likely) is pruned: its probability counts as 0 and its phase estimate (a Cholesky
+      # factor per candidate duration, most of a target's per-sample cost) is skipped, except on
+      # every ``target_prune_check_every``-th sample, when it is estimated again and comes back
+      # if it has risen above the threshold (the evidence is not monotone: a movement that is
+      # none of the targets, e.g. settling after a reach, can turn it round). In [0,
+      # min_target_probability], 0 = never.
+      target_prune_probability: 0.0001
     promp:
       # Samples of the converged mean in a :class:`ConvergedEvent` (>= 2).
       converged_n_samples: 100
@@ -155,9 +165,19 @@
       n_basis: 10
       # Observation noise of the fallback prior's ProMP, m.
       noise_std_m: 0.005
+    realtime:
+      # SCHED_FIFO priority (1-99) the node's threads get once started, so that a pose is served
+      # as soon as it arrives, before the normal-priority processes; 0 = normal scheduling. Needs
+      # CAP_SYS_NICE or an rtprio limit (ulimit -r); without them the node logs that once and
+      # runs at normal priority. Applied by the node's main() only (never to a process that
+      # merely constructs the node)
+      priority: 20
     # 'process' (composite-model seeds in one spawned worker process, so that a seed never holds
     # this process's GIL; started with the node) or 'thread' (the core's background thread)
     seed_executor: 'process'
+    # Niceness added to the seed worker process (0-19; 0 = same priority as this node): a seed is
+    # background work, so on a busy machine the scheduler serves the pose callbacks first
+    seed_worker_nice: 10
     seeding:
       duration:
         # ``a``.

@@ -54,6 +54,7 @@ from collections import Counter, deque
 from concurrent.futures import ProcessPoolExecutor
 import gc
 import multiprocessing
+import os
 import sys
 import time
 
@@ -74,7 +75,7 @@ from threadpoolctl import threadpool_limits
 from visualization_msgs.msg import MarkerArray
 
 from hybrid_predictor.assembly import AssemblyConfig, JOINTS, SampleAssembler
-from hybrid_predictor.pipeline import PredictorConfig, PredictorCore
+from hybrid_predictor.pipeline import lower_process_priority, PredictorConfig, PredictorCore
 from ioc_worker.arm_model import arm_params_from_anthropometry, check_side
 from msg_adapters.conversions import (
     pose_sample_from_serialized, serialized_marker_array_from_distribution,
@@ -151,13 +152,30 @@ class PredictorNode(Node):
             "'process' (composite-model seeds in one spawned worker process, so that a seed "
             "never holds this process's GIL; started with the node) or 'thread' (the "
             "core's background thread)")
+        self.seed_worker_nice = self._param(
+            'seed_worker_nice', 10,
+            'Niceness added to the seed worker process (0-19; 0 = same priority as this '
+            'node): a seed is background work, so on a busy machine the scheduler serves '
+            'the pose callbacks first')
+        self.realtime_priority = self._param(
+            'realtime.priority', 20,
+            "SCHED_FIFO priority (1-99) the node's threads get once started, so that a pose "
+            'is served as soon as it arrives, before the normal-priority processes; 0 = '
+            'normal scheduling. Needs CAP_SYS_NICE or an rtprio limit (ulimit -r); '
+            'without them the node logs that once and runs at normal priority. Applied by '
+            "the node's main() only (never to a process that merely constructs the node)")
+        if not 0 <= self.realtime_priority <= 99:
+            msg = f'realtime.priority: expected 0-99, got {self.realtime_priority}'
+            raise ValueError(msg)
+        #: The realtime priority in effect ('off', or the error that prevented it).
+        self.realtime_state = 'off'
         self.assembly_config = declare_config(self, AssemblyConfig(), 'assembly.')
         config = declare_config(self, PredictorConfig())
         arm = arm_params_from_anthropometry(height, mass, sex, upper_arm_m=upper or None,
                                             forearm_m=fore or None)
         known = np.asarray(targets, dtype=float)
         known = known.reshape(-1, 3) if known.size >= 3 and known.size % 3 == 0 else None
-        self._seed_pool = make_seed_executor(self.seed_executor_kind)
+        self._seed_pool = make_seed_executor(self.seed_executor_kind, self.seed_worker_nice)
         self.core = PredictorCore(self.person_id, self.side, arm, config, targets=known,
                                   executor=self._seed_pool)
         self.core.warm_up_seeder()
@@ -409,6 +427,7 @@ class PredictorNode(Node):
             age = np.array(self.stamp_ages_s) * 1e3
             values['stamp_age_ms.p50'] = f'{np.percentile(age, 50):.3f}'
             values['stamp_age_ms.p99'] = f'{np.percentile(age, 99):.3f}'
+        values['realtime'] = self.realtime_state
         values['samples_coalesced'] = str(self.samples_coalesced)
         values['secondary_flushed'] = str(self.secondary_flushed)
         for reason, count in sorted({**self.dropped, **self.assembler.dropped}.items()):
@@ -445,20 +464,61 @@ def freeze_start_up_objects() -> None:
     gc.freeze()
 
 
-def make_seed_executor(kind: str) -> ProcessPoolExecutor | None:
+def make_seed_executor(kind: str, nice: int = 0) -> ProcessPoolExecutor | None:
     """Return the seed executor named by ``seed_executor`` (None: the core's thread).
 
     A seed computed in a thread holds the GIL for most of its 0.2-1 s: with a thread
     seeding without pause the core's push_sample took a median 3.7 instead of 1.8 ms
     (``bench/bench_pipeline.py``, busy-seeder case). A worker process shares no GIL; it is
-    spawned (not forked: this process runs DDS threads) and costs about 150 MB.
+    spawned (not forked: this process runs DDS threads) and costs about 150 MB. It runs
+    ``nice`` steps below this process (``seed_worker_nice``): on two cores a seed competes
+    with the pose callbacks for a core, and the latency tail is those waits.
     """
+    if not 0 <= nice <= 19:
+        msg = f'seed_worker_nice: expected 0-19, got {nice}'
+        raise ValueError(msg)
     if kind == 'process':
-        return ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context('spawn'))
+        return ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context('spawn'),
+                                   initializer=lower_process_priority, initargs=(nice,))
     if kind == 'thread':
         return None
     msg = f"seed_executor: expected 'process' or 'thread', got {kind!r}"
     raise ValueError(msg)
+
+
+def use_realtime_scheduling(priority: int) -> str:
+    """Put every thread of this process under SCHED_FIFO ``priority``; return the outcome.
+
+    Called once the node, its executor and the DDS threads exist (threads started later
+    inherit the policy). The seed worker is a separate process started before and keeps
+    normal scheduling (its initializer also resets it, see
+    :func:`hybrid_predictor.pipeline.lower_process_priority`). On two cores shared with other
+    work, the latency tail of a normal-priority node is waiting for a core: under
+    SCHED_FIFO a pose callback preempts the normal processes. The kernel's RT throttling
+    (``sched_rt_runtime_us``, 95 % by default) keeps a runaway thread from freezing the
+    machine.
+    """
+    if priority <= 0:
+        return 'off'
+    param = os.sched_param(priority)
+    try:
+        threads = [int(tid) for tid in os.listdir('/proc/self/task')]
+    except OSError:
+        threads = [0]
+    try:
+        for tid in threads:
+            try:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, param)
+            except ProcessLookupError:
+                continue   # a thread that ended meanwhile
+    except (PermissionError, OSError) as err:
+        for tid in threads:   # all or nothing
+            try:
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+            except OSError:
+                pass
+        return f'not permitted ({err.strerror}): normal scheduling'
+    return f'SCHED_FIFO {priority}, {len(threads)} threads'
 
 
 def make_executor(kind: str) -> Executor:
@@ -481,6 +541,13 @@ def main(args: list[str] | None = None) -> None:
         node = PredictorNode()
         executor = make_executor(node.executor_kind)
         executor.add_node(node)
+        node.realtime_state = use_realtime_scheduling(node.realtime_priority)
+        if node.realtime_state.startswith('not permitted'):
+            node.get_logger().warning(
+                f'realtime.priority {node.realtime_priority}: {node.realtime_state} (needs '
+                'CAP_SYS_NICE or ulimit -r; 0 switches this off)')
+        elif node.realtime_state != 'off':
+            node.get_logger().info(f'realtime scheduling: {node.realtime_state}')
         freeze_start_up_objects()
         if node.executor_kind == 'events':
             # EventsExecutor.spin() ran no callback at all here (rclpy 7.1.6, Fast DDS:

@@ -139,6 +139,7 @@ from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPool
 import dataclasses
 from dataclasses import dataclass, field
 import math
+import os
 import pickle
 import threading
 from typing import Any
@@ -349,6 +350,16 @@ class PredictionConfig:
         in 4 -> 2 -> 1 of 64 reaches).
     min_target_probability : float
         Targets below this posterior are left out of the mixture, in [0, 1).
+    target_prune_probability : float
+        With the ``'phase'`` evidence, a target whose posterior falls below this (and is
+        not the most likely) is pruned: its probability counts as 0 and its phase
+        estimate (a Cholesky factor per candidate duration, most of a target's per-sample
+        cost) is skipped, except on every ``target_prune_check_every``-th sample, when it
+        is estimated again and comes back if it has risen above the threshold (the
+        evidence is not monotone: a movement that is none of the targets, e.g. settling
+        after a reach, can turn it round). In [0, min_target_probability], 0 = never.
+    target_prune_check_every : int
+        Samples between two estimates of a pruned target (staggered over the targets).
     max_mixture_targets : int
         Most targets rolled out per sample (cost bound; the most likely first).
     n_phase_candidates : int
@@ -404,6 +415,8 @@ class PredictionConfig:
     target_prior: str = 'uniform'
     target_onset_window_s: float = 0.05
     min_target_probability: float = 0.01
+    target_prune_probability: float = 1e-4
+    target_prune_check_every: int = 10
     max_mixture_targets: int = 3
     n_phase_candidates: int = 9
     phase_evidence_weight: float = 1.0
@@ -417,7 +430,7 @@ class PredictionConfig:
 
     def __post_init__(self) -> None:
         """Check every parameter; raise :class:`PipelineError` naming the first bad one."""
-        for name in ('n_steps', 'max_mixture_targets'):
+        for name in ('n_steps', 'max_mixture_targets', 'target_prune_check_every'):
             _positive(getattr(self, name), f'prediction.{name}', integer=True)
         if not isinstance(self.n_phase_candidates, int) or self.n_phase_candidates < 2:
             msg = (f'prediction.n_phase_candidates: expected an integer >= 2, got '
@@ -459,6 +472,12 @@ class PredictionConfig:
         p = self.min_target_probability
         if not (isinstance(p, (int, float)) and 0.0 <= p < 1.0):
             msg = f'prediction.min_target_probability: expected a value in [0, 1), got {p!r}'
+            raise PipelineError(msg)
+        q = self.target_prune_probability
+        if not (isinstance(q, (int, float)) and not isinstance(q, bool)
+                and 0.0 <= q <= max(p, 0.0)):
+            msg = (f'prediction.target_prune_probability: expected a value in [0, '
+                   f'min_target_probability = {p}], got {q!r}')
             raise PipelineError(msg)
         if not isinstance(self.publish_resting, bool):
             msg = f'prediction.publish_resting: expected a bool, got {self.publish_resting!r}'
@@ -651,6 +670,10 @@ class _Running:
     positions_m: list[NDArray[np.float64]] = field(default_factory=list)
     estimators: dict[int, FastPhaseEstimator] = field(default_factory=dict)
     onset_log_density: dict[int, float] = field(default_factory=dict)
+    pruned: set[int] = field(default_factory=set)
+    # Pruned targets' estimators get their samples late, in one batch when estimated:
+    # index -> first sample (of times_s) not yet added.
+    backlog: dict[int, int] = field(default_factory=dict)
 
 
 class _InlineFailure(PipelineError):
@@ -675,7 +698,10 @@ def onset_log_density(promp: ProMP, elapsed_s: ArrayLike, positions_m: ArrayLike
     y = np.asarray(positions_m, dtype=np.float64)
     residual = (y - phi @ mean_w.T).reshape(-1)
     m, d = y.shape
-    cov = np.einsum('ik,akbl,jl->iajb', phi, cov_w, phi).reshape(m * d, m * d)
+    # H Sigma_w H^T, (i, a, j, b) = sum_kl phi_ik Sigma_akbl phi_jl, as two matrix products
+    # (an einsum over all six indices at once took ~1 ms for 13 samples of 6 coordinates).
+    left = np.tensordot(phi, cov_w, axes=([1], [1]))          # (i, a, b, l)
+    cov = np.ascontiguousarray((left @ phi.T).transpose(0, 1, 3, 2)).reshape(m * d, m * d)
     cov[np.diag_indices_from(cov)] += np.tile(np.asarray(noise_std_m) ** 2, m)
     lower = np.linalg.cholesky(cov)
     white = solve_triangular(lower, residual, lower=True)
@@ -701,6 +727,18 @@ def worker_seeder(arm_params: ArmParams, config: SeedConfig) -> CompositeModelSe
     if not _WORKER_SEEDER or _WORKER_SEEDER[0][0] != key:
         _WORKER_SEEDER[:] = [(key, CompositeModelSeeder(arm_params, config=config))]
     return _WORKER_SEEDER[0][1]
+
+
+def lower_process_priority(nice: int) -> None:
+    """Run this process normally scheduled, ``nice`` steps down: a worker initializer.
+
+    A worker spawned by a realtime (SCHED_FIFO) thread would inherit that policy: it is
+    reset to SCHED_OTHER first. Processes the worker starts inherit the result.
+    """
+    if hasattr(os, 'sched_getscheduler') and os.sched_getscheduler(0) != os.SCHED_OTHER:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    if nice > 0:
+        os.nice(nice)
 
 
 def prepare_worker_seeder(arm_params: ArmParams, config: SeedConfig) -> None:
@@ -1078,8 +1116,9 @@ class PredictorCore:
             running.posterior.add_sample(t, y[0:3], y[3:6], y[6:9])
         if running.estimators:
             observed = y[self._phase_dims]
-            for estimator in running.estimators.values():
-                estimator.add_sample(t, observed)
+            for index, estimator in running.estimators.items():
+                if index not in running.backlog:
+                    estimator.add_sample(t, observed)
 
     def _estimator(self, running: _Running, index: int) -> FastPhaseEstimator:
         estimator = running.estimators.get(index)
@@ -1092,6 +1131,11 @@ class PredictorCore:
             estimator.add_samples(np.asarray(running.times_s),
                                   np.asarray(running.positions_m)[:, self._phase_dims])
             running.estimators[index] = estimator
+        elif index in running.backlog:
+            start = running.backlog[index]
+            estimator.add_samples(np.asarray(running.times_s[start:]),
+                                  np.asarray(running.positions_m[start:])[:, self._phase_dims])
+            running.backlog[index] = len(running.times_s)
         return estimator
 
     # ------------------------------------------------------------------ models
@@ -1366,8 +1410,12 @@ class PredictorCore:
 
     def _phase_probabilities(self, running: _Running) -> NDArray[np.float64]:
         weight = self.config.prediction.target_evidence_weight
-        scores = np.empty(len(running.models))
+        scores = np.full(len(running.models), -np.inf)
+        every = self.config.prediction.target_prune_check_every
+        n_samples = len(running.times_s)
         for index in range(scores.size):
+            if index in running.pruned and (n_samples + index) % every:
+                continue
             estimator = self._estimator(running, index)
             log_lik = estimator.estimate().log_likelihood - self._onset_log_density(
                 running, index, estimator)
@@ -1378,7 +1426,27 @@ class PredictorCore:
         if not np.any(np.isfinite(log_post)):
             return running.prior.copy()
         post = np.exp(log_post - np.max(log_post))
-        return post / post.sum()
+        post /= post.sum()
+        self._prune(running, post)
+        return post
+
+    def _prune(self, running: _Running, post: NDArray[np.float64]) -> None:
+        """Prune the targets below ``target_prune_probability``; restore risen ones."""
+        threshold = self.config.prediction.target_prune_probability
+        if threshold <= 0.0:
+            return
+        best = int(np.argmax(post))
+        for index in range(post.size):
+            if post[index] < threshold and index != best:
+                if index not in running.pruned:
+                    running.pruned.add(index)
+                    running.backlog[index] = len(running.times_s)
+                    self._stats['targets_pruned'] += 1
+            elif index in running.pruned:
+                # (estimated on this sample, so its backlog is empty)
+                running.pruned.discard(index)
+                del running.backlog[index]
+                self._stats['targets_restored'] += 1
 
     def _onset_log_density(self, running: _Running, index: int,
                            estimator: FastPhaseEstimator) -> float:
@@ -1408,7 +1476,8 @@ class PredictorCore:
             return [best]
         cfg = self.config.prediction
         order = [int(i) for i in np.argsort(-probs, kind='stable')]
-        used = [i for i in order if probs[i] >= cfg.min_target_probability]
+        # (> 0: a pruned target's 0 stays out even with min_target_probability = 0)
+        used = [i for i in order if probs[i] >= cfg.min_target_probability and probs[i] > 0]
         used = used[:cfg.max_mixture_targets]
         return used if best in used else [best] + used[:cfg.max_mixture_targets - 1]
 

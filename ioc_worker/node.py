@@ -124,6 +124,10 @@ PARAMETERS = {
         integer=True)),
     'workers': (1, _descriptor('IOC worker processes (one IOC each)', _INT, 1, 64,
                                integer=True)),
+    'worker_nice': (10, _descriptor(
+        'Niceness added to the IOC worker processes (0 = same priority as this node): an IOC '
+        'must not take a core from the realtime predictor beside it', _INT, 0, 19,
+        integer=True)),
     'population_model_path': ('', _descriptor(
         'JSON of the population GPR (person_model/1 or WeightGpr data); empty: the '
         "paper's IOC start weights", _STRING)),
@@ -243,6 +247,7 @@ class IocWorkerNode(LifecycleNode):
         population = str(value['population_model_path'])
         worker = IocWorkerConfig(
             ioc=ioc, workers=int(value['workers']), max_persons=int(value['max_persons']),
+            worker_nice=int(value['worker_nice']),
             side=str(value['arm.side']),
             population_path=os.path.expanduser(population) if population else '')
         return IocWorkerNodeConfig(

@@ -89,6 +89,9 @@ class IocWorkerConfig:
         prior-only population (the paper's IOC start weights).
     max_attempts : int
         Runs of a job whose worker process died (a broken pool) before it counts as failed.
+    worker_nice : int
+        Niceness added to the own pool's worker processes (0-19): an IOC runs for seconds
+        to minutes and must not take a core from the realtime predictor beside it.
     """
 
     ioc: IocConfig = field(default_factory=lambda: IocConfig(parallel=False))
@@ -97,6 +100,7 @@ class IocWorkerConfig:
     side: str = 'R'
     population_path: str = ''
     max_attempts: int = 2
+    worker_nice: int = 10
 
     def __post_init__(self) -> None:
         """Check the settings; raise :class:`IocWorkerError` stating expected vs actual."""
@@ -108,6 +112,9 @@ class IocWorkerConfig:
                 raise IocWorkerError(f'expected {name} as an integer >= 1, got {value!r}')
         if self.side not in ('R', 'L'):
             raise IocWorkerError(f"expected side 'R' or 'L', got {self.side!r}")
+        nice = self.worker_nice
+        if isinstance(nice, bool) or not isinstance(nice, int) or not 0 <= nice <= 19:
+            raise IocWorkerError(f'expected worker_nice as an integer 0-19, got {nice!r}')
 
 
 @dataclass(frozen=True)
@@ -373,9 +380,14 @@ def run_ioc_job(converged: Mapping[str, Any], params: ArmParams, side: str,
             'job_wall_time_s': time.perf_counter() - started, 'worker_pid': os.getpid()}
 
 
-def _ignore_interrupts() -> None:
-    """Let Ctrl-C reach the parent only: it stops the worker; a job is not failed by it."""
+def _start_worker_process(nice: int) -> None:
+    """Set up a worker process: below the parent's priority, Ctrl-C ignored.
+
+    Ctrl-C reaches the parent only: it stops the worker; a job is not failed by it.
+    """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if nice > 0:
+        os.nice(nice)
 
 
 def default_arm_params(person_id: str) -> ArmParams:
@@ -562,7 +574,8 @@ class IocWorkerCore:
         """Build the own process pool (spawn: no forked copies of threads or ROS state)."""
         return ProcessPoolExecutor(max_workers=self.config.workers,
                                    mp_context=multiprocessing.get_context('spawn'),
-                                   initializer=_ignore_interrupts)
+                                   initializer=_start_worker_process,
+                                   initargs=(self.config.worker_nice,))
 
     def _known(self, job_id: str, person_id: str) -> bool:
         """Return whether a job is in flight, applied or failed (call with the lock)."""

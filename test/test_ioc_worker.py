@@ -214,6 +214,12 @@ def test_killed_worker_process_is_replaced_and_the_job_rerun(tmp_path, adl003):
             spawned = [c for c in multiprocessing.active_children() if c.pid not in before]
             time.sleep(0.05)
         assert spawned, 'the pool started no worker process'
+        # The worker runs worker_nice (10) below this process once its initializer ran.
+        wanted = min(os.getpriority(os.PRIO_PROCESS, 0) + 10, 19)
+        while (os.getpriority(os.PRIO_PROCESS, spawned[0].pid) != wanted
+               and time.monotonic() < deadline):
+            time.sleep(0.05)
+        assert os.getpriority(os.PRIO_PROCESS, spawned[0].pid) == wanted
         os.kill(spawned[0].pid, signal.SIGKILL)
         assert core.wait_idle(TIMEOUT_S)
         stats = core.stats()
@@ -221,6 +227,11 @@ def test_killed_worker_process_is_replaced_and_the_job_rerun(tmp_path, adl003):
         assert stats.model_versions == {'p7': 1}
     finally:
         core.close()
+
+
+def test_worker_nice_is_checked():
+    with pytest.raises(IocWorkerError, match='worker_nice'):
+        IocWorkerConfig(worker_nice=20)
 
 
 def test_population_from_file(tmp_path):

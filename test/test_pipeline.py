@@ -633,3 +633,42 @@ def test_onset_log_density_is_the_marginal_likelihood_of_the_onset_samples():
     assert got == pytest.approx(expected, rel=1e-10, abs=1e-8)
     far = onset_log_density(promp, elapsed, y + 0.2, dims, noise, 0.9)
     assert far < got - 10.0
+
+
+def test_decided_targets_are_pruned_and_come_back_when_the_evidence_turns(arm):
+    """A target below target_prune_probability is estimated every 10th sample only.
+
+    Where both runs mix the same targets, the outputs are those of no pruning.
+    """
+    second = TARGET + [0.0, 0.4, 0.0]
+    t, x = _synthetic_stream(3, TARGET)
+    cores = {q: PredictorCore('p1', 'R', arm, targets=[TARGET, second], seeder=LineSeeder(),
+                              executor=InlineExecutor(),
+                              config=PredictorConfig(prediction=PredictionConfig(
+                                  target_prune_probability=q)))
+             for q in (0.0, 1e-4)}
+    outputs = {q: _feed(core, t, x) for q, core in cores.items()}
+    assert 'targets_pruned' not in cores[0.0].stats
+    stats = cores[1e-4].stats
+    # The second target is pruned in every movement started (three reaches and two short
+    # settling movements after them). The evidence is not monotone: in the second settling
+    # movement, which is neither target, the second target's posterior climbs back from
+    # < 1e-4 to 1; pruned, it is back within 8 samples (measured).
+    assert stats['targets_pruned'] >= stats['movements_started'] >= 5
+    assert stats['targets_restored'] >= 1
+    pruned = [o for o in outputs[1e-4] if o.target_probabilities[1] == 0.0]
+    assert len(pruned) > 0.3 * len(outputs[1e-4])   # measured 168 of 366
+    assert len(outputs[0.0]) == len(outputs[1e-4])
+    differ = 0
+    for a, b in zip(outputs[0.0], outputs[1e-4]):
+        mixed = [o.target_probabilities[1] >= 0.01 for o in (a, b)]
+        if mixed[0] != mixed[1] or a.most_likely_target != b.most_likely_target:
+            differ += 1   # until the next check of the pruned target
+            continue
+        np.testing.assert_allclose(b.means_m, a.means_m, atol=1e-9)
+        np.testing.assert_allclose(b.target_probabilities, a.target_probabilities, atol=0.01)
+    assert differ <= 2 * PredictionConfig().target_prune_check_every   # measured 9
+    with pytest.raises(PipelineError, match='target_prune_probability'):
+        PredictionConfig(min_target_probability=0.01, target_prune_probability=0.05)
+    with pytest.raises(PipelineError, match='target_prune_check_every'):
+        PredictionConfig(target_prune_check_every=0)

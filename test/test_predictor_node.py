@@ -1,5 +1,8 @@
 """The predictor node in-process over DDS: real poses in, distributions out, bad input."""
 
+import json
+import subprocess
+import sys
 import threading
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -156,3 +159,48 @@ def test_bursts_teach_every_sample_and_predict_on_the_newest(ros):
     for msg in clouds:
         _, _, t_s, means, _, _ = distribution_from_point_cloud(msg)
         assert np.all(np.isfinite(means)) and np.all(np.diff(t_s) > 0)
+
+
+REALTIME_PROBE = '''
+import json, os, sys
+from concurrent.futures import ProcessPoolExecutor
+import multiprocessing
+from hybrid_predictor.node import use_realtime_scheduling
+from hybrid_predictor.pipeline import lower_process_priority
+
+
+def worker_state():
+    return os.sched_getscheduler(0), os.nice(0)
+
+
+if __name__ == '__main__':
+    off = use_realtime_scheduling(0)
+    state = use_realtime_scheduling(7)
+    tids = [int(t) for t in os.listdir('/proc/self/task')]
+    policies = sorted({os.sched_getscheduler(t) for t in tids})
+    params = sorted({os.sched_getparam(t).sched_priority for t in tids})
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context('spawn'),
+                             initializer=lower_process_priority, initargs=(5,)) as pool:
+        worker = pool.submit(worker_state).result()
+    print(json.dumps({'off': off, 'state': state, 'policies': policies, 'params': params,
+                      'fifo': os.SCHED_FIFO, 'other': os.SCHED_OTHER, 'nice': os.nice(0),
+                      'worker': worker}))
+'''
+
+
+def test_realtime_scheduling_covers_every_thread_and_not_the_seed_worker(tmp_path):
+    """realtime.priority puts all threads under SCHED_FIFO; a spawned worker is reset."""
+    probe = tmp_path / 'probe.py'
+    probe.write_text(REALTIME_PROBE)
+    out = subprocess.run([sys.executable, str(probe)], capture_output=True, text=True,
+                         timeout=120, check=True)
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert result['off'] == 'off'
+    if result['state'].startswith('not permitted'):
+        # No CAP_SYS_NICE: all or nothing, every thread stays normal.
+        assert result['policies'] == [result['other']]
+    else:
+        assert result['state'].startswith('SCHED_FIFO 7, ')
+        assert result['policies'] == [result['fifo']] and result['params'] == [7]
+    # The worker runs normally scheduled, 5 below its parent, whatever the parent's policy.
+    assert result['worker'] == [result['other'], result['nice'] + 5]
