@@ -17,11 +17,16 @@ time (psutil).
 
 Run: ``.venv/bin/python bench/bench_node_latency.py [--rate-hz 250] [--duration-s 30]
 [--executor events|single] [--repeat 2] [--baseline] [--node-arg NAME:=VALUE ...]
-[--compare-tree DIR]``. The machine is shared: every run is repeated (``--repeat``) and
-the figures are printed per run, with the load average after it; ``--baseline``
-alternates each run with one of the node without coalescing, ``--compare-tree DIR`` with
-the node of another source tree (``git archive b77a4ef | tar -x -C DIR``: the node before
-the issue-4 hot path), for ratios at the same load. With ``--node-arg
+[--compare-tree DIR] [--compare-arg NAME:=VALUE ...] [--listener-priority N]``;
+``--role core`` times the node's core alone on the same stream (no ROS), by kind of
+prediction. Three latencies are printed: pose stamp -> the node's DDS write of the
+distribution (the message's source timestamp: "published" in issue 4), -> its DDS receipt
+in the listener, and -> the listener's callback. The machine is shared: every run is
+repeated (``--repeat``) and the figures are printed per run, with the load average after
+it; ``--baseline`` alternates each run with one of the node without coalescing,
+``--compare-tree DIR`` with the node of another source tree (``git archive b77a4ef | tar -x
+-C DIR``: the node before the issue-4 hot path), ``--compare-arg`` with the node given more
+parameters, for ratios at the same load. With ``--node-arg
 prediction.publish_resting:=true`` the listener also sorts out the resting outputs
 (posture held for 0.5 s with the 5 mm noise) and prints their latency apart: the same path
 without the prediction's maths, i.e. the floor that transport, assembly, publishing and
@@ -32,7 +37,9 @@ feeder that runs late skips frames instead of publishing a burst.
 Measured (load 0.5-1.0, ``--repeat 2 --compare-tree``): p50 2.92 / 2.98 ms, p95 3.96 /
 4.39 ms, p99 5.78 / 6.07 ms, 26 % of a core (node of b77a4ef, alternated: p50 5.99 / 6.13,
 p95 9.64 / 9.15, p99 10.49 / 9.95 ms, 41 %); resting outputs p50 1.4-2.0, p95 2.4-3.0,
-p99 3.3-3.8 ms. See :mod:`hybrid_predictor.node`.
+p99 3.3-3.8 ms. Later (commit after a27b57f, 3 x 30 s, load 0.3-1.0): published p50
+2.2-2.4 ms, p99 4.4-6.2 ms (node of a27b57f, alternated: 5.1-6.0 ms); ``--role core``: p99
+2.4 ms. See :mod:`hybrid_predictor.node`.
 """
 
 from __future__ import annotations
@@ -78,7 +85,15 @@ def start_node(env: dict[str, str], executor: str, namespace: str = NAMESPACE,
            '-r', f'__ns:={namespace}', '-p', 'person_id:=adl003', '-p', 'side:=R',
            '-p', f'executor:={executor}', '-p', 'diagnostics.period_s:=0.5',
            '-p', 'arm.height_m:=1.8', '-p', 'arm.mass_kg:=80.0', '--log-level', 'warn']
-    return subprocess.Popen(cmd + list(extra or []), env=env, cwd=str(tree or ROOT))
+    # Normal scheduling whatever this process runs under (--listener-priority): the node
+    # sets its own (realtime.priority).
+    return subprocess.Popen(cmd + list(extra or []), env=env, cwd=str(tree or ROOT),
+                            preexec_fn=normal_scheduling)
+
+
+def normal_scheduling() -> None:
+    """Reset the calling process to SCHED_OTHER (a ``preexec_fn``)."""
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
 def resampled_stream(rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
@@ -286,6 +301,54 @@ def percentiles_ms(latencies_ns: list[int]) -> dict[str, float]:
             'p99': float(np.percentile(lat, 99)), 'max': float(lat.max()), 'n': int(lat.size)}
 
 
+def core_costs(rate_hz: float, duration_s: float) -> None:
+    """Time the node's core on the feeder's stream, without ROS; print cost by kind."""
+    from concurrent.futures import Executor, Future
+    from threadpoolctl import threadpool_limits
+
+    from hybrid_predictor.pipeline import PredictorConfig, PredictorCore
+    from ioc_worker.arm_model import arm_params_from_anthropometry
+
+    class Inline(Executor):
+        def submit(self, fn, /, *args, **kwargs):
+            future = Future()
+            future.set_result(fn(*args, **kwargs))
+            return future
+
+    t, x = resampled_stream(rate_hz)
+    keep = t < t[0] + duration_s + 6.0   # the node runs about 6 s before the feeder ends
+    t, x = t[keep], x[keep]
+    # The node's defaults: the node's arm (bench: no anthropometry), no known targets.
+    core = PredictorCore('bench', 'R', arm_params_from_anthropometry(), PredictorConfig(),
+                         executor=Inline())
+    kinds: dict[str, list[float]] = {'first of a movement': [], 'one target mixed': [],
+                                     'two or more targets mixed': []}
+    every = []
+    with threadpool_limits(1):
+        for i in range(t.size):
+            first = core._running is None
+            seeds = core.stats.get('seeds_requested', 0)
+            started = time.perf_counter()
+            out = core.push_sample(t[i], x[i, 0], x[i, 1], x[i, 2])
+            elapsed = (time.perf_counter() - started) * 1e3
+            if out is None or core.stats.get('seeds_requested', 0) > seeds:
+                continue   # between movements, or a synchronous seed (the node's is not)
+            every.append(elapsed)
+            mixed = int(np.sum(out.target_probabilities
+                               >= PredictorConfig().prediction.min_target_probability))
+            kind = ('first of a movement' if first else
+                    'one target mixed' if mixed <= 1 else 'two or more targets mixed')
+            kinds[kind].append(elapsed)
+    print(f'core alone, {rate_hz:.0f} Hz, {t[-1] - t[0]:.0f} s of the stream, '
+          f'{len(every)} predictions: median {np.median(every):.2f} ms, p99 '
+          f'{np.percentile(every, 99):.2f} ms')
+    for kind, values in kinds.items():
+        if values:
+            print(f'  {kind}: {len(values)} ({100 * len(values) / len(every):.1f} %), median '
+                  f'{np.median(values):.2f} ms, max {np.max(values):.2f} ms')
+    print(f'  stats: {core.stats}')
+
+
 def one_run(env: dict[str, str], executor: str, rate_hz: float, duration_s: float,
             label: str, node_args: list[str] | None = None, tree: Path | None = None) -> dict:
     """Start a node, feed it for ``duration_s``, print and return the figures."""
@@ -388,7 +451,10 @@ def print_result(r: dict) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument('--role', choices=('bench', 'feeder'), default='bench')
+    parser.add_argument('--role', choices=('bench', 'feeder', 'core'), default='bench',
+                        help="'core': no ROS, the node's core fed the same resampled stream "
+                             'in this process (seeds inline, not timed), per-prediction cost '
+                             'by kind')
     parser.add_argument('--rate-hz', type=float, default=250.0)
     parser.add_argument('--duration-s', type=float, default=30.0)
     parser.add_argument('--executor', default='events', choices=('events', 'single'))
@@ -410,14 +476,24 @@ def main() -> None:
                         metavar='NAME:=VALUE',
                         help='after each run, one with these node parameters added '
                              '(repeatable), for a ratio at the same load')
+    parser.add_argument('--listener-priority', type=int, default=0,
+                        help='SCHED_FIFO priority of this process, i.e. the listener and the '
+                             'feeder it starts (a realtime consumer and mocap driver beside a '
+                             'node run with realtime.priority), for every run; 0 = normal')
     parser.add_argument('--json', type=Path, help='write the results here')
     args = parser.parse_args()
     if args.role == 'feeder':
         run_feeder(args.rate_hz, args.duration_s, args.namespace, args.start_s)
         return
+    if args.role == 'core':
+        core_costs(args.rate_hz, args.duration_s)
+        return
     env = ros_environment()
     os.environ.update(env)
     print(f'ROS_DOMAIN_ID={env["ROS_DOMAIN_ID"]}, load average {os.getloadavg()}')
+    if args.listener_priority:
+        from hybrid_predictor.node import use_realtime_scheduling
+        print(f'listener and feeder: {use_realtime_scheduling(args.listener_priority)}')
     results = []
     extra = [arg for value in args.node_args for arg in ('-p', value)]
     for i in range(args.repeat):

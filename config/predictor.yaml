@@ -171,7 +171,7 @@
       # CAP_SYS_NICE or an rtprio limit (ulimit -r); without them the node logs that once and
       # runs at normal priority. Applied by the node's main() only (never to a process that
       # merely constructs the node)
-      priority: 20
+      priority: 0
     # 'process' (composite-model seeds in one spawned worker process, so that a seed never holds
     # this process's GIL; started with the node) or 'thread' (the core's background thread)
     seed_executor: 'process'

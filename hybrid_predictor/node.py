@@ -44,6 +44,20 @@ millisecond. Older figures (load 6-8): predicting on every sample
 (``coalesce.max_messages:=0``) p50 106-113 ms, p99 405-794 ms (the pose queues fill up);
 the SingleThreadedExecutor needed 53 % of a core for what the EventsExecutor did with 32 %.
 
+Later (``bench_node_latency.py``, which now also reads the middleware's stamps: pose stamp
+-> the node's DDS write of the distribution, the "published" of issue 4, and -> the
+listener's DDS receipt): published p50 2.2-2.4 ms, p99 4.4-6.2 ms at load 0.3-1.0 over
+3 x 30 s runs, 4.6-4.7 ms in the quietest runs, the listener's callback 0.4-0.6 ms (p50) and
+1-1.5 ms (p99) later; the node of ``a27b57f``, alternated, published p99 5.1-6.0 ms. The
+p99 samples are the core's (``--role core``, the core alone on the same stream: p99 2.5 ms,
+the first prediction of a movement 3-5 ms, samples with two targets mixed 2.5-2.8 ms) plus
+transport, publishing and the VM's scheduling. ``realtime.priority`` (SCHED_FIFO for every
+thread of the node, default off) gave no measurable gain at load 0.2-0.8 (published p99
+4.6 / 5.4 ms with node, listener and feeder under SCHED_FIFO 20 against 4.6 / 4.7 ms all
+normal, alternated) and, with only the node realtime, delayed a normal-priority listener
+(p99 7.4-7.9 against 5.8-6.7 ms): it is for deployments whose consumer runs realtime too.
+The seed worker runs ``seed_worker_nice`` (10) below the node and under normal scheduling.
+
 Topics (relative, so one namespace per person works, e.g. ``/adl003/right``): see
 ``config/predictor.yaml`` and the architecture page.
 """
@@ -158,7 +172,7 @@ class PredictorNode(Node):
             'node): a seed is background work, so on a busy machine the scheduler serves '
             'the pose callbacks first')
         self.realtime_priority = self._param(
-            'realtime.priority', 20,
+            'realtime.priority', 0,
             "SCHED_FIFO priority (1-99) the node's threads get once started, so that a pose "
             'is served as soon as it arrives, before the normal-priority processes; 0 = '
             'normal scheduling. Needs CAP_SYS_NICE or an rtprio limit (ulimit -r); '
