@@ -37,9 +37,9 @@ feeder that runs late skips frames instead of publishing a burst.
 Measured (load 0.5-1.0, ``--repeat 2 --compare-tree``): p50 2.92 / 2.98 ms, p95 3.96 /
 4.39 ms, p99 5.78 / 6.07 ms, 26 % of a core (node of b77a4ef, alternated: p50 5.99 / 6.13,
 p95 9.64 / 9.15, p99 10.49 / 9.95 ms, 41 %); resting outputs p50 1.4-2.0, p95 2.4-3.0,
-p99 3.3-3.8 ms. Later (commit after a27b57f, 3 x 30 s, load 0.3-1.0): published p50
-2.2-2.4 ms, p99 4.4-6.2 ms (node of a27b57f, alternated: 5.1-6.0 ms); ``--role core``: p99
-2.4 ms. See :mod:`hybrid_predictor.node`.
+p99 3.3-3.8 ms. Later (3 x 30 s, load 0.6-1.1, alternated with the node of a27b57f):
+published p50 2.12-2.22 ms, p99 4.76-5.14 ms (a27b57f: p50 2.27-2.33, p99 4.65-5.76 ms);
+``--role core``: p99 2.5 ms. See :mod:`hybrid_predictor.node`.
 """
 
 from __future__ import annotations

@@ -46,9 +46,10 @@ the SingleThreadedExecutor needed 53 % of a core for what the EventsExecutor did
 
 Later (``bench_node_latency.py``, which now also reads the middleware's stamps: pose stamp
 -> the node's DDS write of the distribution, the "published" of issue 4, and -> the
-listener's DDS receipt): published p50 2.2-2.4 ms, p99 4.4-6.2 ms at load 0.3-1.0 over
-3 x 30 s runs, 4.6-4.7 ms in the quietest runs, the listener's callback 0.4-0.6 ms (p50) and
-1-1.5 ms (p99) later; the node of ``a27b57f``, alternated, published p99 5.1-6.0 ms. The
+listener's DDS receipt), 3 x 30 s alternated with the node of ``a27b57f`` at load 0.6-1.1:
+published p50 2.12 / 2.21 / 2.22 ms, p99 4.98 / 4.76 / 5.14 ms (a27b57f: p50 2.27 / 2.33 /
+2.31, p99 5.76 / 5.54 / 4.65 ms); the listener's callback came 0.4-0.5 ms (p50) and 0.6-0.9
+ms (p99) later. The
 p99 samples are the core's (``--role core``, the core alone on the same stream: p99 2.5 ms,
 the first prediction of a movement 3-5 ms, samples with two targets mixed 2.5-2.8 ms) plus
 transport, publishing and the VM's scheduling. ``realtime.priority`` (SCHED_FIFO for every
