@@ -113,6 +113,21 @@
       # aligned prefix of ``targets.observed_points`` at the model's mean duration, tempered by
       # ``targets.evidence_weight``).
       target_evidence: 'phase'
+      # Covariance of the models whose likelihood is the ``'phase'`` target evidence. ``'own'``:
+      # each target's ProMP as learned. ``'pooled'`` (default): each target's mean weights under
+      # one covariance, the targets' posterior covariances averaged with their inverse-Wishart
+      # degrees of freedom (prior strength + demonstrations) as weights, as linear discriminant
+      # analysis pools class covariances. A target learned from one reach has a wide covariance
+      # dominated by the prior; with its own covariance it pays that width in the evidence
+      # against a target learned from five (a larger Occam factor), and the prefix of its next
+      # reach was ascribed to the old target. The roll-out always uses each target's own model.
+      # Measured (``bench/bench_online_accuracy.py``, 30 %, k >= 2, pooled over trials, ours /
+      # baseline, cm; own -> pooled): ADL001, 002, 004, 005 wrist DTW 1.08 -> 0.95 (0.96), RMSE
+      # 1.45 -> 1.32 (1.46), elbow DTW 0.79 -> 0.76 (0.76), P(true target) < 0.5 in 1 -> 0 of 64
+      # reaches (ADL001 FL2 0.29 -> 0.60, FR2 0.63 -> 0.80, FR3 0.61 -> 0.83, ADL004 FR2 0.59 ->
+      # 0.69); the bundled bag unchanged (wrist DTW 0.61, elbow 0.59). Chosen looking at the
+      # ADL001 trials of that bag, so it is no clean hold-out for this choice.
+      target_evidence_covariance: 'pooled'
       # Tempering of the ``'phase'`` evidence, in (0, 1]. Measured on ADL003 R (bundled bag, F1-5
       # then A1-5, then the loop again; mean wrist RMSE at 30 % of the movements whose target was
       # known, first pass / second pass): 'posterior' 4.2 / 4.7 cm; 'phase' 0.3: 3.4 / 1.9 cm,

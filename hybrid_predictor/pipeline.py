@@ -348,6 +348,23 @@ class PredictionConfig:
         k >= 2, pooled, ours / baseline; 0 -> 0.01 -> 0.05 s): bundled bag 0.63 -> 0.62 ->
         0.62 cm (0.76); ADL001, 002, 004, 005 1.40 -> 1.20 -> 1.16 cm (0.96; P(true) < 0.5
         in 4 -> 2 -> 1 of 64 reaches).
+    target_evidence_covariance : {'pooled', 'own'}
+        Covariance of the models whose likelihood is the ``'phase'`` target evidence.
+        ``'own'``: each target's ProMP as learned. ``'pooled'`` (default): each target's
+        mean weights under one covariance, the targets' posterior covariances averaged
+        with their inverse-Wishart degrees of freedom (prior strength + demonstrations)
+        as weights, as linear discriminant analysis pools class covariances. A target
+        learned from one reach has a wide covariance dominated by the prior; with its own
+        covariance it pays that width in the evidence against a target learned from
+        five (a larger Occam factor), and the prefix of its next reach was ascribed to
+        the old target. The roll-out always uses each target's own model. Measured
+        (``bench/bench_online_accuracy.py``, 30 %, k >= 2, pooled over trials, ours /
+        baseline, cm; own -> pooled): ADL001, 002, 004, 005 wrist DTW 1.08 -> 0.95 (0.96),
+        RMSE 1.45 -> 1.32 (1.46), elbow DTW 0.79 -> 0.76 (0.76), P(true target) < 0.5 in
+        1 -> 0 of 64 reaches (ADL001 FL2 0.29 -> 0.60, FR2 0.63 -> 0.80, FR3 0.61 ->
+        0.83, ADL004 FR2 0.59 -> 0.69); the bundled bag unchanged (wrist DTW 0.61, elbow
+        0.59). Chosen looking at the ADL001 trials of that bag, so it is no clean
+        hold-out for this choice.
     min_target_probability : float
         Targets below this posterior are left out of the mixture, in [0, 1).
     target_prune_probability : float
@@ -415,6 +432,7 @@ class PredictionConfig:
     target_prior: str = 'uniform'
     target_onset_window_s: float = 0.05
     min_target_probability: float = 0.01
+    target_evidence_covariance: str = 'pooled'
     target_prune_probability: float = 1e-4
     target_prune_check_every: int = 10
     max_mixture_targets: int = 3
@@ -439,6 +457,10 @@ class PredictionConfig:
         if self.target_evidence not in ('phase', 'posterior'):
             msg = (f"prediction.target_evidence: expected 'phase' or 'posterior', got "
                    f'{self.target_evidence!r}')
+            raise PipelineError(msg)
+        if self.target_evidence_covariance not in ('own', 'pooled'):
+            msg = (f"prediction.target_evidence_covariance: expected 'own' or 'pooled', got "
+                   f'{self.target_evidence_covariance!r}')
             raise PipelineError(msg)
         if self.target_prior not in ('uniform', 'counts'):
             msg = (f"prediction.target_prior: expected 'uniform' or 'counts', got "
@@ -668,12 +690,15 @@ class _Running:
     versions: list[int | None]
     times_s: list[float] = field(default_factory=list)
     positions_m: list[NDArray[np.float64]] = field(default_factory=list)
-    estimators: dict[int, FastPhaseEstimator] = field(default_factory=dict)
+    # The models whose likelihood is the target evidence: ``models`` itself, or the same
+    # means under a pooled covariance (``prediction.target_evidence_covariance``).
+    evidence_models: list[ProMP] = field(default_factory=list)
+    # Phase estimators by (target, evidence-only); each gets the samples added since its
+    # last use when it is used (a pruned target's in one batch at its next check).
+    estimators: dict[tuple[int, bool], FastPhaseEstimator] = field(default_factory=dict)
+    synced: dict[tuple[int, bool], int] = field(default_factory=dict)
     onset_log_density: dict[int, float] = field(default_factory=dict)
     pruned: set[int] = field(default_factory=set)
-    # Pruned targets' estimators get their samples late, in one batch when estimated:
-    # index -> first sample (of times_s) not yet added.
-    backlog: dict[int, int] = field(default_factory=dict)
 
 
 class _InlineFailure(PipelineError):
@@ -837,6 +862,7 @@ class PredictorCore:
         self._last_posture: NDArray[np.float64] | None = None
         self._events: list[ConvergedEvent] = []
         self._stats: Counter[str] = Counter()
+        self._evidence_cache: tuple[tuple[int, ...], list[ProMP], list[ProMP]] | None = None
         self._noise_m = self.config.promp.noise_std_m
 
     # ------------------------------------------------------------------ public API
@@ -1101,6 +1127,7 @@ class PredictorCore:
         running = _Running(
             movement_id=self._next_movement_id, onset_s=float(event.t_onset_s),
             posterior=posterior, models=models, prior=prior,
+            evidence_models=self._evidence_models(models),
             seeded=[self._states[i].seeded for i in range(k)],
             versions=[self._states[i].seed_version for i in range(k)])
         self._next_movement_id += 1
@@ -1109,33 +1136,57 @@ class PredictorCore:
             self._add_sample(running, float(event.t_s[i]), _stack(
                 event.shoulder_m[i], event.elbow_m[i], event.wrist_m[i]))
 
+    def _evidence_models(self, models: list[ProMP]) -> list[ProMP]:
+        """Return the models of the target evidence (``target_evidence_covariance``)."""
+        if self.config.prediction.target_evidence_covariance == 'own' or len(models) < 2:
+            return list(models)
+        key = tuple(id(m) for m in models)
+        if self._evidence_cache is not None and self._evidence_cache[0] == key:
+            return list(self._evidence_cache[1])
+        # Pooled as inverse-Wishart posteriors pool: weighted by their degrees of freedom
+        # (prior strength + demonstrations), so a target learned from five reaches counts
+        # more than one seeded a reach ago.
+        dof = np.array([m.prior_strength + m.demo_weights_.shape[0] for m in models], float)
+        pooled = np.einsum('i,ijk->jk', dof / dof.sum(), np.stack([m.weight_cov_ for m in models]))
+        pooled = 0.5 * (pooled + pooled.T)
+        evidence = [m.with_weight_distribution(m.weight_mean_, pooled) for m in models]
+        # (the models are kept alive by the cache, so their ids stay theirs)
+        self._evidence_cache = (key, evidence, list(models))
+        return list(evidence)
+
     def _add_sample(self, running: _Running, t: float, y: NDArray[np.float64]) -> None:
         running.times_s.append(t)
         running.positions_m.append(y)
         if running.posterior is not None:
             running.posterior.add_sample(t, y[0:3], y[3:6], y[6:9])
-        if running.estimators:
-            observed = y[self._phase_dims]
-            for index, estimator in running.estimators.items():
-                if index not in running.backlog:
-                    estimator.add_sample(t, observed)
 
-    def _estimator(self, running: _Running, index: int) -> FastPhaseEstimator:
-        estimator = running.estimators.get(index)
+    def _estimator(self, running: _Running, index: int,
+                   evidence: bool = False) -> FastPhaseEstimator:
+        """Return target ``index``'s phase estimator, given every sample so far.
+
+        ``evidence``: the estimator of ``running.evidence_models`` (the prediction's own
+        when that is the same model).
+        """
+        model = running.evidence_models[index] if evidence else running.models[index]
+        key = (index, model is not running.models[index])
+        estimator = running.estimators.get(key)
         if estimator is None:
             cfg = self.config.prediction
             estimator = FastPhaseEstimator(
-                running.models[index], running.onset_s, dims=self._phase_dims,
+                model, running.onset_s, dims=self._phase_dims,
                 n_candidates=cfg.n_phase_candidates, evidence_weight=cfg.phase_evidence_weight,
                 min_step_s=cfg.min_horizon_s, minimum_jerk_kappa=float(cfg.minimum_jerk_kappa))
-            estimator.add_samples(np.asarray(running.times_s),
-                                  np.asarray(running.positions_m)[:, self._phase_dims])
-            running.estimators[index] = estimator
-        elif index in running.backlog:
-            start = running.backlog[index]
+            running.estimators[key] = estimator
+            start = 0
+        else:
+            start = running.synced[key]
+        n = len(running.times_s)
+        if n - start == 1:
+            estimator.add_sample(running.times_s[-1], running.positions_m[-1][self._phase_dims])
+        elif n > start:
             estimator.add_samples(np.asarray(running.times_s[start:]),
                                   np.asarray(running.positions_m[start:])[:, self._phase_dims])
-            running.backlog[index] = len(running.times_s)
+        running.synced[key] = n
         return estimator
 
     # ------------------------------------------------------------------ models
@@ -1275,6 +1326,15 @@ class PredictorCore:
             observed_marginal(promp, self._phase_dims)
         except PhaseEstimationError:
             pass   # raised again, and handled, where the estimator is built
+        # The pooled evidence models change with it: build and prepare them now too.
+        k = self.targets.n_targets
+        if (self.config.prediction.target_evidence_covariance == 'pooled' and k >= 2
+                and all(i in self._states for i in range(k))):
+            for model in self._evidence_models([self._states[i].promp for i in range(k)]):
+                try:
+                    observed_marginal(model, self._phase_dims)
+                except PhaseEstimationError:
+                    pass
 
     @staticmethod
     def _release_movements(state: _TargetState) -> None:
@@ -1413,10 +1473,16 @@ class PredictorCore:
         scores = np.full(len(running.models), -np.inf)
         every = self.config.prediction.target_prune_check_every
         n_samples = len(running.times_s)
-        for index in range(scores.size):
-            if index in running.pruned and (n_samples + index) % every:
-                continue
-            estimator = self._estimator(running, index)
+        estimated = [i for i in range(scores.size)
+                     if i not in running.pruned or (n_samples + i) % every == 0]
+        if len(estimated) == 1 and running.pruned:
+            # The others are pruned and not checked on this sample: the posterior is the
+            # survivor's without estimating anything for it.
+            post = np.zeros(scores.size)
+            post[estimated[0]] = 1.0
+            return post
+        for index in estimated:
+            estimator = self._estimator(running, index, evidence=True)
             log_lik = estimator.estimate().log_likelihood - self._onset_log_density(
                 running, index, estimator)
             scores[index] = _logsumexp(weight * log_lik + estimator.normalised_log_prior)
@@ -1440,12 +1506,9 @@ class PredictorCore:
             if post[index] < threshold and index != best:
                 if index not in running.pruned:
                     running.pruned.add(index)
-                    running.backlog[index] = len(running.times_s)
                     self._stats['targets_pruned'] += 1
             elif index in running.pruned:
-                # (estimated on this sample, so its backlog is empty)
                 running.pruned.discard(index)
-                del running.backlog[index]
                 self._stats['targets_restored'] += 1
 
     def _onset_log_density(self, running: _Running, index: int,
@@ -1464,7 +1527,7 @@ class PredictorCore:
         elapsed = np.asarray(running.times_s) - running.onset_s
         n_onset = max(int(np.searchsorted(elapsed, window, side='left')), 1)
         positions = np.asarray(running.positions_m[:n_onset])[:, estimator.dims]
-        value = onset_log_density(running.models[index], elapsed[:n_onset], positions,
+        value = onset_log_density(running.evidence_models[index], elapsed[:n_onset], positions,
                                   estimator.dims, estimator.noise_std_m,
                                   float(np.median(estimator.durations_s)))
         if n_onset < elapsed.size:

@@ -274,14 +274,22 @@ def test_new_target_takes_the_posterior(run, stream, arm):
     # The cause: with the seeder's 10 cm prior (and the fallback's 15 cm) the across ProMP
     # learned from one reach stays much wider than the forward one learned from five, and
     # pays the larger Occam factor in the prefix evidence; with the count prior on top
-    # the old target keeps the posterior (measured P(A) 0.05; absolute evidence, as then).
-    old = PredictorConfig(
-        seeding=SeedingConfig(fallback_prior_std_m=0.15, seed=SeedConfig(prior_std_m=0.1)),
-        prediction=PredictionConfig(target_prior='counts', target_onset_window_s=0.0))
+    # the old target keeps the posterior (measured P(A) 0.16; absolute evidence and each
+    # target's own covariance, as then).
+    # Each target's own covariance in the evidence, as then.
     stop = int(np.searchsorted(t, movements[6].t_end_s)) + 1
-    with PredictorCore('adl003', 'R', arm, config=old, executor=InlineExecutor()) as before:
-        probs, best = _probability_at(_feed(before, t[:stop], x[:stop]), movements[6], across)
-    assert best != across and probs[across] < 0.5
+    for evidence, wins in (('own', False), ('pooled', True)):
+        old = PredictorConfig(
+            seeding=SeedingConfig(fallback_prior_std_m=0.15, seed=SeedConfig(prior_std_m=0.1)),
+            prediction=PredictionConfig(target_prior='counts', target_onset_window_s=0.0,
+                                        target_evidence_covariance=evidence))
+        with PredictorCore('adl003', 'R', arm, config=old, executor=InlineExecutor()) as before:
+            probs, best = _probability_at(_feed(before, t[:stop], x[:stop]), movements[6],
+                                          across)
+        print(f'\nold settings, {evidence} covariance: P at 30 % {np.round(probs, 3)}')
+        # With the covariance pooled over the targets (the default), the wide new target
+        # no longer pays for its width, and wins even with the old settings (P(A) 0.90).
+        assert (best == across and probs[across] > 0.5) == wins
 
 
 def test_time_jump_back_resets_and_keeps_models(run, stream):
@@ -645,7 +653,10 @@ def test_decided_targets_are_pruned_and_come_back_when_the_evidence_turns(arm):
     cores = {q: PredictorCore('p1', 'R', arm, targets=[TARGET, second], seeder=LineSeeder(),
                               executor=InlineExecutor(),
                               config=PredictorConfig(prediction=PredictionConfig(
-                                  target_prune_probability=q)))
+                                  target_prune_probability=q,
+                                  # (the reversal below happens with each target's own
+                                  # covariance in the evidence)
+                                  target_evidence_covariance='own')))
              for q in (0.0, 1e-4)}
     outputs = {q: _feed(core, t, x) for q, core in cores.items()}
     assert 'targets_pruned' not in cores[0.0].stats
@@ -672,3 +683,27 @@ def test_decided_targets_are_pruned_and_come_back_when_the_evidence_turns(arm):
         PredictionConfig(min_target_probability=0.01, target_prune_probability=0.05)
     with pytest.raises(PipelineError, match='target_prune_check_every'):
         PredictionConfig(target_prune_check_every=0)
+
+
+def test_pooled_evidence_models_share_one_covariance_and_keep_their_means(arm):
+    second = TARGET + [0.0, 0.4, 0.0]
+    t, x = _synthetic_stream(3, TARGET)
+    core = PredictorCore('p1', 'R', arm, targets=[TARGET, second], seeder=LineSeeder(),
+                         executor=InlineExecutor())
+    _feed(core, t, x)
+    models = [core.target_promp(0), core.target_promp(1)]
+    assert [m.demo_weights_.shape[0] for m in models] == [3, 0]
+    evidence = core._evidence_models(models)
+    dof = np.array([m.prior_strength + m.demo_weights_.shape[0] for m in models], float)
+    pooled = (dof[0] * models[0].weight_cov_ + dof[1] * models[1].weight_cov_) / dof.sum()
+    for model, ev in zip(models, evidence):
+        np.testing.assert_array_equal(ev.weight_mean_, model.weight_mean_)
+        np.testing.assert_allclose(ev.weight_cov_, pooled, rtol=1e-12, atol=1e-18)
+        assert ev.duration_mean_s_ == model.duration_mean_s_
+    assert core._evidence_models(models)[0] is evidence[0]   # built once per model change
+    own = PredictorCore('p1', 'R', arm, targets=[TARGET, second], seeder=LineSeeder(),
+                        executor=InlineExecutor(), config=PredictorConfig(
+                            prediction=PredictionConfig(target_evidence_covariance='own')))
+    assert all(a is b for a, b in zip(own._evidence_models(models), models))
+    with pytest.raises(PipelineError, match='target_evidence_covariance'):
+        PredictionConfig(target_evidence_covariance='shared')
