@@ -126,7 +126,13 @@
       # 1.45 -> 1.32 (1.46), elbow DTW 0.79 -> 0.76 (0.76), P(true target) < 0.5 in 1 -> 0 of 64
       # reaches (ADL001 FL2 0.29 -> 0.60, FR2 0.63 -> 0.80, FR3 0.61 -> 0.83, ADL004 FR2 0.59 ->
       # 0.69); the bundled bag unchanged (wrist DTW 0.61, elbow 0.59). Chosen looking at the
-      # ADL001 trials of that bag, so it is no clean hold-out for this choice.
+      # ADL001 trials of that bag, so it is no clean hold-out for this choice. Cost: while two or
+      # more targets are alive each has a second estimator (``bench/bench_node_latency.py --role
+      # core``: samples with two targets mixed 2.35 -> 3.27 ms median, p99 of all 2.49 -> 3.34
+      # ms; median 1.30 ms unchanged). Taking the evidence model's MAP duration for the roll-out
+      # instead (one factorisation instead of nine) was cheaper (p99 3.01 ms) but worse on the
+      # bundled bag (elbow DTW 0.59 -> 0.63 cm); five evidence candidates instead of nine changed
+      # nothing measurable (p99 3.19 ms, the same errors).
       target_evidence_covariance: 'pooled'
       # Tempering of the ``'phase'`` evidence, in (0, 1]. Measured on ADL003 R (bundled bag, F1-5
       # then A1-5, then the loop again; mean wrist RMSE at 30 % of the movements whose target was
