@@ -113,6 +113,13 @@
       # aligned prefix of ``targets.observed_points`` at the model's mean duration, tempered by
       # ``targets.evidence_weight``).
       target_evidence: 'phase'
+      # Candidate durations of the pooled evidence models' phase estimators (>= 2; the roll-out's
+      # keep ``n_phase_candidates``): the evidence sums over them, so a coarser grid serves. 5
+      # against 9: the same errors on both bags to the reported digit, p99 of the core 3.34 ->
+      # 3.19-3.40 ms (``--role core``, two runs: within the run-to-run spread; fewer
+      # factorisations all the same); 3: wrist DTW 0.95 -> 0.94 cm on ADL001, 002, 004, 005, 0.61
+      # -> 0.62 on the bundled bag, p99 3.11 ms.
+      target_evidence_candidates: 5
       # Covariance of the models whose likelihood is the ``'phase'`` target evidence. ``'own'``:
       # each target's ProMP as learned. ``'pooled'`` (default): each target's mean weights under
       # one covariance, the targets' posterior covariances averaged with their inverse-Wishart
@@ -132,7 +139,7 @@
       # ms; median 1.30 ms unchanged). Taking the evidence model's MAP duration for the roll-out
       # instead (one factorisation instead of nine) was cheaper (p99 3.01 ms) but worse on the
       # bundled bag (elbow DTW 0.59 -> 0.63 cm); five evidence candidates instead of nine changed
-      # nothing measurable (p99 3.19 ms, the same errors).
+      # nothing measurable (p99 3.19 ms, the same errors), see below.
       target_evidence_covariance: 'pooled'
       # Tempering of the ``'phase'`` evidence, in (0, 1]. Measured on ADL003 R (bundled bag, F1-5
       # then A1-5, then the loop again; mean wrist RMSE at 30 % of the movements whose target was

@@ -370,7 +370,14 @@ class PredictionConfig:
         unchanged). Taking the evidence model's MAP duration for the roll-out instead
         (one factorisation instead of nine) was cheaper (p99 3.01 ms) but worse on the
         bundled bag (elbow DTW 0.59 -> 0.63 cm); five evidence candidates instead of nine
-        changed nothing measurable (p99 3.19 ms, the same errors).
+        changed nothing measurable (p99 3.19 ms, the same errors), see below.
+    target_evidence_candidates : int
+        Candidate durations of the pooled evidence models' phase estimators (>= 2; the
+        roll-out's keep ``n_phase_candidates``): the evidence sums over them, so a coarser
+        grid serves. 5 against 9: the same errors on both bags to the reported digit,
+        p99 of the core 3.34 -> 3.19-3.40 ms (``--role core``, two runs: within the
+        run-to-run spread; fewer factorisations all the same); 3: wrist DTW 0.95 -> 0.94
+        cm on ADL001, 002, 004, 005, 0.61 -> 0.62 on the bundled bag, p99 3.11 ms.
     min_target_probability : float
         Targets below this posterior are left out of the mixture, in [0, 1).
     target_prune_probability : float
@@ -439,6 +446,7 @@ class PredictionConfig:
     target_onset_window_s: float = 0.05
     min_target_probability: float = 0.01
     target_evidence_covariance: str = 'pooled'
+    target_evidence_candidates: int = 5
     target_prune_probability: float = 1e-4
     target_prune_check_every: int = 10
     max_mixture_targets: int = 3
@@ -456,10 +464,11 @@ class PredictionConfig:
         """Check every parameter; raise :class:`PipelineError` naming the first bad one."""
         for name in ('n_steps', 'max_mixture_targets', 'target_prune_check_every'):
             _positive(getattr(self, name), f'prediction.{name}', integer=True)
-        if not isinstance(self.n_phase_candidates, int) or self.n_phase_candidates < 2:
-            msg = (f'prediction.n_phase_candidates: expected an integer >= 2, got '
-                   f'{self.n_phase_candidates!r}')
-            raise PipelineError(msg)
+        for name in ('n_phase_candidates', 'target_evidence_candidates'):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 2:
+                msg = f'prediction.{name}: expected an integer >= 2, got {value!r}'
+                raise PipelineError(msg)
         if self.target_evidence not in ('phase', 'posterior'):
             msg = (f"prediction.target_evidence: expected 'phase' or 'posterior', got "
                    f'{self.target_evidence!r}')
@@ -1180,7 +1189,9 @@ class PredictorCore:
             cfg = self.config.prediction
             estimator = FastPhaseEstimator(
                 model, running.onset_s, dims=self._phase_dims,
-                n_candidates=cfg.n_phase_candidates, evidence_weight=cfg.phase_evidence_weight,
+                n_candidates=(cfg.target_evidence_candidates if key[1]
+                              else cfg.n_phase_candidates),
+                evidence_weight=cfg.phase_evidence_weight,
                 min_step_s=cfg.min_horizon_s, minimum_jerk_kappa=float(cfg.minimum_jerk_kappa))
             running.estimators[key] = estimator
             start = 0

@@ -707,3 +707,5 @@ def test_pooled_evidence_models_share_one_covariance_and_keep_their_means(arm):
     assert all(a is b for a, b in zip(own._evidence_models(models), models))
     with pytest.raises(PipelineError, match='target_evidence_covariance'):
         PredictionConfig(target_evidence_covariance='shared')
+    with pytest.raises(PipelineError, match='target_evidence_candidates'):
+        PredictionConfig(target_evidence_candidates=1)
