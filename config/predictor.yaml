@@ -113,12 +113,12 @@
       # aligned prefix of ``targets.observed_points`` at the model's mean duration, tempered by
       # ``targets.evidence_weight``).
       target_evidence: 'phase'
-      # Candidate durations of the pooled evidence models' phase estimators (>= 2; the roll-out's
-      # keep ``n_phase_candidates``): the evidence sums over them, so a coarser grid serves. 5
-      # against 9: the same errors on both bags to the reported digit, p99 of the core 3.34 ->
-      # 3.19-3.40 ms (``--role core``, two runs: within the run-to-run spread; fewer
-      # factorisations all the same); 3: wrist DTW 0.95 -> 0.94 cm on ADL001, 002, 004, 005, 0.61
-      # -> 0.62 on the bundled bag, p99 3.11 ms.
+      # Candidate durations of the pooled evidence's shared grid (>= 2; the roll-out's estimators
+      # keep ``n_phase_candidates``): the evidence sums over them, so a coarse grid serves.
+      # Measured with one evidence estimator per target, 5 against 9: the same errors on both
+      # bags to the reported digit, p99 of the core 3.34 -> 3.19-3.40 ms (within the run-to-run
+      # spread); 3: wrist DTW 0.95 -> 0.94 cm on ADL001, 002, 004, 005, 0.61 -> 0.62 on the
+      # bundled bag.
       target_evidence_candidates: 5
       # Covariance of the models whose likelihood is the ``'phase'`` target evidence. ``'own'``:
       # each target's ProMP as learned. ``'pooled'`` (default): each target's mean weights under
@@ -133,13 +133,17 @@
       # 1.45 -> 1.32 (1.46), elbow DTW 0.79 -> 0.76 (0.76), P(true target) < 0.5 in 1 -> 0 of 64
       # reaches (ADL001 FL2 0.29 -> 0.60, FR2 0.63 -> 0.80, FR3 0.61 -> 0.83, ADL004 FR2 0.59 ->
       # 0.69); the bundled bag unchanged (wrist DTW 0.61, elbow 0.59). Chosen looking at the
-      # ADL001 trials of that bag, so it is no clean hold-out for this choice. Cost: while two or
-      # more targets are alive each has a second estimator (``bench/bench_node_latency.py --role
-      # core``: samples with two targets mixed 2.35 -> 3.27 ms median, p99 of all 2.49 -> 3.34
-      # ms; median 1.30 ms unchanged). Taking the evidence model's MAP duration for the roll-out
-      # instead (one factorisation instead of nine) was cheaper (p99 3.01 ms) but worse on the
-      # bundled bag (elbow DTW 0.59 -> 0.63 cm); five evidence candidates instead of nine changed
-      # nothing measurable (p99 3.19 ms, the same errors), see below.
+      # ADL001 trials of that bag, so it is no clean hold-out for this choice. Cost: with one
+      # covariance for all targets, one factorisation per candidate duration gives every target's
+      # evidence (:meth:`~hybrid_predictor.fast_path.FastPhaseEstimator.log_likelihoods`, the
+      # targets' information vectors as extra rows of one bordered Cholesky), on one grid
+      # spanning the targets' candidate ranges, each with its own duration prior on it.
+      # ``bench/bench_node_latency.py --role core``, 'own' -> one evidence estimator per target
+      # -> the shared one: samples with two targets mixed 2.35 -> 3.27 -> 2.8 ms median, p99 of
+      # all 2.49 -> 3.34 -> 2.95-3.22 ms (median 1.3 ms throughout); the errors above are the
+      # same with both pooled variants. Taking the evidence model's MAP duration for the roll-out
+      # instead (one factorisation instead of nine) was cheaper but worse on the bundled bag
+      # (elbow DTW 0.59 -> 0.63 cm).
       target_evidence_covariance: 'pooled'
       # Tempering of the ``'phase'`` evidence, in (0, 1]. Measured on ADL003 R (bundled bag, F1-5
       # then A1-5, then the loop again; mean wrist RMSE at 30 % of the movements whose target was

@@ -247,25 +247,44 @@ class FastPhaseEstimator(PhaseEstimator):
         if self._n_samples == 0:
             msg = 'estimate: expected at least one sample since the onset, got none'
             raise PhaseEstimationError(msg)
+        size = self._marginal.precision.shape[0]
+        bordered = self._factor(self._marginal.precision_mean[None, :])
+        return self._finish(bordered[:, :size, :size], bordered[:, size, :size])
+
+    def _factor(self, prior_information: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Factorise every candidate's posterior precision, bordered by information rows.
+
+        ``prior_information`` (J, S): prior information vectors ``Sigma_OO^-1 mu_j`` of J
+        means under this estimator's prior covariance (one: its own). Returns (C, S + J,
+        S + J) whose lower triangle holds ``L_c`` (``L_c L_c^T = Lambda_c``) and, in the
+        last J rows, ``(L_c^-1 eta_jc)^T``; the rest is garbage.
+        """
         marginal = self._marginal
         n_cand, k = self.durations_s.size, self.promp.n_basis
         size = marginal.precision.shape[0]
-        # Per candidate the bordered matrix [[Lambda_c, .], [eta_c^T, s]] (lower triangle;
-        # C order): its Cholesky factor's last row is (L^-1 eta_c)^T, so one potrf gives
-        # the factor and the whitened information vector without a triangular solve.
-        # s = 1e300 keeps the last pivot positive whatever |L^-1 eta|^2 is; it is unused.
-        bordered = np.empty((n_cand, size + 1, size + 1))
-        bordered[...] = marginal.bordered_prior
+        n_rows = prior_information.shape[0]
+        n = size + n_rows
+        # Per candidate the bordered matrix [[Lambda_c, .], [eta_c^T, s I]] (lower
+        # triangle; C order): its Cholesky factor's last rows are (L^-1 eta_jc)^T, so one
+        # potrf gives the factor and the whitened information vectors without a
+        # triangular solve. s = 1e300 keeps the last pivots positive whatever |L^-1 eta|^2
+        # is; they are unused.
+        bordered = np.empty((n_cand, n, n))
+        if n_rows == 1:
+            bordered[...] = marginal.bordered_prior
+        else:
+            bordered[...] = 0.0
+            bordered[:, :size, :size] = marginal.precision
+            bordered[:, size:, size:] = 1e300 * np.eye(n_rows)
         # Lambda_c = Sigma_OO^-1 + diag(r) (x) G_c: the Gram matrices go onto the diagonal
         # K x K blocks, all at once through a strided view of them, (C, len(dims), K, K).
         step = bordered.itemsize
         diagonal_blocks = np.lib.stride_tricks.as_strided(
             bordered, shape=(n_cand, self.dims.size, k, k),
-            strides=((size + 1) ** 2 * step, k * (size + 2) * step, (size + 1) * step, step),
-            writeable=True)
+            strides=(n * n * step, k * (n + 1) * step, n * step, step), writeable=True)
         diagonal_blocks += self._inv_var[:, None, None] * self._gram[:, None]
-        bordered[:, size, :size] = marginal.precision_mean + (
-            self._proj * self._inv_var).transpose(0, 2, 1).reshape(n_cand, size)
+        data = (self._proj * self._inv_var).transpose(0, 2, 1).reshape(n_cand, size)
+        bordered[:, size:, :size] = prior_information[None, :, :] + data[:, None, :]
         for c in range(n_cand):
             # bordered[c] is symmetric where it matters: its C-order buffer read in Fortran
             # order is its transpose, whose upper triangle is the lower one here, so potrf
@@ -279,7 +298,37 @@ class FastPhaseEstimator(PhaseEstimator):
                 raise PhaseEstimationError(msg)
             if factor is not column_major:   # not in place (never seen): copy back
                 bordered[c] = factor.T
-        return self._finish(bordered[:, :size, :size], bordered[:, size, :size])
+        return bordered
+
+    def log_likelihoods(self, observed_means: ArrayLike) -> NDArray[np.float64]:
+        """Return the prefix log-likelihood per mean and candidate duration, (J, C).
+
+        Eq. 12 integrated over the prefix, as ``estimate().log_likelihood``, for each row
+        of ``observed_means`` (J, S: the observed weights' means, in this estimator's
+        observed order ``observed_marginal(...).obs_index``) under this estimator's prior
+        covariance. For models that share one covariance and differ in their means (the
+        pipeline's pooled target evidence) this is one factorisation per candidate for all
+        of them, on this estimator's candidate grid.
+        """
+        if self._n_samples == 0:
+            msg = 'log_likelihoods: expected at least one sample since the onset, got none'
+            raise PhaseEstimationError(msg)
+        marginal = self._marginal
+        means = np.asarray(observed_means, dtype=np.float64)
+        information = means @ marginal.precision
+        logdet_precision = float(marginal.obs_mean @ marginal.precision_mean) - marginal.const
+        const = -logdet_precision + np.einsum('js,js->j', means, information)
+        bordered = self._factor(information)
+        size = marginal.precision.shape[0]
+        logdet_post = 2.0 * np.log(np.diagonal(bordered[:, :size, :size], axis1=1,
+                                               axis2=2)).sum(axis=1)
+        whitened = bordered[:, size:, :size]
+        quad = (self._weighted_sq + const[:, None]
+                - np.einsum('cjs,cjs->jc', whitened, whitened))
+        n_obs = self._n_samples * self.dims.size
+        return -0.5 * (n_obs * math.log(2.0 * math.pi)
+                       + self._n_samples * self._logdet_noise_per_sample
+                       + logdet_post[None, :] + quad)
 
     def map_conditioned(self) -> tuple[ProMP, float]:
         """Return the ProMP conditioned at the MAP duration's phases, and that duration.

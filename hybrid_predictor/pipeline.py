@@ -364,20 +364,24 @@ class PredictionConfig:
         1 -> 0 of 64 reaches (ADL001 FL2 0.29 -> 0.60, FR2 0.63 -> 0.80, FR3 0.61 ->
         0.83, ADL004 FR2 0.59 -> 0.69); the bundled bag unchanged (wrist DTW 0.61, elbow
         0.59). Chosen looking at the ADL001 trials of that bag, so it is no clean
-        hold-out for this choice. Cost: while two or more targets are alive each has a
-        second estimator (``bench/bench_node_latency.py --role core``: samples with two
-        targets mixed 2.35 -> 3.27 ms median, p99 of all 2.49 -> 3.34 ms; median 1.30 ms
-        unchanged). Taking the evidence model's MAP duration for the roll-out instead
-        (one factorisation instead of nine) was cheaper (p99 3.01 ms) but worse on the
-        bundled bag (elbow DTW 0.59 -> 0.63 cm); five evidence candidates instead of nine
-        changed nothing measurable (p99 3.19 ms, the same errors), see below.
+        hold-out for this choice. Cost: with one covariance for all targets, one
+        factorisation per candidate duration gives every target's evidence
+        (:meth:`~hybrid_predictor.fast_path.FastPhaseEstimator.log_likelihoods`, the
+        targets' information vectors as extra rows of one bordered Cholesky), on one grid
+        spanning the targets' candidate ranges, each with its own duration prior on it.
+        ``bench/bench_node_latency.py --role core``, 'own' -> one evidence estimator per
+        target -> the shared one: samples with two targets mixed 2.35 -> 3.27 -> 2.8 ms
+        median, p99 of all 2.49 -> 3.34 -> 2.95-3.22 ms (median 1.3 ms throughout); the
+        errors above are the same with both pooled variants. Taking the evidence model's
+        MAP duration for the roll-out instead (one factorisation instead of nine) was
+        cheaper but worse on the bundled bag (elbow DTW 0.59 -> 0.63 cm).
     target_evidence_candidates : int
-        Candidate durations of the pooled evidence models' phase estimators (>= 2; the
-        roll-out's keep ``n_phase_candidates``): the evidence sums over them, so a coarser
-        grid serves. 5 against 9: the same errors on both bags to the reported digit,
-        p99 of the core 3.34 -> 3.19-3.40 ms (``--role core``, two runs: within the
-        run-to-run spread; fewer factorisations all the same); 3: wrist DTW 0.95 -> 0.94
-        cm on ADL001, 002, 004, 005, 0.61 -> 0.62 on the bundled bag, p99 3.11 ms.
+        Candidate durations of the pooled evidence's shared grid (>= 2; the roll-out's
+        estimators keep ``n_phase_candidates``): the evidence sums over them, so a coarse
+        grid serves. Measured with one evidence estimator per target, 5 against 9: the
+        same errors on both bags to the reported digit, p99 of the core 3.34 -> 3.19-3.40
+        ms (within the run-to-run spread); 3: wrist DTW 0.95 -> 0.94 cm on ADL001, 002,
+        004, 005, 0.61 -> 0.62 on the bundled bag.
     min_target_probability : float
         Targets below this posterior are left out of the mixture, in [0, 1).
     target_prune_probability : float
@@ -706,12 +710,14 @@ class _Running:
     times_s: list[float] = field(default_factory=list)
     positions_m: list[NDArray[np.float64]] = field(default_factory=list)
     # The models whose likelihood is the target evidence: ``models`` itself, or the same
-    # means under a pooled covariance (``prediction.target_evidence_covariance``).
+    # means under a pooled covariance (``prediction.target_evidence_covariance``), then
+    # all estimated at once on one candidate grid, that of ``evidence_grid``.
     evidence_models: list[ProMP] = field(default_factory=list)
-    # Phase estimators by (target, evidence-only); each gets the samples added since its
-    # last use when it is used (a pruned target's in one batch at its next check).
-    estimators: dict[tuple[int, bool], FastPhaseEstimator] = field(default_factory=dict)
-    synced: dict[tuple[int, bool], int] = field(default_factory=dict)
+    evidence_grid: ProMP | None = None
+    # Phase estimators by target (-1: evidence_grid's); each gets the samples added since
+    # its last use when it is used (a pruned target's in one batch at its next check).
+    estimators: dict[int, FastPhaseEstimator] = field(default_factory=dict)
+    synced: dict[int, int] = field(default_factory=dict)
     onset_log_density: dict[int, float] = field(default_factory=dict)
     pruned: set[int] = field(default_factory=set)
 
@@ -877,7 +883,8 @@ class PredictorCore:
         self._last_posture: NDArray[np.float64] | None = None
         self._events: list[ConvergedEvent] = []
         self._stats: Counter[str] = Counter()
-        self._evidence_cache: tuple[tuple[int, ...], list[ProMP], list[ProMP]] | None = None
+        self._evidence_cache: tuple[tuple[int, ...], list[ProMP], ProMP,
+                                    list[ProMP]] | None = None
         self._noise_m = self.config.promp.noise_std_m
 
     # ------------------------------------------------------------------ public API
@@ -1139,10 +1146,11 @@ class PredictorCore:
         if k:
             prior = (self.targets.prior() if self.config.prediction.target_prior == 'counts'
                      else np.full(k, 1.0 / k))
+        evidence_models, evidence_grid = self._evidence_models(models)
         running = _Running(
             movement_id=self._next_movement_id, onset_s=float(event.t_onset_s),
             posterior=posterior, models=models, prior=prior,
-            evidence_models=self._evidence_models(models),
+            evidence_models=evidence_models, evidence_grid=evidence_grid,
             seeded=[self._states[i].seeded for i in range(k)],
             versions=[self._states[i].seed_version for i in range(k)])
         self._next_movement_id += 1
@@ -1151,23 +1159,41 @@ class PredictorCore:
             self._add_sample(running, float(event.t_s[i]), _stack(
                 event.shoulder_m[i], event.elbow_m[i], event.wrist_m[i]))
 
-    def _evidence_models(self, models: list[ProMP]) -> list[ProMP]:
-        """Return the models of the target evidence (``target_evidence_covariance``)."""
+    def _evidence_models(self, models: list[ProMP]) -> tuple[list[ProMP], ProMP | None]:
+        """Return the models of the target evidence and their shared grid's model.
+
+        ``'own'`` (or a single target): the models themselves, no grid. ``'pooled'``: each
+        target's mean under the pooled covariance, and one more model with that
+        covariance whose duration distribution spans every target's candidate range, for
+        the shared estimator (built once per change of the models).
+        """
         if self.config.prediction.target_evidence_covariance == 'own' or len(models) < 2:
-            return list(models)
+            return list(models), None
         key = tuple(id(m) for m in models)
-        if self._evidence_cache is not None and self._evidence_cache[0] == key:
-            return list(self._evidence_cache[1])
-        # Pooled as inverse-Wishart posteriors pool: weighted by their degrees of freedom
-        # (prior strength + demonstrations), so a target learned from five reaches counts
-        # more than one seeded a reach ago.
-        dof = np.array([m.prior_strength + m.demo_weights_.shape[0] for m in models], float)
-        pooled = np.einsum('i,ijk->jk', dof / dof.sum(), np.stack([m.weight_cov_ for m in models]))
-        pooled = 0.5 * (pooled + pooled.T)
-        evidence = [m.with_weight_distribution(m.weight_mean_, pooled) for m in models]
-        # (the models are kept alive by the cache, so their ids stay theirs)
-        self._evidence_cache = (key, evidence, list(models))
-        return list(evidence)
+        if self._evidence_cache is None or self._evidence_cache[0] != key:
+            # Pooled as inverse-Wishart posteriors pool: weighted by their degrees of
+            # freedom (prior strength + demonstrations), so a target learned from five
+            # reaches counts more than one seeded a reach ago.
+            dof = np.array([m.prior_strength + m.demo_weights_.shape[0] for m in models],
+                           float)
+            pooled = np.einsum('i,ijk->jk', dof / dof.sum(),
+                               np.stack([m.weight_cov_ for m in models]))
+            pooled = 0.5 * (pooled + pooled.T)
+            evidence = [m.with_weight_distribution(m.weight_mean_, pooled) for m in models]
+            # The union of the candidate ranges PhaseEstimator gives each target (mean +-
+            # span_sd = 3 std, at least min_duration_s = 0.1 s), as one duration
+            # distribution whose range is exactly that union.
+            step = self.config.prediction.min_horizon_s
+            lows = [max(0.1, m.duration_mean_s_ - 3.0 * m.duration_std_s_) for m in models]
+            highs = [max(m.duration_mean_s_ + 3.0 * m.duration_std_s_, low + step)
+                     for m, low in zip(models, lows)]
+            low, high = min(lows), max(highs)
+            grid = evidence[0].with_weight_distribution(evidence[0].weight_mean_, pooled)
+            grid.duration_mean_s_ = 0.5 * (low + high)
+            grid.duration_std_s_ = (high - low) / 6.0
+            # (the models are kept alive by the cache, so their ids stay theirs)
+            self._evidence_cache = (key, evidence, grid, list(models))
+        return list(self._evidence_cache[1]), self._evidence_cache[2]
 
     def _add_sample(self, running: _Running, t: float, y: NDArray[np.float64]) -> None:
         running.times_s.append(t)
@@ -1175,35 +1201,32 @@ class PredictorCore:
         if running.posterior is not None:
             running.posterior.add_sample(t, y[0:3], y[3:6], y[6:9])
 
-    def _estimator(self, running: _Running, index: int,
-                   evidence: bool = False) -> FastPhaseEstimator:
+    def _estimator(self, running: _Running, index: int) -> FastPhaseEstimator:
         """Return target ``index``'s phase estimator, given every sample so far.
 
-        ``evidence``: the estimator of ``running.evidence_models`` (the prediction's own
-        when that is the same model).
+        ``index`` -1: the pooled evidence models' shared estimator (``_evidence_grid``).
         """
-        model = running.evidence_models[index] if evidence else running.models[index]
-        key = (index, model is not running.models[index])
-        estimator = running.estimators.get(key)
+        estimator = running.estimators.get(index)
         if estimator is None:
             cfg = self.config.prediction
+            model = running.evidence_grid if index < 0 else running.models[index]
             estimator = FastPhaseEstimator(
                 model, running.onset_s, dims=self._phase_dims,
-                n_candidates=(cfg.target_evidence_candidates if key[1]
+                n_candidates=(cfg.target_evidence_candidates if index < 0
                               else cfg.n_phase_candidates),
                 evidence_weight=cfg.phase_evidence_weight,
                 min_step_s=cfg.min_horizon_s, minimum_jerk_kappa=float(cfg.minimum_jerk_kappa))
-            running.estimators[key] = estimator
+            running.estimators[index] = estimator
             start = 0
         else:
-            start = running.synced[key]
+            start = running.synced[index]
         n = len(running.times_s)
         if n - start == 1:
             estimator.add_sample(running.times_s[-1], running.positions_m[-1][self._phase_dims])
         elif n > start:
             estimator.add_samples(np.asarray(running.times_s[start:]),
                                   np.asarray(running.positions_m[start:])[:, self._phase_dims])
-        running.synced[key] = n
+        running.synced[index] = n
         return estimator
 
     # ------------------------------------------------------------------ models
@@ -1343,15 +1366,16 @@ class PredictorCore:
             observed_marginal(promp, self._phase_dims)
         except PhaseEstimationError:
             pass   # raised again, and handled, where the estimator is built
-        # The pooled evidence models change with it: build and prepare them now too.
+        # The pooled evidence models change with it: build them and prepare their shared
+        # estimator's split now too.
         k = self.targets.n_targets
         if (self.config.prediction.target_evidence_covariance == 'pooled' and k >= 2
                 and all(i in self._states for i in range(k))):
-            for model in self._evidence_models([self._states[i].promp for i in range(k)]):
-                try:
-                    observed_marginal(model, self._phase_dims)
-                except PhaseEstimationError:
-                    pass
+            _, grid = self._evidence_models([self._states[i].promp for i in range(k)])
+            try:
+                observed_marginal(grid, self._phase_dims)
+            except PhaseEstimationError:
+                pass
 
     @staticmethod
     def _release_movements(state: _TargetState) -> None:
@@ -1498,11 +1522,27 @@ class PredictorCore:
             post = np.zeros(scores.size)
             post[estimated[0]] = 1.0
             return post
-        for index in estimated:
-            estimator = self._estimator(running, index, evidence=True)
-            log_lik = estimator.estimate().log_likelihood - self._onset_log_density(
-                running, index, estimator)
-            scores[index] = _logsumexp(weight * log_lik + estimator.normalised_log_prior)
+        if running.evidence_grid is None:
+            for index in estimated:
+                estimator = self._estimator(running, index)
+                log_lik = estimator.estimate().log_likelihood - self._onset_log_density(
+                    running, index, estimator, float(np.median(estimator.durations_s)))
+                scores[index] = _logsumexp(weight * log_lik + estimator.normalised_log_prior)
+        else:
+            # Pooled: the same covariance for every target, so one factorisation per
+            # candidate duration serves them all (FastPhaseEstimator.log_likelihoods).
+            shared = self._estimator(running, -1)
+            obs = observed_marginal(running.evidence_grid, self._phase_dims).obs_index
+            models = [running.evidence_models[i] for i in estimated]
+            log_liks = shared.log_likelihoods(np.stack([m.weight_mean_[obs] for m in models]))
+            grid = shared.durations_s
+            for index, model, log_lik in zip(estimated, models, log_liks):
+                # Each target's own duration prior on the shared grid, normalised over it.
+                log_prior = -0.5 * ((grid - model.duration_mean_s_) / model.duration_std_s_) ** 2
+                log_prior -= _logsumexp(log_prior)
+                log_lik = log_lik - self._onset_log_density(
+                    running, index, shared, float(model.duration_mean_s_))
+                scores[index] = _logsumexp(weight * log_lik + log_prior)
         with np.errstate(divide='ignore'):
             log_post = np.log(running.prior) + scores
         log_post = np.where(np.isfinite(log_post), log_post, -np.inf)
@@ -1529,8 +1569,11 @@ class PredictorCore:
                 self._stats['targets_restored'] += 1
 
     def _onset_log_density(self, running: _Running, index: int,
-                           estimator: FastPhaseEstimator) -> float:
+                           estimator: FastPhaseEstimator, duration_s: float) -> float:
         """Log density of the onset samples under target ``index`` (0 when switched off).
+
+        ``estimator`` gives the observed coordinates and their noise; ``duration_s`` the
+        phase of the onset samples.
 
         Cached per movement and target once the onset window is complete; before that it
         covers the samples so far (so the evidence is 0 until the window has passed).
@@ -1545,8 +1588,7 @@ class PredictorCore:
         n_onset = max(int(np.searchsorted(elapsed, window, side='left')), 1)
         positions = np.asarray(running.positions_m[:n_onset])[:, estimator.dims]
         value = onset_log_density(running.evidence_models[index], elapsed[:n_onset], positions,
-                                  estimator.dims, estimator.noise_std_m,
-                                  float(np.median(estimator.durations_s)))
+                                  estimator.dims, estimator.noise_std_m, duration_s)
         if n_onset < elapsed.size:
             running.onset_log_density[index] = value
         return value

@@ -9,6 +9,7 @@ from sensor_msgs.msg import PointCloud2
 from visualization_msgs.msg import MarkerArray
 
 from hybrid_predictor.baselines import minimum_jerk_profile
+from hybrid_predictor.errors import PhaseEstimationError
 from hybrid_predictor.fast_path import (
     FastPhaseEstimator, min_eigenvalue_below, minimum_jerk_from_state, observed_marginal,
     rollout_point_blocks,
@@ -273,3 +274,27 @@ def test_pose_sample_from_serialized_reads_what_the_message_holds():
     for broken in (data[:40], b'\x00\x00' + data[2:], b'', 'text'):
         with pytest.raises(MessageError):
             pose_sample_from_serialized(broken)
+
+
+def test_log_likelihoods_of_several_means_are_their_estimators(promp, reaches):
+    """One factorisation per candidate gives each mean's prefix likelihood (same cov)."""
+    t, x = reaches[2]
+    x = x[:, ELBOW_WRIST]
+    rng = np.random.default_rng(3)
+    others = [promp.with_weight_distribution(
+        promp.weight_mean_ + 0.02 * rng.standard_normal(promp.n_weights), promp.weight_cov_)
+        for _ in range(2)]
+    shared = FastPhaseEstimator(promp, 0.0, dims=ELBOW_WRIST, n_candidates=7)
+    own = [FastPhaseEstimator(m, 0.0, dims=ELBOW_WRIST, n_candidates=7)
+           for m in [promp] + others]
+    n = t.size // 3
+    for estimator in [shared] + own:
+        estimator.add_samples(t[:n], x[:n])
+    obs = observed_marginal(promp, ELBOW_WRIST).obs_index
+    means = np.stack([m.weight_mean_[obs] for m in [promp] + others])
+    result = shared.log_likelihoods(means)
+    assert result.shape == (3, 7)
+    for row, estimator in zip(result, own):
+        np.testing.assert_allclose(row, estimator.estimate().log_likelihood, rtol=1e-10)
+    with pytest.raises(PhaseEstimationError, match='at least one sample'):
+        FastPhaseEstimator(promp, 0.0, dims=ELBOW_WRIST).log_likelihoods(means)

@@ -18,6 +18,7 @@ import pytest
 from threadpoolctl import threadpool_limits
 
 from hybrid_predictor.errors import PipelineError
+from hybrid_predictor.fast_path import FastPhaseEstimator
 from hybrid_predictor.pipeline import (
     ModelConfig, onset_log_density, PredictionConfig, PredictorConfig, PredictorCore,
     SeedingConfig, STATUS_PREDICTING, STATUS_UNSEEDED,
@@ -693,18 +694,26 @@ def test_pooled_evidence_models_share_one_covariance_and_keep_their_means(arm):
     _feed(core, t, x)
     models = [core.target_promp(0), core.target_promp(1)]
     assert [m.demo_weights_.shape[0] for m in models] == [3, 0]
-    evidence = core._evidence_models(models)
+    evidence, grid = core._evidence_models(models)
     dof = np.array([m.prior_strength + m.demo_weights_.shape[0] for m in models], float)
     pooled = (dof[0] * models[0].weight_cov_ + dof[1] * models[1].weight_cov_) / dof.sum()
     for model, ev in zip(models, evidence):
         np.testing.assert_array_equal(ev.weight_mean_, model.weight_mean_)
         np.testing.assert_allclose(ev.weight_cov_, pooled, rtol=1e-12, atol=1e-18)
         assert ev.duration_mean_s_ == model.duration_mean_s_
-    assert core._evidence_models(models)[0] is evidence[0]   # built once per model change
+    # The shared estimator's grid spans both targets' candidate ranges, under the pooled
+    # covariance.
+    np.testing.assert_allclose(grid.weight_cov_, pooled, rtol=1e-12, atol=1e-18)
+    lows = [max(0.1, m.duration_mean_s_ - 3 * m.duration_std_s_) for m in models]
+    highs = [m.duration_mean_s_ + 3 * m.duration_std_s_ for m in models]
+    span = FastPhaseEstimator(grid, 0.0, dims=[3, 4, 5, 6, 7, 8], n_candidates=5).durations_s
+    np.testing.assert_allclose([span[0], span[-1]], [min(lows), max(highs)], rtol=1e-12)
+    assert core._evidence_models(models)[0][0] is evidence[0]   # built once per change
     own = PredictorCore('p1', 'R', arm, targets=[TARGET, second], seeder=LineSeeder(),
                         executor=InlineExecutor(), config=PredictorConfig(
                             prediction=PredictionConfig(target_evidence_covariance='own')))
-    assert all(a is b for a, b in zip(own._evidence_models(models), models))
+    own_models, own_grid = own._evidence_models(models)
+    assert own_grid is None and all(a is b for a, b in zip(own_models, models))
     with pytest.raises(PipelineError, match='target_evidence_covariance'):
         PredictionConfig(target_evidence_covariance='shared')
     with pytest.raises(PipelineError, match='target_evidence_candidates'):
