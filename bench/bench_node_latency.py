@@ -39,9 +39,9 @@ Measured (load 0.5-1.0, ``--repeat 2 --compare-tree``): p50 2.92 / 2.98 ms, p95 
 p95 9.64 / 9.15, p99 10.49 / 9.95 ms, 41 %); resting outputs p50 1.4-2.0, p95 2.4-3.0,
 p99 3.3-3.8 ms. Later (3 x 30 s, load 0.6-1.1, alternated with the node of a27b57f):
 published p50 2.12-2.22 ms, p99 4.76-5.14 ms (a27b57f: p50 2.27-2.33, p99 4.65-5.76 ms);
-``--role core``: p99 2.5 ms. With the pooled target evidence (2 x 30 s, load 0.6-0.9):
-p50 2.20-2.24, p99 6.40-6.97 ms (a27b57f: 2.32-2.47, 5.75-6.03 ms); ``--role core`` p99
-3.2-3.4 ms. See :mod:`hybrid_predictor.node`.
+``--role core``: p99 2.5 ms. With the pooled target evidence and its shared estimator (3 x 30 s,
+load 0.4-1.2): p50 2.50-2.55, p99 6.92-7.29 ms (a27b57f: 2.55-2.57, 6.85-7.61 ms);
+``--role core`` p99 2.95-3.2 ms. See :mod:`hybrid_predictor.node`.
 """
 
 from __future__ import annotations

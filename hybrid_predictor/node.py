@@ -50,19 +50,21 @@ listener's DDS receipt), 3 x 30 s alternated with the node of ``a27b57f`` at loa
 with target pruning and before the pooled target evidence: published p50 2.12 / 2.21 / 2.22
 ms, p99 4.98 / 4.76 / 5.14 ms (a27b57f: p50 2.27 / 2.33 / 2.31, p99 5.76 / 5.54 / 4.65 ms);
 the listener's callback came 0.4-0.5 ms (p50) and 0.6-0.9 ms (p99) later. With the pooled
-target evidence (``prediction.target_evidence_covariance``, a second estimator per target
-while two are alive), 2 x 30 s at load 0.6-0.9: p50 2.24 / 2.20 ms, p99 6.40 / 6.97 ms
-against 2.47 / 2.32 and 5.75 / 6.03 ms for a27b57f: the median is lower, the tail 0.6-0.9
-ms higher, the price of the accuracy gain on the other subjects. The p99 samples are the
-core's (``--role core``, the core alone on the same stream: p99 2.5 ms before the pooled
-evidence, 3.2-3.4 ms with it; the first prediction of a movement 3-5 ms; samples with two
-targets mixed 2.5-2.8 ms, 3.1 ms median with it) plus transport, publishing and the VM's
-scheduling. ``realtime.priority`` (SCHED_FIFO for every thread of the node, default off)
-gave no measurable gain at load 0.2-0.8 (published p99 4.6 / 5.4 ms with node, listener and
-feeder under SCHED_FIFO 20 against 4.6 / 4.7 ms all normal, alternated) and, with only the
-node realtime, delayed a normal-priority listener (p99 7.4-7.9 against 5.8-6.7 ms): it is
-for deployments whose consumer runs realtime too. The seed worker runs ``seed_worker_nice``
-(10) below the node and under normal scheduling.
+target evidence (``prediction.target_evidence_covariance``), first one estimator per
+target, 2 x 30 s at load 0.6-0.9: p50 2.24 / 2.20 ms, p99 6.40 / 6.97 ms against 2.47 /
+2.32 and 5.75 / 6.03 ms for a27b57f; then with one shared evidence estimator for all
+targets, 3 x 30 s at load 0.4-1.2: p50 2.50 / 2.55 / 2.55 ms, p99 6.92 / 6.97 / 7.29 ms
+against 2.56 / 2.57 / 2.55 and 7.61 / 6.85 / 6.88 ms: on par with a27b57f, with the
+accuracy gain on the other subjects. The p99 samples are the core's (``--role core``, the
+core alone on the same stream: p99 2.5 ms before the pooled evidence, 2.95-3.2 ms with it;
+the first prediction of a movement 3-5 ms; samples with two targets mixed 2.35 ms median,
+2.8 ms with it) plus transport, publishing and the VM's scheduling. ``realtime.priority``
+(SCHED_FIFO for every thread of the node, default off) gave no measurable gain at load
+0.2-0.8 (published p99 4.6 / 5.4 ms with node, listener and feeder under SCHED_FIFO 20
+against 4.6 / 4.7 ms all normal, alternated) and, with only the node realtime, delayed a
+normal-priority listener (p99 7.4-7.9 against 5.8-6.7 ms): it is for deployments whose
+consumer runs realtime too. The seed worker runs ``seed_worker_nice`` (10) below the node
+and under normal scheduling.
 
 Topics (relative, so one namespace per person works, e.g. ``/adl003/right``): see
 ``config/predictor.yaml`` and the architecture page.
