@@ -394,26 +394,16 @@ class FastPhaseEstimator(PhaseEstimator):
         """As :meth:`PhaseEstimator._recent_slope`, in closed form (:func:`_slope_at_last`)."""
         return _slope_at_last(self._recent_t, self._recent_y)
 
-    def complete_minimum_jerk(self, times_s: NDArray[np.float64], mean_m: NDArray[np.float64],
-                              cov_blocks_m2: NDArray[np.float64], conditioned: ProMP,
-                              duration_s: float, group_size: int = 3
-                              ) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
-        """As :meth:`PhaseEstimator.complete_minimum_jerk`, with fewer numpy calls."""
-        beta = self.minimum_jerk_weight()
-        if beta <= 0.0:
-            return mean_m, cov_blocks_m2, 0.0
-        now = max(self._elapsed_s, 0.0)
-        position, velocity = self.state_now(conditioned, duration_s)
-        end = conditioned.mean_from_basis(self._phi_end)[0]
-        remaining = max(float(times_s[-1]) - now, self.min_step_s)
-        completion = minimum_jerk_from_state(position, velocity, end, remaining,
-                                             np.asarray(times_s) - now)
-        diff = completion - mean_m
-        mean = (1.0 - beta) * mean_m + beta * completion
-        grouped = diff.reshape(diff.shape[0], -1, group_size)
-        spread = grouped[..., :, None] * grouped[..., None, :]
-        blocks = cov_blocks_m2 + beta * (1.0 - beta) * spread
-        return mean, blocks, beta
+    def _end_of(self, conditioned: ProMP) -> NDArray[np.float64]:
+        """As :meth:`PhaseEstimator._end_of`, on the basis at phase 1 computed once."""
+        return conditioned.mean_from_basis(self._phi_end)[0]
+
+    @staticmethod
+    def _completion(position: NDArray[np.float64], velocity: NDArray[np.float64],
+                    end: NDArray[np.float64], remaining_s: float,
+                    offsets_s: NDArray[np.float64]) -> NDArray[np.float64]:
+        """As :meth:`PhaseEstimator._completion`, in closed form (minimum_jerk_from_state)."""
+        return minimum_jerk_from_state(position, velocity, end, remaining_s, offsets_s)
 
 
 def _slope_at_last(t: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:

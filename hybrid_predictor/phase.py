@@ -547,16 +547,29 @@ class PhaseEstimator:
             return mean_m, cov_blocks_m2, 0.0
         now = max(self._elapsed_s, 0.0)
         position, velocity = self.state_now(conditioned, duration_s)
-        end = conditioned.mean_trajectory(np.ones(1))[0]
+        end = self._end_of(conditioned)
         remaining = max(float(times_s[-1]) - now, self.min_step_s)
-        completion = minimum_jerk_profile(position, velocity, np.zeros_like(position), end,
-                                          remaining, np.asarray(times_s) - now)
+        completion = self._completion(position, velocity, end, remaining,
+                                      np.asarray(times_s) - now)
         diff = completion - mean_m
         mean = (1.0 - beta) * mean_m + beta * completion
         grouped = diff.reshape(diff.shape[0], -1, group_size)
         spread = grouped[..., :, None] * grouped[..., None, :]
         blocks = cov_blocks_m2 + beta * (1.0 - beta) * spread
         return mean, blocks, beta
+
+    @staticmethod
+    def _end_of(conditioned: ProMP) -> NDArray[np.float64]:
+        """Return the conditioned mean at phase 1, (D,) (a step of complete_minimum_jerk)."""
+        return conditioned.mean_trajectory(np.ones(1))[0]
+
+    @staticmethod
+    def _completion(position: NDArray[np.float64], velocity: NDArray[np.float64],
+                    end: NDArray[np.float64], remaining_s: float,
+                    offsets_s: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Return the minimum-jerk completion from the state at rest at ``end``, (n, D)."""
+        return minimum_jerk_profile(position, velocity, np.zeros_like(position), end,
+                                    remaining_s, offsets_s)
 
     def _conditioned(self, lower: NDArray[np.float64],
                      whitened: NDArray[np.float64]) -> ProMP:
