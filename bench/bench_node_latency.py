@@ -305,24 +305,18 @@ def percentiles_ms(latencies_ns: list[int]) -> dict[str, float]:
 
 def core_costs(rate_hz: float, duration_s: float) -> None:
     """Time the node's core on the feeder's stream, without ROS; print cost by kind."""
-    from concurrent.futures import Executor, Future
+    from bench_pipeline import InlineExecutor   # (this script's folder is on sys.path)
     from threadpoolctl import threadpool_limits
 
     from hybrid_predictor.pipeline import PredictorConfig, PredictorCore
     from ioc_worker.arm_model import arm_params_from_anthropometry
-
-    class Inline(Executor):
-        def submit(self, fn, /, *args, **kwargs):
-            future = Future()
-            future.set_result(fn(*args, **kwargs))
-            return future
 
     t, x = resampled_stream(rate_hz)
     keep = t < t[0] + duration_s + 6.0   # the node runs about 6 s before the feeder ends
     t, x = t[keep], x[keep]
     # The node's defaults: the node's arm (bench: no anthropometry), no known targets.
     core = PredictorCore('bench', 'R', arm_params_from_anthropometry(), PredictorConfig(),
-                         executor=Inline())
+                         executor=InlineExecutor())
     kinds: dict[str, list[float]] = {'first of a movement': [], 'one target mixed': [],
                                      'two or more targets mixed': []}
     every = []

@@ -533,7 +533,7 @@ def use_realtime_scheduling(priority: int) -> str:
                 os.sched_setscheduler(tid, os.SCHED_FIFO, param)
             except ProcessLookupError:
                 continue   # a thread that ended meanwhile
-    except (PermissionError, OSError) as err:
+    except OSError as err:   # PermissionError without CAP_SYS_NICE
         for tid in threads:   # all or nothing
             try:
                 os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
