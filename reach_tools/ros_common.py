@@ -13,6 +13,7 @@ topics), and the recorder requests no more than every discovered publisher offer
 """
 
 from collections.abc import Callable, Iterable, Mapping, Sequence
+import faulthandler
 import importlib
 import re
 import signal
@@ -377,7 +378,8 @@ def run_tool(prog: str, argv: Sequence[str] | None, parser, node_name: str,
     arguments into options with ``prepare`` (a ``ToolError`` there exits 2 before ROS
     starts), creates the node in its own context and calls ``run(node, options, stopper)``
     with SIGINT/SIGTERM caught by ``stopper``. ``ToolError`` and ``errors`` exit 2,
-    an interrupt 1; the node and context are always destroyed.
+    an interrupt 1; the node and context are always destroyed. For command-line processes:
+    it leaves a 15 s stack-dump watchdog armed for the exit (see the ``finally``).
     """
     tool_args, ros_args = split_ros_args(sys.argv if argv is None else argv)
     parsed = parser.parse_args(tool_args[1:])
@@ -398,6 +400,10 @@ def run_tool(prog: str, argv: Sequence[str] | None, parser, node_name: str,
     except (KeyboardInterrupt, ExternalShutdownException):
         return 1
     finally:
+        # Diagnostics only: once in CI (loaded machine) reach_echo printed its result and
+        # then did not exit within 30 s. Should the teardown or the interpreter's exit
+        # hang again, every thread's stack goes to stderr after 15 s (armed until exit).
+        faulthandler.dump_traceback_later(15.0, exit=False)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown(context=context)
