@@ -77,12 +77,18 @@ def ros_environment() -> dict[str, str]:
 
 
 def start_node(env: dict[str, str], executor: str, namespace: str = NAMESPACE,
-               extra: list[str] | None = None, tree: Path | None = None) -> subprocess.Popen:
+               extra: list[str] | None = None, tree: Path | None = None,
+               relay: bool = False) -> subprocess.Popen:
     """Start the predictor node process (ADL003's anthropometry, default config).
 
     ``tree``: run the node of another source tree (``python -m`` puts the working
     directory first on ``sys.path``, so its packages shadow the installed ones).
+    ``relay``: the stand-in of :func:`run_relay` instead (the floor).
     """
+    if relay:
+        cmd = [sys.executable, str(Path(__file__).resolve()), '--role', 'relay',
+               '--namespace', namespace]
+        return subprocess.Popen(cmd, env=env, cwd=str(ROOT), preexec_fn=normal_scheduling)
     cmd = [sys.executable, '-m', 'hybrid_predictor.node', '--ros-args',
            '-r', f'__ns:={namespace}', '-p', 'person_id:=adl003', '-p', 'side:=R',
            '-p', f'executor:={executor}', '-p', 'diagnostics.period_s:=0.5',
@@ -189,6 +195,72 @@ def run_feeder(rate_hz: float, duration_s: float, namespace: str, start_s: float
     time.sleep(0.5)
     node.destroy_node()
     rclpy.try_shutdown()
+
+
+# ------------------------------------------------------------------------------- relay
+
+
+def run_relay(namespace: str) -> None:
+    """Stand in for the node: the floor of the transport, rclpy and the scheduling.
+
+    The predictor node's subscriptions (raw, its QoS) and a node's diagnostics; on every
+    wrist pose it publishes one prediction-sized ``prediction/distribution`` (50 steps,
+    built once by msg_adapters) with that pose's stamp spliced in (CDR: encapsulation, then
+    ``header.stamp``, in both messages). No assembly, no core, no secondary topics: what
+    is left of the latency is DDS in and out, rclpy's executor and the machine.
+    """
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+    from geometry_msgs.msg import PoseStamped
+    from sensor_msgs.msg import PointCloud2
+
+    from hybrid_predictor.node import freeze_start_up_objects, make_executor
+    from msg_adapters.conversions import serialized_point_cloud_from_distribution
+    from reach_tools.ros_common import POSE_QOS, PREDICTION_QOS
+    n_steps = 50
+    means = np.tile(np.array([[0.0, -0.2, 1.4], [0.1, -0.3, 1.2], [0.3, -0.3, 1.1]]),
+                    (n_steps, 1, 1))
+    covs = np.tile(1e-4 * np.eye(3), (n_steps, 3, 1, 1))
+    template = bytearray(serialized_point_cloud_from_distribution(
+        0.0, 'world', np.linspace(0.02, 1.0, n_steps), means, covs))
+    rclpy.init()
+    node = rclpy.create_node('reach_predictor', namespace=namespace)
+    pub = node.create_publisher(PointCloud2, 'prediction/distribution', PREDICTION_QOS)
+    diag_pub = node.create_publisher(DiagnosticArray, '/diagnostics', 10)
+    counts = {j: 0 for j in JOINTS}
+
+    def on_pose(joint: str, data: bytes) -> None:
+        counts[joint] += 1
+        if joint == 'wrist':
+            template[4:12] = data[4:12]
+            pub.publish(bytes(template))
+            counts['published'] = counts.get('published', 0) + 1
+
+    for joint in JOINTS:
+        node.create_subscription(PoseStamped, f'{joint}/pose',
+                                 lambda data, joint=joint: on_pose(joint, data), POSE_QOS,
+                                 raw=True)
+
+    def diagnostics() -> None:
+        values = {f'received.{j}': str(counts[j]) for j in JOINTS}
+        values['predictions'] = values['core.samples'] = str(counts.get('published', 0))
+        status = DiagnosticStatus(name=node.get_fully_qualified_name().lstrip('/')
+                                  .replace('/', '.'),
+                                  values=[KeyValue(key=k, value=v) for k, v in values.items()])
+        diag_pub.publish(DiagnosticArray(status=[status]))
+
+    node.create_timer(0.5, diagnostics)
+    executor = make_executor('events')
+    executor.add_node(node)
+    freeze_start_up_objects()
+    try:
+        while node.context.ok():
+            executor.spin_once(timeout_sec=0.1)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
 
 
 # ------------------------------------------------------------------------------ listener
@@ -346,11 +418,12 @@ def core_costs(rate_hz: float, duration_s: float) -> None:
 
 
 def one_run(env: dict[str, str], executor: str, rate_hz: float, duration_s: float,
-            label: str, node_args: list[str] | None = None, tree: Path | None = None) -> dict:
+            label: str, node_args: list[str] | None = None, tree: Path | None = None,
+            relay: bool = False) -> dict:
     """Start a node, feed it for ``duration_s``, print and return the figures."""
     import psutil
     namespace = NAMESPACE
-    node = start_node(env, executor, namespace, node_args, tree)
+    node = start_node(env, executor, namespace, node_args, tree, relay)
     listener = Listener(namespace)
     try:
         if not wait_for_node(listener):
@@ -447,10 +520,11 @@ def print_result(r: dict) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument('--role', choices=('bench', 'feeder', 'core'), default='bench',
+    parser.add_argument('--role', choices=('bench', 'feeder', 'core', 'relay'),
+                        default='bench',
                         help="'core': no ROS, the node's core fed the same resampled stream "
                              'in this process (seeds inline, not timed), per-prediction cost '
-                             'by kind')
+                             "by kind; 'feeder' and 'relay': the processes the bench starts")
     parser.add_argument('--rate-hz', type=float, default=250.0)
     parser.add_argument('--duration-s', type=float, default=30.0)
     parser.add_argument('--executor', default='events', choices=('events', 'single'))
@@ -476,6 +550,11 @@ def main() -> None:
                         help='SCHED_FIFO priority of this process, i.e. the listener and the '
                              'feeder it starts (a realtime consumer and mocap driver beside a '
                              'node run with realtime.priority), for every run; 0 = normal')
+    parser.add_argument('--floor', action='store_true',
+                        help='after each run, one with a relay in place of the node (the '
+                             "node's subscriptions; on every wrist pose a prediction-sized "
+                             'distribution with its stamp, nothing computed): the latency '
+                             'that DDS, rclpy and the machine leave')
     parser.add_argument('--json', type=Path, help='write the results here')
     args = parser.parse_args()
     if args.role == 'feeder':
@@ -483,6 +562,9 @@ def main() -> None:
         return
     if args.role == 'core':
         core_costs(args.rate_hz, args.duration_s)
+        return
+    if args.role == 'relay':
+        run_relay(args.namespace)
         return
     env = ros_environment()
     os.environ.update(env)
@@ -503,6 +585,9 @@ def main() -> None:
             results.append(one_run(env, args.executor, args.rate_hz, args.duration_s,
                                    f"run {i + 1}, with {' '.join(args.compare_args)}",
                                    extra + [a for v in args.compare_args for a in ('-p', v)]))
+        if args.floor:
+            results.append(one_run(env, args.executor, args.rate_hz, args.duration_s,
+                                   f'run {i + 1}, relay (the floor)', relay=True))
         if args.baseline:
             results.append(one_run(env, args.executor, args.rate_hz, args.duration_s,
                                    f'run {i + 1}, baseline without coalescing',

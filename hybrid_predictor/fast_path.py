@@ -190,9 +190,22 @@ class FastPhaseEstimator(PhaseEstimator):
     ``predict(1)`` for callers that roll out on their own time grid.
     """
 
-    def __init__(self, promp: ProMP, onset_time_s: float, **kwargs) -> None:
-        """Set up as :class:`PhaseEstimator`, plus the observed coordinates' marginal."""
+    def __init__(self, promp: ProMP, onset_time_s: float, *, map_full_every: int = 1,
+                 **kwargs) -> None:
+        """Set up as :class:`PhaseEstimator`, plus the observed coordinates' marginal.
+
+        ``map_full_every``: :meth:`map_conditioned` evaluates every candidate duration on
+        the first sample and then on every ``map_full_every``-th; in between it climbs
+        from the previous MAP candidate to a neighbour while that is more probable (1:
+        always every candidate).
+        """
+        if not isinstance(map_full_every, (int, np.integer)) or map_full_every < 1:
+            msg = f'map_full_every: expected a positive integer, got {map_full_every!r}'
+            raise PhaseEstimationError(msg)
         super().__init__(promp, onset_time_s, **kwargs)
+        self.map_full_every = int(map_full_every)
+        self._map_index: int | None = None
+        self._map_full_at = self._map_seen = 0
         self._inv_durations = 1.0 / self.durations_s
         top = float(np.max(self.log_prior))
         #: ``log_prior`` normalised over the grid (the pipeline's target evidence).
@@ -251,16 +264,21 @@ class FastPhaseEstimator(PhaseEstimator):
         bordered = self._factor(self._marginal.precision_mean[None, :])
         return self._finish(bordered[:, :size, :size], bordered[:, size, :size])
 
-    def _factor(self, prior_information: NDArray[np.float64]) -> NDArray[np.float64]:
+    def _factor(self, prior_information: NDArray[np.float64],
+                candidates: NDArray[np.int64] | None = None) -> NDArray[np.float64]:
         """Factorise every candidate's posterior precision, bordered by information rows.
 
         ``prior_information`` (J, S): prior information vectors ``Sigma_OO^-1 mu_j`` of J
         means under this estimator's prior covariance (one: its own). Returns (C, S + J,
         S + J) whose lower triangle holds ``L_c`` (``L_c L_c^T = Lambda_c``) and, in the
-        last J rows, ``(L_c^-1 eta_jc)^T``; the rest is garbage.
+        last J rows, ``(L_c^-1 eta_jc)^T``; the rest is garbage. ``candidates``: only
+        these candidate durations (indices), in this order (None: all).
         """
         marginal = self._marginal
-        n_cand, k = self.durations_s.size, self.promp.n_basis
+        gram, proj = self._gram, self._proj
+        if candidates is not None:
+            gram, proj = gram[candidates], proj[candidates]
+        n_cand, k = gram.shape[0], self.promp.n_basis
         size = marginal.precision.shape[0]
         n_rows = prior_information.shape[0]
         n = size + n_rows
@@ -282,8 +300,8 @@ class FastPhaseEstimator(PhaseEstimator):
         diagonal_blocks = np.lib.stride_tricks.as_strided(
             bordered, shape=(n_cand, self.dims.size, k, k),
             strides=(n * n * step, k * (n + 1) * step, n * step, step), writeable=True)
-        diagonal_blocks += self._inv_var[:, None, None] * self._gram[:, None]
-        data = (self._proj * self._inv_var).transpose(0, 2, 1).reshape(n_cand, size)
+        diagonal_blocks += self._inv_var[:, None, None] * gram[:, None]
+        data = (proj * self._inv_var).transpose(0, 2, 1).reshape(n_cand, size)
         bordered[:, size:, :size] = prior_information[None, :, :] + data[:, None, :]
         for c in range(n_cand):
             # bordered[c] is symmetric where it matters: its C-order buffer read in Fortran
@@ -334,11 +352,54 @@ class FastPhaseEstimator(PhaseEstimator):
         """Return the ProMP conditioned at the MAP duration's phases, and that duration.
 
         The ``conditioned`` and ``duration_s`` of ``predict(n)`` (``mixture=False``)
-        without its roll-out.
+        without its roll-out. Between full evaluations (``map_full_every``) the MAP is
+        found by climbing from the previous one over neighbouring candidates, a third
+        of the factorisations; it is the grid's MAP whenever the posterior over the grid
+        has one mode or the MAP stays in the previous one's (on the bundled bag's stream
+        at 250 Hz: every one of 2833 samples).
         """
-        estimate, lower, whitened = self._evaluate()
-        best = int(np.argmax(estimate.posterior))
-        return self._conditioned(lower[best], whitened[best]), estimate.duration_map_s
+        # Full on schedule, and when more than one sample came since the last MAP (a
+        # pruned target's estimator catching up): the old MAP may be far from the new.
+        full_due = (self._n_samples - self._map_full_at >= self.map_full_every
+                    or self._n_samples - self._map_seen > 1)
+        self._map_seen = self._n_samples
+        if self._cache is not None or self._map_index is None or full_due:
+            estimate, lower, whitened = self._evaluate()
+            best = int(np.argmax(estimate.posterior))
+            self._map_index, self._map_full_at = best, self._n_samples
+            return self._conditioned(lower[best], whitened[best]), estimate.duration_map_s
+        best, lower, whitened = self._climb(self._map_index)
+        self._map_index = best
+        return self._conditioned(lower, whitened), float(self.durations_s[best])
+
+    def _climb(self, start: int) -> tuple[int, NDArray[np.float64], NDArray[np.float64]]:
+        """Return the local MAP candidate from ``start``, its factor and ``L^-1 eta``."""
+        size = self._marginal.precision.shape[0]
+        n_cand = self.durations_s.size
+        known: dict[int, tuple[float, NDArray[np.float64], NDArray[np.float64]]] = {}
+
+        def evaluate(indices: list[int]) -> None:
+            todo = [i for i in indices if 0 <= i < n_cand and i not in known]
+            if not todo:
+                return
+            chosen = np.asarray(todo)
+            bordered = self._factor(self._marginal.precision_mean[None, :], chosen)
+            lower, whitened = bordered[:, :size, :size], bordered[:, size, :size]
+            log_post = (self.evidence_weight * self._log_likelihood(lower, whitened)
+                        + self.log_prior[chosen])
+            for j, i in enumerate(todo):
+                known[i] = (float(log_post[j]), lower[j], whitened[j])
+
+        best = start
+        evaluate([best - 1, best, best + 1])
+        while True:
+            # Ties stay put, as argmax keeps the first of equal values only from below.
+            step = max((i for i in (best - 1, best + 1) if i in known),
+                       key=lambda i: known[i][0], default=best)
+            if known[step][0] <= known[best][0]:
+                return best, known[best][1], known[best][2]
+            best = step
+            evaluate([best - 1, best + 1])
 
     def _conditioned(self, lower: NDArray[np.float64],
                      whitened: NDArray[np.float64]) -> ProMP:

@@ -349,6 +349,21 @@ class PhaseEstimator:
             whitened[c] = dtrtrs(lower[c], eta[c], lower=1)[0]
         return self._finish(lower, whitened)
 
+    def _log_likelihood(self, lower: NDArray[np.float64],
+                        whitened: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Return the prefix log-likelihood of the candidates whose factors are given.
+
+        ``lower`` (n, S, S): Cholesky factors of their posterior precisions (lower
+        triangle read); ``whitened`` (n, S): ``L^-1 eta``.
+        """
+        logdet_post = 2.0 * np.log(np.diagonal(lower, axis1=1, axis2=2)).sum(axis=1)
+        quad = self._weighted_sq + self._const - np.einsum('ij,ij->i', whitened, whitened)
+        n_obs = self._n_samples * self.dims.size
+        # Equation (12) integrated over the prefix, via the matrix determinant lemma.
+        return -0.5 * (n_obs * math.log(2.0 * math.pi)
+                       + self._n_samples * self._logdet_noise_per_sample
+                       + logdet_post + quad)
+
     def _finish(self, lower: NDArray[np.float64], whitened: NDArray[np.float64]
                 ) -> tuple[PhaseEstimate, NDArray[np.float64], NDArray[np.float64]]:
         """Turn the per-candidate Cholesky factors and whitened vectors into the estimate.
@@ -356,13 +371,7 @@ class PhaseEstimator:
         Shared by this estimator and :class:`hybrid_predictor.fast_path.FastPhaseEstimator`,
         which compute ``lower`` (posterior precision factors) and ``whitened`` differently.
         """
-        logdet_post = 2.0 * np.log(np.diagonal(lower, axis1=1, axis2=2)).sum(axis=1)
-        quad = self._weighted_sq + self._const - np.einsum('ij,ij->i', whitened, whitened)
-        n_obs = self._n_samples * self.dims.size
-        # Equation (12) integrated over the prefix, via the matrix determinant lemma.
-        log_lik = -0.5 * (n_obs * math.log(2.0 * math.pi)
-                          + self._n_samples * self._logdet_noise_per_sample
-                          + logdet_post + quad)
+        log_lik = self._log_likelihood(lower, whitened)
         log_post = self.evidence_weight * log_lik + self.log_prior
         best = int(np.argmax(log_post))
         post = np.exp(log_post - log_post[best])

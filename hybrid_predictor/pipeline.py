@@ -401,6 +401,14 @@ class PredictionConfig:
         candidate and target) is most of the per-sample cost; 9 instead of the estimator's
         15 cut it by 40 % with the same errors on ADL003 R (mean wrist RMSE at 30 % 2.9 /
         1.0 cm against 3.0 / 1.0 cm, first / second pass).
+    phase_map_full_every : int
+        A target's roll-out needs only the MAP candidate duration. Its estimator evaluates
+        every candidate on the first sample and then on every N-th; in between it climbs
+        from the previous MAP to a more probable neighbour, 3-5 factorisations instead
+        of ``n_phase_candidates`` (:meth:`~hybrid_predictor.fast_path.FastPhaseEstimator.
+        map_conditioned`). 1 = every candidate on every sample. On the bundled bag's
+        stream the climb found the grid's MAP on every sample; the online errors on both
+        bags are those of 1 to the reported digit, the core's median 1.26 -> 1.14 ms.
     phase_evidence_weight : float
         Tempering of the phase estimator's likelihood (over its candidate durations), in
         (0, 1]. 1 (untempered) as chosen offline on ADL001-ADL004 (``OursConfig.
@@ -455,6 +463,7 @@ class PredictionConfig:
     target_prune_check_every: int = 10
     max_mixture_targets: int = 3
     n_phase_candidates: int = 9
+    phase_map_full_every: int = 10
     phase_evidence_weight: float = 1.0
     phase_observed_points: tuple[str, ...] = ('elbow', 'wrist')
     minimum_jerk_kappa: float = 1.0
@@ -466,7 +475,8 @@ class PredictionConfig:
 
     def __post_init__(self) -> None:
         """Check every parameter; raise :class:`PipelineError` naming the first bad one."""
-        for name in ('n_steps', 'max_mixture_targets', 'target_prune_check_every'):
+        for name in ('n_steps', 'max_mixture_targets', 'target_prune_check_every',
+                     'phase_map_full_every'):
             _positive(getattr(self, name), f'prediction.{name}', integer=True)
         for name in ('n_phase_candidates', 'target_evidence_candidates'):
             value = getattr(self, name)
@@ -1215,7 +1225,8 @@ class PredictorCore:
                 n_candidates=(cfg.target_evidence_candidates if index < 0
                               else cfg.n_phase_candidates),
                 evidence_weight=cfg.phase_evidence_weight,
-                min_step_s=cfg.min_horizon_s, minimum_jerk_kappa=float(cfg.minimum_jerk_kappa))
+                min_step_s=cfg.min_horizon_s, minimum_jerk_kappa=float(cfg.minimum_jerk_kappa),
+                map_full_every=cfg.phase_map_full_every)
             running.estimators[index] = estimator
             start = 0
         else:
@@ -1510,6 +1521,10 @@ class PredictorCore:
             status=STATUS_PREDICTING if seeded else STATUS_UNSEEDED)
 
     def _phase_probabilities(self, running: _Running) -> NDArray[np.float64]:
+        if len(running.models) == 1:
+            # One candidate target: its posterior is 1 whatever the evidence (the phase
+            # estimate the prediction needs is computed by the roll-out).
+            return np.ones(1)
         weight = self.config.prediction.target_evidence_weight
         scores = np.full(len(running.models), -np.inf)
         every = self.config.prediction.target_prune_check_every
@@ -1526,7 +1541,7 @@ class PredictorCore:
             for index in estimated:
                 estimator = self._estimator(running, index)
                 log_lik = estimator.estimate().log_likelihood - self._onset_log_density(
-                    running, index, estimator, float(np.median(estimator.durations_s)))
+                    running, index, estimator, None)
                 scores[index] = _logsumexp(weight * log_lik + estimator.normalised_log_prior)
         else:
             # Pooled: the same covariance for every target, so one factorisation per
@@ -1569,11 +1584,11 @@ class PredictorCore:
                 self._stats['targets_restored'] += 1
 
     def _onset_log_density(self, running: _Running, index: int,
-                           estimator: FastPhaseEstimator, duration_s: float) -> float:
+                           estimator: FastPhaseEstimator, duration_s: float | None) -> float:
         """Log density of the onset samples under target ``index`` (0 when switched off).
 
         ``estimator`` gives the observed coordinates and their noise; ``duration_s`` the
-        phase of the onset samples.
+        phase of the onset samples (None: the median of the estimator's candidates).
 
         Cached per movement and target once the onset window is complete; before that it
         covers the samples so far (so the evidence is 0 until the window has passed).
@@ -1584,6 +1599,8 @@ class PredictorCore:
         cached = running.onset_log_density.get(index)
         if cached is not None:
             return cached
+        if duration_s is None:
+            duration_s = float(np.median(estimator.durations_s))
         elapsed = np.asarray(running.times_s) - running.onset_s
         n_onset = max(int(np.searchsorted(elapsed, window, side='left')), 1)
         positions = np.asarray(running.positions_m[:n_onset])[:, estimator.dims]

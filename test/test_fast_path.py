@@ -298,3 +298,40 @@ def test_log_likelihoods_of_several_means_are_their_estimators(promp, reaches):
         np.testing.assert_allclose(row, estimator.estimate().log_likelihood, rtol=1e-10)
     with pytest.raises(PhaseEstimationError, match='at least one sample'):
         FastPhaseEstimator(promp, 0.0, dims=ELBOW_WRIST).log_likelihoods(means)
+
+
+def test_map_climb_finds_the_grid_map_and_evaluates_all_after_a_catch_up(promp, reaches):
+    """Between full evaluations the MAP is climbed to from the previous one (fewer potrf).
+
+    On a real reach the climb's duration and conditioned weights are the full grid's on
+    every sample; after several samples at once (a pruned target catching up) and on
+    schedule, every candidate is evaluated again.
+    """
+    t, x = reaches[2]
+    x = x[:, ELBOW_WRIST]
+    full = FastPhaseEstimator(promp, 0.0, dims=ELBOW_WRIST, n_candidates=9,
+                              minimum_jerk_kappa=1.0)
+    climbing = FastPhaseEstimator(promp, 0.0, dims=ELBOW_WRIST, n_candidates=9,
+                                  minimum_jerk_kappa=1.0, map_full_every=10)
+    factored = []
+    original = climbing._factor
+    climbing._factor = lambda info, candidates=None: (
+        factored.append(9 if candidates is None else len(candidates))
+        or original(info, candidates))
+    for i in range(5, t.size - 6, 2):
+        for estimator in (full, climbing):
+            estimator.add_sample(t[i], x[i])
+        expected, expected_s = full.map_conditioned()
+        got, got_s = climbing.map_conditioned()
+        assert got_s == expected_s
+        np.testing.assert_allclose(got.weight_mean_, expected.weight_mean_, atol=1e-12)
+        np.testing.assert_allclose(got.weight_cov_, expected.weight_cov_, atol=1e-15)
+    # The first sample and every 10th are full (9 candidates), the others 3 to 5.
+    assert factored[0] == 9 and factored.count(9) <= len(factored) // 10 + 2
+    assert sum(factored) < 0.5 * 9 * len(factored)
+    factored.clear()
+    climbing.add_samples(t[-3:], x[-3:])
+    climbing.map_conditioned()
+    assert factored == [9]
+    with pytest.raises(PhaseEstimationError, match='map_full_every'):
+        FastPhaseEstimator(promp, 0.0, map_full_every=0)

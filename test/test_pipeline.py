@@ -657,7 +657,11 @@ def test_decided_targets_are_pruned_and_come_back_when_the_evidence_turns(arm):
                                   target_prune_probability=q,
                                   # (the reversal below happens with each target's own
                                   # covariance in the evidence)
-                                  target_evidence_covariance='own')))
+                                  target_evidence_covariance='own',
+                                  # every candidate duration on every sample: the MAP
+                                  # climb runs only where the evidence skipped the
+                                  # estimate, which pruning changes
+                                  phase_map_full_every=1)))
              for q in (0.0, 1e-4)}
     outputs = {q: _feed(core, t, x) for q, core in cores.items()}
     assert 'targets_pruned' not in cores[0.0].stats
@@ -684,6 +688,8 @@ def test_decided_targets_are_pruned_and_come_back_when_the_evidence_turns(arm):
         PredictionConfig(min_target_probability=0.01, target_prune_probability=0.05)
     with pytest.raises(PipelineError, match='target_prune_check_every'):
         PredictionConfig(target_prune_check_every=0)
+    with pytest.raises(PipelineError, match='phase_map_full_every'):
+        PredictionConfig(phase_map_full_every=0)
 
 
 def test_pooled_evidence_models_share_one_covariance_and_keep_their_means(arm):
