@@ -47,8 +47,9 @@
     # world frame of poses and outputs
     frame_id: 'world'
     markers:
-      # publish markers every n-th prediction (they cost milliseconds)
-      every_n: 5
+      # publish markers every n-th time the paths go out (secondary.min_period_s; a marker array
+      # costs about 0.6 ms)
+      every_n: 2
     models:
       # depth of the latched models subscription
       max_persons: 16
@@ -212,6 +213,14 @@
       # runs at normal priority. Applied by the node's main() only (never to a process that
       # merely constructs the node)
       priority: 0
+    secondary:
+      # wrist_path, elbow_path and markers go out with a prediction only when at least this long
+      # (wall clock, s) after the last ones that did; 0 = with every prediction.
+      # prediction/distribution and prediction/info go out with every prediction. At 250 Hz the
+      # paths and markers of every prediction kept the executor from the next pose for about 0.4
+      # ms a prediction (published p99 6.3-6.6 ms against 4.8-5.1 ms without them); RViz draws at
+      # 30-60 Hz
+      min_period_s: 0.02
     # 'process' (composite-model seeds in one spawned worker process, so that a seed never holds
     # this process's GIL; started with the node) or 'thread' (the core's background thread)
     seed_executor: 'process'

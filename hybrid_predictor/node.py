@@ -75,6 +75,7 @@ from __future__ import annotations
 from collections import Counter, deque
 from concurrent.futures import ProcessPoolExecutor
 import gc
+import math
 import multiprocessing
 import os
 import sys
@@ -156,9 +157,18 @@ class PredictorNode(Node):
         targets = self._param('targets.positions_m', [0.0],
                               'known targets as x1, y1, z1, x2, ... (world, m); [0.0] = '
                               'none (discovered by clustering end points)')
-        self.markers_every = self._param('markers.every_n', 5,
-                                         'publish markers every n-th prediction (they cost '
-                                         'milliseconds)')
+        self.markers_every = self._param('markers.every_n', 2,
+                                         'publish markers every n-th time the paths go out '
+                                         '(secondary.min_period_s; a marker array costs '
+                                         'about 0.6 ms)')
+        self.secondary_min_period_s = self._param(
+            'secondary.min_period_s', 0.02,
+            'wrist_path, elbow_path and markers go out with a prediction only when at least '
+            'this long (wall clock, s) after the last ones that did; 0 = with every '
+            'prediction. prediction/distribution and prediction/info go out with every '
+            'prediction. At 250 Hz the paths and markers of every prediction kept the '
+            'executor from the next pose for about 0.4 ms a prediction (published p99 '
+            '6.3-6.6 ms against 4.8-5.1 ms without them); RViz draws at 30-60 Hz')
         max_persons = self._param('models.max_persons', 16,
                                   'depth of the latched models subscription')
         period = self._param('diagnostics.period_s', 1.0, 'diagnostics period, s')
@@ -241,6 +251,8 @@ class PredictorNode(Node):
         self.create_timer(period, self._publish_diagnostics)
         self._secondary: deque = deque()
         self.secondary_flushed = 0
+        self.paths_published = 0
+        self._last_paths_s = -math.inf
         self._secondary_timer = self.create_timer(0.0, self._publish_next_secondary,
                                                   autostart=False)
         self.get_logger().info(
@@ -352,16 +364,23 @@ class PredictorNode(Node):
                 self._secondary.popleft()()
         # The rest of this prediction's topics go out from a zero-period timer (see
         # _publish_next_secondary): a pose that arrives meanwhile is handled first.
-        self._secondary.append(lambda: self.wrist_path_pub.publish(
-            serialized_path_from_trajectory(output.stamp_s, self.frame_id, output.t_s,
-                                            output.means_m[:, 2])))
-        self._secondary.append(lambda: self.elbow_path_pub.publish(
-            serialized_path_from_trajectory(output.stamp_s, self.frame_id, output.t_s,
-                                            output.means_m[:, 1])))
-        if self.n_predictions % max(1, self.markers_every) == 1 or self.markers_every <= 1:
-            self._secondary.append(lambda: self.markers_pub.publish(
-                serialized_marker_array_from_distribution(
-                    output.stamp_s, self.frame_id, output.means_m, output.covariances_m2)))
+        now = time.monotonic()
+        if now - self._last_paths_s >= self.secondary_min_period_s:
+            # Paths and markers at most every secondary.min_period_s (wall clock).
+            self._last_paths_s = now
+            self.paths_published += 1
+            self._secondary.append(lambda: self.wrist_path_pub.publish(
+                serialized_path_from_trajectory(output.stamp_s, self.frame_id, output.t_s,
+                                                output.means_m[:, 2])))
+            self._secondary.append(lambda: self.elbow_path_pub.publish(
+                serialized_path_from_trajectory(output.stamp_s, self.frame_id, output.t_s,
+                                                output.means_m[:, 1])))
+            every = max(1, self.markers_every)
+            if self.paths_published % every == 1 or every == 1:
+                self._secondary.append(lambda: self.markers_pub.publish(
+                    serialized_marker_array_from_distribution(
+                        output.stamp_s, self.frame_id, output.means_m,
+                        output.covariances_m2)))
         self._secondary.append(lambda: self.info_pub.publish(
             string_from_prediction_info(PredictionInfo(
                 person_id=self.person_id, movement_id=output.movement_id, phase=output.phase,
@@ -452,6 +471,7 @@ class PredictorNode(Node):
         values['realtime'] = self.realtime_state
         values['samples_coalesced'] = str(self.samples_coalesced)
         values['secondary_flushed'] = str(self.secondary_flushed)
+        values['paths_published'] = str(self.paths_published)
         for reason, count in sorted({**self.dropped, **self.assembler.dropped}.items()):
             values[f'dropped.{reason}'] = str(count)
         for key, count in sorted(self.core.stats.items()):

@@ -37,11 +37,15 @@ def wait_until(condition, timeout_s=30.0):
 def ros(request):
     # The feeder below publishes far faster than real time; coalescing (the default)
     # would then predict only on the newest of each burst.
-    coalesce = getattr(request, 'param', 0)
+    # request.param: coalesce.max_messages, or (it, secondary.min_period_s)
+    coalesce, min_period = (getattr(request, 'param', 0), 0.0)
+    if isinstance(coalesce, tuple):
+        coalesce, min_period = coalesce
     context = rclpy.Context()
     rclpy.init(context=context, args=['--ros-args', '-r', f'__ns:={NAMESPACE}',
                                       '-p', 'diagnostics.period_s:=0.2',
-                                      '-p', f'coalesce.max_messages:={coalesce}'])
+                                      '-p', f'coalesce.max_messages:={coalesce}',
+                                      '-p', f'secondary.min_period_s:={min_period}'])
     node = PredictorNode(context=context)
     feeder = Node('feeder', context=context, namespace=NAMESPACE)
     executor = SingleThreadedExecutor(context=context)
@@ -57,8 +61,11 @@ def ros(request):
     thread.join(timeout=5.0)
 
 
+@pytest.mark.parametrize('ros', [(0, 0.0), (0, 0.02)], indirect=True,
+                         ids=['paths_every_prediction', 'paths_at_50_hz'])
 def test_real_reach_gives_finite_distributions_and_bad_input_is_dropped(ros):
     node, feeder = ros
+    min_period = node.secondary_min_period_s
     streams = read_pose_bag(default_bag_path(),
                             topics=[f'{NAMESPACE}/{j}/pose' for j in JOINTS])
     publishers = {j: feeder.create_publisher(PoseStamped, f'{j}/pose', POSE_QOS)
@@ -112,16 +119,26 @@ def test_real_reach_gives_finite_distributions_and_bad_input_is_dropped(ros):
         assert np.all(np.linalg.norm(means[:, 2] - means[:, 0], axis=1) < 1.0)
     info = prediction_info_from_string(infos[-1])
     assert info.person_id == 'adl003' and info.movement_id == 1
-    # Every distribution got its paths and info, every 5th its markers, in order.
+    # Every distribution got its info; its paths with secondary.min_period_s 0, else at
+    # most every min_period_s (the feeder runs faster than real time); every 2nd time
+    # the paths go out, the markers too; in order.
     n_pred = node.n_predictions
-    assert wait_until(lambda: len(wrist_paths) == len(elbow_paths) == len(infos) == n_pred
-                      and len(markers) == (n_pred + 4) // 5, 10.0), (
-        n_pred, len(wrist_paths), len(elbow_paths), len(infos), len(markers),
-        node.secondary_flushed)
+    assert wait_until(lambda: len(infos) == n_pred and len(wrist_paths) == len(elbow_paths)
+                      == node.paths_published and len(markers) == (len(wrist_paths) + 1) // 2,
+                      10.0), (n_pred, len(wrist_paths), len(elbow_paths), len(infos),
+                              len(markers), node.secondary_flushed)
     assert len(clouds) == n_pred
-    for cloud, wrist_path in zip(clouds, wrist_paths):
-        assert wrist_path.header.stamp == cloud.header.stamp
-        assert len(wrist_path.poses) == cloud.width // 3
+    stamps = [cloud.header.stamp for cloud in clouds]
+    if min_period == 0.0:
+        assert len(wrist_paths) == n_pred
+    else:
+        assert 1 <= len(wrist_paths) < 0.9 * n_pred
+    paired = [stamps.index(path.header.stamp) for path in wrist_paths]
+    assert paired == sorted(set(paired))   # each path is one distribution's, in order
+    for index, wrist_path in zip(paired, wrist_paths):
+        assert len(wrist_path.poses) == clouds[index].width // 3
+    marker_stamps = [m.markers[0].header.stamp for m in markers]
+    assert all(stamp in [p.header.stamp for p in wrist_paths] for stamp in marker_stamps)
     assert wait_until(lambda: any(
         kv.key == 'dropped.wrong_frame' for d in diagnostics for s in d.status
         for kv in s.values), 5.0)
