@@ -475,15 +475,14 @@ def _slope_at_last(t: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np
     them well conditioned (``polyfit`` scales its columns the same way); the slope is the
     middle row of their inverse (cofactors) times the moments of ``y``.
     """
-    rel = t - t[-1]
-    scale = -float(rel[0])
-    s = rel / scale
     if t.size < 3:
         return (y[-1] - y[0]) / (t[-1] - t[0])
-    s2 = s * s
-    m0, m1, m2 = float(t.size), float(s.sum()), float(s2.sum())
-    m3, m4 = float(s2 @ s), float(s2 @ s2)
-    moments = np.stack([y.sum(axis=0), s @ y, s2 @ y])   # (3, D)
+    rel = t - t[-1]
+    scale = -float(rel[0])
+    powers = np.vander(rel / scale, 3, increasing=True)   # (n, 3): 1, s, s^2
+    gram = powers.T @ powers
+    moments = powers.T @ y                                 # (3, D)
+    m0, m1, m2, _, _, m3, _, _, m4 = gram.ravel().tolist()
     # Middle row of the inverse of [[m0, m1, m2], [m1, m2, m3], [m2, m3, m4]] (symmetric).
     c10, c11, c12 = -(m1 * m4 - m2 * m3), m0 * m4 - m2 * m2, -(m0 * m3 - m1 * m2)
     det = m0 * (m2 * m4 - m3 * m3) + m1 * c10 + m2 * (m1 * m3 - m2 * m2)

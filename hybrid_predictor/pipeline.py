@@ -730,6 +730,10 @@ class _Running:
     synced: dict[int, int] = field(default_factory=dict)
     onset_log_density: dict[int, float] = field(default_factory=dict)
     pruned: set[int] = field(default_factory=set)
+    # Pooled evidence, fixed for the movement: every target's observed weight mean (J, S)
+    # and its duration prior normalised over the shared grid (J, C).
+    evidence_means: NDArray[np.float64] | None = None
+    evidence_log_priors: NDArray[np.float64] | None = None
 
 
 class _InlineFailure(PipelineError):
@@ -1547,17 +1551,24 @@ class PredictorCore:
             # Pooled: the same covariance for every target, so one factorisation per
             # candidate duration serves them all (FastPhaseEstimator.log_likelihoods).
             shared = self._estimator(running, -1)
-            obs = observed_marginal(running.evidence_grid, self._phase_dims).obs_index
-            models = [running.evidence_models[i] for i in estimated]
-            log_liks = shared.log_likelihoods(np.stack([m.weight_mean_[obs] for m in models]))
-            grid = shared.durations_s
-            for index, model, log_lik in zip(estimated, models, log_liks):
+            if running.evidence_means is None:
+                obs = observed_marginal(running.evidence_grid, self._phase_dims).obs_index
+                grid = shared.durations_s
+                models = running.evidence_models
+                running.evidence_means = np.stack([m.weight_mean_[obs] for m in models])
                 # Each target's own duration prior on the shared grid, normalised over it.
-                log_prior = -0.5 * ((grid - model.duration_mean_s_) / model.duration_std_s_) ** 2
-                log_prior -= _logsumexp(log_prior)
+                log_priors = -0.5 * ((grid[None, :] - np.array([
+                    [m.duration_mean_s_] for m in models])) / np.array([
+                        [m.duration_std_s_] for m in models])) ** 2
+                running.evidence_log_priors = log_priors - np.array(
+                    [[_logsumexp(row)] for row in log_priors])
+            log_liks = shared.log_likelihoods(running.evidence_means[estimated])
+            for index, log_lik in zip(estimated, log_liks):
                 log_lik = log_lik - self._onset_log_density(
-                    running, index, shared, float(model.duration_mean_s_))
-                scores[index] = _logsumexp(weight * log_lik + log_prior)
+                    running, index, shared,
+                    float(running.evidence_models[index].duration_mean_s_))
+                scores[index] = _logsumexp(weight * log_lik
+                                           + running.evidence_log_priors[index])
         with np.errstate(divide='ignore'):
             log_post = np.log(running.prior) + scores
         log_post = np.where(np.isfinite(log_post), log_post, -np.inf)
@@ -1622,12 +1633,13 @@ class PredictorCore:
 
     def _invalid(self, offsets: NDArray[np.float64], mean: NDArray[np.float64],
                  cov: NDArray[np.float64]) -> str | None:
-        if not (np.all(np.isfinite(offsets)) and offsets[0] > 0.0
-                and np.all(np.diff(offsets) > 0.0)):
+        if not (math.isfinite(float(offsets.sum())) and offsets[0] > 0.0
+                and bool((offsets[1:] > offsets[:-1]).all())):
             return 'times'
         if not (math.isfinite(float(mean.sum())) and math.isfinite(float(cov.sum()))):
             return 'nonfinite'
-        if np.max(np.abs(mean)) > self.config.prediction.max_abs_position_m:
+        limit = self.config.prediction.max_abs_position_m
+        if float(mean.max()) > limit or float(mean.min()) < -limit:
             return 'out_of_range'
         if min_eigenvalue_below(cov, 1e-12):
             return 'covariance'
