@@ -146,7 +146,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.linalg import solve_triangular
+from scipy.linalg.lapack import dpotrf, dtrtrs
 
 from hybrid_predictor.errors import (
     PhaseEstimationError, PipelineError, ProMPError, TargetError,
@@ -747,26 +747,48 @@ def onset_log_density(promp: ProMP, elapsed_s: ArrayLike, positions_m: ArrayLike
     The marginal of the observed coordinates ``dims`` of the ProMP at the phases
     ``elapsed_s / duration_s``, evaluated in observation space: O((m * len(dims))^3),
     cheaper than the information form of :meth:`ProMP.log_marginal_likelihood` for the
-    handful of samples of an onset window (0.03 against 0.45 ms for 5 samples of 6
-    coordinates). One duration for all candidates: the onset sits near phase 0 for each.
+    handful of samples of an onset window. One duration for all candidates: the onset
+    sits near phase 0 for each. The observations are ordered coordinate-major, so that
+    ``H = I (x) Phi`` and ``H Sigma_w H^T`` is two matrix products without transposes
+    (13 samples of 6 coordinates at 250 Hz: 0.1 instead of 0.37 ms).
     """
-    phi = promp.basis(np.clip(np.asarray(elapsed_s, dtype=np.float64) / duration_s, 0.0, 1.0))
-    dims = np.asarray(dims)
+    elapsed = np.asarray(elapsed_s, dtype=np.float64)
+    phi = promp._basis(elapsed / duration_s)   # (m, K), phases clipped to [0, 1]
     k = promp.n_basis
-    mean_w = promp.weight_mean_.reshape(promp.n_dims, k)[dims]
-    cov_w = promp.weight_cov_.reshape(promp.n_dims, k, promp.n_dims, k)[dims][:, :, dims]
+    key = (tuple(int(d) for d in np.asarray(dims).reshape(-1)), k)
+    obs, span = _OBSERVED_WEIGHTS.get(key) or _OBSERVED_WEIGHTS.setdefault(
+        key, _observed_weights(*key))
+    n_dims = len(key[0])
+    cov_w = (promp.weight_cov_[span, span] if span is not None
+             else promp.weight_cov_[np.ix_(obs, obs)])
     y = np.asarray(positions_m, dtype=np.float64)
-    residual = (y - phi @ mean_w.T).reshape(-1)
-    m, d = y.shape
-    # H Sigma_w H^T, (i, a, j, b) = sum_kl phi_ik Sigma_akbl phi_jl, as two matrix products
-    # (an einsum over all six indices at once took ~1 ms for 13 samples of 6 coordinates).
-    left = np.tensordot(phi, cov_w, axes=([1], [1]))          # (i, a, b, l)
-    cov = np.ascontiguousarray((left @ phi.T).transpose(0, 1, 3, 2)).reshape(m * d, m * d)
-    cov[np.diag_indices_from(cov)] += np.tile(np.asarray(noise_std_m) ** 2, m)
-    lower = np.linalg.cholesky(cov)
-    white = solve_triangular(lower, residual, lower=True)
-    return float(-0.5 * (white @ white) - np.sum(np.log(np.diag(lower)))
+    m = y.shape[0]
+    # residual[(a, i)] = y_ia - phi_i . mu_a
+    residual = (y.T - promp.weight_mean_[obs].reshape(n_dims, k) @ phi.T).reshape(-1)
+    # (H Sigma H^T)[(a, i), (b, j)] = sum_kl phi_ik Sigma[(a, k), (b, l)] phi_jl
+    right = (cov_w.reshape(n_dims * k * n_dims, k) @ phi.T).reshape(n_dims, k, n_dims * m)
+    cov = (phi @ right).reshape(n_dims * m, n_dims * m)
+    cov.flat[::n_dims * m + 1] += np.repeat(np.asarray(noise_std_m, dtype=np.float64) ** 2, m)
+    # cov is symmetric: its transpose is the same matrix in Fortran order (no copy for
+    # LAPACK); U^T U = cov, so U^T white = residual.
+    upper, info = dpotrf(cov.T, lower=0, clean=0, overwrite_a=1)
+    if info != 0:
+        msg = 'onset_log_density: the onset covariance is not positive definite'
+        raise PhaseEstimationError(msg)
+    white = dtrtrs(upper, residual, lower=0, trans=1)[0]
+    return float(-0.5 * (white @ white) - np.log(np.diagonal(upper)).sum()
                  - 0.5 * residual.size * math.log(2.0 * math.pi))
+
+
+# Observed weight indices per (dims, n_basis), and their slice when contiguous.
+_OBSERVED_WEIGHTS: dict[tuple[tuple[int, ...], int], tuple[NDArray[np.int64], slice | None]] = {}
+
+
+def _observed_weights(dims: tuple[int, ...], k: int
+                      ) -> tuple[NDArray[np.int64], slice | None]:
+    obs = (np.asarray(dims, dtype=np.int64)[:, None] * k + np.arange(k)[None, :]).reshape(-1)
+    contiguous = bool(np.all(np.diff(obs) == 1))
+    return obs, slice(int(obs[0]), int(obs[-1]) + 1) if contiguous else None
 
 
 def _logsumexp(values: NDArray[np.float64]) -> float:

@@ -642,6 +642,12 @@ def test_onset_log_density_is_the_marginal_likelihood_of_the_onset_samples():
     assert got == pytest.approx(expected, rel=1e-10, abs=1e-8)
     far = onset_log_density(promp, elapsed, y + 0.2, dims, noise, 0.9)
     assert far < got - 10.0
+    # Coordinates in any order (not one contiguous block of weights).
+    order = np.array([6, 7, 8, 0, 1, 2])
+    y2 = path[:5, order] + rng.normal(0.0, 0.003, (5, 6))
+    expected = promp.log_marginal_likelihood(elapsed / 0.9, y2, dims=order, noise_std_m=0.004)
+    got = onset_log_density(promp, elapsed, y2, order, noise, 0.9)
+    assert got == pytest.approx(expected, rel=1e-10, abs=1e-8)
 
 
 def test_decided_targets_are_pruned_and_come_back_when_the_evidence_turns(arm):
