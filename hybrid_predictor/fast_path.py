@@ -353,21 +353,28 @@ class FastPhaseEstimator(PhaseEstimator):
 
         The ``conditioned`` and ``duration_s`` of ``predict(n)`` (``mixture=False``)
         without its roll-out. Between full evaluations (``map_full_every``) the MAP is
-        found by climbing from the previous one over neighbouring candidates, a third
-        of the factorisations; it is the grid's MAP whenever the posterior over the grid
-        has one mode or the MAP stays in the previous one's (on the bundled bag's stream
-        at 250 Hz: every one of 2833 samples).
+        found by climbing over neighbouring candidates, a third of the factorisations:
+        on the first call from the prior's mode, then from the previous MAP. It is the
+        grid's MAP whenever the posterior over the grid has one mode or the MAP stays in
+        the previous one's (on the bundled bag's stream at 250 Hz: every one of 2833
+        samples). Every candidate is evaluated on every ``map_full_every``-th sample and
+        when several samples came since the previous call.
         """
         # Full on schedule, and when more than one sample came since the last MAP (a
         # pruned target's estimator catching up): the old MAP may be far from the new.
+        first = self._map_index is None
         full_due = (self._n_samples - self._map_full_at >= self.map_full_every
-                    or self._n_samples - self._map_seen > 1)
+                    or (not first and self._n_samples - self._map_seen > 1))
         self._map_seen = self._n_samples
-        if self._cache is not None or self._map_index is None or full_due:
+        if self._cache is not None or full_due or (first and self.map_full_every == 1):
             estimate, lower, whitened = self._evaluate()
             best = int(np.argmax(estimate.posterior))
             self._map_index, self._map_full_at = best, self._n_samples
             return self._conditioned(lower[best], whitened[best]), estimate.duration_map_s
+        if first:
+            # The first samples of a movement say little about its duration: the posterior
+            # is near the prior, a Gaussian in the duration, whose mode starts the climb.
+            self._map_index, self._map_full_at = int(np.argmax(self.log_prior)), self._n_samples
         best, lower, whitened = self._climb(self._map_index)
         self._map_index = best
         return self._conditioned(lower, whitened), float(self.durations_s[best])

@@ -403,12 +403,13 @@ class PredictionConfig:
         1.0 cm against 3.0 / 1.0 cm, first / second pass).
     phase_map_full_every : int
         A target's roll-out needs only the MAP candidate duration. Its estimator evaluates
-        every candidate on the first sample and then on every N-th; in between it climbs
-        from the previous MAP to a more probable neighbour, 3-5 factorisations instead
-        of ``n_phase_candidates`` (:meth:`~hybrid_predictor.fast_path.FastPhaseEstimator.
-        map_conditioned`). 1 = every candidate on every sample. On the bundled bag's
-        stream the climb found the grid's MAP on every sample; the online errors on both
-        bags are those of 1 to the reported digit, the core's median 1.26 -> 1.14 ms.
+        every candidate on every N-th sample; in between it climbs to a more probable
+        neighbour, from the prior's mode on the first sample of a movement and from the
+        previous MAP after, 3-5 factorisations instead of ``n_phase_candidates``
+        (:meth:`~hybrid_predictor.fast_path.FastPhaseEstimator.map_conditioned`). 1 =
+        every candidate on every sample. On the bundled bag's ADL003 R stream (at 250 and
+        at 100 Hz) the predictions are those of 1 to the last bit, and the online errors
+        on both bags to the reported digit; the core's median 1.26 -> 1.14 ms.
     phase_evidence_weight : float
         Tempering of the phase estimator's likelihood (over its candidate durations), in
         (0, 1]. 1 (untempered) as chosen offline on ADL001-ADL004 (``OursConfig.

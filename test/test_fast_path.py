@@ -326,8 +326,9 @@ def test_map_climb_finds_the_grid_map_and_evaluates_all_after_a_catch_up(promp, 
         assert got_s == expected_s
         np.testing.assert_allclose(got.weight_mean_, expected.weight_mean_, atol=1e-12)
         np.testing.assert_allclose(got.weight_cov_, expected.weight_cov_, atol=1e-15)
-    # The first sample and every 10th are full (9 candidates), the others 3 to 5.
-    assert factored[0] == 9 and factored.count(9) <= len(factored) // 10 + 2
+    # Every 10th sample is full (9 candidates), the others 3 to 5 (the first climbs from
+    # the prior's mode).
+    assert factored[0] < 9 and factored.count(9) <= len(factored) // 10 + 2
     assert sum(factored) < 0.5 * 9 * len(factored)
     factored.clear()
     climbing.add_samples(t[-3:], x[-3:])
