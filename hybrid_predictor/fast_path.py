@@ -363,8 +363,8 @@ class FastPhaseEstimator(PhaseEstimator):
         # Full on schedule, and when more than one sample came since the last MAP (a
         # pruned target's estimator catching up): the old MAP may be far from the new.
         first = self._map_index is None
-        full_due = (self._n_samples - self._map_full_at >= self.map_full_every
-                    or (not first and self._n_samples - self._map_seen > 1))
+        full_due = not first and (self._n_samples - self._map_full_at >= self.map_full_every
+                                  or self._n_samples - self._map_seen > 1)
         self._map_seen = self._n_samples
         if self._cache is not None or full_due or (first and self.map_full_every == 1):
             estimate, lower, whitened = self._evaluate()
