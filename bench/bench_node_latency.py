@@ -41,7 +41,13 @@ p99 3.3-3.8 ms. Later (3 x 30 s, load 0.6-1.1, alternated with the node of a27b5
 published p50 2.12-2.22 ms, p99 4.76-5.14 ms (a27b57f: p50 2.27-2.33, p99 4.65-5.76 ms);
 ``--role core``: p99 2.5 ms. With the pooled target evidence and its shared estimator (3 x 30 s,
 load 0.4-1.2): p50 2.50-2.55, p99 6.92-7.29 ms (a27b57f: 2.55-2.57, 6.85-7.61 ms);
-``--role core`` p99 2.95-3.2 ms. See :mod:`hybrid_predictor.node`.
+``--role core`` p99 2.95-3.2 ms. ``--floor`` (a relay in place of the node: its
+subscriptions, a prediction-sized distribution on every wrist pose, nothing computed):
+published p50 0.32-0.34 ms, p99 0.57-0.69 ms, so the rest is the node's own work and the
+queueing behind it. With paths and markers rate-limited and the hot-path changes made
+after 4a8b6bd (3 x 30 s, load 0.3-1.4, alternated with the node of 4a8b6bd): published
+p50 1.97-1.99 ms, p99 4.14 / 4.20 / 4.96 ms (4a8b6bd: 2.26-2.46, 6.48 / 7.02 / 6.84 ms);
+``--role core`` median 1.03 ms, p99 2.76 ms. See :mod:`hybrid_predictor.node`.
 """
 
 from __future__ import annotations

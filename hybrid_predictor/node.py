@@ -16,10 +16,11 @@ assembles them in stamp order and teaches the core every sample (segmentation an
 phase statistics need them all), but predicts once, on the newest: when input comes faster
 than predictions can be computed, predictions are coalesced instead of queueing up
 (``samples_coalesced`` in the diagnostics). The distribution goes out first, serialized
-(:func:`msg_adapters.conversions.serialized_point_cloud_from_distribution`); the paths,
-markers and info follow one per executor event (a zero-period timer), so that a pose that
-arrives meanwhile is handled before them. All objects alive after start-up are frozen out
-of the garbage collector (a full collection of them took 36 ms). The diagnostics report,
+(:func:`msg_adapters.conversions.serialized_point_cloud_from_distribution`); the info and
+(at most every ``secondary.min_period_s``) the paths and markers follow one per executor
+event (a zero-period timer), so that a pose that arrives meanwhile is handled before them.
+All objects alive after start-up are frozen out of the garbage collector (a full
+collection of them took 36 ms). The diagnostics report,
 per prediction, the core's time, the publishing time and the callback's CPU time
 (``core_ms``, ``publish_ms``, ``callback_cpu_ms``, p50 and p99). The executor is the
 EventsExecutor by default (``executor``), spun with ``spin_once`` in a loop: its
@@ -33,38 +34,38 @@ received p50 2.92 / 2.98 ms, p95 3.96 / 4.39 ms, p99 5.78 / 6.07 ms, 26 % of a c
 input sample lost (before: p50 5.99 / 6.13, p95 9.64 / 9.15, p99 10.49 / 9.95 ms, 41 %); in
 the node, core p50 1.6 ms, p99 2.7 ms, publishing 0.34 / 0.9-1.0 ms, callback CPU time 2.2
 / 3.7-4.1 ms; 220 of about 6500 secondary messages per run went out right after the next
-distribution instead of from the timer. The same path without the prediction (the resting
-outputs of ``prediction.publish_resting``): p50 1.4-2.0, p95 2.4-3.0, p99 3.3-3.8 ms, the
-floor that transport, assembly, publishing and scheduling leave; at load 2-2.5 (other
-sessions busy) that floor was p99 7.2 ms and the predictions' p99 8.3-8.6 ms. The 4 ms p99
-of issue 4 is therefore not met: on top of a 3.3-3.8 ms floor the prediction's own p99
-(2.7-2.9 ms: a sample with two targets rolled out, 2.3 ms, or the first prediction of a
-movement, which builds both estimators, 3.2 ms) would have to shrink to well under a
-millisecond. Older figures (load 6-8): predicting on every sample
+distribution instead of from the timer. Older figures (load 6-8): predicting on every sample
 (``coalesce.max_messages:=0``) p50 106-113 ms, p99 405-794 ms (the pose queues fill up);
 the SingleThreadedExecutor needed 53 % of a core for what the EventsExecutor did with 32 %.
 
-Later (``bench_node_latency.py``, which now also reads the middleware's stamps: pose stamp
--> the node's DDS write of the distribution, the "published" of issue 4, and -> the
-listener's DDS receipt), 3 x 30 s alternated with the node of ``a27b57f`` at load 0.6-1.1,
-with target pruning and before the pooled target evidence: published p50 2.12 / 2.21 / 2.22
-ms, p99 4.98 / 4.76 / 5.14 ms (a27b57f: p50 2.27 / 2.33 / 2.31, p99 5.76 / 5.54 / 4.65 ms);
-the listener's callback came 0.4-0.5 ms (p50) and 0.6-0.9 ms (p99) later. With the pooled
-target evidence (``prediction.target_evidence_covariance``), first one estimator per
-target, 2 x 30 s at load 0.6-0.9: p50 2.24 / 2.20 ms, p99 6.40 / 6.97 ms against 2.47 /
-2.32 and 5.75 / 6.03 ms for a27b57f; then with one shared evidence estimator for all
-targets, 3 x 30 s at load 0.4-1.2: p50 2.50 / 2.55 / 2.55 ms, p99 6.92 / 6.97 / 7.29 ms
-against 2.56 / 2.57 / 2.55 and 7.61 / 6.85 / 6.88 ms: on par with a27b57f, with the
-accuracy gain on the other subjects. The p99 samples are the core's (``--role core``, the
-core alone on the same stream: p99 2.5 ms before the pooled evidence, 2.95-3.2 ms with it;
-the first prediction of a movement 3-5 ms; samples with two targets mixed 2.35 ms median,
-2.8 ms with it) plus transport, publishing and the VM's scheduling. ``realtime.priority``
-(SCHED_FIFO for every thread of the node, default off) gave no measurable gain at load
-0.2-0.8 (published p99 4.6 / 5.4 ms with node, listener and feeder under SCHED_FIFO 20
-against 4.6 / 4.7 ms all normal, alternated) and, with only the node realtime, delayed a
-normal-priority listener (p99 7.4-7.9 against 5.8-6.7 ms): it is for deployments whose
-consumer runs realtime too. The seed worker runs ``seed_worker_nice`` (10) below the node
-and under normal scheduling.
+Later (``bench_node_latency.py``, which also reads the middleware's stamps: pose stamp ->
+the node's DDS write of the distribution, the "published" of issue 4), 3 x 30 s alternated
+with the node of ``a27b57f``: with target pruning p50 2.1-2.2 ms, p99 4.8-5.1 ms; with the
+pooled target evidence and its shared estimator p50 2.5-2.6, p99 6.9-7.3 ms (a27b57f 6.9-7.6
+ms at that load), the accuracy gain on the other subjects.
+
+Where the latency goes (``bench_node_latency.py --floor``: a relay with this node's
+subscriptions that publishes a prediction-sized distribution on every wrist pose): DDS,
+rclpy and the machine leave published p50 0.33 ms, p99 0.6 ms. The rest is this node's own
+work per frame and the queueing behind it: the p99 samples fall in the first 10-30
+predictions of a movement with two or three targets mixed, where a prediction cost about
+3 ms and the executor fell behind the 4 ms frame period for a while. What brought it down
+(3 x 30 s, alternated with the node of 4a8b6bd at load 0.3-1.4): paths and markers at most
+every ``secondary.min_period_s`` (they held the executor from the next pose: published p99
+6.3-6.6 -> 4.8-5.1 ms with no secondary topics at all), the roll-out's MAP duration by a
+climb from the previous one (``prediction.phase_map_full_every``), and a cheaper onset
+density and evidence. Now published p50 1.97-1.99 ms, p99 4.14 / 4.20 / 4.96 ms against
+2.26-2.46 and 6.48 / 7.02 / 6.84 ms for 4a8b6bd, 23-24 % of a core against 26-28 %; the
+core alone (``--role core``) median 1.03 ms, p99 2.76 ms, samples with two or more targets
+mixed 2.48 ms median. Still above the 4 ms target in two of three runs: the movements that
+start with three targets mixed keep the executor near saturation.
+
+``realtime.priority`` (SCHED_FIFO for every thread of the node, default off) gave no
+measurable gain at load 0.2-0.8 (published p99 4.6 / 5.4 ms with node, listener and feeder
+under SCHED_FIFO 20 against 4.6 / 4.7 ms all normal, alternated) and, with only the node
+realtime, delayed a normal-priority listener (p99 7.4-7.9 against 5.8-6.7 ms): it is for
+deployments whose consumer runs realtime too. The seed worker runs ``seed_worker_nice`` (10)
+below the node and under normal scheduling.
 
 Topics (relative, so one namespace per person works, e.g. ``/adl003/right``): see
 ``config/predictor.yaml`` and the architecture page.
