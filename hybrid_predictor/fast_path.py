@@ -195,9 +195,9 @@ class FastPhaseEstimator(PhaseEstimator):
         """Set up as :class:`PhaseEstimator`, plus the observed coordinates' marginal.
 
         ``map_full_every``: :meth:`map_conditioned` evaluates every candidate duration on
-        the first sample and then on every ``map_full_every``-th; in between it climbs
-        from the previous MAP candidate to a neighbour while that is more probable (1:
-        always every candidate).
+        every ``map_full_every``-th sample; in between it climbs to a neighbouring
+        candidate while that is more probable, on its first call from the prior's mode
+        (1: always every candidate).
         """
         if not isinstance(map_full_every, (int, np.integer)) or map_full_every < 1:
             msg = f'map_full_every: expected a positive integer, got {map_full_every!r}'
@@ -400,7 +400,7 @@ class FastPhaseEstimator(PhaseEstimator):
         best = start
         evaluate([best - 1, best, best + 1])
         while True:
-            # Ties stay put, as argmax keeps the first of equal values only from below.
+            # Move only to a strictly more probable neighbour (ties stay put).
             step = max((i for i in (best - 1, best + 1) if i in known),
                        key=lambda i: known[i][0], default=best)
             if known[step][0] <= known[best][0]:
