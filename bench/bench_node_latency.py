@@ -21,9 +21,10 @@ Run: ``.venv/bin/python bench/bench_node_latency.py [--rate-hz 250] [--duration-
 ``--role core`` times the node's core alone on the same stream (no ROS), by kind of
 prediction. Three latencies are printed: pose stamp -> the node's DDS write of the
 distribution (the message's source timestamp: "published" in issue 4), -> its DDS receipt
-in the listener, and -> the listener's callback. The machine is shared: every run is
-repeated (``--repeat``) and the figures are printed per run, with the load average after
-it; ``--baseline`` alternates each run with one of the node without coalescing,
+in the listener, and -> the listener's callback; and the published p99 within the first 30
+predictions of each movement against after them (where the tail falls). The machine is
+shared: every run is repeated (``--repeat``) and the figures are printed per run, with the
+load average after it; ``--baseline`` alternates each run with one of the node without coalescing,
 ``--compare-tree DIR`` with the node of another source tree (``git archive b77a4ef | tar -x
 -C DIR``: the node before the issue-4 hot path), ``--compare-arg`` with the node given more
 parameters, for ratios at the same load. With ``--node-arg
@@ -47,7 +48,9 @@ published p50 0.32-0.34 ms, p99 0.57-0.69 ms, so the rest is the node's own work
 queueing behind it. With paths and markers rate-limited and the hot-path changes made
 after 4a8b6bd (3 x 30 s, load 0.3-1.4, alternated with the node of 4a8b6bd): published
 p50 1.97-1.99 ms, p99 4.14 / 4.20 / 4.96 ms (4a8b6bd: 2.26-2.46, 6.48 / 7.02 / 6.84 ms);
-``--role core`` median 1.03 ms, p99 2.76 ms. See :mod:`hybrid_predictor.node`.
+``--role core`` median 1.03 ms, p99 2.76 ms. Of the predictions published over 4 ms, 81 %
+were in the first 30 of a movement (p99 5.4 ms there, 3.2 ms after them, one run). See
+:mod:`hybrid_predictor.node`.
 """
 
 from __future__ import annotations
@@ -71,6 +74,7 @@ JOINTS = ('shoulder', 'elbow', 'wrist')
 GAP_S = 0.5
 RESTING_HORIZON_S = 0.5   # the node's default prediction.resting_horizon_s
 RESTING_STD_M = 0.005     # its promp.noise_std_m, the resting outputs' std
+MOVEMENT_START_PREDICTIONS = 30   # where the tail falls (by_position)
 
 
 def ros_environment() -> dict[str, str]:
@@ -485,8 +489,30 @@ def one_run(env: dict[str, str], executor: str, rate_hz: float, duration_s: floa
                                        * 1e-9).round(4).tolist(),
                          'published_ms': (published * 1e-6).round(3).tolist(),
                          'resting': resting.tolist()}}
+    result['published_by_position_ms'] = by_position(
+        np.asarray(listener.receive_ns)[~resting] * 1e-9, published[~resting] * 1e-6)
     print_result(result)
     return result
+
+
+def by_position(receive_s: np.ndarray, published_ms: np.ndarray,
+                n_first: int = MOVEMENT_START_PREDICTIONS) -> dict[str, float]:
+    """p99 of the published latency in the first ``n_first`` predictions of a movement and after.
+
+    A movement starts where the predictions resume after a pause of more than 50 ms (the
+    node publishes nothing between movements).
+    """
+    if published_ms.size == 0:
+        return {}
+    starts = np.r_[0, np.flatnonzero(np.diff(receive_s) > 0.05) + 1]
+    index = np.arange(published_ms.size)
+    position = index - starts[np.searchsorted(starts, index, side='right') - 1]
+    early, late = published_ms[position < n_first], published_ms[position >= n_first]
+    return {'movements': int(starts.size),
+            'early_p99': float(np.percentile(early, 99)) if early.size else float('nan'),
+            'late_p99': float(np.percentile(late, 99)) if late.size else float('nan'),
+            'early_share_above_4ms': float(np.sum(early > 4.0))
+            / max(int(np.sum(published_ms > 4.0)), 1)}
 
 
 def print_result(r: dict) -> None:
@@ -505,6 +531,12 @@ def print_result(r: dict) -> None:
             print(f"  stamp -> distribution {what}: p50 {q['p50']:.2f} ms, p95 "
                   f"{q['p95']:.2f} ms, p99 {q['p99']:.2f} ms, max {q['max']:.2f} ms "
                   f"(n = {q['n']})")
+        where = r.get('published_by_position_ms')
+        if where:
+            print(f'  published p99 in the first {MOVEMENT_START_PREDICTIONS} predictions of '
+                  f"each of {where['movements']} movements {where['early_p99']:.2f} ms, after "
+                  f"them {where['late_p99']:.2f} ms; of the predictions published over 4 ms, "
+                  f"{100 * where['early_share_above_4ms']:.0f} % were in those first ones")
     else:
         print('  no prediction received')
     rest = r.get('resting_latency_ms')
