@@ -142,9 +142,31 @@ def observed_marginal(promp: ProMP, dims: ArrayLike) -> ObservedMarginal:
     return cached
 
 
+# Per (dims, n_basis): the observed weight indices and their slice when contiguous.
+_OBSERVED_WEIGHTS: dict[tuple[tuple[int, ...], int], tuple[NDArray[np.int64], slice | None]] = {}
+
+
+def observed_weight_indices(dims: ArrayLike, n_basis: int
+                            ) -> tuple[NDArray[np.int64], slice | None]:
+    """Return the weight indices of coordinates ``dims`` (in that order), and their slice.
+
+    Weight ``d * K + k`` belongs to coordinate ``d`` and basis function ``k``; the slice
+    is None unless the indices are one ascending run. Cached per ``(dims, n_basis)``.
+    """
+    key = (tuple(int(d) for d in np.asarray(dims).reshape(-1)), int(n_basis))
+    cached = _OBSERVED_WEIGHTS.get(key)
+    if cached is None:
+        obs = (np.asarray(key[0], dtype=np.int64)[:, None] * key[1]
+               + np.arange(key[1])[None, :]).reshape(-1)
+        obs.flags.writeable = False   # shared by every caller
+        contiguous = bool(np.all(np.diff(obs) == 1))
+        cached = (obs, slice(int(obs[0]), int(obs[-1]) + 1) if contiguous else None)
+        _OBSERVED_WEIGHTS[key] = cached
+    return cached
+
+
 def _split(promp: ProMP, dims: NDArray[np.int64]) -> ObservedMarginal:
-    k = promp.n_basis
-    obs = (dims[:, None] * k + np.arange(k)[None, :]).reshape(-1)
+    obs = observed_weight_indices(dims, promp.n_basis)[0]
     hidden = np.setdiff1d(np.arange(promp.n_weights), obs)
     mean, cov = promp.weight_mean_, promp.weight_cov_
     natural = bool(np.all(np.diff(obs) == 1) and (hidden.size == 0 or obs[0] == hidden.size))

@@ -152,7 +152,8 @@ from hybrid_predictor.errors import (
     PhaseEstimationError, PipelineError, ProMPError, TargetError,
 )
 from hybrid_predictor.fast_path import (
-    FastPhaseEstimator, min_eigenvalue_below, observed_marginal, rollout_point_blocks,
+    FastPhaseEstimator, min_eigenvalue_below, observed_marginal, observed_weight_indices,
+    rollout_point_blocks,
 )
 from hybrid_predictor.promp import ConvergenceMonitor, ProMP
 from hybrid_predictor.seeding import (
@@ -756,10 +757,8 @@ def onset_log_density(promp: ProMP, elapsed_s: ArrayLike, positions_m: ArrayLike
     elapsed = np.asarray(elapsed_s, dtype=np.float64)
     phi = promp._basis(elapsed / duration_s)   # (m, K), phases clipped to [0, 1]
     k = promp.n_basis
-    key = (tuple(int(d) for d in np.asarray(dims).reshape(-1)), k)
-    obs, span = _OBSERVED_WEIGHTS.get(key) or _OBSERVED_WEIGHTS.setdefault(
-        key, _observed_weights(*key))
-    n_dims = len(key[0])
+    obs, span = observed_weight_indices(dims, k)
+    n_dims = obs.size // k
     cov_w = (promp.weight_cov_[span, span] if span is not None
              else promp.weight_cov_[np.ix_(obs, obs)])
     y = np.asarray(positions_m, dtype=np.float64)
@@ -779,17 +778,6 @@ def onset_log_density(promp: ProMP, elapsed_s: ArrayLike, positions_m: ArrayLike
     white = dtrtrs(upper, residual, lower=0, trans=1)[0]
     return float(-0.5 * (white @ white) - np.log(np.diagonal(upper)).sum()
                  - 0.5 * residual.size * math.log(2.0 * math.pi))
-
-
-# Observed weight indices per (dims, n_basis), and their slice when contiguous.
-_OBSERVED_WEIGHTS: dict[tuple[tuple[int, ...], int], tuple[NDArray[np.int64], slice | None]] = {}
-
-
-def _observed_weights(dims: tuple[int, ...], k: int
-                      ) -> tuple[NDArray[np.int64], slice | None]:
-    obs = (np.asarray(dims, dtype=np.int64)[:, None] * k + np.arange(k)[None, :]).reshape(-1)
-    contiguous = bool(np.all(np.diff(obs) == 1))
-    return obs, slice(int(obs[0]), int(obs[-1]) + 1) if contiguous else None
 
 
 def _logsumexp(values: NDArray[np.float64]) -> float:
@@ -1580,11 +1568,11 @@ class PredictorCore:
                 models = running.evidence_models
                 running.evidence_means = np.stack([m.weight_mean_[obs] for m in models])
                 # Each target's own duration prior on the shared grid, normalised over it.
-                log_priors = -0.5 * ((grid[None, :] - np.array([
-                    [m.duration_mean_s_] for m in models])) / np.array([
-                        [m.duration_std_s_] for m in models])) ** 2
-                running.evidence_log_priors = log_priors - np.array(
-                    [[_logsumexp(row)] for row in log_priors])
+                means = np.array([m.duration_mean_s_ for m in models])
+                stds = np.array([m.duration_std_s_ for m in models])
+                log_priors = -0.5 * ((grid[None, :] - means[:, None]) / stds[:, None]) ** 2
+                norms = np.array([_logsumexp(row) for row in log_priors])
+                running.evidence_log_priors = log_priors - norms[:, None]
             log_liks = shared.log_likelihoods(running.evidence_means[estimated])
             for index, log_lik in zip(estimated, log_liks):
                 log_lik = log_lik - self._onset_log_density(
