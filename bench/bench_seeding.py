@@ -8,8 +8,12 @@ and a whole seed with and without the task's scale factors.
 Accuracy (with the UE-ADL dataset): the first trial of every subject, task and arm seeded
 with its observed start posture, final wrist position and duration; averaged DTW of the
 seed's wrist mean to the observed reach (onset to offset) against a minimum-jerk straight
-line to the same target, for the default configuration, the paper's start weights and a
-fixed shoulder.
+line to the same target, for the default configuration, the paper's start weights, a
+fixed shoulder and the arm model's own elbow swivel; the elbow's averaged DTW and final
+error for each.
+
+Measured: wrist 1.45 cm mean (minimum-jerk line 1.67 cm); elbow 2.31 cm mean, 2.24 cm
+median, final elbow 3.05 cm off (the model's elbow swivel: 5.32 / 4.60 cm, 6.13 cm off).
 """
 
 import sys
@@ -119,6 +123,7 @@ def bench_accuracy():
         'default': SeedConfig(),
         'paper start weights': SeedConfig(default_weights=tuple(PAPER_START_WEIGHTS)),
         'fixed shoulder (clamp)': SeedConfig(shoulder_lean_ratio=0.0, out_of_reach='clamp'),
+        "model's elbow swivel": SeedConfig(elbow_swivel='model'),
     }
     rows = {name: [] for name in variants}
     min_jerk_cm, points_cm, q_end_error_deg = [], [], []
@@ -142,8 +147,11 @@ def bench_accuracy():
                     joints[0][first], joints[1][first], joints[2][first], joints[2][last],
                     side, duration_s=t_s[last] - t_s[first])
                 mean = seed.promp.mean_trajectory(np.linspace(0.0, 1.0, len(observed)))
+                elbow = joints[1][first:last + 1]
                 rows[name].append((100 * averaged_dtw(mean[:, 6:9], observed),
-                                   100 * np.linalg.norm(mean[-1, 6:9] - observed[-1])))
+                                   100 * np.linalg.norm(mean[-1, 6:9] - observed[-1]),
+                                   100 * averaged_dtw(mean[:, 3:6], elbow),
+                                   100 * np.linalg.norm(mean[-1, 3:6] - elbow[-1])))
                 if name == 'default':
                     points_cm.append([100 * averaged_dtw(mean[:, 3 * j:3 * j + 3],
                                                          joints[j][first:last + 1])
@@ -163,7 +171,9 @@ def bench_accuracy():
         print(f'{name:<28s} mean {values[:, 0].mean():5.2f} cm  median '
               f'{np.median(values[:, 0]):5.2f} cm  seed/min-jerk median {np.median(ratio):.2f} '
               f'max {ratio.max():.2f} (<= 1.10: {np.mean(ratio <= 1.10):.0%})  '
-              f'end error max {values[:, 1].max():.2f} cm')
+              f'end error max {values[:, 1].max():.2f} cm; elbow mean {values[:, 2].mean():.2f} '
+              f'cm, median {np.median(values[:, 2]):.2f} cm, final elbow off by '
+              f'{values[:, 3].mean():.2f} cm mean')
     points = np.array(points_cm)
     print('default, averaged DTW per point (shoulder, elbow, wrist): median '
           f'{np.round(np.median(points, axis=0), 2)} cm, max {np.round(points.max(axis=0), 2)} cm')

@@ -272,6 +272,14 @@
           min_duration_s: 0.3
           # ``b``.
           slope_s_per_m: 1.793
+        # Where the elbow sits on its circle about the shoulder-wrist axis (the swivel angle: the
+        # degree of freedom the 3-DoF model lacks, its arm plane contains the forward axis; see
+        # the module docstring). ``'least_motion'``: at every instant the model's elbow is turned
+        # about that axis to the point of its circle nearest to the observed start elbow (the
+        # least elbow displacement); ``'model'``: the model's own elbow. First trials of the 32
+        # UE-ADL sequences (``bench/bench_seeding.py``): elbow averaged DTW 5.3 -> 2.3 cm mean,
+        # final elbow 6.1 -> 3.1 cm off; the wrist is the same.
+        elbow_swivel: 'least_motion'
         # ProMP basis functions per coordinate.
         n_basis: 10
         # Samples of the seed trajectory, evenly spaced from 0 to T.

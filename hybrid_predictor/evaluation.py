@@ -59,16 +59,18 @@ movement_primitives ProMP 1.23 cm (1.22), minimum jerk told the true end point 0
 fitted acceleration 0.95 / 0.56 cm), the template translated onto the observed point at
 the cut, the library ProMP conditioned with a 1 mm observation std.
 
-Measured with the composite-model seed (``reach_evaluate``, all 8 subjects, 30 %,
-k = 2..5): ours wrist 0.73 cm DTW / 1.12 cm RMSE, elbow 0.63 / 1.13 cm, 95 % coverage
-0.89 / 0.92, inside the 50 % ellipsoids 0.61 / 0.70; on the held-out ADL005-ADL008 wrist
-0.71 / 1.13 cm, elbow 0.60 / 1.07 cm, coverage 0.92 / 0.93. Per k the wrist error is
-0.84 cm at k = 2 (one trial learned) and 0.68-0.72 cm for k = 3..5. At k = 1 (seed only)
-wrist 0.55 cm against 0.68 cm for minimum jerk to the same target over the duration
-model's remaining time. Alternating targets (k >= 2) right at 10/20/30 %: 56/92/99 %.
-Before the known end, the minimum-jerk mixture and the calibration (issue 5): wrist
-0.79 / 1.20 cm, elbow 0.64 / 1.16 cm, coverage 0.98 / 0.99, inside 50 % 0.89 / 0.90,
-k = 1 wrist 0.86 cm.
+Measured with the composite-model seed (``reach_evaluate``, all 8 subjects, 30 %, k =
+2..5): ours wrist 0.74 cm DTW / 1.12 cm RMSE, elbow 0.58 / 1.08 cm, 95 % coverage 0.89 /
+0.91, inside the 50 % ellipsoids 0.61 / 0.69; on the held-out ADL005-ADL008 wrist 0.71 /
+1.13 cm, elbow 0.55 / 1.04 cm, coverage 0.92 / 0.91. Per k the wrist error is 0.84 cm at
+k = 2 (one trial learned) and 0.68-0.72 cm for k = 3..5. At k = 1 (seed only) wrist 0.57
+cm against 0.68 cm for minimum jerk to the same target over the duration model's
+remaining time; elbow 1.49 cm. Before the seed's elbow kept its swivel
+(``SeedConfig.elbow_swivel``, the model's own elbow): wrist 0.733 / 1.125 cm (now 0.737 /
+1.125), elbow 0.63 / 1.13 cm, k = 1 wrist 0.55 cm and elbow 2.34 cm. Alternating targets
+(k >= 2) right at 10/20/30 %: 56/92/99 %. Before the known end, the minimum-jerk mixture
+and the calibration (issue 5): wrist 0.79 / 1.20 cm, elbow 0.64 / 1.16 cm, coverage 0.98
+/ 0.99, inside 50 % 0.89 / 0.90, k = 1 wrist 0.86 cm.
 
 Where the remaining error comes from (issue 5's end-point study,
 ``bench/bench_evaluation_endpoint.py``, k = 2..5, 30 %, wrist; ADL001-ADL004 /

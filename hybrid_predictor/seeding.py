@@ -45,6 +45,21 @@ wrist-shoulder distance observed was 0.98 arm lengths) is handled by ``out_of_re
   says by how much;
 - ``'raise'``: :class:`UnreachableTargetError`.
 
+Elbow swivel
+------------
+The 3-DoF model's arm plane contains the forward axis through the shoulder, so its elbow
+is fixed by the wrist; a real elbow also turns about the shoulder-wrist axis (the swivel
+angle, humeral rotation). Drawn as the model places it, the seed's elbow missed the UE-ADL
+first trials by 5.3 cm averaged DTW (up to 10.6 cm on across reaches) and ended 6.1 cm
+from the observed final elbow. With ``elbow_swivel='least_motion'`` (default) every elbow
+of the seed is turned about its shoulder-wrist axis to the point of its circle nearest the
+observed start elbow (:func:`least_motion_elbow`): the segment lengths and the wrist stay,
+and the elbow moves as little as the wrist and shoulder allow, the Cartesian counterpart of
+the inverse kinematics' least joint excursion. Elbow 2.3 cm averaged DTW, final elbow 3.1
+cm off (the shoulder's lean estimate accounts for part of the rest: over all 160 reach
+windows the rule's final elbow is 3.8 cm off with the estimated final shoulder, 2.8 cm with
+the observed one; a throw-away study).
+
 Start anchoring
 ---------------
 ``q_s`` drawn with the person's measured lengths differs from the observed elbow and wrist
@@ -59,10 +74,10 @@ First trial of every UE-ADL subject, task and arm (32 reaches), seeded with the 
 start posture, final wrist position and duration, before any observation of the task:
 averaged DTW of the seed's wrist mean to the observed reach 1.45 cm mean (0.5-3.3 cm)
 against 1.67 cm for a minimum-jerk straight line to the same target (seed/min-jerk median
-0.87, within 1.10 for 31 of 32); shoulder 1.95 cm and elbow 4.6 cm median (elbow up to
-10.6 cm on across reaches: the model has no shoulder roll). A seed takes about 0.3-0.5 s,
-of which 0.4 s are the five single-cost OCPs of the scale factors; the composite OCP
-itself 30 ms cold, 22 ms warm.
+0.87, within 1.10 for 31 of 32); shoulder 1.95 cm and elbow 2.24 cm median (elbow up to
+4.6 cm; with the model's own elbow swivel 4.6 cm median, up to 10.6 cm). A seed takes
+about 0.3-0.5 s, of which 0.4 s are the five single-cost OCPs of the scale factors; the
+composite OCP itself 30 ms cold, 22 ms warm.
 
 Inverse kinematics
 ------------------
@@ -101,8 +116,11 @@ SEED_DIMS = 9
 # The wrist's coordinates among them (the known target is a wrist position).
 WRIST_DIMS = (6, 7, 8)
 OUT_OF_REACH_POLICIES = ('lean', 'clamp', 'raise')
+ELBOW_SWIVEL_POLICIES = ('least_motion', 'model')
 # Distance tolerance of the reachability test (floating-point slack of |p|), m.
 _REACH_TOL_M = 1e-9
+# Distance from the shoulder-wrist axis below which an elbow has no swivel direction, m.
+_SWIVEL_TOL_M = 1e-9
 
 
 # --------------------------------------------------------------------------------------
@@ -185,6 +203,15 @@ class SeedConfig:
         What to do with a target beyond the limit.
     anchor_start : bool
         Blend the observed-minus-model start offset out over the reach.
+    elbow_swivel : {'least_motion', 'model'}
+        Where the elbow sits on its circle about the shoulder-wrist axis (the swivel
+        angle: the degree of freedom the 3-DoF model lacks, its arm plane contains the
+        forward axis; see the module docstring). ``'least_motion'``: at every instant the
+        model's elbow is turned about that axis to the point of its circle nearest to the
+        observed start elbow (the least elbow displacement); ``'model'``: the model's own
+        elbow. First trials of the 32 UE-ADL sequences (``bench/bench_seeding.py``): elbow
+        averaged DTW 5.3 -> 2.3 cm mean, final elbow 6.1 -> 3.1 cm off; the wrist is the
+        same.
     task_scales : bool
         Scale factors S of eq. 6 for the task (five single-cost OCPs, balancing form, as
         the IOC uses them); False takes S = 1 (faster, but alpha then means something else
@@ -223,6 +250,7 @@ class SeedConfig:
     reach_limit_ratio: float = 0.98
     out_of_reach: str = 'lean'
     anchor_start: bool = True
+    elbow_swivel: str = 'least_motion'
     task_scales: bool = True
     ocp: OcpConfig = field(default_factory=lambda: OcpConfig(codegen=True))
     promp_options: tuple[tuple[str, Any], ...] = ()
@@ -258,6 +286,10 @@ class SeedConfig:
             raise SeedingError(msg)
         if not 0.0 < self.reach_limit_ratio <= 1.0:
             msg = f'reach_limit_ratio: expected in (0, 1], got {self.reach_limit_ratio!r}'
+            raise SeedingError(msg)
+        if self.elbow_swivel not in ELBOW_SWIVEL_POLICIES:
+            msg = (f'elbow_swivel: expected one of {ELBOW_SWIVEL_POLICIES}, got '
+                   f'{self.elbow_swivel!r}')
             raise SeedingError(msg)
         if self.out_of_reach not in OUT_OF_REACH_POLICIES:
             msg = (f'out_of_reach: expected one of {OUT_OF_REACH_POLICIES}, got '
@@ -478,6 +510,46 @@ def inverse_kinematics(wrist_model_m: Any, params: ArmParams,
 _OCP_CACHE: dict[tuple, ReachingOcp] = {}
 
 
+def least_motion_elbow(shoulder_m: np.ndarray, elbow_m: np.ndarray, wrist_m: np.ndarray,
+                       reference_m: np.ndarray) -> np.ndarray:
+    """Turn each elbow about its shoulder-wrist axis to the point nearest ``reference_m``.
+
+    The shoulder and wrist fix the elbow to a circle about the axis through them (the
+    segment lengths stay); of that circle the point nearest to a reference elbow is the
+    one in the direction of the reference's component normal to the axis. Each elbow is
+    rotated about the axis (Rodrigues) by the signed angle from its own normal component
+    to the reference's; where either normal component vanishes (within 1 nm) the elbow
+    stays.
+
+    Parameters
+    ----------
+    shoulder_m, elbow_m, wrist_m : ndarray, shape (n, 3)
+    reference_m : ndarray, shape (3,)
+        The elbow to stay nearest to (the observed start elbow), same frame.
+
+    Returns
+    -------
+    ndarray, shape (n, 3)
+
+    """
+    axis = wrist_m - shoulder_m
+    axis = axis / np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-12)
+    arm = elbow_m - shoulder_m
+    ref = reference_m[None, :] - shoulder_m
+    normal_arm = arm - axis * np.sum(axis * arm, axis=1, keepdims=True)
+    normal_ref = ref - axis * np.sum(axis * ref, axis=1, keepdims=True)
+    angle = np.arctan2(np.sum(np.cross(normal_arm, normal_ref) * axis, axis=1),
+                       np.sum(normal_arm * normal_ref, axis=1))
+    # No direction to turn to (a point on the axis, to rounding): stay.
+    degenerate = ((np.linalg.norm(normal_ref, axis=1) <= _SWIVEL_TOL_M)
+                  | (np.linalg.norm(normal_arm, axis=1) <= _SWIVEL_TOL_M))
+    angle = np.where(degenerate, 0.0, angle)[:, None]
+    cos, sin = np.cos(angle), np.sin(angle)
+    turned = (arm * cos + np.cross(axis, arm) * sin
+              + axis * np.sum(axis * arm, axis=1, keepdims=True) * (1.0 - cos))
+    return shoulder_m + turned
+
+
 def shared_ocp(params: ArmParams, config: OcpConfig) -> ReachingOcp:
     """Return a ReachingOcp for this arm and configuration, built once per process."""
     key = (tuple(arm_parameter_vector(params)), tuple(params.q_min_rad),
@@ -642,6 +714,8 @@ class CompositeModelSeeder:
         shoulder_t = shoulder + s * (shoulder_end - shoulder)
         elbow_t = world_from_model(elbow_model, shoulder_t, side)
         wrist_t = world_from_model(wrist_model, shoulder_t, side)
+        if self.config.elbow_swivel == 'least_motion':
+            elbow_t = least_motion_elbow(shoulder_t, elbow_t, wrist_t, elbow)
         if self.config.anchor_start:
             elbow_t = elbow_t + (1.0 - s) * (elbow - elbow_t[0])
             wrist_t = wrist_t + (1.0 - s) * (wrist - wrist_t[0])

@@ -14,7 +14,7 @@ import pytest
 from hybrid_predictor.errors import SeedingError, UnreachableTargetError
 from hybrid_predictor.seeding import (
     CompositeModelSeeder, DurationModel, ik_candidates, inverse_kinematics,
-    minimum_jerk_profile, reach_range_m, SeedConfig,
+    least_motion_elbow, minimum_jerk_profile, reach_range_m, SeedConfig,
 )
 from ioc_worker.arm_model import (
     arm_params_from_anthropometry, forward_kinematics, within_limits,
@@ -34,6 +34,9 @@ SEED_DTW_BOUND_M = 0.035
 # Seed over minimum-jerk averaged DTW, per trial: the issue asks for at most 1.10 at k = 1
 # (measured 0.90-0.95 here).
 MIN_JERK_RATIO_BOUND = 1.10
+# Averaged DTW of the seed's elbow mean to the observed elbow, elbow_swivel='least_motion'
+# (measured 1.8 / 2.5 / 2.9 cm on these trials; the model's own elbow 1.9 / 9.4 / 3.3 cm).
+ELBOW_DTW_BOUND_M = 0.04
 
 
 @pytest.fixture(scope='module')
@@ -233,6 +236,8 @@ def test_bad_arguments_raise(arm, seeder):
         seeder.seed(shoulder, elbow, wrist, wrist + 0.1, 'R', person_model=object())
     with pytest.raises(SeedingError, match='out_of_reach'):
         SeedConfig(out_of_reach='ignore')
+    with pytest.raises(SeedingError, match='elbow_swivel'):
+        SeedConfig(elbow_swivel='free')
     with pytest.raises(SeedingError, match='default_weights'):
         SeedConfig(default_weights=(1.0, 0.0))
     with pytest.raises(SeedingError, match='prior_std_m'):
@@ -241,6 +246,36 @@ def test_bad_arguments_raise(arm, seeder):
         DurationModel(min_duration_s=2.0, max_duration_s=1.0)
     np.testing.assert_allclose(minimum_jerk_profile([-1.0, 0.0, 0.5, 1.0, 2.0]),
                                [0.0, 0.0, 0.5, 1.0, 1.0])
+
+
+def test_least_motion_elbow_is_the_nearest_point_of_the_elbow_circle():
+    # Each elbow is turned about its shoulder-wrist axis: lengths and wrist unchanged, and
+    # the result is the point of that circle nearest the reference (checked against 20000
+    # points of the circle).
+    rng = np.random.default_rng(3)
+    shoulder = rng.normal(0.0, 0.1, (20, 3))
+    elbow = shoulder + rng.normal(0.0, 1.0, (20, 3))
+    wrist = elbow + rng.normal(0.0, 1.0, (20, 3))
+    reference = rng.normal(0.0, 1.0, 3)
+    turned = least_motion_elbow(shoulder, elbow, wrist, reference)
+    np.testing.assert_allclose(np.linalg.norm(turned - shoulder, axis=1),
+                               np.linalg.norm(elbow - shoulder, axis=1), rtol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(wrist - turned, axis=1),
+                               np.linalg.norm(wrist - elbow, axis=1), rtol=1e-12)
+    angles = np.linspace(-math.pi, math.pi, 20000)
+    for s, e, w, t in zip(shoulder, elbow, wrist, turned):
+        axis = (w - s) / np.linalg.norm(w - s)
+        arm_ = e - s
+        circle = (s + np.cos(angles)[:, None] * arm_
+                  + np.sin(angles)[:, None] * np.cross(axis, arm_)
+                  + (1.0 - np.cos(angles))[:, None] * axis * (axis @ arm_))
+        best = np.min(np.linalg.norm(circle - reference, axis=1))
+        assert np.linalg.norm(t - reference) <= best + 1e-9
+        assert np.linalg.norm(t - reference) > best - 1e-4
+    # The reference on the axis (no nearest point): the elbow stays, nothing NaN.
+    on_axis = least_motion_elbow(shoulder[:1], elbow[:1], wrist[:1],
+                                 0.5 * (shoulder[0] + wrist[0]))
+    np.testing.assert_allclose(on_axis, elbow[:1], atol=1e-12)
 
 
 # ---------------------------------------------------------------- real UE-ADL reaches
@@ -290,6 +325,26 @@ def test_real_seed_is_close_to_the_observed_reach_and_to_minimum_jerk(real_seeds
         min_jerk_dtw = averaged_dtw(min_jerk, observed[:, 6:9])
         assert seed_dtw < SEED_DTW_BOUND_M, key
         assert seed_dtw / min_jerk_dtw <= MIN_JERK_RATIO_BOUND, key
+
+
+def test_real_seed_elbow_keeps_its_swivel_nearer_than_the_model_elbow(real_seeds):
+    # elbow_swivel='least_motion' against the model's own elbow, on the same trials:
+    # averaged DTW of the seed's elbow mean to the observed elbow (ELBOW_DTW_BOUND_M).
+    infos = load_subjects()
+    for (subject, name), (seed, observed, _) in real_seeds.items():
+        info = infos[subject]
+        side = name[1]
+        params = arm_params_from_anthropometry(info.height_m, info.mass_kg, info.gender,
+                                               info.upper_arm_m[side], info.forearm_m[side])
+        model = CompositeModelSeeder(params, config=SeedConfig(elbow_swivel='model'))
+        start = observed[0].reshape(3, 3)
+        other = model.seed(*start, observed[-1, 6:9], side, duration_s=seed.duration_s)
+        np.testing.assert_allclose(other.wrist_m, seed.wrist_m, atol=1e-12)
+        phases = np.linspace(0.0, 1.0, len(observed))
+        ours = averaged_dtw(seed.promp.mean_trajectory(phases)[:, 3:6], observed[:, 3:6])
+        theirs = averaged_dtw(other.promp.mean_trajectory(phases)[:, 3:6], observed[:, 3:6])
+        assert ours < ELBOW_DTW_BOUND_M, (subject, name, ours)
+        assert ours < theirs, (subject, name, ours, theirs)
 
 
 def test_real_seed_prior_is_tight_at_the_known_target_only(real_seeds):
