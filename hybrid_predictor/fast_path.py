@@ -226,8 +226,6 @@ class FastPhaseEstimator(PhaseEstimator):
             raise PhaseEstimationError(msg)
         super().__init__(promp, onset_time_s, **kwargs)
         self.map_full_every = int(map_full_every)
-        self._map_index: int | None = None
-        self._map_full_at = self._map_seen = 0
         self._inv_durations = 1.0 / self.durations_s
         top = float(np.max(self.log_prior))
         #: ``log_prior`` normalised over the grid (the pipeline's target evidence).
@@ -235,6 +233,12 @@ class FastPhaseEstimator(PhaseEstimator):
             top + math.log(float(np.sum(np.exp(self.log_prior - top)))))
         # Phase 1 (the conditioned end point) and the step of the state's derivative.
         self._phi_end = promp._basis(np.ones(1))
+
+    def _reset_statistics(self) -> None:
+        """As :meth:`PhaseEstimator._reset_statistics`, and forget the MAP climb's state."""
+        super()._reset_statistics()
+        self._map_index: int | None = None
+        self._map_full_at = self._map_seen = 0
 
     def _set_prior_information(self) -> None:
         """Use the observed coordinates' marginal (cached per ProMP, no 90-D work)."""

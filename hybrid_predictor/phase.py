@@ -52,6 +52,7 @@ remainder of each finished movement against what was predicted for it).
 from __future__ import annotations
 
 from collections.abc import Sequence
+import copy
 from dataclasses import dataclass
 import math
 
@@ -229,7 +230,13 @@ class PhaseEstimator:
         self.durations_s = np.linspace(low, high, int(n_candidates))
         self.log_prior = -0.5 * ((self.durations_s - mu_t) / sd_t) ** 2
         self._inv_var = 1.0 / self.noise_std_m ** 2
-        k = promp.n_basis
+        self._reset_statistics()
+        self._set_prior_information()
+        self._logdet_noise_per_sample = float(np.sum(np.log(self.noise_std_m ** 2)))
+
+    def _reset_statistics(self) -> None:
+        """Empty the per-sample state (the constructor's, and :meth:`restarted`'s)."""
+        k = self.promp.n_basis
         self._gram = np.zeros((self.durations_s.size, k, k))
         self._proj = np.zeros((self.durations_s.size, k, self.dims.size))
         self._weighted_sq = 0.0
@@ -238,9 +245,24 @@ class PhaseEstimator:
         # The newest samples (elapsed times, observed coordinates) for the state at "now".
         self._recent_t = np.empty(0)
         self._recent_y = np.empty((0, self.dims.size))
-        self._set_prior_information()
-        self._logdet_noise_per_sample = float(np.sum(np.log(self.noise_std_m ** 2)))
         self._cache: tuple[PhaseEstimate, NDArray[np.float64], NDArray[np.float64]] | None = None
+
+    def restarted(self, onset_time_s: float) -> PhaseEstimator:
+        """Return a copy with no sample, for a movement whose onset is ``onset_time_s``.
+
+        The same ProMP, grid, prior and settings (shared: nothing changes them after the
+        constructor), fresh per-sample statistics: what a new estimator with the same
+        arguments would be, without the constructor's checks and set-up (the pipeline
+        keeps one per model and restarts it at every movement's onset).
+        """
+        if not (isinstance(onset_time_s, (int, float, np.floating))
+                and math.isfinite(onset_time_s)):
+            msg = f'onset_time_s: expected a finite number, got {onset_time_s!r}'
+            raise PhaseEstimationError(msg)
+        new = copy.copy(self)
+        new.onset_time_s = float(onset_time_s)
+        new._reset_statistics()
+        return new
 
     def _set_prior_information(self) -> None:
         """Store ``Sigma_w^-1``, ``Sigma_w^-1 mu_w`` and the likelihood's constant.

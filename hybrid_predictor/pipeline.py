@@ -173,6 +173,9 @@ STATUS_UNSEEDED = 'predicting_unseeded'
 STATUS_FALLBACK = 'fallback'
 STATUS_RESTING = 'resting'
 _POINT_INDEX = {'shoulder': 0, 'elbow': 1, 'wrist': 2}
+# Bound of the core's cache of sample-free phase estimators (one per target model and the
+# pooled evidence's; stale ones are pruned when a model changes).
+_MAX_ESTIMATOR_TEMPLATES = 256
 
 
 def _positive(value: Any, name: str, integer: bool = False) -> None:
@@ -910,6 +913,9 @@ class PredictorCore:
         self._stats: Counter[str] = Counter()
         self._evidence_cache: tuple[tuple[int, ...], list[ProMP], ProMP,
                                     list[ProMP]] | None = None
+        # Sample-free phase estimators per model (and kind), restarted at each onset.
+        self._estimator_templates: dict[tuple[int, bool],
+                                        tuple[ProMP, FastPhaseEstimator]] = {}
         self._noise_m = self.config.promp.noise_std_m
 
     # ------------------------------------------------------------------ public API
@@ -1180,9 +1186,9 @@ class PredictorCore:
             versions=[self._states[i].seed_version for i in range(k)])
         self._next_movement_id += 1
         self._running = running
-        for i in range(event.t_s.shape[0]):
-            self._add_sample(running, float(event.t_s[i]), _stack(
-                event.shoulder_m[i], event.elbow_m[i], event.wrist_m[i]))
+        positions = _stack(event.shoulder_m, event.elbow_m, event.wrist_m)
+        for t, y in zip(event.t_s.tolist(), positions):
+            self._add_sample(running, t, y)
 
     def _evidence_models(self, models: list[ProMP]) -> tuple[list[ProMP], ProMP | None]:
         """Return the models of the target evidence and their shared grid's model.
@@ -1233,15 +1239,8 @@ class PredictorCore:
         """
         estimator = running.estimators.get(index)
         if estimator is None:
-            cfg = self.config.prediction
             model = running.evidence_grid if index < 0 else running.models[index]
-            estimator = FastPhaseEstimator(
-                model, running.onset_s, dims=self._phase_dims,
-                n_candidates=(cfg.target_evidence_candidates if index < 0
-                              else cfg.n_phase_candidates),
-                evidence_weight=cfg.phase_evidence_weight,
-                min_step_s=cfg.min_horizon_s, minimum_jerk_kappa=float(cfg.minimum_jerk_kappa),
-                map_full_every=cfg.phase_map_full_every)
+            estimator = self._estimator_template(model, index < 0).restarted(running.onset_s)
             running.estimators[index] = estimator
             start = 0
         else:
@@ -1254,6 +1253,30 @@ class PredictorCore:
                                   np.asarray(running.positions_m[start:])[:, self._phase_dims])
         running.synced[index] = n
         return estimator
+
+    def _estimator_template(self, model: ProMP, shared: bool) -> FastPhaseEstimator:
+        """Return ``model``'s sample-free phase estimator (built once per model).
+
+        ``shared``: the pooled evidence's estimator (its own candidate grid). Movements
+        restart it (:meth:`~hybrid_predictor.phase.PhaseEstimator.restarted`): the
+        constructor's set-up, about 0.25 ms per target, is done when a model changes
+        (:meth:`_prepare_estimation`), not at the first prediction of a movement.
+        """
+        key = (id(model), shared)
+        cached = self._estimator_templates.get(key)
+        if cached is not None and cached[0] is model:
+            return cached[1]
+        cfg = self.config.prediction
+        template = FastPhaseEstimator(
+            model, 0.0, dims=self._phase_dims,
+            n_candidates=cfg.target_evidence_candidates if shared else cfg.n_phase_candidates,
+            evidence_weight=cfg.phase_evidence_weight,
+            min_step_s=cfg.min_horizon_s, minimum_jerk_kappa=float(cfg.minimum_jerk_kappa),
+            map_full_every=cfg.phase_map_full_every)
+        if len(self._estimator_templates) >= _MAX_ESTIMATOR_TEMPLATES:
+            self._estimator_templates.clear()   # (a backstop: _prepare_estimation prunes)
+        self._estimator_templates[key] = (model, template)
+        return template
 
     # ------------------------------------------------------------------ models
 
@@ -1383,25 +1406,31 @@ class PredictorCore:
         self._stats['seeds_applied'] += 1
 
     def _prepare_estimation(self, promp: ProMP) -> None:
-        """Split a new ProMP's weights for the phase estimator (observed_marginal) now.
+        """Build a new ProMP's phase estimator (its weights' split included) now.
 
         When a model changes, not at the first prediction of the next movement, where it
-        cost about a millisecond per target.
+        cost about a millisecond per target (the split) and 0.25 ms (the rest). Templates
+        of models no target holds any more are dropped.
         """
         try:
-            observed_marginal(promp, self._phase_dims)
+            self._estimator_template(promp, False)   # (its observed_marginal too)
         except PhaseEstimationError:
             pass   # raised again, and handled, where the estimator is built
+        keep = {(id(state.promp), False) for state in self._states.values()}
+        keep.add((id(promp), False))
         # The pooled evidence models change with it: build them and prepare their shared
-        # estimator's split now too.
+        # estimator now too.
         k = self.targets.n_targets
         if (self.config.prediction.target_evidence_covariance == 'pooled' and k >= 2
                 and all(i in self._states for i in range(k))):
             _, grid = self._evidence_models([self._states[i].promp for i in range(k)])
+            keep.add((id(grid), True))
             try:
-                observed_marginal(grid, self._phase_dims)
+                self._estimator_template(grid, True)
             except PhaseEstimationError:
                 pass
+        self._estimator_templates = {key: value for key, value
+                                     in self._estimator_templates.items() if key in keep}
 
     @staticmethod
     def _release_movements(state: _TargetState) -> None:

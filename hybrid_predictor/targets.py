@@ -497,8 +497,13 @@ def combine_predictions(probabilities: ArrayLike, means: ArrayLike, covariances:
         msg = f'policy: expected one of {", ".join(POLICIES)}, got {policy!r}'
         raise TargetError(msg)
     weights = weights / weights.sum()
-    mean = np.tensordot(weights, mu, axes=1)
+    # Sums over the few targets as a loop (np.tensordot's set-up cost more, online).
+    mean = weights[0] * mu[0]
+    for weight, member in zip(weights[1:], mu[1:]):
+        mean += weight * member
     spread = mu - mean
-    outer = spread[..., :, None] * spread[..., None, :]
-    covariance = np.tensordot(weights, cov + outer, axes=1)
+    second = cov + spread[..., :, None] * spread[..., None, :]
+    covariance = weights[0] * second[0]
+    for weight, member in zip(weights[1:], second[1:]):
+        covariance += weight * member
     return mean, covariance

@@ -336,3 +336,43 @@ def test_map_climb_finds_the_grid_map_and_evaluates_all_after_a_catch_up(promp, 
     assert factored == [9]
     with pytest.raises(PhaseEstimationError, match='map_full_every'):
         FastPhaseEstimator(promp, 0.0, map_full_every=0)
+
+
+def test_restarted_estimator_is_a_new_one_and_leaves_its_template_alone(promp, reaches):
+    """``restarted(onset)`` gives what the constructor would, and shares no statistics.
+
+    The pipeline keeps one sample-free estimator per model and restarts it at every onset:
+    a restarted copy of an estimator that has already seen a movement must predict like a
+    new one (same MAP duration, conditioned weights and completion), and the samples added
+    to one copy must not reach the template or another copy.
+    """
+    t, x = reaches[2]
+    x = x[:, ELBOW_WRIST]
+    onset = 12.5
+    kwargs = dict(dims=ELBOW_WRIST, n_candidates=9, minimum_jerk_kappa=1.0,
+                  map_full_every=10)
+    template = FastPhaseEstimator(promp, 0.0, **kwargs)
+    used = template.restarted(3.0)
+    used.add_samples(3.0 + t[:40], x[:40])
+    used.map_conditioned()
+    for source in (template, used):
+        restarted = source.restarted(onset)
+        new = FastPhaseEstimator(promp, onset, **kwargs)
+        assert restarted.n_samples == 0 and restarted.onset_time_s == onset
+        for i in range(0, t.size - 5, 3):
+            for estimator in (restarted, new):
+                estimator.add_sample(onset + t[i], x[i])
+            got, got_s = restarted.map_conditioned()
+            expected, expected_s = new.map_conditioned()
+            assert got_s == expected_s
+            np.testing.assert_array_equal(got.weight_mean_, expected.weight_mean_)
+            np.testing.assert_array_equal(got.weight_cov_, expected.weight_cov_)
+        times = onset + np.linspace(t[i] + 0.01, t[-1], 20)
+        mean, blocks = rollout_point_blocks(got, np.minimum((times - onset) / got_s, 1.0))
+        np.testing.assert_array_equal(
+            restarted.complete_minimum_jerk(times - onset, mean, blocks, got, got_s)[0],
+            new.complete_minimum_jerk(times - onset, mean, blocks, expected, expected_s)[0])
+    assert template.n_samples == 0 and not np.any(template._gram)
+    assert used.n_samples == 40
+    with pytest.raises(PhaseEstimationError, match='onset_time_s'):
+        template.restarted(float('nan'))

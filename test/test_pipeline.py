@@ -19,6 +19,7 @@ from threadpoolctl import threadpool_limits
 
 from hybrid_predictor.errors import PipelineError
 from hybrid_predictor.fast_path import FastPhaseEstimator
+import hybrid_predictor.pipeline as pipeline_module
 from hybrid_predictor.pipeline import (
     ModelConfig, onset_log_density, PredictionConfig, PredictorConfig, PredictorCore,
     SeedingConfig, STATUS_PREDICTING, STATUS_UNSEEDED,
@@ -730,3 +731,48 @@ def test_pooled_evidence_models_share_one_covariance_and_keep_their_means(arm):
         PredictionConfig(target_evidence_covariance='shared')
     with pytest.raises(PipelineError, match='target_evidence_candidates'):
         PredictionConfig(target_evidence_candidates=1)
+
+
+def test_movements_restart_the_estimators_prepared_when_the_models_changed(arm, monkeypatch):
+    """A movement's estimators are restarted copies of ones built when a model changed.
+
+    Nothing is constructed at a movement's first prediction (about 0.25 ms per target
+    there otherwise); the cache holds one estimator per target model and the pooled
+    evidence's, no stale ones; the predictions are those of estimators built anew.
+    """
+    second = TARGET + [0.0, 0.4, 0.0]
+    t, x = _synthetic_stream(4, TARGET)
+    cores = [PredictorCore('p1', 'R', arm, targets=[TARGET, second], seeder=LineSeeder(),
+                           executor=InlineExecutor()) for _ in range(2)]
+    half = int(np.searchsorted(t, t[0] + 0.5 * (t[-1] - t[0])))
+    reference = _feed(cores[0], t, x)
+    outputs = _feed(cores[1], t[:half], x[:half])
+    assert len(cores[1]._estimator_templates) == 3   # two targets and the pooled grid
+    built, preparing = [], []
+
+    class Counting(FastPhaseEstimator):
+        def __init__(self, *args, **kwargs):
+            built.append(bool(preparing))
+            super().__init__(*args, **kwargs)
+
+    prepare = PredictorCore._prepare_estimation
+
+    def tracked(self, promp):
+        preparing.append(True)
+        try:
+            prepare(self, promp)
+        finally:
+            preparing.pop()
+
+    monkeypatch.setattr(pipeline_module, 'FastPhaseEstimator', Counting)
+    monkeypatch.setattr(PredictorCore, '_prepare_estimation', tracked)
+    started = cores[1].stats['movements_started']
+    outputs += _feed(cores[1], t[half:], x[half:])
+    assert cores[1].stats['movements_started'] >= started + 2
+    # Built when a model changed (learning), never where a movement started.
+    assert built and all(built)
+    assert len(cores[1]._estimator_templates) == 3
+    assert len(outputs) == len(reference)
+    for a, b in zip(reference, outputs):
+        np.testing.assert_array_equal(a.means_m, b.means_m)
+        np.testing.assert_array_equal(a.covariances_m2, b.covariances_m2)
