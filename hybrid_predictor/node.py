@@ -488,10 +488,17 @@ class PredictorNode(Node):
         self.diagnostics_pub.publish(array)
 
     def destroy_node(self) -> None:
-        """Stop the core's background seeding (and its worker process), then destroy."""
+        """Stop the core's background seeding (and its worker process), then destroy.
+
+        Pending seeds are cancelled; a running one is waited for (at most about a second):
+        with ``shutdown(wait=False)`` the pool's manager thread could still be closing its
+        wake-up pipe when the interpreter exits, and Python 3.11's exit hook then wrote to
+        the closed pipe ("Exception ignored ... OSError: [Errno 9] Bad file descriptor",
+        after 4 of 54 benchmark runs of the node).
+        """
         self.core.close()
         if self._seed_pool is not None:
-            self._seed_pool.shutdown(wait=False, cancel_futures=True)
+            self._seed_pool.shutdown(wait=True, cancel_futures=True)
         super().destroy_node()
 
 
