@@ -49,8 +49,10 @@ queueing behind it. With paths and markers rate-limited and the hot-path changes
 after 4a8b6bd (3 x 30 s, load 0.3-1.4, alternated with the node of 4a8b6bd): published
 p50 1.97-1.99 ms, p99 4.14 / 4.20 / 4.96 ms (4a8b6bd: 2.26-2.46, 6.48 / 7.02 / 6.84 ms);
 ``--role core`` median 1.03 ms, p99 2.76 ms. Of the predictions published over 4 ms, 81 %
-were in the first 30 of a movement (p99 5.4 ms there, 3.2 ms after them, one run). See
-:mod:`hybrid_predictor.node`.
+were in the first 30 of a movement (p99 5.4 ms there, 3.2 ms after them, one run). With
+the phase estimators prepared when a model changes (3 x 30 s, load 0.4-0.6, alternated with
+the node of 6089b4f): published p99 3.83 / 4.80 / 5.27 ms (6089b4f: 4.12 / 5.36 / 6.56 ms).
+See :mod:`hybrid_predictor.node`.
 """
 
 from __future__ import annotations

@@ -58,7 +58,16 @@ density and evidence. Now published p50 1.97-1.99 ms, p99 4.14 / 4.20 / 4.96 ms 
 2.26-2.46 and 6.48 / 7.02 / 6.84 ms for 4a8b6bd, 23-24 % of a core against 26-28 %; the
 core alone (``--role core``) median 1.03 ms, p99 2.76 ms, samples with two or more targets
 mixed 2.48 ms median. Still above the 4 ms target in two of three runs: the movements that
-start with three targets mixed keep the executor near saturation.
+start with two or three targets mixed keep the executor near saturation. With the phase
+estimators built when a model changes (restarted at each onset, not constructed there):
+the first prediction of a two-target movement 4.6 -> 4.1 ms in the core; published p99
+5.27 / 4.80 / 3.83 ms against 6.56 / 5.36 / 4.12 ms for the node of 6089b4f (alternated,
+load 0.4-0.6). Per prediction of the stream (``--json``), what stays above 4 ms is the
+first 10-20 predictions of the movements with two targets mixed (3.8-4.7 ms each: the
+core's 2.4 ms, the node's 0.6 ms and the transport), not queueing: a throw-away variant
+that skipped predicting on every other sample while the previous prediction had taken
+more than 0.6 of the input period published 5 % fewer predictions for the same p99
+(4.11 / 3.93 / 3.92 against 4.03 / 3.91 / 3.68 ms), so it was not kept.
 
 ``realtime.priority`` (SCHED_FIFO for every thread of the node, default off) gave no
 measurable gain at load 0.2-0.8 (published p99 4.6 / 5.4 ms with node, listener and feeder
