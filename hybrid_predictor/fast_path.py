@@ -166,10 +166,11 @@ def observed_weight_indices(dims: ArrayLike, n_basis: int
 
 
 def _split(promp: ProMP, dims: NDArray[np.int64]) -> ObservedMarginal:
-    obs = observed_weight_indices(dims, promp.n_basis)[0]
+    obs, run = observed_weight_indices(dims, promp.n_basis)
     hidden = np.setdiff1d(np.arange(promp.n_weights), obs)
     mean, cov = promp.weight_mean_, promp.weight_cov_
-    natural = bool(np.all(np.diff(obs) == 1) and (hidden.size == 0 or obs[0] == hidden.size))
+    # One ascending run of weights (run), after every hidden one.
+    natural = run is not None and (hidden.size == 0 or int(obs[0]) == hidden.size)
     if hidden.size == 0 and np.array_equal(obs, np.arange(promp.n_weights)):
         # All observed: the ProMP's own cached precision, as PhaseEstimator uses it.
         precision, precision_mean = promp.weight_precision()
