@@ -31,6 +31,9 @@ Same numbers as the general code in :mod:`hybrid_predictor.promp` and
   (eq. 12 without ``Sigma_y``): 27 of the 81 entries of every step's 9x9 covariance, as one
   GEMM of the per-step basis outer products with the block-diagonal part of ``Sigma_w``.
   For 50 steps of a 9-D ProMP with 10 basis functions that is 0.14 MFLOP instead of 40.
+  :func:`roll_out_targets` does it, and the minimum-jerk completion, for all the targets
+  of a mixture at once: one basis evaluation, one product per quantity, the observed
+  state fitted once (two targets: 0.71 -> 0.51 ms on this 2-core machine).
 - :func:`min_eigenvalue_below` tests ``C + tol I`` for positive definiteness by the
   pivots of its LDL^T factorisation, vectorised over all 3x3 blocks (instead of
   ``numpy.linalg.eigvalsh`` on each).
@@ -46,7 +49,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 import math
-from typing import Any
+from typing import Any, Sequence
 import weakref
 
 import numpy as np
@@ -507,20 +510,25 @@ def _slope_at_last(t: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np
     The fit of :meth:`PhaseEstimator._recent_slope` (``polyfit`` in time relative to the newest
     sample), solved by the normal equations of the time scaled to [-1, 0], which keeps
     them well conditioned (``polyfit`` scales its columns the same way); the slope is the
-    middle row of their inverse (cofactors) times the moments of ``y``.
+    middle row of their inverse (cofactors) times the moments of ``y``, i.e. one weight per
+    sample (``c10 + c11 s + c12 s^2``) times ``y``. The moments of the few (state_n_fit)
+    scaled times are summed in Python floats: fewer numpy calls than their arrays.
     """
     if t.size < 3:
         return (y[-1] - y[0]) / (t[-1] - t[0])
-    rel = t - t[-1]
-    scale = -float(rel[0])
-    powers = np.vander(rel / scale, 3, increasing=True)   # (n, 3): 1, s, s^2
-    gram = powers.T @ powers
-    moments = powers.T @ y                                 # (3, D)
-    m0, m1, m2, _, _, m3, _, _, m4 = gram.ravel().tolist()
+    newest = float(t[-1])
+    scale = newest - float(t[0])
+    s = [(x - newest) / scale for x in t.tolist()]
+    s2 = [x * x for x in s]
+    m0, m1, m2 = float(len(s)), math.fsum(s), math.fsum(s2)
+    m3 = math.fsum([a * b for a, b in zip(s, s2)])
+    m4 = math.fsum([x * x for x in s2])
     # Middle row of the inverse of [[m0, m1, m2], [m1, m2, m3], [m2, m3, m4]] (symmetric).
     c10, c11, c12 = -(m1 * m4 - m2 * m3), m0 * m4 - m2 * m2, -(m0 * m3 - m1 * m2)
     det = m0 * (m2 * m4 - m3 * m3) + m1 * c10 + m2 * (m1 * m3 - m2 * m2)
-    return (np.array([c10, c11, c12]) @ moments) / (det * scale)
+    norm = det * scale
+    weights = np.array([(c10 + c11 * a + c12 * b) / norm for a, b in zip(s, s2)])
+    return weights @ y
 
 
 def minimum_jerk_from_state(start_m: NDArray[np.float64], start_velocity_mps: NDArray[np.float64],
@@ -607,6 +615,181 @@ def rollout_point_blocks(promp: ProMP, phases: ArrayLike, group_size: int = 3
     blocks = outer @ block_diagonal_weight_cov(promp, group_size)
     n_groups = promp.n_dims // group_size
     return mean, blocks.reshape(n, n_groups, group_size, group_size)
+
+
+# Rows: the t^3, t^4, t^5 coefficients (times T^3, T^4, T^5) of the rest-to-rest part of a
+# quintic from [d, -v T] (minimum_jerk_from_state).
+_QUINTIC_FROM_GAPS = np.array([[10.0, -4.0], [-15.0, 7.0], [6.0, -3.0]])
+
+
+def roll_out_targets(estimators: Sequence[FastPhaseEstimator], conditioned: Sequence[ProMP],
+                     durations_s: Sequence[float], times_s: NDArray[np.float64],
+                     group_size: int = 3) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Roll out and complete several targets' conditioned ProMPs on one time grid, batched.
+
+    For each target j the same numbers as :func:`rollout_point_blocks` at the phases
+    ``min(times_s / durations_s[j], 1)`` followed by
+    ``estimators[j].complete_minimum_jerk(times_s, ...)`` (eq. 12 and the minimum-jerk
+    completion), with one basis evaluation for every target's roll-out, state and end point,
+    one product each for the means, the covariance blocks and the quintics, and the observed
+    state (newest sample, fitted velocity) computed once when the estimators hold the same
+    recent samples (the targets of one movement). This is the pipeline's mixture over
+    targets: about a hundred numpy calls per target become about a hundred in all.
+
+    Parameters
+    ----------
+    estimators : sequence of FastPhaseEstimator
+        Per target, the estimator whose MAP gave ``conditioned[j]`` (its samples give the
+        completion's start state, its ProMP the completion's weight).
+    conditioned : sequence of ProMP
+        Per target, the ProMP conditioned on the prefix; one basis (``n_basis``, width) and
+        ``n_dims`` for all (else they are rolled out one by one, same numbers).
+    durations_s : sequence of float
+        Per target, the duration of its roll-out's phases, s.
+    times_s : numpy.ndarray, shape (n,)
+        Times since the onset, s, after the newest sample.
+    group_size : int
+        Coordinates per point (3 for xyz).
+
+    Returns
+    -------
+    means_m : numpy.ndarray, shape (J, n, D)
+    blocks_m2 : numpy.ndarray, shape (J, n, D // group_size, group_size, group_size)
+
+    """
+    first = conditioned[0]
+    d, k, g = first.n_dims, first.n_basis, group_size
+    n_targets, n = len(conditioned), times_s.size
+    if any((c.n_dims, c.n_basis, c._inv_width) != (d, k, first._inv_width)
+           for c in conditioned[1:]):
+        return _roll_out_one_by_one(estimators, conditioned, durations_s, times_s, g)
+    if g < 1 or d % g:
+        msg = f'group_size: expected a divisor of n_dims={d}, got {g}'
+        raise PhaseEstimationError(msg)
+    durations = np.array([float(x) for x in durations_s])
+    nows = np.array([max(e._elapsed_s, 0.0) for e in estimators])
+    # Per target: the n roll-out phases, the state's three (now and +-1e-4, as
+    # PhaseEstimator.state_now) and the end (phase 1); _basis clips them to [0, 1].
+    state_step = 1e-4
+    phases = np.empty((n_targets, n + 4))
+    phases[:, :n] = times_s[None, :] / durations[:, None]
+    if not math.isfinite(float(phases[:, :n].sum())):
+        msg = 'roll-out: expected finite phases, got NaN or Inf (check the durations)'
+        raise PhaseEstimationError(msg)
+    around = np.minimum(np.maximum(
+        (nows / durations)[:, None] + np.array([-state_step, 0.0, state_step]), 0.0), 1.0)
+    phases[:, n:n + 3] = around
+    phases[:, n + 3] = 1.0
+    phi = first._basis(phases.reshape(-1)).reshape(n_targets, n + 4, k)
+    weights = np.array([c.weight_mean_ for c in conditioned]).reshape(n_targets, d, k)
+    points = phi @ weights.transpose(0, 2, 1)                        # (J, n + 4, D)
+    mean = points[:, :n]
+    # The point-diagonal blocks of every target's Sigma_w (block_diagonal_weight_cov).
+    n_groups = d // g
+    index = np.arange(n_groups)
+    cov = np.array([c.weight_cov_ for c in conditioned]).reshape(
+        n_targets, n_groups, g, k, n_groups, g, k)
+    block_cov = cov[:, index, :, :, index, :, :]                     # (G, J, g, K, g, K)
+    block_cov = block_cov.transpose(1, 3, 5, 0, 2, 4).reshape(
+        n_targets, k * k, n_groups * g * g)
+    rolled = phi[:, :n]
+    outer = (rolled[:, :, :, None] * rolled[:, :, None, :]).reshape(n_targets, n, k * k)
+    blocks = (outer @ block_cov).reshape(n_targets, n, n_groups, g, g)
+    beta_list = [e.minimum_jerk_weight() for e in estimators]
+    if max(beta_list) <= 0.0:
+        return mean, blocks
+    # The completion's start state (PhaseEstimator.state_now) and end (phase 1).
+    position = points[:, n + 1].copy()
+    span = around[:, 2] - around[:, 0]
+    ended = span <= 0.0
+    divisor = np.where(ended, 1.0, span) * durations
+    velocity = (points[:, n + 2] - points[:, n]) / divisor[:, None]
+    # Past the end (all three phases clipped to 1) the mean is constant: velocity 0 (not
+    # the last bits of one GEMM row against another over a tiny span).
+    velocity[ended] = 0.0
+    shared = None
+    for j, estimator in enumerate(estimators):
+        observed = _observed_state(estimator, shared)
+        if observed is not None:
+            shared = (estimator, observed)
+            position[j, estimator.dims], velocity[j, estimator.dims] = observed
+    end = points[:, n + 3]
+    # Minimum-jerk quintics (minimum_jerk_from_state), each from its target's state to its
+    # end point at the last roll-out time.
+    remaining = [max(float(times_s[-1]) - float(now), e.min_step_s)
+                 for now, e in zip(nows, estimators)]
+    for value in remaining:
+        if not (value > 0.0 and math.isfinite(value)):
+            msg = f'duration_s: expected a finite positive duration, got {value!r}'
+            raise PhaseEstimationError(msg)
+    big_t = np.array(remaining)[:, None]
+    tau = np.minimum(np.maximum(times_s[None, :] - nows[:, None], 0.0), big_t)
+    coeffs = np.empty((n_targets, 6, d))
+    coeffs[:, 0], coeffs[:, 1], coeffs[:, 2] = position, velocity, 0.0
+    # [d, -v T] with d = end - p - v T: the quintic's last three coefficients times T^3..5.
+    gaps = np.empty((n_targets, 2, d))
+    np.multiply(velocity, big_t, out=gaps[:, 1])
+    np.subtract(end - position, gaps[:, 1], out=gaps[:, 0])
+    gaps[:, 1] *= -1.0
+    t_powers = np.array([[t ** 3, t ** 4, t ** 5] for t in remaining])
+    coeffs[:, 3:] = (_QUINTIC_FROM_GAPS @ gaps) / t_powers[:, :, None]
+    # The powers 1, tau, ..., tau^5 by successive products (as numpy.vander).
+    powers = np.empty((n_targets, n, 6))
+    powers[..., 0] = 1.0
+    powers[..., 1] = tau
+    for p in range(2, 6):
+        np.multiply(powers[..., p - 1], tau, out=powers[..., p])
+    completion = powers @ coeffs                                     # (J, n, D)
+    if min(beta_list) <= 0.0:
+        # A target without the completion keeps its roll-out (diff 0, weight 0).
+        off = np.array([b <= 0.0 for b in beta_list])
+        completion[off] = mean[off]
+    beta = np.array(beta_list)[:, None, None]
+    diff = (completion - mean).reshape(n_targets, n, n_groups, g)
+    mixed = (1.0 - beta) * mean + beta * completion
+    spread = diff[..., :, None] * diff[..., None, :]
+    blocks = blocks + (beta * (1.0 - beta))[..., None, None] * spread
+    return mixed, blocks
+
+
+def _observed_state(estimator: FastPhaseEstimator,
+                    shared: tuple[FastPhaseEstimator, tuple[Any, Any]] | None
+                    ) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+    """Newest observed position and its fitted velocity (PhaseEstimator.state_now's part).
+
+    None without samples (the ProMP's state stands). ``shared``: an estimator and its
+    result, reused when this one holds the same recent samples of the same coordinates.
+    """
+    recent_t, recent_y = estimator._recent_t, estimator._recent_y
+    if not recent_t.size:
+        return None
+    if shared is not None:
+        other = shared[0]
+        if (other.dims.size == estimator.dims.size and np.array_equal(other.dims, estimator.dims)
+                and np.array_equal(other._recent_t, recent_t)
+                and np.array_equal(other._recent_y, recent_y)):
+            return shared[1]
+    position = recent_y[-1]
+    if recent_t.size >= 2 and recent_t[-1] > recent_t[0]:
+        velocity = estimator._recent_slope()
+    else:
+        velocity = np.zeros(estimator.dims.size)
+    return position, velocity
+
+
+def _roll_out_one_by_one(estimators: Sequence[FastPhaseEstimator], conditioned: Sequence[ProMP],
+                         durations_s: Sequence[float], times_s: NDArray[np.float64],
+                         group_size: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """:func:`roll_out_targets` for ProMPs of different bases: one target at a time."""
+    means, blocks = [], []
+    for estimator, promp, duration in zip(estimators, conditioned, durations_s):
+        mean, block = rollout_point_blocks(promp, np.minimum(times_s / duration, 1.0),
+                                           group_size)
+        mean, block, _ = estimator.complete_minimum_jerk(times_s, mean, block, promp,
+                                                         duration, group_size)
+        means.append(mean)
+        blocks.append(block)
+    return np.stack(means), np.stack(blocks)
 
 
 def min_eigenvalue_below(cov: NDArray[np.float64], tol: float) -> bool:

@@ -507,8 +507,11 @@ class PhaseEstimator:
         z = np.clip(now / duration_s + np.array([-step, 0.0, step]), 0.0, 1.0)
         around = self._mean_at(conditioned, z)
         position = around[1].copy()
-        span = max(float(z[2] - z[0]), 1e-12)
-        velocity = (around[2] - around[0]) / (span * duration_s)
+        if z[2] > z[0]:
+            velocity = (around[2] - around[0]) / (float(z[2] - z[0]) * duration_s)
+        else:
+            # Past the end (all three phases clipped to 1) the mean is constant.
+            velocity = np.zeros_like(position)
         if self._recent_t.size:
             position[self.dims] = self._recent_y[-1]
             if self._recent_t.size >= 2 and self._recent_t[-1] > self._recent_t[0]:

@@ -153,7 +153,7 @@ from hybrid_predictor.errors import (
 )
 from hybrid_predictor.fast_path import (
     FastPhaseEstimator, min_eigenvalue_below, observed_marginal, observed_weight_indices,
-    rollout_point_blocks,
+    roll_out_targets,
 )
 from hybrid_predictor.promp import ConvergenceMonitor, ProMP
 from hybrid_predictor.seeding import (
@@ -1533,14 +1533,10 @@ class PredictorCore:
             steps = np.arange(1, cfg.n_steps + 1) / cfg.n_steps
             offsets = (end - elapsed) * steps
             times = elapsed + offsets
-            means = np.empty((len(used), cfg.n_steps, 3, 3))
-            covs = np.empty((len(used), cfg.n_steps, 3, 3, 3))
-            for j, promp in enumerate(conditioned):
-                mean, blocks = rollout_point_blocks(promp, np.minimum(times / durations[j], 1.0))
-                mean, blocks, _ = self._estimator(running, used[j]).complete_minimum_jerk(
-                    times, mean, blocks, promp, durations[j])
-                means[j] = mean.reshape(cfg.n_steps, 3, 3)
-                covs[j] = blocks
+            # Every target's roll-out and minimum-jerk completion, batched over the targets.
+            means, covs = roll_out_targets([self._estimator(running, i) for i in used],
+                                           conditioned, durations, times)
+            means = means.reshape(len(used), cfg.n_steps, 3, 3)
             if len(used) == 1:
                 # One target: the mixture is that target (combine_predictions would add
                 # and subtract m m^T, losing digits for nothing).

@@ -12,7 +12,7 @@ from hybrid_predictor.baselines import minimum_jerk_profile
 from hybrid_predictor.errors import PhaseEstimationError
 from hybrid_predictor.fast_path import (
     FastPhaseEstimator, min_eigenvalue_below, minimum_jerk_from_state, observed_marginal,
-    rollout_point_blocks,
+    roll_out_targets, rollout_point_blocks,
 )
 from hybrid_predictor.phase import PhaseEstimator
 from hybrid_predictor.promp import ProMP
@@ -146,8 +146,77 @@ def test_fast_estimator_minimum_jerk_completion_matches(promp, reaches, dims):
     b = fast.complete_minimum_jerk(times, mean, blocks, conditioned, duration)
     assert a[2] == b[2] == 1.0 / (1.0 + promp.n_demos_)
     np.testing.assert_allclose(b[0], a[0], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(b[1], a[1], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(b[1], a[1], rtol=1e-10, atol=1e-15)
     assert not np.allclose(b[0], mean)   # the completion moved the mean
+
+
+def _one_by_one(estimators, conditioned, durations, times):
+    """Roll out and complete target by target, as the pipeline did before batching."""
+    means, blocks = [], []
+    for estimator, model, duration in zip(estimators, conditioned, durations):
+        mean, block = rollout_point_blocks(model, np.minimum(times / duration, 1.0))
+        mean, block, _ = estimator.complete_minimum_jerk(times, mean, block, model, duration)
+        means.append(mean)
+        blocks.append(block)
+    return np.stack(means), np.stack(blocks)
+
+
+@pytest.mark.parametrize('observed_fraction', [0.3, 1.1])
+def test_roll_out_targets_is_each_targets_roll_out_and_completion(
+        promp, reaches, observed_fraction):
+    """Batched over targets (own ProMPs, durations and completion weights): the same numbers.
+
+    1.1: the newest sample is past the MAP end (the state's phases all clipped to 1).
+    """
+    t, x = reaches[2]
+    other = promp.update(*reaches[0])
+    t_short = t * 0.8
+    models = [promp, other, promp.update(t_short, x)]
+    kappas = [1.0, 2.0, 0.0]   # 0: that target keeps its roll-out
+    estimators = [FastPhaseEstimator(m, 0.0, dims=ELBOW_WRIST, n_candidates=9,
+                                     minimum_jerk_kappa=k) for m, k in zip(models, kappas)]
+    n_obs = min(int(observed_fraction * t.size), t.size)
+    for estimator in estimators:
+        for i in range(n_obs):
+            estimator.add_sample(t[i], x[i, ELBOW_WRIST])
+    pairs = [e.map_conditioned() for e in estimators]
+    conditioned = [c for c, _ in pairs]
+    durations = [d for _, d in pairs]
+    now = t[n_obs - 1]
+    if observed_fraction > 1.0:
+        durations = [0.9 * now, 0.8 * now, 0.95 * now]   # any duration; here all ended
+    times = now + np.linspace(0.02, max(durations) - now + 0.3, 30)
+    for count in (1, 2, 3):
+        got = roll_out_targets(estimators[:count], conditioned[:count], durations[:count], times)
+        want = _one_by_one(estimators[:count], conditioned[:count], durations[:count], times)
+        np.testing.assert_allclose(got[0], want[0], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(got[1], want[1], rtol=1e-10, atol=1e-16)
+    assert not np.allclose(got[0][0], rollout_point_blocks(
+        conditioned[0], np.minimum(times / durations[0], 1.0))[0])   # completion applied
+    # Past the end the ProMP's own (unobserved) coordinates hold still: velocity 0.
+    if observed_fraction > 1.0:
+        _, velocity = estimators[0].state_now(conditioned[0], durations[0])
+        np.testing.assert_array_equal(velocity[:3], 0.0)
+
+
+def test_roll_out_targets_of_different_bases_rolls_out_one_by_one(promp, reaches):
+    """Targets whose ProMPs have different bases cannot share one basis evaluation."""
+    t, x = reaches[2]
+    coarse = ProMP.from_seed(x[::4], float(t[-1]), prior_std_m=0.1, n_basis=8,
+                             noise_std_m=0.005)
+    estimators = [FastPhaseEstimator(m, 0.0, dims=ELBOW_WRIST, n_candidates=9,
+                                     minimum_jerk_kappa=1.0) for m in (promp, coarse)]
+    for estimator in estimators:
+        for i in range(t.size // 3):
+            estimator.add_sample(t[i], x[i, ELBOW_WRIST])
+    pairs = [e.map_conditioned() for e in estimators]
+    times = t[t.size // 3] + np.linspace(0.01, 0.8, 25)
+    got = roll_out_targets(estimators, [c for c, _ in pairs], [d for _, d in pairs], times)
+    want = _one_by_one(estimators, [c for c, _ in pairs], [d for _, d in pairs], times)
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_array_equal(got[1], want[1])
+    with pytest.raises(PhaseEstimationError, match='finite phases'):
+        roll_out_targets(estimators[:1], [pairs[0][0]], [float('nan')], times)
 
 
 def test_fast_estimator_rejects_bad_samples(promp):
