@@ -34,8 +34,8 @@ Same numbers as the general code in :mod:`hybrid_predictor.promp` and
   :func:`roll_out_targets` does it, and the minimum-jerk completion, for all the targets
   of a mixture at once: one basis evaluation, one product per quantity, the observed
   state fitted once (two targets: 0.71 -> 0.51 ms on this 2-core machine).
-- :func:`min_eigenvalue_below` tests ``C + tol I`` for positive definiteness by the
-  pivots of its LDL^T factorisation, vectorised over all 3x3 blocks (instead of
+- :func:`min_eigenvalue_below` tests ``C + tol I`` for positive definiteness by its
+  leading principal minors, vectorised over all 3x3 blocks (instead of
   ``numpy.linalg.eigvalsh`` on each).
 - The minimum-jerk completion (:meth:`FastPhaseEstimator.complete_minimum_jerk`) fits the
   state's velocity in closed form (normal equations of the scaled quadratic, instead of
@@ -274,7 +274,7 @@ class FastPhaseEstimator(PhaseEstimator):
         if self.minimum_jerk_kappa > 0.0:
             # The newest samples for the minimum-jerk completion's state (as add_samples).
             keep = self.state_n_fit - 1
-            self._recent_t = np.append(self._recent_t[-keep:], elapsed)
+            self._recent_t = np.concatenate([self._recent_t[-keep:], np.array([elapsed])])
             self._recent_y = np.concatenate([self._recent_y[-keep:], y[None, :]])
         self._cache = None
 
@@ -796,15 +796,14 @@ def min_eigenvalue_below(cov: NDArray[np.float64], tol: float) -> bool:
     """Return whether any symmetric 3x3 matrix in ``cov`` (..., 3, 3) has an eigenvalue < -tol.
 
     ``C + tol I`` is positive definite exactly when every eigenvalue of ``C`` exceeds
-    ``-tol``; its LDL^T pivots decide that (all positive), vectorised over the matrices.
-    ``tol`` must be > 0 and well above ``eps * trace(C)`` for the pivots to be accurate.
+    ``-tol``; its leading principal minors decide that (all positive, Sylvester's criterion:
+    the products of the LDL^T pivots, without their divisions), vectorised over the
+    matrices. ``tol`` must be > 0 and well above ``eps * trace(C)`` for the minors to be
+    accurate. NaN counts as below.
     """
     c = cov.reshape(-1, 9)
-    xx, xy, xz, yy, yz, zz = c[:, 0], c[:, 1], c[:, 2], c[:, 4], c[:, 5], c[:, 8]
-    with np.errstate(divide='ignore', invalid='ignore'):
-        d1 = xx + tol
-        l21, l31 = xy / d1, xz / d1
-        d2 = yy + tol - l21 * xy
-        l32 = (yz - l31 * xy) / d2
-        d3 = zz + tol - l31 * xz - l32 * l32 * d2
-        return not bool(np.all((d1 > 0.0) & (d2 > 0.0) & (d3 > 0.0)))
+    xy, xz, yz = c[:, 1], c[:, 2], c[:, 5]
+    a, d, f = c[:, 0] + tol, c[:, 4] + tol, c[:, 8] + tol
+    minor2 = a * d - xy * xy
+    minor3 = a * (d * f - yz * yz) - xy * (xy * f - yz * xz) + xz * (xy * yz - d * xz)
+    return not (a.min() > 0.0 and minor2.min() > 0.0 and minor3.min() > 0.0)

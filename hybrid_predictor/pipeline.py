@@ -917,6 +917,9 @@ class PredictorCore:
         self._estimator_templates: dict[tuple[int, bool],
                                         tuple[ProMP, FastPhaseEstimator]] = {}
         self._noise_m = self.config.promp.noise_std_m
+        # The roll-out grid as fractions of the horizon, (n_steps,).
+        n_steps = self.config.prediction.n_steps
+        self._steps = np.arange(1, n_steps + 1) / n_steps
 
     # ------------------------------------------------------------------ public API
 
@@ -1516,9 +1519,9 @@ class PredictorCore:
         except (PhaseEstimationError, ProMPError, TargetError, np.linalg.LinAlgError) as err:
             probs = running.prior
             self._stats[f'fallback:target_{type(err).__name__}'] += 1
-        best = int(np.argmax(probs))
+        best = int(probs.argmax())
         try:
-            if not np.all(np.isfinite(probs)):
+            if not math.isfinite(float(probs.sum())):
                 raise _InlineFailure('probabilities')
             used = self._used_targets(probs, best)
             weights = probs[used] / probs[used].sum()
@@ -1530,8 +1533,11 @@ class PredictorCore:
             elapsed = t - running.onset_s
             duration = float(weights @ np.asarray(durations))
             end = max(duration, elapsed + cfg.min_horizon_s)
-            steps = np.arange(1, cfg.n_steps + 1) / cfg.n_steps
-            offsets = (end - elapsed) * steps
+            horizon = end - elapsed
+            if not (math.isfinite(horizon) and horizon > 0.0):
+                raise _InlineFailure('times')
+            # Strictly increasing, positive and finite (as horizon > 0 and the steps are).
+            offsets = horizon * self._steps
             times = elapsed + offsets
             # Every target's roll-out and minimum-jerk completion, batched over the targets.
             means, covs = roll_out_targets([self._estimator(running, i) for i in used],
@@ -1544,7 +1550,7 @@ class PredictorCore:
             else:
                 mean, cov = combine_predictions(weights, means, covs, 'mixture')
             cov = 0.5 * (cov + np.swapaxes(cov, -1, -2))
-            reason = self._invalid(offsets, mean, cov)
+            reason = self._invalid(mean, cov)
             if reason is not None:
                 raise _InlineFailure(reason)
         except (_InlineFailure, PhaseEstimationError, ProMPError, TargetError,
@@ -1599,12 +1605,17 @@ class PredictorCore:
                 norms = np.array([_logsumexp(row) for row in log_priors])
                 running.evidence_log_priors = log_priors - norms[:, None]
             log_liks = shared.log_likelihoods(running.evidence_means[estimated])
-            for index, log_lik in zip(estimated, log_liks):
-                log_lik = log_lik - self._onset_log_density(
-                    running, index, shared,
-                    float(running.evidence_models[index].duration_mean_s_))
-                scores[index] = _logsumexp(weight * log_lik
-                                           + running.evidence_log_priors[index])
+            onsets = np.array([
+                self._onset_log_density(running, index, shared,
+                                        float(running.evidence_models[index].duration_mean_s_))
+                for index in estimated])
+            # Per target the log-sum-exp over the grid, all rows at once.
+            values = (weight * (log_liks - onsets[:, None])
+                      + running.evidence_log_priors[estimated])
+            tops = values.max(axis=1)
+            sums = np.exp(values - tops[:, None]).sum(axis=1)
+            scores[estimated] = [top + math.log(total)
+                                 for top, total in zip(tops.tolist(), sums.tolist())]
         with np.errstate(divide='ignore'):
             log_post = np.log(running.prior) + scores
         log_post = np.where(np.isfinite(log_post), log_post, -np.inf)
@@ -1658,7 +1669,7 @@ class PredictorCore:
         return value
 
     def _used_targets(self, probs: NDArray[np.float64], best: int) -> list[int]:
-        if self.targets.config.policy == 'most_likely':
+        if self.targets.config.policy == 'most_likely' or probs.size == 1:
             return [best]
         cfg = self.config.prediction
         order = [int(i) for i in np.argsort(-probs, kind='stable')]
@@ -1667,11 +1678,7 @@ class PredictorCore:
         used = used[:cfg.max_mixture_targets]
         return used if best in used else [best] + used[:cfg.max_mixture_targets - 1]
 
-    def _invalid(self, offsets: NDArray[np.float64], mean: NDArray[np.float64],
-                 cov: NDArray[np.float64]) -> str | None:
-        if not (math.isfinite(float(offsets.sum())) and offsets[0] > 0.0
-                and bool((offsets[1:] > offsets[:-1]).all())):
-            return 'times'
+    def _invalid(self, mean: NDArray[np.float64], cov: NDArray[np.float64]) -> str | None:
         if not (math.isfinite(float(mean.sum())) and math.isfinite(float(cov.sum()))):
             return 'nonfinite'
         limit = self.config.prediction.max_abs_position_m
