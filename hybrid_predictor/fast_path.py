@@ -504,6 +504,88 @@ class FastPhaseEstimator(PhaseEstimator):
         return minimum_jerk_from_state(position, velocity, end, remaining_s, offsets_s)
 
 
+def add_sample_to_each(estimators: Sequence[FastPhaseEstimator], time_s: float,
+                       position_m: ArrayLike) -> None:
+    """Add one sample to several estimators: ``e.add_sample(time_s, position_m)`` for each.
+
+    The same numbers, batched for estimators of one basis observing the same coordinates
+    (the targets of one movement and their pooled evidence): one basis evaluation over all
+    their candidate grids, one product each for the Gram and projection updates, one
+    weighted square, and the recent samples of the minimum-jerk state built once and
+    shared by the estimators that held the same ones (they are replaced on every add,
+    never written in place). Other estimators get their own :meth:`add_sample`.
+    """
+    if not estimators:
+        return
+    first = estimators[0]
+    k, width, dims = first.promp.n_basis, first.promp._inv_width, first.dims
+    batched = [first] + [e for e in estimators[1:]
+                         if e.promp.n_basis == k and e.promp._inv_width == width
+                         and _same(e.dims, dims)]
+    for estimator in estimators[1:]:
+        if estimator not in batched:
+            estimator.add_sample(time_s, position_m)
+    if len(batched) == 1:
+        first.add_sample(time_s, position_m)
+        return
+    y = np.asarray(position_m, dtype=np.float64).reshape(-1)
+    t = float(time_s)
+    if y.shape != (dims.size,):
+        msg = f'position_m: expected shape ({dims.size},), got {y.shape}'
+        raise PhaseEstimationError(msg)
+    if not (math.isfinite(t) and math.isfinite(float(y.sum()))):
+        msg = 'add_sample: expected a finite time and position, got NaN or Inf'
+        raise PhaseEstimationError(msg)
+    elapsed = [t - e.onset_time_s for e in batched]
+    for estimator, value in zip(batched, elapsed):
+        if not math.isfinite(value):
+            msg = 'add_sample: expected a finite time and position, got NaN or Inf'
+            raise PhaseEstimationError(msg)
+        if value < estimator._elapsed_s:
+            msg = (f'add_samples: expected non-decreasing times, got {t!r} after '
+                   f'{estimator._elapsed_s + estimator.onset_time_s!r}')
+            raise PhaseEstimationError(msg)
+    phi = first.promp._basis(np.concatenate(
+        [value * e._inv_durations for e, value in zip(batched, elapsed)]))
+    gram = phi[:, :, None] * phi[:, None, :]
+    proj = phi[:, :, None] * y
+    y_sq = y * y
+    shared_sq = float(y_sq @ first._inv_var)
+    # The recent samples before this one of the first estimator that keeps them, and
+    # after: (keep, old t, old y, new t, new y).
+    recent: tuple[int, Any, Any, Any, Any] | None = None
+    start = 0
+    for estimator, value in zip(batched, elapsed):
+        stop = start + estimator.durations_s.size
+        estimator._gram += gram[start:stop]
+        estimator._proj += proj[start:stop]
+        start = stop
+        inv_var = estimator._inv_var
+        estimator._weighted_sq += (shared_sq if inv_var is first._inv_var
+                                   or np.array_equal(inv_var, first._inv_var)
+                                   else float(y_sq @ inv_var))
+        estimator._n_samples += 1
+        estimator._elapsed_s = value
+        if estimator.minimum_jerk_kappa > 0.0:
+            keep = estimator.state_n_fit - 1
+            old_t, old_y = estimator._recent_t, estimator._recent_y
+            if (recent is not None and recent[0] == keep and value == recent[3][-1]
+                    and _same(old_t, recent[1]) and _same(old_y, recent[2])):
+                estimator._recent_t, estimator._recent_y = recent[3], recent[4]
+            else:
+                new_t = np.concatenate([old_t[-keep:], np.array([value])])
+                new_y = np.concatenate([old_y[-keep:], y[None, :]])
+                estimator._recent_t, estimator._recent_y = new_t, new_y
+                if recent is None:
+                    recent = (keep, old_t, old_y, new_t, new_y)
+        estimator._cache = None
+
+
+def _same(a: NDArray[np.float64], b: NDArray[np.float64]) -> bool:
+    """Return whether two arrays are one object or hold the same shape and values."""
+    return a is b or (a.shape == b.shape and bool(np.array_equal(a, b)))
+
+
 def _slope_at_last(t: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
     """Slope at the newest sample of the least-squares quadratic (linear for two samples).
 
@@ -765,9 +847,8 @@ def _observed_state(estimator: FastPhaseEstimator,
         return None
     if shared is not None:
         other = shared[0]
-        if (other.dims.size == estimator.dims.size and np.array_equal(other.dims, estimator.dims)
-                and np.array_equal(other._recent_t, recent_t)
-                and np.array_equal(other._recent_y, recent_y)):
+        if (_same(other.dims, estimator.dims) and _same(other._recent_t, recent_t)
+                and _same(other._recent_y, recent_y)):
             return shared[1]
     position = recent_y[-1]
     if recent_t.size >= 2 and recent_t[-1] > recent_t[0]:

@@ -152,8 +152,8 @@ from hybrid_predictor.errors import (
     PhaseEstimationError, PipelineError, ProMPError, TargetError,
 )
 from hybrid_predictor.fast_path import (
-    FastPhaseEstimator, min_eigenvalue_below, observed_marginal, observed_weight_indices,
-    roll_out_targets,
+    add_sample_to_each, FastPhaseEstimator, min_eigenvalue_below, observed_marginal,
+    observed_weight_indices, roll_out_targets,
 )
 from hybrid_predictor.promp import ConvergenceMonitor, ProMP
 from hybrid_predictor.seeding import (
@@ -735,6 +735,8 @@ class _Running:
     synced: dict[int, int] = field(default_factory=dict)
     onset_log_density: dict[int, float] = field(default_factory=dict)
     pruned: set[int] = field(default_factory=set)
+    # The targets rolled out on the previous sample (synced together on the next).
+    last_used: list[int] = field(default_factory=list)
     # Pooled evidence, fixed for the movement: every target's observed weight mean (J, S)
     # and its duration prior normalised over the shared grid (J, C).
     evidence_means: NDArray[np.float64] | None = None
@@ -1257,6 +1259,27 @@ class PredictorCore:
         running.synced[index] = n
         return estimator
 
+    def _sync_estimators(self, running: _Running) -> None:
+        """Give the newest sample at once to the estimators this sample will use.
+
+        Those of the target evidence and of the targets rolled out on the previous sample
+        (most often this one's), if they had every sample before, in one
+        :func:`add_sample_to_each`: the same numbers as their own ``add_sample``. The others
+        catch up when used (:meth:`_estimator`; a pruned target's at its next check).
+        """
+        if len(running.estimators) < 2:
+            return
+        n = len(running.times_s)
+        wanted = self._evidence_indices(running) + [
+            index for index in running.last_used if index not in running.pruned]
+        behind = [index for index in dict.fromkeys(wanted) if running.synced.get(index) == n - 1]
+        if len(behind) < 2:
+            return
+        add_sample_to_each([running.estimators[index] for index in behind],
+                           running.times_s[-1], running.positions_m[-1][self._phase_dims])
+        for index in behind:
+            running.synced[index] = n
+
     def _estimator_template(self, model: ProMP, shared: bool) -> FastPhaseEstimator:
         """Return ``model``'s sample-free phase estimator (built once per model).
 
@@ -1512,6 +1535,7 @@ class PredictorCore:
     def _predict(self, running: _Running, t: float) -> StepOutput:
         cfg = self.config.prediction
         try:
+            self._sync_estimators(running)
             if running.posterior is not None:
                 probs = running.posterior.probabilities()
             else:
@@ -1524,6 +1548,7 @@ class PredictorCore:
             if not math.isfinite(float(probs.sum())):
                 raise _InlineFailure('probabilities')
             used = self._used_targets(probs, best)
+            running.last_used = used
             weights = probs[used] / probs[used].sum()
             conditioned, durations = [], []
             for index in used:
@@ -1573,10 +1598,7 @@ class PredictorCore:
             return np.ones(1)
         weight = self.config.prediction.target_evidence_weight
         scores = np.full(len(running.models), -np.inf)
-        every = self.config.prediction.target_prune_check_every
-        n_samples = len(running.times_s)
-        estimated = [i for i in range(scores.size)
-                     if i not in running.pruned or (n_samples + i) % every == 0]
+        estimated = self._estimated_targets(running)
         if len(estimated) == 1 and running.pruned:
             # The others are pruned and not checked on this sample: the posterior is the
             # survivor's without estimating anything for it.
@@ -1625,6 +1647,22 @@ class PredictorCore:
         post /= post.sum()
         self._prune(running, post)
         return post
+
+    def _estimated_targets(self, running: _Running) -> list[int]:
+        """Targets whose evidence this sample estimates: the unpruned, and pruned on check."""
+        every = self.config.prediction.target_prune_check_every
+        n_samples = len(running.times_s)
+        return [i for i in range(len(running.models))
+                if i not in running.pruned or (n_samples + i) % every == 0]
+
+    def _evidence_indices(self, running: _Running) -> list[int]:
+        """Estimators (-1: the pooled one) the target evidence of this sample will use."""
+        if running.posterior is not None or len(running.models) == 1:
+            return []
+        estimated = self._estimated_targets(running)
+        if len(estimated) == 1 and running.pruned:
+            return []
+        return [-1] if running.evidence_grid is not None else estimated
 
     def _prune(self, running: _Running, post: NDArray[np.float64]) -> None:
         """Prune the targets below ``target_prune_probability``; restore risen ones."""

@@ -11,8 +11,8 @@ from visualization_msgs.msg import MarkerArray
 from hybrid_predictor.baselines import minimum_jerk_profile
 from hybrid_predictor.errors import PhaseEstimationError
 from hybrid_predictor.fast_path import (
-    FastPhaseEstimator, min_eigenvalue_below, minimum_jerk_from_state, observed_marginal,
-    roll_out_targets, rollout_point_blocks,
+    add_sample_to_each, FastPhaseEstimator, min_eigenvalue_below, minimum_jerk_from_state,
+    observed_marginal, roll_out_targets, rollout_point_blocks,
 )
 from hybrid_predictor.phase import PhaseEstimator
 from hybrid_predictor.promp import ProMP
@@ -217,6 +217,47 @@ def test_roll_out_targets_of_different_bases_rolls_out_one_by_one(promp, reaches
     np.testing.assert_array_equal(got[1], want[1])
     with pytest.raises(PhaseEstimationError, match='finite phases'):
         roll_out_targets(estimators[:1], [pairs[0][0]], [float('nan')], times)
+
+
+def test_add_sample_to_each_is_each_estimators_add_sample(promp, reaches):
+    """Batched over estimators of other grids, onsets and completion settings: same state.
+
+    One estimator observes other coordinates (added on its own); those holding the same
+    recent samples share them afterwards.
+    """
+    t, x = reaches[2]
+    other = promp.update(*reaches[0])
+    settings = [(promp, 0.0, ELBOW_WRIST, 9, 1.0), (other, 0.0, ELBOW_WRIST, 5, 1.0),
+                (promp, -0.02, ELBOW_WRIST, 9, 0.0), (other, 0.0, [0, 1, 2, 6, 7, 8], 7, 1.0)]
+
+    def make():
+        return [FastPhaseEstimator(m, onset, dims=dims, n_candidates=n, minimum_jerk_kappa=k)
+                for m, onset, dims, n, k in settings]
+
+    batched, alone = make(), make()
+    for i in range(40):
+        add_sample_to_each(batched[:3], t[i], x[i, ELBOW_WRIST])
+        add_sample_to_each(batched[3:], t[i], x[i, [0, 1, 2, 6, 7, 8]])
+        for estimator in alone[:3]:
+            estimator.add_sample(t[i], x[i, ELBOW_WRIST])
+        alone[3].add_sample(t[i], x[i, [0, 1, 2, 6, 7, 8]])
+    for a, b in zip(batched, alone):
+        for name in ('_gram', '_proj', '_recent_t', '_recent_y'):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+        assert (a._weighted_sq, a._n_samples, a._elapsed_s) == (
+            b._weighted_sq, b._n_samples, b._elapsed_s)
+        np.testing.assert_array_equal(a.estimate().log_likelihood, b.estimate().log_likelihood)
+    assert batched[0]._recent_t is batched[1]._recent_t   # shared, built once
+    assert batched[2]._recent_t.size == 0                  # no completion, no recent samples
+    # Bad samples are refused before any estimator changes.
+    mixed = [alone[0], alone[1]]
+    with pytest.raises(PhaseEstimationError, match='non-decreasing'):
+        add_sample_to_each(mixed, t[5], x[5, ELBOW_WRIST])
+    with pytest.raises(PhaseEstimationError, match='expected shape'):
+        add_sample_to_each(mixed, t[41], x[41])
+    with pytest.raises(PhaseEstimationError, match='finite'):
+        add_sample_to_each(mixed, float('nan'), x[41, ELBOW_WRIST])
+    assert mixed[0]._n_samples == mixed[1]._n_samples == 40   # nothing half-added
 
 
 def test_fast_estimator_rejects_bad_samples(promp):

@@ -776,3 +776,34 @@ def test_movements_restart_the_estimators_prepared_when_the_models_changed(arm, 
     for a, b in zip(reference, outputs):
         np.testing.assert_array_equal(a.means_m, b.means_m)
         np.testing.assert_array_equal(a.covariances_m2, b.covariances_m2)
+
+
+def test_estimators_synced_together_predict_as_synced_one_by_one(arm, monkeypatch):
+    """The newest sample goes to a movement's estimators in one batch: identical outputs.
+
+    Two targets (their estimators and the pooled evidence's, some pruned on the way): the
+    core that syncs each estimator on its own when used gives the same bits.
+    """
+    second = TARGET + [0.0, 0.4, 0.0]
+    t, x = _synthetic_stream(4, TARGET)
+    batched = PredictorCore('p1', 'R', arm, targets=[TARGET, second], seeder=LineSeeder(),
+                            executor=InlineExecutor())
+    calls = []
+    add = pipeline_module.add_sample_to_each
+
+    def counted(estimators, *args):
+        calls.append(len(estimators))
+        add(estimators, *args)
+
+    monkeypatch.setattr(pipeline_module, 'add_sample_to_each', counted)
+    outputs = _feed(batched, t, x)
+    monkeypatch.setattr(PredictorCore, '_sync_estimators', lambda self, running: None)
+    alone = PredictorCore('p1', 'R', arm, targets=[TARGET, second], seeder=LineSeeder(),
+                          executor=InlineExecutor())
+    reference = _feed(alone, t, x)
+    assert len(calls) > 100 and 3 in calls   # both targets and the pooled evidence
+    assert len(outputs) == len(reference)
+    for a, b in zip(reference, outputs):
+        np.testing.assert_array_equal(a.means_m, b.means_m)
+        np.testing.assert_array_equal(a.covariances_m2, b.covariances_m2)
+        np.testing.assert_array_equal(a.target_probabilities, b.target_probabilities)
