@@ -326,10 +326,11 @@ class FastPhaseEstimator(PhaseEstimator):
             bordered[:, size:, size:] = 1e300 * np.eye(n_rows)
         # Lambda_c = Sigma_OO^-1 + diag(r) (x) G_c: the Gram matrices go onto the diagonal
         # K x K blocks, all at once through a strided view of them, (C, len(dims), K, K).
+        # (numpy.ndarray on the buffer is as_strided without its Python set-up, 5 us.)
         step = bordered.itemsize
-        diagonal_blocks = np.lib.stride_tricks.as_strided(
-            bordered, shape=(n_cand, self.dims.size, k, k),
-            strides=(n * n * step, k * (n + 1) * step, n * step, step), writeable=True)
+        diagonal_blocks = np.ndarray(
+            (n_cand, self.dims.size, k, k), dtype=np.float64, buffer=bordered,
+            strides=(n * n * step, k * (n + 1) * step, n * step, step))
         diagonal_blocks += self._inv_var[:, None, None] * gram[:, None]
         data = (proj * self._inv_var).transpose(0, 2, 1).reshape(n_cand, size)
         bordered[:, size:, :size] = prior_information[None, :, :] + data[:, None, :]

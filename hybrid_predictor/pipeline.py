@@ -1597,12 +1597,12 @@ class PredictorCore:
             # estimate the prediction needs is computed by the roll-out).
             return np.ones(1)
         weight = self.config.prediction.target_evidence_weight
-        scores = np.full(len(running.models), -np.inf)
+        scores = [-math.inf] * len(running.models)
         estimated = self._estimated_targets(running)
         if len(estimated) == 1 and running.pruned:
             # The others are pruned and not checked on this sample: the posterior is the
             # survivor's without estimating anything for it.
-            post = np.zeros(scores.size)
+            post = np.zeros(len(scores))
             post[estimated[0]] = 1.0
             return post
         if running.evidence_grid is None:
@@ -1636,14 +1636,18 @@ class PredictorCore:
                       + running.evidence_log_priors[estimated])
             tops = values.max(axis=1)
             sums = np.exp(values - tops[:, None]).sum(axis=1)
-            scores[estimated] = [top + math.log(total)
-                                 for top, total in zip(tops.tolist(), sums.tolist())]
-        with np.errstate(divide='ignore'):
-            log_post = np.log(running.prior) + scores
-        log_post = np.where(np.isfinite(log_post), log_post, -np.inf)
-        if not np.any(np.isfinite(log_post)):
+            for index, top, total in zip(estimated, tops.tolist(), sums.tolist()):
+                scores[index] = top + math.log(total)
+        # Prior times evidence, normalised, in Python floats (a few targets); a target
+        # whose score is not finite gets 0.
+        log_post = []
+        for prior, score in zip(running.prior.tolist(), scores):
+            value = (math.log(prior) if prior > 0.0 else -math.inf) + score
+            log_post.append(value if math.isfinite(value) else -math.inf)
+        top = max(log_post)
+        if top == -math.inf:
             return running.prior.copy()
-        post = np.exp(log_post - np.max(log_post))
+        post = np.array([math.exp(value - top) for value in log_post])
         post /= post.sum()
         self._prune(running, post)
         return post
@@ -1669,7 +1673,7 @@ class PredictorCore:
         threshold = self.config.prediction.target_prune_probability
         if threshold <= 0.0:
             return
-        best = int(np.argmax(post))
+        best = int(post.argmax())
         for index in range(post.size):
             if post[index] < threshold and index != best:
                 if index not in running.pruned:
