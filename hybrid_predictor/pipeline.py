@@ -1596,6 +1596,10 @@ class PredictorCore:
             # One candidate target: its posterior is 1 whatever the evidence (the phase
             # estimate the prediction needs is computed by the roll-out).
             return np.ones(1)
+        if self._in_onset_window(running):
+            # log p(rest of the prefix | onset samples, target) with no rest yet: no
+            # evidence, the posterior is the prior (and nothing is estimated for it).
+            return running.prior.copy()
         weight = self.config.prediction.target_evidence_weight
         scores = [-math.inf] * len(running.models)
         estimated = self._estimated_targets(running)
@@ -1659,9 +1663,15 @@ class PredictorCore:
         return [i for i in range(len(running.models))
                 if i not in running.pruned or (n_samples + i) % every == 0]
 
+    def _in_onset_window(self, running: _Running) -> bool:
+        """Return whether every sample so far is in the onset window (the evidence is 0)."""
+        window = self.config.prediction.target_onset_window_s
+        return window > 0.0 and running.times_s[-1] - running.onset_s < window
+
     def _evidence_indices(self, running: _Running) -> list[int]:
         """Estimators (-1: the pooled one) the target evidence of this sample will use."""
-        if running.posterior is not None or len(running.models) == 1:
+        if (running.posterior is not None or len(running.models) == 1
+                or self._in_onset_window(running)):
             return []
         estimated = self._estimated_targets(running)
         if len(estimated) == 1 and running.pruned:
@@ -1690,8 +1700,9 @@ class PredictorCore:
         ``estimator`` gives the observed coordinates and their noise; ``duration_s`` the
         phase of the onset samples (None: the median of the estimator's candidates).
 
-        Cached per movement and target once the onset window is complete; before that it
-        covers the samples so far (so the evidence is 0 until the window has passed).
+        Used once the onset window has passed (within it the evidence is 0 and nothing
+        is estimated, :meth:`_in_onset_window`), and cached per movement and target; were
+        the window not complete it would cover the samples so far, uncached.
         """
         window = self.config.prediction.target_onset_window_s
         if window <= 0.0:

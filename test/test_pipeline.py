@@ -26,7 +26,7 @@ from hybrid_predictor.pipeline import (
 )
 from hybrid_predictor.promp import ProMP
 from hybrid_predictor.seeding import minimum_jerk_profile, SeedConfig
-from hybrid_predictor.segmentation import segment_recording
+from hybrid_predictor.segmentation import segment_recording, SegmentationConfig
 from hybrid_predictor.targets import TargetConfig
 from ioc_worker.arm_model import arm_params_from_anthropometry, observe_joint_angles
 from ioc_worker.ue_adl import load_subjects
@@ -807,3 +807,32 @@ def test_estimators_synced_together_predict_as_synced_one_by_one(arm, monkeypatc
         np.testing.assert_array_equal(a.means_m, b.means_m)
         np.testing.assert_array_equal(a.covariances_m2, b.covariances_m2)
         np.testing.assert_array_equal(a.target_probabilities, b.target_probabilities)
+
+
+def test_no_target_evidence_within_the_onset_window(arm):
+    """Until the onset window has passed the evidence is 0: the posterior is the prior.
+
+    (log p(rest of the prefix | onset samples, target) with no rest.) A quick onset
+    detector (20 ms) and a 100 ms window leave a few predictions inside it, for which
+    nothing is estimated for the evidence; after it the evidence moves the posterior.
+    """
+    second = TARGET + [0.0, 0.4, 0.0]
+    t, x = _synthetic_stream(2, TARGET)
+    config = PredictorConfig(segmentation=SegmentationConfig(onset_min_duration_s=0.02),
+                             prediction=PredictionConfig(target_onset_window_s=0.1))
+    core = PredictorCore('p1', 'R', arm, targets=[TARGET, second], seeder=LineSeeder(),
+                         executor=InlineExecutor(), config=config)
+    inside, after = [], []
+    for i in range(t.shape[0]):
+        out = core.push_sample(t[i], x[i, 0], x[i, 1], x[i, 2])
+        running = core._running
+        if out is None or running is None or out.phase is None:
+            continue
+        if t[i] - running.onset_s < 0.1:
+            inside.append(out.target_probabilities)
+            assert -1 not in running.estimators   # the pooled evidence's, not yet needed
+        else:
+            after.append(out.target_probabilities)
+    assert len(inside) >= 4 and len(after) > 50
+    np.testing.assert_array_equal(np.array(inside), 0.5)   # the uniform prior
+    assert max(abs(p[0] - 0.5) for p in after) > 0.4
