@@ -146,7 +146,7 @@ def observed_marginal(promp: ProMP, dims: ArrayLike) -> ObservedMarginal:
 
 
 # Per (dims, n_basis): the observed weight indices and their slice when contiguous.
-_OBSERVED_WEIGHTS: dict[tuple[tuple[int, ...], int], tuple[NDArray[np.int64], slice | None]] = {}
+_OBSERVED_WEIGHTS: dict[tuple[bytes, int], tuple[NDArray[np.int64], slice | None]] = {}
 
 
 def observed_weight_indices(dims: ArrayLike, n_basis: int
@@ -156,11 +156,11 @@ def observed_weight_indices(dims: ArrayLike, n_basis: int
     Weight ``d * K + k`` belongs to coordinate ``d`` and basis function ``k``; the slice
     is None unless the indices are one ascending run. Cached per ``(dims, n_basis)``.
     """
-    key = (tuple(int(d) for d in np.asarray(dims).reshape(-1)), int(n_basis))
+    indices = np.asarray(dims, dtype=np.int64).reshape(-1)
+    key = (indices.tobytes(), int(n_basis))   # (a cheaper key than a tuple of ints)
     cached = _OBSERVED_WEIGHTS.get(key)
     if cached is None:
-        obs = (np.asarray(key[0], dtype=np.int64)[:, None] * key[1]
-               + np.arange(key[1])[None, :]).reshape(-1)
+        obs = (indices[:, None] * key[1] + np.arange(key[1])[None, :]).reshape(-1)
         obs.flags.writeable = False   # shared by every caller
         contiguous = bool(np.all(np.diff(obs) == 1))
         cached = (obs, slice(int(obs[0]), int(obs[-1]) + 1) if contiguous else None)

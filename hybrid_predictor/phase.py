@@ -312,23 +312,26 @@ class PhaseEstimator:
             msg = (f'positions_m: expected shape ({times.size}, {self.dims.size}), got '
                    f'{positions.shape}')
             raise PhaseEstimationError(msg)
-        if not (np.all(np.isfinite(times)) and np.all(np.isfinite(positions))):
+        # (ndarray methods, not the np.all / np.any / np.diff wrappers: this runs for every
+        # estimator at every movement onset, on the samples before it was detected.)
+        if not (np.isfinite(times).all() and np.isfinite(positions).all()):
             msg = 'add_samples: expected finite times and positions, got NaN or Inf'
             raise PhaseEstimationError(msg)
         elapsed = times - self.onset_time_s
         if times.size == 0:
             return
-        if np.any(np.diff(elapsed) < 0.0) or elapsed[0] < self._elapsed_s:
+        if elapsed[0] < self._elapsed_s or (elapsed[1:] < elapsed[:-1]).any():
             msg = (f'add_samples: expected non-decreasing times, got {times[0]!r} after '
                    f'{self._elapsed_s + self.onset_time_s!r}')
             raise PhaseEstimationError(msg)
-        # Phases of every sample under every candidate, (C, m); the basis clips to [0, 1].
+        # Phases of every sample under every candidate, (C, m), finite (the times are, the
+        # durations positive); the basis clips them to [0, 1].
         phases = elapsed[None, :] / self.durations_s[:, None]
-        phi = self.promp.basis(phases.reshape(-1)).reshape(
+        phi = self.promp._basis(phases.reshape(-1)).reshape(
             self.durations_s.size, times.size, self.promp.n_basis)
         self._gram += np.matmul(phi.transpose(0, 2, 1), phi)
         self._proj += np.matmul(phi.transpose(0, 2, 1), positions)
-        self._weighted_sq += float(np.sum(positions ** 2 * self._inv_var))
+        self._weighted_sq += float((positions * positions * self._inv_var).sum())
         self._n_samples += times.size
         self._elapsed_s = float(elapsed[-1])
         if self.minimum_jerk_kappa > 0.0:

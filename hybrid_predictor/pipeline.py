@@ -773,7 +773,9 @@ def onset_log_density(promp: ProMP, elapsed_s: ArrayLike, positions_m: ArrayLike
     # (H Sigma H^T)[(a, i), (b, j)] = sum_kl phi_ik Sigma[(a, k), (b, l)] phi_jl
     right = (cov_w.reshape(n_dims * k * n_dims, k) @ phi.T).reshape(n_dims, k, n_dims * m)
     cov = (phi @ right).reshape(n_dims * m, n_dims * m)
-    cov.flat[::n_dims * m + 1] += np.repeat(np.asarray(noise_std_m, dtype=np.float64) ** 2, m)
+    # (its diagonal through a view of the contiguous buffer: cheaper than cov.flat)
+    cov.reshape(-1)[::n_dims * m + 1] += np.repeat(
+        np.asarray(noise_std_m, dtype=np.float64) ** 2, m)
     # cov is symmetric: its transpose is the same matrix in Fortran order (no copy for
     # LAPACK); U^T U = cov, so U^T white = residual.
     upper, info = dpotrf(cov.T, lower=0, clean=0, overwrite_a=1)
@@ -919,6 +921,8 @@ class PredictorCore:
         self._estimator_templates: dict[tuple[int, bool],
                                         tuple[ProMP, FastPhaseEstimator]] = {}
         self._noise_m = self.config.promp.noise_std_m
+        # The pooled evidence's fixed parts for the current models (_evidence_setup_for).
+        self._evidence_setup: tuple[ProMP, NDArray[np.float64], NDArray[np.float64]] | None = None
         # The roll-out grid as fractions of the horizon, (n_steps,).
         n_steps = self.config.prediction.n_steps
         self._steps = np.arange(1, n_steps + 1) / n_steps
@@ -1449,10 +1453,11 @@ class PredictorCore:
         k = self.targets.n_targets
         if (self.config.prediction.target_evidence_covariance == 'pooled' and k >= 2
                 and all(i in self._states for i in range(k))):
-            _, grid = self._evidence_models([self._states[i].promp for i in range(k)])
+            evidence, grid = self._evidence_models([self._states[i].promp for i in range(k)])
             keep.add((id(grid), True))
             try:
-                self._estimator_template(grid, True)
+                template = self._estimator_template(grid, True)
+                self._evidence_setup_for(evidence, grid, template.durations_s)
             except PhaseEstimationError:
                 pass
         self._estimator_templates = {key: value for key, value
@@ -1620,16 +1625,9 @@ class PredictorCore:
             # candidate duration serves them all (FastPhaseEstimator.log_likelihoods).
             shared = self._estimator(running, -1)
             if running.evidence_means is None:
-                obs = observed_marginal(running.evidence_grid, self._phase_dims).obs_index
-                grid = shared.durations_s
-                models = running.evidence_models
-                running.evidence_means = np.stack([m.weight_mean_[obs] for m in models])
-                # Each target's own duration prior on the shared grid, normalised over it.
-                means = np.array([m.duration_mean_s_ for m in models])
-                stds = np.array([m.duration_std_s_ for m in models])
-                log_priors = -0.5 * ((grid[None, :] - means[:, None]) / stds[:, None]) ** 2
-                norms = np.array([_logsumexp(row) for row in log_priors])
-                running.evidence_log_priors = log_priors - norms[:, None]
+                _, running.evidence_means, running.evidence_log_priors = (
+                    self._evidence_setup_for(running.evidence_models, running.evidence_grid,
+                                             shared.durations_s))
             log_liks = shared.log_likelihoods(running.evidence_means[estimated])
             onsets = np.array([
                 self._onset_log_density(running, index, shared,
@@ -1655,6 +1653,28 @@ class PredictorCore:
         post /= post.sum()
         self._prune(running, post)
         return post
+
+    def _evidence_setup_for(self, models: list[ProMP], grid: ProMP,
+                            durations_s: NDArray[np.float64]
+                            ) -> tuple[ProMP, NDArray[np.float64], NDArray[np.float64]]:
+        """Return the pooled evidence's fixed parts for these models, computed once.
+
+        (grid, every target's observed weight mean (J, S), its duration prior on the
+        shared grid ``durations_s`` normalised over it (J, C)): they depend on the models
+        only, so they are computed when the models change (:meth:`_prepare_estimation`).
+        """
+        setup = self._evidence_setup
+        if setup is None or setup[0] is not grid:
+            obs = observed_marginal(grid, self._phase_dims).obs_index
+            means = np.stack([m.weight_mean_[obs] for m in models])
+            durations = np.array([m.duration_mean_s_ for m in models])
+            stds = np.array([m.duration_std_s_ for m in models])
+            log_priors = -0.5 * ((durations_s[None, :] - durations[:, None])
+                                 / stds[:, None]) ** 2
+            norms = np.array([_logsumexp(row) for row in log_priors])
+            setup = (grid, means, log_priors - norms[:, None])
+            self._evidence_setup = setup
+        return setup
 
     def _estimated_targets(self, running: _Running) -> list[int]:
         """Targets whose evidence this sample estimates: the unpruned, and pruned on check."""
