@@ -67,7 +67,20 @@ first 10-20 predictions of the movements with two targets mixed (3.8-4.7 ms each
 core's 2.4 ms, the node's 0.6 ms and the transport), not queueing: a throw-away variant
 that skipped predicting on every other sample while the previous prediction had taken
 more than 0.6 of the input period published 5 % fewer predictions for the same p99
-(4.11 / 3.93 / 3.92 against 4.03 / 3.91 / 3.68 ms), so it was not kept.
+(4.11 / 3.93 / 3.92 against 4.03 / 3.91 / 3.68 ms), so it was not kept. Then the
+mixture's per-target work batched (:func:`~hybrid_predictor.fast_path.roll_out_targets`:
+one basis evaluation and one product per quantity for all targets;
+:func:`~hybrid_predictor.fast_path.add_sample_to_each`: the newest sample to a movement's
+estimators at once), fewer numpy calls in the checks and the target posterior, and the
+pooled evidence's fixed parts prepared when the models change: in the core a two-target
+prediction 2.36 -> 1.9 ms median, the first one of a two-target movement 4.2 -> 3.1 ms,
+with the same outputs (to the bit, but for 3e-7 m where the state velocity past the MAP
+end had been GEMM noise over a 1e-12 span). Published p99 in six runs alternated with the
+node of 3064b10 (load 0.7-0.8): 3.66 / 3.26 / 4.34 / 3.31 / 3.50 / 3.20 ms against 4.23 /
+3.69 / 4.58 / 4.11 / 4.40 / 3.88 ms, p50 1.87-1.90 against 1.90-1.97 ms, 21-23 % of a
+core; lower in every pair, above 4 ms in one run of six. What is left above 4 ms is the
+first 1-4 predictions of the two-target movements (the first alone 3.1 ms in the core)
+and spikes anywhere in the movement (the feeder and the listener share the two cores).
 
 ``realtime.priority`` (SCHED_FIFO for every thread of the node, default off) gave no
 measurable gain at load 0.2-0.8 (published p99 4.6 / 5.4 ms with node, listener and feeder
