@@ -33,7 +33,9 @@ Same numbers as the general code in :mod:`hybrid_predictor.promp` and
   For 50 steps of a 9-D ProMP with 10 basis functions that is 0.14 MFLOP instead of 40.
   :func:`roll_out_targets` does it, and the minimum-jerk completion, for all the targets
   of a mixture at once: one basis evaluation, one product per quantity, the observed
-  state fitted once (two targets: 0.71 -> 0.51 ms on this 2-core machine).
+  state fitted once (two targets: 0.71 -> 0.51 ms on this 2-core machine), and
+  :func:`add_sample_to_each` gives one sample to all the estimators of a movement (its
+  targets' and the pooled evidence's) with one basis evaluation over all their grids.
 - :func:`min_eigenvalue_below` tests ``C + tol I`` for positive definiteness by its
   leading principal minors, vectorised over all 3x3 blocks (instead of
   ``numpy.linalg.eigvalsh`` on each).
