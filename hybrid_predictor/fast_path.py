@@ -518,19 +518,10 @@ def add_sample_to_each(estimators: Sequence[FastPhaseEstimator], time_s: float,
     shared by the estimators that held the same ones (they are replaced on every add,
     never written in place). Other estimators get their own :meth:`add_sample`.
     """
-    if not estimators:
+    batched = _batchable(estimators, lambda e: e.add_sample(time_s, position_m))
+    if not batched:
         return
-    first = estimators[0]
-    k, width, dims = first.promp.n_basis, first.promp._inv_width, first.dims
-    batched = [first] + [e for e in estimators[1:]
-                         if e.promp.n_basis == k and e.promp._inv_width == width
-                         and _same(e.dims, dims)]
-    for estimator in estimators[1:]:
-        if estimator not in batched:
-            estimator.add_sample(time_s, position_m)
-    if len(batched) == 1:
-        first.add_sample(time_s, position_m)
-        return
+    first, dims = batched[0], batched[0].dims
     y = np.asarray(position_m, dtype=np.float64).reshape(-1)
     t = float(time_s)
     if y.shape != (dims.size,):
@@ -582,6 +573,97 @@ def add_sample_to_each(estimators: Sequence[FastPhaseEstimator], time_s: float,
                 if recent is None:
                     recent = (keep, old_t, old_y, new_t, new_y)
         estimator._cache = None
+
+
+def add_samples_to_each(estimators: Sequence[FastPhaseEstimator], times_s: ArrayLike,
+                        positions_m: ArrayLike) -> None:
+    """Add several samples to several estimators: ``e.add_samples(...)`` for each.
+
+    As :func:`add_sample_to_each`, for the samples before a movement was detected that
+    every new estimator of the movement takes at its first prediction: one validation,
+    one basis evaluation and one product each for the Gram and projection updates over
+    all the estimators' candidate grids; the same numbers as their own ``add_samples``.
+    """
+    batched = _batchable(estimators, lambda e: e.add_samples(times_s, positions_m))
+    if not batched:
+        return
+    first, dims = batched[0], batched[0].dims
+    times = np.asarray(times_s, dtype=np.float64).reshape(-1)
+    positions = np.asarray(positions_m, dtype=np.float64)
+    if positions.shape != (times.size, dims.size):
+        msg = (f'positions_m: expected shape ({times.size}, {dims.size}), got '
+               f'{positions.shape}')
+        raise PhaseEstimationError(msg)
+    if not (np.isfinite(times).all() and np.isfinite(positions).all()):
+        msg = 'add_samples: expected finite times and positions, got NaN or Inf'
+        raise PhaseEstimationError(msg)
+    if times.size == 0:
+        return
+    elapsed = [times - e.onset_time_s for e in batched]
+    for estimator, values in zip(batched, elapsed):
+        if values[0] < estimator._elapsed_s or (values[1:] < values[:-1]).any():
+            msg = (f'add_samples: expected non-decreasing times, got {times[0]!r} after '
+                   f'{estimator._elapsed_s + estimator.onset_time_s!r}')
+            raise PhaseEstimationError(msg)
+    # Phases of every sample under every candidate of every estimator, (sum C, m).
+    phases = np.concatenate([values[None, :] / e.durations_s[:, None]
+                             for e, values in zip(batched, elapsed)])
+    k = first.promp.n_basis
+    phi = first.promp._basis(phases.reshape(-1)).reshape(phases.shape[0], times.size, k)
+    phi_t = phi.transpose(0, 2, 1)
+    gram = np.matmul(phi_t, phi)
+    proj = np.matmul(phi_t, positions)
+    squares = positions * positions
+    shared_sq = float((squares * first._inv_var).sum())
+    recent: tuple[int, Any, Any, Any, Any] | None = None
+    start = 0
+    for estimator, values in zip(batched, elapsed):
+        stop = start + estimator.durations_s.size
+        estimator._gram += gram[start:stop]
+        estimator._proj += proj[start:stop]
+        start = stop
+        inv_var = estimator._inv_var
+        estimator._weighted_sq += (shared_sq if _same(inv_var, first._inv_var)
+                                   else float((squares * inv_var).sum()))
+        estimator._n_samples += times.size
+        estimator._elapsed_s = float(values[-1])
+        if estimator.minimum_jerk_kappa > 0.0:
+            keep = estimator.state_n_fit
+            old_t, old_y = estimator._recent_t, estimator._recent_y
+            if (recent is not None and recent[0] == keep and _same(values, recent[4])
+                    and _same(old_t, recent[1]) and _same(old_y, recent[2])):
+                estimator._recent_t, estimator._recent_y = recent[3]
+            else:
+                new = (np.concatenate([old_t, values])[-keep:],
+                       np.concatenate([old_y, positions])[-keep:])
+                estimator._recent_t, estimator._recent_y = new
+                if recent is None:
+                    recent = (keep, old_t, old_y, new, values)
+        estimator._cache = None
+
+
+def _batchable(estimators: Sequence[FastPhaseEstimator],
+               alone: Any) -> list[FastPhaseEstimator]:
+    """Return the estimators that share the first one's basis and observed coordinates.
+
+    Each other estimator is handed to ``alone`` (its own add). A single batchable
+    estimator is handed to ``alone`` too (nothing to share), and the list is then empty.
+    """
+    if not estimators:
+        return []
+    first = estimators[0]
+    k, width, dims = first.promp.n_basis, first.promp._inv_width, first.dims
+    batched = [first]
+    for estimator in estimators[1:]:
+        if (estimator.promp.n_basis == k and estimator.promp._inv_width == width
+                and _same(estimator.dims, dims)):
+            batched.append(estimator)
+        else:
+            alone(estimator)
+    if len(batched) == 1:
+        alone(first)
+        return []
+    return batched
 
 
 def _same(a: NDArray[np.float64], b: NDArray[np.float64]) -> bool:

@@ -152,8 +152,8 @@ from hybrid_predictor.errors import (
     PhaseEstimationError, PipelineError, ProMPError, TargetError,
 )
 from hybrid_predictor.fast_path import (
-    add_sample_to_each, FastPhaseEstimator, min_eigenvalue_below, observed_marginal,
-    observed_weight_indices, roll_out_targets,
+    add_sample_to_each, add_samples_to_each, FastPhaseEstimator, min_eigenvalue_below,
+    observed_marginal, observed_weight_indices, roll_out_targets,
 )
 from hybrid_predictor.promp import ConvergenceMonitor, ProMP
 from hybrid_predictor.seeding import (
@@ -1248,9 +1248,7 @@ class PredictorCore:
         """
         estimator = running.estimators.get(index)
         if estimator is None:
-            model = running.evidence_grid if index < 0 else running.models[index]
-            estimator = self._estimator_template(model, index < 0).restarted(running.onset_s)
-            running.estimators[index] = estimator
+            estimator = self._new_estimator(running, index)
             start = 0
         else:
             start = running.synced[index]
@@ -1263,6 +1261,14 @@ class PredictorCore:
         running.synced[index] = n
         return estimator
 
+    def _new_estimator(self, running: _Running, index: int) -> FastPhaseEstimator:
+        """Start target ``index``'s (-1: the pooled evidence's) estimator, no samples yet."""
+        model = running.evidence_grid if index < 0 else running.models[index]
+        estimator = self._estimator_template(model, index < 0).restarted(running.onset_s)
+        running.estimators[index] = estimator
+        running.synced[index] = 0
+        return estimator
+
     def _sync_estimators(self, running: _Running) -> None:
         """Give the newest sample at once to the estimators this sample will use.
 
@@ -1271,12 +1277,27 @@ class PredictorCore:
         :func:`add_sample_to_each`: the same numbers as their own ``add_sample``. The others
         catch up when used (:meth:`_estimator`; a pruned target's at its next check).
         """
-        if len(running.estimators) < 2:
+        if len(running.models) < 2:
             return
         n = len(running.times_s)
-        wanted = self._evidence_indices(running) + [
-            index for index in running.last_used if index not in running.pruned]
-        behind = [index for index in dict.fromkeys(wanted) if running.synced.get(index) == n - 1]
+        # At a movement's first prediction nothing was rolled out yet: every target.
+        rolled = running.last_used or range(len(running.models))
+        wanted = list(dict.fromkeys(self._evidence_indices(running) + [
+            index for index in rolled if index not in running.pruned]))
+        new = [index for index in wanted if index not in running.estimators]
+        if len(new) >= 2:
+            # The movement's samples so far (the onset backlog), to all of them at once
+            # (as _estimator would, one by one).
+            estimators = [self._new_estimator(running, index) for index in new]
+            if n == 1:
+                add_sample_to_each(estimators, running.times_s[0],
+                                   running.positions_m[0][self._phase_dims])
+            else:
+                add_samples_to_each(estimators, np.asarray(running.times_s),
+                                    np.asarray(running.positions_m)[:, self._phase_dims])
+            for index in new:
+                running.synced[index] = n
+        behind = [index for index in wanted if running.synced.get(index) == n - 1]
         if len(behind) < 2:
             return
         add_sample_to_each([running.estimators[index] for index in behind],

@@ -11,8 +11,8 @@ from visualization_msgs.msg import MarkerArray
 from hybrid_predictor.baselines import minimum_jerk_profile
 from hybrid_predictor.errors import PhaseEstimationError
 from hybrid_predictor.fast_path import (
-    add_sample_to_each, FastPhaseEstimator, min_eigenvalue_below, minimum_jerk_from_state,
-    observed_marginal, roll_out_targets, rollout_point_blocks,
+    add_sample_to_each, add_samples_to_each, FastPhaseEstimator, min_eigenvalue_below,
+    minimum_jerk_from_state, observed_marginal, roll_out_targets, rollout_point_blocks,
 )
 from hybrid_predictor.phase import PhaseEstimator
 from hybrid_predictor.promp import ProMP
@@ -222,6 +222,8 @@ def test_roll_out_targets_of_different_bases_rolls_out_one_by_one(promp, reaches
 def test_add_sample_to_each_is_each_estimators_add_sample(promp, reaches):
     """Batched over estimators of other grids, onsets and completion settings: same state.
 
+    (add_samples_to_each for a backlog, add_sample_to_each for one sample.)
+
     One estimator observes other coordinates (added on its own); those holding the same
     recent samples share them afterwards.
     """
@@ -235,7 +237,18 @@ def test_add_sample_to_each_is_each_estimators_add_sample(promp, reaches):
                 for m, onset, dims, n, k in settings]
 
     batched, alone = make(), make()
-    for i in range(40):
+    # A backlog first (as at a movement's first prediction), then sample by sample.
+    add_samples_to_each(batched[:3], t[:12], x[:12][:, ELBOW_WRIST])
+    add_samples_to_each(batched[3:], t[:12], x[:12][:, [0, 1, 2, 6, 7, 8]])
+    for estimator in alone[:3]:
+        estimator.add_samples(t[:12], x[:12][:, ELBOW_WRIST])
+    alone[3].add_samples(t[:12], x[:12][:, [0, 1, 2, 6, 7, 8]])
+    for a, b in zip(batched, alone):
+        np.testing.assert_array_equal(a._gram, b._gram)
+        np.testing.assert_array_equal(a._recent_y, b._recent_y)
+        assert a._weighted_sq == b._weighted_sq
+    assert batched[0]._recent_t is batched[1]._recent_t
+    for i in range(12, 40):
         add_sample_to_each(batched[:3], t[i], x[i, ELBOW_WRIST])
         add_sample_to_each(batched[3:], t[i], x[i, [0, 1, 2, 6, 7, 8]])
         for estimator in alone[:3]:
@@ -257,6 +270,10 @@ def test_add_sample_to_each_is_each_estimators_add_sample(promp, reaches):
         add_sample_to_each(mixed, t[41], x[41])
     with pytest.raises(PhaseEstimationError, match='finite'):
         add_sample_to_each(mixed, float('nan'), x[41, ELBOW_WRIST])
+    with pytest.raises(PhaseEstimationError, match='non-decreasing'):
+        add_samples_to_each(mixed, t[41:39:-1], x[41:39:-1][:, ELBOW_WRIST])
+    with pytest.raises(PhaseEstimationError, match='expected shape'):
+        add_samples_to_each(mixed, t[41:43], x[41:43])
     assert mixed[0]._n_samples == mixed[1]._n_samples == 40   # nothing half-added
 
 

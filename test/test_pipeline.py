@@ -779,7 +779,7 @@ def test_movements_restart_the_estimators_prepared_when_the_models_changed(arm, 
 
 
 def test_estimators_synced_together_predict_as_synced_one_by_one(arm, monkeypatch):
-    """The newest sample goes to a movement's estimators in one batch: identical outputs.
+    """The newest sample (and at onset the backlog) goes to a movement's estimators at once.
 
     Two targets (their estimators and the pooled evidence's, some pruned on the way): the
     core that syncs each estimator on its own when used gives the same bits.
@@ -788,20 +788,26 @@ def test_estimators_synced_together_predict_as_synced_one_by_one(arm, monkeypatc
     t, x = _synthetic_stream(4, TARGET)
     batched = PredictorCore('p1', 'R', arm, targets=[TARGET, second], seeder=LineSeeder(),
                             executor=InlineExecutor())
-    calls = []
-    add = pipeline_module.add_sample_to_each
+    calls, backlogs = [], []
+    add, add_backlog = pipeline_module.add_sample_to_each, pipeline_module.add_samples_to_each
 
     def counted(estimators, *args):
         calls.append(len(estimators))
         add(estimators, *args)
 
+    def counted_backlog(estimators, *args):
+        backlogs.append(len(estimators))
+        add_backlog(estimators, *args)
+
     monkeypatch.setattr(pipeline_module, 'add_sample_to_each', counted)
+    monkeypatch.setattr(pipeline_module, 'add_samples_to_each', counted_backlog)
     outputs = _feed(batched, t, x)
     monkeypatch.setattr(PredictorCore, '_sync_estimators', lambda self, running: None)
     alone = PredictorCore('p1', 'R', arm, targets=[TARGET, second], seeder=LineSeeder(),
                           executor=InlineExecutor())
     reference = _feed(alone, t, x)
     assert len(calls) > 100 and 3 in calls   # both targets and the pooled evidence
+    assert backlogs and set(backlogs) == {3}   # each movement's first prediction
     assert len(outputs) == len(reference)
     for a, b in zip(reference, outputs):
         np.testing.assert_array_equal(a.means_m, b.means_m)
