@@ -36,8 +36,8 @@ Same numbers as the general code in :mod:`hybrid_predictor.promp` and
   state fitted once (two targets: 0.71 -> 0.51 ms on this 2-core machine), and
   :func:`add_sample_to_each` gives one sample to all the estimators of a movement (its
   targets' and the pooled evidence's) with one basis evaluation over all their grids.
-- :func:`min_eigenvalue_below` tests ``C + tol I`` for positive definiteness by its
-  leading principal minors, vectorised over all 3x3 blocks (instead of
+- :func:`min_eigenvalue_below` tests ``C + tol I`` for positive definiteness by the
+  pivots of its LDL^T factorisation, vectorised over all 3x3 blocks (instead of
   ``numpy.linalg.eigvalsh`` on each).
 - The minimum-jerk completion (:meth:`FastPhaseEstimator.complete_minimum_jerk`) fits the
   state's velocity in closed form (normal equations of the scaled quadratic, instead of
@@ -962,14 +962,22 @@ def min_eigenvalue_below(cov: NDArray[np.float64], tol: float) -> bool:
     """Return whether any symmetric 3x3 matrix in ``cov`` (..., 3, 3) has an eigenvalue < -tol.
 
     ``C + tol I`` is positive definite exactly when every eigenvalue of ``C`` exceeds
-    ``-tol``; its leading principal minors decide that (all positive, Sylvester's criterion:
-    the products of the LDL^T pivots, without their divisions), vectorised over the
-    matrices. ``tol`` must be > 0 and well above ``eps * trace(C)`` for the minors to be
-    accurate. NaN counts as below.
+    ``-tol``; its LDL^T pivots decide that (all positive), vectorised over the matrices.
+    ``tol`` must be > 0 and well above ``eps * trace(C)`` for the pivots to be accurate
+    (unlike the leading minors, which are not for a rank-deficient ``C`` at the cm scale:
+    ``tol^2 trace`` drowns in the ``eps |C|^3`` of the determinant). Each pivot is tested
+    before it divides, so no division by a non-positive one (nor ``np.errstate``, 10 us
+    here) is needed. NaN counts as below.
     """
     c = cov.reshape(-1, 9)
-    xy, xz, yz = c[:, 1], c[:, 2], c[:, 5]
-    a, d, f = c[:, 0] + tol, c[:, 4] + tol, c[:, 8] + tol
-    minor2 = a * d - xy * xy
-    minor3 = a * (d * f - yz * yz) - xy * (xy * f - yz * xz) + xz * (xy * yz - d * xz)
-    return not (a.min() > 0.0 and minor2.min() > 0.0 and minor3.min() > 0.0)
+    xx, xy, xz, yy, yz, zz = c[:, 0], c[:, 1], c[:, 2], c[:, 4], c[:, 5], c[:, 8]
+    d1 = xx + tol
+    if not d1.min() > 0.0:
+        return True
+    l21, l31 = xy / d1, xz / d1
+    d2 = yy + tol - l21 * xy
+    if not d2.min() > 0.0:
+        return True
+    l32 = (yz - l31 * xy) / d2
+    d3 = zz + tol - l31 * xz - l32 * l32 * d2
+    return not d3.min() > 0.0

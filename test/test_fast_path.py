@@ -313,8 +313,9 @@ def test_min_eigenvalue_below_matches_eigvalsh():
         assert min_eigenvalue_below(bad, 1e-12) == (np.linalg.eigvalsh(bad).min() < -1e-12)
         assert min_eigenvalue_below(bad, 1e-12)
     # Positive semi-definite of rank 1 and 2 (covariances of a point held on a line or a
-    # plane, the scale of the roll-outs' m^2) is not below; NaN is.
-    u = rng.normal(size=(40, 3, 2)) * 0.01
+    # plane) at the cm scale of the roll-outs is not below (the leading minors would say
+    # it is for about 1 in 4 of these rank-1 matrices); NaN is.
+    u = rng.normal(size=(20000, 3, 2)) * 0.03
     assert not min_eigenvalue_below(u[:, :, :1] @ np.swapaxes(u[:, :, :1], -1, -2), 1e-12)
     assert not min_eigenvalue_below(u @ np.swapaxes(u, -1, -2), 1e-12)
     nan = cov.copy()
