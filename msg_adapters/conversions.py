@@ -48,6 +48,7 @@ objects and the message). A 100-pose Path takes about 2.5 ms (rclpy message obje
 from __future__ import annotations
 
 import array
+import functools
 import math
 import struct
 from typing import Sequence
@@ -310,8 +311,18 @@ def _not_psd(xx, xy, xz, yy, yz, zz, tol) -> NDArray[np.intp]:
     unlike determinants stay accurate for (nearly) singular ``C`` as long as
     ``tol >> eps * trace(C)``.
     """
+    d1 = xx + tol
+    if d1.min() > 0.0:
+        # The common case, every pivot positive, without np.errstate (10 us a message):
+        # each pivot is tested before it divides.
+        l21, l31 = xy / d1, xz / d1
+        d2 = yy + tol - l21 * xy
+        if d2.min() > 0.0:
+            l32 = (yz - l31 * xy) / d2
+            d3 = zz + tol - l31 * xz - l32 * l32 * d2
+            if d3.min() > 0.0:
+                return np.empty(0, dtype=np.intp)
     with np.errstate(divide='ignore', invalid='ignore'):
-        d1 = xx + tol
         l21, l31 = xy / d1, xz / d1
         d2 = yy + tol - l21 * xy
         l32 = (yz - l31 * xy) / d2
@@ -536,8 +547,9 @@ def point_cloud_from_distribution(stamp_s: float, frame_id: str, t_s: ArrayLike,
         On NaN or Inf, wrong shapes, ``t`` not increasing, non-symmetric or non-PSD
         covariances, bad points, stamp or frame id. Nothing invalid is ever packed.
     """
-    header, records = _distribution_records(stamp_s, frame_id, t_s, means_m, covariances_m2,
-                                            points)
+    t_ns, frame_id, records = _distribution_records(stamp_s, frame_id, t_s, means_m,
+                                                    covariances_m2, points)
+    header = Header(stamp=stamp_from_nanoseconds(t_ns), frame_id=frame_id)
     width = records.shape[0]
     data = array.array('B')
     data.frombytes(records.tobytes())
@@ -556,9 +568,16 @@ def _distribution_fields() -> list[PointField]:
 
 def _distribution_records(stamp_s: float, frame_id: str, t_s: ArrayLike, means_m: ArrayLike,
                           covariances_m2: ArrayLike, points: Sequence[int]
-                          ) -> tuple[Header, NDArray[np.float64]]:
-    """Check a distribution; return the header and the records, (width, 10) float64."""
-    header = Header(stamp=stamp_from_seconds(stamp_s), frame_id=check_frame_id(frame_id))
+                          ) -> tuple[int, str, NDArray[np.float64]]:
+    """Check a distribution; return its stamp (ns), frame id and records, (width, 10) f8.
+
+    (The stamp as an integer, not a ``Header``: building message objects costs more than
+    the checks on the serialized path, which needs only the numbers.)
+    """
+    t_ns = nanoseconds_from_seconds(stamp_s)
+    if not 0 <= t_ns <= MAX_STAMP_NS:
+        raise StampError(f'expected a stamp in [0, 2**31) s, got {float(stamp_s)!r}')
+    frame_id = check_frame_id(frame_id)
     t, means, cov, ids = check_distribution(t_s, means_m, covariances_m2, points)
     t32 = t.astype(np.float32)
     _check_increasing(t32, 't_s (as float32)')
@@ -571,8 +590,16 @@ def _distribution_records(stamp_s: float, frame_id: str, t_s: ArrayLike, means_m
     records[:, 4:] = cov.reshape(width, 9)[:, _UPPER_FLAT]
     cloud = records.view(DISTRIBUTION_DTYPE)[:, 0]
     cloud['t'] = np.repeat(t32, n_points)
-    cloud['point'] = np.tile(np.asarray(ids, dtype=np.uint8), n_steps)
-    return header, records
+    cloud['point'] = _point_column(ids, n_steps)
+    return t_ns, frame_id, records
+
+
+@functools.lru_cache(maxsize=64)
+def _point_column(ids: tuple[int, ...], n_steps: int) -> NDArray[np.uint8]:
+    """Return the records' point ids, ``ids`` repeated for every step (read-only, cached)."""
+    column = np.tile(np.asarray(ids, dtype=np.uint8), n_steps)
+    column.flags.writeable = False
+    return column
 
 
 def serialized_point_cloud_from_distribution(stamp_s: float, frame_id: str, t_s: ArrayLike,
@@ -584,13 +611,13 @@ def serialized_point_cloud_from_distribution(stamp_s: float, frame_id: str, t_s:
     ten ``PointField`` and its data array cost more than the numbers). The CDR bytes come
     from a template per frame id and width: the stamp and the data block are written in.
     """
-    header, records = _distribution_records(stamp_s, frame_id, t_s, means_m, covariances_m2,
-                                            points)
+    t_ns, frame_id, records = _distribution_records(stamp_s, frame_id, t_s, means_m,
+                                                    covariances_m2, points)
     width = records.shape[0]
 
     def build():
         msg = PointCloud2(
-            header=Header(frame_id=header.frame_id,
+            header=Header(frame_id=frame_id,
                           stamp=Time(sec=_int_sentinel(0), nanosec=_int_sentinel(1))),
             height=1, width=width, fields=_distribution_fields(), is_bigendian=False,
             point_step=DISTRIBUTION_POINT_STEP, row_step=DISTRIBUTION_POINT_STEP * width,
@@ -603,10 +630,10 @@ def serialized_point_cloud_from_distribution(stamp_s: float, frame_id: str, t_s:
         msg.data = data
         return msg, 1, 2
 
-    template = _template(('cloud', header.frame_id, width), build)
+    template = _template(('cloud', frame_id, width), build)
     start = int(template.double_index[0, 0]) - 8
     out = template.data.copy()
-    out[template.int_index] = np.array([header.stamp.sec, header.stamp.nanosec],
+    out[template.int_index] = np.array(divmod(t_ns, NS_PER_S),
                                        dtype='<u4').view(np.uint8).reshape(-1, 4)
     out[start:start + records.nbytes] = records.view(np.uint8).reshape(-1)
     return out.tobytes()
