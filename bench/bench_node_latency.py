@@ -52,9 +52,10 @@ p50 1.97-1.99 ms, p99 4.14 / 4.20 / 4.96 ms (4a8b6bd: 2.26-2.46, 6.48 / 7.02 / 6
 were in the first 30 of a movement (p99 5.4 ms there, 3.2 ms after them, one run). With
 the phase estimators prepared when a model changes (3 x 30 s, load 0.4-0.6, alternated with
 the node of 6089b4f): published p99 3.83 / 4.80 / 5.27 ms (6089b4f: 4.12 / 5.36 / 6.56 ms).
-With the mixture batched over targets (6 x 30 s, load 0.7-0.8, alternated with the node of
-3064b10): published p99 3.66 / 3.26 / 4.34 / 3.31 / 3.50 / 3.20 ms (3064b10: 4.23 / 3.69 /
-4.58 / 4.11 / 4.40 / 3.88 ms), p50 1.87-1.90 ms. See :mod:`hybrid_predictor.node`.
+With the mixture batched over targets (9 x 30 s, load 0.7-0.8, alternated with the node of
+3064b10): published p99 3.66 / 3.26 / 4.34 / 3.31 / 3.50 / 3.20 / 4.62 / 3.32 / 3.69 ms
+(3064b10: 4.23 / 3.69 / 4.58 / 4.11 / 4.40 / 3.88 / 3.92 / 3.76 / 5.52 ms), p50 1.77-1.91
+ms. See :mod:`hybrid_predictor.node`.
 """
 
 from __future__ import annotations

@@ -75,12 +75,15 @@ estimators at once), fewer numpy calls in the checks and the target posterior, a
 pooled evidence's fixed parts prepared when the models change: in the core a two-target
 prediction 2.36 -> 1.9 ms median, the first one of a two-target movement 4.2 -> 3.1 ms,
 with the same outputs (to the bit, but for 3e-7 m where the state velocity past the MAP
-end had been GEMM noise over a 1e-12 span). Published p99 in six runs alternated with the
-node of 3064b10 (load 0.7-0.8): 3.66 / 3.26 / 4.34 / 3.31 / 3.50 / 3.20 ms against 4.23 /
-3.69 / 4.58 / 4.11 / 4.40 / 3.88 ms, p50 1.87-1.90 against 1.90-1.97 ms, 21-23 % of a
-core; lower in every pair, above 4 ms in one run of six. What is left above 4 ms is the
-first 1-4 predictions of the two-target movements (the first alone 3.1 ms in the core)
-and spikes anywhere in the movement (the feeder and the listener share the two cores).
+end had been GEMM noise over a 1e-12 span); the distribution's conversion to the wire
+209 -> 165 us. Published p99 in nine runs alternated with the node of 3064b10 (load
+0.7-0.8): 3.66 / 3.26 / 4.34 / 3.31 / 3.50 / 3.20 / 4.62 / 3.32 / 3.69 ms against 4.23 /
+3.69 / 4.58 / 4.11 / 4.40 / 3.88 / 3.92 / 3.76 / 5.52 ms, p50 1.77-1.91 against 1.90-1.97
+ms, 21-23 % of a core; lower in eight pairs of nine, above 4 ms in two runs of nine (median
+3.50 ms). What is left above 4 ms is the first 1-4 predictions of the two-target movements
+(the first alone 3.1 ms in the core) and bursts of slow predictions anywhere in a movement
+(16 of the 21 slowest in the 4.62 ms run; the feeder, the listener and the seed worker
+share the two cores).
 
 ``realtime.priority`` (SCHED_FIFO for every thread of the node, default off) gave no
 measurable gain at load 0.2-0.8 (published p99 4.6 / 5.4 ms with node, listener and feeder
