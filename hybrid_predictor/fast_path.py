@@ -60,7 +60,7 @@ from scipy.linalg import cho_factor, cho_solve
 from scipy.linalg.lapack import dpotrf, dpotri, dtrtrs
 
 from hybrid_predictor.errors import PhaseEstimationError
-from hybrid_predictor.phase import PhaseEstimate, PhaseEstimator
+from hybrid_predictor.phase import checked_samples, PhaseEstimate, PhaseEstimator
 from hybrid_predictor.promp import ProMP
 
 
@@ -253,19 +253,7 @@ class FastPhaseEstimator(PhaseEstimator):
 
     def add_sample(self, time_s: float, position_m: ArrayLike) -> None:
         """Add one sample (see :meth:`PhaseEstimator.add_sample`), with few numpy calls."""
-        y = np.asarray(position_m, dtype=np.float64).reshape(-1)
-        t = float(time_s)
-        if y.shape != (self.dims.size,):
-            msg = f'position_m: expected shape ({self.dims.size},), got {y.shape}'
-            raise PhaseEstimationError(msg)
-        elapsed = t - self.onset_time_s
-        if not (math.isfinite(elapsed) and math.isfinite(float(y.sum()))):
-            msg = 'add_sample: expected a finite time and position, got NaN or Inf'
-            raise PhaseEstimationError(msg)
-        if elapsed < self._elapsed_s:
-            msg = (f'add_samples: expected non-decreasing times, got {t!r} after '
-                   f'{self._elapsed_s + self.onset_time_s!r}')
-            raise PhaseEstimationError(msg)
+        y, elapsed = self._checked_sample(time_s, position_m)
         # The ProMP's own unchecked basis (clips the phases to [0, 1]), (C, K).
         phi = self.promp._basis(elapsed * self._inv_durations)
         self._gram += phi[:, :, None] * phi[:, None, :]
@@ -279,6 +267,24 @@ class FastPhaseEstimator(PhaseEstimator):
             self._recent_t = np.concatenate([self._recent_t[-keep:], np.array([elapsed])])
             self._recent_y = np.concatenate([self._recent_y[-keep:], y[None, :]])
         self._cache = None
+
+    def _checked_sample(self, time_s: float, position_m: ArrayLike
+                        ) -> tuple[NDArray[np.float64], float]:
+        """Return one sample's position (float64) and time since the onset, checked."""
+        y = np.asarray(position_m, dtype=np.float64).reshape(-1)
+        t = float(time_s)
+        if y.shape != (self.dims.size,):
+            msg = f'position_m: expected shape ({self.dims.size},), got {y.shape}'
+            raise PhaseEstimationError(msg)
+        elapsed = t - self.onset_time_s
+        if not (math.isfinite(elapsed) and math.isfinite(float(y.sum()))):
+            msg = 'add_sample: expected a finite time and position, got NaN or Inf'
+            raise PhaseEstimationError(msg)
+        if elapsed < self._elapsed_s:
+            msg = (f'add_samples: expected non-decreasing times, got {t!r} after '
+                   f'{self._elapsed_s + self.onset_time_s!r}')
+            raise PhaseEstimationError(msg)
+        return y, elapsed
 
     def _evaluate(self) -> tuple[PhaseEstimate, NDArray[np.float64], NDArray[np.float64]]:
         """Return the estimate, per candidate the Cholesky factor and ``L^-1 eta``.
@@ -521,45 +527,21 @@ def add_sample_to_each(estimators: Sequence[FastPhaseEstimator], time_s: float,
     batched = _batchable(estimators, lambda e: e.add_sample(time_s, position_m))
     if not batched:
         return
-    first, dims = batched[0], batched[0].dims
-    y = np.asarray(position_m, dtype=np.float64).reshape(-1)
-    t = float(time_s)
-    if y.shape != (dims.size,):
-        msg = f'position_m: expected shape ({dims.size},), got {y.shape}'
-        raise PhaseEstimationError(msg)
-    if not (math.isfinite(t) and math.isfinite(float(y.sum()))):
-        msg = 'add_sample: expected a finite time and position, got NaN or Inf'
-        raise PhaseEstimationError(msg)
-    elapsed = [t - e.onset_time_s for e in batched]
-    for estimator, value in zip(batched, elapsed):
-        if not math.isfinite(value):
-            msg = 'add_sample: expected a finite time and position, got NaN or Inf'
-            raise PhaseEstimationError(msg)
-        if value < estimator._elapsed_s:
-            msg = (f'add_samples: expected non-decreasing times, got {t!r} after '
-                   f'{estimator._elapsed_s + estimator.onset_time_s!r}')
-            raise PhaseEstimationError(msg)
+    first = batched[0]
+    # Every estimator's checks before any of them changes.
+    checked = [e._checked_sample(time_s, position_m) for e in batched]
+    y = checked[0][0]
+    elapsed = [value for _, value in checked]
     phi = first.promp._basis(np.concatenate(
         [value * e._inv_durations for e, value in zip(batched, elapsed)]))
     gram = phi[:, :, None] * phi[:, None, :]
     proj = phi[:, :, None] * y
     y_sq = y * y
-    shared_sq = float(y_sq @ first._inv_var)
+    _add_statistics(batched, gram, proj, lambda inv_var: float(y_sq @ inv_var), elapsed, 1)
     # The recent samples before this one of the first estimator that keeps them, and
     # after: (keep, old t, old y, new t, new y).
     recent: tuple[int, Any, Any, Any, Any] | None = None
-    start = 0
     for estimator, value in zip(batched, elapsed):
-        stop = start + estimator.durations_s.size
-        estimator._gram += gram[start:stop]
-        estimator._proj += proj[start:stop]
-        start = stop
-        inv_var = estimator._inv_var
-        estimator._weighted_sq += (shared_sq if inv_var is first._inv_var
-                                   or np.array_equal(inv_var, first._inv_var)
-                                   else float(y_sq @ inv_var))
-        estimator._n_samples += 1
-        estimator._elapsed_s = value
         if estimator.minimum_jerk_kappa > 0.0:
             keep = estimator.state_n_fit - 1
             old_t, old_y = estimator._recent_t, estimator._recent_y
@@ -572,7 +554,6 @@ def add_sample_to_each(estimators: Sequence[FastPhaseEstimator], time_s: float,
                 estimator._recent_t, estimator._recent_y = new_t, new_y
                 if recent is None:
                     recent = (keep, old_t, old_y, new_t, new_y)
-        estimator._cache = None
 
 
 def add_samples_to_each(estimators: Sequence[FastPhaseEstimator], times_s: ArrayLike,
@@ -587,16 +568,8 @@ def add_samples_to_each(estimators: Sequence[FastPhaseEstimator], times_s: Array
     batched = _batchable(estimators, lambda e: e.add_samples(times_s, positions_m))
     if not batched:
         return
-    first, dims = batched[0], batched[0].dims
-    times = np.asarray(times_s, dtype=np.float64).reshape(-1)
-    positions = np.asarray(positions_m, dtype=np.float64)
-    if positions.shape != (times.size, dims.size):
-        msg = (f'positions_m: expected shape ({times.size}, {dims.size}), got '
-               f'{positions.shape}')
-        raise PhaseEstimationError(msg)
-    if not (np.isfinite(times).all() and np.isfinite(positions).all()):
-        msg = 'add_samples: expected finite times and positions, got NaN or Inf'
-        raise PhaseEstimationError(msg)
+    first = batched[0]
+    times, positions = checked_samples(times_s, positions_m, first.dims.size)
     if times.size == 0:
         return
     elapsed = [times - e.onset_time_s for e in batched]
@@ -614,19 +587,10 @@ def add_samples_to_each(estimators: Sequence[FastPhaseEstimator], times_s: Array
     gram = np.matmul(phi_t, phi)
     proj = np.matmul(phi_t, positions)
     squares = positions * positions
-    shared_sq = float((squares * first._inv_var).sum())
+    _add_statistics(batched, gram, proj, lambda inv_var: float((squares * inv_var).sum()),
+                    [float(values[-1]) for values in elapsed], times.size)
     recent: tuple[int, Any, Any, Any, Any] | None = None
-    start = 0
     for estimator, values in zip(batched, elapsed):
-        stop = start + estimator.durations_s.size
-        estimator._gram += gram[start:stop]
-        estimator._proj += proj[start:stop]
-        start = stop
-        inv_var = estimator._inv_var
-        estimator._weighted_sq += (shared_sq if _same(inv_var, first._inv_var)
-                                   else float((squares * inv_var).sum()))
-        estimator._n_samples += times.size
-        estimator._elapsed_s = float(values[-1])
         if estimator.minimum_jerk_kappa > 0.0:
             keep = estimator.state_n_fit
             old_t, old_y = estimator._recent_t, estimator._recent_y
@@ -639,6 +603,30 @@ def add_samples_to_each(estimators: Sequence[FastPhaseEstimator], times_s: Array
                 estimator._recent_t, estimator._recent_y = new
                 if recent is None:
                     recent = (keep, old_t, old_y, new, values)
+
+
+def _add_statistics(batched: Sequence[FastPhaseEstimator], gram: NDArray[np.float64],
+                    proj: NDArray[np.float64], weighted_sq: Any, elapsed_s: Sequence[float],
+                    n_added: int) -> None:
+    """Add stacked per-candidate Gram and projection updates to each estimator's statistics.
+
+    ``gram`` and ``proj`` hold every estimator's candidates in turn; ``weighted_sq`` gives
+    the weighted square of the samples for an inverse noise variance (computed once for
+    all estimators that share the first one's); ``elapsed_s``: each one's newest time.
+    """
+    first_inv_var = batched[0]._inv_var
+    shared_sq = weighted_sq(first_inv_var)
+    start = 0
+    for estimator, value in zip(batched, elapsed_s):
+        stop = start + estimator.durations_s.size
+        estimator._gram += gram[start:stop]
+        estimator._proj += proj[start:stop]
+        start = stop
+        inv_var = estimator._inv_var
+        estimator._weighted_sq += (shared_sq if _same(inv_var, first_inv_var)
+                                   else weighted_sq(inv_var))
+        estimator._n_samples += n_added
+        estimator._elapsed_s = value
         estimator._cache = None
 
 

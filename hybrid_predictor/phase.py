@@ -140,6 +140,27 @@ class Prediction:
     minimum_jerk_weight: float = 0.0
 
 
+def checked_samples(times_s: ArrayLike, positions_m: ArrayLike, n_dims: int
+                    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Return samples as float64 (m,) times and (m, n_dims) positions, checked finite.
+
+    For :meth:`PhaseEstimator.add_samples` and its batched form
+    (:func:`hybrid_predictor.fast_path.add_samples_to_each`). ndarray methods, not the
+    np.all wrappers: this runs for every estimator at every movement onset, on the
+    samples before it was detected.
+    """
+    times = np.asarray(times_s, dtype=np.float64).reshape(-1)
+    positions = np.asarray(positions_m, dtype=np.float64)
+    if positions.shape != (times.size, n_dims):
+        msg = (f'positions_m: expected shape ({times.size}, {n_dims}), got '
+               f'{positions.shape}')
+        raise PhaseEstimationError(msg)
+    if not (np.isfinite(times).all() and np.isfinite(positions).all()):
+        msg = 'add_samples: expected finite times and positions, got NaN or Inf'
+        raise PhaseEstimationError(msg)
+    return times, positions
+
+
 class PhaseEstimator:
     """Estimate duration and phase of one movement online and predict its remainder.
 
@@ -306,17 +327,7 @@ class PhaseEstimator:
         positions_m : array_like, shape (m, len(dims))
 
         """
-        times = np.asarray(times_s, dtype=np.float64).reshape(-1)
-        positions = np.asarray(positions_m, dtype=np.float64)
-        if positions.shape != (times.size, self.dims.size):
-            msg = (f'positions_m: expected shape ({times.size}, {self.dims.size}), got '
-                   f'{positions.shape}')
-            raise PhaseEstimationError(msg)
-        # (ndarray methods, not the np.all / np.any / np.diff wrappers: this runs for every
-        # estimator at every movement onset, on the samples before it was detected.)
-        if not (np.isfinite(times).all() and np.isfinite(positions).all()):
-            msg = 'add_samples: expected finite times and positions, got NaN or Inf'
-            raise PhaseEstimationError(msg)
+        times, positions = checked_samples(times_s, positions_m, self.dims.size)
         elapsed = times - self.onset_time_s
         if times.size == 0:
             return
