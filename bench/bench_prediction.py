@@ -3,7 +3,12 @@
 1. Per sample during a real trial: add the sample to the phase estimator, estimate the
    duration, predict the remaining elbow + wrist motion (100 steps, mean + 3x3 blocks);
    median and p99 over the samples of the reach; without and with the minimum-jerk
-   completion (``OursConfig.minimum_jerk_kappa``), and their ratio (same process).
+   completion (``OursConfig.minimum_jerk_kappa``), and their ratio (same process). Then
+   the same through the online core's hot path (FastPhaseEstimator, map_conditioned,
+   roll_out_targets) on the same time grid, its ratio to the general path and the largest
+   difference of their means. Measured (2026-12-14): general path 1.71-1.77 ms (kappa 0),
+   2.19-2.25 ms (kappa 1) median; the hot path 1.16 ms (0.52 of the general), means equal
+   to 5e-14 m.
 2. Condition a 9-coordinate ProMP on the 30 % prefix of elbow and wrist (known phases)
    and roll out 100 future steps of elbow and wrist: median and p99 over repeats.
 3. One whole ``predict_ours`` call at 30 % (estimator built from scratch, batch prefix).
@@ -21,6 +26,7 @@ from threadpoolctl import threadpool_limits
 from hybrid_predictor.evaluation import (
     load_sequences, OursConfig, POINTS, predict_ours, straight_line_seed,
 )
+from hybrid_predictor.fast_path import FastPhaseEstimator, roll_out_targets
 from hybrid_predictor.phase import PhaseEstimator
 
 N_FUTURE = 100
@@ -30,6 +36,36 @@ REPEATS = 200
 def stats_ms(values_s):
     values = 1e3 * np.asarray(values_s)
     return f'median {np.median(values):7.3f} ms   p99 {np.percentile(values, 99):7.3f} ms'
+
+
+def fast_path_per_sample(promp, trial, observed, dims, config, medians):
+    """Part 1 again through the online core's hot path, on the general path's time grid.
+
+    FastPhaseEstimator.add_sample + map_conditioned + roll_out_targets (what
+    PredictorCore runs per sample for one target), 100 steps, the same completion; the
+    general path's grid is computed outside the timed region. Prints the median, its
+    ratio to the general path's (same process) and how far the two predictions differ.
+    """
+    kappa = config.minimum_jerk_kappa
+    general = PhaseEstimator(promp, 0.0, dims=dims, n_candidates=config.n_candidates,
+                             span_sd=config.span_sd, evidence_weight=config.evidence_weight,
+                             minimum_jerk_kappa=kappa)
+    fast = FastPhaseEstimator(promp, 0.0, dims=dims, n_candidates=config.n_candidates,
+                              span_sd=config.span_sd, evidence_weight=config.evidence_weight,
+                              minimum_jerk_kappa=kappa)
+    per_sample, worst = [], 0.0
+    for i in range(trial.t_s.size - 1):
+        general.add_sample(float(trial.t_s[i]), observed[i])
+        reference = general.predict(N_FUTURE)
+        start = time.perf_counter()
+        fast.add_sample(float(trial.t_s[i]), observed[i])
+        conditioned, duration = fast.map_conditioned()
+        means, _ = roll_out_targets([fast], [conditioned], [duration], reference.times_s)
+        per_sample.append(time.perf_counter() - start)
+        worst = max(worst, float(np.abs(means[0] - reference.mean_m).max()))
+    print(f"per sample, the online core's fast path (minimum_jerk_kappa {kappa:g}): "
+          f'{stats_ms(per_sample)}; / general path {np.median(per_sample) / medians[kappa]:.2f};'
+          f' largest mean difference {worst:.1e} m')
 
 
 def main():
@@ -66,6 +102,7 @@ def main():
             print(f'            of which add_sample                  {stats_ms(add_only)}')
         print(f'minimum-jerk completion / ProMP alone, median per sample: '
               f'{medians[config.minimum_jerk_kappa] / medians[0.0]:.2f}')
+        fast_path_per_sample(promp, trial, observed, dims, config, medians)
 
         cut = trial.cut_index(0.3)
         phases = trial.t_s[:cut + 1] / trial.duration_s
