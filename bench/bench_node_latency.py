@@ -55,7 +55,8 @@ the node of 6089b4f): published p99 3.83 / 4.80 / 5.27 ms (6089b4f: 4.12 / 5.36 
 With the mixture batched over targets (9 x 30 s, load 0.7-0.8, alternated with the node of
 3064b10): published p99 3.66 / 3.26 / 4.34 / 3.31 / 3.50 / 3.20 / 4.62 / 3.32 / 3.69 ms
 (3064b10: 4.23 / 3.69 / 4.58 / 4.11 / 4.40 / 3.88 / 3.92 / 3.76 / 5.52 ms), p50 1.77-1.91
-ms. See :mod:`hybrid_predictor.node`.
+ms; then ``--repeat 5`` (load 0.3-0.6): 3.16 / 3.20 / 3.43 / 3.43 / 3.37 ms. See
+:mod:`hybrid_predictor.node`.
 """
 
 from __future__ import annotations
