@@ -81,10 +81,10 @@ end had been GEMM noise over a 1e-12 span); the distribution's conversion to the
 3.69 / 4.58 / 4.11 / 4.40 / 3.88 / 3.92 / 3.76 / 5.52 ms, p50 1.77-1.91 against 1.90-1.97
 ms, 21-23 % of a core; lower in eight pairs of nine, above 4 ms in two runs of nine (median
 3.50 ms); five more runs of the final code in a row (load 0.3-0.6): 3.16 / 3.20 / 3.43 /
-3.43 / 3.37 ms, p50 1.79-1.82 ms. What is left above 4 ms is the first 1-4 predictions of the two-target movements
-(the first alone 3.1 ms in the core) and bursts of slow predictions anywhere in a movement
-(16 of the 21 slowest in the 4.62 ms run; the feeder, the listener and the seed worker
-share the two cores).
+3.43 / 3.37 ms, p50 1.79-1.82 ms. What is left above 4 ms is the first 1-4 predictions of
+the two-target movements (the first alone 3.1 ms in the core) and bursts of slow
+predictions anywhere in a movement (16 of the 21 slowest in the 4.62 ms run; the feeder,
+the listener and the seed worker share the two cores).
 
 ``realtime.priority`` (SCHED_FIFO for every thread of the node, default off) gave no
 measurable gain at load 0.2-0.8 (published p99 4.6 / 5.4 ms with node, listener and feeder
