@@ -3,15 +3,18 @@
 1. Per sample during a real trial: add the sample to the phase estimator, estimate the
    duration, predict the remaining elbow + wrist motion (100 steps, mean + 3x3 blocks);
    median and p99 over the samples of the reach; without and with the minimum-jerk
-   completion (``OursConfig.minimum_jerk_kappa``), and their ratio (same process). Then
-   the same through the online core's hot path (FastPhaseEstimator, map_conditioned,
-   roll_out_targets) on the same time grid, its ratio to the general path and the largest
-   difference of their means. Measured (2026-12-14): general path 1.71-1.77 ms (kappa 0),
-   2.19-2.25 ms (kappa 1) median; the hot path 1.16 ms (0.52 of the general), means equal
-   to 5e-14 m.
+   completion (``OursConfig.minimum_jerk_kappa``), and their ratio (same process). First
+   with the reference :class:`PhaseEstimator`, then with the :class:`FastPhaseEstimator`
+   that ``predict_ours`` (the evaluation) and the online core run, through the same API,
+   with its ratio to the reference and the largest difference of their means. Then the
+   online core's hot path (FastPhaseEstimator, map_conditioned, roll_out_targets) on the
+   same time grid. Measured (2026-12-14, kappa 1, the default): reference 2.19-2.29 ms,
+   FastPhaseEstimator 1.15 ms (0.51 of the reference, means equal to 3e-14 m), the hot
+   path 1.14-1.16 ms median; kappa 0: 1.71-1.77 and 0.98 ms.
 2. Condition a 9-coordinate ProMP on the 30 % prefix of elbow and wrist (known phases)
    and roll out 100 future steps of elbow and wrist: median and p99 over repeats.
-3. One whole ``predict_ours`` call at 30 % (estimator built from scratch, batch prefix).
+3. One whole ``predict_ours`` call at 30 % (estimator built from scratch, batch prefix):
+   1.54 ms median (3.27 ms with the reference estimator).
 
 Data: UE-ADL ADL003, forward reach with the right arm; the ProMP is the stand-in seed
 updated with k = 1..4 (as in the evaluation at k = 5, defaults of ``OursConfig``); trial
@@ -39,12 +42,12 @@ def stats_ms(values_s):
 
 
 def fast_path_per_sample(promp, trial, observed, dims, config, medians):
-    """Part 1 again through the online core's hot path, on the general path's time grid.
+    """Part 1 again through the online core's hot path, on the reference's time grid.
 
     FastPhaseEstimator.add_sample + map_conditioned + roll_out_targets (what
     PredictorCore runs per sample for one target), 100 steps, the same completion; the
-    general path's grid is computed outside the timed region. Prints the median, its
-    ratio to the general path's (same process) and how far the two predictions differ.
+    reference's grid is computed outside the timed region. Prints the median, its
+    ratio to the reference's (same process) and how far the two predictions differ.
     """
     kappa = config.minimum_jerk_kappa
     general = PhaseEstimator(promp, 0.0, dims=dims, n_candidates=config.n_candidates,
@@ -64,7 +67,8 @@ def fast_path_per_sample(promp, trial, observed, dims, config, medians):
         per_sample.append(time.perf_counter() - start)
         worst = max(worst, float(np.abs(means[0] - reference.mean_m).max()))
     print(f"per sample, the online core's fast path (minimum_jerk_kappa {kappa:g}): "
-          f'{stats_ms(per_sample)}; / general path {np.median(per_sample) / medians[kappa]:.2f};'
+          f'{stats_ms(per_sample)}; / PhaseEstimator '
+          f'{np.median(per_sample) / medians[PhaseEstimator, kappa]:.2f};'
           f' largest mean difference {worst:.1e} m')
 
 
@@ -80,28 +84,43 @@ def main():
     print(f'ADL003 FR5 streamed: {trial.t_s.size} samples, {trial.duration_s:.2f} s; ProMP '
           f'{promp.n_dims} coordinates x {promp.n_basis} basis, {len(dims)} observed, '
           f'{config.n_candidates} candidate durations')
+    reference_means = {}
     with threadpool_limits(1):
         medians = {}
-        for kappa in (0.0, config.minimum_jerk_kappa):
-            estimator = PhaseEstimator(promp, 0.0, dims=dims, n_candidates=config.n_candidates,
-                                       span_sd=config.span_sd,
-                                       evidence_weight=config.evidence_weight,
-                                       minimum_jerk_kappa=kappa)
-            per_sample, add_only = [], []
-            for i in range(trial.t_s.size - 1):
-                start = time.perf_counter()
-                estimator.add_sample(float(trial.t_s[i]), observed[i])
-                middle = time.perf_counter()
-                estimator.estimate()
-                estimator.predict(N_FUTURE)
-                per_sample.append(time.perf_counter() - start)
-                add_only.append(middle - start)
-            medians[kappa] = float(np.median(per_sample))
-            print(f'per sample (minimum_jerk_kappa {kappa:g}): add + estimate + predict '
-                  f'{N_FUTURE} steps  {stats_ms(per_sample)}')
-            print(f'            of which add_sample                  {stats_ms(add_only)}')
-        print(f'minimum-jerk completion / ProMP alone, median per sample: '
-              f'{medians[config.minimum_jerk_kappa] / medians[0.0]:.2f}')
+        for estimator_class in (PhaseEstimator, FastPhaseEstimator):
+            for kappa in (0.0, config.minimum_jerk_kappa):
+                estimator = estimator_class(promp, 0.0, dims=dims,
+                                            n_candidates=config.n_candidates,
+                                            span_sd=config.span_sd,
+                                            evidence_weight=config.evidence_weight,
+                                            minimum_jerk_kappa=kappa)
+                per_sample, add_only, means = [], [], []
+                for i in range(trial.t_s.size - 1):
+                    start = time.perf_counter()
+                    estimator.add_sample(float(trial.t_s[i]), observed[i])
+                    middle = time.perf_counter()
+                    estimator.estimate()
+                    prediction = estimator.predict(N_FUTURE)
+                    per_sample.append(time.perf_counter() - start)
+                    add_only.append(middle - start)
+                    means.append(prediction.mean_m)
+                medians[estimator_class, kappa] = float(np.median(per_sample))
+                name = estimator_class.__name__
+                print(f'per sample, {name} (minimum_jerk_kappa {kappa:g}): add + estimate + '
+                      f'predict {N_FUTURE} steps  {stats_ms(per_sample)}')
+                print(f'            of which add_sample                  {stats_ms(add_only)}')
+                if estimator_class is PhaseEstimator:
+                    reference_means[kappa] = means
+                else:
+                    worst = max(float(np.abs(a - b).max())
+                                for a, b in zip(means, reference_means[kappa]))
+                    print(f'            / PhaseEstimator '
+                          f'{medians[estimator_class, kappa] / medians[PhaseEstimator, kappa]:.2f}'
+                          f'; largest mean difference {worst:.1e} m')
+            ratio = (medians[estimator_class, config.minimum_jerk_kappa]
+                     / medians[estimator_class, 0.0])
+            print(f'{estimator_class.__name__}: minimum-jerk completion / ProMP alone, median '
+                  f'per sample: {ratio:.2f}')
         fast_path_per_sample(promp, trial, observed, dims, config, medians)
 
         cut = trial.cut_index(0.3)

@@ -28,8 +28,9 @@ arm and task, seeded at k = 1 by a pluggable seed function (the composite model 
 trial's final wrist position as the known target, Sec. 4.3.1, or a stand-in; the prior is
 tightened to 1 cm at the wrist's end, ``OursConfig.target_std_m``), conditioned on the
 prefix of elbow and wrist with the duration estimated online by
-:class:`hybrid_predictor.phase.PhaseEstimator` (the onset is known; the fraction observed
-is not given to it); its mean is mixed with a minimum-jerk completion from the observed
+:class:`hybrid_predictor.phase.PhaseEstimator` (run as the online core's
+:class:`~hybrid_predictor.fast_path.FastPhaseEstimator`; the onset is known, the fraction
+observed is not given to it); its mean is mixed with a minimum-jerk completion from the observed
 state to the ProMP's end point, weight ``1 / (1 + n)`` after ``n`` learned trials
 (``OursConfig.minimum_jerk_kappa``); its covariance is scaled by a calibration learned
 online from the sequence's earlier predictions (:class:`~hybrid_predictor.phase.
@@ -124,7 +125,8 @@ from hybrid_predictor.baselines import (
 )
 from hybrid_predictor.endpoint import condition_end, END_ESTIMATORS, estimate_end
 from hybrid_predictor.errors import EvaluationError
-from hybrid_predictor.phase import CovarianceCalibrator, PhaseEstimator
+from hybrid_predictor.fast_path import FastPhaseEstimator
+from hybrid_predictor.phase import CovarianceCalibrator
 from hybrid_predictor.promp import kl_divergence, ProMP
 from hybrid_predictor.targets import TargetConfig, TargetPosterior
 from ioc_worker.dtw import averaged_dtw
@@ -563,9 +565,12 @@ def predict_ours(promp: ProMP, trial: ReachTrial, cut: int, config: OursConfig,
     dims = [3 * POINTS.index(p) + i for p in config.observed_points for i in range(3)]
     if end_m is not None:
         promp = condition_end(promp, end_m, WRIST_DIMS, config.end_std_m)
-    estimator = PhaseEstimator(promp, 0.0, dims=dims, n_candidates=config.n_candidates,
-                               span_sd=config.span_sd, evidence_weight=config.evidence_weight,
-                               minimum_jerk_kappa=config.minimum_jerk_kappa)
+    # The online core's estimator (same results as PhaseEstimator to ~1e-13 m, half the
+    # cost per sample; bench/bench_prediction.py): the evaluation scores what ships.
+    estimator = FastPhaseEstimator(promp, 0.0, dims=dims, n_candidates=config.n_candidates,
+                                   span_sd=config.span_sd,
+                                   evidence_weight=config.evidence_weight,
+                                   minimum_jerk_kappa=config.minimum_jerk_kappa)
     estimator.add_samples(trial.t_s[:cut + 1], trial.flat_m[:cut + 1][:, dims])
     estimate = estimator.estimate()
     duration = estimate.duration_mean_s if config.mixture else estimate.duration_map_s
