@@ -8,13 +8,14 @@
    that ``predict_ours`` (the evaluation) and the online core run, through the same API,
    with its ratio to the reference and the largest difference of their means. Then the
    online core's hot path (FastPhaseEstimator, map_conditioned, roll_out_targets) on the
-   same time grid. Measured (2026-12-14, kappa 1, the default): reference 2.19-2.29 ms,
-   FastPhaseEstimator 1.15 ms (0.51 of the reference, means equal to 3e-14 m), the hot
-   path 1.14-1.16 ms median; kappa 0: 1.71-1.77 and 0.98 ms.
+   same time grid. Measured (2026-12-14, kappa 1, the default, four runs on the noisy
+   shared machine): FastPhaseEstimator 1.15-1.38 ms median, 0.51-0.52 of the reference
+   in the same run (2.19-2.66 ms), means equal to 3e-14 m; the hot path 1.14-1.35 ms;
+   kappa 0: 0.98-1.11 ms, 0.54-0.56 of the reference.
 2. Condition a 9-coordinate ProMP on the 30 % prefix of elbow and wrist (known phases)
    and roll out 100 future steps of elbow and wrist: median and p99 over repeats.
 3. One whole ``predict_ours`` call at 30 % (estimator built from scratch, batch prefix):
-   1.54 ms median (3.27 ms with the reference estimator).
+   1.54-1.82 ms median (3.27 ms with the reference estimator).
 
 Data: UE-ADL ADL003, forward reach with the right arm; the ProMP is the stand-in seed
 updated with k = 1..4 (as in the evaluation at k = 5, defaults of ``OursConfig``); trial
