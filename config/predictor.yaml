@@ -155,12 +155,19 @@
       # instead (one factorisation instead of nine) was cheaper but worse on the bundled bag
       # (elbow DTW 0.59 -> 0.63 cm).
       target_evidence_covariance: 'pooled'
-      # Tempering of the ``'phase'`` evidence, in (0, 1]. Measured on ADL003 R (bundled bag, F1-5
-      # then A1-5, then the loop again; mean wrist RMSE at 30 % of the movements whose target was
-      # known, first pass / second pass): 'posterior' 4.2 / 4.7 cm; 'phase' 0.3: 3.4 / 1.9 cm,
-      # 0.5: 3.0 / 1.0 cm, 1.0: 2.8 / 0.6 cm. 1.0 is overconfident (P = 0.99 on the wrong target
-      # for the second across reach), 0.5 keeps most of the gain.
-      target_evidence_weight: 0.5
+      # Tempering of the ``'phase'`` evidence, in (0, 1]; 1 (default) = the untempered posterior.
+      # Measured on all 8 UE-ADL subjects (the bundled bag and a bag of ADL001, 002, 004, 005,
+      # 006, 007; ``bench/bench_online_accuracy.py --passes 2``, 128 + 160 reaches with k >= 2 in
+      # pass 1 + 2), 0.5 -> 0.75 -> 1: wrist DTW at 30 % 0.814 -> 0.769 -> 0.744 cm in pass 1,
+      # 0.538 -> 0.495 -> 0.481 in pass 2; at 30 % the most likely target was wrong in 1 of the
+      # 288 reaches with 0.5 (pass 2) and in none with 0.75 or 1, P(true target) 0.986 -> 0.992
+      # -> 0.995 in pass 1, log loss 0.016 -> 0.009 -> 0.006. At 10 and 20 % the log loss fell
+      # with the weight too (10 %, pass 2: 0.246 -> 0.194 -> 0.165), the Brier score as well
+      # except at 20 % in pass 1 (0.028, 0.027, 0.028), with the same wrong counts (10 of 128 at
+      # 10 %, pass 1). The tempering was 0.5 before the pooled covariance and the onset window:
+      # then 1 was overconfident (P = 0.99 on the wrong target for the second across reach of
+      # ADL003 R in pass 2). On the bundled bag alone wrist DTW at 30 % stays 0.61 cm (pass 1).
+      target_evidence_weight: 1.0
       # The ``'phase'`` evidence is conditional on the onset posture: each target's prefix log-
       # likelihood minus that of the samples in the first ``target_onset_window_s`` after onset
       # (:func:`onset_log_density`), i.e. log p(rest of the prefix | onset samples, target).

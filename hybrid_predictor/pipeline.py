@@ -328,12 +328,19 @@ class PredictionConfig:
         :class:`TargetPosterior` (start-aligned prefix of ``targets.observed_points`` at
         the model's mean duration, tempered by ``targets.evidence_weight``).
     target_evidence_weight : float
-        Tempering of the ``'phase'`` evidence, in (0, 1]. Measured on ADL003 R (bundled
-        bag, F1-5 then A1-5, then the loop again; mean wrist RMSE at 30 % of the movements
-        whose target was known, first pass / second pass): 'posterior' 4.2 / 4.7 cm;
-        'phase' 0.3: 3.4 / 1.9 cm, 0.5: 3.0 / 1.0 cm, 1.0: 2.8 / 0.6 cm. 1.0 is
-        overconfident (P = 0.99 on the wrong target for the second across reach), 0.5 keeps
-        most of the gain.
+        Tempering of the ``'phase'`` evidence, in (0, 1]; 1 (default) = the untempered
+        posterior. Measured on all 8 UE-ADL subjects (the bundled bag and a bag of ADL001,
+        002, 004, 005, 006, 007; ``bench/bench_online_accuracy.py --passes 2``, 128 + 160
+        reaches with k >= 2 in pass 1 + 2), 0.5 -> 0.75 -> 1: wrist DTW at 30 % 0.814 ->
+        0.769 -> 0.744 cm in pass 1, 0.538 -> 0.495 -> 0.481 in pass 2; at 30 % the most
+        likely target was wrong in 1 of the 288 reaches with 0.5 (pass 2) and in none with
+        0.75 or 1, P(true target) 0.986 -> 0.992 -> 0.995 in pass 1, log loss 0.016 ->
+        0.009 -> 0.006. At 10 and 20 % the log loss fell with the weight too (10 %, pass 2:
+        0.246 -> 0.194 -> 0.165), the Brier score as well except at 20 % in pass 1 (0.028,
+        0.027, 0.028), with the same wrong counts (10 of 128 at 10 %, pass 1). The
+        tempering was 0.5 before the pooled covariance and the onset window: then 1 was
+        overconfident (P = 0.99 on the wrong target for the second across reach of ADL003 R
+        in pass 2). On the bundled bag alone wrist DTW at 30 % stays 0.61 cm (pass 1).
     target_prior : {'uniform', 'counts'}
         Prior over the targets of the ``'phase'`` evidence at each movement onset.
         ``'uniform'`` (default); ``'counts'``: past movements per target
@@ -458,7 +465,7 @@ class PredictionConfig:
 
     n_steps: int = 50
     target_evidence: str = 'phase'
-    target_evidence_weight: float = 0.5
+    target_evidence_weight: float = 1.0
     target_prior: str = 'uniform'
     target_onset_window_s: float = 0.05
     min_target_probability: float = 0.01

@@ -29,8 +29,9 @@ from hybrid_predictor.seeding import minimum_jerk_profile, SeedConfig
 from hybrid_predictor.segmentation import segment_recording, SegmentationConfig
 from hybrid_predictor.targets import TargetConfig
 from ioc_worker.arm_model import arm_params_from_anthropometry, observe_joint_angles
-from ioc_worker.ue_adl import load_subjects
+from ioc_worker.ue_adl import load_person, load_subjects
 from msg_adapters.bag_io import read_pose_bag
+from reach_tools.make_bag import subject_streams
 
 BAG = Path(__file__).resolve().parents[1] / 'bags' / 'ue_adl_adl003_adl008'
 NAMESPACE = '/adl003/right'
@@ -842,3 +843,49 @@ def test_no_target_evidence_within_the_onset_window(arm):
     assert len(inside) >= 4 and len(after) > 50
     np.testing.assert_array_equal(np.array(inside), 0.5)   # the uniform prior
     assert max(abs(p[0] - 0.5) for p in after) > 0.4
+
+
+def _dataset_stream(subject, side):
+    """Stamps (n,) s and postures (n, 3, 3) m of one arm's trials, recorded order, 2 s apart."""
+    trials = load_person(subject, sides=[side])
+    streams, _ = subject_streams(trials, start_stamp_ns=0, trial_gap_ns=2_000_000_000)
+    stamps = streams[0].stamps_ns
+    return stamps * 1e-9, np.stack([s.positions_m for s in streams], axis=1), trials
+
+
+def test_untempered_target_evidence_is_confident_when_a_new_target_is_reached(arm):
+    """ADL001 R reaches across five times, then forward: F2..F5 go to the forward target.
+
+    The hard case of the online evaluation on the subjects outside the bundled bag
+    (``bench/bench_online_accuracy.py``): after five across reaches the forward target is
+    learned from one reach. With the evidence untempered (``target_evidence_weight`` 1, the
+    default) the forward target holds P >= 0.9 at 30 % of each later forward reach (measured
+    here 0.96, 0.95, 1.00, 1.00; in the bench, with its 1 s seed delay, 0.94, 0.95, 1.00,
+    1.00); tempered by 0.5 it held 0.85 and 0.80 at F2 and F3 (bench 0.80, 0.81), and the
+    mixture's mean was pulled towards the across target (bench: wrist DTW at 30 % of F2
+    2.07 cm, against 0.75 offline with the task known).
+    """
+    t, x, trials = _dataset_stream('ADL001', 'R')
+    assert [trial.task for trial in trials] == ['A'] * 5 + ['F'] * 5
+    movements = _movements(t, x)
+    probabilities = {}
+    for weight in (1.0, 0.5):
+        config = PredictorConfig(prediction=PredictionConfig(target_evidence_weight=weight))
+        with PredictorCore('adl001', 'R', arm, config=config,
+                           executor=InlineExecutor()) as core:
+            outputs = _feed(core, t, x)
+            forward = int(np.argmin(np.linalg.norm(core.targets.positions_m
+                                                   - trials[-1].wrist_m[-1], axis=1)))
+            probabilities[weight] = []
+            for movement in movements:
+                if np.linalg.norm(movement.wrist_m[-1] - trials[-1].wrist_m[-1]) > 0.05:
+                    continue   # an across reach
+                probs, best = _probability_at(outputs, movement, forward)
+                probabilities[weight].append((float(probs[forward]) if forward < probs.size
+                                              else 0.0, best == forward))
+    print('\nP(forward) at 30 % of the forward reaches, untempered / tempered by 0.5:',
+          probabilities)
+    untempered, tempered = probabilities[1.0], probabilities[0.5]
+    assert len(untempered) == 5   # F1 (the forward target does not exist yet) .. F5
+    assert all(best and p >= 0.9 for p, best in untempered[1:])
+    assert min(p for p, _ in tempered[1:]) < 0.9
