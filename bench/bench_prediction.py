@@ -53,10 +53,12 @@ def fast_path_per_sample(promp, trial, observed, dims, config, medians):
     kappa = config.minimum_jerk_kappa
     general = PhaseEstimator(promp, 0.0, dims=dims, n_candidates=config.n_candidates,
                              span_sd=config.span_sd, evidence_weight=config.evidence_weight,
-                             minimum_jerk_kappa=kappa)
+                             minimum_jerk_kappa=kappa,
+                             minimum_jerk_rise=config.minimum_jerk_rise)
     fast = FastPhaseEstimator(promp, 0.0, dims=dims, n_candidates=config.n_candidates,
                               span_sd=config.span_sd, evidence_weight=config.evidence_weight,
-                              minimum_jerk_kappa=kappa)
+                              minimum_jerk_kappa=kappa,
+                              minimum_jerk_rise=config.minimum_jerk_rise)
     per_sample, worst = [], 0.0
     for i in range(trial.t_s.size - 1):
         general.add_sample(float(trial.t_s[i]), observed[i])
@@ -94,7 +96,8 @@ def main():
                                             n_candidates=config.n_candidates,
                                             span_sd=config.span_sd,
                                             evidence_weight=config.evidence_weight,
-                                            minimum_jerk_kappa=kappa)
+                                            minimum_jerk_kappa=kappa,
+                                            minimum_jerk_rise=config.minimum_jerk_rise)
                 per_sample, add_only, means = [], [], []
                 for i in range(trial.t_s.size - 1):
                     start = time.perf_counter()

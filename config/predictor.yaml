@@ -73,6 +73,10 @@
       # (:meth:`~hybrid_predictor.phase.PhaseEstimator.complete_minimum_jerk`; 1 as chosen
       # offline).
       minimum_jerk_kappa: 1.0
+      # Growth of that weight with the estimated phase ``phi`` of the newest sample (>= 0, 0 =
+      # constant): ``beta_0 + (1 - beta_0) phi^r`` (2 as chosen offline,
+      # ``hybrid_predictor.evaluation.OursConfig``).
+      minimum_jerk_rise: 2.0
       # Candidate durations of the phase estimator. Its batched Cholesky (one 90x90 per candidate
       # and target) is most of the per-sample cost; 9 instead of the estimator's 15 cut it by 40
       # % with the same errors on ADL003 R (mean wrist RMSE at 30 % 2.9 / 1.0 cm against 3.0 /

@@ -32,7 +32,8 @@ prefix of elbow and wrist with the duration estimated online by
 :class:`~hybrid_predictor.fast_path.FastPhaseEstimator`; the onset is known, the fraction
 observed is not given to it); its mean is mixed with a minimum-jerk completion from the observed
 state to the ProMP's end point, weight ``1 / (1 + n)`` after ``n`` learned trials
-(``OursConfig.minimum_jerk_kappa``); its covariance is scaled by a calibration learned
+(``OursConfig.minimum_jerk_kappa``), rising to 1 with the square of the estimated phase
+(``OursConfig.minimum_jerk_rise``); its covariance is scaled by a calibration learned
 online from the sequence's earlier predictions (:class:`~hybrid_predictor.phase.
 CovarianceCalibrator`, one per scored point and fraction).
 
@@ -61,10 +62,15 @@ fitted acceleration 0.95 / 0.56 cm), the template translated onto the observed p
 the cut, the library ProMP conditioned with a 1 mm observation std.
 
 Measured with the composite-model seed (``reach_evaluate``, all 8 subjects, 30 %, k =
-2..5): ours wrist 0.74 cm DTW / 1.12 cm RMSE, elbow 0.58 / 1.08 cm, 95 % coverage 0.89 /
-0.91, inside the 50 % ellipsoids 0.61 / 0.69; on the held-out ADL005-ADL008 wrist 0.71 /
-1.13 cm, elbow 0.55 / 1.04 cm, coverage 0.92 / 0.91. Per k the wrist error is 0.84 cm at
-k = 2 (one trial learned) and 0.68-0.72 cm for k = 3..5. At k = 1 (seed only) wrist 0.57
+2..5): ours wrist 0.73 cm DTW / 1.13 cm RMSE, elbow 0.59 / 1.09 cm, 95 % coverage 0.89 /
+0.91, inside the 50 % ellipsoids 0.62 / 0.69; on the held-out ADL005-ADL008 wrist 0.71 /
+1.13 cm, elbow 0.56 / 1.05 cm, coverage 0.92 / 0.92. Per k the wrist error is 0.83 cm at
+k = 2 (one trial learned) and 0.68-0.72 cm for k = 3..5. Before the completion's weight
+rose with the phase (``OursConfig.minimum_jerk_rise`` 0): wrist 0.737 / 1.125 cm, elbow
+0.584 / 1.077 cm at 30 %; the rise matters later in the reach, wrist DTW at 40, 50, 60,
+70, 80, 90 % 0.690, 0.621, 0.591, 0.559, 0.497, 0.412 -> 0.680, 0.604, 0.573, 0.530,
+0.466, 0.376 cm (minimum jerk to the mean earlier end: 0.750, 0.645, 0.575, 0.520, 0.495,
+0.500), unchanged at 10 and 20 % (0.90, 0.81). At k = 1 (seed only) wrist 0.57
 cm against 0.68 cm for minimum jerk to the same target over the duration model's
 remaining time; elbow 1.49 cm. Before the seed's elbow took the least-motion swivel
 (``SeedConfig.elbow_swivel``; the model's own elbow): wrist 0.733 / 1.125 cm (now 0.737 /
@@ -312,6 +318,16 @@ class OursConfig:
     minimum_jerk_kappa : float
         Worth of the minimum-jerk completion in demonstrations
         (:class:`~hybrid_predictor.phase.PhaseEstimator`); 0 = the ProMP alone.
+    minimum_jerk_rise : float
+        Growth of the completion's weight with the estimated phase ``phi`` at the cut,
+        ``beta_0 + (1 - beta_0) phi^r`` (0 = constant). 2, chosen on ADL001-ADL004 at 10,
+        30, 50, 70, 90 % observed (wrist DTW, k >= 2): constant 0.944 / 0.763 / 0.657 /
+        0.565 / 0.391 cm; r = 0.5, 0.75, 1, 1.5, 2, 3: 1.044 / 0.767 / 0.627 / 0.523 /
+        0.353, 0.989 / 0.756 / 0.629 / 0.525 / 0.353, 0.966 / 0.753 / 0.631 / 0.527 /
+        0.354, 0.950 / 0.754 / 0.636 / 0.532 / 0.355, 0.945 / 0.757 / 0.641 / 0.537 /
+        0.357, 0.944 / 0.761 / 0.648 / 0.545 / 0.359; weight 1 throughout 1.477 / 0.848 /
+        0.629 / 0.520 / 0.351. The smaller r, the more they gain late and lose early; 2 is
+        the smallest that costs nothing at 10 %. Elbow DTW at 30 % 0.617 -> 0.618.
     calibrate : bool
         Scale the predicted covariances by a :class:`~hybrid_predictor.phase.
         CovarianceCalibrator` learned from the sequence's earlier predictions (one per
@@ -353,6 +369,7 @@ class OursConfig:
     observed_points: tuple[str, ...] = SCORED_POINTS
     target_std_m: float | None = 0.01
     minimum_jerk_kappa: float = 1.0
+    minimum_jerk_rise: float = 2.0
     calibrate: bool = True
     calibration_level: float = 0.5
     calibration_prior_scale: float = 1.0
@@ -570,7 +587,8 @@ def predict_ours(promp: ProMP, trial: ReachTrial, cut: int, config: OursConfig,
     estimator = FastPhaseEstimator(promp, 0.0, dims=dims, n_candidates=config.n_candidates,
                                    span_sd=config.span_sd,
                                    evidence_weight=config.evidence_weight,
-                                   minimum_jerk_kappa=config.minimum_jerk_kappa)
+                                   minimum_jerk_kappa=config.minimum_jerk_kappa,
+                                   minimum_jerk_rise=config.minimum_jerk_rise)
     estimator.add_samples(trial.t_s[:cut + 1], trial.flat_m[:cut + 1][:, dims])
     estimate = estimator.estimate()
     duration = estimate.duration_mean_s if config.mixture else estimate.duration_map_s

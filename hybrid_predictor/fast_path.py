@@ -850,7 +850,8 @@ def roll_out_targets(estimators: Sequence[FastPhaseEstimator], conditioned: Sequ
     rolled = phi[:, :n]
     outer = (rolled[:, :, :, None] * rolled[:, :, None, :]).reshape(n_targets, n, k * k)
     blocks = (outer @ block_cov).reshape(n_targets, n, n_groups, g, g)
-    beta_list = [e.minimum_jerk_weight() for e in estimators]
+    beta_list = [e.minimum_jerk_weight(float(now / duration))
+                 for e, now, duration in zip(estimators, nows, durations)]
     if max(beta_list) <= 0.0:
         return mean, blocks
     # The completion's start state (PhaseEstimator.state_now) and end (phase 1).

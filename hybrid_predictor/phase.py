@@ -36,11 +36,16 @@ over the estimated remaining duration. The completion is a shape prior worth
 ``minimum_jerk_kappa`` demonstrations, so its weight is ``beta = kappa / (kappa + n)``
 with ``n`` the ProMP's stored demonstrations: 1 for a bare seed (the shape is the
 composite model's, which misses real reaches by more than minimum jerk does, see
-:mod:`hybrid_predictor.seeding`), falling as the ProMP learns the person's shape. The
-covariance adds the spread of the two members, ``beta (1 - beta) (m_mj - m_promp)^2``.
-Measured on UE-ADL (30 % observed, :mod:`hybrid_predictor.evaluation`): kappa = 1 chosen
-on ADL001-ADL004 (0.3, 0.6, 1, 2 tried: wrist DTW k >= 2 0.78, 0.76, 0.755, 0.76 cm
-against 0.82 cm without).
+:mod:`hybrid_predictor.seeding`), falling as the ProMP learns the person's shape. With
+``minimum_jerk_rise`` r > 0 the weight also grows with the estimated phase ``phi = min(now /
+T, 1)`` of the newest sample: ``beta = beta_0 + (1 - beta_0) phi^r``. Late in a reach what
+is left is short and set by where the hand is and how fast it moves, which the completion
+starts from and the conditioned ProMP only approximates (its mean at ``phi`` need not pass
+through the newest sample, nor with its velocity). The covariance adds the spread of the
+two members, ``beta (1 - beta) (m_mj - m_promp)^2``. Measured on UE-ADL (30 % observed,
+:mod:`hybrid_predictor.evaluation`): kappa = 1 chosen on ADL001-ADL004 (0.3, 0.6, 1, 2
+tried: wrist DTW k >= 2 0.78, 0.76, 0.755, 0.76 cm against 0.82 cm without); the rise in
+``hybrid_predictor.evaluation.OursConfig``.
 
 Calibration (:class:`CovarianceCalibrator`): the predicted covariances of a ProMP learned
 from a few movements are too wide (about 0.9 of the observed points inside the nominal
@@ -188,6 +193,9 @@ class PhaseEstimator:
     minimum_jerk_kappa : float
         Worth of the minimum-jerk completion in demonstrations (>= 0; 0 = off, the
         default; see the module docstring).
+    minimum_jerk_rise : float
+        Exponent ``r`` of the completion weight's growth with the phase (>= 0; 0 = a
+        constant weight, the default; see the module docstring).
     state_n_fit : int
         Newest samples of the velocity fit of the minimum-jerk completion (>= 3).
 
@@ -198,7 +206,8 @@ class PhaseEstimator:
                  span_sd: float = 3.0, min_duration_s: float = 0.1,
                  noise_std_m: float | Sequence[float] | None = None,
                  evidence_weight: float = 0.1, min_step_s: float = 0.01,
-                 minimum_jerk_kappa: float = 0.0, state_n_fit: int = 9) -> None:
+                 minimum_jerk_kappa: float = 0.0, minimum_jerk_rise: float = 0.0,
+                 state_n_fit: int = 9) -> None:
         """Set up the candidate grid and empty sufficient statistics."""
         if not isinstance(promp, ProMP) or not hasattr(promp, 'weight_mean_'):
             msg = f'promp: expected a fitted ProMP, got {type(promp).__name__}'
@@ -223,10 +232,15 @@ class PhaseEstimator:
                 and math.isfinite(minimum_jerk_kappa) and minimum_jerk_kappa >= 0.0):
             msg = f'minimum_jerk_kappa: expected a finite value >= 0, got {minimum_jerk_kappa!r}'
             raise PhaseEstimationError(msg)
+        if not (isinstance(minimum_jerk_rise, (int, float, np.floating))
+                and math.isfinite(minimum_jerk_rise) and minimum_jerk_rise >= 0.0):
+            msg = f'minimum_jerk_rise: expected a finite value >= 0, got {minimum_jerk_rise!r}'
+            raise PhaseEstimationError(msg)
         if not isinstance(state_n_fit, (int, np.integer)) or state_n_fit < 3:
             msg = f'state_n_fit: expected an integer >= 3, got {state_n_fit!r}'
             raise PhaseEstimationError(msg)
         self.minimum_jerk_kappa = float(minimum_jerk_kappa)
+        self.minimum_jerk_rise = float(minimum_jerk_rise)
         self.state_n_fit = int(state_n_fit)
         self.promp = promp
         self.onset_time_s = float(onset_time_s)
@@ -496,12 +510,19 @@ class PhaseEstimator:
                                       duration_s=duration, conditioned=conditioned),
                            now, group_size)
 
-    def minimum_jerk_weight(self) -> float:
-        """Return ``beta = kappa / (kappa + n_demos)`` of the completion (0 when off)."""
+    def minimum_jerk_weight(self, phase: float = 0.0) -> float:
+        """Return the completion's weight at ``phase`` of the newest sample (0 when off).
+
+        ``beta_0 = kappa / (kappa + n_demos)``, plus ``(1 - beta_0) phase^r`` with
+        ``r = minimum_jerk_rise`` > 0 (module docstring); ``phase`` is clipped to [0, 1].
+        """
         if self.minimum_jerk_kappa <= 0.0:
             return 0.0
         n_demos = int(getattr(self.promp, 'demo_weights_', np.empty((0, 0))).shape[0])
-        return self.minimum_jerk_kappa / (self.minimum_jerk_kappa + n_demos)
+        beta = self.minimum_jerk_kappa / (self.minimum_jerk_kappa + n_demos)
+        if self.minimum_jerk_rise > 0.0:
+            beta += (1.0 - beta) * min(max(float(phase), 0.0), 1.0) ** self.minimum_jerk_rise
+        return beta
 
     def state_now(self, conditioned: ProMP, duration_s: float
                   ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -590,10 +611,10 @@ class PhaseEstimator:
             Weight of the completion.
 
         """
-        beta = self.minimum_jerk_weight()
+        now = max(self._elapsed_s, 0.0)
+        beta = self.minimum_jerk_weight(now / duration_s)
         if beta <= 0.0:
             return mean_m, cov_blocks_m2, 0.0
-        now = max(self._elapsed_s, 0.0)
         position, velocity = self.state_now(conditioned, duration_s)
         end = self._end_of(conditioned)
         remaining = max(float(times_s[-1]) - now, self.min_step_s)

@@ -450,6 +450,10 @@ class PredictionConfig:
         to its conditioned end, weight ``kappa / (kappa + n_demos)``
         (:meth:`~hybrid_predictor.phase.PhaseEstimator.complete_minimum_jerk`; 1 as chosen
         offline).
+    minimum_jerk_rise : float
+        Growth of that weight with the estimated phase ``phi`` of the newest sample (>= 0,
+        0 = constant): ``beta_0 + (1 - beta_0) phi^r`` (2 as chosen offline,
+        ``hybrid_predictor.evaluation.OursConfig``).
     min_horizon_s : float
         Horizon once the predicted end has passed (keeps times strictly increasing), s.
     fallback_std_m : float
@@ -479,6 +483,7 @@ class PredictionConfig:
     phase_evidence_weight: float = 1.0
     phase_observed_points: tuple[str, ...] = ('elbow', 'wrist')
     minimum_jerk_kappa: float = 1.0
+    minimum_jerk_rise: float = 2.0
     min_horizon_s: float = 0.05
     fallback_std_m: float = 0.1
     publish_resting: bool = False
@@ -527,11 +532,12 @@ class PredictionConfig:
             msg = (f'prediction.phase_observed_points: expected a non-empty tuple of distinct '
                    f'names among {POINTS}, got {points!r}')
             raise PipelineError(msg)
-        kappa = self.minimum_jerk_kappa
-        if (isinstance(kappa, bool) or not isinstance(kappa, (int, float))
-                or not math.isfinite(kappa) or kappa < 0.0):
-            msg = f'prediction.minimum_jerk_kappa: expected a finite value >= 0, got {kappa!r}'
-            raise PipelineError(msg)
+        for name in ('minimum_jerk_kappa', 'minimum_jerk_rise'):
+            value = getattr(self, name)
+            if (isinstance(value, bool) or not isinstance(value, (int, float))
+                    or not math.isfinite(value) or value < 0.0):
+                msg = f'prediction.{name}: expected a finite value >= 0, got {value!r}'
+                raise PipelineError(msg)
         p = self.min_target_probability
         if not (isinstance(p, (int, float)) and 0.0 <= p < 1.0):
             msg = f'prediction.min_target_probability: expected a value in [0, 1), got {p!r}'
@@ -1330,6 +1336,7 @@ class PredictorCore:
             n_candidates=cfg.target_evidence_candidates if shared else cfg.n_phase_candidates,
             evidence_weight=cfg.phase_evidence_weight,
             min_step_s=cfg.min_horizon_s, minimum_jerk_kappa=float(cfg.minimum_jerk_kappa),
+            minimum_jerk_rise=float(cfg.minimum_jerk_rise),
             map_full_every=cfg.phase_map_full_every)
         if len(self._estimator_templates) >= _MAX_ESTIMATOR_TEMPLATES:
             self._estimator_templates.clear()   # (a backstop: _prepare_estimation prunes)

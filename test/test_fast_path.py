@@ -173,8 +173,10 @@ def test_roll_out_targets_is_each_targets_roll_out_and_completion(
     t_short = t * 0.8
     models = [promp, other, promp.update(t_short, x)]
     kappas = [1.0, 2.0, 0.0]   # 0: that target keeps its roll-out
+    rises = [2.0, 0.0, 1.0]    # the weight's growth with each target's own phase
     estimators = [FastPhaseEstimator(m, 0.0, dims=ELBOW_WRIST, n_candidates=9,
-                                     minimum_jerk_kappa=k) for m, k in zip(models, kappas)]
+                                     minimum_jerk_kappa=k, minimum_jerk_rise=r)
+                  for m, k, r in zip(models, kappas, rises)]
     n_obs = min(int(observed_fraction * t.size), t.size)
     for estimator in estimators:
         for i in range(n_obs):

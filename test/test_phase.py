@@ -268,6 +268,34 @@ def test_minimum_jerk_completion_weight_and_exactness():
         PhaseEstimator(learned, 0.0, minimum_jerk_kappa=-1.0)
 
 
+def test_minimum_jerk_weight_rises_with_the_phase():
+    """beta_0 + (1 - beta_0) phi^r: beta_0 at the onset, 1 at the end, constant for r = 0."""
+    rng = np.random.default_rng(5)
+    times, truth = reach(1.0, START, END, rng, noise_m=0.0)
+    line = START + (END - START) * np.linspace(0.0, 1.0, 101)[:, None]
+    learned = ProMP.from_seed(line, 1.0, prior_std_m=0.03).update(times, truth)
+    rising = PhaseEstimator(learned, 0.0, minimum_jerk_kappa=1.0, minimum_jerk_rise=2.0)
+    flat = PhaseEstimator(learned, 0.0, minimum_jerk_kappa=1.0)
+    phases = np.linspace(0.0, 1.0, 11)
+    weights = [rising.minimum_jerk_weight(p) for p in phases]
+    np.testing.assert_allclose(weights, 0.5 + 0.5 * phases ** 2, rtol=0, atol=1e-15)
+    assert rising.minimum_jerk_weight(1.7) == 1.0 and rising.minimum_jerk_weight(-1.0) == 0.5
+    assert {flat.minimum_jerk_weight(p) for p in phases} == {0.5}
+    assert PhaseEstimator(learned, 0.0, minimum_jerk_rise=2.0).minimum_jerk_weight(0.5) == 0.0
+    # A prediction reports the weight at the phase of its newest sample under its duration.
+    cut = 60
+    for estimator in (rising, flat):
+        estimator.add_samples(times[:cut + 1], truth[:cut + 1])
+    prediction = rising.predict(20)
+    phase = times[cut] / prediction.duration_s
+    assert prediction.minimum_jerk_weight == pytest.approx(0.5 + 0.5 * phase ** 2, abs=1e-12)
+    assert flat.predict(20).minimum_jerk_weight == 0.5
+    # Later in the reach the completion from the observed state counts for more.
+    assert prediction.minimum_jerk_weight > 0.6   # 0.68 at phase 0.6
+    with pytest.raises(PhaseEstimationError, match='minimum_jerk_rise'):
+        PhaseEstimator(learned, 0.0, minimum_jerk_rise=float('nan'))
+
+
 def test_calibration_scale_moves_the_fraction_inside_towards_the_nominal_level():
     # Predictions whose covariance is 4x too wide (true errors 1 cm std, predicted 2 cm):
     # after a few movements the learned scale is near 1/4 and the fraction inside the
