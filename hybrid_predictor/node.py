@@ -137,7 +137,8 @@ from msg_adapters.json_messages import (
     string_from_converged, string_from_prediction_info,
 )
 from reach_tools.ros_common import (
-    CONVERGED_QOS, INFO_QOS, models_qos, PREDICTION_QOS, TARGETS_QOS,
+    CONVERGED_QOS, cut_off_by_shutdown, INFO_QOS, models_qos, PREDICTION_QOS, RCLError,
+    TARGETS_QOS,
 )
 from reach_tools.ros_params import declare_config
 
@@ -634,6 +635,9 @@ def main(args: list[str] | None = None) -> None:
             executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RCLError as err:
+        if node is None or not cut_off_by_shutdown(err, node.context):
+            raise
     finally:
         if node is not None:
             node.destroy_node()

@@ -66,7 +66,7 @@ from msg_adapters.errors import MessageError
 from msg_adapters.json_messages import (
     converged_from_string, drop_reason, string_from_person_model,
 )
-from reach_tools.ros_common import CONVERGED_QOS, models_qos
+from reach_tools.ros_common import CONVERGED_QOS, cut_off_by_shutdown, models_qos, RCLError
 
 NODE_NAME = 'ioc_worker'
 DEFAULT_MODEL_DIR = '~/.local/share/human_reach_prediction/person_models'
@@ -463,6 +463,9 @@ def main(args: list[str] | None = None) -> None:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RCLError as err:
+        if not cut_off_by_shutdown(err, node.context):
+            raise
     finally:
         node.destroy_node()
         rclpy.try_shutdown()

@@ -26,11 +26,15 @@ import rclpy
 from rclpy.context import Context
 from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.experimental import EventsExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.node import Node
 from rclpy.publisher import Publisher
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 NS_PER_S = 1_000_000_000
+#: The error of a failed rcl call (rclpy's C extension's; re-exported as
+#: ``rclpy.action.server`` does).
+RCLError = rclpy_implementation.RCLError
 CLOCK_TOPIC = '/clock'
 CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
 
@@ -366,6 +370,17 @@ def resolve_topics(node: Node, topics: Iterable[str]) -> list[str]:
 def count_summary(counts: Mapping[str, int]) -> str:
     """Return ``'topic: n, ...'`` sorted by topic, or ``'none'``."""
     return ', '.join(f'{t}: {n}' for t, n in sorted(counts.items())) or 'none'
+
+
+def cut_off_by_shutdown(error: BaseException, context: Context) -> bool:
+    """Return whether ``error`` is a callback's rcl call cut off by ``context``'s shutdown.
+
+    rclpy's SIGINT handler shuts the context down from the signal; a callback that the
+    executor had already started then fails in its next publish ("publisher's context is
+    invalid", an :data:`RCLError`). That is the node stopping, not a failure of the node;
+    any other error, or an RCLError while the context is still up, is one.
+    """
+    return isinstance(error, RCLError) and not context.ok()
 
 
 def run_tool(prog: str, argv: Sequence[str] | None, parser, node_name: str,

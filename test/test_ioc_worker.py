@@ -377,6 +377,39 @@ def test_node_learns_publishes_latched_and_republishes_after_restart(tmp_path, a
         ros.close()
 
 
+def test_a_publish_cut_off_by_shutdown_is_told_from_a_failure():
+    """What both nodes' main() let pass: an rcl call failing because the context is down.
+
+    Fresh-clone CI once caught the worker's diagnostics timer publishing after SIGINT had
+    shut the context down ("publisher's context is invalid"): exit code 1 with a traceback
+    for a clean stop. The same publish on a live context is a failure and is raised.
+    """
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.node import Node
+    from std_msgs.msg import String
+
+    from reach_tools.ros_common import cut_off_by_shutdown, RCLError
+
+    context, live = Context(), Context()
+    rclpy.init(context=context)
+    rclpy.init(context=live)
+    try:
+        node = Node('cut_off_probe', context=context)
+        publisher = node.create_publisher(String, 'cut_off_probe', 1)
+        publisher.publish(String(data='while up'))
+        rclpy.shutdown(context=context)   # what rclpy's SIGINT handler does
+        with pytest.raises(RCLError, match='context is invalid') as info:
+            publisher.publish(String(data='after the shutdown'))
+        assert cut_off_by_shutdown(info.value, context)
+        assert not cut_off_by_shutdown(info.value, live)
+        assert not cut_off_by_shutdown(ValueError('not rcl'), context)
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+        rclpy.try_shutdown(context=live)
+
+
 def test_main_runs_the_node_and_stops_on_sigint(tmp_path):
     import subprocess
     import sys
