@@ -244,13 +244,35 @@ def test_connect_streams_to_a_running_rerun_server(tmp_path):
             capture_output=True, text=True, timeout=180)
         assert code.returncode == 0, code.stderr
         assert '-> viewer' in code.stdout
+        expected = rrd_entity_rows(_saved_excerpt(tmp_path))
+        # ``rerun --save`` writes what it receives as it comes (measured: the whole stream
+        # is in the file before the server is stopped): wait for it there, then stop it.
+        wait_until(lambda: _rows_or_none(out) == expected, 60.0)
     finally:
-        server.send_signal(signal.SIGINT)
-        log, _ = server.communicate(timeout=30)
+        log = _stop(server)
     rows = rrd_entity_rows(out)
-    expected = rrd_entity_rows(_saved_excerpt(tmp_path))
     assert rows == expected, log
     assert 150 <= rows['adl008/right/observed/arm'] <= 201
+
+
+def _rows_or_none(path: Path):
+    """Entity rows of an .rrd that may still be written to (None while unreadable)."""
+    try:
+        return rrd_entity_rows(path)
+    except Exception:  # noqa: B902 - a partly written file: not there yet
+        return None
+
+
+def _stop(server: subprocess.Popen) -> str:
+    """SIGINT, then SIGKILL after 30 s: ``rerun`` once hung after SIGINT (fresh-clone CI)."""
+    server.send_signal(signal.SIGINT)
+    try:
+        log, _ = server.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        server.kill()
+        log, _ = server.communicate(timeout=30)
+        log += '\n[rerun did not exit within 30 s of SIGINT: killed]'
+    return log
 
 
 def _listening(port: int) -> bool:
