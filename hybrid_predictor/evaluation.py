@@ -73,7 +73,7 @@ rose with the phase (``OursConfig.minimum_jerk_rise`` 0): wrist 0.737 / 1.125 cm
 0.500), unchanged at 10 and 20 % (0.90, 0.81). At k = 1 (seed only) wrist 0.57
 cm against 0.68 cm for minimum jerk to the same target over the duration model's
 remaining time; elbow 1.49 cm. Before the seed's elbow took the least-motion swivel
-(``SeedConfig.elbow_swivel``; the model's own elbow): wrist 0.733 / 1.125 cm (now 0.737 /
+(``SeedConfig.elbow_swivel``; the model's own elbow): wrist 0.733 / 1.125 cm (with it 0.737 /
 1.125), elbow 0.63 / 1.13 cm, k = 1 wrist 0.55 cm and elbow 2.34 cm. Alternating targets
 (k >= 2) right at 10/20/30 %: 56/92/99 %. Before the known end, the minimum-jerk mixture
 and the calibration (issue 5): wrist 0.79 / 1.20 cm, elbow 0.64 / 1.16 cm, coverage 0.98
