@@ -229,9 +229,14 @@ def _free_port() -> int:
 def test_connect_streams_to_a_running_rerun_server(tmp_path):
     """--connect delivers to a real Rerun gRPC server (``rerun --save``, the viewer's receiver)."""
     port, out = _free_port(), tmp_path / 'received.rrd'
-    server = subprocess.Popen([str(Path(sys.executable).with_name('rerun')), '--port', str(port),
-                               '--save', str(out)],
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    # Its own process group: the ``rerun`` entry point runs the viewer binary as a child,
+    # and both are stopped together; the log goes to a file, which no child can hold open.
+    log_path = tmp_path / 'server.log'
+    with log_path.open('w') as log_file:
+        server = subprocess.Popen([str(Path(sys.executable).with_name('rerun')), '--port',
+                                   str(port), '--save', str(out)],
+                                  stdout=log_file, stderr=subprocess.STDOUT,
+                                  start_new_session=True)
     try:
         from reach_tools.ros_common import wait_until
 
@@ -249,7 +254,7 @@ def test_connect_streams_to_a_running_rerun_server(tmp_path):
         # is in the file before the server is stopped): wait for it there, then stop it.
         wait_until(lambda: _rows_or_none(out) == expected, 60.0)
     finally:
-        log = _stop(server)
+        log = _stop(server, log_path)
     rows = rrd_entity_rows(out)
     assert rows == expected, log
     assert 150 <= rows['adl008/right/observed/arm'] <= 201
@@ -263,16 +268,25 @@ def _rows_or_none(path: Path):
         return None
 
 
-def _stop(server: subprocess.Popen) -> str:
-    """SIGINT, then SIGKILL after 30 s: ``rerun`` once hung after SIGINT (fresh-clone CI)."""
-    server.send_signal(signal.SIGINT)
+def _stop(server: subprocess.Popen, log_path: Path) -> str:
+    """Stop the server's process group (SIGTERM, SIGKILL after 30 s); return its log.
+
+    Not SIGINT: a process started in the background by a non-interactive shell inherits
+    SIGINT ignored, and the server then never stopped (seen in fresh-clone CI runs started
+    with ``&``). Its data is checked in the file before the stop, so a graceful end is not
+    needed.
+    """
+    import os
+
+    os.killpg(server.pid, signal.SIGTERM)
     try:
-        log, _ = server.communicate(timeout=30)
+        server.wait(timeout=30)
+        note = ''
     except subprocess.TimeoutExpired:
-        server.kill()
-        log, _ = server.communicate(timeout=30)
-        log += '\n[rerun did not exit within 30 s of SIGINT: killed]'
-    return log
+        os.killpg(server.pid, signal.SIGKILL)
+        server.wait(timeout=30)
+        note = '\n[rerun did not exit within 30 s of SIGTERM: killed]'
+    return log_path.read_text(errors='replace') + note
 
 
 def _listening(port: int) -> bool:
