@@ -190,16 +190,19 @@ def looped(arms, trials, passes, gap_ns=3_000_000_000):
 def print_passes(trials, arms, recorded, probabilities, cores, result, passes):
     """Per pass: wrist DTW at 30 % (k >= 2) and the target posterior's scores."""
     by_name = {(r['namespace'], r['trial']): r for r in result['trials']}
+    fractions = (0.1, 0.2, 0.3, 0.5)
+    posteriors = {fraction: true_target_probabilities(trials, arms, recorded, probabilities,
+                                                      cores, fraction)
+                  for fraction in fractions}
     for p in range(passes):
         mine = [t for t in trials if 5 * p < t.k <= 5 * (p + 1)]
         dtw = [(by_name[(t.namespace, t.name)].get('30%', {}).get('ours') or {})
                .get('wrist_dtw_cm') for t in mine if t.k >= 2]
         dtw = [v for v in dtw if v is not None]
         cells = []
-        for fraction in (0.1, 0.2, 0.3, 0.5):
-            rows = [(prob, top) for t, prob, top in true_target_probabilities(
-                trials, arms, recorded, probabilities, cores, fraction)
-                if t in mine and t.k >= 2 and prob is not None]
+        for fraction in fractions:
+            rows = [(prob, top) for t, prob, top in posteriors[fraction]
+                    if t in mine and t.k >= 2 and prob is not None]
             prob = np.array([r[0] for r in rows])
             wrong = sum(not r[1] for r in rows)
             log_loss = max(0.0, float(-np.mean(np.log(np.clip(prob, 1e-6, 1.0)))))

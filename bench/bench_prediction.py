@@ -42,27 +42,22 @@ def stats_ms(values_s):
     return f'median {np.median(values):7.3f} ms   p99 {np.percentile(values, 99):7.3f} ms'
 
 
-def fast_path_per_sample(promp, trial, observed, dims, config, medians):
+def fast_path_per_sample(promp, trial, observed, dims, config, medians, references):
     """Part 1 again through the online core's hot path, on the reference's time grid.
 
     FastPhaseEstimator.add_sample + map_conditioned + roll_out_targets (what
-    PredictorCore runs per sample for one target), 100 steps, the same completion; the
-    reference's grid is computed outside the timed region. Prints the median, its
-    ratio to the reference's (same process) and how far the two predictions differ.
+    PredictorCore runs per sample for one target), 100 steps, the same completion, on the
+    time grids of the reference's predictions (``references``, one per sample, from part
+    1). Prints the median, its ratio to the reference's (same process) and how far the two
+    predictions differ.
     """
     kappa = config.minimum_jerk_kappa
-    general = PhaseEstimator(promp, 0.0, dims=dims, n_candidates=config.n_candidates,
-                             span_sd=config.span_sd, evidence_weight=config.evidence_weight,
-                             minimum_jerk_kappa=kappa,
-                             minimum_jerk_rise=config.minimum_jerk_rise)
     fast = FastPhaseEstimator(promp, 0.0, dims=dims, n_candidates=config.n_candidates,
                               span_sd=config.span_sd, evidence_weight=config.evidence_weight,
                               minimum_jerk_kappa=kappa,
                               minimum_jerk_rise=config.minimum_jerk_rise)
     per_sample, worst = [], 0.0
-    for i in range(trial.t_s.size - 1):
-        general.add_sample(float(trial.t_s[i]), observed[i])
-        reference = general.predict(N_FUTURE)
+    for i, reference in enumerate(references):
         start = time.perf_counter()
         fast.add_sample(float(trial.t_s[i]), observed[i])
         conditioned, duration = fast.map_conditioned()
@@ -87,7 +82,7 @@ def main():
     print(f'ADL003 FR5 streamed: {trial.t_s.size} samples, {trial.duration_s:.2f} s; ProMP '
           f'{promp.n_dims} coordinates x {promp.n_basis} basis, {len(dims)} observed, '
           f'{config.n_candidates} candidate durations')
-    reference_means = {}
+    references = {}
     with threadpool_limits(1):
         medians = {}
         for estimator_class in (PhaseEstimator, FastPhaseEstimator):
@@ -98,7 +93,7 @@ def main():
                                             evidence_weight=config.evidence_weight,
                                             minimum_jerk_kappa=kappa,
                                             minimum_jerk_rise=config.minimum_jerk_rise)
-                per_sample, add_only, means = [], [], []
+                per_sample, add_only, predictions = [], [], []
                 for i in range(trial.t_s.size - 1):
                     start = time.perf_counter()
                     estimator.add_sample(float(trial.t_s[i]), observed[i])
@@ -107,17 +102,17 @@ def main():
                     prediction = estimator.predict(N_FUTURE)
                     per_sample.append(time.perf_counter() - start)
                     add_only.append(middle - start)
-                    means.append(prediction.mean_m)
+                    predictions.append(prediction)
                 medians[estimator_class, kappa] = float(np.median(per_sample))
                 name = estimator_class.__name__
                 print(f'per sample, {name} (minimum_jerk_kappa {kappa:g}): add + estimate + '
                       f'predict {N_FUTURE} steps  {stats_ms(per_sample)}')
                 print(f'            of which add_sample                  {stats_ms(add_only)}')
                 if estimator_class is PhaseEstimator:
-                    reference_means[kappa] = means
+                    references[kappa] = predictions
                 else:
-                    worst = max(float(np.abs(a - b).max())
-                                for a, b in zip(means, reference_means[kappa]))
+                    worst = max(float(np.abs(a.mean_m - b.mean_m).max())
+                                for a, b in zip(predictions, references[kappa]))
                     print(f'            / PhaseEstimator '
                           f'{medians[estimator_class, kappa] / medians[PhaseEstimator, kappa]:.2f}'
                           f'; largest mean difference {worst:.1e} m')
@@ -125,7 +120,8 @@ def main():
                      / medians[estimator_class, 0.0])
             print(f'{estimator_class.__name__}: minimum-jerk completion / ProMP alone, median '
                   f'per sample: {ratio:.2f}')
-        fast_path_per_sample(promp, trial, observed, dims, config, medians)
+        fast_path_per_sample(promp, trial, observed, dims, config, medians,
+                             references[config.minimum_jerk_kappa])
 
         cut = trial.cut_index(0.3)
         phases = trial.t_s[:cut + 1] / trial.duration_s
