@@ -11,8 +11,9 @@ import time
 
 from dask.distributed import Client, LocalCluster, wait
 
-from ioc_worker.batch import run_case, trial_cases
+from ioc_worker.batch import run_case
 from ioc_worker.ioc import IocConfig
+from reach_eval.ioc_cases import trial_cases
 
 
 def _burn(n=20_000_000):

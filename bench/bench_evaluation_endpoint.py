@@ -1,12 +1,12 @@
 """Issue 5's end-point study: estimators of the end, ours with them, and oracle bounds.
 
-Part 1 (``end``, pure numpy, a second): :func:`hybrid_predictor.endpoint.end_study`: each
+Part 1 (``end``, pure numpy, a second): :func:`reach_eval.endpoint.end_study`: each
 trial's final wrist position (k >= 2) predicted from the trials before it by every
 estimator of that module, mean distance in cm on the tuning subjects (ADL001-ADL004) and
 the held-out ones (ADL005-ADL008), per k on the tuning ones.
 
 Part 2 (``ours``, about 6-15 s per variant on the tuning subjects): the offline protocol
-of :mod:`hybrid_predictor.evaluation` (composite seed, 30 % observed, ours only) with
+of :mod:`reach_eval.evaluation` (composite seed, 30 % observed, ours only) with
 every ``OursConfig.end_estimator`` and a few stds of the pinned end, printed as wrist and
 elbow averaged DTW / RMSE on k = 2..5, the wrist per k, and the ratio of the wrist DTW to
 the default run in the same process. Two diagnostic bounds, not predictors (they read
@@ -35,9 +35,9 @@ import time
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from hybrid_predictor import evaluation as ev
-from hybrid_predictor.endpoint import end_study
-from ioc_worker.ue_adl import default_dataset_root
+from reach_eval import evaluation as ev
+from reach_eval.endpoint import end_study
+from reach_eval.ue_adl import default_dataset_root
 
 TUNE = ('ADL001', 'ADL002', 'ADL003', 'ADL004')
 HELD = ('ADL005', 'ADL006', 'ADL007', 'ADL008')

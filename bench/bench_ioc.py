@@ -28,7 +28,7 @@ import numpy as np
 
 from ioc_worker.arm_model import arm_params_from_anthropometry
 from ioc_worker.ioc import InverseOptimalControl, IocConfig, observed_reach
-from ioc_worker.ue_adl import default_dataset_root, load_person, load_subjects
+from reach_eval.ue_adl import default_dataset_root, load_person, load_subjects
 
 CASES = [('ADL001', 'FR', 2), ('ADL003', 'AL', 1), ('ADL005', 'FL', 3),
          ('ADL006', 'AR', 4), ('ADL008', 'FR', 1), ('ADL002', 'AL', 5),

@@ -1,6 +1,6 @@
 """Latency, CPU share and throughput of the predictor node over real DDS, three processes.
 
-Process 1: the predictor node, run as ``python -m hybrid_predictor.node --ros-args ...``
+Process 1: the predictor node, run as ``python -m reach_ros.predictor_node --ros-args ...``
 (namespace ``/bench/right``, ADL003's arm). Process 2: a feeder that publishes the bundled
 bag's ``/adl003/right`` shoulder, elbow and wrist poses at ``--rate-hz`` per topic. The
 100 Hz recording is RESAMPLED (linear interpolation in recording time) to the rate and
@@ -56,7 +56,7 @@ With the mixture batched over targets (9 x 30 s, load 0.7-0.8, alternated with t
 3064b10): published p99 3.66 / 3.26 / 4.34 / 3.31 / 3.50 / 3.20 / 4.62 / 3.32 / 3.69 ms
 (3064b10: 4.23 / 3.69 / 4.58 / 4.11 / 4.40 / 3.88 / 3.92 / 3.76 / 5.52 ms), p50 1.77-1.91
 ms; then ``--repeat 5`` (load 0.3-0.6): 3.16 / 3.20 / 3.43 / 3.43 / 3.37 ms. See
-:mod:`hybrid_predictor.node`.
+:mod:`reach_ros.predictor_node`.
 """
 
 from __future__ import annotations
@@ -105,7 +105,7 @@ def start_node(env: dict[str, str], executor: str, namespace: str = NAMESPACE,
         cmd = [sys.executable, str(Path(__file__).resolve()), '--role', 'relay',
                '--namespace', namespace]
         return subprocess.Popen(cmd, env=env, cwd=str(ROOT), preexec_fn=normal_scheduling)
-    cmd = [sys.executable, '-m', 'hybrid_predictor.node', '--ros-args',
+    cmd = [sys.executable, '-m', 'reach_ros.predictor_node', '--ros-args',
            '-r', f'__ns:={namespace}', '-p', 'person_id:=adl003', '-p', 'side:=R',
            '-p', f'executor:={executor}', '-p', 'diagnostics.period_s:=0.5',
            '-p', 'arm.height_m:=1.8', '-p', 'arm.mass_kg:=80.0', '--log-level', 'warn']
@@ -230,9 +230,9 @@ def run_relay(namespace: str) -> None:
     from geometry_msgs.msg import PoseStamped
     from sensor_msgs.msg import PointCloud2
 
-    from hybrid_predictor.node import freeze_start_up_objects, make_executor
+    from reach_ros.predictor_node import freeze_start_up_objects, make_executor
     from msg_adapters.conversions import serialized_point_cloud_from_distribution
-    from reach_tools.ros_common import POSE_QOS, PREDICTION_QOS
+    from reach_ros.qos import POSE_QOS, PREDICTION_QOS
     n_steps = 50
     means = np.tile(np.array([[0.0, -0.2, 1.4], [0.1, -0.3, 1.2], [0.3, -0.3, 1.1]]),
                     (n_steps, 1, 1))
@@ -292,7 +292,7 @@ class Listener:
         from rclpy.context import Context
         from sensor_msgs.msg import PointCloud2
 
-        from reach_tools.ros_common import PREDICTION_QOS
+        from reach_ros.qos import PREDICTION_QOS
         self.context = Context()
         rclpy.init(context=self.context)
         self.node = rclpy.create_node('bench_listener', context=self.context)
@@ -614,7 +614,7 @@ def main() -> None:
     os.environ.update(env)
     print(f'ROS_DOMAIN_ID={env["ROS_DOMAIN_ID"]}, load average {os.getloadavg()}')
     if args.listener_priority:
-        from hybrid_predictor.node import use_realtime_scheduling
+        from reach_ros.predictor_node import use_realtime_scheduling
         print(f'listener and feeder: {use_realtime_scheduling(args.listener_priority)}')
     results = []
     extra = [arg for value in args.node_args for arg in ('-p', value)]

@@ -1,6 +1,6 @@
 """Resident memory of the predictor node over a replay loop (default 10 minutes).
 
-The predictor node (``python -m hybrid_predictor.node``, namespace ``/adl003/right``) and
+The predictor node (``python -m reach_ros.predictor_node``, namespace ``/adl003/right``) and
 ``reach_replay BAG --loop --topics '/adl003/right/*'`` (the bundled bag, real speed, an
 80 s pass: every loop jumps back in time, the node resets its transient state and keeps
 the learned models) run as separate processes on a private ``ROS_DOMAIN_ID``. The node's

@@ -39,8 +39,8 @@ from hybrid_predictor.seeding import CompositeModelSeeder
 from hybrid_predictor.segmentation import segment_recording
 from hybrid_predictor.targets import TargetConfig
 from ioc_worker.arm_model import arm_params_from_anthropometry
-from ioc_worker.ue_adl import load_subjects
 from msg_adapters.bag_io import read_pose_bag
+from reach_eval.ue_adl import load_subjects
 
 ROOT = Path(__file__).resolve().parents[1]
 BAG = ROOT / 'bags' / 'ue_adl_adl003_adl008'

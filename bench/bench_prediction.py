@@ -27,11 +27,11 @@ import time
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from hybrid_predictor.evaluation import (
-    load_sequences, OursConfig, POINTS, predict_ours, straight_line_seed,
-)
 from hybrid_predictor.fast_path import FastPhaseEstimator, roll_out_targets
 from hybrid_predictor.phase import PhaseEstimator
+from reach_eval.evaluation import (
+    load_sequences, OursConfig, POINTS, predict_ours, straight_line_seed,
+)
 
 N_FUTURE = 100
 REPEATS = 200

@@ -14,8 +14,8 @@ from threadpoolctl import threadpool_limits
 
 from hybrid_predictor.phase import PhaseEstimator
 from hybrid_predictor.promp import ProMP
-from ioc_worker.errors import DatasetError
-from ioc_worker.ue_adl import default_dataset_root, load_person
+from reach_eval.errors import DatasetError
+from reach_eval.ue_adl import default_dataset_root, load_person
 
 N_FUTURE = 100
 

@@ -22,18 +22,17 @@ import time
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from hybrid_predictor.minimum_jerk import normalised_profile
 from hybrid_predictor.promp import ProMP
-from hybrid_predictor.seeding import (
-    CompositeModelSeeder, inverse_kinematics, minimum_jerk_profile, SeedConfig,
-)
+from hybrid_predictor.seeding import CompositeModelSeeder, inverse_kinematics, SeedConfig
 from ioc_worker.arm_model import (
     arm_params_from_anthropometry, forward_kinematics, observe_joint_angles,
 )
 from ioc_worker.dtw import averaged_dtw
-from ioc_worker.errors import DatasetError
 from ioc_worker.ioc import basic_weights, reach_window
 from ioc_worker.person_model import PAPER_START_WEIGHTS, posture_inputs, WeightGpr
-from ioc_worker.ue_adl import load_person, load_subjects
+from reach_eval.errors import DatasetError
+from reach_eval.ue_adl import load_person, load_subjects
 
 REPEATS = 15
 
@@ -139,7 +138,7 @@ def bench_accuracy():
             arm = arm_params_from_anthropometry(info.height_m, info.mass_kg, info.gender,
                                                 info.upper_arm_m[side], info.forearm_m[side])
             observed = joints[2][first:last + 1]
-            s = minimum_jerk_profile(np.linspace(0.0, 1.0, len(observed)))[:, None]
+            s = normalised_profile(np.linspace(0.0, 1.0, len(observed)))[:, None]
             min_jerk = observed[0] + s * (observed[-1] - observed[0])
             min_jerk_cm.append(100 * averaged_dtw(min_jerk, observed))
             for name, config in variants.items():

@@ -17,7 +17,7 @@ from threadpoolctl import threadpool_limits
 from hybrid_predictor.promp import ProMP
 from hybrid_predictor.segmentation import MovementEnded, OnlineSegmenter, segment_recording
 from hybrid_predictor.targets import TargetPosterior
-from ioc_worker.ue_adl import load_person
+from reach_eval.ue_adl import load_person
 
 GAP_S = 2.0
 

@@ -1,6 +1,6 @@
 # Predictor node (reach_predictor): every parameter with its default and its meaning.
 # Generated from the node's declarations; test/test_config_files.py keeps it in step:
-#   .venv/bin/python -m reach_tools.ros_params predictor > config/predictor.yaml
+#   .venv/bin/python -m reach_ros.parameter_file predictor > config/predictor.yaml
 # All parameters are read once at start (read-only). The /**/ key applies under any
 # namespace, e.g. reach_predictor --ros-args -r __ns:=/adl003/right \
 #   --params-file config/predictor.yaml
@@ -75,7 +75,7 @@
       minimum_jerk_kappa: 1.0
       # Growth of that weight with the estimated phase ``phi`` of the newest sample (>= 0, 0 =
       # constant): ``beta_0 + (1 - beta_0) phi^r`` (2 as chosen offline,
-      # ``hybrid_predictor.evaluation.OursConfig``).
+      # ``reach_eval.evaluation.OursConfig``).
       minimum_jerk_rise: 2.0
       # Candidate durations of the phase estimator. Its batched Cholesky (one 90x90 per candidate
       # and target) is most of the per-sample cost; 9 instead of the estimator's 15 cut it by 40

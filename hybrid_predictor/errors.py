@@ -22,20 +22,16 @@ class PhaseEstimationError(ValueError):
     """An argument of the phase and duration estimator is malformed or out of range."""
 
 
+class MinimumJerkError(ValueError):
+    """A minimum-jerk argument (duration, boundary states) is malformed."""
+
+
 class SegmentationError(ValueError):
     """A segmentation argument (sample, recording, configuration) is malformed."""
 
 
 class TargetError(ValueError):
     """A target-inference argument (positions, models, prior, configuration) is malformed."""
-
-
-class BaselineError(ValueError):
-    """A baseline predictor's argument (prefix, earlier trials, horizon) is malformed."""
-
-
-class EvaluationError(ValueError):
-    """An argument of the prediction experiment (dataset, fractions, configuration) is bad."""
 
 
 class SeedingError(ValueError):

@@ -60,6 +60,7 @@ from scipy.linalg import cho_factor, cho_solve
 from scipy.linalg.lapack import dpotrf, dpotri, dtrtrs
 
 from hybrid_predictor.errors import PhaseEstimationError
+from hybrid_predictor.minimum_jerk import quintic_from_velocity
 from hybrid_predictor.phase import checked_samples, PhaseEstimate, PhaseEstimator
 from hybrid_predictor.promp import ProMP
 
@@ -509,8 +510,8 @@ class FastPhaseEstimator(PhaseEstimator):
     def _completion(position: NDArray[np.float64], velocity: NDArray[np.float64],
                     end: NDArray[np.float64], remaining_s: float,
                     offsets_s: NDArray[np.float64]) -> NDArray[np.float64]:
-        """As :meth:`PhaseEstimator._completion`, in closed form (minimum_jerk_from_state)."""
-        return minimum_jerk_from_state(position, velocity, end, remaining_s, offsets_s)
+        """As :meth:`PhaseEstimator._completion`, in closed form (quintic_from_velocity)."""
+        return quintic_from_velocity(position, velocity, end, remaining_s, offsets_s)
 
 
 def add_sample_to_each(estimators: Sequence[FastPhaseEstimator], time_s: float,
@@ -686,42 +687,6 @@ def _slope_at_last(t: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np
     return weights @ y
 
 
-def minimum_jerk_from_state(start_m: NDArray[np.float64], start_velocity_mps: NDArray[np.float64],
-                            end_m: NDArray[np.float64], duration_s: float,
-                            elapsed_s: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Minimum-jerk quintic from a position and velocity (zero acceleration) to rest at an end.
-
-    :func:`hybrid_predictor.baselines.minimum_jerk_profile` with zero start acceleration,
-    evaluated as one product of the powers of the clipped times with the coefficients.
-
-    Parameters
-    ----------
-    start_m, start_velocity_mps, end_m : numpy.ndarray, shape (D,)
-    duration_s : float
-        From the start state to the end point, s (> 0); beyond it the end is held.
-    elapsed_s : numpy.ndarray, shape (m,)
-        Times since the start state, s.
-
-    Returns
-    -------
-    numpy.ndarray, shape (m, D)
-
-    """
-    if not (duration_s > 0.0 and math.isfinite(duration_s)):
-        msg = f'duration_s: expected a finite positive duration, got {duration_s!r}'
-        raise PhaseEstimationError(msg)
-    big_t = float(duration_s)
-    tau = np.minimum(np.maximum(elapsed_s, 0.0), big_t)
-    d = end_m - start_m - start_velocity_mps * big_t
-    dv = -start_velocity_mps
-    coeffs = np.empty((6, start_m.size))
-    coeffs[0], coeffs[1], coeffs[2] = start_m, start_velocity_mps, 0.0
-    coeffs[3] = (10.0 * d - 4.0 * dv * big_t) / big_t ** 3
-    coeffs[4] = (-15.0 * d + 7.0 * dv * big_t) / big_t ** 4
-    coeffs[5] = (6.0 * d - 3.0 * dv * big_t) / big_t ** 5
-    return np.vander(tau, 6, increasing=True) @ coeffs
-
-
 def block_diagonal_weight_cov(promp: ProMP, group_size: int = 3) -> NDArray[np.float64]:
     """Rearrange the point-diagonal blocks of ``Sigma_w`` for :func:`rollout_point_blocks`.
 
@@ -773,7 +738,7 @@ def rollout_point_blocks(promp: ProMP, phases: ArrayLike, group_size: int = 3
 
 
 # Rows: the t^3, t^4, t^5 coefficients (times T^3, T^4, T^5) of the rest-to-rest part of a
-# quintic from [d, -v T] (minimum_jerk_from_state).
+# quintic from [d, -v T] (quintic_from_velocity).
 _QUINTIC_FROM_GAPS = np.array([[10.0, -4.0], [-15.0, 7.0], [6.0, -3.0]])
 
 
@@ -870,7 +835,7 @@ def roll_out_targets(estimators: Sequence[FastPhaseEstimator], conditioned: Sequ
             shared = (estimator, observed)
             position[j, estimator.dims], velocity[j, estimator.dims] = observed
     end = points[:, n + 3]
-    # Minimum-jerk quintics (minimum_jerk_from_state), each from its target's state to its
+    # Minimum-jerk quintics (quintic_from_velocity), each from its target's state to its
     # end point at the last roll-out time.
     remaining = [max(float(times_s[-1]) - float(now), e.min_step_s)
                  for now, e in zip(nows, estimators)]

@@ -43,9 +43,9 @@ is left is short and set by where the hand is and how fast it moves, which the c
 starts from and the conditioned ProMP only approximates (its mean at ``phi`` need not pass
 through the newest sample, nor with its velocity). The covariance adds the spread of the
 two members, ``beta (1 - beta) (m_mj - m_promp)^2``. Measured on UE-ADL (30 % observed,
-:mod:`hybrid_predictor.evaluation`): kappa = 1 chosen on ADL001-ADL004 (0.3, 0.6, 1, 2
+:mod:`reach_eval.evaluation`): kappa = 1 chosen on ADL001-ADL004 (0.3, 0.6, 1, 2
 tried: wrist DTW k >= 2 0.78, 0.76, 0.755, 0.76 cm against 0.82 cm without); the rise in
-``hybrid_predictor.evaluation.OursConfig``.
+``reach_eval.evaluation.OursConfig``.
 
 Calibration (:class:`CovarianceCalibrator`): the predicted covariances of a ProMP learned
 from a few movements are too wide (about 0.9 of the observed points inside the nominal
@@ -66,8 +66,8 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.linalg.lapack import dtrtrs
 from scipy.stats import chi2
 
-from hybrid_predictor.baselines import minimum_jerk_profile
 from hybrid_predictor.errors import PhaseEstimationError
+from hybrid_predictor.minimum_jerk import quintic
 from hybrid_predictor.promp import (
     add_observation_information, group_blocks, inverse_from_cholesky, ProMP,
 )
@@ -637,8 +637,8 @@ class PhaseEstimator:
                     end: NDArray[np.float64], remaining_s: float,
                     offsets_s: NDArray[np.float64]) -> NDArray[np.float64]:
         """Return the minimum-jerk completion from the state at rest at ``end``, (n, D)."""
-        return minimum_jerk_profile(position, velocity, np.zeros_like(position), end,
-                                    remaining_s, offsets_s)
+        return quintic(position, velocity, np.zeros_like(position), end, remaining_s,
+                       offsets_s)
 
     def _conditioned(self, lower: NDArray[np.float64],
                      whitened: NDArray[np.float64]) -> ProMP:
@@ -673,7 +673,7 @@ class CovarianceCalibrator:
     are correlated over time (a missed end point shifts the whole remainder), so their
     distribution has heavy tails, and one scale cannot put both the 50 % and the 95 %
     fractions on target; the mean of ``d^2`` would be dominated by the tails. See
-    :mod:`hybrid_predictor.evaluation` for the level used and what it gives.
+    :mod:`reach_eval.evaluation` for the level used and what it gives.
 
     Parameters
     ----------

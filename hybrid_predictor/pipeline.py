@@ -155,10 +155,9 @@ from hybrid_predictor.fast_path import (
     add_sample_to_each, add_samples_to_each, FastPhaseEstimator, min_eigenvalue_below,
     observed_marginal, observed_weight_indices, roll_out_targets,
 )
+from hybrid_predictor.minimum_jerk import normalised_profile
 from hybrid_predictor.promp import ConvergenceMonitor, ProMP
-from hybrid_predictor.seeding import (
-    CompositeModelSeeder, DurationModel, minimum_jerk_profile, SeedConfig,
-)
+from hybrid_predictor.seeding import CompositeModelSeeder, DurationModel, SeedConfig
 from hybrid_predictor.segmentation import (
     Movement, MovementCancelled, MovementEnded, MovementStarted, OnlineSegmenter, Posture,
     SegmentationConfig, SegmenterReset,
@@ -453,7 +452,7 @@ class PredictionConfig:
     minimum_jerk_rise : float
         Growth of that weight with the estimated phase ``phi`` of the newest sample (>= 0,
         0 = constant): ``beta_0 + (1 - beta_0) phi^r`` (2 as chosen offline,
-        ``hybrid_predictor.evaluation.OursConfig``).
+        ``reach_eval.evaluation.OursConfig``).
     min_horizon_s : float
         Horizon once the predicted end has passed (keeps times strictly increasing), s.
     fallback_std_m : float
@@ -1366,7 +1365,7 @@ class PredictorCore:
             duration = float(np.mean(durations_s))
         else:
             duration = cfg.duration.duration_s(float(np.linalg.norm(displacement)))
-        s = minimum_jerk_profile(np.linspace(0.0, 1.0, cfg.fallback_n_samples))[:, None]
+        s = normalised_profile(np.linspace(0.0, 1.0, cfg.fallback_n_samples))[:, None]
         line = _stack(start.shoulder_m + cfg.fallback_shoulder_ratio * s * displacement,
                       start.elbow_m + cfg.fallback_elbow_ratio * s * displacement,
                       start.wrist_m + s * displacement)

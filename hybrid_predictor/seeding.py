@@ -100,6 +100,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from hybrid_predictor.errors import SeedingError, UnreachableTargetError
+from hybrid_predictor.minimum_jerk import normalised_profile
 from hybrid_predictor.promp import ProMP
 from ioc_worker.arm_model import (
     ArmParams, check_side, forward_kinematics, mirror_for_side, observe_joint_angles,
@@ -560,12 +561,6 @@ def shared_ocp(params: ArmParams, config: OcpConfig) -> ReachingOcp:
     return ocp
 
 
-def minimum_jerk_profile(phase: Any) -> np.ndarray:
-    """Return ``s = 10 z^3 - 15 z^4 + 6 z^5`` of phases ``z`` clipped to [0, 1]."""
-    z = np.clip(np.asarray(phase, dtype=float), 0.0, 1.0)
-    return z ** 3 * (10.0 - 15.0 * z + 6.0 * z ** 2)
-
-
 # --------------------------------------------------------------------------------------
 # Seeder
 # --------------------------------------------------------------------------------------
@@ -710,7 +705,7 @@ class CompositeModelSeeder:
         shoulder, elbow, wrist = start
         q_t = sample_solution(solution, t_s)
         elbow_model, wrist_model = forward_kinematics(q_t, self.arm_params.lengths_m)
-        s = minimum_jerk_profile(t_s / t_s[-1])[:, None]
+        s = normalised_profile(t_s / t_s[-1])[:, None]
         shoulder_t = shoulder + s * (shoulder_end - shoulder)
         elbow_t = world_from_model(elbow_model, shoulder_t, side)
         wrist_t = world_from_model(wrist_model, shoulder_t, side)

@@ -1,9 +1,10 @@
-"""Batch IOC over a dataset of observed reaches: cases, one case's run, a result store.
+"""Batch IOC over observed reaches: a case, one case's run, a result store.
 
-The scheduling (a Dask cluster) lives in :mod:`reach_tools.batch_ioc`; this module is
-pure: it turns recordings into cases, runs the IOC of one case in the calling process and
-keeps results on disk as one JSON file per case, written atomically, so that a rerun skips
-finished cases and a crash loses at most the cases in flight.
+The cases of a dataset come from :mod:`reach_eval.ioc_cases`, the scheduling (a Dask
+cluster) from :mod:`reach_tools.batch_ioc`; this module is pure: it runs the IOC of one
+case in the calling process and keeps results on disk as one JSON file per case, written
+atomically, so that a rerun skips finished cases and a crash loses at most the cases in
+flight.
 """
 
 from __future__ import annotations
@@ -14,7 +15,6 @@ import os
 from pathlib import Path
 import time
 import traceback
-from typing import Iterable
 
 import numpy as np
 
@@ -24,8 +24,7 @@ from ioc_worker.ioc import (
     compare_with_single_costs, InverseOptimalControl, IocConfig, observed_reach,
     reach_window,
 )
-from ioc_worker.persistence import atomic_write_json
-from ioc_worker.ue_adl import load_person, load_subjects, SubjectInfo
+from reach_common.persistence import atomic_write_json
 
 RESULT_SCHEMA = 'ioc_case/1'
 
@@ -64,81 +63,6 @@ class IocCase:
     def params(self) -> ArmParams:
         """Return the arm parameters of this case's person and side."""
         return arm_params_from_anthropometry(**self.arm)
-
-
-def _arm_kwargs(info: SubjectInfo, side: str) -> dict:
-    return {'height_m': info.height_m, 'mass_kg': info.mass_kg,
-            'sex': 'F' if info.gender == 'F' else 'M',
-            'upper_arm_m': info.upper_arm_m[side], 'forearm_m': info.forearm_m[side]}
-
-
-def trial_cases(root: Path | str | None = None, subjects: Iterable[str] | None = None,
-                tasks: Iterable[str] = ('F', 'A'), sides: Iterable[str] = ('R', 'L'),
-                per_target_mean: bool = False, n_mean_samples: int = 101) -> list[IocCase]:
-    """Cases of the UE-ADL dataset: every reaching trial, or each person's per-target mean.
-
-    Parameters
-    ----------
-    root : path, optional
-        Dataset folder (default: :func:`ioc_worker.ue_adl.default_dataset_root`).
-    subjects : iterable of str, optional
-        Default: all.
-    tasks, sides : iterable of str
-    per_target_mean : bool
-        One case per (subject, side, task): the mean of its trials' reaches, each
-        resampled to ``n_mean_samples`` points over its own duration (time-normalised)
-        and placed on the mean duration, as the paper averages trajectories (Sec. 5.1.2).
-    n_mean_samples : int
-
-    Returns
-    -------
-    list of IocCase
-    """
-    infos = load_subjects(root)
-    chosen = sorted(infos) if subjects is None else [s.upper() for s in subjects]
-    tasks, sides = tuple(tasks), tuple(sides)
-    cases = []
-    for subject in chosen:
-        trials = [t for t in load_person(subject, root)
-                  if t.task in tasks and t.side in sides]
-        if not per_target_mean:
-            for trial in trials:
-                valid = trial.valid_mask
-                t = trial.t_s[valid]
-                positions = (trial.shoulder_m[valid], trial.elbow_m[valid],
-                             trial.wrist_m[valid])
-                cases.append(IocCase(
-                    case_id=f'{subject}_{trial.name}', subject=subject, side=trial.side,
-                    task=trial.task, t_s=t, shoulder_m=positions[0], elbow_m=positions[1],
-                    wrist_m=positions[2], window=None,
-                    arm=_arm_kwargs(infos[subject], trial.side)))
-            continue
-        for task in tasks:
-            for side in sides:
-                group = [t for t in trials if t.task == task and t.side == side]
-                if group:
-                    cases.append(_mean_case(subject, side, task, group, infos[subject],
-                                            n_mean_samples))
-    return cases
-
-
-def _mean_case(subject, side, task, trials, info, n_samples) -> IocCase:
-    reaches, durations = [], []
-    for trial in trials:
-        valid = trial.valid_mask
-        t = trial.t_s[valid]
-        joints = [trial.shoulder_m[valid], trial.elbow_m[valid], trial.wrist_m[valid]]
-        first, last = reach_window(t, joints[2])
-        grid = np.linspace(t[first], t[last], n_samples)
-        reaches.append([np.stack([np.interp(grid, t, j[:, i]) for i in range(3)], axis=1)
-                        for j in joints])
-        durations.append(t[last] - t[first])
-    mean = [np.mean([r[j] for r in reaches], axis=0) for j in range(3)]
-    duration = float(np.mean(durations))
-    return IocCase(
-        case_id=f'{subject}_{task}{side}_mean', subject=subject, side=side, task=task,
-        t_s=np.linspace(0.0, duration, n_samples), shoulder_m=mean[0], elbow_m=mean[1],
-        wrist_m=mean[2], window=(0, n_samples - 1), arm=_arm_kwargs(info, side))
 
 
 # Per-process IOC solvers, one per arm: building the OCP costs seconds, solving it less.

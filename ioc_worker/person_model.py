@@ -72,7 +72,7 @@ from sklearn.gaussian_process.kernels import ConstantKernel, RBF, WhiteKernel
 from sklearn.utils.validation import check_is_fitted
 
 from ioc_worker.errors import GprFitError, PersonModelError
-from ioc_worker.persistence import atomic_write_text
+from reach_common.persistence import atomic_write_text
 
 COST_NAMES = ('hand_jerk', 'joint_jerk', 'torque_change', 'geodesic', 'energy')
 N_COSTS = len(COST_NAMES)

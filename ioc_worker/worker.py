@@ -49,10 +49,10 @@ from ioc_worker.errors import (
     GprFitError, IocJobError, IocWorkerError, PersonModelError,
 )
 from ioc_worker.ioc import InverseOptimalControl, IocConfig, observed_reach
-from ioc_worker.persistence import atomic_write_json, fsync_path
 from ioc_worker.person_model import (
     load_person_models, N_COSTS, N_INPUTS, PersonModel, save_person_model, WeightGpr,
 )
+from reach_common.persistence import atomic_write_json, fsync_path
 
 JOB_SCHEMA = 'ioc_job/1'
 FAILED_SCHEMA = 'ioc_failed/1'

@@ -22,8 +22,8 @@ from rosbags.rosbag2 import (
 from rosbags.typesys import get_typestore, Stores
 from rosbags.typesys.store import Typestore
 
-from ioc_worker.errors import BagError, BagNotFoundError
-from ioc_worker.persistence import atomic_write_bytes, fsync_path
+from msg_adapters.errors import BagError, BagNotFoundError
+from reach_common.persistence import atomic_write_bytes, fsync_path
 
 POSE_STAMPED = 'geometry_msgs/msg/PoseStamped'
 STORAGES = ('mcap', 'sqlite3')

@@ -36,3 +36,11 @@ class JsonSizeError(JsonMessageError):
 
 class UnknownKeysError(JsonMessageError):
     """A JSON object has keys its schema version does not define (a new key = a new version)."""
+
+
+class BagError(ValueError):
+    """A rosbag2 bag cannot be written or read as requested."""
+
+
+class BagNotFoundError(BagError, FileNotFoundError):
+    """A rosbag2 bag that should be read does not exist."""

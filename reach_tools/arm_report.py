@@ -19,11 +19,12 @@ import time
 import numpy as np
 
 from ioc_worker.arm_model import arm_params_from_anthropometry, ArmParams, check_side
-from ioc_worker.errors import ArmModelError, DatasetError
+from ioc_worker.errors import ArmModelError
 from ioc_worker.observed_arm import format_summary_table, summarize_observed_arm
-from ioc_worker.persistence import atomic_write_json
-from ioc_worker.ue_adl import default_dataset_root, load_person, load_subjects
 from msg_adapters.bag_io import read_pose_bag
+from reach_common.persistence import atomic_write_json
+from reach_eval.errors import DatasetError
+from reach_eval.ue_adl import default_dataset_root, load_person, load_subjects
 
 JOINTS = ('shoulder', 'elbow', 'wrist')
 DEFAULT_BAG_NAME = 'ue_adl_adl003_adl008'

@@ -17,12 +17,13 @@ import time
 
 import numpy as np
 
-from ioc_worker.batch import CaseStore, run_case, summary_rows, trial_cases
+from ioc_worker.batch import CaseStore, run_case, summary_rows
 from ioc_worker.costs import BASIC_COSTS
-from ioc_worker.errors import DatasetError
 from ioc_worker.ioc import IocConfig
 from ioc_worker.ocp import OcpConfig
-from ioc_worker.persistence import atomic_write_json
+from reach_common.persistence import atomic_write_json
+from reach_eval.errors import DatasetError
+from reach_eval.ioc_cases import trial_cases
 
 
 def build_parser() -> argparse.ArgumentParser:

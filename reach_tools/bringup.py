@@ -50,11 +50,11 @@ def node_commands(namespaces: list[str], model_dir: Path | None, config: Path,
     for namespace in namespaces:
         namespace = '/' + namespace.strip('/')
         commands.append((f'predictor {namespace}', [
-            python, '-m', 'hybrid_predictor.node', '--ros-args', '-r', f'__ns:={namespace}',
+            python, '-m', 'reach_ros.predictor_node', '--ros-args', '-r', f'__ns:={namespace}',
             '--params-file', str(config / 'predictor.yaml'), *sim,
             '-r', 'converged:=/converged', '-r', 'models:=/models', *extra_predictor]))
     if with_worker:
-        worker = [python, '-m', 'ioc_worker.node', '--ros-args',
+        worker = [python, '-m', 'reach_ros.ioc_worker_node', '--ros-args',
                   '--params-file', str(config / 'ioc_worker.yaml'), *sim]
         if model_dir is not None:
             worker += ['-p', f'model_dir:={model_dir}']

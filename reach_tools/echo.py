@@ -8,7 +8,7 @@ JSON ``std_msgs/String`` messages by their ``schema`` (``converged/1``, ``person
 ``BAD`` with the reason and counted; it never stops the tool.
 
 The subscription QoS follows the architecture table and never requests more than the
-discovered publishers offer (:func:`reach_tools.ros_common.subscription_qos_for_topic`),
+discovered publishers offer (:func:`reach_ros.qos.subscription_qos_for_topic`),
 so latched ``converged`` / ``models`` messages published earlier are printed too.
 """
 
@@ -32,9 +32,10 @@ from msg_adapters.json_messages import (
     converged_from_string, CONVERGED_SCHEMA, person_model_dict_from_json, PERSON_MODEL_SCHEMA,
     prediction_info_from_string, PREDICTION_INFO_SCHEMA,
 )
+from reach_ros.qos import describe_qos, subscription_qos_for_topic
 from reach_tools.ros_common import (
-    check_type_name, describe_qos, make_executor, message_class, NS_PER_S, offered_qos,
-    run_tool, subscription_qos_for_topic, ToolError, wait_for_topics,
+    check_type_name, make_executor, message_class, NS_PER_S, offered_qos, run_tool, ToolError,
+    wait_for_topics,
 )
 
 NODE_NAME = 'reach_echo'

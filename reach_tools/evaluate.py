@@ -1,6 +1,6 @@
 """Console script ``reach_evaluate``: the paper's prediction experiment on the UE-ADL data.
 
-Runs :func:`hybrid_predictor.evaluation.evaluate` (ours and the baselines on the same
+Runs :func:`reach_eval.evaluation.evaluate` (ours and the baselines on the same
 trials, per subject, arm and task in recorded order; see that module for the protocol),
 then writes to the output folder:
 
@@ -30,12 +30,11 @@ from typing import Any
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from hybrid_predictor import evaluation as ev
-from hybrid_predictor.endpoint import END_ESTIMATORS
-from hybrid_predictor.errors import EvaluationError
-from ioc_worker.errors import DatasetError
-from ioc_worker.ue_adl import default_dataset_root, Trial, UE_ADL_RATE_HZ
 from msg_adapters.bag_io import read_pose_bag
+from reach_eval import evaluation as ev
+from reach_eval.endpoint import END_ESTIMATORS
+from reach_eval.errors import DatasetError, EvaluationError
+from reach_eval.ue_adl import default_dataset_root, Trial, UE_ADL_RATE_HZ
 
 DEFAULT_HELD_OUT = ('ADL005', 'ADL006', 'ADL007', 'ADL008')
 TRIALS_FORMAT = 'human_reach_prediction/ue_adl_trials/1'
@@ -303,7 +302,7 @@ def build_parser() -> argparse.ArgumentParser:
                         default=ev.OursConfig.end_estimator,
                         help='end of the wrist of ours: that of the conditioned ProMP '
                              '(promp) or pinned on an estimate from the final wrist '
-                             'positions of the earlier trials (see hybrid_predictor.endpoint; '
+                             'positions of the earlier trials (see reach_eval.endpoint; '
                              'default %(default)s)')
     parser.add_argument('--end-decay', type=float, default=ev.OursConfig.end_decay,
                         help='decay of the ewma end estimator (default %(default)s)')

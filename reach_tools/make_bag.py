@@ -21,9 +21,10 @@ import sys
 import numpy as np
 from numpy.typing import NDArray
 
-from ioc_worker.errors import BagError, DatasetError
-from ioc_worker.ue_adl import default_dataset_root, load_person, load_subjects, SIDES, TASKS, Trial
 from msg_adapters.bag_io import BagSummary, COMPRESSIONS, PoseStream, STORAGES, write_pose_bag
+from msg_adapters.errors import BagError
+from reach_eval.errors import DatasetError
+from reach_eval.ue_adl import default_dataset_root, load_person, load_subjects, SIDES, TASKS, Trial
 
 TRIALS_FILE = 'trials.json'
 TRIALS_FORMAT = 'human_reach_prediction/ue_adl_trials/1'
@@ -252,7 +253,7 @@ def make_bag(output_dir: Path | str, subjects: Iterable[str] | None = None, *,
     subjects : iterable of str, optional
         Subject ids; default all subjects of ``subjects.csv``.
     root : pathlib.Path or str, optional
-        Dataset folder; default :func:`ioc_worker.ue_adl.default_dataset_root`.
+        Dataset folder; default :func:`reach_eval.ue_adl.default_dataset_root`.
     sides, tasks : iterable of str
         Which sides (``R``, ``L``) and tasks (``F``, ``A``) to include.
     trial_gap_s : float or str

@@ -25,12 +25,12 @@ Steps (each prints a line; the replay prints its progress):
 
 Accuracy (per trial of ``trials.json`` in the window): the reach window onset..offset of
 the observed samples (:func:`ioc_worker.ioc.reach_window`, as the offline evaluation), the
-cut at ``f`` = 30 % and 50 % (:meth:`hybrid_predictor.evaluation.ReachTrial.cut_index`);
+cut at ``f`` = 30 % and 50 % (:meth:`reach_eval.evaluation.ReachTrial.cut_index`);
 the first recorded prediction whose header stamp is at or after the cut sample's stamp
 (and before the offset) is scored against the observed remainder after its stamp with
-:func:`hybrid_predictor.evaluation.score` (averaged DTW and time-aligned RMSE of elbow and
+:func:`reach_eval.evaluation.score` (averaged DTW and time-aligned RMSE of elbow and
 wrist, cm; 95 % ellipsoid coverage). The offline baseline on the same cut:
-``minjerk_mean_end`` of :func:`hybrid_predictor.evaluation.predict_baseline` (minimum jerk
+``minjerk_mean_end`` of :func:`reach_eval.evaluation.predict_baseline` (minimum jerk
 from the state at the cut to the mean end point of the earlier trials of the same
 namespace and task, k >= 2). Pooled figures are means over trials; ``k >= 2`` pools only
 trials where both methods ran, ``all`` every scored prediction of ours.
@@ -92,24 +92,22 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosbags.rosbag2 import Reader, ReaderError
 
-from hybrid_predictor.baselines import PointPrediction
-from hybrid_predictor.errors import EvaluationError
-from hybrid_predictor.evaluation import (
-    EvaluationConfig, predict_baseline, ReachTrial, score,
-)
 from ioc_worker.errors import IocError
 from ioc_worker.ioc import reach_window
 from msg_adapters.bag_io import jazzy_typestore
 from msg_adapters.errors import MessageError
+from reach_eval.baselines import PointPrediction
+from reach_eval.errors import EvaluationError
+from reach_eval.evaluation import EvaluationConfig, predict_baseline, ReachTrial, score
+from reach_ros.qos import (
+    CLOCK_TOPIC, CLOCK_TYPE, CONVERGED_QOS, INFO_QOS, models_qos, PREDICTION_TOPICS,
+)
 from reach_tools.replay import BagReplayer, ReplayOptions
 from reach_tools.rerun_view import (
     observed_arms_from_bag, ObservedArm, pose_namespaces, predictions_from_bag,
     RecordedPrediction, RecordedPredictions, ViewError, write_rrd,
 )
-from reach_tools.ros_common import (
-    CLOCK_TOPIC, CLOCK_TYPE, CONVERGED_QOS, INFO_QOS, init_context, models_qos, NS_PER_S,
-    PREDICTION_TOPICS, StopOnSignal, ToolError,
-)
+from reach_tools.ros_common import init_context, NS_PER_S, StopOnSignal, ToolError
 
 PROG = 'reach_pipeline'
 SCHEMA = 'reach_pipeline/1'

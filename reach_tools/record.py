@@ -8,7 +8,7 @@ Types come from ``--topics T:=pkg/msg/Type``, from the architecture table for
 ``--all-prediction-topics``, or from the ROS graph (the tool waits, bounded by
 ``--discovery-timeout-s``, until every topic has appeared).
 
-QoS per topic (:func:`reach_tools.ros_common.subscription_qos_for_topic`): the table's
+QoS per topic (:func:`reach_ros.qos.subscription_qos_for_topic`): the table's
 profile with depth 1000, never requesting more than the discovered publishers offer, so
 the subscription always matches: pose topics BEST_EFFORT, or RELIABLE when every publisher
 is RELIABLE (lossless recording of a replay); prediction topics RELIABLE; ``converged``,
@@ -42,10 +42,10 @@ from rosbags.interfaces import (
 from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 
 from msg_adapters.bag_io import jazzy_typestore
+from reach_ros.qos import describe_qos, PREDICTION_TOPICS, subscription_qos_for_topic
 from reach_tools.ros_common import (
-    describe_qos, make_executor, message_class, NS_PER_S, offered_qos, parse_topic_type,
-    PREDICTION_TOPICS, run_tool, StopOnSignal, subscription_qos_for_topic, ToolError,
-    wait_for_topics,
+    make_executor, message_class, NS_PER_S, offered_qos, parse_topic_type, run_tool, StopOnSignal,
+    ToolError, wait_for_topics,
 )
 
 NODE_NAME = 'reach_record'

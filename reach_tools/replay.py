@@ -45,9 +45,9 @@ from rclpy.serialization import deserialize_message
 from rosbags.rosbag2 import Reader, ReaderError
 
 from msg_adapters.conversions import stamp_from_nanoseconds
+from reach_ros.qos import CLOCK_QOS, CLOCK_TOPIC, CLOCK_TYPE, describe_qos, replay_qos_for_topic
 from reach_tools.ros_common import (
-    CLOCK_QOS, CLOCK_TOPIC, CLOCK_TYPE, describe_qos, message_class, NS_PER_S, parse_remap,
-    replay_qos_for_topic, run_tool, StopOnSignal, ToolError, wait_for_subscribers,
+    message_class, NS_PER_S, parse_remap, run_tool, StopOnSignal, ToolError, wait_for_subscribers,
 )
 
 LATE_THRESHOLD_S = 0.005

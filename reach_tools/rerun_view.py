@@ -56,12 +56,11 @@ import rerun as rr
 from rosbags.rosbag2 import Reader, ReaderError
 from scipy.spatial.transform import Rotation
 
-from ioc_worker.errors import BagError
 from msg_adapters.bag_io import jazzy_typestore, read_pose_bag
 from msg_adapters.conversions import (
     chi2_3_quantile, distribution_from_point_cloud, nanoseconds_from_seconds,
 )
-from msg_adapters.errors import MessageError
+from msg_adapters.errors import BagError, MessageError
 
 APPLICATION_ID = 'human_reach_prediction'
 TIMELINE = 'stamp'
@@ -628,7 +627,7 @@ class LiveView:
         # (measured: after the first prediction/info, no callback ran again).
         from msg_adapters.conversions import nanoseconds_from_stamp, position_from_pose_stamped
         from msg_adapters.json_messages import prediction_info_from_string
-        from reach_tools.ros_common import subscription_qos_for_topic
+        from reach_ros.qos import subscription_qos_for_topic
 
         self._stamp_ns = nanoseconds_from_stamp
         self._position = position_from_pose_stamped

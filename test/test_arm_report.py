@@ -7,7 +7,7 @@ import pytest
 
 from ioc_worker.arm_model import arm_params_from_anthropometry
 from ioc_worker.observed_arm import format_summary_table, summarize_observed_arm
-from ioc_worker.ue_adl import default_dataset_root, load_person, load_subjects
+from reach_eval.ue_adl import default_dataset_root, load_person, load_subjects
 from reach_tools import arm_report
 
 

@@ -39,11 +39,10 @@ from msg_adapters.json_messages import (
     converged_movement_from_mean, PredictionInfo, string_from_converged,
     string_from_prediction_info,
 )
+from reach_ros.qos import CONVERGED_QOS, POSE_QOS, PREDICTION_QOS, subscription_qos_for_topic
 from reach_tools.echo import summarize
 from reach_tools.replay import BagReplayer, ReplayOptions
-from reach_tools.ros_common import (
-    CONVERGED_QOS, POSE_QOS, PREDICTION_QOS, subscription_qos_for_topic, wait_until,
-)
+from reach_tools.ros_common import wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 BUNDLED_BAG = REPO / 'bags' / 'ue_adl_adl003_adl008'

@@ -15,9 +15,9 @@ import pytest
 from rosbags.rosbag2 import Writer
 from rosbags.typesys import get_typestore, Stores
 
-from ioc_worker.errors import BagError, BagNotFoundError
-from ioc_worker.ue_adl import default_dataset_root, TRIAL_HEADER
 from msg_adapters.bag_io import PoseStream, read_pose_bag, write_pose_bag
+from msg_adapters.errors import BagError, BagNotFoundError
+from reach_eval.ue_adl import default_dataset_root, TRIAL_HEADER
 from reach_tools.make_bag import load_segments, main, make_bag
 
 BUNDLED_BAG = Path(__file__).resolve().parents[1] / 'bags' / 'ue_adl_adl003_adl008'

@@ -6,9 +6,10 @@ import shutil
 import numpy as np
 import pytest
 
-from ioc_worker.batch import CaseStore, trial_cases
-from ioc_worker.persistence import atomic_write_json
-from ioc_worker.ue_adl import default_dataset_root
+from ioc_worker.batch import CaseStore
+from reach_common.persistence import atomic_write_json
+from reach_eval.ioc_cases import trial_cases
+from reach_eval.ue_adl import default_dataset_root
 from reach_tools import batch_ioc
 
 

@@ -4,8 +4,8 @@ from pathlib import Path
 
 import rclpy
 
-from hybrid_predictor.node import PredictorNode
-from reach_tools.ros_params import predictor_yaml
+from reach_ros.parameter_file import predictor_yaml
+from reach_ros.predictor_node import PredictorNode
 
 CONFIG = Path(__file__).resolve().parents[1] / 'config'
 
@@ -13,7 +13,7 @@ CONFIG = Path(__file__).resolve().parents[1] / 'config'
 def test_predictor_yaml_documents_every_parameter():
     assert (CONFIG / 'predictor.yaml').read_text() == predictor_yaml(), (
         'config/predictor.yaml is out of date: regenerate it with '
-        '.venv/bin/python -m reach_tools.ros_params predictor > config/predictor.yaml')
+        '.venv/bin/python -m reach_ros.parameter_file predictor > config/predictor.yaml')
 
 
 def test_predictor_yaml_loads_under_a_namespace():

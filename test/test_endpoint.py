@@ -1,11 +1,13 @@
-"""Tests of the end-point estimators and the pinned end (hybrid_predictor.endpoint)."""
+"""Tests of the end-point estimators and the pinned end (reach_eval.endpoint)."""
 
 import numpy as np
 import pytest
 
-from hybrid_predictor import baselines, endpoint, evaluation
-from hybrid_predictor.errors import EvaluationError, ProMPError
+from hybrid_predictor import minimum_jerk
+from hybrid_predictor.errors import ProMPError
 from hybrid_predictor.phase import PhaseEstimator
+from reach_eval import endpoint, evaluation
+from reach_eval.errors import EvaluationError
 
 ENDS = np.array([[0.30, 0.10, 0.05], [0.32, 0.11, 0.04], [0.31, 0.13, 0.06]])
 
@@ -45,7 +47,7 @@ def test_spatial_offset_is_the_distance_from_the_nearest_point_of_each_path():
 def reach(start, end, duration_s=1.0, index=1):
     times = np.arange(0.0, duration_s + 1e-9, 0.01)
     zero = np.zeros(3)
-    wrist = baselines.minimum_jerk_profile(start, zero, zero, end, duration_s, times)
+    wrist = minimum_jerk.quintic(start, zero, zero, end, duration_s, times)
     joints = np.stack([np.zeros_like(wrist), 0.5 * wrist, wrist], axis=1)
     return evaluation.ReachTrial('S', 'R', 'F', index, times, joints)
 

@@ -1,4 +1,4 @@
-"""Tests of the prediction experiment (hybrid_predictor.evaluation, baselines, reach_evaluate)."""
+"""Tests of the prediction experiment (reach_eval.evaluation, baselines, reach_evaluate)."""
 
 import dataclasses
 import json
@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 from threadpoolctl import threadpool_limits
 
-from hybrid_predictor import baselines, evaluation
-from hybrid_predictor.errors import BaselineError, EvaluationError
-from ioc_worker.ue_adl import default_dataset_root
+from hybrid_predictor import minimum_jerk
+from reach_eval import baselines, evaluation
+from reach_eval.errors import BaselineError, EvaluationError
+from reach_eval.ue_adl import default_dataset_root
 
 RATE_HZ = 100.0
 SUBSET = ('ADL003',)
@@ -25,7 +26,7 @@ def one_blas_thread():
 def minimum_jerk_reach(start, end, duration_s):
     times = np.arange(0.0, duration_s + 1e-9, 1.0 / RATE_HZ)
     zero = np.zeros_like(start)
-    return times, baselines.minimum_jerk_profile(start, zero, zero, end, duration_s, times)
+    return times, minimum_jerk.quintic(start, zero, zero, end, duration_s, times)
 
 
 def synthetic_trial(times, wrist, index=1):
@@ -38,7 +39,7 @@ def test_minimum_jerk_profile_meets_its_boundary_states():
     h = 1e-4
 
     def derivatives(t):
-        y = baselines.minimum_jerk_profile(x0, v0, a0, xf, 0.8, np.array([t - h, t, t + h]))
+        y = minimum_jerk.quintic(x0, v0, a0, xf, 0.8, np.array([t - h, t, t + h]))
         y = y[:, 0]
         return y[1], (y[2] - y[0]) / (2 * h), (y[2] - 2 * y[1] + y[0]) / h ** 2
 
@@ -53,7 +54,7 @@ def test_minimum_jerk_profile_meets_its_boundary_states():
     position, velocity, acceleration = inside(0.8)
     assert position == pytest.approx(0.5, abs=1e-6)
     assert abs(velocity) < 1e-3 and abs(acceleration) < 0.02
-    beyond = baselines.minimum_jerk_profile(x0, v0, a0, xf, 0.8, np.array([1.0, 2.0]))
+    beyond = minimum_jerk.quintic(x0, v0, a0, xf, 0.8, np.array([1.0, 2.0]))
     np.testing.assert_allclose(beyond[:, 0], 0.5)
 
 

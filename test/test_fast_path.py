@@ -8,12 +8,12 @@ from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import PointCloud2
 from visualization_msgs.msg import MarkerArray
 
-from hybrid_predictor.baselines import minimum_jerk_profile
 from hybrid_predictor.errors import PhaseEstimationError
 from hybrid_predictor.fast_path import (
     add_sample_to_each, add_samples_to_each, FastPhaseEstimator, min_eigenvalue_below,
-    minimum_jerk_from_state, observed_marginal, roll_out_targets, rollout_point_blocks,
+    observed_marginal, roll_out_targets, rollout_point_blocks,
 )
+from hybrid_predictor.minimum_jerk import quintic, quintic_from_velocity
 from hybrid_predictor.phase import PhaseEstimator
 from hybrid_predictor.promp import ProMP
 from msg_adapters.bag_io import read_pose_bag
@@ -119,11 +119,11 @@ def test_minimum_jerk_from_state_is_the_baseline_quintic():
     rng = np.random.default_rng(5)
     start, velocity, end = rng.normal(size=(3, 9))
     elapsed = np.linspace(-0.1, 1.4, 40)
-    expected = minimum_jerk_profile(start, velocity, np.zeros(9), end, 1.2, elapsed)
-    np.testing.assert_allclose(minimum_jerk_from_state(start, velocity, end, 1.2, elapsed),
+    expected = quintic(start, velocity, np.zeros(9), end, 1.2, elapsed)
+    np.testing.assert_allclose(quintic_from_velocity(start, velocity, end, 1.2, elapsed),
                                expected, rtol=0, atol=1e-12)
     with pytest.raises(Exception, match='positive duration'):
-        minimum_jerk_from_state(start, velocity, end, 0.0, elapsed)
+        quintic_from_velocity(start, velocity, end, 0.0, elapsed)
 
 
 @pytest.mark.parametrize('dims', [None, ELBOW_WRIST])

@@ -10,7 +10,7 @@ from ioc_worker.ioc import (
     basic_weights, compare_with_single_costs, InverseOptimalControl, IocConfig,
     observed_reach, reach_window, synthetic_observation,
 )
-from ioc_worker.ue_adl import default_dataset_root, load_person
+from reach_eval.ue_adl import default_dataset_root, load_person
 
 X_START = np.r_[1.6, 0.1, 1.4, np.zeros(6)]
 X_END = np.r_[1.5, 0.8, 0.6, np.zeros(6)]

@@ -16,11 +16,11 @@ from ioc_worker.errors import IocJobError, IocWorkerError
 from ioc_worker.ioc import IocConfig, reach_window
 from ioc_worker.ocp import OcpConfig
 from ioc_worker.person_model import load_person_models, PersonModel, WeightGpr
-from ioc_worker.ue_adl import load_person, load_subjects
 from ioc_worker.worker import (
     IocWorkerConfig, IocWorkerCore, job_id_for, population_from_file, SUBMIT_DUPLICATE,
     SUBMIT_QUEUED, SUBMIT_TOO_MANY_PERSONS,
 )
+from reach_eval.ue_adl import load_person, load_subjects
 
 # Coarse IOC for tests: 20 intervals, one trust-region run (about 2 s a job).
 TEST_IOC = IocConfig(parallel=False, radii=(0.3,),
@@ -297,7 +297,7 @@ def test_node_learns_publishes_latched_and_republishes_after_restart(tmp_path, a
     from rclpy.lifecycle import TransitionCallbackReturn
     from std_msgs.msg import String
 
-    from ioc_worker.node import converged_qos, IocWorkerNode, models_qos
+    from reach_ros.ioc_worker_node import converged_qos, IocWorkerNode, models_qos
     _, trials = adl003
     ros = RosHarness()
     node = None
@@ -389,7 +389,7 @@ def test_a_publish_cut_off_by_shutdown_is_told_from_a_failure():
     from rclpy.node import Node
     from std_msgs.msg import String
 
-    from reach_tools.ros_common import cut_off_by_shutdown, RCLError
+    from reach_ros.shutdown import cut_off_by_shutdown, RCLError
 
     context, live = Context(), Context()
     rclpy.init(context=context)
@@ -416,14 +416,14 @@ def test_main_runs_the_node_and_stops_on_sigint(tmp_path):
 
     from std_msgs.msg import String
 
-    from ioc_worker.node import models_qos
+    from reach_ros.ioc_worker_node import models_qos
     population = empty_population()
     model = PersonModel.new('stored_p', population, 0.3, 0.28, stamp=1.0).update(
         [1.5, 0.1, 1.4], [1.5, 0.6, 0.8], [0.1, 0.5, 0.2, 0.1, 0.1], stamp=2.0)
     (tmp_path / 'stored_p.json').write_text(model.to_json())
     ros = RosHarness()
     process = subprocess.Popen(
-        [sys.executable, '-m', 'ioc_worker.node', '--ros-args', '-p',
+        [sys.executable, '-m', 'reach_ros.ioc_worker_node', '--ros-args', '-p',
          f'model_dir:={tmp_path}', '-p', 'max_persons:=4'],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
@@ -453,7 +453,7 @@ def test_node_refuses_bad_parameters_and_stays_alive(tmp_path):
     from rclpy.lifecycle import TransitionCallbackReturn
     from rclpy.parameter import Parameter
 
-    from ioc_worker.node import IocWorkerNode
+    from reach_ros.ioc_worker_node import IocWorkerNode
     ros = RosHarness()
     node = None
     try:
@@ -473,7 +473,7 @@ def test_latched_history_keeps_every_persons_latest_model(tmp_path):
     from rclpy.parameter import Parameter
     from std_msgs.msg import String
 
-    from ioc_worker.node import IocWorkerNode, LatchedHistory, models_qos
+    from reach_ros.ioc_worker_node import IocWorkerNode, LatchedHistory, models_qos
     history = LatchedHistory(2)
     assert history.record('a') == [] and history.record('b') == []
     assert history.record('b') == ['a']  # 'a' fell out of the last two messages

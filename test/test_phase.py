@@ -7,7 +7,7 @@ from scipy.stats import chi2
 from hybrid_predictor.errors import PhaseEstimationError
 from hybrid_predictor.phase import CovarianceCalibrator, PhaseEstimator
 from hybrid_predictor.promp import ProMP
-from ioc_worker.ue_adl import default_dataset_root, load_person
+from reach_eval.ue_adl import default_dataset_root, load_person
 
 RATE_HZ = 100.0
 

@@ -19,18 +19,19 @@ from threadpoolctl import threadpool_limits
 
 from hybrid_predictor.errors import PipelineError
 from hybrid_predictor.fast_path import FastPhaseEstimator
+from hybrid_predictor.minimum_jerk import normalised_profile
 import hybrid_predictor.pipeline as pipeline_module
 from hybrid_predictor.pipeline import (
     ModelConfig, onset_log_density, PredictionConfig, PredictorConfig, PredictorCore,
     SeedingConfig, STATUS_PREDICTING, STATUS_UNSEEDED,
 )
 from hybrid_predictor.promp import ProMP
-from hybrid_predictor.seeding import minimum_jerk_profile, SeedConfig
+from hybrid_predictor.seeding import SeedConfig
 from hybrid_predictor.segmentation import segment_recording, SegmentationConfig
 from hybrid_predictor.targets import TargetConfig
 from ioc_worker.arm_model import arm_params_from_anthropometry, observe_joint_angles
-from ioc_worker.ue_adl import load_person, load_subjects
 from msg_adapters.bag_io import read_pose_bag
+from reach_eval.ue_adl import load_person, load_subjects
 from reach_tools.make_bag import subject_streams
 
 BAG = Path(__file__).resolve().parents[1] / 'bags' / 'ue_adl_adl003_adl008'
@@ -91,7 +92,7 @@ class LineSeeder:
         if self.gate is not None:
             assert self.gate.wait(30.0)
         self.calls.append((np.array(wrist), np.array(target), person_model))
-        s = minimum_jerk_profile(np.linspace(0.0, 1.0, 51))[:, None]
+        s = normalised_profile(np.linspace(0.0, 1.0, 51))[:, None]
         d = np.asarray(target) - wrist
         line = np.hstack([shoulder + 0.23 * s * d, elbow + 0.5 * s * d, wrist + s * d])
         duration = 0.9 if not previous_durations_s else float(np.mean(previous_durations_s))
@@ -346,7 +347,7 @@ def _synthetic_stream(n_moves, target_m, start_t_s=0.0, rng=None, rest_s=1.0):
         duration = 0.9 + 0.05 * rng.standard_normal()
         goal = np.asarray(target_m) + 0.005 * rng.standard_normal(3)
         n_rest, n_move = int(rest_s * 100), int(duration * 100)
-        s = np.concatenate([np.zeros(n_rest), minimum_jerk_profile(
+        s = np.concatenate([np.zeros(n_rest), normalised_profile(
             np.linspace(0.0, 1.0, n_move)), np.ones(n_rest)])[:, None]
         d = goal - wrist
         block = np.stack([shoulder + 0.23 * s * d, elbow + 0.5 * s * d, wrist + s * d], axis=1)

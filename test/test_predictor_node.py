@@ -18,10 +18,10 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import String
 from visualization_msgs.msg import MarkerArray
 
-from hybrid_predictor.node import POSE_QOS, PREDICTION_QOS, PredictorNode
 from msg_adapters.bag_io import read_pose_bag
 from msg_adapters.conversions import distribution_from_point_cloud, pose_stamped_from_position
 from msg_adapters.json_messages import prediction_info_from_string
+from reach_ros.predictor_node import POSE_QOS, PREDICTION_QOS, PredictorNode
 from reach_tools.arm_report import default_bag_path
 from reach_tools.ros_common import wait_until as ros_wait_until
 
@@ -182,7 +182,7 @@ REALTIME_PROBE = '''
 import json, os, sys
 from concurrent.futures import ProcessPoolExecutor
 import multiprocessing
-from hybrid_predictor.node import use_realtime_scheduling
+from reach_ros.predictor_node import use_realtime_scheduling
 from hybrid_predictor.pipeline import lower_process_priority
 
 

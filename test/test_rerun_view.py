@@ -168,7 +168,8 @@ def test_live_view_logs_real_poses_and_predictions_from_topics(excerpt, tmp_path
     from sensor_msgs.msg import PointCloud2
     from std_msgs.msg import String
 
-    from reach_tools.ros_common import INFO_QOS, PREDICTION_QOS, wait_until
+    from reach_ros.qos import INFO_QOS, PREDICTION_QOS
+    from reach_tools.ros_common import wait_until
 
     bag, _, _, _ = excerpt
     recorded = predictions_from_bag(bag)[NAMESPACE]

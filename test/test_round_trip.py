@@ -63,8 +63,9 @@ from msg_adapters.conversions import distribution_from_point_cloud
 from msg_adapters.json_messages import (
     converged_from_string, person_model_dict_from_json, prediction_info_from_string,
 )
+from reach_ros.qos import CONVERGED_QOS, models_qos
 from reach_tools.arm_report import default_bag_path
-from reach_tools.ros_common import CONVERGED_QOS, models_qos, wait_until
+from reach_tools.ros_common import wait_until
 
 NAMESPACE = '/adl003/right'
 PERSON = 'adl003'

@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 
 from hybrid_predictor.errors import SeedingError, UnreachableTargetError
+from hybrid_predictor.minimum_jerk import normalised_profile
 from hybrid_predictor.seeding import (
-    CompositeModelSeeder, DurationModel, ik_candidates, inverse_kinematics,
-    least_motion_elbow, minimum_jerk_profile, reach_range_m, SeedConfig,
+    CompositeModelSeeder, DurationModel, ik_candidates, inverse_kinematics, least_motion_elbow,
+    reach_range_m, SeedConfig,
 )
 from ioc_worker.arm_model import (
     arm_params_from_anthropometry, forward_kinematics, within_limits,
@@ -22,7 +23,7 @@ from ioc_worker.arm_model import (
 from ioc_worker.dtw import averaged_dtw
 from ioc_worker.ioc import reach_window, synthetic_observation
 from ioc_worker.person_model import PersonModel, posture_inputs, WeightGpr
-from ioc_worker.ue_adl import load_person, load_subjects
+from reach_eval.ue_adl import load_person, load_subjects
 
 # (subject, trial): right forward, right across, left forward.
 REAL_TRIALS = (('ADL003', 'FR1'), ('ADL003', 'AR1'), ('ADL008', 'FL1'))
@@ -244,7 +245,7 @@ def test_bad_arguments_raise(arm, seeder):
         SeedConfig(prior_std_m=0.0)
     with pytest.raises(SeedingError, match='min_duration_s'):
         DurationModel(min_duration_s=2.0, max_duration_s=1.0)
-    np.testing.assert_allclose(minimum_jerk_profile([-1.0, 0.0, 0.5, 1.0, 2.0]),
+    np.testing.assert_allclose(normalised_profile([-1.0, 0.0, 0.5, 1.0, 2.0]),
                                [0.0, 0.0, 0.5, 1.0, 1.0])
 
 
@@ -300,7 +301,7 @@ def real_seeds():
         start = [j[first] for j in joints]
         seed = seeder.seed(*start, joints[2][last], side, duration_s=duration)
         observed = np.hstack([j[first:last + 1] for j in joints])
-        s = minimum_jerk_profile(np.linspace(0.0, 1.0, len(observed)))[:, None]
+        s = normalised_profile(np.linspace(0.0, 1.0, len(observed)))[:, None]
         min_jerk = joints[2][first] + s * (joints[2][last] - joints[2][first])
         out[(subject, name)] = (seed, observed, min_jerk)
     return out

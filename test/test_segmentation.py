@@ -17,8 +17,8 @@ from hybrid_predictor.segmentation import (
     MovementCancelled, MovementEnded, MovementStarted, OnlineSegmenter, segment_recording,
     SegmentationConfig, SegmenterReset,
 )
-from ioc_worker.ue_adl import default_dataset_root, load_person
 from msg_adapters.bag_io import read_pose_bag
+from reach_eval.ue_adl import default_dataset_root, load_person
 
 RATE_HZ = 100.0
 REPO = Path(__file__).resolve().parents[1]

@@ -6,17 +6,16 @@ import subprocess
 import sys
 
 REPO = Path(__file__).resolve().parents[1]
-PURE_PACKAGES = ('hybrid_predictor', 'ioc_worker')
-# Modules of the pure packages that are node shells and may import rclpy.
-NODE_MODULES = {'node'}
+PACKAGES = ('reach_common', 'ioc_worker', 'hybrid_predictor', 'msg_adapters', 'reach_ros',
+            'reach_eval', 'reach_tools')
+PURE_PACKAGES = ('reach_common', 'ioc_worker', 'hybrid_predictor', 'reach_eval')
 
 
 def test_flake8_ros2_style():
     """Flake8 with ament's settings (setup.cfg): 99 columns, quotes, imports, docstrings."""
     result = subprocess.run(
         [sys.executable, '-m', 'flake8', '--config', str(REPO / 'setup.cfg'),
-         'hybrid_predictor', 'ioc_worker', 'msg_adapters', 'reach_tools', 'test', 'bench',
-         'setup.py'],
+         *PACKAGES, 'test', 'bench', 'setup.py'],
         cwd=REPO, capture_output=True, text=True, check=False)
     assert result.returncode == 0, f'flake8 found problems:\n{result.stdout}{result.stderr}'
 
@@ -25,8 +24,6 @@ def pure_modules():
     modules = []
     for package in PURE_PACKAGES:
         for path in sorted((REPO / package).rglob('*.py')):
-            if path.stem in NODE_MODULES:
-                continue
             relative = path.relative_to(REPO).with_suffix('')
             parts = list(relative.parts)
             if parts[-1] == '__init__':

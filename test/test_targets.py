@@ -15,7 +15,7 @@ from hybrid_predictor.segmentation import segment_recording
 from hybrid_predictor.targets import (
     combine_predictions, TargetConfig, TargetPosterior, TargetSet,
 )
-from ioc_worker.ue_adl import load_person
+from reach_eval.ue_adl import load_person
 
 SUBJECTS = tuple(f'ADL00{i}' for i in range(1, 9))
 FRACTIONS = (0.1, 0.2, 0.3)

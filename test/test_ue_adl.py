@@ -1,4 +1,4 @@
-"""Tests of the UE_ADL dataset reader (ioc_worker.ue_adl)."""
+"""Tests of the UE_ADL dataset reader (reach_eval.ue_adl)."""
 
 import csv
 from pathlib import Path
@@ -6,8 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ioc_worker.errors import DatasetError
-from ioc_worker.ue_adl import (
+from reach_eval.errors import DatasetError
+from reach_eval.ue_adl import (
     default_dataset_root, list_trials, load_person, load_subjects, load_trial, recorded_order,
     ROOT_ENV_VAR, TRIAL_HEADER,
 )

@@ -118,7 +118,6 @@ from rclpy.executors import Executor, ExternalShutdownException
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import String
 from threadpoolctl import threadpool_limits
@@ -136,21 +135,14 @@ from msg_adapters.json_messages import (
     converged_movement_from_mean, drop_reason, person_model_from_string, PredictionInfo,
     string_from_converged, string_from_prediction_info,
 )
-from reach_tools.ros_common import (
-    CONVERGED_QOS, cut_off_by_shutdown, INFO_QOS, models_qos, PREDICTION_QOS, RCLError,
-    TARGETS_QOS,
+from reach_ros.parameters import declare_config
+from reach_ros.qos import (
+    CONVERGED_QOS, INFO_QOS, models_qos, POSE_QOS, PREDICTION_QOS, TARGETS_QOS,
 )
-from reach_tools.ros_params import declare_config
+from reach_ros.shutdown import cut_off_by_shutdown, RCLError
 
-# Poses: BEST_EFFORT so that best-effort and reliable mocap drivers both connect. The
-# architecture names depth 10; measured here, depth 10 loses samples when the machine
-# stalls for 100 ms, so the queue is deeper (stamps, not counts, time everything). The
-# other topics use the architecture table's profiles (reach_tools.ros_common).
 # Longest slice of path / marker / info publishing per executor event, s.
 _SECONDARY_SLICE_S = 0.0005
-
-POSE_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT,
-                      history=HistoryPolicy.KEEP_LAST)
 
 
 def _stamp_of(pose: tuple[str, int, np.ndarray]) -> int:

@@ -21,7 +21,7 @@ from types import MappingProxyType
 import numpy as np
 from numpy.typing import NDArray
 
-from ioc_worker.errors import DatasetError
+from reach_eval.errors import DatasetError
 
 # Environment variable that overrides the dataset location.
 ROOT_ENV_VAR = 'HRP_UE_ADL_ROOT'

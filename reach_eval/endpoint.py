@@ -1,7 +1,7 @@
 """End point of the coming reach from the person's earlier reaches of the same task.
 
 The hybrid predictor's remaining error on UE-ADL is the end point (issue 5,
-:mod:`hybrid_predictor.evaluation`): told the true final wrist position the wrist's
+:mod:`reach_eval.evaluation`): told the true final wrist position the wrist's
 averaged DTW at 30 % observed falls from 0.75 to 0.46 cm (ADL001-ADL004, k = 2..5). This
 module holds the end-point estimators that were measured against the plain mean of the
 earlier ends, the study that measured them (:func:`end_study`), and the conditioning that
@@ -42,8 +42,8 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from hybrid_predictor.errors import EvaluationError
 from hybrid_predictor.promp import ProMP
+from reach_eval.errors import EvaluationError
 
 END_ESTIMATORS = ('mean', 'ewma', 'last')
 

@@ -38,7 +38,7 @@ online from the sequence's earlier predictions (:class:`~hybrid_predictor.phase.
 CovarianceCalibrator`, one per scored point and fraction).
 
 Baselines (k >= 2, trained on the earlier trials of the same sequence): see
-:mod:`hybrid_predictor.baselines`. ``constant_velocity`` runs over the true remaining
+:mod:`reach_eval.baselines`. ``constant_velocity`` runs over the true remaining
 duration; ``minjerk_mean_end``: from the state at the cut to the mean end point of the
 earlier trials over their mean remaining duration ``(1 - f) * mean duration``;
 ``template``; ``mp_promp``; ``minjerk_true_end``: to the true end point over the true
@@ -86,7 +86,7 @@ position (an oracle, std 1 mm, ``evaluate(end_fn=...)``) ours falls to 0.455 / 0
 (per k on ADL001-ADL004 0.48, 0.44, 0.56, 0.33), while the true duration changes nothing.
 The repetitions' final wrist positions scatter like independent draws around a
 per-sequence mean (sd 0.4-0.9 cm per axis; no drift, no bias of the k-th end along,
-across or above the reach direction), so no estimator of :mod:`hybrid_predictor.endpoint`
+across or above the reach direction), so no estimator of :mod:`reach_eval.endpoint`
 beats the plain mean of the earlier ends on both halves (distance from the true end 1.12
 / 0.93 cm; the best on ADL001-ADL004, ewma with decay 0.3, 1.08 / 0.96), and no quantity
 of the prefix tried predicts the draw (start posture, shoulder, position, velocity and
@@ -125,19 +125,20 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.stats import chi2
 
-from hybrid_predictor.baselines import (
-    constant_velocity, minimum_jerk_from_state, minimum_jerk_profile, mp_promp_prediction,
-    PointPrediction, template_prediction,
-)
-from hybrid_predictor.endpoint import condition_end, END_ESTIMATORS, estimate_end
-from hybrid_predictor.errors import EvaluationError
 from hybrid_predictor.fast_path import FastPhaseEstimator
+from hybrid_predictor.minimum_jerk import quintic
 from hybrid_predictor.phase import CovarianceCalibrator
 from hybrid_predictor.promp import kl_divergence, ProMP
 from hybrid_predictor.targets import TargetConfig, TargetPosterior
 from ioc_worker.dtw import averaged_dtw
 from ioc_worker.ioc import reach_window
-from ioc_worker.ue_adl import default_dataset_root, load_person, load_subjects, Trial
+from reach_eval.baselines import (
+    constant_velocity, minimum_jerk_from_state, mp_promp_prediction, PointPrediction,
+    template_prediction,
+)
+from reach_eval.endpoint import condition_end, END_ESTIMATORS, estimate_end
+from reach_eval.errors import EvaluationError
+from reach_eval.ue_adl import default_dataset_root, load_person, load_subjects, Trial
 
 POINTS = ('shoulder', 'elbow', 'wrist')
 # Points whose prediction is scored (indices into POINTS).
@@ -345,9 +346,9 @@ class OursConfig:
         say little about those of a ProMP learned from the person's reaches.
     end_estimator : str
         ``'promp'``: the wrist's end is the conditioned ProMP's (the default); one of
-        :data:`hybrid_predictor.endpoint.END_ESTIMATORS`: before the prefix, the ProMP is
+        :data:`reach_eval.endpoint.END_ESTIMATORS`: before the prefix, the ProMP is
         conditioned at phase 1 on that estimate from the earlier trials' final wrist
-        positions (:func:`~hybrid_predictor.endpoint.condition_end`; k >= 2 only).
+        positions (:func:`~reach_eval.endpoint.condition_end`; k >= 2 only).
     end_decay : float
         Decay of the ``'ewma'`` end estimator.
     end_std_m : float
@@ -491,7 +492,7 @@ def straight_line_seed(trial: ReachTrial, config: OursConfig, duration_s: float 
     end = start + np.stack([0.0 * shift, 0.5 * shift, shift])
     tau = np.linspace(0.0, duration_s, n_samples)
     zeros = np.zeros_like(start)
-    path = minimum_jerk_profile(start, zeros, zeros, end, duration_s, tau)
+    path = quintic(start, zeros, zeros, end, duration_s, tau)
     options = config.promp_kwargs()
     if config.target_std_m is not None:
         options.update(end_std_m=config.target_std_m, end_dims=WRIST_DIMS)

@@ -28,7 +28,7 @@ Topics (relative names, so a namespace per person works):
   is a new person: the core starts the model from the population prior (version 0, so
   the first update is version 1).
 
-Run: ``python -m ioc_worker.node --ros-args -p model_dir:=/path/to/models``.
+Run: ``python -m reach_ros.ioc_worker_node --ros-args -p model_dir:=/path/to/models``.
 
 Measured on the 2-core test machine (one worker process, ADL003 reaches of 50 samples):
 ``converged`` -> ``models`` took 6-10 s for the first job (process spawn, imports, OCP
@@ -66,7 +66,8 @@ from msg_adapters.errors import MessageError
 from msg_adapters.json_messages import (
     converged_from_string, drop_reason, string_from_person_model,
 )
-from reach_tools.ros_common import CONVERGED_QOS, cut_off_by_shutdown, models_qos, RCLError
+from reach_ros.qos import CONVERGED_QOS, models_qos
+from reach_ros.shutdown import cut_off_by_shutdown, RCLError
 
 NODE_NAME = 'ioc_worker'
 DEFAULT_MODEL_DIR = '~/.local/share/human_reach_prediction/person_models'

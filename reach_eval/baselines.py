@@ -29,7 +29,8 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from hybrid_predictor.errors import BaselineError
+from hybrid_predictor.minimum_jerk import quintic
+from reach_eval.errors import BaselineError
 
 # Step of the predicted time axes, s (the dataset's 100 Hz sampling).
 DEFAULT_DT_S = 0.01
@@ -175,46 +176,6 @@ def state_at_cut(times_s: ArrayLike, positions_m: ArrayLike,
     return positions[-1].copy(), velocity, acceleration
 
 
-def minimum_jerk_profile(start_m: ArrayLike, start_velocity_mps: ArrayLike,
-                         start_acceleration_mps2: ArrayLike, end_m: ArrayLike,
-                         duration_s: float, elapsed_s: ArrayLike) -> NDArray[np.float64]:
-    """Evaluate the minimum-jerk quintic with the given boundary states (Flash & Hogan).
-
-    The end state is at rest (zero velocity and acceleration). Beyond ``duration_s`` the
-    end point is held.
-
-    Parameters
-    ----------
-    start_m, start_velocity_mps, start_acceleration_mps2, end_m : array_like, shape (...)
-        Boundary values, broadcastable to one shape.
-    duration_s : float
-        Movement time from the start state to the end point, s (> 0).
-    elapsed_s : array_like, shape (m,)
-        Times since the start state, s.
-
-    Returns
-    -------
-    numpy.ndarray, shape (m, ...)
-
-    """
-    if not (duration_s > 0.0 and math.isfinite(duration_s)):
-        msg = f'duration_s: expected a finite positive duration, got {duration_s!r}'
-        raise BaselineError(msg)
-    x0, v0, a0, xf = np.broadcast_arrays(*(np.asarray(v, dtype=np.float64) for v in (
-        start_m, start_velocity_mps, start_acceleration_mps2, end_m)))
-    big_t = float(duration_s)
-    tau = np.clip(np.asarray(elapsed_s, dtype=np.float64), 0.0, big_t)
-    # p(t) = x0 + v0 t + a0 t^2 / 2 + c3 t^3 + c4 t^4 + c5 t^5 with p, p', p'' at T fixed.
-    d = xf - x0 - v0 * big_t - 0.5 * a0 * big_t ** 2
-    dv = -v0 - a0 * big_t
-    da = -a0
-    c3 = (10.0 * d - 4.0 * dv * big_t + 0.5 * da * big_t ** 2) / big_t ** 3
-    c4 = (-15.0 * d + 7.0 * dv * big_t - da * big_t ** 2) / big_t ** 4
-    c5 = (6.0 * d - 3.0 * dv * big_t + 0.5 * da * big_t ** 2) / big_t ** 5
-    t = tau.reshape((-1,) + (1,) * x0.ndim)
-    return (x0 + v0 * t + 0.5 * a0 * t ** 2 + c3 * t ** 3 + c4 * t ** 4 + c5 * t ** 5)
-
-
 def minimum_jerk_from_state(times_s: ArrayLike, positions_m: ArrayLike, end_m: ArrayLike,
                             remaining_s: float, *, n_fit: int = 9,
                             use_acceleration: bool = False,
@@ -251,8 +212,8 @@ def minimum_jerk_from_state(times_s: ArrayLike, positions_m: ArrayLike, end_m: A
     if not use_acceleration:
         acceleration = np.zeros_like(acceleration)
     future = future_times(float(times[-1]), float(times[-1]) + remaining_s, dt_s)
-    mean = minimum_jerk_profile(position, velocity, acceleration, end, max(remaining_s, dt_s),
-                                future - times[-1])
+    mean = quintic(position, velocity, acceleration, end, max(remaining_s, dt_s),
+                   future - times[-1])
     return PointPrediction(future, mean)
 
 

@@ -1,0 +1,1 @@
+"""Pure helpers under every other package: crash-safe file writes."""

@@ -1,0 +1,152 @@
+"""The QoS table of the package's topics (``architecture.md``), the one place it is written.
+
+Profiles of the nodes' publishers and subscriptions as named constants, the topic table
+(relative name -> profile and message type) and the rules the tools use to pick a
+profile per topic.
+
+QoS compatibility, in short (DDS request/offer rules): a RELIABLE publisher serves both
+RELIABLE and BEST_EFFORT subscriptions, a BEST_EFFORT publisher only BEST_EFFORT ones; a
+TRANSIENT_LOCAL publisher serves both durabilities, a VOLATILE publisher only VOLATILE
+subscriptions. Hence the replay publishers offer RELIABLE (and TRANSIENT_LOCAL on the
+latched topics), and the recorder requests no more than every discovered publisher offers.
+"""
+
+from collections.abc import Sequence
+
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+CLOCK_TOPIC = '/clock'
+CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
+
+# Subscription profiles of the architecture table (what our nodes use).
+# Poses: BEST_EFFORT connects to reliable and best-effort drivers; depth 100, not the
+# table's 10, because a 100 ms stall of a 2-core machine at 3 x 250 Hz overflows 10.
+POSE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                      reliability=ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.VOLATILE)
+TARGETS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+PREDICTION_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2,
+                            reliability=ReliabilityPolicy.RELIABLE,
+                            durability=DurabilityPolicy.VOLATILE)
+INFO_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+CONVERGED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                           reliability=ReliabilityPolicy.RELIABLE,
+                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
+MODELS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                        reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def models_qos(max_persons: int) -> QoSProfile:
+    """Return the ``models`` QoS: RELIABLE, TRANSIENT_LOCAL, one slot per person."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=max(1, int(max_persons)),
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+DEFAULT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
+
+# Tool profiles. Depths are deep because a 100 ms stall of a 2-core machine must not
+# overflow a queue at replay rates of several hundred messages per second per topic.
+TOOL_DEPTH = 1000
+CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                       reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
+
+# Relative topic names (the tail of a resolved name) -> table profile and message type.
+_POSE_TAILS = ('shoulder/pose', 'elbow/pose', 'wrist/pose')
+_TABLE: tuple[tuple[str, QoSProfile, str], ...] = (
+    ('shoulder/pose', POSE_QOS, 'geometry_msgs/msg/PoseStamped'),
+    ('elbow/pose', POSE_QOS, 'geometry_msgs/msg/PoseStamped'),
+    ('wrist/pose', POSE_QOS, 'geometry_msgs/msg/PoseStamped'),
+    ('targets', TARGETS_QOS, 'geometry_msgs/msg/PoseArray'),
+    ('prediction/distribution', PREDICTION_QOS, 'sensor_msgs/msg/PointCloud2'),
+    ('prediction/wrist_path', PREDICTION_QOS, 'nav_msgs/msg/Path'),
+    ('prediction/elbow_path', PREDICTION_QOS, 'nav_msgs/msg/Path'),
+    ('prediction/markers', PREDICTION_QOS, 'visualization_msgs/msg/MarkerArray'),
+    ('prediction/info', INFO_QOS, 'std_msgs/msg/String'),
+    ('converged', CONVERGED_QOS, 'std_msgs/msg/String'),
+    ('models', MODELS_QOS, 'std_msgs/msg/String'),
+)
+# Output topics of the predictor and worker, relative (resolved in the tool's namespace).
+PREDICTION_TOPICS: dict[str, str] = {tail: type_name for tail, _, type_name in _TABLE
+                                     if tail.startswith('prediction/')
+                                     or tail in ('converged', 'models')}
+
+
+def table_qos_for_topic(topic: str) -> QoSProfile | None:
+    """Return the architecture table's profile of a topic by its name's tail, or None."""
+    name = topic.rstrip('/')
+    for tail, profile, _ in _TABLE:
+        if name == tail or name.endswith('/' + tail):
+            return profile
+    return None
+
+
+def is_pose_topic(topic: str) -> bool:
+    """Return True for a shoulder, elbow or wrist pose topic of the table."""
+    return any(topic == t or topic.endswith('/' + t) for t in _POSE_TAILS)
+
+
+def replay_qos_for_topic(topic: str) -> QoSProfile:
+    """Return the profile a replay publisher offers on ``topic``.
+
+    RELIABLE with depth :data:`TOOL_DEPTH`, so RELIABLE and BEST_EFFORT subscriptions both
+    connect; TRANSIENT_LOCAL on the table's latched topics (``targets``, ``converged``,
+    ``models``) so their TRANSIENT_LOCAL subscriptions connect too, VOLATILE elsewhere so a
+    late subscriber does not get a burst of stale poses.
+    """
+    table = table_qos_for_topic(topic)
+    durability = (DurabilityPolicy.TRANSIENT_LOCAL
+                  if table is not None and table.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                  else DurabilityPolicy.VOLATILE)
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=TOOL_DEPTH,
+                      reliability=ReliabilityPolicy.RELIABLE, durability=durability)
+
+
+def subscription_qos_for_topic(topic: str, offered: Sequence[QoSProfile] = (),
+                               depth: int = TOOL_DEPTH) -> QoSProfile:
+    """Return the profile a tool subscription requests on ``topic``.
+
+    Starts from the table (pose topics BEST_EFFORT, predictions RELIABLE, ``converged`` /
+    ``models`` / ``targets`` RELIABLE + TRANSIENT_LOCAL; other topics RELIABLE, VOLATILE)
+    and requests no more than the discovered publishers offer, so it always matches them:
+    RELIABLE only if every publisher is RELIABLE (for pose topics: only if there are
+    publishers and all are RELIABLE, which makes recording of a reliable source lossless),
+    TRANSIENT_LOCAL only if the table says so and every publisher offers it.
+
+    Parameters
+    ----------
+    topic : str
+        Resolved topic name.
+    offered : sequence of QoSProfile
+        Profiles of the publishers found on the topic (may be empty).
+    depth : int
+        History depth (at least the table's).
+
+    """
+    table = table_qos_for_topic(topic) or DEFAULT_QOS
+    reliable_pubs = all(p.reliability == ReliabilityPolicy.RELIABLE for p in offered)
+    if is_pose_topic(topic):
+        reliable = bool(offered) and reliable_pubs
+    else:
+        reliable = table.reliability == ReliabilityPolicy.RELIABLE and reliable_pubs
+    latched = (table.durability == DurabilityPolicy.TRANSIENT_LOCAL
+               and all(p.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in offered))
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=max(depth, table.depth),
+        reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+        durability=(DurabilityPolicy.TRANSIENT_LOCAL if latched
+                    else DurabilityPolicy.VOLATILE))
+
+
+def describe_qos(profile: QoSProfile) -> str:
+    """Return a short text like ``RELIABLE/VOLATILE/depth 1000``."""
+    return (f'{profile.reliability.name}/{profile.durability.name}/'
+            f'depth {profile.depth}')
