@@ -1,1 +1,1 @@
-"""Pure helpers under every other package: crash-safe file writes."""
+"""Pure helpers under every other package: crash-safe file writes, config settings."""

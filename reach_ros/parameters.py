@@ -1,10 +1,12 @@
 """ROS parameters from frozen config dataclasses: declare once, read back a new config.
 
 Each field of a (nested) config dataclass becomes one parameter named by its dotted path
-(``segmentation.onset_speed_mps``), with the field's default as the parameter default and
-the description taken from the dataclass's numpydoc ``Attributes`` section. Values are read
-once at start and turned at once into a new frozen config, so cores never read ROS
-parameters; the config's own validation reports a bad value with its name.
+(``segmentation.onset_speed_mps``), with the field's default as the parameter default.
+Its description and range come from the field's :class:`reach_common.settings.Setting`
+(a ``FloatingPointRange`` / ``IntegerRange`` where both bounds are given), or else from the
+dataclass's numpydoc ``Attributes`` section. Values are read once at start and turned at
+once into a new frozen config, so cores never read ROS parameters; the config's own
+validation reports a bad value with its name.
 """
 
 from __future__ import annotations
@@ -14,7 +16,11 @@ import re
 import textwrap
 from typing import Any
 
-from rcl_interfaces.msg import ParameterDescriptor, ParameterType
+from rcl_interfaces.msg import (
+    FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType,
+)
+
+from reach_common.settings import Setting, setting_of
 
 _ATTRIBUTE_LINE = re.compile(r'^(\s*)([a-z_][a-z0-9_, ]*) : (.+)$')
 
@@ -68,6 +74,22 @@ def _parameter_type(value: Any) -> int | None:
     return None
 
 
+def _descriptor(name: str, kind: int, spec: Setting | None,
+                fallback: str) -> ParameterDescriptor:
+    """Return a read-only descriptor with the setting's one line and range."""
+    descriptor = ParameterDescriptor(name=name, type=kind, read_only=True,
+                                     description=fallback if spec is None else spec.summary())
+    if spec is None or spec.low is None or spec.high is None:
+        return descriptor
+    if kind == ParameterType.PARAMETER_DOUBLE:
+        descriptor.floating_point_range = [FloatingPointRange(
+            from_value=float(spec.low), to_value=float(spec.high), step=0.0)]
+    elif kind == ParameterType.PARAMETER_INTEGER:
+        descriptor.integer_range = [IntegerRange(
+            from_value=int(spec.low), to_value=int(spec.high), step=1)]
+    return descriptor
+
+
 def declare_config(node: Any, config: Any, prefix: str = '') -> Any:
     """Declare every field of ``config`` as a read-only parameter and return the values.
 
@@ -97,9 +119,8 @@ def declare_config(node: Any, config: Any, prefix: str = '') -> Any:
         kind = _parameter_type(value)
         if kind is None:
             continue
-        descriptor = ParameterDescriptor(
-            name=name, type=kind, read_only=True,
-            description=descriptions.get(field.name, field.name.replace('_', ' ')))
+        descriptor = _descriptor(name, kind, setting_of(field),
+                                 descriptions.get(field.name, field.name.replace('_', ' ')))
         default = list(value) if isinstance(value, tuple) else value
         if kind == ParameterType.PARAMETER_DOUBLE_ARRAY:
             default = [float(v) for v in default]
