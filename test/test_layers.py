@@ -1,5 +1,7 @@
 """The packages form layers: imports run one way only, and no module imports itself back.
 
+Run as a script, it prints the package import graph (modules importing each package).
+
 The order, bottom to top (a package may import only the ones below it)::
 
     reach_common < ioc_worker < hybrid_predictor < msg_adapters < reach_ros < reach_tools
@@ -103,3 +105,20 @@ def test_no_import_cycle_between_modules():
 ])
 def test_the_cycle_finder_finds_cycles(graph, expected):
     assert find_cycle(graph) == expected
+
+
+def package_graph():
+    """Return {package: {imported package: number of importing modules}}."""
+    out = {package: {} for package in ALLOWED}
+    for module, targets in import_graph().items():
+        for package in {t.split('.')[0] for t in targets} - {module.split('.')[0]}:
+            row = out[module.split('.')[0]]
+            row[package] = row.get(package, 0) + 1
+    return out
+
+
+if __name__ == '__main__':
+    # The package import graph: python test/test_layers.py
+    for package, row in package_graph().items():
+        arrows = ', '.join(f'{p} ({n})' for p, n in sorted(row.items())) or '-'
+        print(f'{package:17s} -> {arrows}')
