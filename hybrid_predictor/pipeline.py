@@ -50,8 +50,9 @@ Learning and convergence (Sec. 4.3.2-4.3.3)
     from onset to end) updates that target's ProMP and the
     :class:`~hybrid_predictor.promp.ConvergenceMonitor` compares the new posterior with the
     previous one. When it reports convergence (and the prior is the composite seed, or
-    seeding is off or failed for the target) a :class:`ConvergedEvent` is queued, once per
-    convergence (re-armed when the monitor stops reporting convergence).
+    seeding is off or failed for the target) a
+    :class:`~ioc_worker.converged.ConvergedMovement` is queued, once per convergence
+    (re-armed when the monitor stops reporting convergence).
 
 Output
     During a movement every accepted sample returns a :class:`StepOutput` (status
@@ -151,11 +152,10 @@ from scipy.linalg.lapack import dpotrf, dtrtrs
 from hybrid_predictor.errors import (
     PhaseEstimationError, PipelineError, ProMPError, TargetError,
 )
-from hybrid_predictor.fast_path import (
-    add_sample_to_each, add_samples_to_each, FastPhaseEstimator, min_eigenvalue_below,
-    observed_marginal, observed_weight_indices, roll_out_targets,
-)
+from hybrid_predictor.marginal import observed_marginal, observed_weight_indices
 from hybrid_predictor.minimum_jerk import normalised_profile
+from hybrid_predictor.mixture import min_eigenvalue_below, roll_out_targets
+from hybrid_predictor.phase import PhaseEstimator
 from hybrid_predictor.promp import ConvergenceMonitor, ProMP
 from hybrid_predictor.seeding import CompositeModelSeeder, DurationModel, SeedConfig
 from hybrid_predictor.segmentation import (
@@ -164,7 +164,8 @@ from hybrid_predictor.segmentation import (
 )
 from hybrid_predictor.targets import combine_predictions, TargetConfig, TargetPosterior, TargetSet
 from ioc_worker.arm_model import ArmParams, observe_joint_angles
-from ioc_worker.errors import ArmModelError
+from ioc_worker.converged import converged_movement_from_mean, ConvergedMovement
+from ioc_worker.errors import ArmModelError, ConvergedError
 
 POINTS = ('shoulder', 'elbow', 'wrist')
 STATUS_PREDICTING = 'predicting'
@@ -218,7 +219,7 @@ class ModelConfig:
     kl_n_consecutive : int
         Consecutive updates below the threshold for convergence.
     converged_n_samples : int
-        Samples of the converged mean in a :class:`ConvergedEvent` (>= 2).
+        Samples of the converged mean in a ``ConvergedMovement`` (>= 2).
 
     """
 
@@ -376,7 +377,7 @@ class PredictionConfig:
         0.59). Chosen looking at the ADL001 trials of that bag, so it is no clean
         hold-out for this choice. Cost: with one covariance for all targets, one
         factorisation per candidate duration gives every target's evidence
-        (:meth:`~hybrid_predictor.fast_path.FastPhaseEstimator.log_likelihoods`, the
+        (:meth:`~hybrid_predictor.fast_path.PhaseEstimator.log_likelihoods`, the
         targets' information vectors as extra rows of one bordered Cholesky), on one grid
         spanning the targets' candidate ranges, each with its own duration prior on it.
         ``bench/bench_node_latency.py --role core``, 'own' -> one evidence estimator per
@@ -416,7 +417,7 @@ class PredictionConfig:
         every candidate on every N-th sample; in between it climbs to a more probable
         neighbour, from the prior's mode on the first sample of a movement and from the
         previous MAP after, 3-5 factorisations instead of ``n_phase_candidates``
-        (:meth:`~hybrid_predictor.fast_path.FastPhaseEstimator.map_conditioned`). 1 =
+        (:meth:`~hybrid_predictor.fast_path.PhaseEstimator.map_conditioned`). 1 =
         every candidate on every sample. On the bundled bag's ADL003 R stream (at 250 and
         at 100 Hz) the predictions are those of 1 to the last bit, and the online errors
         on both bags to the reported digit; the core's median 1.26 -> 1.14 ms.
@@ -642,47 +643,6 @@ class StepOutput:
         return self.means_m[:, 2]
 
 
-@dataclass(frozen=True, eq=False)
-class ConvergedEvent:
-    """A (person, target) ProMP has converged: the fields of ``converged/1``.
-
-    Field names match :class:`msg_adapters.json_messages.ConvergedMovement`.
-
-    Attributes
-    ----------
-    person_id : str
-    target_id : int
-    q_start_rad, q_end_rad : numpy.ndarray, shape (3,)
-        Arm-model postures ``G`` of the converged mean's first and last sample, rad.
-    duration_s : float
-        Mean duration of the converged ProMP, s.
-    t_s : numpy.ndarray, shape (n,)
-        Sample times from the onset, 0 to ``duration_s``, s.
-    shoulder_m, elbow_m, wrist_m : numpy.ndarray, shape (n, 3)
-        Converged mean, world frame, m.
-    n_observations : int
-        Movements stored in the ProMP.
-    kl_last : float
-        Last KL divergence between successive posteriors, nats.
-    stamp_s : float
-        Stamp of the sample at which the convergence was found, s.
-
-    """
-
-    person_id: str
-    target_id: int
-    q_start_rad: NDArray[np.float64]
-    q_end_rad: NDArray[np.float64]
-    duration_s: float
-    t_s: NDArray[np.float64]
-    shoulder_m: NDArray[np.float64]
-    elbow_m: NDArray[np.float64]
-    wrist_m: NDArray[np.float64]
-    n_observations: int
-    kl_last: float
-    stamp_s: float
-
-
 # ------------------------------------------------------------------------------ internals
 
 
@@ -743,7 +703,7 @@ class _Running:
     evidence_grid: ProMP | None = None
     # Phase estimators by target (-1: evidence_grid's); each gets the samples added since
     # its last use when it is used (a pruned target's in one batch at its next check).
-    estimators: dict[int, FastPhaseEstimator] = field(default_factory=dict)
+    estimators: dict[int, PhaseEstimator] = field(default_factory=dict)
     synced: dict[int, int] = field(default_factory=dict)
     onset_log_density: dict[int, float] = field(default_factory=dict)
     pruned: set[int] = field(default_factory=set)
@@ -772,7 +732,7 @@ def onset_log_density(promp: ProMP, elapsed_s: ArrayLike, positions_m: ArrayLike
     (13 samples of 6 coordinates at 250 Hz: 0.1 instead of 0.37 ms).
     """
     elapsed = np.asarray(elapsed_s, dtype=np.float64)
-    phi = promp._basis(elapsed / duration_s)   # (m, K), phases clipped to [0, 1]
+    phi = promp.basis_unchecked(elapsed / duration_s)   # (m, K), phases clipped to [0, 1]
     k = promp.n_basis
     obs, span = observed_weight_indices(dims, k)
     n_dims = obs.size // k
@@ -925,13 +885,13 @@ class PredictorCore:
         self._next_movement_id = 0
         self._last_t: float | None = None
         self._last_posture: NDArray[np.float64] | None = None
-        self._events: list[ConvergedEvent] = []
+        self._events: list[ConvergedMovement] = []
         self._stats: Counter[str] = Counter()
         self._evidence_cache: tuple[tuple[int, ...], list[ProMP], ProMP,
                                     list[ProMP]] | None = None
         # Sample-free phase estimators per model (and kind), restarted at each onset.
         self._estimator_templates: dict[tuple[int, bool],
-                                        tuple[ProMP, FastPhaseEstimator]] = {}
+                                        tuple[ProMP, PhaseEstimator]] = {}
         self._noise_m = self.config.promp.noise_std_m
         # The pooled evidence's fixed parts for the current models (_evidence_setup_for).
         self._evidence_setup: tuple[ProMP, NDArray[np.float64], NDArray[np.float64]] | None = None
@@ -971,8 +931,8 @@ class PredictorCore:
         return sum(1 for s in self._states.values()
                    if s.future is not None and not s.seeded and s.seed_error is None)
 
-    def pop_events(self) -> list[ConvergedEvent]:
-        """Return and forget the queued :class:`ConvergedEvent` s, oldest first."""
+    def pop_events(self) -> list[ConvergedMovement]:
+        """Return and forget the queued converged movements, oldest first."""
         events, self._events = self._events, []
         return events
 
@@ -1253,7 +1213,7 @@ class PredictorCore:
         if running.posterior is not None:
             running.posterior.add_sample(t, y[0:3], y[3:6], y[6:9])
 
-    def _estimator(self, running: _Running, index: int) -> FastPhaseEstimator:
+    def _estimator(self, running: _Running, index: int) -> PhaseEstimator:
         """Return target ``index``'s phase estimator, given every sample so far.
 
         ``index`` -1: the pooled evidence models' shared estimator (``_evidence_grid``).
@@ -1273,7 +1233,7 @@ class PredictorCore:
         running.synced[index] = n
         return estimator
 
-    def _new_estimator(self, running: _Running, index: int) -> FastPhaseEstimator:
+    def _new_estimator(self, running: _Running, index: int) -> PhaseEstimator:
         """Start target ``index``'s (-1: the pooled evidence's) estimator, no samples yet."""
         model = running.evidence_grid if index < 0 else running.models[index]
         estimator = self._estimator_template(model, index < 0).restarted(running.onset_s)
@@ -1302,22 +1262,24 @@ class PredictorCore:
             # (as _estimator would, one by one).
             estimators = [self._new_estimator(running, index) for index in new]
             if n == 1:
-                add_sample_to_each(estimators, running.times_s[0],
-                                   running.positions_m[0][self._phase_dims])
+                PhaseEstimator.add_sample_to_each(
+                    estimators, running.times_s[0], running.positions_m[0][self._phase_dims])
             else:
-                add_samples_to_each(estimators, np.asarray(running.times_s),
-                                    np.asarray(running.positions_m)[:, self._phase_dims])
+                PhaseEstimator.add_samples_to_each(
+                    estimators, np.asarray(running.times_s),
+                    np.asarray(running.positions_m)[:, self._phase_dims])
             for index in new:
                 running.synced[index] = n
         behind = [index for index in wanted if running.synced.get(index) == n - 1]
         if len(behind) < 2:
             return
-        add_sample_to_each([running.estimators[index] for index in behind],
-                           running.times_s[-1], running.positions_m[-1][self._phase_dims])
+        PhaseEstimator.add_sample_to_each([running.estimators[index] for index in behind],
+                                          running.times_s[-1],
+                                          running.positions_m[-1][self._phase_dims])
         for index in behind:
             running.synced[index] = n
 
-    def _estimator_template(self, model: ProMP, shared: bool) -> FastPhaseEstimator:
+    def _estimator_template(self, model: ProMP, shared: bool) -> PhaseEstimator:
         """Return ``model``'s sample-free phase estimator (built once per model).
 
         ``shared``: the pooled evidence's estimator (its own candidate grid). Movements
@@ -1330,7 +1292,7 @@ class PredictorCore:
         if cached is not None and cached[0] is model:
             return cached[1]
         cfg = self.config.prediction
-        template = FastPhaseEstimator(
+        template = PhaseEstimator(
             model, 0.0, dims=self._phase_dims,
             n_candidates=cfg.target_evidence_candidates if shared else cfg.n_phase_candidates,
             evidence_weight=cfg.phase_evidence_weight,
@@ -1547,27 +1509,20 @@ class PredictorCore:
                 self._events.append(event)
                 self._stats['converged_events'] += 1
 
-    def _converged_event(self, state: _TargetState, t: float) -> ConvergedEvent | None:
+    def _converged_event(self, state: _TargetState, t: float) -> ConvergedMovement | None:
         promp = state.promp
         times, mean = promp.mean_duration_trajectory(self.config.promp.converged_n_samples)
         ends = mean[[0, -1]]
         try:
             q = observe_joint_angles(ends[:, 0:3], ends[:, 3:6], ends[:, 6:9],
                                      side=self.side).q_rad
-        except ArmModelError:
+            return converged_movement_from_mean(
+                self.person_id, state.target_id, q[0], q[1], times, mean, promp.n_demos_,
+                float(state.monitor.kl_history_[-1]), float(t),
+                duration_s=float(promp.duration_mean_s_))
+        except (ArmModelError, ConvergedError):
             self._stats['converged_invalid'] += 1
             return None
-        kl_last = state.monitor.kl_history_[-1]
-        values = np.concatenate([times, mean.ravel(), q.ravel(), [kl_last]])
-        if not np.all(np.isfinite(values)) or not np.all(np.diff(times) > 0.0):
-            self._stats['converged_invalid'] += 1
-            return None
-        return ConvergedEvent(
-            person_id=self.person_id, target_id=state.target_id, q_start_rad=q[0].copy(),
-            q_end_rad=q[1].copy(), duration_s=float(promp.duration_mean_s_), t_s=times,
-            shoulder_m=mean[:, 0:3].copy(), elbow_m=mean[:, 3:6].copy(),
-            wrist_m=mean[:, 6:9].copy(), n_observations=promp.n_demos_,
-            kl_last=float(kl_last), stamp_s=float(t))
 
     # ------------------------------------------------------------------ prediction
 
@@ -1656,7 +1611,7 @@ class PredictorCore:
                 scores[index] = _logsumexp(weight * log_lik + estimator.normalised_log_prior)
         else:
             # Pooled: the same covariance for every target, so one factorisation per
-            # candidate duration serves them all (FastPhaseEstimator.log_likelihoods).
+            # candidate duration serves them all (PhaseEstimator.log_likelihoods).
             shared = self._estimator(running, -1)
             if running.evidence_means is None:
                 _, running.evidence_means, running.evidence_log_priors = (
@@ -1748,7 +1703,7 @@ class PredictorCore:
                 self._stats['targets_restored'] += 1
 
     def _onset_log_density(self, running: _Running, index: int,
-                           estimator: FastPhaseEstimator, duration_s: float | None) -> float:
+                           estimator: PhaseEstimator, duration_s: float | None) -> float:
         """Log density of the onset samples under target ``index`` (0 when switched off).
 
         ``estimator`` gives the observed coordinates and their noise; ``duration_s`` the

@@ -43,6 +43,14 @@ class GprFitError(RuntimeError):
     """
 
 
+class ConvergedError(ValueError):
+    """A converged movement (``converged/1``) is malformed or inconsistent."""
+
+
+class ConvergedUnknownKeysError(ConvergedError):
+    """A ``converged/1`` object has keys its version does not define (new key: new version)."""
+
+
 class IocJobError(ValueError):
     """An IOC job (a converged movement to learn from) or its stored file is malformed."""
 

@@ -35,7 +35,6 @@ import multiprocessing
 import os
 from pathlib import Path
 import queue
-import re
 import signal
 import threading
 import time
@@ -45,24 +44,23 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from ioc_worker.arm_model import arm_params_from_anthropometry, ArmParams
+from ioc_worker.converged import ConvergedMovement
 from ioc_worker.errors import (
-    GprFitError, IocJobError, IocWorkerError, PersonModelError,
+    ConvergedError, GprFitError, IocJobError, IocWorkerError, PersonModelError,
 )
 from ioc_worker.ioc import InverseOptimalControl, IocConfig, observed_reach
 from ioc_worker.person_model import (
     load_person_models, N_COSTS, N_INPUTS, PersonModel, save_person_model, WeightGpr,
 )
+from reach_common.json_checks import finite_number, non_negative_int
 from reach_common.persistence import atomic_write_json, fsync_path
 
 JOB_SCHEMA = 'ioc_job/1'
 FAILED_SCHEMA = 'ioc_failed/1'
 LEDGER_SCHEMA = 'ioc_ledger/1'
-CONVERGED_SCHEMA = 'converged/1'
 MAX_FILE_BYTES = 5_000_000
-MAX_SAMPLES = 10_000
 # Kept of an unreadable pending file in its failed/ record, for a human to look at.
 MAX_QUARANTINED_CHARS = 4096
-_ID_PATTERN = re.compile(r'^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$')
 
 SUBMIT_QUEUED = 'queued'
 SUBMIT_DUPLICATE = 'duplicate'
@@ -171,92 +169,23 @@ def job_id_for(person_id: str, target_id: int, stamp_s: float) -> str:
     return f'{person_id}__t{int(target_id)}__{int(round(float(stamp_s) * 1e9))}'
 
 
-def _finite_array(value: Any, name: str, shape: tuple[int | None, ...]) -> np.ndarray:
-    """Return ``value`` as a finite float array of ``shape`` (None: any length)."""
-    try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise IocJobError(f'expected {name} as numbers, got {type(value).__name__}') from exc
-    if arr.ndim != len(shape) or any(s is not None and a != s
-                                     for a, s in zip(arr.shape, shape)):
-        raise IocJobError(f'expected {name} of shape {shape}, got {arr.shape}')
-    if not np.all(np.isfinite(arr)):
-        raise IocJobError(f'expected finite {name}, got NaN or Inf')
-    return arr
-
-
-def _number(value: Any, name: str, minimum: float = 0.0) -> float:
-    """Return a finite number >= ``minimum`` (bool refused)."""
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.number)):
-        raise IocJobError(f'expected {name} as a number, got {type(value).__name__}')
-    number = float(value)
-    if not math.isfinite(number) or number < minimum:
-        raise IocJobError(f'expected {name} finite and >= {minimum}, got {number!r}')
-    return number
-
-
-def check_converged_data(data: Any) -> dict[str, Any]:
-    """Validate a ``converged/1`` movement given as plain data or as an object with ``to_dict``.
+def movement_from_job_data(data: Any) -> ConvergedMovement:
+    """Return ``data`` (a movement or its ``converged/1`` dict) as a validated movement.
 
     The node validates the message itself (``msg_adapters``); this check keeps the core
     safe on its own and on files read back from ``pending/``.
 
-    Parameters
-    ----------
-    data : dict or object with ``to_dict()``
-        The ``converged/1`` content (e.g. a ``msg_adapters`` ``ConvergedMovement``).
-
-    Returns
-    -------
-    dict
-        The same content, normalised to JSON types (lists of floats).
-
     Raises
     ------
     IocJobError
-        Stating what was expected and what was found.
+        Stating what was expected and what was found (the record's error chained).
     """
-    if not isinstance(data, Mapping) and callable(getattr(data, 'to_dict', None)):
-        data = data.to_dict()
-    if not isinstance(data, Mapping):
-        raise IocJobError(f'expected a converged/1 object, got {type(data).__name__}')
-    if data.get('schema', CONVERGED_SCHEMA) != CONVERGED_SCHEMA:
-        raise IocJobError(f'expected schema {CONVERGED_SCHEMA!r}, got {data.get("schema")!r}')
-    missing = [k for k in ('person_id', 'target_id', 'q_start', 'q_end', 'samples', 'stamp')
-               if k not in data]
-    if missing:
-        raise IocJobError(f'expected keys {missing} in the converged movement, they are missing')
-    person_id = data['person_id']
-    if not isinstance(person_id, str) or not _ID_PATTERN.match(person_id):
-        raise IocJobError(f'expected person_id of 1-64 characters [A-Za-z0-9_.-] not '
-                          f'starting with a dot or dash, got {person_id!r}')
-    target_id = data['target_id']
-    if isinstance(target_id, bool) or not isinstance(target_id, (int, np.integer)) \
-            or target_id < 0:
-        raise IocJobError(f'expected target_id as an integer >= 0, got {target_id!r}')
-    samples = data['samples']
-    if not isinstance(samples, Mapping):
-        raise IocJobError(f'expected samples as an object, got {type(samples).__name__}')
-    t = _finite_array(samples.get('t'), 'samples.t', (None,))
-    if not 2 <= t.shape[0] <= MAX_SAMPLES:
-        raise IocJobError(f'expected 2 to {MAX_SAMPLES} samples, got {t.shape[0]}')
-    if np.any(np.diff(t) <= 0.0):
-        raise IocJobError('expected strictly increasing samples.t')
-    points = {name: _finite_array(samples.get(name), f'samples.{name}', (t.shape[0], 3))
-              for name in ('shoulder', 'elbow', 'wrist')}
-    out: dict[str, Any] = {}
-    # The optional fields are kept (as JSON numbers) for a human reading the job files.
-    for key, kind in (('duration_s', float), ('kl_last', float), ('n_observations', int)):
-        if key in data:
-            out[key] = kind(_number(data[key], key))
-    out.update({
-        'schema': CONVERGED_SCHEMA, 'person_id': person_id, 'target_id': int(target_id),
-        'q_start': _finite_array(data['q_start'], 'q_start', (3,)).tolist(),
-        'q_end': _finite_array(data['q_end'], 'q_end', (3,)).tolist(),
-        'stamp': _number(data['stamp'], 'stamp'),
-        'samples': {'t': t.tolist(), **{k: v.tolist() for k, v in points.items()}},
-    })
-    return out
+    if isinstance(data, ConvergedMovement):
+        return data
+    try:
+        return ConvergedMovement.from_dict(data)
+    except ConvergedError as exc:
+        raise IocJobError(f'invalid converged movement: {exc}') from exc
 
 
 def _check_job(data: Any, file_stem: str) -> dict[str, Any]:
@@ -264,17 +193,18 @@ def _check_job(data: Any, file_stem: str) -> dict[str, Any]:
     if not isinstance(data, dict) or data.get('schema') != JOB_SCHEMA:
         found = data.get('schema') if isinstance(data, dict) else type(data).__name__
         raise IocJobError(f'expected a {JOB_SCHEMA} object, got {found!r}')
-    converged = check_converged_data(data.get('converged'))
-    job_id = job_id_for(converged['person_id'], converged['target_id'], converged['stamp'])
+    converged = movement_from_job_data(data.get('converged'))
+    job_id = job_id_for(converged.person_id, converged.target_id, converged.stamp_s)
     if data.get('job_id') != job_id or file_stem != job_id:
         raise IocJobError(f'expected job id {job_id!r} (from the movement) in the file and its '
                           f'name, got {data.get("job_id")!r} in {file_stem!r}')
     attempt = data.get('attempt', 0)
     received = data.get('received_wall_s', 0.0)
-    return {'schema': JOB_SCHEMA, 'job_id': job_id, 'person_id': converged['person_id'],
-            'target_id': converged['target_id'], 'stamp': converged['stamp'],
-            'received_wall_s': _number(received, 'received_wall_s'),
-            'attempt': int(_number(attempt, 'attempt')), 'converged': converged}
+    return {'schema': JOB_SCHEMA, 'job_id': job_id, 'person_id': converged.person_id,
+            'target_id': converged.target_id, 'stamp': converged.stamp_s,
+            'received_wall_s': finite_number(received, 'received_wall_s', IocJobError, 0.0),
+            'attempt': non_negative_int(attempt, 'attempt', IocJobError),
+            'converged': converged.to_dict()}
 
 
 # --------------------------------------------------------------------------- files
@@ -477,8 +407,8 @@ class IocWorkerCore:
 
         Parameters
         ----------
-        converged : dict or object with ``to_dict()``
-            ``converged/1`` content (see :func:`check_converged_data`).
+        converged : ConvergedMovement or dict
+            The movement, or its ``converged/1`` form (see :func:`movement_from_job_data`).
 
         Returns
         -------
@@ -494,19 +424,20 @@ class IocWorkerCore:
         IocWorkerError
             The core is closed, or the job cannot be written to ``pending/``.
         """
-        data = check_converged_data(converged)
-        job_id = job_id_for(data['person_id'], data['target_id'], data['stamp'])
-        job = {'schema': JOB_SCHEMA, 'job_id': job_id, 'person_id': data['person_id'],
-               'target_id': data['target_id'], 'stamp': data['stamp'],
-               'received_wall_s': time.time(), 'attempt': 0, 'converged': data}
+        movement = movement_from_job_data(converged)
+        person_id = movement.person_id
+        job_id = job_id_for(person_id, movement.target_id, movement.stamp_s)
+        job = {'schema': JOB_SCHEMA, 'job_id': job_id, 'person_id': person_id,
+               'target_id': movement.target_id, 'stamp': movement.stamp_s,
+               'received_wall_s': time.time(), 'attempt': 0, 'converged': movement.to_dict()}
         with self._lock:
             if self._closed:
                 raise IocWorkerError('the IOC worker core is closed')
-            if self._known(job_id, data['person_id']):
+            if self._known(job_id, person_id):
                 self._counts['duplicate'] += 1
                 return SUBMIT_DUPLICATE
             persons = set(self._models) | {j['person_id'] for j in self._in_flight.values()}
-            if data['person_id'] not in persons and len(persons) >= self.config.max_persons:
+            if person_id not in persons and len(persons) >= self.config.max_persons:
                 self._counts['rejected'] += 1
                 return SUBMIT_TOO_MANY_PERSONS
             try:

@@ -11,7 +11,10 @@ from ioc_worker_params import converged_from_trial
 import numpy as np
 import pytest
 
-from ioc_worker.errors import IocJobError, IocWorkerError
+from ioc_worker.converged import ConvergedMovement
+from ioc_worker.errors import (
+    ConvergedError, ConvergedUnknownKeysError, IocJobError, IocWorkerError,
+)
 from ioc_worker.ioc import IocConfig
 from ioc_worker.ocp import OcpConfig
 from ioc_worker.person_model import load_person_models, PersonModel
@@ -194,6 +197,24 @@ def test_killed_worker_process_is_replaced_and_the_job_rerun(tmp_path, adl003):
         assert stats.model_versions == {'p7': 1}
     finally:
         core.close()
+
+
+def test_converged_movement_is_validated_on_construction(adl003):
+    data = converged_from_trial(adl003[1][0])
+    movement = ConvergedMovement.from_dict(data)
+    assert movement.to_dict() == data and movement.t_s.shape == (50,)
+    assert not movement.wrist_m.flags.writeable
+    with pytest.raises(ConvergedUnknownKeysError, match=r"unknown key\(s\) \['extra'\]"):
+        ConvergedMovement.from_dict({**data, 'extra': 1})
+    with pytest.raises(ConvergedError, match="expected schema 'converged/1'"):
+        ConvergedMovement.from_dict({**data, 'schema': 'converged/0'})
+    fields = {name: getattr(movement, name) for name in ConvergedMovement.__dataclass_fields__}
+    with pytest.raises(ConvergedError, match='at most 10000'):
+        ConvergedMovement(**{**fields, 't_s': np.arange(10_001.0),
+                             **{k: np.zeros((10_001, 3)) for k in ('shoulder_m', 'elbow_m',
+                                                                   'wrist_m')}})
+    with pytest.raises(ConvergedError, match='duration_s > 0'):
+        ConvergedMovement(**{**fields, 'duration_s': 0.0})
 
 
 def test_worker_nice_is_checked():

@@ -22,6 +22,8 @@ from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import String
 from visualization_msgs.msg import Marker
 
+from ioc_worker.converged import converged_movement_from_mean, ConvergedMovement
+from ioc_worker.errors import ConvergedError
 from ioc_worker.person_model import PersonModel, WeightGpr
 from msg_adapters import conversions as cv
 from msg_adapters import json_messages as jm
@@ -485,7 +487,7 @@ def test_marker_array_rejected(rng):
 
 def converged(rng, n=40):
     t_s = np.linspace(0.0, 1.2, n)
-    return jm.ConvergedMovement(
+    return ConvergedMovement(
         person_id='subject_01', target_id=2, q_start_rad=[1.6, 0.1, 0.4],
         q_end_rad=[1.9, 0.5, 1.3], duration_s=1.2, t_s=t_s,
         shoulder_m=rng.normal(size=(n, 3)), elbow_m=rng.normal(size=(n, 3)),
@@ -512,12 +514,12 @@ def test_converged_round_trip(rng):
     assert jm.converged_from_json(msg.data.encode('utf-8')).person_id == 'subject_01'
     # From a ProMP rollout of the stacked shoulder, elbow and wrist (n, 9).
     mean = np.hstack([movement.shoulder_m, movement.elbow_m, movement.wrist_m])
-    built = jm.converged_movement_from_mean('subject_01', 2, [1.6, 0.1, 0.4], [1.9, 0.5, 1.3],
-                                            movement.t_s, mean, 35, 0.0021, 1_700_000_000.5)
+    built = converged_movement_from_mean('subject_01', 2, [1.6, 0.1, 0.4], [1.9, 0.5, 1.3],
+                                         movement.t_s, mean, 35, 0.0021, 1_700_000_000.5)
     assert jm.json_from_converged(built) == msg.data  # duration_s = t[-1] - t[0] = 1.2
-    with pytest.raises(JsonMessageError, match=r'mean_m of shape \(n, 3, 3\)'):
-        jm.converged_movement_from_mean('p', 0, [0] * 3, [0] * 3, movement.t_s, mean[:, :6],
-                                        1, 0.0, 0.0)
+    with pytest.raises(ConvergedError, match=r'mean_m of shape \(n, 9\)'):
+        converged_movement_from_mean('p', 0, [0] * 3, [0] * 3, movement.t_s, mean[:, :6], 1,
+                                     0.0, 0.0)
 
 
 def test_converged_rejected(rng):
@@ -600,7 +602,7 @@ def test_converged_rejected(rng):
     with pytest.raises(JsonMessageError, match='std_msgs/String'):
         jm.converged_from_string(valid)
     with pytest.raises(JsonMessageError, match='at most 1000000 bytes'):
-        jm.json_from_converged(converged(rng, n=15_000))
+        jm.json_from_converged(converged(rng, n=9_000))
     assert isinstance(JsonMessageError('x'), MessageError)  # one class to catch
     assert issubclass(MessageError, ValueError)
 

@@ -1,0 +1,172 @@
+"""Checks of decoded JSON data and of the arrays built from it, with messages a user can act on.
+
+Every check raises the error class its caller passes as ``error`` (a :class:`ValueError`
+subclass of the caller's package), with a message that states what was expected and what
+was found, naming the offending key as a dotted path (``samples.t``, ``gpr.kernel``). JSON
+types follow the decoded Python types: a bool is never a number, an int is an integer, a
+float is a number.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+ID_PATTERN = re.compile(r'^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$')
+_TYPE_NAMES = {str: 'string', int: 'integer', float: 'number', list: 'array', dict: 'object',
+               type(None): 'null', bool: 'boolean'}
+
+Kind = type | tuple[type, ...]
+
+
+def json_type(value: Any) -> str:
+    """Name the JSON type of a decoded value (``'number'``, ``'array'``, ...)."""
+    if isinstance(value, bool):
+        return 'boolean'
+    if isinstance(value, (int, float)):
+        return 'number'
+    return _TYPE_NAMES.get(type(value), type(value).__name__)
+
+
+def _kind_names(kind: Kind) -> str:
+    """Name the JSON types of a Python type or tuple of types (int and float: number)."""
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    if int in kinds and float in kinds:
+        kinds = tuple(k for k in kinds if k is not int)
+    return ' or '.join(_TYPE_NAMES[k] for k in kinds)
+
+
+def is_number(value: Any) -> bool:
+    """Return True for a JSON number (int or float, not bool)."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def check_keys(data: Mapping[str, Any], keys: Sequence[str], where: str,
+               error: type[ValueError], unknown_error: type[ValueError] | None = None) -> None:
+    """Check an object has exactly ``keys``; name the missing, then the unknown ones.
+
+    ``unknown_error`` (default ``error``) is raised for keys the schema does not define: a
+    new key means a new schema version.
+    """
+    missing = [k for k in keys if k not in data]
+    if missing:
+        raise error(f'missing key(s) {[where + k for k in missing]}')
+    unknown = sorted(set(data) - set(keys))
+    if unknown:
+        raise (unknown_error or error)(
+            f'unknown key(s) {[where + k for k in unknown]}; expected only {list(keys)}')
+
+
+def require(data: Mapping[str, Any], key: str, kind: Kind, where: str,
+            error: type[ValueError]) -> Any:
+    """Return ``data[key]`` if it is present and of the JSON type ``kind``."""
+    if key not in data:
+        raise error(f'missing key(s) {[where + key]}')
+    value = data[key]
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    if isinstance(value, bool) or not isinstance(value, kinds):
+        raise error(f'expected {where}{key} of JSON type {_kind_names(kind)}, got '
+                    f'{json_type(value)}')
+    return value
+
+
+def number_list(values: list[Any], name: str, error: type[ValueError],
+                length: int | None = None) -> list[Any]:
+    """Check a JSON array holds numbers only (``length`` of them if given); return it."""
+    if length is not None and len(values) != length:
+        raise error(f'expected {name} as {length} numbers, got {len(values)}')
+    for i, value in enumerate(values):
+        if not is_number(value):
+            raise error(f'expected {name}[{i}] of JSON type number, got {json_type(value)}')
+    return values
+
+
+def number_rows(values: list[Any], name: str, n_cols: int,
+                error: type[ValueError]) -> list[list[Any]]:
+    """Check a JSON array of arrays of ``n_cols`` numbers; return it."""
+    for i, row in enumerate(values):
+        if not isinstance(row, list) or len(row) != n_cols:
+            shown = f'an array of {len(row)}' if isinstance(row, list) else json_type(row)
+            raise error(f'expected {name}[{i}] as an array of {n_cols} numbers, got {shown}')
+        number_list(row, f'{name}[{i}]', error)
+    return values
+
+
+def _numeric(value: Any) -> bool:
+    """Return True if ``value`` converts to a numeric (not bool or string) array."""
+    try:
+        kind = np.asarray(value).dtype.kind
+    except (ValueError, TypeError):
+        return False
+    return kind in 'iuf'
+
+
+def check_finite(arr: NDArray[np.float64], name: str, error: type[ValueError]) -> None:
+    """Raise ``error`` naming the first NaN or Inf of ``arr`` (``1e999`` decodes to Inf)."""
+    if not np.all(np.isfinite(arr)):
+        index = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
+        raise error(f'expected finite {name}, got {arr[index]} at index {index}')
+
+
+def finite_vector(value: ArrayLike, name: str, length: int | None,
+                  error: type[ValueError]) -> NDArray[np.float64]:
+    """Return a read-only finite float64 vector, shape (length,) (any length if None)."""
+    arr = np.array(value, dtype=np.float64) if _numeric(value) else None
+    if arr is None or arr.ndim != 1 or (length is not None and arr.shape[0] != length):
+        shape = np.shape(value) if arr is not None else type(value).__name__
+        raise error(f'expected {name} as {length or "n"} finite numbers, got {shape}')
+    check_finite(arr, name, error)
+    arr.setflags(write=False)
+    return arr
+
+
+def finite_matrix(value: ArrayLike, name: str, n_rows: int | None, n_cols: int,
+                  error: type[ValueError]) -> NDArray[np.float64]:
+    """Return a read-only finite float64 array, shape (n_rows, n_cols) (any rows if None)."""
+    arr = np.array(value, dtype=np.float64) if _numeric(value) else None
+    if arr is not None and arr.size == 0 and n_rows is None:
+        arr = arr.reshape(0, n_cols)
+    if arr is None or arr.ndim != 2 or arr.shape[1] != n_cols or (
+            n_rows is not None and arr.shape[0] != n_rows):
+        shape = np.shape(value) if arr is not None else type(value).__name__
+        raise error(f'expected {name} of shape ({n_rows or "n"}, {n_cols}), got {shape}')
+    check_finite(arr, name, error)
+    arr.setflags(write=False)
+    return arr
+
+
+def finite_number(value: Any, name: str, error: type[ValueError],
+                  low: float | None = None, low_open: bool = False) -> float:
+    """Return a finite real number (bool refused) as float, ``>= low`` (``> low`` if open)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.number)):
+        raise error(f'expected {name} as a number, got {type(value).__name__}')
+    number = float(value)
+    if not math.isfinite(number):
+        raise error(f'expected finite {name}, got {number!r}')
+    if low is not None and (number < low or (low_open and number == low)):
+        raise error(f'expected {name} {">" if low_open else ">="} {low:g}, got {number!r}')
+    return number
+
+
+def non_negative_int(value: Any, name: str, error: type[ValueError]) -> int:
+    """Return an integer >= 0 as int (bool refused)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise error(f'expected {name} as an integer, got {type(value).__name__}')
+    if value < 0:
+        raise error(f'expected {name} >= 0, got {value}')
+    return int(value)
+
+
+def identifier(value: Any, name: str, error: type[ValueError]) -> str:
+    """Return an id string: 1-64 characters ``[A-Za-z0-9_.-]``, no leading dot or dash.
+
+    Ids name files (``<person_id>.json``), so a path such as ``../etc`` is refused.
+    """
+    if not isinstance(value, str) or not ID_PATTERN.match(value):
+        raise error(f'expected {name} of 1-64 characters [A-Za-z0-9_.-] not starting with a '
+                    f'dot or dash, got {value!r}')
+    return value
