@@ -8,26 +8,15 @@ those of the per-sample path only. Printed:
 median, p99 and max of ``push_sample`` during movements and between movements, per policy
 and target evidence, and the wrist RMSE at 30 % of every movement whose target was known;
 then the per-sample cost while the background seed thread is busy all the time (it shares
-the GIL and the two cores with the per-sample path); last, the hot path against the
-general code it replaces (``hybrid_predictor.fast_path``, serialized paths and markers),
-interleaved in this process, medians and ratios; and the cost of the minimum-jerk mixture
-(two cores, kappa 1 and 0, fed the same samples interleaved); and the per-sample cost of
-the hot path before the issue-4 work (commit b77a4ef, ``BASE_COMMIT``: 90 x 90 candidate
-precisions, explicit inverse, ``polyfit``; its ``pipeline``, ``phase`` and ``fast_path``
-modules loaded from git under another package name) against today's, fed the same samples
-interleaved in this process: the default (elbow and wrist observed) and with all nine
-coordinates observed (the base's model, whose outputs must equal the base's). BLAS runs
-single-threaded, as in the product nodes. ``--only-base`` runs that last comparison alone
-(about a minute).
+the GIL and the two cores with the per-sample path); last, the cost of single settings
+(the minimum-jerk mixture, kappa 1 and 0; the onset window of the target evidence), two
+cores fed the same samples interleaved. BLAS runs single-threaded, as in the product
+nodes. ``--only-settings`` runs the last comparisons alone.
 """
 
 import argparse
 from concurrent.futures import Executor, Future
-import importlib.util
 from pathlib import Path
-import subprocess
-import sys
-import tempfile
 import threading
 import time
 
@@ -45,8 +34,6 @@ from reach_eval.ue_adl import load_subjects
 ROOT = Path(__file__).resolve().parents[1]
 BAG = ROOT / 'bags' / 'ue_adl_adl003_adl008'
 NAMESPACE = '/adl003/right'
-BASE_COMMIT = 'b77a4ef'
-BASE_MODULES = ('phase', 'fast_path', 'pipeline')
 
 
 class InlineExecutor(Executor):
@@ -185,139 +172,8 @@ def compare_setting(arm, t, x, name, values, note=''):
           f'{np.percentile(new, 99) / np.percentile(old, 99):.2f}')
 
 
-def load_base_pipeline(directory):
-    """Import ``BASE_COMMIT``'s pipeline (with its phase and fast_path) as ``base_hp``."""
-    package = Path(directory) / 'base_hp'
-    package.mkdir()
-    (package / '__init__.py').write_text('')
-    for name in BASE_MODULES:
-        source = subprocess.run(
-            ['git', 'show', f'{BASE_COMMIT}:hybrid_predictor/{name}.py'], cwd=ROOT,
-            check=True, capture_output=True, text=True).stdout
-        for other in BASE_MODULES:
-            source = source.replace(f'hybrid_predictor.{other} ', f'base_hp.{other} ')
-        (package / f'{name}.py').write_text(source)
-    sys.path.insert(0, str(directory))
-    spec = importlib.util.find_spec('base_hp.pipeline')
-    module = importlib.util.module_from_spec(spec)
-    sys.modules['base_hp.pipeline'] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-def compare_with_base(arm, t, x):
-    """Per-sample cost before (BASE_COMMIT) and now: three cores fed interleaved."""
-    with tempfile.TemporaryDirectory() as directory:
-        base = load_base_pipeline(directory)
-        all_nine = PredictorConfig(prediction=PredictionConfig(
-            phase_observed_points=('shoulder', 'elbow', 'wrist')))
-        cores = {
-            'base': base.PredictorCore('adl003', 'R', arm, executor=InlineExecutor()),
-            'now, elbow and wrist observed (default)':
-                PredictorCore('adl003', 'R', arm, executor=InlineExecutor()),
-            'now, all nine observed': PredictorCore('adl003', 'R', arm, config=all_nine,
-                                                    executor=InlineExecutor()),
-        }
-        costs, outputs = feed_interleaved(cores, t, x)
-        names = list(cores)
-    print(f'per-sample cost during movements, base ({BASE_COMMIT}) against now, fed '
-          f'interleaved, second pass (two targets known):')
-    reference = np.asarray(costs['base'])
-    for name in names:
-        values = np.asarray(costs[name])
-        print(f'  {name:40s} {summary_ms(values)}; base / this: median '
-              f'{np.median(reference) / np.median(values):.2f}, p99 '
-              f'{np.percentile(reference, 99) / np.percentile(values, 99):.2f}')
-    same = [max(float(np.max(np.abs(a.means_m - b.means_m))),
-                float(np.max(np.abs(a.covariances_m2 - b.covariances_m2))))
-            for a, b in zip(outputs['base'], outputs['now, all nine observed'])]
-    print(f'  all nine observed against the base: max |difference| of means and '
-          f'covariances {max(same):.2e} over {len(same)} outputs')
-
-
-def compare_hot_path(t, x, movements):
-    """Median cost of each hot-path step against the general code, interleaved, ms."""
-    from hybrid_predictor.fast_path import (
-        FastPhaseEstimator, min_eigenvalue_below, rollout_point_blocks,
-    )
-    from hybrid_predictor.phase import PhaseEstimator
-    from hybrid_predictor.promp import ProMP
-    from msg_adapters.conversions import (
-        marker_array_from_distribution, path_from_trajectory,
-        serialized_marker_array_from_distribution, serialized_path_from_trajectory,
-    )
-
-    def demo(m):
-        return m.t_s - m.t_onset_s, np.concatenate([m.shoulder_m, m.elbow_m, m.wrist_m], axis=1)
-
-    promp = ProMP.from_seed(demo(movements[0])[1][::4], float(movements[0].duration_s),
-                            prior_std_m=0.1, n_basis=10, noise_std_m=0.005)
-    for m in movements[1:4]:
-        promp = promp.update(*demo(m))
-    times, y = demo(movements[4])
-    half = times.size // 2
-    slow, fast = (cls(promp, 0.0, n_candidates=9) for cls in (PhaseEstimator, FastPhaseEstimator))
-    for est in (slow, fast):
-        est.add_samples(times[:half], y[:half])
-    # Elbow and wrist observed (prediction.phase_observed_points, the pipeline's default).
-    dims = list(range(3, 9))
-    slow6, fast6 = (cls(promp, 0.0, n_candidates=9, dims=dims, minimum_jerk_kappa=1.0)
-                    for cls in (PhaseEstimator, FastPhaseEstimator))
-    for est in (slow6, fast6):
-        est.add_samples(times[:half], y[:half, dims])
-    conditioned, duration = fast6.map_conditioned()
-    grid = np.linspace(times[half - 1] + 0.01, duration, 50)
-    grid_mean, grid_blocks = rollout_point_blocks(conditioned, grid / duration)
-    mean, blocks = promp.rollout(np.linspace(0.3, 1.0, 50), 3)
-    means = mean.reshape(50, 3, 3)
-    offsets = np.linspace(0.01, 0.7, 50)
-
-    def fresh(est):
-        est._cache = None
-        return est
-
-    pairs = [
-        ('add one sample', lambda: slow.add_samples(times[half:half + 1], y[half:half + 1]),
-         lambda: fast.add_sample(times[half], y[half])),
-        ('evaluate 9 candidates', lambda: fresh(slow).estimate(), lambda: fresh(fast).estimate()),
-        ('MAP conditioned ProMP', lambda: fresh(slow).predict(1),
-         lambda: fresh(fast).map_conditioned()),
-        ('evaluate, elbow+wrist', lambda: fresh(slow6).estimate(),
-         lambda: fresh(fast6).estimate()),
-        ('MAP cond., elbow+wrist', lambda: fresh(slow6).predict(1),
-         lambda: fresh(fast6).map_conditioned()),
-        ('minimum-jerk completion',
-         lambda: slow6.complete_minimum_jerk(grid, grid_mean, grid_blocks, conditioned,
-                                             duration),
-         lambda: fast6.complete_minimum_jerk(grid, grid_mean, grid_blocks, conditioned,
-                                             duration)),
-        ('roll-out, 50 steps', lambda: promp.rollout(np.linspace(0.3, 1.0, 50), 3),
-         lambda: rollout_point_blocks(promp, np.linspace(0.3, 1.0, 50))),
-        ('PSD check, 150 blocks', lambda: np.min(np.linalg.eigvalsh(blocks)) < -1e-12,
-         lambda: min_eigenvalue_below(blocks, 1e-12)),
-        ('wrist Path, 50 poses', lambda: path_from_trajectory(1.7e9, 'world', offsets,
-                                                              means[:, 2]),
-         lambda: serialized_path_from_trajectory(1.7e9, 'world', offsets, means[:, 2])),
-        ('MarkerArray', lambda: marker_array_from_distribution(1.7e9, 'world', means, blocks),
-         lambda: serialized_marker_array_from_distribution(1.7e9, 'world', means, blocks)),
-    ]
-    print('hot path against the general code (median of 7 x 20 calls, interleaved):')
-    for name, general, hot in pairs:
-        costs = {general: [], hot: []}
-        for _ in range(7):
-            for f in (general, hot):
-                started = time.perf_counter()
-                for _ in range(20):
-                    f()
-                costs[f].append((time.perf_counter() - started) / 20 * 1e3)
-        a, b = np.median(costs[general]), np.median(costs[hot])
-        print(f'  {name:24s} general {a:7.3f} ms, hot path {b:7.3f} ms, ratio {a / b:5.1f}')
-
-
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument('--only-base', action='store_true',
-                        help='only the comparison with the base commit')
     parser.add_argument('--only-settings', action='store_true',
                         help='only the interleaved comparisons of single settings')
     args = parser.parse_args()
@@ -328,9 +184,6 @@ def main():
     movements = segment_recording(t, x[:, 0], x[:, 1], x[:, 2])
     print(f'{NAMESPACE}: {t.shape[0]} samples, {len(movements)} movements')
     with threadpool_limits(1):
-        if args.only_base:
-            compare_with_base(arm, t, x)
-            return
         if args.only_settings:
             compare_setting(arm, t, x, 'minimum_jerk_kappa', (1.0, 0.0), 'minimum-jerk mixture')
             compare_setting(arm, t, x, 'target_onset_window_s', (0.05, 0.0),
@@ -346,8 +199,6 @@ def main():
         compare_setting(arm, t, x, 'minimum_jerk_kappa', (1.0, 0.0), 'minimum-jerk mixture')
         compare_setting(arm, t, x, 'target_onset_window_s', (0.05, 0.0),
                         'target evidence conditional on the onset')
-        compare_hot_path(t, x, movements)
-        compare_with_base(arm, t, x)
 
 
 if __name__ == '__main__':

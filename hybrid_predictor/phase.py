@@ -7,51 +7,31 @@ grid of candidates ``T_c`` around the ProMP's duration distribution::
 
     p(T_c | y_1..m) ∝ p(y_1..m | phases t_i / T_c) ** evidence_weight * N(T_c; mu_T, sd_T)
 
-where the first factor is the prefix's marginal likelihood under the ProMP (eq. 12 with the
-observation noise ``Sigma_y``; samples after a candidate's end sit at phase 1). The phase
-now is ``elapsed / T``; the prediction of the remaining motion is the ProMP conditioned on
-the prefix (at the MAP candidate's phases) and rolled out from now to the predicted end.
+where the first factor is the prefix's marginal likelihood under the ProMP (eq. 11
+integrated over the weights, eq. 12 with the observation noise ``Sigma_y``; samples after a
+candidate's end sit at phase 1). The phase now is ``elapsed / T``; the prediction of the
+remaining motion is the ProMP conditioned on the prefix (at the MAP candidate's phases) and
+rolled out from now to the predicted end (eq. 12).
 
 Incremental: per candidate the estimator keeps the sufficient statistics
-``sum phi phi^T`` (K, K) and ``sum phi y^T`` (K, D_obs); a new sample adds a rank-one term,
-and the likelihood of every candidate comes from one batched Cholesky of the (D*K)^2
-posterior precision, so the cost per sample does not grow with the prefix length.
-
-``evidence_weight`` (default 0.1) tempers the likelihood: it treats the 100 Hz samples as
-independent given the weights, but the model error of a ProMP fitted on a few movements is
-correlated over tens of samples, so the raw likelihood is overconfident. Weighting it by
-0.1 counts about one independent sample per 10 (a 0.1 s correlation time at 100 Hz).
-Measured on the UE-ADL dataset (160 leave-one-out cases, ProMP of the 4 other repetitions,
-30% observed): the true duration lies within 2 posterior sd in 93% of the cases with 0.1,
-in 82% with 1.0 (untempered, overconfident). Note also what the data allow: the duration
-error after 30% is about that of the prior alone (mean absolute 0.11 s), after 50% it drops
-to 0.09 s; the shape of a prefix says little about how long the slow approach to the
-target will last.
+``G_c = sum phi phi^T`` (K, K) and ``sum phi y^T`` (K, D_obs). One basis is shared by all
+coordinates and ``Sigma_y`` is diagonal, so the posterior precision of the observed
+weights is ``Lambda_c = Sigma_OO^-1 + diag(r) (x) G_c`` (:mod:`hybrid_predictor.marginal`
+for the observed coordinates' prior); one LAPACK ``potrf`` per candidate on a matrix
+bordered by the information vector gives the Cholesky factor and the whitened information
+at once, so the cost per sample does not grow with the prefix length.
 
 Minimum-jerk completion (``minimum_jerk_kappa`` > 0): the predicted mean is the
 moment-matched mixture of the conditioned ProMP's roll-out and a minimum-jerk completion
 (Flash & Hogan) from the observed state now (last sample; velocity from a quadratic over
 the last ``state_n_fit`` samples; zero acceleration) to the conditioned ProMP's end point
 over the estimated remaining duration. The completion is a shape prior worth
-``minimum_jerk_kappa`` demonstrations, so its weight is ``beta = kappa / (kappa + n)``
-with ``n`` the ProMP's stored demonstrations: 1 for a bare seed (the shape is the
-composite model's, which misses real reaches by more than minimum jerk does, see
-:mod:`hybrid_predictor.seeding`), falling as the ProMP learns the person's shape. With
-``minimum_jerk_rise`` r > 0 the weight also grows with the estimated phase ``phi = min(now /
-T, 1)`` of the newest sample: ``beta = beta_0 + (1 - beta_0) phi^r``. Late in a reach what
-is left is short and set by where the hand is and how fast it moves, which the completion
-starts from and the conditioned ProMP only approximates (its mean at ``phi`` need not pass
-through the newest sample, nor with its velocity). The covariance adds the spread of the
-two members, ``beta (1 - beta) (m_mj - m_promp)^2``. Measured on UE-ADL (30 % observed,
-:mod:`reach_eval.evaluation`): kappa = 1 chosen on ADL001-ADL004 (0.3, 0.6, 1, 2
-tried: wrist DTW k >= 2 0.78, 0.76, 0.755, 0.76 cm against 0.82 cm without); the rise in
-``reach_eval.evaluation.OursConfig``.
-
-Calibration (:class:`CovarianceCalibrator`): the predicted covariances of a ProMP learned
-from a few movements are too wide (about 0.9 of the observed points inside the nominal
-50 % ellipsoids). The calibrator learns one scale of the predictive covariance from the
-normalised innovations of the person's earlier predictions (online: the observed
-remainder of each finished movement against what was predicted for it).
+``minimum_jerk_kappa`` demonstrations, so its weight is ``beta_0 = kappa / (kappa + n)``
+with ``n`` the ProMP's stored demonstrations; with ``minimum_jerk_rise`` r > 0 it also
+grows with the estimated phase ``phi = min(now / T, 1)`` of the newest sample:
+``beta = beta_0 + (1 - beta_0) phi^r`` (late in a reach what is left is set by where the
+hand is and how fast it moves). The covariance adds the spread of the two members,
+``beta (1 - beta) (m_mj - m_promp)^2``.
 """
 
 from __future__ import annotations
@@ -60,17 +40,16 @@ from collections.abc import Sequence
 import copy
 from dataclasses import dataclass
 import math
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.linalg.lapack import dtrtrs
-from scipy.stats import chi2
+from scipy.linalg.lapack import dpotrf, dpotri, dtrtrs
 
 from hybrid_predictor.errors import PhaseEstimationError
-from hybrid_predictor.minimum_jerk import quintic
-from hybrid_predictor.promp import (
-    add_observation_information, group_blocks, inverse_from_cholesky, ProMP,
-)
+from hybrid_predictor.marginal import observed_marginal
+from hybrid_predictor.minimum_jerk import quintic_from_velocity
+from hybrid_predictor.promp import group_blocks, ProMP
 
 
 @dataclass(frozen=True, eq=False)
@@ -145,25 +124,50 @@ class Prediction:
     minimum_jerk_weight: float = 0.0
 
 
-def checked_samples(times_s: ArrayLike, positions_m: ArrayLike, n_dims: int
-                    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Return samples as float64 (m,) times and (m, n_dims) positions, checked finite.
-
-    For :meth:`PhaseEstimator.add_samples` and its batched form
-    (:func:`hybrid_predictor.fast_path.add_samples_to_each`). ndarray methods, not the
-    np.all wrappers: this runs for every estimator at every movement onset, on the
-    samples before it was detected.
-    """
+def _checked_samples(times_s: ArrayLike, positions_m: ArrayLike, n_dims: int
+                     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Return samples as float64 (m,) times and (m, n_dims) positions, checked finite."""
     times = np.asarray(times_s, dtype=np.float64).reshape(-1)
     positions = np.asarray(positions_m, dtype=np.float64)
     if positions.shape != (times.size, n_dims):
         msg = (f'positions_m: expected shape ({times.size}, {n_dims}), got '
                f'{positions.shape}')
         raise PhaseEstimationError(msg)
+    # ndarray methods, not the np.all wrappers: this runs for every estimator at an onset.
     if not (np.isfinite(times).all() and np.isfinite(positions).all()):
         msg = 'add_samples: expected finite times and positions, got NaN or Inf'
         raise PhaseEstimationError(msg)
     return times, positions
+
+
+def _same(a: NDArray[np.float64], b: NDArray[np.float64]) -> bool:
+    """Return whether two arrays are one object or hold the same shape and values."""
+    return a is b or (a.shape == b.shape and bool(np.array_equal(a, b)))
+
+
+def _slope_at_last(t: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Slope at the newest sample of the least-squares quadratic (linear for two samples).
+
+    The normal equations of the time scaled to [-1, 0] (well conditioned, as ``polyfit``
+    scales its columns); the slope is the middle row of their inverse (cofactors) times
+    the moments of ``y``, i.e. one weight per sample (``c10 + c11 s + c12 s^2``) times
+    ``y``. The moments of the few scaled times are summed in Python floats.
+    """
+    if t.size < 3:
+        return (y[-1] - y[0]) / (t[-1] - t[0])
+    newest = float(t[-1])
+    scale = newest - float(t[0])
+    s = [(x - newest) / scale for x in t.tolist()]
+    s2 = [x * x for x in s]
+    m0, m1, m2 = float(len(s)), math.fsum(s), math.fsum(s2)
+    m3 = math.fsum([a * b for a, b in zip(s, s2)])
+    m4 = math.fsum([x * x for x in s2])
+    # Middle row of the inverse of [[m0, m1, m2], [m1, m2, m3], [m2, m3, m4]] (symmetric).
+    c10, c11, c12 = -(m1 * m4 - m2 * m3), m0 * m4 - m2 * m2, -(m0 * m3 - m1 * m2)
+    det = m0 * (m2 * m4 - m3 * m3) + m1 * c10 + m2 * (m1 * m3 - m2 * m2)
+    norm = det * scale
+    weights = np.array([(c10 + c11 * a + c12 * b) / norm for a, b in zip(s, s2)])
+    return weights @ y
 
 
 class PhaseEstimator:
@@ -184,20 +188,30 @@ class PhaseEstimator:
     min_duration_s : float
         Shortest candidate, s.
     noise_std_m : float or sequence of float, optional
-        Observation noise std per ProMP coordinate; default the ProMP's.
+        Observation noise std per ProMP coordinate, m; default the ProMP's.
     evidence_weight : float
         Exponent of the likelihood (see the module docstring), in (0, 1].
     min_step_s : float
         Length of the predicted horizon once the movement has reached its predicted end
         (so that predicted times stay strictly increasing), s.
     minimum_jerk_kappa : float
-        Worth of the minimum-jerk completion in demonstrations (>= 0; 0 = off, the
-        default; see the module docstring).
+        Worth of the minimum-jerk completion in demonstrations (>= 0; 0 = off).
     minimum_jerk_rise : float
         Exponent ``r`` of the completion weight's growth with the phase (>= 0; 0 = a
-        constant weight, the default; see the module docstring).
+        constant weight).
     state_n_fit : int
         Newest samples of the velocity fit of the minimum-jerk completion (>= 3).
+    map_full_every : int
+        :meth:`map_conditioned` evaluates every candidate on every ``map_full_every``-th
+        sample; in between it climbs to a more probable neighbouring candidate (1: always
+        every candidate).
+
+    Attributes
+    ----------
+    durations_s : numpy.ndarray, shape (C,)
+        Candidate durations, s.
+    log_prior, normalised_log_prior : numpy.ndarray, shape (C,)
+        Log prior of each candidate, unnormalised and normalised over the grid.
 
     """
 
@@ -207,7 +221,7 @@ class PhaseEstimator:
                  noise_std_m: float | Sequence[float] | None = None,
                  evidence_weight: float = 0.1, min_step_s: float = 0.01,
                  minimum_jerk_kappa: float = 0.0, minimum_jerk_rise: float = 0.0,
-                 state_n_fit: int = 9) -> None:
+                 state_n_fit: int = 9, map_full_every: int = 1) -> None:
         """Set up the candidate grid and empty sufficient statistics."""
         if not isinstance(promp, ProMP) or not hasattr(promp, 'weight_mean_'):
             msg = f'promp: expected a fitted ProMP, got {type(promp).__name__}'
@@ -225,23 +239,22 @@ class PhaseEstimator:
             msg = (f'span_sd, min_duration_s, min_step_s: expected positive values, got '
                    f'{span_sd!r}, {min_duration_s!r}, {min_step_s!r}')
             raise PhaseEstimationError(msg)
-        if not isinstance(n_candidates, (int, np.integer)) or n_candidates < 2:
-            msg = f'n_candidates: expected an integer >= 2, got {n_candidates!r}'
-            raise PhaseEstimationError(msg)
-        if not (isinstance(minimum_jerk_kappa, (int, float, np.floating))
-                and math.isfinite(minimum_jerk_kappa) and minimum_jerk_kappa >= 0.0):
-            msg = f'minimum_jerk_kappa: expected a finite value >= 0, got {minimum_jerk_kappa!r}'
-            raise PhaseEstimationError(msg)
-        if not (isinstance(minimum_jerk_rise, (int, float, np.floating))
-                and math.isfinite(minimum_jerk_rise) and minimum_jerk_rise >= 0.0):
-            msg = f'minimum_jerk_rise: expected a finite value >= 0, got {minimum_jerk_rise!r}'
-            raise PhaseEstimationError(msg)
-        if not isinstance(state_n_fit, (int, np.integer)) or state_n_fit < 3:
-            msg = f'state_n_fit: expected an integer >= 3, got {state_n_fit!r}'
-            raise PhaseEstimationError(msg)
+        for name, value, low in (('n_candidates', n_candidates, 2),
+                                 ('state_n_fit', state_n_fit, 3),
+                                 ('map_full_every', map_full_every, 1)):
+            if not isinstance(value, (int, np.integer)) or value < low:
+                msg = f'{name}: expected an integer >= {low}, got {value!r}'
+                raise PhaseEstimationError(msg)
+        for name, value in (('minimum_jerk_kappa', minimum_jerk_kappa),
+                            ('minimum_jerk_rise', minimum_jerk_rise)):
+            if not (isinstance(value, (int, float, np.floating)) and math.isfinite(value)
+                    and value >= 0.0):
+                msg = f'{name}: expected a finite value >= 0, got {value!r}'
+                raise PhaseEstimationError(msg)
         self.minimum_jerk_kappa = float(minimum_jerk_kappa)
         self.minimum_jerk_rise = float(minimum_jerk_rise)
         self.state_n_fit = int(state_n_fit)
+        self.map_full_every = int(map_full_every)
         self.promp = promp
         self.onset_time_s = float(onset_time_s)
         self.dims = (np.arange(promp.n_dims) if dims is None
@@ -264,10 +277,15 @@ class PhaseEstimator:
         high = max(mu_t + span_sd * sd_t, low + min_step_s)
         self.durations_s = np.linspace(low, high, int(n_candidates))
         self.log_prior = -0.5 * ((self.durations_s - mu_t) / sd_t) ** 2
+        top = float(np.max(self.log_prior))
+        self.normalised_log_prior = self.log_prior - (
+            top + math.log(float(np.sum(np.exp(self.log_prior - top)))))
+        self._inv_durations = 1.0 / self.durations_s
         self._inv_var = 1.0 / self.noise_std_m ** 2
-        self._reset_statistics()
-        self._set_prior_information()
         self._logdet_noise_per_sample = float(np.sum(np.log(self.noise_std_m ** 2)))
+        self._marginal = observed_marginal(promp, self.dims)
+        self._phi_end = promp.basis_unchecked(np.ones(1))
+        self._reset_statistics()
 
     def _reset_statistics(self) -> None:
         """Empty the per-sample state (the constructor's, and :meth:`restarted`'s)."""
@@ -281,14 +299,15 @@ class PhaseEstimator:
         self._recent_t = np.empty(0)
         self._recent_y = np.empty((0, self.dims.size))
         self._cache: tuple[PhaseEstimate, NDArray[np.float64], NDArray[np.float64]] | None = None
+        self._map_index: int | None = None
+        self._map_full_at = self._map_seen = 0
 
     def restarted(self, onset_time_s: float) -> PhaseEstimator:
         """Return a copy with no sample, for a movement whose onset is ``onset_time_s``.
 
         The same ProMP, grid, prior and settings (shared: nothing changes them after the
         constructor), fresh per-sample statistics: what a new estimator with the same
-        arguments would be, without the constructor's checks and set-up (the pipeline
-        keeps one per model and restarts it at every movement's onset).
+        arguments would be, without the constructor's set-up.
         """
         if not (isinstance(onset_time_s, (int, float, np.floating))
                 and math.isfinite(onset_time_s)):
@@ -299,23 +318,23 @@ class PhaseEstimator:
         new._reset_statistics()
         return new
 
-    def _set_prior_information(self) -> None:
-        """Store ``Sigma_w^-1``, ``Sigma_w^-1 mu_w`` and the likelihood's constant.
-
-        :class:`hybrid_predictor.fast_path.FastPhaseEstimator` stores those of the
-        observed coordinates' marginal instead.
-        """
-        precision, precision_mean = self.promp.weight_precision()
-        self._precision = precision
-        self._precision_mean = precision_mean
-        # Constant part of the log-likelihood: log det Sigma_w + mu^T Sigma_w^-1 mu.
-        sign, logdet_precision = np.linalg.slogdet(precision)
-        self._const = -logdet_precision + float(self.promp.weight_mean_ @ precision_mean)
-
     @property
     def n_samples(self) -> int:
         """Number of samples added so far."""
         return self._n_samples
+
+    @property
+    def elapsed_s(self) -> float:
+        """Time of the newest sample since the onset, s (0 before the first sample)."""
+        return max(self._elapsed_s, 0.0)
+
+    @property
+    def recent_samples(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The newest ``state_n_fit`` samples kept for the completion: (m,) s, (m, len(dims)) m.
+
+        Empty while the completion is off.
+        """
+        return self._recent_t, self._recent_y
 
     def add_sample(self, time_s: float, position_m: ArrayLike) -> None:
         """Add one observed sample (absolute time on the onset's clock, observed coordinates).
@@ -328,8 +347,36 @@ class PhaseEstimator:
             Observed coordinates, m.
 
         """
-        self.add_samples(np.array([time_s], dtype=np.float64),
-                         np.asarray(position_m, dtype=np.float64).reshape(1, -1))
+        y, elapsed = self._checked_sample(time_s, position_m)
+        phi = self.promp.basis_unchecked(elapsed * self._inv_durations)   # (C, K)
+        self._gram += phi[:, :, None] * phi[:, None, :]
+        self._proj += phi[:, :, None] * y
+        self._weighted_sq += float(y * y @ self._inv_var)
+        self._n_samples += 1
+        self._elapsed_s = elapsed
+        if self.minimum_jerk_kappa > 0.0:
+            keep = self.state_n_fit - 1
+            self._recent_t = np.concatenate([self._recent_t[-keep:], np.array([elapsed])])
+            self._recent_y = np.concatenate([self._recent_y[-keep:], y[None, :]])
+        self._cache = None
+
+    def _checked_sample(self, time_s: float, position_m: ArrayLike
+                        ) -> tuple[NDArray[np.float64], float]:
+        """Return one sample's position (float64) and time since the onset, checked."""
+        y = np.asarray(position_m, dtype=np.float64).reshape(-1)
+        t = float(time_s)
+        if y.shape != (self.dims.size,):
+            msg = f'position_m: expected shape ({self.dims.size},), got {y.shape}'
+            raise PhaseEstimationError(msg)
+        elapsed = t - self.onset_time_s
+        if not (math.isfinite(elapsed) and math.isfinite(float(y.sum()))):
+            msg = 'add_sample: expected a finite time and position, got NaN or Inf'
+            raise PhaseEstimationError(msg)
+        if elapsed < self._elapsed_s:
+            msg = (f'add_samples: expected non-decreasing times, got {t!r} after '
+                   f'{self._elapsed_s + self.onset_time_s!r}')
+            raise PhaseEstimationError(msg)
+        return y, elapsed
 
     def add_samples(self, times_s: ArrayLike, positions_m: ArrayLike) -> None:
         """Add several samples at once; see :meth:`add_sample`.
@@ -341,63 +388,221 @@ class PhaseEstimator:
         positions_m : array_like, shape (m, len(dims))
 
         """
-        times, positions = checked_samples(times_s, positions_m, self.dims.size)
-        elapsed = times - self.onset_time_s
+        self._add_backlog([self], times_s, positions_m)
+
+    @classmethod
+    def add_sample_to_each(cls, estimators: Sequence[PhaseEstimator], time_s: float,
+                           position_m: ArrayLike) -> None:
+        """Add one sample to several estimators: ``e.add_sample(time_s, position_m)`` for each.
+
+        The same numbers, batched for estimators of one basis observing the same
+        coordinates (the targets of one movement and their pooled evidence): one basis
+        evaluation over all their candidate grids, one product each for the Gram and
+        projection updates, and the recent samples of the completion's state built once
+        and shared by the estimators that held the same ones (they are replaced on every
+        add, never written in place). Every estimator is checked before any changes.
+        """
+        batched = cls._batchable(estimators, lambda e: e.add_sample(time_s, position_m))
+        if not batched:
+            return
+        checked = [e._checked_sample(time_s, position_m) for e in batched]
+        y = checked[0][0]
+        elapsed = [value for _, value in checked]
+        phi = batched[0].promp.basis_unchecked(np.concatenate(
+            [value * e._inv_durations for e, value in zip(batched, elapsed)]))
+        y_sq = y * y
+        cls._add_statistics(batched, phi[:, :, None] * phi[:, None, :], phi[:, :, None] * y,
+                            lambda inv_var: float(y_sq @ inv_var), elapsed, 1)
+        # The recent samples before this one of the first estimator that keeps them, and
+        # after: (keep, old t, old y, new t, new y).
+        recent: tuple[int, Any, Any, Any, Any] | None = None
+        for estimator, value in zip(batched, elapsed):
+            if estimator.minimum_jerk_kappa > 0.0:
+                keep = estimator.state_n_fit - 1
+                old_t, old_y = estimator._recent_t, estimator._recent_y
+                if (recent is not None and recent[0] == keep and value == recent[3][-1]
+                        and _same(old_t, recent[1]) and _same(old_y, recent[2])):
+                    estimator._recent_t, estimator._recent_y = recent[3], recent[4]
+                else:
+                    new_t = np.concatenate([old_t[-keep:], np.array([value])])
+                    new_y = np.concatenate([old_y[-keep:], y[None, :]])
+                    estimator._recent_t, estimator._recent_y = new_t, new_y
+                    if recent is None:
+                        recent = (keep, old_t, old_y, new_t, new_y)
+
+    @classmethod
+    def add_samples_to_each(cls, estimators: Sequence[PhaseEstimator], times_s: ArrayLike,
+                            positions_m: ArrayLike) -> None:
+        """Add several samples to several estimators: ``e.add_samples(...)`` for each.
+
+        As :meth:`add_sample_to_each`, for the samples before a movement was detected
+        that every new estimator of the movement takes at its first prediction: one
+        validation, one basis evaluation and one product each for the Gram and projection
+        updates over all the estimators' candidate grids.
+        """
+        batched = cls._batchable(estimators, lambda e: e.add_samples(times_s, positions_m))
+        if batched:
+            cls._add_backlog(batched, times_s, positions_m)
+
+    @classmethod
+    def _add_backlog(cls, batched: Sequence[PhaseEstimator], times_s: ArrayLike,
+                     positions_m: ArrayLike) -> None:
+        """Add samples to estimators of one basis and observed coordinates (all checked)."""
+        first = batched[0]
+        times, positions = _checked_samples(times_s, positions_m, first.dims.size)
         if times.size == 0:
             return
-        if elapsed[0] < self._elapsed_s or (elapsed[1:] < elapsed[:-1]).any():
-            msg = (f'add_samples: expected non-decreasing times, got {times[0]!r} after '
-                   f'{self._elapsed_s + self.onset_time_s!r}')
-            raise PhaseEstimationError(msg)
-        # Phases of every sample under every candidate, (C, m), finite (the times are, the
-        # durations positive); the basis clips them to [0, 1].
-        phases = elapsed[None, :] / self.durations_s[:, None]
-        phi = self.promp._basis(phases.reshape(-1)).reshape(
-            self.durations_s.size, times.size, self.promp.n_basis)
-        self._gram += np.matmul(phi.transpose(0, 2, 1), phi)
-        self._proj += np.matmul(phi.transpose(0, 2, 1), positions)
-        self._weighted_sq += float((positions * positions * self._inv_var).sum())
-        self._n_samples += times.size
-        self._elapsed_s = float(elapsed[-1])
-        if self.minimum_jerk_kappa > 0.0:
-            keep = self.state_n_fit
-            self._recent_t = np.concatenate([self._recent_t, elapsed])[-keep:]
-            self._recent_y = np.concatenate([self._recent_y, positions])[-keep:]
-        self._cache = None
+        elapsed = [times - e.onset_time_s for e in batched]
+        for estimator, values in zip(batched, elapsed):
+            if values[0] < estimator._elapsed_s or (values[1:] < values[:-1]).any():
+                msg = (f'add_samples: expected non-decreasing times, got {times[0]!r} after '
+                       f'{estimator._elapsed_s + estimator.onset_time_s!r}')
+                raise PhaseEstimationError(msg)
+        # Phases of every sample under every candidate of every estimator, (sum C, m),
+        # finite (the times are, the durations positive); the basis clips them to [0, 1].
+        phases = np.concatenate([values[None, :] / e.durations_s[:, None]
+                                 for e, values in zip(batched, elapsed)])
+        k = first.promp.n_basis
+        phi = first.promp.basis_unchecked(phases.reshape(-1)).reshape(
+            phases.shape[0], times.size, k)
+        phi_t = phi.transpose(0, 2, 1)
+        squares = positions * positions
+        cls._add_statistics(batched, np.matmul(phi_t, phi), np.matmul(phi_t, positions),
+                            lambda inv_var: float((squares * inv_var).sum()),
+                            [float(values[-1]) for values in elapsed], times.size)
+        recent: tuple[int, Any, Any, Any, Any] | None = None
+        for estimator, values in zip(batched, elapsed):
+            if estimator.minimum_jerk_kappa > 0.0:
+                keep = estimator.state_n_fit
+                old_t, old_y = estimator._recent_t, estimator._recent_y
+                if (recent is not None and recent[0] == keep and _same(values, recent[4])
+                        and _same(old_t, recent[1]) and _same(old_y, recent[2])):
+                    estimator._recent_t, estimator._recent_y = recent[3]
+                else:
+                    new = (np.concatenate([old_t, values])[-keep:],
+                           np.concatenate([old_y, positions])[-keep:])
+                    estimator._recent_t, estimator._recent_y = new
+                    if recent is None:
+                        recent = (keep, old_t, old_y, new, values)
 
-    def _posterior_information(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Return per candidate duration the posterior precision and information vector.
+    @staticmethod
+    def _batchable(estimators: Sequence[PhaseEstimator], alone: Any) -> list[PhaseEstimator]:
+        """Return the estimators that share the first one's basis and observed coordinates.
 
-        Shared with :class:`hybrid_predictor.fast_path.FastPhaseEstimator`, which factors
-        them differently.
+        Each other estimator is handed to ``alone`` (its own add). A single batchable
+        estimator is handed to ``alone`` too (nothing to share), and the list is then empty.
         """
+        if not estimators:
+            return []
+        first = estimators[0]
+        k, width, dims = first.promp.n_basis, first.promp.basis_width, first.dims
+        batched = [first]
+        for estimator in estimators[1:]:
+            if (estimator.promp.n_basis == k and estimator.promp.basis_width == width
+                    and _same(estimator.dims, dims)):
+                batched.append(estimator)
+            else:
+                alone(estimator)
+        if len(batched) == 1:
+            alone(first)
+            return []
+        return batched
+
+    @staticmethod
+    def _add_statistics(batched: Sequence[PhaseEstimator], gram: NDArray[np.float64],
+                        proj: NDArray[np.float64], weighted_sq: Any,
+                        elapsed_s: Sequence[float], n_added: int) -> None:
+        """Add stacked per-candidate Gram and projection updates to each one's statistics.
+
+        ``gram`` and ``proj`` hold every estimator's candidates in turn; ``weighted_sq``
+        gives the weighted square of the samples for an inverse noise variance (computed
+        once for all estimators that share the first one's); ``elapsed_s``: each one's
+        newest time.
+        """
+        first_inv_var = batched[0]._inv_var
+        shared_sq = weighted_sq(first_inv_var)
+        start = 0
+        for estimator, value in zip(batched, elapsed_s):
+            stop = start + estimator.durations_s.size
+            estimator._gram += gram[start:stop]
+            estimator._proj += proj[start:stop]
+            start = stop
+            inv_var = estimator._inv_var
+            estimator._weighted_sq += (shared_sq if _same(inv_var, first_inv_var)
+                                       else weighted_sq(inv_var))
+            estimator._n_samples += n_added
+            estimator._elapsed_s = value
+            estimator._cache = None
+
+    def _evaluate(self) -> tuple[PhaseEstimate, NDArray[np.float64], NDArray[np.float64]]:
+        """Return the estimate, per candidate the Cholesky factor and ``L^-1 eta``.
+
+        The factors are of the observed weights' posterior precision
+        ``Lambda_c = Sigma_OO^-1 + diag(r) (x) G_c`` (eq. 11 in information form), lower
+        triangle valid, upper triangle garbage.
+        """
+        if self._cache is not None:
+            return self._cache
         if self._n_samples == 0:
             msg = 'estimate: expected at least one sample since the onset, got none'
             raise PhaseEstimationError(msg)
-        n_cand = self.durations_s.size
-        lam = np.broadcast_to(self._precision, (n_cand,) + self._precision.shape).copy()
-        eta = np.broadcast_to(self._precision_mean, (n_cand, self._precision_mean.size)).copy()
-        add_observation_information(lam, eta, self._gram, self._proj, self.dims,
-                                    self._inv_var, self.promp.n_basis)
-        return lam, eta
+        size = self._marginal.precision.shape[0]
+        bordered = self._factor(self._marginal.precision_mean[None, :])
+        return self._finish(bordered[:, :size, :size], bordered[:, size, :size])
 
-    def _evaluate(self) -> tuple[PhaseEstimate, NDArray[np.float64], NDArray[np.float64]]:
-        """Return the estimate, and per candidate the Cholesky factor and L^-1 eta."""
-        if self._cache is not None:
-            return self._cache
-        lam, eta = self._posterior_information()
-        n_cand = self.durations_s.size
-        try:
-            lower = np.linalg.cholesky(lam)
-        except np.linalg.LinAlgError as err:
-            msg = ('estimate: the posterior precision is not positive definite; increase '
-                   'noise_std_m or check the ProMP')
-            raise PhaseEstimationError(msg) from err
-        # numpy has no batched triangular solve; LAPACK trtrs per candidate is ~5 us each.
-        whitened = np.empty_like(eta)
+    def _factor(self, prior_information: NDArray[np.float64],
+                candidates: NDArray[np.int64] | None = None) -> NDArray[np.float64]:
+        """Factorise every candidate's posterior precision, bordered by information rows.
+
+        ``prior_information`` (J, S): prior information vectors ``Sigma_OO^-1 mu_j`` of J
+        means under this estimator's prior covariance (one: its own). Returns (C, S + J,
+        S + J) whose lower triangle holds ``L_c`` (``L_c L_c^T = Lambda_c``) and, in the
+        last J rows, ``(L_c^-1 eta_jc)^T``; the rest is garbage. ``candidates``: only
+        these candidate durations (indices), in this order (None: all).
+        """
+        marginal = self._marginal
+        gram, proj = self._gram, self._proj
+        if candidates is not None:
+            gram, proj = gram[candidates], proj[candidates]
+        n_cand, k = gram.shape[0], self.promp.n_basis
+        size = marginal.precision.shape[0]
+        n_rows = prior_information.shape[0]
+        n = size + n_rows
+        # Per candidate the bordered matrix [[Lambda_c, .], [eta_c^T, s I]] (lower
+        # triangle; C order): its Cholesky factor's last rows are (L^-1 eta_jc)^T, so one
+        # potrf gives the factor and the whitened information vectors without a
+        # triangular solve. s = 1e300 keeps the last pivots positive whatever |L^-1 eta|^2
+        # is; they are unused.
+        bordered = np.empty((n_cand, n, n))
+        if n_rows == 1:
+            bordered[...] = marginal.bordered_prior
+        else:
+            bordered[...] = 0.0
+            bordered[:, :size, :size] = marginal.precision
+            bordered[:, size:, size:] = 1e300 * np.eye(n_rows)
+        # Lambda_c = Sigma_OO^-1 + diag(r) (x) G_c: the Gram matrices go onto the diagonal
+        # K x K blocks, all at once through a strided view of them, (C, len(dims), K, K).
+        step = bordered.itemsize
+        diagonal_blocks = np.ndarray(
+            (n_cand, self.dims.size, k, k), dtype=np.float64, buffer=bordered,
+            strides=(n * n * step, k * (n + 1) * step, n * step, step))
+        diagonal_blocks += self._inv_var[:, None, None] * gram[:, None]
+        data = (proj * self._inv_var).transpose(0, 2, 1).reshape(n_cand, size)
+        bordered[:, size:, :size] = prior_information[None, :, :] + data[:, None, :]
         for c in range(n_cand):
-            whitened[c] = dtrtrs(lower[c], eta[c], lower=1)[0]
-        return self._finish(lower, whitened)
+            # bordered[c] is symmetric where it matters: its C-order buffer read in Fortran
+            # order is its transpose, whose upper triangle is the lower one here, so potrf
+            # on bordered[c].T factorises in place; the upper factor U read in C order is
+            # the lower factor L = U^T (upper triangle left as garbage).
+            column_major = bordered[c].T
+            factor, info = dpotrf(column_major, lower=0, clean=0, overwrite_a=1)
+            if info != 0 and info <= size:
+                msg = ('estimate: the posterior precision is not positive definite; '
+                       'increase noise_std_m or check the ProMP')
+                raise PhaseEstimationError(msg)
+            if factor is not column_major:   # not in place: copy back
+                bordered[c] = factor.T
+        return bordered
 
     def _log_likelihood(self, lower: NDArray[np.float64],
                         whitened: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -407,7 +612,8 @@ class PhaseEstimator:
         triangle read); ``whitened`` (n, S): ``L^-1 eta``.
         """
         logdet_post = 2.0 * np.log(np.diagonal(lower, axis1=1, axis2=2)).sum(axis=1)
-        quad = self._weighted_sq + self._const - np.einsum('ij,ij->i', whitened, whitened)
+        quad = (self._weighted_sq + self._marginal.const
+                - np.einsum('ij,ij->i', whitened, whitened))
         n_obs = self._n_samples * self.dims.size
         # Equation (12) integrated over the prefix, via the matrix determinant lemma.
         return -0.5 * (n_obs * math.log(2.0 * math.pi)
@@ -416,11 +622,7 @@ class PhaseEstimator:
 
     def _finish(self, lower: NDArray[np.float64], whitened: NDArray[np.float64]
                 ) -> tuple[PhaseEstimate, NDArray[np.float64], NDArray[np.float64]]:
-        """Turn the per-candidate Cholesky factors and whitened vectors into the estimate.
-
-        Shared by this estimator and :class:`hybrid_predictor.fast_path.FastPhaseEstimator`,
-        which compute ``lower`` (posterior precision factors) and ``whitened`` differently.
-        """
+        """Turn the per-candidate Cholesky factors and whitened vectors into the estimate."""
         log_lik = self._log_likelihood(lower, whitened)
         log_post = self.evidence_weight * log_lik + self.log_prior
         best = int(np.argmax(log_post))
@@ -446,6 +648,139 @@ class PhaseEstimator:
         """Return the posterior over the duration given all samples so far."""
         return self._evaluate()[0]
 
+    def log_likelihoods(self, observed_means: ArrayLike) -> NDArray[np.float64]:
+        """Return the prefix log-likelihood per mean and candidate duration, (J, C).
+
+        Eq. 12 integrated over the prefix, as ``estimate().log_likelihood``, for each row
+        of ``observed_means`` (J, S: the observed weights' means, in this estimator's
+        observed order ``observed_marginal(...).obs_index``) under this estimator's prior
+        covariance. For models that share one covariance and differ in their means (the
+        pooled target evidence) this is one factorisation per candidate for all of them.
+        """
+        if self._n_samples == 0:
+            msg = 'log_likelihoods: expected at least one sample since the onset, got none'
+            raise PhaseEstimationError(msg)
+        marginal = self._marginal
+        means = np.asarray(observed_means, dtype=np.float64)
+        information = means @ marginal.precision
+        logdet_precision = float(marginal.obs_mean @ marginal.precision_mean) - marginal.const
+        const = -logdet_precision + np.einsum('js,js->j', means, information)
+        bordered = self._factor(information)
+        size = marginal.precision.shape[0]
+        logdet_post = 2.0 * np.log(np.diagonal(bordered[:, :size, :size], axis1=1,
+                                               axis2=2)).sum(axis=1)
+        whitened = bordered[:, size:, :size]
+        quad = (self._weighted_sq + const[:, None]
+                - np.einsum('cjs,cjs->jc', whitened, whitened))
+        n_obs = self._n_samples * self.dims.size
+        return -0.5 * (n_obs * math.log(2.0 * math.pi)
+                       + self._n_samples * self._logdet_noise_per_sample
+                       + logdet_post[None, :] + quad)
+
+    def map_conditioned(self) -> tuple[ProMP, float]:
+        """Return the ProMP conditioned at the MAP duration's phases, and that duration.
+
+        The ``conditioned`` and ``duration_s`` of ``predict(n)`` (``mixture=False``)
+        without its roll-out. Between full evaluations (``map_full_every``) the MAP is
+        found by climbing over neighbouring candidates: on the first call from the prior's
+        mode, then from the previous MAP. It is the grid's MAP whenever the posterior over
+        the grid has one mode or the MAP stays in the previous one's. Every candidate is
+        evaluated on every ``map_full_every``-th sample and when several samples came
+        since the previous call.
+        """
+        # Full on schedule, and when more than one sample came since the last MAP (a
+        # pruned target's estimator catching up): the old MAP may be far from the new.
+        first = self._map_index is None
+        full_due = not first and (self._n_samples - self._map_full_at >= self.map_full_every
+                                  or self._n_samples - self._map_seen > 1)
+        self._map_seen = self._n_samples
+        if self._cache is not None or full_due or (first and self.map_full_every == 1):
+            estimate, lower, whitened = self._evaluate()
+            best = int(np.argmax(estimate.posterior))
+            self._map_index, self._map_full_at = best, self._n_samples
+            return self._conditioned(lower[best], whitened[best]), estimate.duration_map_s
+        if first:
+            # The first samples of a movement say little about its duration: the posterior
+            # is near the prior, a Gaussian in the duration, whose mode starts the climb.
+            self._map_index, self._map_full_at = int(np.argmax(self.log_prior)), self._n_samples
+        best, lower, whitened = self._climb(self._map_index)
+        self._map_index = best
+        return self._conditioned(lower, whitened), float(self.durations_s[best])
+
+    def _climb(self, start: int) -> tuple[int, NDArray[np.float64], NDArray[np.float64]]:
+        """Return the local MAP candidate from ``start``, its factor and ``L^-1 eta``."""
+        size = self._marginal.precision.shape[0]
+        n_cand = self.durations_s.size
+        known: dict[int, tuple[float, NDArray[np.float64], NDArray[np.float64]]] = {}
+
+        def evaluate(indices: list[int]) -> None:
+            todo = [i for i in indices if 0 <= i < n_cand and i not in known]
+            if not todo:
+                return
+            chosen = np.asarray(todo)
+            bordered = self._factor(self._marginal.precision_mean[None, :], chosen)
+            lower, whitened = bordered[:, :size, :size], bordered[:, size, :size]
+            log_post = (self.evidence_weight * self._log_likelihood(lower, whitened)
+                        + self.log_prior[chosen])
+            for j, i in enumerate(todo):
+                known[i] = (float(log_post[j]), lower[j], whitened[j])
+
+        best = start
+        evaluate([best - 1, best, best + 1])
+        while True:
+            # Move only to a strictly more probable neighbour (ties stay put).
+            step = max((i for i in (best - 1, best + 1) if i in known),
+                       key=lambda i: known[i][0], default=best)
+            if known[step][0] <= known[best][0]:
+                return best, known[best][1], known[best][2]
+            best = step
+            evaluate([best - 1, best + 1])
+
+    def _conditioned(self, lower: NDArray[np.float64],
+                     whitened: NDArray[np.float64]) -> ProMP:
+        """Return the ProMP conditioned on the prefix, all coordinates (eq. 11).
+
+        ``lower`` and ``whitened`` of one candidate from :meth:`_evaluate`; the unobserved
+        coordinates' weights by the regression of :mod:`hybrid_predictor.marginal`.
+        """
+        upper = lower.T   # Fortran-contiguous view: Lambda = U^T U with U = L^T
+        mean_obs = dtrtrs(upper, whitened, lower=0, trans=0)[0]
+        inverse, info = dpotri(upper, lower=0)
+        if info != 0:
+            msg = 'conditioning: the posterior precision is singular; check the ProMP'
+            raise PhaseEstimationError(msg)
+        # potri fills the upper triangle only.
+        cov_obs = np.where(self._marginal.upper, inverse, inverse.T)
+        marginal = self._marginal
+        if marginal.hidden_index.size == 0:
+            if marginal.natural_order:
+                return self.promp.with_weight_distribution(mean_obs, cov_obs)
+            order = np.argsort(marginal.obs_index)
+            return self.promp.with_weight_distribution(mean_obs[order],
+                                                       cov_obs[np.ix_(order, order)])
+        a = marginal.regression
+        mean_hidden = marginal.hidden_mean + a @ (mean_obs - marginal.obs_mean)
+        cov_obs_hidden = cov_obs @ a.T
+        cov_hidden = marginal.residual_cov + a @ cov_obs_hidden
+        n_weights = self.promp.n_weights
+        mean = np.empty(n_weights)
+        cov = np.empty((n_weights, n_weights))
+        if marginal.natural_order:
+            h = marginal.hidden_index.size
+            mean[:h], mean[h:] = mean_hidden, mean_obs
+            cov[:h, :h] = cov_hidden
+            cov[h:, h:] = cov_obs
+            cov[h:, :h] = cov_obs_hidden
+            cov[:h, h:] = cov_obs_hidden.T
+        else:
+            obs, hidden = marginal.obs_index, marginal.hidden_index
+            mean[obs], mean[hidden] = mean_obs, mean_hidden
+            cov[np.ix_(obs, obs)] = cov_obs
+            cov[np.ix_(hidden, hidden)] = cov_hidden
+            cov[np.ix_(obs, hidden)] = cov_obs_hidden
+            cov[np.ix_(hidden, obs)] = cov_obs_hidden.T
+        return self.promp.with_weight_distribution(mean, cov)
+
     def predict(self, n_steps: int = 100, group_size: int = 3, *, mixture: bool = False,
                 min_weight: float = 1e-3) -> Prediction:
         """Predict the remaining motion from now to its predicted end.
@@ -462,8 +797,7 @@ class PhaseEstimator:
             moment-matched mixture over the candidates with posterior >= ``min_weight``
             (renormalised), each conditioned at its own phases and evaluated at the same
             times, up to the posterior mean duration; its covariance includes the spread
-            of the candidates' means (timing uncertainty). Costs one (D*K)^3 inverse per
-            candidate used.
+            of the candidates' means (timing uncertainty).
         min_weight : float
             Smallest posterior weight of a candidate in the mixture.
 
@@ -486,29 +820,29 @@ class PhaseEstimator:
         phases = np.minimum(times / duration, 1.0)
         if not mixture:
             mean, blocks = conditioned.rollout(phases, group_size)
-            return self._blend(Prediction(times_s=times, phases=phases, mean_m=mean,
-                                          cov_blocks_m2=blocks, duration_s=duration,
-                                          conditioned=conditioned), now, group_size)
-        if self.promp.n_dims % group_size:
-            msg = f'group_size: expected a divisor of {self.promp.n_dims}, got {group_size}'
-            raise PhaseEstimationError(msg)
-        used = np.flatnonzero(estimate.posterior >= min(min_weight, estimate.posterior[best]))
-        weights = estimate.posterior[used] / estimate.posterior[used].sum()
-        mean = np.zeros((n_steps, self.promp.n_dims))
-        second = np.zeros((n_steps, self.promp.n_dims, self.promp.n_dims))
-        for c, weight in zip(used, weights):
-            member = (conditioned if c == best
-                      else self._conditioned(lower[c], whitened[c]))
-            phi = self.promp.basis(np.minimum(times / self.durations_s[c], 1.0))
-            member_mean = member.mean_from_basis(phi)
-            mean += weight * member_mean
-            second += weight * (member.cov_blocks_from_basis(phi)
-                                + member_mean[:, :, None] * member_mean[:, None, :])
-        full = second - mean[:, :, None] * mean[:, None, :]
-        return self._blend(Prediction(times_s=times, phases=phases, mean_m=mean,
-                                      cov_blocks_m2=group_blocks(full, group_size),
-                                      duration_s=duration, conditioned=conditioned),
-                           now, group_size)
+        else:
+            if self.promp.n_dims % group_size:
+                msg = f'group_size: expected a divisor of {self.promp.n_dims}, got {group_size}'
+                raise PhaseEstimationError(msg)
+            used = np.flatnonzero(estimate.posterior
+                                  >= min(min_weight, estimate.posterior[best]))
+            weights = estimate.posterior[used] / estimate.posterior[used].sum()
+            mean = np.zeros((n_steps, self.promp.n_dims))
+            second = np.zeros((n_steps, self.promp.n_dims, self.promp.n_dims))
+            for c, weight in zip(used, weights):
+                member = (conditioned if c == best
+                          else self._conditioned(lower[c], whitened[c]))
+                phi = self.promp.basis(np.minimum(times / self.durations_s[c], 1.0))
+                member_mean = member.mean_from_basis(phi)
+                mean += weight * member_mean
+                second += weight * (member.cov_blocks_from_basis(phi)
+                                    + member_mean[:, :, None] * member_mean[:, None, :])
+            blocks = group_blocks(second - mean[:, :, None] * mean[:, None, :], group_size)
+        mean, blocks, beta = self.complete_minimum_jerk(times, mean, blocks, conditioned,
+                                                        duration, group_size)
+        return Prediction(times_s=times, phases=phases, mean_m=mean, cov_blocks_m2=blocks,
+                          duration_s=duration, conditioned=conditioned,
+                          minimum_jerk_weight=beta)
 
     def minimum_jerk_weight(self, phase: float = 0.0) -> float:
         """Return the completion's weight at ``phase`` of the newest sample (0 when off).
@@ -524,13 +858,49 @@ class PhaseEstimator:
             beta += (1.0 - beta) * min(max(float(phase), 0.0), 1.0) ** self.minimum_jerk_rise
         return beta
 
+    def observed_state(self) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+        """Newest observed position and its fitted velocity, each (len(dims),); None if empty.
+
+        The velocity is the slope of a least-squares quadratic over the recent samples
+        (linear for two, zero for one or a zero time span).
+        """
+        return self.observed_states([self])[0]
+
+    @staticmethod
+    def observed_states(estimators: Sequence[PhaseEstimator]
+                        ) -> list[tuple[NDArray[np.float64], NDArray[np.float64]] | None]:
+        """:meth:`observed_state` of each estimator, fitted once for those sharing samples.
+
+        The targets of one movement hold the same recent samples (the same arrays after
+        :meth:`add_sample_to_each`): the fit of the first serves them all.
+        """
+        states: list[tuple[NDArray[np.float64], NDArray[np.float64]] | None] = []
+        shared: tuple[PhaseEstimator, Any] | None = None
+        for estimator in estimators:
+            recent_t, recent_y = estimator._recent_t, estimator._recent_y
+            if not recent_t.size:
+                states.append(None)
+                continue
+            if shared is not None:
+                other = shared[0]
+                if (_same(other.dims, estimator.dims) and _same(other._recent_t, recent_t)
+                        and _same(other._recent_y, recent_y)):
+                    states.append(shared[1])
+                    continue
+            if recent_t.size >= 2 and recent_t[-1] > recent_t[0]:
+                velocity = _slope_at_last(recent_t, recent_y)
+            else:
+                velocity = np.zeros(estimator.dims.size)
+            shared = (estimator, (recent_y[-1], velocity))
+            states.append(shared[1])
+        return states
+
     def state_now(self, conditioned: ProMP, duration_s: float
                   ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Position and velocity of every ProMP coordinate at the newest sample.
 
-        Observed coordinates: the newest sample and the slope of a least-squares quadratic
-        over the last ``state_n_fit`` samples (linear for two, zero for one). The others:
-        the conditioned ProMP's mean and its time derivative at the current phase.
+        Observed coordinates: :meth:`observed_state`. The others: the conditioned ProMP's
+        mean and its time derivative at the current phase.
 
         Returns
         -------
@@ -540,45 +910,17 @@ class PhaseEstimator:
         now = max(self._elapsed_s, 0.0)
         step = 1e-4
         z = np.clip(now / duration_s + np.array([-step, 0.0, step]), 0.0, 1.0)
-        around = self._mean_at(conditioned, z)
+        around = conditioned.mean_from_basis(conditioned.basis_unchecked(z))
         position = around[1].copy()
         if z[2] > z[0]:
             velocity = (around[2] - around[0]) / (float(z[2] - z[0]) * duration_s)
         else:
             # Past the end (all three phases clipped to 1) the mean is constant.
             velocity = np.zeros_like(position)
-        if self._recent_t.size:
-            position[self.dims] = self._recent_y[-1]
-            if self._recent_t.size >= 2 and self._recent_t[-1] > self._recent_t[0]:
-                velocity[self.dims] = self._recent_slope()
-            else:
-                velocity[self.dims] = 0.0
+        observed = self.observed_state()
+        if observed is not None:
+            position[self.dims], velocity[self.dims] = observed
         return position, velocity
-
-    @staticmethod
-    def _mean_at(conditioned: ProMP, phases: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Mean of every coordinate at ``phases`` (:meth:`state_now`'s ProMP part)."""
-        return conditioned.mean_trajectory(phases)
-
-    def _recent_slope(self) -> NDArray[np.float64]:
-        """Slope at the newest sample of a least-squares quadratic over the recent samples.
-
-        Linear for two samples; the time is taken relative to the newest one.
-        """
-        t = self._recent_t - self._recent_t[-1]
-        degree = 2 if t.size >= 3 else 1
-        return np.polynomial.polynomial.polyfit(t, self._recent_y, degree)[1]
-
-    def _blend(self, prediction: Prediction, now: float, group_size: int) -> Prediction:
-        """Mix the ProMP roll-out with the minimum-jerk completion (module docstring)."""
-        mean, blocks, beta = self.complete_minimum_jerk(
-            prediction.times_s, prediction.mean_m, prediction.cov_blocks_m2,
-            prediction.conditioned, prediction.duration_s, group_size)
-        if beta <= 0.0:
-            return prediction
-        return Prediction(times_s=prediction.times_s, phases=prediction.phases, mean_m=mean,
-                          cov_blocks_m2=blocks, duration_s=prediction.duration_s,
-                          conditioned=prediction.conditioned, minimum_jerk_weight=beta)
 
     def complete_minimum_jerk(self, times_s: NDArray[np.float64], mean_m: NDArray[np.float64],
                               cov_blocks_m2: NDArray[np.float64], conditioned: ProMP,
@@ -586,10 +928,9 @@ class PhaseEstimator:
                               ) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
         """Mix a roll-out of ``conditioned`` with the minimum-jerk completion.
 
-        For callers that roll the conditioned ProMP out on their own time axis (e.g. the
-        pipeline's mixture over targets): the completion runs from the state at the newest
-        sample (:meth:`state_now`) to ``conditioned``'s end point, arriving at the last of
-        ``times_s`` (the predicted end); see the module docstring for the weight.
+        The completion runs from the state at the newest sample (:meth:`state_now`) to
+        ``conditioned``'s end point, arriving at the last of ``times_s`` (the predicted
+        end); see the module docstring for the weight.
 
         Parameters
         ----------
@@ -616,10 +957,10 @@ class PhaseEstimator:
         if beta <= 0.0:
             return mean_m, cov_blocks_m2, 0.0
         position, velocity = self.state_now(conditioned, duration_s)
-        end = self._end_of(conditioned)
+        end = conditioned.mean_from_basis(self._phi_end)[0]
         remaining = max(float(times_s[-1]) - now, self.min_step_s)
-        completion = self._completion(position, velocity, end, remaining,
-                                      np.asarray(times_s) - now)
+        completion = quintic_from_velocity(position, velocity, end, remaining,
+                                           np.asarray(times_s) - now)
         diff = completion - mean_m
         mean = (1.0 - beta) * mean_m + beta * completion
         grouped = diff.reshape(diff.shape[0], -1, group_size)
@@ -627,123 +968,9 @@ class PhaseEstimator:
         blocks = cov_blocks_m2 + beta * (1.0 - beta) * spread
         return mean, blocks, beta
 
-    @staticmethod
-    def _end_of(conditioned: ProMP) -> NDArray[np.float64]:
-        """Return the conditioned mean at phase 1, (D,) (a step of complete_minimum_jerk)."""
-        return conditioned.mean_trajectory(np.ones(1))[0]
-
-    @staticmethod
-    def _completion(position: NDArray[np.float64], velocity: NDArray[np.float64],
-                    end: NDArray[np.float64], remaining_s: float,
-                    offsets_s: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Return the minimum-jerk completion from the state at rest at ``end``, (n, D)."""
-        return quintic(position, velocity, np.zeros_like(position), end, remaining_s,
-                       offsets_s)
-
-    def _conditioned(self, lower: NDArray[np.float64],
-                     whitened: NDArray[np.float64]) -> ProMP:
-        mean_w = dtrtrs(lower, whitened, lower=1, trans=1)[0]
-        return self.promp.with_weight_distribution(mean_w, inverse_from_cholesky(lower))
-
     def step(self, time_s: float, position_m: ArrayLike,
              n_steps: int = 100) -> tuple[PhaseEstimate, Prediction]:
         """Add one sample, then return the new estimate and prediction (the online loop)."""
         self.add_sample(time_s, position_m)
         prediction = self.predict(n_steps)
         return self.estimate(), prediction
-
-
-class CovarianceCalibrator:
-    """One scale of the predicted covariances, learned from earlier innovations (online).
-
-    After each finished movement the caller hands over the squared Mahalanobis distances
-    ``d_i^2 = e_i^T C_i^-1 e_i`` of the observed points against the UNSCALED predicted
-    covariances ``C_i`` (``e_i`` the error of the predicted mean). A calibrated ``C``
-    gives ``d^2 ~ chi^2(dof)``; the movement's scale is the one that puts the ``level``
-    quantile of its ``d^2`` where the chi-square puts it::
-
-        s_j = quantile(d^2, level) / chi2.ppf(level, dof)
-
-    and the scale used for the next predictions is the geometric mean of the movements'
-    scales shrunk towards ``prior_scale`` with ``prior_count`` pseudo-movements::
-
-        log s = (prior_count log prior_scale + sum_j log s_j) / (prior_count + n)
-
-    The ``level`` quantile is fitted, not the mean of ``d^2``: the errors of one movement
-    are correlated over time (a missed end point shifts the whole remainder), so their
-    distribution has heavy tails, and one scale cannot put both the 50 % and the 95 %
-    fractions on target; the mean of ``d^2`` would be dominated by the tails. See
-    :mod:`reach_eval.evaluation` for the level used and what it gives.
-
-    Parameters
-    ----------
-    level : float
-        Quantile matched per movement, in (0, 1).
-    prior_scale : float
-        Scale before any movement (> 0; 1 = the model's own covariance).
-    prior_count : float
-        Worth of ``prior_scale`` in movements (> 0).
-    dof : int
-        Dimension of each point (3 for xyz).
-    min_points : int
-        Movements with fewer finite distances are ignored.
-
-    Attributes
-    ----------
-    scales_ : list of float
-        Per-movement scales ``s_j`` so far.
-
-    """
-
-    def __init__(self, level: float = 0.5, prior_scale: float = 1.0,
-                 prior_count: float = 1.0, dof: int = 3, min_points: int = 5) -> None:
-        """Check and store the rule's parameters."""
-        for name, value in (('level', level), ('prior_scale', prior_scale),
-                            ('prior_count', prior_count)):
-            if not (isinstance(value, (int, float, np.floating)) and math.isfinite(value)
-                    and value > 0.0):
-                msg = f'{name}: expected a finite positive number, got {value!r}'
-                raise PhaseEstimationError(msg)
-        if not level < 1.0:
-            msg = f'level: expected a value in (0, 1), got {level!r}'
-            raise PhaseEstimationError(msg)
-        if not isinstance(dof, (int, np.integer)) or dof < 1:
-            msg = f'dof: expected a positive integer, got {dof!r}'
-            raise PhaseEstimationError(msg)
-        if not isinstance(min_points, (int, np.integer)) or min_points < 1:
-            msg = f'min_points: expected a positive integer, got {min_points!r}'
-            raise PhaseEstimationError(msg)
-        self.level = float(level)
-        self.prior_scale = float(prior_scale)
-        self.prior_count = float(prior_count)
-        self.dof = int(dof)
-        self.min_points = int(min_points)
-        self._reference = float(chi2.ppf(self.level, self.dof))
-        self.scales_: list[float] = []
-
-    def add(self, mahalanobis_sq: ArrayLike) -> float | None:
-        """Add one finished movement's squared distances; return its scale (None: ignored).
-
-        Parameters
-        ----------
-        mahalanobis_sq : array_like
-            ``d^2`` of its observed points against the unscaled predictions (any shape;
-            non-finite values are dropped).
-
-        """
-        values = np.asarray(mahalanobis_sq, dtype=np.float64).reshape(-1)
-        values = values[np.isfinite(values)]
-        if values.size < self.min_points:
-            return None
-        if np.any(values < 0.0):
-            msg = 'mahalanobis_sq: expected non-negative squared distances, got a negative one'
-            raise PhaseEstimationError(msg)
-        scale = max(float(np.quantile(values, self.level)) / self._reference, 1e-6)
-        self.scales_.append(scale)
-        return scale
-
-    def scale(self) -> float:
-        """Return the covariance scale for the next prediction."""
-        logs = np.log(np.asarray(self.scales_, dtype=np.float64))
-        total = self.prior_count * math.log(self.prior_scale) + float(np.sum(logs))
-        return float(math.exp(total / (self.prior_count + logs.size)))

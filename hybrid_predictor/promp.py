@@ -450,9 +450,10 @@ class ProMP:
 
     def basis(self, phases: ArrayLike) -> NDArray[np.float64]:
         """Evaluate this ProMP's basis at phases, (n, K); precompute it for a fixed grid."""
-        return self._basis(check_phases(phases))
+        return self.basis_unchecked(check_phases(phases))
 
-    def _basis(self, z: NDArray[np.float64]) -> NDArray[np.float64]:
+    def basis_unchecked(self, z: NDArray[np.float64]) -> NDArray[np.float64]:
+        """:meth:`basis` without the checks (the realtime path): ``z`` (n,) finite float64."""
         return _basis_unchecked(z, self._centres, self._inv_width)
 
     def _check_fitted(self) -> None:
@@ -472,7 +473,7 @@ class ProMP:
         if self.end_std_m is not None:
             # Known end (eq. 12 conditioning at phase 1): the prior is block-diagonal, so
             # each known coordinate's block gets the same rank-one update.
-            phi = self._basis(np.ones(1))[0]
+            phi = self.basis_unchecked(np.ones(1))[0]
             gain = block @ phi
             known = block - np.outer(gain, gain) / (phi @ gain + self.end_std_m ** 2)
             known = 0.5 * (known + known.T)
@@ -852,7 +853,7 @@ class ProMP:
         y = check_positions(positions_m, z.shape[0], dim_index.size)
         noise = (self.noise_std_per_dim_m if noise_std_m is None
                  else _as_noise(noise_std_m, self.n_dims))
-        return self._basis(z), y, dim_index, noise[dim_index]
+        return self.basis_unchecked(z), y, dim_index, noise[dim_index]
 
     def posterior_information(
             self, phi: NDArray[np.float64], positions_m: NDArray[np.float64],

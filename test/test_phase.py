@@ -2,10 +2,11 @@
 
 import numpy as np
 import pytest
-from scipy.stats import chi2
+from reference_phase import ReferencePhaseEstimator
 
 from hybrid_predictor.errors import PhaseEstimationError
-from hybrid_predictor.phase import CovarianceCalibrator, PhaseEstimator
+from hybrid_predictor.marginal import observed_marginal
+from hybrid_predictor.phase import PhaseEstimator
 from hybrid_predictor.promp import ProMP
 from reach_eval.ue_adl import default_dataset_root, load_person
 
@@ -138,7 +139,7 @@ def test_estimator_validation(synthetic_promp):
     estimator = PhaseEstimator(synthetic_promp, 0.0)
     with pytest.raises(PhaseEstimationError, match='expected at least one sample'):
         estimator.estimate()
-    with pytest.raises(PhaseEstimationError, match=r'expected shape \(1, 6\), got \(1, 3\)'):
+    with pytest.raises(PhaseEstimationError, match=r'expected shape \(6,\), got \(3,\)'):
         estimator.add_sample(0.1, [0.0, 0.0, 0.0])
     estimator.add_sample(0.2, START)
     with pytest.raises(PhaseEstimationError, match='expected non-decreasing times'):
@@ -296,27 +297,270 @@ def test_minimum_jerk_weight_rises_with_the_phase():
         PhaseEstimator(learned, 0.0, minimum_jerk_rise=float('nan'))
 
 
-def test_calibration_scale_moves_the_fraction_inside_towards_the_nominal_level():
-    # Predictions whose covariance is 4x too wide (true errors 1 cm std, predicted 2 cm):
-    # after a few movements the learned scale is near 1/4 and the fraction inside the
-    # 50 % ellipsoid goes from about 0.98 to about 0.5, the 95 % one to about 0.95.
-    rng = np.random.default_rng(5)
-    true_std, predicted_cov = 0.01, (0.02 ** 2) * np.eye(3)
-    calibrator = CovarianceCalibrator(level=0.5, prior_count=0.5)
-    inside = []
-    for _ in range(6):
-        errors = true_std * rng.normal(size=(80, 3))
-        scale = calibrator.scale()
-        d2_scaled = np.sum(errors ** 2, axis=1) / (scale * predicted_cov[0, 0])
-        inside.append((np.mean(d2_scaled <= chi2.ppf(0.5, 3)),
-                       np.mean(d2_scaled <= chi2.ppf(0.95, 3))))
-        calibrator.add(scale * d2_scaled)  # the unscaled distances
-    assert calibrator.scale() == pytest.approx(0.25, rel=0.15)
-    assert inside[0][0] > 0.9
-    assert abs(np.mean([i[0] for i in inside[2:]]) - 0.5) < 0.08
-    assert abs(np.mean([i[1] for i in inside[2:]]) - 0.95) < 0.04
-    assert calibrator.add([1.0, 2.0]) is None  # too few points: ignored
-    with pytest.raises(PhaseEstimationError, match='level'):
-        CovarianceCalibrator(level=1.0)
-    with pytest.raises(PhaseEstimationError, match='non-negative'):
-        calibrator.add(-np.ones(10))
+ELBOW_WRIST = [3, 4, 5, 6, 7, 8]
+
+
+@pytest.mark.parametrize('dims', [None, ELBOW_WRIST, [6, 7, 8, 0, 1, 2]])
+def test_estimator_matches_the_reference(promp, reaches, dims):
+    """Same likelihoods, posterior and 9-D conditioned weights for any observed dims."""
+    t, x = reaches[2]
+    x = x if dims is None else x[:, dims]
+    options = dict(dims=dims, n_candidates=9, evidence_weight=0.1, minimum_jerk_kappa=0.0)
+    slow = ReferencePhaseEstimator(promp, 0.0, **options)
+    fast = PhaseEstimator(promp, 0.0, **options)
+    slow.add_samples(t[:5], x[:5])
+    fast.add_samples(t[:5], x[:5])
+    for i in range(5, t.size // 2):
+        slow.add_sample(t[i], x[i])
+        fast.add_sample(t[i], x[i])
+        if i % 15:
+            continue
+        a, b = slow.estimate(), fast.estimate()
+        np.testing.assert_allclose(b.log_likelihood, a.log_likelihood, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(b.posterior, a.posterior, rtol=1e-9, atol=1e-12)
+        assert b.duration_map_s == a.duration_map_s and b.n_samples == a.n_samples
+        conditioned, duration = fast.map_conditioned()
+        reference = slow.predict(1).conditioned
+        assert duration == a.duration_map_s
+        np.testing.assert_allclose(conditioned.weight_mean_, reference.weight_mean_,
+                                   rtol=0, atol=1e-9)
+        np.testing.assert_allclose(conditioned.weight_cov_, reference.weight_cov_,
+                                   rtol=0, atol=1e-12)
+        assert conditioned.weight_mean_.shape == (promp.n_weights,)
+    # predict() (roll-out and the mixture over candidates) goes through the same pieces.
+    for mixture in (False, True):
+        a, b = slow.predict(30, mixture=mixture), fast.predict(30, mixture=mixture)
+        np.testing.assert_allclose(b.mean_m, a.mean_m, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(b.cov_blocks_m2, a.cov_blocks_m2, rtol=0, atol=1e-12)
+
+
+def test_marginal_conditioning_is_the_batch_conditioning_on_elbow_and_wrist(promp, reaches):
+    """The 60-D posterior plus the shoulder regression is eq. 11 on 6 of the 9 coordinates."""
+    t, x = reaches[2]
+    half = t.size // 2
+    fast = PhaseEstimator(promp, 0.0, dims=ELBOW_WRIST, n_candidates=9)
+    fast.add_samples(t[:half], x[:half, ELBOW_WRIST])
+    conditioned, duration = fast.map_conditioned()
+    batch = promp.condition_position(t[:half] / duration, x[:half, ELBOW_WRIST],
+                                     dims=ELBOW_WRIST)
+    np.testing.assert_allclose(conditioned.weight_mean_, batch.weight_mean_, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(conditioned.weight_cov_, batch.weight_cov_, rtol=0, atol=1e-12)
+    # The unobserved shoulder comes from the regression on the elbow and wrist weights
+    # (learned from two reaches here): it stays within 2 cm of the real shoulder over the
+    # prefix (1.25 cm; the prior mean 0.84 cm), as close as the observed wrist (1.16 cm).
+    mean = conditioned.mean_trajectory(t[:half] / duration)
+    assert np.linalg.norm(mean[:, :3] - x[:half, :3], axis=1).max() < 0.02
+    assert np.linalg.norm(mean[:, 6:] - x[:half, 6:], axis=1).max() < 0.02
+
+
+def test_observed_marginal_is_cached_per_model_and_refreshed_by_a_refit(promp, reaches):
+    first = observed_marginal(promp, ELBOW_WRIST)
+    assert observed_marginal(promp, ELBOW_WRIST) is first
+    cov = promp.weight_cov_[np.ix_(first.obs_index, first.obs_index)]
+    np.testing.assert_allclose(first.precision @ cov, np.eye(cov.shape[0]), atol=1e-8)
+    updated = promp.update(*reaches[2])
+    other = observed_marginal(updated, ELBOW_WRIST)
+    assert other is not first and not np.allclose(other.obs_mean, first.obs_mean)
+    assert observed_marginal(promp, ELBOW_WRIST) is first
+
+
+@pytest.mark.parametrize('dims', [None, ELBOW_WRIST])
+def test_minimum_jerk_completion_matches_the_reference(promp, reaches, dims):
+    """The per-sample add keeps the completion's recent state as add_samples does."""
+    t, x = reaches[2]
+    x = x if dims is None else x[:, dims]
+    options = dict(dims=dims, n_candidates=9, minimum_jerk_kappa=1.0, minimum_jerk_rise=0.0)
+    slow = ReferencePhaseEstimator(promp, 0.0, **options)
+    batch, fast = PhaseEstimator(promp, 0.0, **options), PhaseEstimator(promp, 0.0, **options)
+    half = t.size // 3
+    slow.add_samples(t[:half], x[:half])
+    batch.add_samples(t[:half], x[:half])
+    for i in range(half):
+        fast.add_sample(t[i], x[i])
+    for got, want in zip(fast.recent_samples, batch.recent_samples):
+        np.testing.assert_array_equal(got, want)
+    conditioned, duration = fast.map_conditioned()
+    times = np.linspace(t[half - 1] + 0.01, duration, 20)
+    mean, blocks = conditioned.rollout(times / duration)
+    a = slow.complete_minimum_jerk(times, mean, blocks, conditioned, duration)
+    b = fast.complete_minimum_jerk(times, mean, blocks, conditioned, duration)
+    assert a[2] == b[2] == 1.0 / (1.0 + promp.n_demos_)
+    np.testing.assert_allclose(b[0], a[0], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(b[1], a[1], rtol=1e-10, atol=1e-15)
+    assert not np.allclose(b[0], mean)   # the completion moved the mean
+
+
+def test_add_sample_to_each_is_each_estimators_add_sample(promp, reaches):
+    """Batched over estimators of other grids, onsets and completion settings: same state.
+
+    (add_samples_to_each for a backlog, add_sample_to_each for one sample.)
+
+    One estimator observes other coordinates (added on its own); those holding the same
+    recent samples share them afterwards.
+    """
+    t, x = reaches[2]
+    other = promp.update(*reaches[0])
+    settings = [(promp, 0.0, ELBOW_WRIST, 9, 1.0), (other, 0.0, ELBOW_WRIST, 5, 1.0),
+                (promp, -0.02, ELBOW_WRIST, 9, 0.0), (other, 0.0, [0, 1, 2, 6, 7, 8], 7, 1.0)]
+
+    def make():
+        return [PhaseEstimator(m, onset, dims=dims, n_candidates=n, minimum_jerk_kappa=k)
+                for m, onset, dims, n, k in settings]
+
+    batched, alone = make(), make()
+    # A backlog first (as at a movement's first prediction), then sample by sample.
+    PhaseEstimator.add_samples_to_each(batched[:3], t[:12], x[:12][:, ELBOW_WRIST])
+    PhaseEstimator.add_samples_to_each(batched[3:], t[:12], x[:12][:, [0, 1, 2, 6, 7, 8]])
+    for estimator in alone[:3]:
+        estimator.add_samples(t[:12], x[:12][:, ELBOW_WRIST])
+    alone[3].add_samples(t[:12], x[:12][:, [0, 1, 2, 6, 7, 8]])
+    for a, b in zip(batched, alone):
+        np.testing.assert_array_equal(a.estimate().log_likelihood, b.estimate().log_likelihood)
+        np.testing.assert_array_equal(a.recent_samples[1], b.recent_samples[1])
+    assert batched[0].recent_samples[0] is batched[1].recent_samples[0]
+    for i in range(12, 40):
+        PhaseEstimator.add_sample_to_each(batched[:3], t[i], x[i, ELBOW_WRIST])
+        PhaseEstimator.add_sample_to_each(batched[3:], t[i], x[i, [0, 1, 2, 6, 7, 8]])
+        for estimator in alone[:3]:
+            estimator.add_sample(t[i], x[i, ELBOW_WRIST])
+        alone[3].add_sample(t[i], x[i, [0, 1, 2, 6, 7, 8]])
+    for a, b in zip(batched, alone):
+        for got, want in zip(a.recent_samples, b.recent_samples):
+            np.testing.assert_array_equal(got, want)
+        assert (a.n_samples, a.elapsed_s) == (b.n_samples, b.elapsed_s)
+        np.testing.assert_array_equal(a.estimate().log_likelihood, b.estimate().log_likelihood)
+        np.testing.assert_array_equal(a.map_conditioned()[0].weight_cov_,
+                                      b.map_conditioned()[0].weight_cov_)
+    assert batched[0].recent_samples[0] is batched[1].recent_samples[0]   # shared, built once
+    assert batched[2].recent_samples[0].size == 0   # no completion, no recent samples
+    # Bad samples are refused before any estimator changes.
+    mixed = [alone[0], alone[1]]
+    with pytest.raises(PhaseEstimationError, match='non-decreasing'):
+        PhaseEstimator.add_sample_to_each(mixed, t[5], x[5, ELBOW_WRIST])
+    with pytest.raises(PhaseEstimationError, match='expected shape'):
+        PhaseEstimator.add_sample_to_each(mixed, t[41], x[41])
+    with pytest.raises(PhaseEstimationError, match='finite'):
+        PhaseEstimator.add_sample_to_each(mixed, float('nan'), x[41, ELBOW_WRIST])
+    with pytest.raises(PhaseEstimationError, match='non-decreasing'):
+        PhaseEstimator.add_samples_to_each(mixed, t[41:39:-1], x[41:39:-1][:, ELBOW_WRIST])
+    with pytest.raises(PhaseEstimationError, match='expected shape'):
+        PhaseEstimator.add_samples_to_each(mixed, t[41:43], x[41:43])
+    assert mixed[0].n_samples == mixed[1].n_samples == 40   # nothing half-added
+
+
+def test_estimator_rejects_bad_samples(promp):
+    fast = PhaseEstimator(promp, 0.0)
+    fast.add_sample(0.5, np.zeros(9))
+    with pytest.raises(PhaseEstimationError, match='non-decreasing'):
+        fast.add_sample(0.4, np.zeros(9))
+    with pytest.raises(PhaseEstimationError, match='NaN or Inf'):
+        fast.add_sample(0.6, np.full(9, np.nan))
+    with pytest.raises(PhaseEstimationError, match=r'shape \(9,\)'):
+        fast.add_sample(0.6, np.zeros(3))
+
+
+def test_log_likelihoods_of_several_means_are_their_estimators(promp, reaches):
+    """One factorisation per candidate gives each mean's prefix likelihood (same cov)."""
+    t, x = reaches[2]
+    x = x[:, ELBOW_WRIST]
+    rng = np.random.default_rng(3)
+    others = [promp.with_weight_distribution(
+        promp.weight_mean_ + 0.02 * rng.standard_normal(promp.n_weights), promp.weight_cov_)
+        for _ in range(2)]
+    shared = PhaseEstimator(promp, 0.0, dims=ELBOW_WRIST, n_candidates=7)
+    own = [PhaseEstimator(m, 0.0, dims=ELBOW_WRIST, n_candidates=7)
+           for m in [promp] + others]
+    n = t.size // 3
+    for estimator in [shared] + own:
+        estimator.add_samples(t[:n], x[:n])
+    obs = observed_marginal(promp, ELBOW_WRIST).obs_index
+    means = np.stack([m.weight_mean_[obs] for m in [promp] + others])
+    result = shared.log_likelihoods(means)
+    assert result.shape == (3, 7)
+    for row, estimator in zip(result, own):
+        np.testing.assert_allclose(row, estimator.estimate().log_likelihood, rtol=1e-10)
+    with pytest.raises(PhaseEstimationError, match='at least one sample'):
+        PhaseEstimator(promp, 0.0, dims=ELBOW_WRIST).log_likelihoods(means)
+
+
+def test_map_climb_finds_the_grid_map_and_evaluates_all_after_a_catch_up(promp, reaches):
+    """Between full evaluations the MAP is climbed to from the previous one (fewer potrf).
+
+    On a real reach the climb's duration and conditioned weights are the full grid's on
+    every sample; after several samples at once (a pruned target catching up) and on
+    schedule, every candidate is evaluated again.
+    """
+    t, x = reaches[2]
+    x = x[:, ELBOW_WRIST]
+    full = PhaseEstimator(promp, 0.0, dims=ELBOW_WRIST, n_candidates=9,
+                          minimum_jerk_kappa=1.0)
+    climbing = PhaseEstimator(promp, 0.0, dims=ELBOW_WRIST, n_candidates=9,
+                              minimum_jerk_kappa=1.0, map_full_every=10)
+    factored = []
+    original = climbing._factor
+    climbing._factor = lambda info, candidates=None: (
+        factored.append(9 if candidates is None else len(candidates))
+        or original(info, candidates))
+    for i in range(5, t.size - 6, 2):
+        for estimator in (full, climbing):
+            estimator.add_sample(t[i], x[i])
+        expected, expected_s = full.map_conditioned()
+        got, got_s = climbing.map_conditioned()
+        assert got_s == expected_s
+        np.testing.assert_allclose(got.weight_mean_, expected.weight_mean_, atol=1e-12)
+        np.testing.assert_allclose(got.weight_cov_, expected.weight_cov_, atol=1e-15)
+    # Every 10th sample is full (9 candidates), the others 3 to 5 (the first climbs from
+    # the prior's mode).
+    assert factored[0] < 9 and factored.count(9) <= len(factored) // 10 + 2
+    assert sum(factored) < 0.5 * 9 * len(factored)
+    factored.clear()
+    climbing.add_samples(t[-3:], x[-3:])
+    climbing.map_conditioned()
+    assert factored == [9]
+    with pytest.raises(PhaseEstimationError, match='map_full_every'):
+        PhaseEstimator(promp, 0.0, map_full_every=0)
+
+
+def test_restarted_estimator_is_a_new_one_and_leaves_its_template_alone(promp, reaches):
+    """``restarted(onset)`` gives what the constructor would, and shares no statistics.
+
+    The pipeline keeps one sample-free estimator per model and restarts it at every onset:
+    a restarted copy of an estimator that has already seen a movement must predict like a
+    new one (same MAP duration, conditioned weights and completion), and the samples added
+    to one copy must not reach the template or another copy.
+    """
+    t, x = reaches[2]
+    x = x[:, ELBOW_WRIST]
+    onset = 12.5
+    kwargs = dict(dims=ELBOW_WRIST, n_candidates=9, minimum_jerk_kappa=1.0,
+                  map_full_every=10)
+    template = PhaseEstimator(promp, 0.0, **kwargs)
+    used = template.restarted(3.0)
+    used.add_samples(3.0 + t[:40], x[:40])
+    used.map_conditioned()
+    for source in (template, used):
+        restarted = source.restarted(onset)
+        new = PhaseEstimator(promp, onset, **kwargs)
+        assert restarted.n_samples == 0 and restarted.onset_time_s == onset
+        for i in range(0, t.size - 5, 3):
+            for estimator in (restarted, new):
+                estimator.add_sample(onset + t[i], x[i])
+            got, got_s = restarted.map_conditioned()
+            expected, expected_s = new.map_conditioned()
+            assert got_s == expected_s
+            np.testing.assert_array_equal(got.weight_mean_, expected.weight_mean_)
+            np.testing.assert_array_equal(got.weight_cov_, expected.weight_cov_)
+        times = onset + np.linspace(t[i] + 0.01, t[-1], 20)
+        mean, blocks = got.rollout(np.minimum((times - onset) / got_s, 1.0))
+        np.testing.assert_array_equal(
+            restarted.complete_minimum_jerk(times - onset, mean, blocks, got, got_s)[0],
+            new.complete_minimum_jerk(times - onset, mean, blocks, expected, expected_s)[0])
+    # The template's statistics are its own: it still estimates as a new estimator.
+    fresh = PhaseEstimator(promp, 0.0, **kwargs)
+    for estimator in (template, fresh):
+        estimator.add_samples(t[:20], x[:20])
+    np.testing.assert_array_equal(template.estimate().log_likelihood,
+                                  fresh.estimate().log_likelihood)
+    assert used.n_samples == 40
+    with pytest.raises(PhaseEstimationError, match='onset_time_s'):
+        template.restarted(float('nan'))

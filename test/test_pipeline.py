@@ -18,8 +18,8 @@ import pytest
 from threadpoolctl import threadpool_limits
 
 from hybrid_predictor.errors import PipelineError
-from hybrid_predictor.fast_path import FastPhaseEstimator
 from hybrid_predictor.minimum_jerk import normalised_profile
+from hybrid_predictor.phase import PhaseEstimator
 import hybrid_predictor.pipeline as pipeline_module
 from hybrid_predictor.pipeline import (
     ModelConfig, onset_log_density, PredictionConfig, PredictorConfig, PredictorCore,
@@ -503,7 +503,8 @@ def test_converged_event_fields(arm):
     np.testing.assert_allclose(event.q_end_rad, q[1])
     assert t[0] <= event.stamp_s <= t[-1]
     # The converged/1 adapter accepts the event field by field.
-    from msg_adapters.json_messages import ConvergedMovement, json_from_converged
+    from ioc_worker.converged import ConvergedMovement
+    from msg_adapters.json_messages import json_from_converged
     fields = {k: getattr(event, k) for k in ConvergedMovement.__dataclass_fields__}
     assert json.loads(json_from_converged(ConvergedMovement(**fields)))['target_id'] == 0
 
@@ -534,7 +535,6 @@ def test_config_validation(arm):
 
 
 def test_prediction_failure_falls_back_finite_and_counted(arm, monkeypatch):
-    from hybrid_predictor import fast_path
     from hybrid_predictor.errors import PhaseEstimationError
 
     def broken(self, *args, **kwargs):
@@ -543,7 +543,7 @@ def test_prediction_failure_falls_back_finite_and_counted(arm, monkeypatch):
     core = PredictorCore('p1', 'R', arm, targets=[TARGET], seeder=LineSeeder(),
                          executor=InlineExecutor())
     t, x = _synthetic_stream(1, TARGET)
-    monkeypatch.setattr(fast_path.FastPhaseEstimator, 'map_conditioned', broken)
+    monkeypatch.setattr(PhaseEstimator, 'map_conditioned', broken)
     outputs = _feed(core, t, x)
     assert outputs and all(o.status == 'fallback' for o in outputs)
     assert core.stats['fallback:PhaseEstimationError'] == len(outputs)
@@ -721,7 +721,7 @@ def test_pooled_evidence_models_share_one_covariance_and_keep_their_means(arm):
     np.testing.assert_allclose(grid.weight_cov_, pooled, rtol=1e-12, atol=1e-18)
     lows = [max(0.1, m.duration_mean_s_ - 3 * m.duration_std_s_) for m in models]
     highs = [m.duration_mean_s_ + 3 * m.duration_std_s_ for m in models]
-    span = FastPhaseEstimator(grid, 0.0, dims=[3, 4, 5, 6, 7, 8], n_candidates=5).durations_s
+    span = PhaseEstimator(grid, 0.0, dims=[3, 4, 5, 6, 7, 8], n_candidates=5).durations_s
     np.testing.assert_allclose([span[0], span[-1]], [min(lows), max(highs)], rtol=1e-12)
     assert core._evidence_models(models)[0][0] is evidence[0]   # built once per change
     own = PredictorCore('p1', 'R', arm, targets=[TARGET, second], seeder=LineSeeder(),
@@ -752,7 +752,7 @@ def test_movements_restart_the_estimators_prepared_when_the_models_changed(arm, 
     assert len(cores[1]._estimator_templates) == 3   # two targets and the pooled grid
     built, preparing = [], []
 
-    class Counting(FastPhaseEstimator):
+    class Counting(PhaseEstimator):
         def __init__(self, *args, **kwargs):
             built.append(bool(preparing))
             super().__init__(*args, **kwargs)
@@ -766,7 +766,7 @@ def test_movements_restart_the_estimators_prepared_when_the_models_changed(arm, 
         finally:
             preparing.pop()
 
-    monkeypatch.setattr(pipeline_module, 'FastPhaseEstimator', Counting)
+    monkeypatch.setattr(pipeline_module, 'PhaseEstimator', Counting)
     monkeypatch.setattr(PredictorCore, '_prepare_estimation', tracked)
     started = cores[1].stats['movements_started']
     outputs += _feed(cores[1], t[half:], x[half:])
@@ -791,18 +791,18 @@ def test_estimators_synced_together_predict_as_synced_one_by_one(arm, monkeypatc
     batched = PredictorCore('p1', 'R', arm, targets=[TARGET, second], seeder=LineSeeder(),
                             executor=InlineExecutor())
     calls, backlogs = [], []
-    add, add_backlog = pipeline_module.add_sample_to_each, pipeline_module.add_samples_to_each
+    add, add_backlog = PhaseEstimator.add_sample_to_each, PhaseEstimator.add_samples_to_each
 
-    def counted(estimators, *args):
+    def counted(cls, estimators, *args):
         calls.append(len(estimators))
         add(estimators, *args)
 
-    def counted_backlog(estimators, *args):
+    def counted_backlog(cls, estimators, *args):
         backlogs.append(len(estimators))
         add_backlog(estimators, *args)
 
-    monkeypatch.setattr(pipeline_module, 'add_sample_to_each', counted)
-    monkeypatch.setattr(pipeline_module, 'add_samples_to_each', counted_backlog)
+    monkeypatch.setattr(PhaseEstimator, 'add_sample_to_each', classmethod(counted))
+    monkeypatch.setattr(PhaseEstimator, 'add_samples_to_each', classmethod(counted_backlog))
     outputs = _feed(batched, t, x)
     monkeypatch.setattr(PredictorCore, '_sync_estimators', lambda self, running: None)
     alone = PredictorCore('p1', 'R', arm, targets=[TARGET, second], seeder=LineSeeder(),
