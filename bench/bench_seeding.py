@@ -29,8 +29,8 @@ from ioc_worker.arm_model import (
     arm_params_from_anthropometry, forward_kinematics, observe_joint_angles,
 )
 from ioc_worker.dtw import averaged_dtw
+from ioc_worker.gpr import PAPER_START_WEIGHTS, posture_inputs, WeightGpr
 from ioc_worker.ioc import basic_weights, reach_window
-from ioc_worker.person_model import PAPER_START_WEIGHTS, posture_inputs, WeightGpr
 from reach_eval.errors import DatasetError
 from reach_eval.ue_adl import load_person, load_subjects
 

@@ -48,10 +48,10 @@ from ioc_worker.converged import ConvergedMovement
 from ioc_worker.errors import (
     ConvergedError, GprFitError, IocJobError, IocWorkerError, PersonModelError,
 )
+from ioc_worker.gpr import N_COSTS, N_INPUTS, WeightGpr
 from ioc_worker.ioc import InverseOptimalControl, IocConfig, observed_reach
-from ioc_worker.person_model import (
-    load_person_models, N_COSTS, N_INPUTS, PersonModel, save_person_model, WeightGpr,
-)
+from ioc_worker.model_store import load_person_models, save_person_model
+from ioc_worker.person_model import PersonModel
 from reach_common.json_checks import finite_number, non_negative_int
 from reach_common.persistence import atomic_write_json, fsync_path
 

@@ -44,8 +44,8 @@ from msg_adapters.errors import (
     JsonMessageError, JsonSizeError, MessageError, SchemaVersionError, UnknownKeysError,
 )
 from reach_common.json_checks import (
-    check_keys, finite_number, finite_vector, identifier, json_type, non_negative_int,
-    number_list, require,
+    check_keys, finite_number, finite_vector, identifier, json_type, load_json,
+    non_negative_int, number_list, require,
 )
 
 MAX_JSON_BYTES = 1_000_000
@@ -78,7 +78,7 @@ def converged_from_json(text: str | bytes) -> ConvergedMovement:
         Size, JSON or schema version, or any :class:`ConvergedError` of the core (chained;
         unknown keys as :class:`UnknownKeysError`).
     """
-    data = _load(text, MAX_JSON_BYTES)
+    data = load_json(text, MAX_JSON_BYTES, _E, JsonSizeError)
     _check_schema(data, CONVERGED_SCHEMA)
     try:
         return ConvergedMovement.from_dict(data)
@@ -118,7 +118,7 @@ def person_model_dict_from_json(text: str | bytes) -> dict[str, Any]:
     JsonMessageError
         Size, JSON, schema version or any :class:`PersonModelError` of the core (chained).
     """
-    data = _load(text, PERSON_MODEL_MAX_JSON_BYTES)
+    data = load_json(text, PERSON_MODEL_MAX_JSON_BYTES, _E, JsonSizeError)
     _check_schema(data, PERSON_MODEL_SCHEMA)
     try:
         return check_person_model_dict(data)
@@ -135,7 +135,7 @@ def person_model_from_json(text: str | bytes) -> PersonModel:
         As :func:`person_model_dict_from_json`, and when the GPR cannot be rebuilt
         (:class:`GprFitError`, chained).
     """
-    data = _load(text, PERSON_MODEL_MAX_JSON_BYTES)
+    data = load_json(text, PERSON_MODEL_MAX_JSON_BYTES, _E, JsonSizeError)
     _check_schema(data, PERSON_MODEL_SCHEMA)
     try:
         return PersonModel.from_dict(data)
@@ -264,7 +264,7 @@ def json_from_prediction_info(info: PredictionInfo) -> str:
 
 def prediction_info_from_json(text: str | bytes) -> PredictionInfo:
     """Decode and validate ``prediction_info/1`` JSON text (for echo tools and tests)."""
-    return check_prediction_info_dict(_load(text, MAX_JSON_BYTES))
+    return check_prediction_info_dict(load_json(text, MAX_JSON_BYTES, _E, JsonSizeError))
 
 
 def string_from_prediction_info(info: PredictionInfo) -> String:
@@ -302,49 +302,6 @@ def _string_data(msg: String) -> str:
     if not isinstance(msg, String):
         raise JsonMessageError(f'expected a std_msgs/String, got {type(msg).__name__}')
     return msg.data
-
-
-def _reject_constant(name: str) -> None:
-    """Refuse the non-standard JSON constants NaN, Infinity and -Infinity."""
-    raise JsonMessageError(f'expected finite numbers, got the JSON constant {name}')
-
-
-def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
-    """Build a JSON object, refusing duplicate keys."""
-    data: dict[str, Any] = {}
-    for key, value in pairs:
-        if key in data:
-            raise JsonMessageError(f'expected unique keys in every JSON object, got {key!r} '
-                                   'twice')
-        data[key] = value
-    return data
-
-
-def _load(text: str | bytes, max_bytes: int) -> Any:
-    """Parse UTF-8 JSON text of at most ``max_bytes`` bytes, strictly."""
-    if isinstance(text, (bytes, bytearray)):
-        if len(text) > max_bytes:
-            raise JsonSizeError(
-                f'expected a JSON message of at most {max_bytes} bytes, got {len(text)}')
-        try:
-            text = bytes(text).decode('utf-8')
-        except UnicodeDecodeError as exc:
-            raise JsonMessageError(f'expected UTF-8 JSON text, got: {exc}') from exc
-    elif not isinstance(text, str):
-        raise JsonMessageError(f'expected JSON text (str or bytes), got {type(text).__name__}')
-    # Every character is at least one UTF-8 byte: long strings fail without encoding them.
-    size = len(text) if len(text) > max_bytes else len(text.encode('utf-8', 'surrogatepass'))
-    if size > max_bytes:
-        raise JsonSizeError(f'expected a JSON message of at most {max_bytes} bytes, got '
-                            f'{size}')
-    try:
-        return json.loads(text, parse_constant=_reject_constant,
-                          object_pairs_hook=_unique_keys)
-    except json.JSONDecodeError as exc:
-        raise JsonMessageError(f'expected valid JSON, got: {exc}') from exc
-    except RecursionError:
-        raise JsonMessageError('expected JSON of a sane nesting depth, got one too deep'
-                               ) from None
 
 
 def _dump(data: dict[str, Any], schema: str, max_bytes: int) -> str:

@@ -9,6 +9,7 @@ float is a number.
 
 from __future__ import annotations
 
+import json
 import math
 import re
 from typing import Any, Mapping, Sequence
@@ -21,6 +22,50 @@ _TYPE_NAMES = {str: 'string', int: 'integer', float: 'number', list: 'array', di
                type(None): 'null', bool: 'boolean'}
 
 Kind = type | tuple[type, ...]
+
+
+def load_json(text: str | bytes, max_bytes: int, error: type[ValueError],
+              size_error: type[ValueError] | None = None) -> Any:
+    """Parse UTF-8 JSON text of at most ``max_bytes`` bytes, strictly.
+
+    Refused, with ``error``: other types than ``str``/``bytes``, invalid UTF-8 or JSON, the
+    non-standard constants ``NaN``/``Infinity``, duplicate keys in an object, a nesting too
+    deep for the parser; with ``size_error`` (default ``error``): more than ``max_bytes``
+    (checked before parsing).
+    """
+    size_error = size_error or error
+    if isinstance(text, (bytes, bytearray)):
+        if len(text) > max_bytes:
+            raise size_error(f'expected a JSON text of at most {max_bytes} bytes, got '
+                             f'{len(text)}')
+        try:
+            text = bytes(text).decode('utf-8')
+        except UnicodeDecodeError as exc:
+            raise error(f'expected UTF-8 JSON text, got: {exc}') from exc
+    elif not isinstance(text, str):
+        raise error(f'expected JSON text (str or bytes), got {type(text).__name__}')
+    # Every character is at least one UTF-8 byte: long strings fail without encoding them.
+    size = len(text) if len(text) > max_bytes else len(text.encode('utf-8', 'surrogatepass'))
+    if size > max_bytes:
+        raise size_error(f'expected a JSON text of at most {max_bytes} bytes, got {size}')
+
+    def reject_constant(name: str) -> None:
+        raise error(f'expected finite numbers, got the JSON constant {name}')
+
+    def unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+        data: dict[str, Any] = {}
+        for key, value in pairs:
+            if key in data:
+                raise error(f'expected unique keys in every JSON object, got {key!r} twice')
+            data[key] = value
+        return data
+
+    try:
+        return json.loads(text, parse_constant=reject_constant, object_pairs_hook=unique_keys)
+    except json.JSONDecodeError as exc:
+        raise error(f'expected valid JSON, got: {exc}') from exc
+    except RecursionError:
+        raise error('expected JSON of a sane nesting depth, got one too deep') from None
 
 
 def json_type(value: Any) -> str:

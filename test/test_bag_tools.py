@@ -32,12 +32,12 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import String
 
+from ioc_worker.converged import converged_movement_from_mean
 from msg_adapters.bag_io import PoseStream, read_pose_bag, write_pose_bag
 from msg_adapters.conversions import nanoseconds_from_stamp, point_cloud_from_distribution
 from msg_adapters.errors import MessageError
 from msg_adapters.json_messages import (
-    converged_movement_from_mean, PredictionInfo, string_from_converged,
-    string_from_prediction_info,
+    PredictionInfo, string_from_converged, string_from_prediction_info,
 )
 from reach_ros.qos import CONVERGED_QOS, POSE_QOS, PREDICTION_QOS, subscription_qos_for_topic
 from reach_tools.echo import summarize

@@ -16,8 +16,9 @@ from ioc_worker.errors import (
     ConvergedError, ConvergedUnknownKeysError, IocJobError, IocWorkerError,
 )
 from ioc_worker.ioc import IocConfig
+from ioc_worker.model_store import load_person_models
 from ioc_worker.ocp import OcpConfig
-from ioc_worker.person_model import load_person_models, PersonModel
+from ioc_worker.person_model import PersonModel
 from ioc_worker.worker import (
     IocWorkerConfig, IocWorkerCore, job_id_for, population_from_file, SUBMIT_DUPLICATE,
     SUBMIT_QUEUED, SUBMIT_TOO_MANY_PERSONS,

@@ -24,7 +24,8 @@ from visualization_msgs.msg import Marker
 
 from ioc_worker.converged import converged_movement_from_mean, ConvergedMovement
 from ioc_worker.errors import ConvergedError
-from ioc_worker.person_model import PersonModel, WeightGpr
+from ioc_worker.gpr import WeightGpr
+from ioc_worker.person_model import PersonModel
 from msg_adapters import conversions as cv
 from msg_adapters import json_messages as jm
 from msg_adapters.bag_io import jazzy_typestore

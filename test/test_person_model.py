@@ -10,11 +10,12 @@ from sklearn.base import clone
 from sklearn.exceptions import NotFittedError
 
 from ioc_worker.errors import GprFitError, PersonModelError
-from ioc_worker.person_model import (
-    check_person_model_dict, INPUT_OFFSET_RAD, INPUT_SCALE_RAD, load_person_models,
-    log_ratio_to_weights, MAX_JSON_BYTES, MAX_TRAINING_POINTS, PAPER_START_WEIGHTS,
-    PersonGpr, PersonModel, posture_inputs, save_person_model, WeightGpr, weights_to_log_ratio,
+from ioc_worker.gpr import (
+    INPUT_OFFSET_RAD, INPUT_SCALE_RAD, log_ratio_to_weights, MAX_TRAINING_POINTS,
+    PAPER_START_WEIGHTS, PersonGpr, posture_inputs, WeightGpr, weights_to_log_ratio,
 )
+from ioc_worker.model_store import load_person_models, save_person_model
+from ioc_worker.person_model import check_person_model_dict, MAX_JSON_BYTES, PersonModel
 
 # Joint ranges of real reaches (arm_model.py): q1, q2, q3 of the start, then of the end.
 LOW_RAD = np.array([1.2, -0.2, 0.3] * 2)
@@ -279,15 +280,15 @@ def broken(valid_dict, change):
     (lambda d: d.update(schema='arm_model/1'), "expected schema 'person_model/1'"),
     (lambda d: d.update(schema='person_model/0'), "unsupported schema version 'person_model/0'"),
     (lambda d: d.update(schema='person_model/2'), "unsupported schema version 'person_model/2'"),
-    (lambda d: d.pop('version'), "expected key 'version'"),
-    (lambda d: d.update(version=True), "'version' of type integer, got boolean"),
+    (lambda d: d.pop('version'), r"missing key\(s\) \['version'\]"),
+    (lambda d: d.update(version=True), 'version of JSON type integer, got boolean'),
     (lambda d: d.update(version=-1), 'version >= 0'),
     (lambda d: d.update(person_id='../etc'), 'expected person_id of 1-64 characters'),
-    (lambda d: d.update(stamp=float('nan')), 'stamp to be finite'),
-    (lambda d: d['arm'].update(forearm_m='0.27'), "'arm.forearm_m' of type number, got string"),
+    (lambda d: d.update(stamp=float('nan')), 'expected finite stamp'),
+    (lambda d: d['arm'].update(forearm_m='0.27'), 'arm.forearm_m of JSON type number, got string'),
     (lambda d: d['gpr']['inputs_rad'][0].__setitem__(2, float('nan')),
-     r'gpr.inputs_rad\[0\]\[2\] to be finite'),
-    (lambda d: d['gpr']['inputs_rad'][1].pop(), r'gpr.inputs_rad\[1\] to be a list of 6'),
+     r'finite gpr.inputs_rad, got nan at index \(0, 2\)'),
+    (lambda d: d['gpr']['inputs_rad'][1].pop(), r'gpr.inputs_rad\[1\] as an array of 6 numbers'),
     (lambda d: d['gpr']['outputs'].pop(), 'as many gpr.inputs_rad as gpr.outputs rows'),
     (lambda d: d['gpr']['population']['outputs'][0].__setitem__(0, 0.9),
      'gpr.population.outputs: expected weights summing to 1'),
@@ -296,7 +297,7 @@ def broken(valid_dict, change):
     (lambda d: d['gpr']['population']['kernel'].update(amplitude=0.0),
      'gpr.population.kernel.amplitude > 0'),
     (lambda d: d['gpr']['population']['kernel']['length_scales'].append(1.0),
-     'length_scales to be a list of 6'),
+     'length_scales as 6 finite numbers'),
     (lambda d: d['gpr'].update(cost_names=['energy'] * 5), 'expected gpr.cost_names'),
     (lambda d: d['gpr']['population'].update(
         inputs_rad=[[1.0] * 6] * (MAX_TRAINING_POINTS + 1),
@@ -313,7 +314,7 @@ def test_validation_rejects_bad_messages(valid_dict, change, message):
 
 def test_from_json_rejects_nan_literals_garbage_and_oversized_text(valid_dict):
     text = json.dumps(valid_dict)
-    with pytest.raises(PersonModelError, match='expected finite numbers, got NaN'):
+    with pytest.raises(PersonModelError, match='got the JSON constant NaN'):
         PersonModel.from_json(text.replace('"stamp": 102.0', '"stamp": NaN'))
     with pytest.raises(PersonModelError, match='expected valid JSON'):
         PersonModel.from_json(text[:-3])

@@ -21,8 +21,9 @@ from ioc_worker.arm_model import (
     arm_params_from_anthropometry, forward_kinematics, within_limits,
 )
 from ioc_worker.dtw import averaged_dtw
+from ioc_worker.gpr import posture_inputs, WeightGpr
 from ioc_worker.ioc import reach_window, synthetic_observation
-from ioc_worker.person_model import PersonModel, posture_inputs, WeightGpr
+from ioc_worker.person_model import PersonModel
 from reach_eval.ue_adl import load_person, load_subjects
 
 # (subject, trial): right forward, right across, left forward.
