@@ -26,5 +26,5 @@ echo
 reach_pipeline bags/ue_adl_adl003_adl008 --out out/pipeline ${pipeline_args[@]+"${pipeline_args[@]}"}
 if [ "$offline" = 1 ]; then
   echo
-  reach_evaluate --bag bags/ue_adl_adl003_adl008 --out out/evaluation --held-out ''
+  reach_evaluate --bag bags/ue_adl_adl003_adl008 --out out/evaluation --held-out
 fi

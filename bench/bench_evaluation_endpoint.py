@@ -35,7 +35,7 @@ import time
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from reach_eval import evaluation as ev
+import reach_eval as ev
 from reach_eval.endpoint import end_study
 from reach_eval.ue_adl import default_dataset_root
 

@@ -1,16 +1,10 @@
-"""Online accuracy of :class:`PredictorCore` on a real bag, without ROS (issues 4 and 5).
+"""Online accuracy of :class:`PredictorCore` on a real bag, without ROS.
 
 Replays every namespace of a pose bag (default the bundled ``bags/ue_adl_adl003_adl008``)
-sample by sample through one :class:`~hybrid_predictor.pipeline.PredictorCore` per
-namespace, as the predictor node does: samples whose three joints share a stamp, in stamp
-order, ``t_s = stamp_ns * 1e-9``, the node's default arm (1.75 m, 75 kg, 'M'), the
-person id and side from the namespace, ``PredictorConfig()`` defaults (or ``--set``
-overrides), no targets configured. Seeds are computed when submitted but delivered only
-``--seed-delay-s`` of bag time later (the node's seed thread takes 0.6-1.8 s of wall time
-at replay rate 1). Every StepOutput is kept and scored exactly as the main job
-(:func:`reach_tools.pipeline_job.accuracy`: first prediction at or after the 30 % / 50 %
-cut of each ``trials.json`` reach window, averaged DTW and RMSE against the observed
-remainder, ``minjerk_mean_end`` baseline on k >= 2).
+through :func:`reach_eval.online_replay.replay_arm` (the node's default arm,
+``PredictorConfig()`` defaults or ``--set`` overrides, no targets configured, seeds
+delivered ``--seed-delay-s`` of bag time late) and scores every prediction as the main job
+does (:func:`reach_eval.online_scoring.accuracy`).
 
 Printed: per task and pooled, wrist and elbow DTW / RMSE (cm) at 30 % and 50 %, ours and
 the baseline on k >= 2; per trial the posterior probability of the true target (the
@@ -37,54 +31,22 @@ Usage::
 
 import argparse
 import ast
-from concurrent.futures import Executor, Future
 import dataclasses
 from pathlib import Path
 import time
-from types import SimpleNamespace
 
 import numpy as np
 from scipy.stats import chi2
 from threadpoolctl import threadpool_limits
 
-from hybrid_predictor.pipeline import PredictorConfig, PredictorCore
-from ioc_worker.arm_model import arm_params_from_anthropometry
-from reach_tools.pipeline_job import (
-    _reach, accuracy, FRACTIONS, load_trials, prediction_at,
+from hybrid_predictor.pipeline import PredictorConfig
+from reach_eval.online_replay import replay_arm
+from reach_eval.online_scoring import (
+    accuracy, format_accuracy, load_trials, observed_reach, prediction_at,
 )
-from reach_tools.rerun_view import observed_arms_from_bag, RecordedPrediction
+from reach_tools.rerun_view import observed_arms_from_bag
 
 BAG = Path(__file__).resolve().parents[1] / 'bags' / 'ue_adl_adl003_adl008'
-
-
-class BagTimeExecutor(Executor):
-    """Run a task at submit; its future is done only ``delay_s`` of bag time later."""
-
-    def __init__(self, delay_s):
-        self.delay_s = delay_s
-        self.now_s = -np.inf
-        self._pending = []
-
-    def submit(self, fn, /, *args, **kwargs):
-        future = Future()
-        try:
-            result, error = fn(*args, **kwargs), None
-        except Exception as err:  # noqa: B902 - delivered through the future
-            result, error = None, err
-        self._pending.append((self.now_s + self.delay_s, future, result, error))
-        return future
-
-    def advance(self, now_s):
-        self.now_s = now_s
-        keep = []
-        for due, future, result, error in self._pending:
-            if due > now_s:
-                keep.append((due, future, result, error))
-            elif error is not None:
-                future.set_exception(error)
-            else:
-                future.set_result(result)
-        self._pending = keep
 
 
 def parse_value(text):
@@ -109,36 +71,13 @@ def with_overrides(config, assignments):
     return config
 
 
-def run_namespace(arm_obs, namespace, config, seed_delay_s):
-    """Push every sample of one namespace; return recorded predictions, probs, core."""
-    parts = namespace.strip('/').split('/')
-    side = 'L' if parts[-1].lower() in ('left', 'l') else 'R'
-    arm = arm_params_from_anthropometry(1.75, 75.0, 'M')
-    executor = BagTimeExecutor(seed_delay_s)
-    core = PredictorCore(parts[0], side, arm, config, executor=executor)
-    recorded, probabilities, costs = [], {}, []
-    for stamp, joints in zip(arm_obs.stamps_ns, arm_obs.joints_m):
-        t = int(stamp) * 1e-9
-        executor.advance(t)
-        started = time.perf_counter()
-        out = core.push_sample(t, joints[0], joints[1], joints[2])
-        if out is None:
-            continue
-        costs.append(time.perf_counter() - started)
-        recorded.append(RecordedPrediction(int(stamp), 0, out.t_s.copy(), out.means_m.copy(),
-                                           out.covariances_m2.copy(), (0, 1, 2)))
-        probabilities[int(stamp)] = out.target_probabilities.copy()
-    core.close()
-    return recorded, probabilities, core, np.asarray(costs)
-
-
 def true_target_probabilities(trials, arms, recorded, probabilities, cores, fraction=0.3):
     """Per trial: (truth, P(true target), whether it is the most likely) at the cut.
 
     P is None while the true target is not known yet (or no prediction came in the
     window); the most likely flag is then None too.
     """
-    reaches = {t: _reach(arms[t.namespace], t) for t in trials}
+    reaches = {t: observed_reach(arms[t.namespace], t) for t in trials}
     ends = {}
     for t, reach in reaches.items():
         if reach is not None:
@@ -150,7 +89,7 @@ def true_target_probabilities(trials, arms, recorded, probabilities, cores, frac
             rows.append((truth, None, None))
             continue
         trial, stamps = reach
-        preds = recorded[truth.namespace].predictions
+        preds = recorded[truth.namespace]
         found = prediction_at(preds, [p.stamp_ns for p in preds],
                               int(stamps[trial.cut_index(fraction)]), int(stamps[-2]))
         targets = cores[truth.namespace].targets.positions_m
@@ -220,11 +159,11 @@ def shoulder_check(trials, arms, recorded, fraction=0.3):
     ours, hold, inside = [], [], []
     level = chi2.ppf(0.95, 3)
     for truth in trials:
-        reach = _reach(arms[truth.namespace], truth)
+        reach = observed_reach(arms[truth.namespace], truth)
         if reach is None or truth.k < 2:
             continue
         trial, stamps = reach
-        preds = recorded[truth.namespace].predictions
+        preds = recorded[truth.namespace]
         cut = trial.cut_index(fraction)
         found = prediction_at(preds, [p.stamp_ns for p in preds], int(stamps[cut]),
                               int(stamps[-2]))
@@ -251,22 +190,6 @@ def fmt(value):
     return '  -  ' if value is None else f'{value:5.2f}'
 
 
-def print_pooled(pooled, scopes):
-    metrics = ('wrist_dtw_cm', 'wrist_rmse_cm', 'elbow_dtw_cm', 'elbow_rmse_cm')
-    head = ' '.join(f'{m[:-3]:>17s}' for m in metrics)
-    print(f'{"scope":16s} {"f":4s} {"n":>3s} {head}   (ours / baseline, k >= 2)  ours all, '
-          f'wrist coverage k >= 2')
-    for scope in scopes:
-        for fraction in FRACTIONS:
-            key = f'{round(fraction * 100)}%'
-            e = pooled[scope][key]
-            cells = ' '.join(f'{fmt(e[f"ours_k>=2.{m}"])} / {fmt(e[f"minjerk_mean_end_k>=2.{m}"])}'
-                             f'  ' for m in metrics)
-            print(f'{scope:16s} {key:4s} {e["k>=2 both"]:3d} {cells}  '
-                  f'wrist dtw {fmt(e["ours_all.wrist_dtw_cm"])}, 95 % coverage '
-                  f'{fmt(e["ours_k>=2.wrist_coverage"])}')
-
-
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--bag', type=Path, default=BAG)
@@ -285,18 +208,15 @@ def main(argv=None):
     arms = observed_arms_from_bag(args.bag, args.namespaces)
     namespaces = sorted(arms)
     arms, trials = looped(arms, [t for t in trials if t.namespace in arms], args.passes)
-    recorded, probabilities, cores, costs = {}, {}, {}, []
     started = time.perf_counter()
     with threadpool_limits(1):
-        for ns in namespaces:
-            preds, probs, core, cost = run_namespace(arms[ns], ns, config, args.seed_delay_s)
-            recorded[ns] = SimpleNamespace(predictions=preds)
-            probabilities[ns], cores[ns] = probs, core
-            costs.append(cost)
+        replayed = {ns: replay_arm(arms[ns], config, args.seed_delay_s) for ns in namespaces}
+    recorded = {ns: r.predictions for ns, r in replayed.items()}
+    probabilities = {ns: r.probabilities for ns, r in replayed.items()}
+    cores = {ns: r.core for ns, r in replayed.items()}
     elapsed = time.perf_counter() - started
-    plan = SimpleNamespace(trials=trials, namespaces=namespaces)
-    result = accuracy(plan, arms, recorded)
-    cost_ms = np.concatenate(costs) * 1e3
+    result = accuracy(trials, namespaces, arms, recorded)
+    cost_ms = np.concatenate([r.cost_s for r in replayed.values()]) * 1e3
     print(f'{args.bag.name}: {len(namespaces)} namespaces, {len(trials)} trials, '
           f'overrides {args.overrides or "none"}, seed delay {args.seed_delay_s} s; '
           f'{elapsed:.0f} s; push_sample with output median {np.median(cost_ms):.2f} ms, '
@@ -313,8 +233,8 @@ def main(argv=None):
         values = [p for t, p, _ in rows if t.task == task and t.k >= 2 and p is not None]
         print(f'task {task}: P(true target) at 30 %, k >= 2: mean {np.mean(values):.2f}, '
               f'< 0.5 in {sum(v < 0.5 for v in values)} of {len(values)}')
-    print_pooled(result['pooled'], [s for s in result['pooled'] if s.startswith('task')]
-                 + ['all'])
+    scopes = [s for s in result['pooled'] if s.startswith('task')] + ['all']
+    print('\n'.join(format_accuracy(result, scopes)))
     if args.passes > 1:
         print_passes(trials, arms, recorded, probabilities, cores, result, args.passes)
     rmse, held, coverage, n = shoulder_check(trials, arms, recorded)

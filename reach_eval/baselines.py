@@ -194,11 +194,8 @@ def minimum_jerk_from_state(times_s: ArrayLike, positions_m: ArrayLike, end_m: A
     n_fit : int
         Samples of the state estimate (:func:`state_at_cut`).
     use_acceleration : bool
-        Start with the fitted acceleration; default False: start with zero acceleration.
-        On the UE-ADL reaches the 9-sample quadratic's acceleration is noisy; with it the
-        minimum jerk to the earlier trials' mean end point scored 0.95 cm averaged DTW
-        (wrist, 30 %, k = 2..5) against the issue author's 0.82 cm, without it 0.86 cm
-        (and 0.59 cm against 0.58 cm for the true end point).
+        Start with the fitted acceleration; default False: start with zero acceleration
+        (the acceleration of a short quadratic fit is noisy on real reaches).
     dt_s : float
 
     Returns

@@ -1,12 +1,10 @@
 """End point of the coming reach from the person's earlier reaches of the same task.
 
-The hybrid predictor's remaining error on UE-ADL is the end point (issue 5,
-:mod:`reach_eval.evaluation`): told the true final wrist position the wrist's
-averaged DTW at 30 % observed falls from 0.75 to 0.46 cm (ADL001-ADL004, k = 2..5). This
-module holds the end-point estimators that were measured against the plain mean of the
-earlier ends, the study that measured them (:func:`end_study`), and the conditioning that
-pins a ProMP's end on an estimate (:func:`condition_end`, used by
-``OursConfig.end_estimator``).
+The end point is where the hybrid predictor's remaining error on UE-ADL comes from. This
+module holds end-point estimators, the study that compares them with the plain mean of the
+earlier ends (:func:`end_study`, ``bench/bench_evaluation_endpoint.py``; its findings are
+in ``docs/tuning/evaluation.md``), and the conditioning that pins a ProMP's end on an
+estimate (:func:`condition_end`, used by ``OursConfig.end_estimator``).
 
 Estimators of the k-th end from the ends ``e_1 .. e_{k-1}`` of the earlier trials (oldest
 first; online: the data storage of Sec. 4.3.2, the seed's known target is ``e_1``):
@@ -14,23 +12,6 @@ first; online: the data storage of Sec. 4.3.2, the seed's known target is ``e_1`
 - ``mean``: ``sum e_j / (k - 1)`` (what the ProMP's mean end converges to);
 - ``ewma``: exponentially weighted mean, weight ``decay ** (k - 1 - j)`` (recency);
 - ``last``: ``e_{k-1}``.
-
-What :func:`end_study` found (UE-ADL, 30 % observed, wrist, mean distance of the estimate
-from the true end over k = 2..5; ADL001-ADL004 / ADL005-ADL008, cm): mean 1.123 / 0.928,
-ewma (decay 0.3) 1.079 / 0.964, ewma 0.5 1.082 / 0.940, last 1.126 / 1.040, the seed's
-target alone 1.40 / 1.07; the end relative to the shoulder at the start (mapped back with
-the current one) 1.26 / 1.20, relative to the shoulder at the cut 1.33 / 1.14, relative
-to the start wrist 1.35 / 1.10; the mean moved 0.25 of the way towards these 1.123 /
-0.936, 1.121 / 0.910, 1.141 / 0.940 (0.5: worse); the mean plus a gain times the offset
-of the wrist at the cut from the nearest point of the earlier paths (a spatial,
-timing-free deviation) 1.116 / 0.921 at gain 0.25, worse at 0.5; a ridge regression of
-the offset from the mean on the whole prefix, fitted on ADL001-ADL004
-(``bench/bench_evaluation_endpoint.py --parts ridge``), worse than the mean at every
-regularisation. No estimator beats the mean on both halves by more than 0.01 cm: the
-repetitions' final wrist positions scatter like independent draws around a per-sequence
-mean (sd 0.4-0.9 cm per axis, no drift, no bias of the k-th end relative to the earlier
-ones along, across or above the reach direction), and no quantity of the prefix tried
-predicts the draw.
 """
 
 from __future__ import annotations

@@ -20,10 +20,8 @@ from __future__ import annotations
 import argparse
 import io
 import json
-import os
 from pathlib import Path
 import sys
-import tempfile
 import time
 from typing import Any
 
@@ -31,8 +29,8 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from msg_adapters.bag_io import read_pose_bag
-from reach_eval import evaluation as ev
-from reach_eval.endpoint import END_ESTIMATORS
+from reach_common.persistence import atomic_write_bytes
+import reach_eval as ev
 from reach_eval.errors import DatasetError, EvaluationError
 from reach_eval.ue_adl import default_dataset_root, Trial, UE_ADL_RATE_HZ
 
@@ -97,29 +95,10 @@ def load_bag_sequences(bag_dir: Path, subjects: list[str] | None = None
     return sequences
 
 
-def atomic_write(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically: temporary file, fsync, rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f'.{path.name}.', dir=path.parent)
-    umask = os.umask(0)
-    os.umask(umask)
-    try:
-        os.fchmod(fd, 0o666 & ~umask)
-        with os.fdopen(fd, 'wb') as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _save_figure(figure: Any, path: Path) -> None:
     buffer = io.BytesIO()
     figure.savefig(buffer, format='png', dpi=110)
-    atomic_write(path, buffer.getvalue())
+    atomic_write_bytes(path, buffer.getvalue())
 
 
 def plot_per_k(result: ev.EvaluationResult, fraction: float, path: Path) -> None:
@@ -281,24 +260,23 @@ def build_parser() -> argparse.ArgumentParser:
                         help='evaluate on a rosbag2 bag with a trials.json sidecar (e.g. '
                              'bags/ue_adl_adl003_adl008) instead of the CSV dataset; the '
                              'composite seed still reads subjects.csv from the dataset')
-    parser.add_argument('--subjects', default=None,
-                        help='comma-separated subject ids (default: all in subjects.csv)')
-    parser.add_argument('--held-out', default=','.join(DEFAULT_HELD_OUT),
-                        help='comma-separated subjects for a second pooled table (the ones '
-                             'the defaults were not tuned on; default %(default)s; empty '
-                             'string: none)')
+    parser.add_argument('--subjects', nargs='+', default=None, metavar='ID',
+                        help='subject ids, e.g. ADL003 ADL008 (default: all in subjects.csv)')
+    parser.add_argument('--held-out', nargs='*', default=list(DEFAULT_HELD_OUT), metavar='ID',
+                        help='subjects of a second pooled table (the ones the defaults were '
+                             'not tuned on; default: %(default)s; none: no second table)')
     parser.add_argument('--seed', choices=('composite', 'straight_line'), default='composite',
                         help='k = 1 prior of ours: the composite model (OCP, about 0.5 s '
                              'per sequence) or a minimum-jerk straight-line stand-in '
                              '(default %(default)s)')
-    parser.add_argument('--fractions', default=','.join(str(f) for f in ev.DEFAULT_FRACTIONS),
-                        help='comma-separated fractions of the reach window observed '
-                             '(default %(default)s)')
+    parser.add_argument('--fractions', nargs='+', type=float, default=ev.DEFAULT_FRACTIONS,
+                        metavar='F', help='fractions of the reach window observed '
+                                          '(default: %(default)s)')
     parser.add_argument('--main-fraction', type=float, default=0.3,
                         help='fraction of the pooled tables (default %(default)s)')
-    parser.add_argument('--methods', default=','.join(ev.METHODS),
-                        help='comma-separated methods (default %(default)s)')
-    parser.add_argument('--end-estimator', choices=('promp',) + END_ESTIMATORS,
+    parser.add_argument('--methods', nargs='+', default=ev.METHODS, choices=ev.METHODS,
+                        metavar='METHOD', help='methods to run (default: all: %(default)s)')
+    parser.add_argument('--end-estimator', choices=('promp',) + ev.END_ESTIMATORS,
                         default=ev.OursConfig.end_estimator,
                         help='end of the wrist of ours: that of the conditioned ProMP '
                              '(promp) or pinned on an estimate from the final wrist '
@@ -316,22 +294,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _split(text: str | None) -> list[str]:
-    return [item.strip() for item in (text or '').split(',') if item.strip()]
-
-
 def main(argv: list[str] | None = None) -> int:
     """Run the command; return the exit status."""
     args = build_parser().parse_args(argv)
     started = time.perf_counter()
     try:
-        fractions = tuple(float(f) for f in _split(args.fractions))
         ours = ev.OursConfig(end_estimator=args.end_estimator, end_decay=args.end_decay,
                              end_std_m=args.end_std_m)
-        config = ev.EvaluationConfig(fractions=fractions, main_fraction=args.main_fraction,
-                                     methods=tuple(_split(args.methods)), ours=ours)
+        config = ev.EvaluationConfig(fractions=tuple(args.fractions),
+                                     main_fraction=args.main_fraction,
+                                     methods=tuple(args.methods), ours=ours)
         root = default_dataset_root() if args.dataset is None else args.dataset
-        subjects = _split(args.subjects) or None
+        subjects = args.subjects
         print(f'loading {args.bag or root} ...', file=sys.stderr)
         sequences = (ev.load_sequences(root, subjects) if args.bag is None
                      else load_bag_sequences(args.bag, subjects))
@@ -349,14 +323,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f'reach_evaluate: error: {error}', file=sys.stderr)
         return 2
     present = {key[0] for key in sequences}
-    held_out = [s for s in _split(args.held_out) if s in present]
+    held_out = [s for s in args.held_out if s in present]
     out = args.out
+    out.mkdir(parents=True, exist_ok=True)
     document = result.to_dict()
     document['held_out'] = held_out
     if held_out:
         document['summary_held_out'] = ev.summarise(ev.subset(result, held_out))
-    atomic_write(out / 'results.json', json.dumps(document, indent=1).encode())
-    atomic_write(out / 'summary.md', markdown_report(result, held_out).encode())
+    atomic_write_bytes(out / 'results.json', json.dumps(document, indent=1).encode())
+    atomic_write_bytes(out / 'summary.md', markdown_report(result, held_out).encode())
     if not args.no_plots:
         import matplotlib
         matplotlib.use('Agg')

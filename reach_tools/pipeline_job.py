@@ -23,19 +23,10 @@ Steps (each prints a line; the replay prints its progress):
    ``OUT/summary.json`` and ``OUT/summary.md``; ``OUT/pipeline.rrd`` by
    :mod:`reach_tools.rerun_view`.
 
-Accuracy (per trial of ``trials.json`` in the window): the reach window onset..offset of
-the observed samples (:func:`ioc_worker.ioc.reach_window`, as the offline evaluation), the
-cut at ``f`` = 30 % and 50 % (:meth:`reach_eval.evaluation.ReachTrial.cut_index`);
-the first recorded prediction whose header stamp is at or after the cut sample's stamp
-(and before the offset) is scored against the observed remainder after its stamp with
-:func:`reach_eval.evaluation.score` (averaged DTW and time-aligned RMSE of elbow and
-wrist, cm; 95 % ellipsoid coverage). The offline baseline on the same cut:
-``minjerk_mean_end`` of :func:`reach_eval.evaluation.predict_baseline` (minimum jerk
-from the state at the cut to the mean end point of the earlier trials of the same
-namespace and task, k >= 2). Pooled figures are means over trials; ``k >= 2`` pools only
-trials where both methods ran, ``all`` every scored prediction of ours.
+Accuracy: :mod:`reach_eval.online_scoring` scores the recorded predictions per reach of
+``trials.json`` at 30 % and 50 % observed against minimum jerk to the mean earlier end.
 
-Latency, what is measured honestly here:
+Latency, what is measured:
 
 - ``node``: the predictor's own ``latency_ms.p50`` / ``p99`` of its last ``/diagnostics``
   (entry of the pose callback that completes a sample to all five ``prediction/*``
@@ -53,18 +44,6 @@ Latency, what is measured honestly here:
 ``--loops N`` replays the window N times; every recorded message is assigned to its loop
 through the recorded ``/clock`` (:class:`LoopClock`); the accuracy table is the last
 loop's, the first loop's pooled figures come next to it.
-
-Measured on the shared 2-core machine, ``./run_main.sh`` (2026-12-13, after the online
-predictor's new-target fix): the whole bundled bag (4 arms, 40 reaches, 107 s) in 2 min 8 s
-(nodes up 7 s, replay 108 s, summary and ``.rrd`` 7 s); 4153 predictions, none lost
-between node and recorder, end to end p50 4.5 ms / p99 9.0 ms; at 30 %, k >= 2, wrist
-averaged DTW / RMSE 0.51 / 0.94 cm for task F (baseline 0.65 / 1.23 cm), 0.83 / 1.21 cm for
-task A (baseline 0.87 / 1.30 cm), pooled 0.67 / 1.08 cm (baseline 0.76 / 1.27 cm); elbow
-pooled 0.70 / 1.14 cm (baseline 0.56 / 1.07 cm); no convergence in one pass (5 reaches
-per target). Before that fix task A was 6.0 cm (a target learned from one reach lost the
-posterior to the older, tighter one). ``--namespaces /adl003/right --loops 3`` (measured
-before the fix): 4 min 48 s; both targets converged after 8 movements, person-model
-versions 1 and 2 published (IOC 21.8 s) and used.
 """
 
 from __future__ import annotations
@@ -80,7 +59,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from typing import Any, TextIO
@@ -92,27 +70,25 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosbags.rosbag2 import Reader, ReaderError
 
-from ioc_worker.errors import IocError
-from ioc_worker.ioc import reach_window
 from msg_adapters.bag_io import jazzy_typestore
 from msg_adapters.errors import MessageError
-from reach_eval.baselines import PointPrediction
+from reach_common.persistence import atomic_write_text
 from reach_eval.errors import EvaluationError
-from reach_eval.evaluation import EvaluationConfig, predict_baseline, ReachTrial, score
+from reach_eval.online_scoring import (
+    accuracy, BASELINE, format_accuracy, load_trials, TrialTruth,
+)
+from reach_eval.recordings import pose_namespaces
 from reach_ros.qos import (
     CLOCK_TOPIC, CLOCK_TYPE, CONVERGED_QOS, INFO_QOS, models_qos, PREDICTION_TOPICS,
 )
 from reach_tools.replay import BagReplayer, ReplayOptions
 from reach_tools.rerun_view import (
-    observed_arms_from_bag, ObservedArm, pose_namespaces, predictions_from_bag,
-    RecordedPrediction, RecordedPredictions, ViewError, write_rrd,
+    observed_arms_from_bag, predictions_from_bag, RecordedPredictions, ViewError, write_rrd,
 )
 from reach_tools.ros_common import init_context, NS_PER_S, StopOnSignal, ToolError
 
 PROG = 'reach_pipeline'
 SCHEMA = 'reach_pipeline/1'
-FRACTIONS = (0.3, 0.5)
-BASELINE = 'minjerk_mean_end'
 DIAGNOSTICS_TOPIC = '/diagnostics'
 DIAGNOSTICS_TYPE = 'diagnostic_msgs/msg/DiagnosticArray'
 STRING_TYPE = 'std_msgs/msg/String'
@@ -130,20 +106,6 @@ class PipelineError(Exception):
 
 
 # ----------------------------------------------------------------------------- plan
-
-
-@dataclass(frozen=True)
-class TrialTruth:
-    """One trial of ``trials.json`` (the ground-truth segmentation of the bag)."""
-
-    namespace: str
-    subject: str
-    side: str
-    task: str
-    k: int
-    name: str
-    first_stamp_ns: int
-    last_stamp_ns: int
 
 
 @dataclass(frozen=True)
@@ -186,18 +148,6 @@ class Plan:
     def duration_s(self) -> float | None:
         """Replayed bag time, s (None = to the end)."""
         return None if self.stop_ns is None else (self.stop_ns - self.start_ns) / NS_PER_S
-
-
-def load_trials(path: Path) -> list[TrialTruth]:
-    """Read a ``trials.json`` sidecar (``human_reach_prediction/ue_adl_trials/1``)."""
-    try:
-        data = json.loads(path.read_text())
-        return [TrialTruth(t['namespace'], t['subject'], t['side'], t['task'], int(t['k']),
-                           t['name'], int(t['first_stamp_ns']), int(t['last_stamp_ns']))
-                for t in data['trials']]
-    except (OSError, ValueError, KeyError, TypeError) as err:
-        raise PipelineError(f'{path}: expected a trials.json with trials[].namespace, task, k, '
-                            f'first_stamp_ns, last_stamp_ns: {err}') from err
 
 
 def make_plan(args: argparse.Namespace) -> Plan:
@@ -605,133 +555,10 @@ def wait_for_tail(plan: Plan, monitor: Monitor, children: Sequence[Child],
 # ----------------------------------------------------------------------------- analysis
 
 
-def _reach(arm: ObservedArm, truth: TrialTruth) -> tuple[ReachTrial, np.ndarray] | None:
-    """Cut a trial's observed samples to its reach window; return it and its stamps."""
-    keep = (arm.stamps_ns >= truth.first_stamp_ns) & (arm.stamps_ns <= truth.last_stamp_ns)
-    stamps, joints = arm.stamps_ns[keep], arm.joints_m[keep]
-    if stamps.size < 20:
-        return None
-    t = (stamps - stamps[0]) / NS_PER_S
-    try:
-        first, last = reach_window(t, joints[:, 2])
-    except IocError:
-        return None
-    if last - first < 10:
-        return None
-    stamps = stamps[first:last + 1]
-    trial = ReachTrial(truth.subject, truth.side, truth.task, truth.k,
-                       (stamps - stamps[0]) / NS_PER_S, joints[first:last + 1].copy())
-    return trial, stamps
-
-
-def prediction_at(predictions: Sequence[RecordedPrediction], stamps_ns: Sequence[int],
-                  cut_stamp_ns: int, end_stamp_ns: int) -> RecordedPrediction | None:
-    """Return the first prediction with ``cut <= stamp < end`` (stamps sorted), else None."""
-    i = int(np.searchsorted(np.asarray(stamps_ns), cut_stamp_ns, side='left'))
-    if i < len(predictions) and predictions[i].stamp_ns < end_stamp_ns:
-        return predictions[i]
-    return None
-
-
-def point_prediction(prediction: RecordedPrediction, onset_ns: int) -> PointPrediction:
-    """Convert a recorded prediction to elbow + wrist on the trial's time axis."""
-    columns = [prediction.point(1), prediction.point(2)]
-    times = (prediction.stamp_ns - onset_ns) / NS_PER_S + prediction.t_s
-    return PointPrediction(times, prediction.means_m[:, columns],
-                           prediction.covariances_m2[:, columns])
-
-
-def _score_entry(result: dict[str, Any]) -> dict[str, float]:
-    out = {'elbow_dtw_cm': result['dtw_cm'][0], 'wrist_dtw_cm': result['dtw_cm'][1],
-           'elbow_rmse_cm': result['rmse_cm'][0], 'wrist_rmse_cm': result['rmse_cm'][1]}
-    if result.get('coverage') is not None:
-        out['elbow_coverage'] = result['coverage'][0]
-        out['wrist_coverage'] = result['coverage'][1]
-    return out
-
-
-def accuracy(plan: Plan, arms: dict[str, ObservedArm],
-             recorded: dict[str, Any]) -> dict[str, Any]:
-    """Score the recorded predictions per trial against the observed remainder."""
-    config = EvaluationConfig()
-    reaches: dict[TrialTruth, tuple[ReachTrial, np.ndarray]] = {}
-    for truth in plan.trials:
-        reach = _reach(arms[truth.namespace], truth)
-        if reach is not None:
-            reaches[truth] = reach
-    rows = []
-    for truth in plan.trials:
-        row: dict[str, Any] = {'namespace': truth.namespace, 'trial': truth.name,
-                               'task': truth.task, 'k': truth.k}
-        rows.append(row)
-        if truth not in reaches:
-            row['error'] = 'no reach window'
-            continue
-        trial, stamps = reaches[truth]
-        entry = recorded.get(truth.namespace)
-        predictions = entry.predictions if entry is not None else []
-        pred_stamps = [p.stamp_ns for p in predictions]
-        earlier = [reaches[t][0] for t in plan.trials
-                   if t.namespace == truth.namespace and t.task == truth.task
-                   and t.k < truth.k and t in reaches]
-        for fraction in FRACTIONS:
-            key = f'{round(fraction * 100)}%'
-            cell: dict[str, Any] = {}
-            row[key] = cell
-            cut = trial.cut_index(fraction)
-            found = prediction_at(predictions, pred_stamps, int(stamps[cut]), int(stamps[-2]))
-            if found is not None:
-                cut_used = int(np.searchsorted(stamps, found.stamp_ns, side='right')) - 1
-                cell['delay_after_cut_ms'] = (found.stamp_ns - int(stamps[cut])) / 1e6
-                cell['ours'] = _score_entry(score(point_prediction(found, int(stamps[0])),
-                                                  trial, cut_used))
-            else:
-                cut_used = cut
-                cell['ours'] = None
-            if earlier:
-                fraction_used = float(trial.t_s[cut_used] / trial.duration_s)
-                try:
-                    baseline = predict_baseline(BASELINE, earlier, trial, cut_used,
-                                                fraction_used, config)
-                    cell[BASELINE] = _score_entry(score(baseline, trial, cut_used))
-                except EvaluationError as err:
-                    cell[BASELINE] = None
-                    cell['baseline_error'] = str(err)
-            else:
-                cell[BASELINE] = None
-    return {'trials': rows, 'pooled': pool_accuracy(rows, plan.namespaces)}
-
-
-def _mean(values: list[float]) -> float | None:
-    return float(np.mean(values)) if values else None
-
-
-def pool_accuracy(rows: Sequence[dict[str, Any]],
-                  namespaces: Sequence[str]) -> dict[str, Any]:
-    """Means over trials per namespace, per task and pooled, per fraction, both methods."""
-    metrics = ('wrist_dtw_cm', 'wrist_rmse_cm', 'elbow_dtw_cm', 'elbow_rmse_cm',
-               'wrist_coverage')
-    pooled: dict[str, Any] = {}
-    tasks = sorted({r['task'] for r in rows})
-    scopes = {ns: [r for r in rows if r['namespace'] == ns] for ns in namespaces}
-    scopes.update({f'task {t}': [r for r in rows if r['task'] == t] for t in tasks})
-    scopes['all'] = list(rows)
-    for scope, scoped in scopes.items():
-        pooled[scope] = {}
-        for fraction in FRACTIONS:
-            key = f'{round(fraction * 100)}%'
-            cells = [r[key] for r in scoped if key in r]
-            both = [c for c in cells if c.get('ours') and c.get(BASELINE)]
-            ours_all = [c['ours'] for c in cells if c.get('ours')]
-            entry: dict[str, Any] = {
-                'trials': len(scoped), 'predicted': len(ours_all), 'k>=2 both': len(both)}
-            for m in metrics:
-                entry[f'ours_all.{m}'] = _mean([c[m] for c in ours_all if m in c])
-                entry[f'ours_k>=2.{m}'] = _mean([c['ours'][m] for c in both if m in c['ours']])
-                if m != 'wrist_coverage':
-                    entry[f'{BASELINE}_k>=2.{m}'] = _mean([c[BASELINE][m] for c in both])
-            pooled[scope][key] = entry
-    return pooled
+def _accuracy(plan: Plan, arms: dict[str, Any],
+              recorded: dict[str, RecordedPredictions]) -> dict[str, Any]:
+    return accuracy(plan.trials, plan.namespaces, arms,
+                    {ns: entry.predictions for ns, entry in recorded.items()})
 
 
 def _percentiles(values_ms: Sequence[float]) -> dict[str, float] | None:
@@ -917,44 +744,33 @@ def _fmt(value: float | None, digits: int = 2) -> str:
 
 def format_summary(summary: dict[str, Any]) -> str:
     """Return the summary as markdown (also printed)."""
+    replay = summary['replay']
     lines = [f'# reach_pipeline summary ({summary["bag"]})', '',
-             f'namespaces: {", ".join(summary["namespaces"])}; replayed '
-             f'{_fmt(summary["replay"].get("bag_s"), 1)} s of bag time at rate '
-             f'{summary["replay"].get("requested_rate")} (achieved '
-             f'{_fmt(summary["replay"].get("achieved_rate"), 3)}, '
-             f'{summary["replay"].get("late_messages")} late > 5 ms); '
-             f'{len(summary["accuracy"]["trials"])} trials', '',
-             '## Accuracy (cm; mean over trials; k >= 2 = trials where both methods ran)', '',
-             '| scope | cut | predicted/trials | ours wrist DTW / RMSE | '
-             f'{BASELINE} wrist DTW / RMSE | ours elbow DTW / RMSE | {BASELINE} elbow '
-             'DTW / RMSE | ours all k: wrist DTW / RMSE | ours wrist 95 % coverage |',
-             '|---|---|---|---|---|---|---|---|---|']
-    for scope, by_cut in summary['accuracy']['pooled'].items():
-        for cut, e in by_cut.items():
-            lines.append(
-                f'| {scope} | {cut} | {e["predicted"]}/{e["trials"]} (k>=2: {e["k>=2 both"]}) '
-                f'| {_fmt(e["ours_k>=2.wrist_dtw_cm"])} / {_fmt(e["ours_k>=2.wrist_rmse_cm"])} '
-                f'| {_fmt(e[f"{BASELINE}_k>=2.wrist_dtw_cm"])} / '
-                f'{_fmt(e[f"{BASELINE}_k>=2.wrist_rmse_cm"])} '
-                f'| {_fmt(e["ours_k>=2.elbow_dtw_cm"])} / {_fmt(e["ours_k>=2.elbow_rmse_cm"])} '
-                f'| {_fmt(e[f"{BASELINE}_k>=2.elbow_dtw_cm"])} / '
-                f'{_fmt(e[f"{BASELINE}_k>=2.elbow_rmse_cm"])} '
-                f'| {_fmt(e["ours_all.wrist_dtw_cm"])} / {_fmt(e["ours_all.wrist_rmse_cm"])} '
-                f'| {_fmt(e["ours_all.wrist_coverage"])} |')
+             f'Person namespaces (one predictor each): {", ".join(summary["namespaces"])}; '
+             f'{_fmt(replay.get("bag_s"), 1)} s of the bag replayed at rate '
+             f'{replay.get("requested_rate")} (achieved {_fmt(replay.get("achieved_rate"), 3)}, '
+             f'{replay.get("late_messages")} messages more than 5 ms late); '
+             f'{len(summary["accuracy"]["trials"])} reaches listed.', '',
+             '## Accuracy of the published predictions', '']
+    lines += format_accuracy(summary['accuracy'])
     if 'accuracy_first_loop' in summary:
-        lines += ['', f'The table is the last of {summary["loops_played"]} replay loops; the '
-                  'first loop, pooled (ours k >= 2 / ours all k, wrist DTW cm):']
+        lines += ['', f'The figures above are of the last of {summary["loops_played"]} replay '
+                  'loops. The first loop, all namespaces, wrist DTW cm, ours / baseline '
+                  '(k >= 2) and ours on every predicted reach:']
         for cut, e in summary['accuracy_first_loop']['all'].items():
             lines.append(f'- {cut}: {_fmt(e["ours_k>=2.wrist_dtw_cm"])} / '
-                         f'{_fmt(e["ours_all.wrist_dtw_cm"])} ({e["predicted"]} predicted)')
+                         f'{_fmt(e[f"{BASELINE}_k>=2.wrist_dtw_cm"])}; '
+                         f'{_fmt(e["ours_all.wrist_dtw_cm"])} ({e["predicted"]} reaches)')
     lat = summary['latency']
     lines += ['', '## Latency (ms)', '',
-              'end-to-end = recorder receive of prediction/distribution - recorder receive '
-              "of the /clock carrying its stamp; node = the predictor's own time from the pose "
-              'callback to all five outputs published (last /diagnostics, last 2000 '
+              'End to end: from the replayer publishing the poses of a stamp (its /clock '
+              'message) to the recorder receiving the prediction of that stamp, both on the '
+              "recorder's clock. In the node: the predictor's own time from the pose callback "
+              'to all five prediction topics published (its last /diagnostics, last 2000 '
               'predictions).', '',
-              '| namespace | predictions (node / recorded) | end-to-end p50 / p90 / p99 / max '
-              '| node p50 / p99 | dropped |', '|---|---|---|---|---|']
+              '| namespace | predictions: published / recorded '
+              '| end to end p50 / p90 / p99 / max | in the node p50 / p99 | samples dropped |',
+              '|---|---|---|---|---|']
     for ns, e in lat['per_namespace'].items():
         e2e = e['end_to_end'] or {}
         dropped = ', '.join(f'{k} {v}' for k, v in e['dropped'].items()) or 'none'
@@ -967,30 +783,28 @@ def format_summary(summary: dict[str, Any]) -> str:
                  f'{_fmt(pooled.get("p90_ms"), 1)} / {_fmt(pooled.get("p99_ms"), 1)} / '
                  f'{_fmt(pooled.get("max_ms"), 1)} | | |')
     rt = summary['model_round_trip']
-    versions = ', '.join(f'{p}: {v}' for p, v in rt['model_versions'].items()) or 'none'
-    lines += ['', '## Model round trip', '',
-              f'converged messages: {rt["converged_messages"]} '
-              f'({", ".join(f"{p} {n}" for p, n in rt["converged_per_person"].items()) or "-"})'
-              f'; models messages: {rt["models_messages"]}; versions per person: {versions}; '
-              f'worker: {json.dumps(rt["worker"])}; IOC queue left at stop: '
-              f'{summary["tail"].get("ioc_queue_left")}', '',
-              f'wall time: {json.dumps({k: round(v, 1) for k, v in summary["wall_s"].items()})}'
+    lines += ['', '## Model round trip', '']
+    if rt['converged_messages']:
+        versions = ', '.join(f'{p}: {v}' for p, v in rt['model_versions'].items()) or 'none'
+        per_person = ', '.join(f'{p} {n}' for p, n in rt['converged_per_person'].items())
+        lines.append(f'Converged ProMPs sent to the IOC worker: {rt["converged_messages"]} '
+                     f'({per_person}); person-model versions published: {versions}; IOC jobs '
+                     f'left queued at the stop: {summary["tail"].get("ioc_queue_left")}.')
+    else:
+        per_target: dict[tuple[str, str], int] = {}
+        for row in summary['accuracy']['trials']:
+            key = (row['namespace'], row['task'])
+            per_target[key] = per_target.get(key, 0) + 1
+        most = max(per_target.values(), default=0) * summary['loops_played']
+        lines.append('None in this run: a ProMP converges (an update changes it by less than '
+                     'the KL threshold) after about 8 to 10 reaches to the same target, and '
+                     f'this run showed each predictor at most {most} per target, so no '
+                     'converged movement reached the IOC worker. `--namespaces /adl003/right '
+                     '--loops 3` replays one arm three times and shows the round trip.')
+    lines += ['', f'IOC worker: {json.dumps(rt["worker"])}', '',
+              f'Wall time, s: {json.dumps({k: round(v, 1) for k, v in summary["wall_s"].items()})}'
               f'; files: {", ".join(summary["files"].values())}']
     return '\n'.join(lines) + '\n'
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f'.{path.name}.', suffix='.tmp', dir=path.parent)
-    try:
-        with os.fdopen(fd, 'w') as stream:
-            stream.write(text)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _jsonable(value: Any) -> Any:
@@ -1024,12 +838,12 @@ def summarise(plan: Plan, run: RunResult) -> dict[str, Any]:
         'loops_played': len(by_loop),
         'predictions_per_loop': [{ns: len(e.predictions) for ns, e in sorted(loop.items())}
                                  for loop in by_loop],
-        'accuracy': accuracy(plan, arms, last),
+        'accuracy': _accuracy(plan, arms, last),
         'latency': latency(plan, recorded, recording, e2e, unmatched),
         'model_round_trip': model_round_trip(recording),
     }
     if len(by_loop) > 1:
-        summary['accuracy_first_loop'] = accuracy(plan, arms, by_loop[0])['pooled']
+        summary['accuracy_first_loop'] = _accuracy(plan, arms, by_loop[0])['pooled']
     files = {'predictions': str(plan.predictions), 'summary_json': str(plan.out / 'summary.json'),
              'summary_md': str(plan.out / 'summary.md')}
     if plan.rrd:
@@ -1043,8 +857,8 @@ def summarise(plan: Plan, run: RunResult) -> dict[str, Any]:
     summary['wall_s'] = dict(run.wall_s)
     summary['files'] = files
     summary = _jsonable(summary)
-    _write_atomic(plan.out / 'summary.json', json.dumps(summary, indent=1) + '\n')
-    _write_atomic(plan.out / 'summary.md', format_summary(summary))
+    atomic_write_text(plan.out / 'summary.json', json.dumps(summary, indent=1) + '\n')
+    atomic_write_text(plan.out / 'summary.md', format_summary(summary))
     return summary
 
 
@@ -1118,7 +932,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f'{PROG}: interrupted', file=sys.stderr)
         return 1
-    except (PipelineError, ToolError, ViewError, ReaderError, OSError) as err:
+    except (PipelineError, EvaluationError, ToolError, ViewError, ReaderError, OSError) as err:
         print(f'{PROG}: error: {err}', file=sys.stderr)
         return 2
     print(format_summary(summary), end='', flush=True)

@@ -6,7 +6,8 @@ import pytest
 from hybrid_predictor import minimum_jerk
 from hybrid_predictor.errors import ProMPError
 from hybrid_predictor.phase import PhaseEstimator
-from reach_eval import endpoint, evaluation
+import reach_eval as evaluation
+from reach_eval import endpoint
 from reach_eval.errors import EvaluationError
 
 ENDS = np.array([[0.30, 0.10, 0.05], [0.32, 0.11, 0.04], [0.31, 0.13, 0.06]])

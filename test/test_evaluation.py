@@ -8,7 +8,8 @@ import pytest
 from threadpoolctl import threadpool_limits
 
 from hybrid_predictor import minimum_jerk
-from reach_eval import baselines, evaluation
+import reach_eval as evaluation
+from reach_eval import baselines
 from reach_eval.errors import BaselineError, EvaluationError
 from reach_eval.ue_adl import default_dataset_root
 
@@ -158,8 +159,8 @@ def test_reach_evaluate_writes_its_files_and_prints_the_table(tmp_path, capsys):
     from reach_tools.evaluate import main
 
     out = tmp_path / 'eval'
-    status = main(['--subjects', ','.join(SUBSET), '--fractions', '0.3', '--out', str(out),
-                   '--held-out', 'ADL003', '--methods', 'ours,minjerk_mean_end',
+    status = main(['--subjects', *SUBSET, '--fractions', '0.3', '--out', str(out),
+                   '--held-out', 'ADL003', '--methods', 'ours', 'minjerk_mean_end',
                    '--seed', 'straight_line'])  # the composite seed: in the full run
     assert status == 0
     for name in ('results.json', 'summary.md', 'per_k.png', 'kl.png', 'per_fraction.png',
@@ -177,9 +178,9 @@ def test_reach_evaluate_rejects_a_bad_fraction(tmp_path, capsys):
     from reach_tools.evaluate import main
 
     assert main(['--subjects', 'ADL003', '--fractions', '1.5', '--out', str(tmp_path)]) == 2
-    assert 'expected values in (0, 1)' in capsys.readouterr().err
+    assert 'evaluation.fractions: expected (0, 1)' in capsys.readouterr().err
     assert main(['--subjects', 'ADL003', '--end-std-m', '-1', '--out', str(tmp_path)]) == 2
-    assert 'end_std_m: expected a finite positive std' in capsys.readouterr().err
+    assert 'ours.end_std_m: expected > 0' in capsys.readouterr().err
 
 
 def test_the_bundled_bag_gives_the_same_errors_as_the_csv_dataset():
