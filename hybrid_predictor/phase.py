@@ -173,6 +173,8 @@ def _slope_at_last(t: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np
 class PhaseEstimator:
     """Estimate duration and phase of one movement online and predict its remainder.
 
+    The defaults are the predictor node's (``PredictionConfig``).
+
     Parameters
     ----------
     promp : ProMP
@@ -216,12 +218,12 @@ class PhaseEstimator:
     """
 
     def __init__(self, promp: ProMP, onset_time_s: float, *,
-                 dims: Sequence[int] | None = None, n_candidates: int = 15,
+                 dims: Sequence[int] | None = None, n_candidates: int = 9,
                  span_sd: float = 3.0, min_duration_s: float = 0.1,
                  noise_std_m: float | Sequence[float] | None = None,
-                 evidence_weight: float = 0.1, min_step_s: float = 0.01,
-                 minimum_jerk_kappa: float = 0.0, minimum_jerk_rise: float = 0.0,
-                 state_n_fit: int = 9, map_full_every: int = 1) -> None:
+                 evidence_weight: float = 1.0, min_step_s: float = 0.05,
+                 minimum_jerk_kappa: float = 1.0, minimum_jerk_rise: float = 2.0,
+                 state_n_fit: int = 9, map_full_every: int = 10) -> None:
         """Set up the candidate grid and empty sufficient statistics."""
         if not isinstance(promp, ProMP) or not hasattr(promp, 'weight_mean_'):
             msg = f'promp: expected a fitted ProMP, got {type(promp).__name__}'

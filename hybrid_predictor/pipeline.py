@@ -287,7 +287,7 @@ class SeedingConfig:
     fallback_n_samples: int = 51
     duration: DurationModel = field(default_factory=DurationModel)
     use_previous_durations: bool = True
-    seed: SeedConfig = field(default_factory=lambda: SeedConfig(prior_std_m=0.03))
+    seed: SeedConfig = field(default_factory=SeedConfig)
 
     def __post_init__(self) -> None:
         """Check every parameter; raise :class:`PipelineError` naming the first bad one."""

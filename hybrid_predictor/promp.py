@@ -52,10 +52,10 @@ positions and velocities follow from the same weights.
 
 Defaults and why: K = 10 basis functions with width = centre spacing (a ~1 s reach is
 smooth; 8-14 gave the same leave-one-out errors on the UE-ADL data), observation noise
-5 mm, ``prior_std_m`` 5 cm for a ProMP learned from demonstrations only and 10 cm around a
-seed (wide: the composite model carries no variance), ``prior_length_scale`` 0.25,
-``kappa_0 = prior_strength = 1`` (the prior is worth one demonstration, so after about 10
-movements the data dominate, as in the paper's Fig. 10E), duration prior sd 0.15 s.
+5 mm, ``prior_std_m`` 5 cm for a ProMP learned from demonstrations only and 3 cm around a
+seed (the predictor node's: targets compared by their prefix evidence need equally wide
+priors), ``prior_length_scale`` 0.25, ``kappa_0`` 0.1 (the seed's mean is worth a tenth of
+a demonstration, the node's) and ``prior_strength`` 1, duration prior sd 0.15 s.
 
 Frame: the ProMP does not care; it models whatever coordinates it is given. The product
 feeds world-frame positions (REP-103: x forward, y left, z up, metres); a seed from the
@@ -363,7 +363,7 @@ class ProMP:
     def __init__(self, n_dims: int, n_basis: int = 10, width: float | None = None,
                  ridge: float = 1e-6, noise_std_m: float | Sequence[float] = 0.005,
                  prior_std_m: float = 0.05, prior_length_scale: float = 0.25,
-                 kappa_0: float = 1.0, prior_strength: float = 1.0,
+                 kappa_0: float = 0.1, prior_strength: float = 1.0,
                  duration_prior_std_s: float = 0.15, end_std_m: float | None = None,
                  end_dims: Sequence[int] | None = None) -> None:
         """Store and check the hyperparameters (no fitted state)."""
@@ -588,7 +588,7 @@ class ProMP:
 
     @classmethod
     def from_seed(cls, seed_positions_m: ArrayLike, duration_s: float, *,
-                  prior_std_m: float = 0.1, **hyperparameters: Any) -> ProMP:
+                  prior_std_m: float = 0.03, **hyperparameters: Any) -> ProMP:
         """Build a prior ProMP from one seed trajectory with a wide variance (Sec. 4.3.1).
 
         Parameters

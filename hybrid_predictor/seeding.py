@@ -108,9 +108,10 @@ from ioc_worker.arm_model import (
 )
 from ioc_worker.costs import arm_parameter_vector, BASIC_COSTS, cost_index, N_COSTS
 from ioc_worker.errors import ArmModelError, OcpSolveError
+from ioc_worker.gpr import posture_inputs
 from ioc_worker.ioc import basic_weights, sample_solution
 from ioc_worker.ocp import OcpConfig, OcpSolution, ReachingOcp
-from ioc_worker.person_model import PersonModel, posture_inputs
+from ioc_worker.person_model import PersonModel
 
 # Number of the ProMP's coordinates: shoulder, elbow, wrist xyz (PointCloud2 points 0-2).
 SEED_DIMS = 9
@@ -175,11 +176,9 @@ class SeedConfig:
     Attributes
     ----------
     prior_std_m : float
-        Prior std of the ProMP around the seed, m. 0.1 m: the composite model carries no
-        variance (Sec. 4.3.1) and its seeds miss real reaches by 2-5 cm averaged DTW (see
-        ``test/test_seeding.py``), so two to five times that keeps the observations
-        well inside the prior. The predictor core uses 0.03 (``SeedingConfig.seed``:
-        the prefix evidence that compares targets needs equally wide priors).
+        Prior std of the ProMP around the seed, m. 0.03 m: about the spread of repetitions
+        plus the seed's error; the prefix evidence that compares targets needs priors of
+        that width (``docs/tuning/prediction.md``).
     n_basis : int
         ProMP basis functions per coordinate.
     n_samples : int
@@ -242,7 +241,7 @@ class SeedConfig:
         is known. None: the end is as uncertain as the rest of the seed.
     """
 
-    prior_std_m: float = 0.1
+    prior_std_m: float = 0.03
     n_basis: int = 10
     n_samples: int = 101
     duration: DurationModel = field(default_factory=DurationModel)

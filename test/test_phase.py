@@ -76,7 +76,7 @@ def test_incremental_statistics_equal_the_batch_likelihood(synthetic_promp):
 def test_prediction_is_the_conditioned_promp_rolled_out_to_the_end(synthetic_promp):
     rng = np.random.default_rng(3)
     times, positions = reach(1.0, START, END, rng)
-    estimator = PhaseEstimator(synthetic_promp, 0.0, dims=[3, 4, 5])
+    estimator = PhaseEstimator(synthetic_promp, 0.0, dims=[3, 4, 5], minimum_jerk_kappa=0.0)
     n = 35
     estimator.add_samples(times[:n], positions[:n, 3:])
     prediction = estimator.predict(n_steps=40)
@@ -97,7 +97,7 @@ def test_prediction_is_the_conditioned_promp_rolled_out_to_the_end(synthetic_pro
 def test_mixture_prediction_matches_per_candidate_conditioning(synthetic_promp):
     rng = np.random.default_rng(5)
     times, positions = reach(1.05, START, END, rng)
-    estimator = PhaseEstimator(synthetic_promp, 0.0, n_candidates=7)
+    estimator = PhaseEstimator(synthetic_promp, 0.0, n_candidates=7, minimum_jerk_kappa=0.0)
     n = 25
     estimator.add_samples(times[:n], positions[:n])
     estimate = estimator.estimate()
@@ -207,7 +207,9 @@ def test_real_trial_remaining_duration_and_wrist_path(adl003_forward_right, test
     times, joints = movements[test_k - 1]
     onset, duration = times[0], times[-1] - times[0]
     n_seen = int(round(0.3 * duration * RATE_HZ)) + 1
-    estimator = PhaseEstimator(promp, onset)
+    # Tempered evidence (0.1: one independent sample per 10) and the ProMP alone.
+    estimator = PhaseEstimator(promp, onset, n_candidates=15, evidence_weight=0.1,
+                               minimum_jerk_kappa=0.0)
     for t, y in zip(times[:n_seen], joints[:n_seen]):
         estimator.add_sample(t, y)
     estimate = estimator.estimate()
@@ -245,7 +247,7 @@ def test_minimum_jerk_completion_weight_and_exactness():
     cut = 30
     errors = {}
     for kappa in (0.0, 1.0):
-        estimator = PhaseEstimator(seed, 0.0, minimum_jerk_kappa=kappa, evidence_weight=1.0)
+        estimator = PhaseEstimator(seed, 0.0, minimum_jerk_kappa=kappa, minimum_jerk_rise=0.0)
         estimator.add_samples(times[:cut + 1], truth[:cut + 1])
         prediction = estimator.predict(50)
         expected = np.interp(prediction.times_s, times, np.arange(times.size))
@@ -256,11 +258,11 @@ def test_minimum_jerk_completion_weight_and_exactness():
     assert errors[1.0] < 0.5 * errors[0.0]
     # beta = kappa / (kappa + n): one demonstration halves it.
     learned = seed.update(times, truth)
-    estimator = PhaseEstimator(learned, 0.0, minimum_jerk_kappa=1.0)
+    estimator = PhaseEstimator(learned, 0.0, minimum_jerk_rise=0.0)
     estimator.add_samples(times[:cut + 1], truth[:cut + 1])
     prediction = estimator.predict(20)
     assert prediction.minimum_jerk_weight == pytest.approx(0.5)
-    plain = PhaseEstimator(learned, 0.0)
+    plain = PhaseEstimator(learned, 0.0, minimum_jerk_kappa=0.0)
     plain.add_samples(times[:cut + 1], truth[:cut + 1])
     base = plain.predict(20)
     # The mixture's covariance is never smaller than the ProMP's.
@@ -276,13 +278,13 @@ def test_minimum_jerk_weight_rises_with_the_phase():
     line = START + (END - START) * np.linspace(0.0, 1.0, 101)[:, None]
     learned = ProMP.from_seed(line, 1.0, prior_std_m=0.03).update(times, truth)
     rising = PhaseEstimator(learned, 0.0, minimum_jerk_kappa=1.0, minimum_jerk_rise=2.0)
-    flat = PhaseEstimator(learned, 0.0, minimum_jerk_kappa=1.0)
+    flat = PhaseEstimator(learned, 0.0, minimum_jerk_rise=0.0)
     phases = np.linspace(0.0, 1.0, 11)
     weights = [rising.minimum_jerk_weight(p) for p in phases]
     np.testing.assert_allclose(weights, 0.5 + 0.5 * phases ** 2, rtol=0, atol=1e-15)
     assert rising.minimum_jerk_weight(1.7) == 1.0 and rising.minimum_jerk_weight(-1.0) == 0.5
     assert {flat.minimum_jerk_weight(p) for p in phases} == {0.5}
-    assert PhaseEstimator(learned, 0.0, minimum_jerk_rise=2.0).minimum_jerk_weight(0.5) == 0.0
+    assert PhaseEstimator(learned, 0.0, minimum_jerk_kappa=0.0).minimum_jerk_weight(0.5) == 0.0
     # A prediction reports the weight at the phase of its newest sample under its duration.
     cut = 60
     for estimator in (rising, flat):

@@ -111,7 +111,7 @@ def test_demonstration_weights_reproduce_the_demonstration():
 
 
 def test_from_seed_is_a_wide_prior_around_the_seed():
-    model = ProMP.from_seed(BASE, 0.8, prior_std_m=0.1)
+    model = ProMP.from_seed(BASE, 0.8, prior_std_m=0.1, kappa_0=1.0)
     assert model.n_demos_ == 0
     # 10 basis functions approximate BASE to about 1 mm.
     assert np.max(np.abs(model.mean_trajectory(PHASES) - BASE)) < 2e-3

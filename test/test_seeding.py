@@ -209,7 +209,7 @@ def test_duration_sources_and_weight_models(arm, seeder):
                                                    modelled.q_end_rad))[0])
     assert np.argmax(modelled.alpha) == 2
     np.testing.assert_allclose(modelled.wrist_m[-1], target, atol=1e-9)
-    assert (modelled.weight_spread_m, modelled.prior_std_m) == (0.0, 0.1)
+    assert (modelled.weight_spread_m, modelled.prior_std_m) == (0.0, 0.03)
     # A person at version 0 predicts the population.
     person = PersonModel.new('p1', gpr, *arm.lengths_m)
     personal = seeder.seed(shoulder, elbow, wrist, target, 'R', person_model=person,
@@ -222,7 +222,7 @@ def test_duration_sources_and_weight_models(arm, seeder):
                             duration_s=0.9)
     np.testing.assert_allclose(spread.positions_m, modelled.positions_m, atol=1e-6)
     assert 1e-4 < spread.weight_spread_m < 0.05
-    assert spread.prior_std_m == pytest.approx(math.hypot(0.1, spread.weight_spread_m))
+    assert spread.prior_std_m == pytest.approx(math.hypot(0.03, spread.weight_spread_m))
     assert spread.promp.prior_std_m == pytest.approx(spread.prior_std_m)
 
 
@@ -351,11 +351,11 @@ def test_real_seed_elbow_keeps_its_swivel_nearer_than_the_model_elbow(real_seeds
 
 def test_real_seed_prior_is_tight_at_the_known_target_only(real_seeds):
     # SeedConfig.target_std_m (1 cm): the wrist's prior std at the end is about 1 cm, the
-    # rest of the prior (and the elbow's end) keeps prior_std_m (10 cm).
+    # rest of the prior (and the elbow's end) keeps prior_std_m (3 cm).
     for seed, _, _ in real_seeds.values():
         std = np.sqrt(seed.promp.var_trajectory(np.array([0.0, 0.5, 1.0])))
         assert np.all(std[2, 6:9] < 0.012), std[2]
-        assert np.all(std[2, 3:6] > 0.08) and np.all(std[1] > 0.08)
+        assert np.all(std[2, 3:6] > 0.024) and np.all(std[1] > 0.024)
         assert seed.promp.end_dims == (6, 7, 8)
     with pytest.raises(SeedingError, match='target_std_m'):
         SeedConfig(target_std_m=-0.01)
