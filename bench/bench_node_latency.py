@@ -3,60 +3,34 @@
 Process 1: the predictor node, run as ``python -m reach_ros.predictor_node --ros-args ...``
 (namespace ``/bench/right``, ADL003's arm). Process 2: a feeder that publishes the bundled
 bag's ``/adl003/right`` shoulder, elbow and wrist poses at ``--rate-hz`` per topic. The
-100 Hz recording is RESAMPLED (linear interpolation in recording time) to the rate and
+100 Hz recording is resampled (linear interpolation in recording time) to the rate and
 played at real speed, so the movements keep their real velocities and durations (the
 segmentation and the ProMP durations depend on them); the 2 s gaps between the bag's
 trials are shortened to 0.5 s. Every frame's three messages carry one header stamp = the
-wall clock just before the first of them is published. Process 3 (this one): a listener
-that stamps each ``prediction/distribution`` on receipt; latency = receive wall clock -
-``header.stamp`` (the acquisition time of the newest observation used), so it covers the
-transport in, assembly, the core, the message conversion, publishing and the transport
-out. It also reads the node's ``/diagnostics`` (samples received, assembled, dropped,
-predictions, coalesced samples, the node's own publish-time latency) and the node's CPU
-time (psutil).
+wall clock just before the first of them is published; a feeder that runs late skips
+frames instead of publishing a burst. Process 3 (this one): a listener that stamps each
+``prediction/distribution`` on receipt. Printed per run, with the load average after it:
+three latencies from the pose stamp (the acquisition time of the newest observation
+used), to the node's DDS write of the distribution (the middleware's source timestamp,
+"published"), to its DDS receipt in the listener, and to the listener's callback; the
+published p99 within the first 30 predictions of each movement against after them; the
+node's ``/diagnostics`` (samples received, assembled, dropped, predictions, coalesced
+samples) and its CPU share (psutil).
 
 Run: ``.venv/bin/python bench/bench_node_latency.py [--rate-hz 250] [--duration-s 30]
 [--executor events|single] [--repeat 2] [--baseline] [--node-arg NAME:=VALUE ...]
-[--compare-tree DIR] [--compare-arg NAME:=VALUE ...] [--listener-priority N]``;
+[--compare-tree DIR] [--compare-arg NAME:=VALUE ...] [--listener-priority N]``.
 ``--role core`` times the node's core alone on the same stream (no ROS), by kind of
-prediction. Three latencies are printed: pose stamp -> the node's DDS write of the
-distribution (the message's source timestamp: "published" in issue 4), -> its DDS receipt
-in the listener, and -> the listener's callback; and the published p99 within the first 30
-predictions of each movement against after them (where the tail falls). The machine is
-shared: every run is repeated (``--repeat``) and the figures are printed per run, with the
-load average after it; ``--baseline`` alternates each run with one of the node without coalescing,
-``--compare-tree DIR`` with the node of another source tree (``git archive b77a4ef | tar -x
--C DIR``: the node before the issue-4 hot path), ``--compare-arg`` with the node given more
-parameters, for ratios at the same load. With ``--node-arg
-prediction.publish_resting:=true`` the listener also sorts out the resting outputs
-(posture held for 0.5 s with the 5 mm noise) and prints their latency apart: the same path
-without the prediction's maths, i.e. the floor that transport, assembly, publishing and
-scheduling leave. A private ``ROS_DOMAIN_ID`` and ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``
-keep the traffic apart from other sessions. Frames are at least half a period apart: a
-feeder that runs late skips frames instead of publishing a burst.
-
-Measured (load 0.5-1.0, ``--repeat 2 --compare-tree``): p50 2.92 / 2.98 ms, p95 3.96 /
-4.39 ms, p99 5.78 / 6.07 ms, 26 % of a core (node of b77a4ef, alternated: p50 5.99 / 6.13,
-p95 9.64 / 9.15, p99 10.49 / 9.95 ms, 41 %); resting outputs p50 1.4-2.0, p95 2.4-3.0,
-p99 3.3-3.8 ms. Later (3 x 30 s, load 0.6-1.1, alternated with the node of a27b57f):
-published p50 2.12-2.22 ms, p99 4.76-5.14 ms (a27b57f: p50 2.27-2.33, p99 4.65-5.76 ms);
-``--role core``: p99 2.5 ms. With the pooled target evidence and its shared estimator (3 x 30 s,
-load 0.4-1.2): p50 2.50-2.55, p99 6.92-7.29 ms (a27b57f: 2.55-2.57, 6.85-7.61 ms);
-``--role core`` p99 2.95-3.2 ms. ``--floor`` (a relay in place of the node: its
-subscriptions, a prediction-sized distribution on every wrist pose, nothing computed):
-published p50 0.32-0.34 ms, p99 0.57-0.69 ms, so the rest is the node's own work and the
-queueing behind it. With paths and markers rate-limited and the hot-path changes made
-after 4a8b6bd (3 x 30 s, load 0.3-1.4, alternated with the node of 4a8b6bd): published
-p50 1.97-1.99 ms, p99 4.14 / 4.20 / 4.96 ms (4a8b6bd: 2.26-2.46, 6.48 / 7.02 / 6.84 ms);
-``--role core`` median 1.03 ms, p99 2.76 ms. Of the predictions published over 4 ms, 81 %
-were in the first 30 of a movement (p99 5.4 ms there, 3.2 ms after them, one run). With
-the phase estimators prepared when a model changes (3 x 30 s, load 0.4-0.6, alternated with
-the node of 6089b4f): published p99 3.83 / 4.80 / 5.27 ms (6089b4f: 4.12 / 5.36 / 6.56 ms).
-With the mixture batched over targets (9 x 30 s, load 0.7-0.8, alternated with the node of
-3064b10): published p99 3.66 / 3.26 / 4.34 / 3.31 / 3.50 / 3.20 / 4.62 / 3.32 / 3.69 ms
-(3064b10: 4.23 / 3.69 / 4.58 / 4.11 / 4.40 / 3.88 / 3.92 / 3.76 / 5.52 ms), p50 1.77-1.91
-ms; then ``--repeat 5`` (load 0.3-0.6): 3.16 / 3.20 / 3.43 / 3.43 / 3.37 ms. See
-:mod:`reach_ros.predictor_node`.
+prediction; ``--floor`` puts a relay in place of the node (its subscriptions, a
+prediction-sized distribution on every wrist pose, nothing computed): the floor that DDS,
+rclpy and the machine leave. The machine is shared, so compare at the same load:
+``--baseline`` alternates each run with the node without coalescing, ``--compare-tree
+DIR`` with the node of another source tree (e.g. ``git archive REV | tar -x -C DIR``),
+``--compare-arg`` with the node given more parameters. With ``--node-arg
+prediction.publish_resting:=true`` the resting outputs (a posture held for 0.5 s) are
+timed apart: the same path without the prediction's maths. A private ``ROS_DOMAIN_ID``
+and ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` keep the traffic apart from other
+sessions. Figures of past runs: ``docs/tuning/ros.md``.
 """
 
 from __future__ import annotations
@@ -147,12 +121,13 @@ def run_feeder(rate_hz: float, duration_s: float, namespace: str, start_s: float
     """Publish the resampled stream with wall-clock stamps; print a JSON summary."""
     import rclpy
     from geometry_msgs.msg import PoseStamped
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    from reach_ros.qos import replay_qos_for_topic
     times, positions = resampled_stream(rate_hz)
     rclpy.init()
     node = rclpy.create_node('bench_feeder')
-    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
-    pubs = [node.create_publisher(PoseStamped, f'{namespace}/{j}/pose', qos) for j in JOINTS]
+    topics = [f'{namespace}/{j}/pose' for j in JOINTS]
+    pubs = [node.create_publisher(PoseStamped, t, replay_qos_for_topic(t)) for t in topics]
     deadline = time.monotonic() + 20.0
     while any(p.get_subscription_count() == 0 for p in pubs) and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -230,9 +205,9 @@ def run_relay(namespace: str) -> None:
     from geometry_msgs.msg import PoseStamped
     from sensor_msgs.msg import PointCloud2
 
-    from reach_ros.predictor_node import freeze_start_up_objects, make_executor
     from msg_adapters.conversions import serialized_point_cloud_from_distribution
-    from reach_ros.qos import POSE_QOS, PREDICTION_QOS
+    from reach_ros.predictor_node import freeze_start_up_objects, make_executor
+    from reach_ros.qos import DEFAULT_QOS, POSE_QOS, PREDICTION_QOS
     n_steps = 50
     means = np.tile(np.array([[0.0, -0.2, 1.4], [0.1, -0.3, 1.2], [0.3, -0.3, 1.1]]),
                     (n_steps, 1, 1))
@@ -242,7 +217,7 @@ def run_relay(namespace: str) -> None:
     rclpy.init()
     node = rclpy.create_node('reach_predictor', namespace=namespace)
     pub = node.create_publisher(PointCloud2, 'prediction/distribution', PREDICTION_QOS)
-    diag_pub = node.create_publisher(DiagnosticArray, '/diagnostics', 10)
+    diag_pub = node.create_publisher(DiagnosticArray, '/diagnostics', DEFAULT_QOS)
     counts = {j: 0 for j in JOINTS}
 
     def on_pose(joint: str, data: bytes) -> None:
@@ -292,7 +267,7 @@ class Listener:
         from rclpy.context import Context
         from sensor_msgs.msg import PointCloud2
 
-        from reach_ros.qos import PREDICTION_QOS
+        from reach_ros.qos import DEFAULT_QOS, PREDICTION_QOS
         self.context = Context()
         rclpy.init(context=self.context)
         self.node = rclpy.create_node('bench_listener', context=self.context)
@@ -305,7 +280,8 @@ class Listener:
         self.diagnostics: dict[str, str] = {}
         self.node.create_subscription(PointCloud2, f'{namespace}/prediction/distribution',
                                       self._on_cloud, PREDICTION_QOS)
-        self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 10)
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag,
+                                      DEFAULT_QOS)
         from rclpy.executors import SingleThreadedExecutor
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)

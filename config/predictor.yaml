@@ -1,4 +1,4 @@
-# Predictor node (reach_predictor): every parameter with its default and its meaning.
+# reach_predictor: every parameter with its default and its meaning.
 # Generated from the node's declarations; test/test_config_files.py keeps it in step:
 #   .venv/bin/python -m reach_ros.parameter_file predictor > config/predictor.yaml
 # All parameters are read once at start (read-only). The /**/ key applies under any
@@ -7,15 +7,15 @@
 /**/reach_predictor:
   ros__parameters:
     arm:
-      # measured elbow-wrist length, m; 0 = from the height
+      # Measured elbow-wrist length; 0 = from the height, m, [0, 1]
       forearm_m: 0.0
-      # body height for the arm model, m
+      # Body height, m, [1, 2.5]
       height_m: 1.75
-      # body mass for the arm model, kg
+      # Body mass, kg, [20, 250]
       mass_kg: 75.0
-      # anthropometric table 'M' or 'F'
+      # Anthropometric table, one of 'M', 'F'
       sex: 'M'
-      # measured shoulder-elbow length, m; 0 = from the height
+      # Measured shoulder-elbow length; 0 = from the height, m, [0, 1]
       upper_arm_m: 0.0
     assembly:
       # A stamp this much older than the newest emitted one means the clock jumped back.
@@ -35,26 +35,25 @@
       # Stamps closer than this are the same frame.
       tolerance_ns: 500000
     coalesce:
-      # pose messages taken from the queues before predicting, so that one prediction covers
-      # every sample that arrived meanwhile; 0 = predict on every sample
+      # Waiting pose messages taken before predicting once, on the newest; 0 = predict on every
+      # sample, >= 0
       max_messages: 300
     diagnostics:
-      # diagnostics period, s
+      # Period of /diagnostics, s, > 0
       period_s: 1.0
-    # 'events' (rclpy.experimental.EventsExecutor, the faster) or 'single'
-    # (SingleThreadedExecutor)
+    # Executor: rclpy.experimental.EventsExecutor or the SingleThreadedExecutor, one of 'events',
+    # 'single'
     executor: 'events'
-    # world frame of poses and outputs
+    # World frame of the poses and the outputs
     frame_id: 'world'
     markers:
-      # publish markers every n-th time the paths go out (secondary.min_period_s; a marker array
-      # costs about 0.6 ms)
+      # Publish the markers every n-th time the paths go out, >= 1
       every_n: 2
     models:
-      # depth of the latched models subscription
+      # Depth of the latched models subscription, [1, 10000]
       max_persons: 16
-    # person id in converged/1 and prediction/info; '' = the first namespace component (else
-    # 'person')
+    # Person id in converged/1 and prediction/info; '' = the first namespace component, else
+    # 'person'
     person_id: ''
     prediction:
       # Std of each coordinate of a ``'fallback'`` output, m.
@@ -96,9 +95,9 @@
       # candidate on every N-th sample; in between it climbs to a more probable neighbour, from
       # the prior's mode on the first sample of a movement and from the previous MAP after, 3-5
       # factorisations instead of ``n_phase_candidates``
-      # (:meth:`~hybrid_predictor.fast_path.FastPhaseEstimator.map_conditioned`). 1 = every
-      # candidate on every sample. On the bundled bag's ADL003 R stream (at 250 and at 100 Hz)
-      # the predictions are those of 1 to the last bit, and the online errors on both bags to the
+      # (:meth:`~hybrid_predictor.fast_path.PhaseEstimator.map_conditioned`). 1 = every candidate
+      # on every sample. On the bundled bag's ADL003 R stream (at 250 and at 100 Hz) the
+      # predictions are those of 1 to the last bit, and the online errors on both bags to the
       # reported digit; the core's median 1.26 -> 1.14 ms.
       phase_map_full_every: 10
       # Points whose coordinates the phase estimator observes (its likelihood, the ``'phase'``
@@ -149,7 +148,7 @@
       # 0.69); the bundled bag unchanged (wrist DTW 0.61, elbow 0.59). Chosen looking at the
       # ADL001 trials of that bag, so it is no clean hold-out for this choice. Cost: with one
       # covariance for all targets, one factorisation per candidate duration gives every target's
-      # evidence (:meth:`~hybrid_predictor.fast_path.FastPhaseEstimator.log_likelihoods`, the
+      # evidence (:meth:`~hybrid_predictor.fast_path.PhaseEstimator.log_likelihoods`, the
       # targets' information vectors as extra rows of one bordered Cholesky), on one grid
       # spanning the targets' candidate ranges, each with its own duration prior on it.
       # ``bench/bench_node_latency.py --role core``, 'own' -> one evidence estimator per target
@@ -200,7 +199,7 @@
       # min_target_probability], 0 = never.
       target_prune_probability: 0.0001
     promp:
-      # Samples of the converged mean in a :class:`ConvergedEvent` (>= 2).
+      # Samples of the converged mean in a ``ConvergedMovement`` (>= 2).
       converged_n_samples: 100
       # Worth of the prior mean (fallback line or composite seed) in demonstrations
       # (:class:`~hybrid_predictor.promp.ProMP`; handed to the default seeder through
@@ -219,25 +218,17 @@
       # Observation noise of the fallback prior's ProMP, m.
       noise_std_m: 0.005
     realtime:
-      # SCHED_FIFO priority (1-99) the node's threads get once started, so that a pose is served
-      # as soon as it arrives, before the normal-priority processes; 0 = normal scheduling. Needs
-      # CAP_SYS_NICE or an rtprio limit (ulimit -r); without them the node logs that once and
-      # runs at normal priority. Applied by the node's main() only (never to a process that
-      # merely constructs the node)
+      # SCHED_FIFO priority of the node's threads, set by main() (needs CAP_SYS_NICE); 0 = normal
+      # scheduling, [0, 99]
       priority: 0
     secondary:
-      # wrist_path, elbow_path and markers go out with a prediction only when at least this long
-      # (wall clock, s) after the last ones that did; 0 = with every prediction.
-      # prediction/distribution and prediction/info go out with every prediction. At 250 Hz the
-      # paths and markers of every prediction kept the executor from the next pose for about 0.4
-      # ms a prediction (published p99 6.3-6.6 ms against 4.8-5.1 ms without them); RViz draws at
-      # 30-60 Hz
+      # Least wall-clock time between two publications of the paths and markers; 0 = with every
+      # prediction, s, >= 0
       min_period_s: 0.02
-    # 'process' (composite-model seeds in one spawned worker process, so that a seed never holds
-    # this process's GIL; started with the node) or 'thread' (the core's background thread)
+    # Where target seeds run: a spawned worker process or the core's thread, one of 'process',
+    # 'thread'
     seed_executor: 'process'
-    # Niceness added to the seed worker process (0-19; 0 = same priority as this node): a seed is
-    # background work, so on a busy machine the scheduler serves the pose callbacks first
+    # Niceness added to the seed worker process, [0, 19]
     seed_worker_nice: 10
     seeding:
       duration:
@@ -394,7 +385,7 @@
       resume_min_duration_s: 0.1
       # Time constant of an extra exponential smoother on the speed, s; 0 = off.
       speed_smoothing_tau_s: 0.0
-    # tracked arm 'R' or 'L'; '' = 'L' for a namespace ending in left, else 'R'
+    # Tracked arm; '' = L for a namespace ending in left, else R, one of '', 'R', 'L'
     side: ''
     # If enabled, start the ~/get_type_description service.
     start_type_description_service: true
@@ -419,8 +410,8 @@
       path_angle_sd_rad: 0.35
       # Published policy, ``'mixture'`` or ``'most_likely'``.
       policy: 'mixture'
-      # known targets as x1, y1, z1, x2, ... (world, m); [0.0] = none (discovered by clustering
-      # end points)
+      # Known targets as x1, y1, z1, x2, ... in the world frame; [0.0] = none (discovered by
+      # clustering end points), m
       positions_m: [0.0]
       # Dirichlet pseudo-count added to every target's count for the prior (> 0).
       prior_pseudo_count: 1.0

@@ -1,164 +1,50 @@
-"""IOC worker lifecycle node: ``converged`` -> IOC -> person GPR -> ``models`` (Sec. 4.3.3).
+"""The IOC worker lifecycle node (reach_ioc_worker): converged movements in, person models out.
 
-A thin shell over :class:`ioc_worker.worker.IocWorkerCore`: parameters become a frozen
-:class:`IocWorkerNodeConfig` in ``on_configure``, which also creates the core (it loads the
-stored models and resumes pending jobs), the ``converged`` subscription and the publishers.
-``on_activate`` republishes every stored model on the latched ``models`` topic, then a
-timer publishes each model the core updates. The IOC runs in the core's worker processes,
-never on the executor thread; a callback only validates, persists the job and returns.
+A thin shell over ioc_worker's IocWorkerCore (paper Sec. 4.3.3): converged -> IOC
+(bi-level, DTW loss, eq. 2-8) -> the person's GPR of cost weights (eq. 9) -> models.
+Parameters are declared at construction and become a frozen IocWorkerNodeConfig in
+on_configure, which also creates the core (it loads the stored models and resumes the
+pending jobs), the converged subscription and the publishers. on_activate republishes
+every stored model, then a timer publishes each model the core updates.
 
-Topics (relative names, so a namespace per person works):
+Topics (relative, so a namespace works):
+  in   converged     std_msgs/String converged/1, latched; accepted also while inactive
+                     (persisted as a job); a bad one is logged, counted and dropped
+  out  models        std_msgs/String person_model/1, latched, depth max_persons: a
+                     late-joining predictor gets the latest model of every person
+  out  /diagnostics  queue_length, job counts, the last IOC's wall time (s), age (s) and
+                     DTW (m, eq. 8), model_version.<person>, dropped.<reason>
 
-- ``converged`` (in): std_msgs/String ``converged/1``, RELIABLE, TRANSIENT_LOCAL, depth
-  100. Accepted also while inactive (persisted as a job; nothing learned is lost); a bad
-  message is logged (throttled), counted by reason in the diagnostics and dropped.
-- ``models`` (out): std_msgs/String ``person_model/1``, RELIABLE, TRANSIENT_LOCAL, depth
-  ``max_persons``: a late-joining predictor gets the latest model of every person (models
-  the KEEP_LAST history would drop are republished, see :class:`LatchedHistory`).
-- ``/diagnostics`` (out): diagnostic_msgs/DiagnosticArray once per
-  ``diagnostics_period_s``: ``queue_length`` (jobs accepted, not yet applied or failed),
-  the last applied IOC's ``last_ioc_wall_time_s`` (its duration), ``last_ioc_finished_wall_s``
-  (Unix time) and ``last_ioc_age_s`` (seconds since), its DTW ``last_dtw_m`` (eq. 8) and
-  ``last_averaged_dtw_m``, job counts, ``model_version.<person>`` and
-  ``dropped.<reason>``. Drop reasons of ``converged``: ``oversized``, ``schema_version``
-  (another version, e.g. an older ``converged/0``), ``unknown_fields``,
-  ``invalid_message`` (malformed JSON, types, non-finite numbers;
-  :func:`msg_adapters.json_messages.drop_reason`), ``invalid_movement`` (refused by the
-  core), ``duplicate``, ``too_many_persons``. A ``converged`` of a person without a model
-  is a new person: the core starts the model from the population prior (version 0, so
-  the first update is version 1).
-
-Run: ``python -m reach_ros.ioc_worker_node --ros-args -p model_dir:=/path/to/models``.
-
-Measured on the 2-core test machine (one worker process, ADL003 reaches of 50 samples):
-``converged`` -> ``models`` took 6-10 s for the first job (process spawn, imports, OCP
-build from the compiled cache) and 2-3.4 s warm with the tests' coarse IOC (20 intervals,
-one radius); with the defaults (50 intervals, three radii one after another) one job's IOC
-took 17-45 s while other work loaded the machine (averaged DTW 1.7-2.4 cm).
+Threading: the IOC runs in the core's worker processes, never on the executor thread; a
+callback only validates, persists the job and returns. A converged movement of a person
+without a model starts that person's model from the population prior.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 import math
-import os
 from pathlib import Path
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import (
-    FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType,
-)
 import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
-from rclpy.qos import QoSProfile
 from std_msgs.msg import String
 
-from ioc_worker.arm_model import arm_params_from_anthropometry, ArmParams
-from ioc_worker.errors import ArmModelError, IocJobError, IocWorkerError
-from ioc_worker.ioc import IocConfig
-from ioc_worker.ocp import OcpConfig
-from ioc_worker.worker import (
-    IocWorkerConfig, IocWorkerCore, SUBMIT_DUPLICATE, SUBMIT_QUEUED,
-)
+from ioc_worker.arm_model import ArmParams
+from ioc_worker.errors import IocJobError, IocWorkerError
+from ioc_worker.worker import IocWorkerCore, SUBMIT_DUPLICATE, SUBMIT_QUEUED
 from msg_adapters.errors import MessageError
 from msg_adapters.json_messages import (
     converged_from_string, drop_reason, string_from_person_model,
 )
-from reach_ros.qos import CONVERGED_QOS, models_qos
-from reach_ros.shutdown import cut_off_by_shutdown, RCLError
+from reach_ros.node_config import IocWorkerNodeConfig
+from reach_ros.node_main import run_node
+from reach_ros.parameters import config_from_parameters, declare_config
+from reach_ros.qos import CONVERGED_QOS, DEFAULT_QOS, models_qos
 
 NODE_NAME = 'ioc_worker'
-DEFAULT_MODEL_DIR = '~/.local/share/human_reach_prediction/person_models'
 LOG_THROTTLE_S = 5.0
-
-
-@dataclass(frozen=True)
-class IocWorkerNodeConfig:
-    """Settings of the IOC worker node, read once from its parameters.
-
-    Attributes
-    ----------
-    model_dir : str
-        Model store folder (``~`` expanded).
-    worker : IocWorkerConfig
-        Core settings (IOC, processes, max persons, side, population).
-    arm : dict
-        Keyword arguments of :func:`arm_params_from_anthropometry` for every person.
-    poll_period_s, diagnostics_period_s : float
-        Periods of the model-publishing and the diagnostics timers.
-    """
-
-    model_dir: str
-    worker: IocWorkerConfig
-    arm: dict
-    poll_period_s: float
-    diagnostics_period_s: float
-
-
-def _descriptor(description: str, kind: int, low: float | None = None,
-                high: float | None = None, integer: bool = False) -> ParameterDescriptor:
-    """Build a read-only parameter descriptor with an optional range."""
-    descriptor = ParameterDescriptor(description=description, type=kind, read_only=True)
-    if low is not None and integer:
-        descriptor.integer_range = [IntegerRange(from_value=int(low), to_value=int(high),
-                                                 step=1)]
-    elif low is not None:
-        descriptor.floating_point_range = [FloatingPointRange(from_value=float(low),
-                                                              to_value=float(high))]
-    return descriptor
-
-
-_STRING = ParameterType.PARAMETER_STRING
-_INT = ParameterType.PARAMETER_INTEGER
-_DOUBLE = ParameterType.PARAMETER_DOUBLE
-_BOOL = ParameterType.PARAMETER_BOOL
-_DOUBLES = ParameterType.PARAMETER_DOUBLE_ARRAY
-
-# name: (default, descriptor); declared once, in this order.
-PARAMETERS = {
-    'model_dir': (DEFAULT_MODEL_DIR, _descriptor(
-        'Person model store: <person>.json, pending/, failed/, ledger/', _STRING)),
-    'max_persons': (64, _descriptor(
-        'Persons with a model; also the depth of the latched models topic', _INT, 1, 10000,
-        integer=True)),
-    'workers': (1, _descriptor('IOC worker processes (one IOC each)', _INT, 1, 64,
-                               integer=True)),
-    'worker_nice': (10, _descriptor(
-        'Niceness added to the IOC worker processes (0 = same priority as this node): an IOC '
-        'must not take a core from the realtime predictor beside it', _INT, 0, 19,
-        integer=True)),
-    'population_model_path': ('', _descriptor(
-        'JSON of the population GPR (person_model/1 or WeightGpr data); empty: the '
-        "paper's IOC start weights", _STRING)),
-    'autostart': (True, _descriptor('main(): configure and activate at start', _BOOL)),
-    'poll_period_s': (0.2, _descriptor('Period of publishing updated models, s', _DOUBLE,
-                                       0.01, 10.0)),
-    'diagnostics_period_s': (1.0, _descriptor('Period of /diagnostics, s', _DOUBLE, 0.1,
-                                              60.0)),
-    'arm.side': ('R', _descriptor("Observed arm, 'R' or 'L' (left is mirrored)", _STRING)),
-    'arm.height_m': (1.75, _descriptor('Body height of the persons, m', _DOUBLE, 1.0, 2.5)),
-    'arm.mass_kg': (75.0, _descriptor('Body mass of the persons, kg', _DOUBLE, 20.0, 250.0)),
-    'arm.sex': ('M', _descriptor("de Leva table, 'M' or 'F'", _STRING)),
-    'arm.upper_arm_m': (0.0, _descriptor(
-        'Shoulder-elbow length, m; 0: from the height', _DOUBLE, 0.0, 1.0)),
-    'arm.forearm_m': (0.0, _descriptor('Elbow-wrist length, m; 0: from the height', _DOUBLE,
-                                       0.0, 1.0)),
-    'ioc.n_intervals': (50, _descriptor('OCP shooting intervals', _INT, 5, 400,
-                                        integer=True)),
-    'ioc.codegen': (True, _descriptor('Compile the OCP to C (cached on disk)', _BOOL)),
-    'ioc.radii': ([0.15, 0.3, 0.45], _descriptor(
-        'Initial trust-region radii, one upper-level run each (paper: 0.15, 0.3, 0.45)',
-        _DOUBLES)),
-    'ioc.max_ocp_per_run': (150, _descriptor('Lower-level solves per run', _INT, 10, 10000,
-                                             integer=True)),
-}
-
-
-def converged_qos() -> QoSProfile:
-    """Return the ``converged`` QoS (architecture.md): RELIABLE, TRANSIENT_LOCAL, 100."""
-    return CONVERGED_QOS
 
 
 class LatchedHistory:
@@ -211,8 +97,7 @@ class IocWorkerNode(LifecycleNode):
     def __init__(self, node_name: str = NODE_NAME, **kwargs) -> None:
         """Declare the parameters; resources are created in ``on_configure``."""
         super().__init__(node_name, **kwargs)
-        for name, (default, descriptor) in PARAMETERS.items():
-            self.declare_parameter(name, default, descriptor)
+        declare_config(self, IocWorkerNodeConfig())
         self.autostart = bool(self.get_parameter('autostart').value)
         self.config: IocWorkerNodeConfig | None = None
         self.core: IocWorkerCore | None = None
@@ -226,47 +111,18 @@ class IocWorkerNode(LifecycleNode):
         self._latest: dict = {}
         self._history = LatchedHistory(1)
 
-    # ------------------------------------------------------------------ configuration
-
-    def read_config(self) -> IocWorkerNodeConfig:
-        """Turn the parameters into the frozen config (raises IocWorkerError if invalid)."""
-        value = {name: self.get_parameter(name).value for name in PARAMETERS}
-        ioc = IocConfig(parallel=False, radii=tuple(float(r) for r in value['ioc.radii']),
-                        max_ocp_per_run=int(value['ioc.max_ocp_per_run']),
-                        ocp=OcpConfig(n_intervals=int(value['ioc.n_intervals']),
-                                      codegen=bool(value['ioc.codegen'])))
-        if not ioc.radii or min(ioc.radii) <= 0.0:
-            raise IocWorkerError(f'expected ioc.radii > 0, got {list(ioc.radii)}')
-        arm = {'height_m': float(value['arm.height_m']), 'mass_kg': float(value['arm.mass_kg']),
-               'sex': str(value['arm.sex']),
-               'upper_arm_m': float(value['arm.upper_arm_m']) or None,
-               'forearm_m': float(value['arm.forearm_m']) or None}
-        try:
-            arm_params_from_anthropometry(**arm)
-        except ArmModelError as exc:
-            raise IocWorkerError(f'invalid arm.* parameters: {exc}') from exc
-        population = str(value['population_model_path'])
-        worker = IocWorkerConfig(
-            ioc=ioc, workers=int(value['workers']), max_persons=int(value['max_persons']),
-            worker_nice=int(value['worker_nice']),
-            side=str(value['arm.side']),
-            population_path=os.path.expanduser(population) if population else '')
-        return IocWorkerNodeConfig(
-            model_dir=os.path.expanduser(str(value['model_dir'])), worker=worker, arm=arm,
-            poll_period_s=float(value['poll_period_s']),
-            diagnostics_period_s=float(value['diagnostics_period_s']))
-
     def arm_params_for(self, person_id: str) -> ArmParams:
         """Return the arm of a person: the ``arm.*`` parameters (the same for everyone)."""
-        return arm_params_from_anthropometry(**self.config.arm)
+        return self.config.arm.arm_params()
 
     # ------------------------------------------------------------------ lifecycle
 
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Read the config, create the core (load models, resume jobs) and the topics."""
         try:
-            self.config = self.read_config()
-            self.core = IocWorkerCore(Path(self.config.model_dir), self.config.worker,
+            self.config = config_from_parameters(self, IocWorkerNodeConfig())
+            store = Path(self.config.model_dir).expanduser()
+            self.core = IocWorkerCore(store, self.config.worker_config(),
                                       arm_params_for=self.arm_params_for)
         except IocWorkerError as exc:
             self.get_logger().error(f'cannot configure: {exc}')
@@ -276,16 +132,16 @@ class IocWorkerNode(LifecycleNode):
         for name, problem in stats.problems.items():
             self.get_logger().warning(f'skipped {name}: {problem}')
         self.get_logger().info(
-            f'model store {self.config.model_dir}: {len(stats.model_versions)} model(s), '
+            f'model store {store}: {len(stats.model_versions)} model(s), '
             f'{stats.n_resumed} pending job(s) resumed')
         self._models_pub = self.create_lifecycle_publisher(
-            String, 'models', models_qos(self.config.worker.max_persons))
-        self._history = LatchedHistory(models_qos(self.config.worker.max_persons).depth)
+            String, 'models', models_qos(self.config.max_persons))
+        self._history = LatchedHistory(models_qos(self.config.max_persons).depth)
         self._latest = {}
         self._diagnostics_pub = self.create_lifecycle_publisher(
-            DiagnosticArray, '/diagnostics', 10)
+            DiagnosticArray, '/diagnostics', DEFAULT_QOS)
         self._converged_sub = self.create_subscription(
-            String, 'converged', self._on_converged, converged_qos())
+            String, 'converged', self._on_converged, CONVERGED_QOS)
         return TransitionCallbackReturn.SUCCESS
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -450,26 +306,20 @@ class IocWorkerNode(LifecycleNode):
         self._diagnostics_pub.publish(array)
 
 
+def spin(node: IocWorkerNode) -> None:
+    """Configure and activate the node unless ``autostart`` is false, then spin it."""
+    if node.autostart:
+        started = time.monotonic()
+        if node.trigger_configure() == TransitionCallbackReturn.SUCCESS:
+            node.trigger_activate()
+            node.get_logger().info(f'active after {time.monotonic() - started:.2f} s')
+    rclpy.spin(node)
+
+
 def main(args: list[str] | None = None) -> None:
-    """Run the IOC worker node; configure and activate it unless ``autostart`` is false."""
-    rclpy.init(args=args)
-    node = IocWorkerNode()
-    try:
-        if node.autostart:
-            started = time.monotonic()
-            if node.trigger_configure() == TransitionCallbackReturn.SUCCESS:
-                node.trigger_activate()
-                node.get_logger().info(
-                    f'active after {time.monotonic() - started:.2f} s')
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except RCLError as err:
-        if not cut_off_by_shutdown(err, node.context):
-            raise
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+    """Run the IOC worker node until shutdown; ``--help`` says how to pass ``--ros-args``."""
+    run_node(args, IocWorkerNode, spin, prog='reach_ioc_worker', description=__doc__,
+             params_file='ioc_worker.yaml')
 
 
 if __name__ == '__main__':

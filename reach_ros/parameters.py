@@ -90,8 +90,8 @@ def _descriptor(name: str, kind: int, spec: Setting | None,
     return descriptor
 
 
-def declare_config(node: Any, config: Any, prefix: str = '') -> Any:
-    """Declare every field of ``config`` as a read-only parameter and return the values.
+def declare_config(node: Any, config: Any, prefix: str = '') -> None:
+    """Declare every field of ``config`` as a read-only parameter with its descriptor.
 
     Parameters
     ----------
@@ -101,20 +101,13 @@ def declare_config(node: Any, config: Any, prefix: str = '') -> Any:
         or an empty sequence have no ROS parameter type and keep their default.
     prefix : str
         Group of this config (``'segmentation.'``), empty at the top.
-
-    Returns
-    -------
-    dataclass instance
-        A new config of the same type built from the parameter values (the config's own
-        validation runs and raises on a bad value).
     """
     descriptions = attribute_descriptions(type(config))
-    changes = {}
     for field in dataclasses.fields(config):
         value = getattr(config, field.name)
         name = f'{prefix}{field.name}'
         if dataclasses.is_dataclass(value) and not isinstance(value, type):
-            changes[field.name] = declare_config(node, value, f'{name}.')
+            declare_config(node, value, f'{name}.')
             continue
         kind = _parameter_type(value)
         if kind is None:
@@ -124,12 +117,28 @@ def declare_config(node: Any, config: Any, prefix: str = '') -> Any:
         default = list(value) if isinstance(value, tuple) else value
         if kind == ParameterType.PARAMETER_DOUBLE_ARRAY:
             default = [float(v) for v in default]
-        declared = node.declare_parameter(name, default, descriptor).value
-        if isinstance(value, tuple):
-            declared = tuple(type(value[0])(v) for v in declared)
-        elif isinstance(value, float):
-            declared = float(declared)
-        changes[field.name] = declared
+        node.declare_parameter(name, default, descriptor)
+
+
+def config_from_parameters(node: Any, config: Any, prefix: str = '') -> Any:
+    """Return a new ``config`` built from the values of its declared parameters.
+
+    The config's own validation runs and raises on a bad value. Fields without a
+    parameter (see :func:`declare_config`) keep their value in ``config``.
+    """
+    changes = {}
+    for field in dataclasses.fields(config):
+        value = getattr(config, field.name)
+        name = f'{prefix}{field.name}'
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            changes[field.name] = config_from_parameters(node, value, f'{name}.')
+        elif node.has_parameter(name):
+            declared = node.get_parameter(name).value
+            if isinstance(value, tuple):
+                declared = tuple(type(value[0])(v) for v in declared)
+            elif isinstance(value, float):
+                declared = float(declared)
+            changes[field.name] = declared
     return dataclasses.replace(config, **changes)
 
 

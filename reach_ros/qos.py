@@ -19,8 +19,8 @@ CLOCK_TOPIC = '/clock'
 CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
 
 # Subscription profiles of the architecture table (what our nodes use).
-# Poses: BEST_EFFORT connects to reliable and best-effort drivers; depth 100, not the
-# table's 10, because a 100 ms stall of a 2-core machine at 3 x 250 Hz overflows 10.
+# Poses: BEST_EFFORT connects to reliable and best-effort drivers; depth 100 outlasts a
+# 100 ms stall of the machine at 3 x 250 Hz.
 POSE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
                       reliability=ReliabilityPolicy.BEST_EFFORT,
                       durability=DurabilityPolicy.VOLATILE)
@@ -48,6 +48,7 @@ def models_qos(max_persons: int) -> QoSProfile:
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
+# Also /diagnostics' profile (rclpy's default: depth 10).
 DEFAULT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)

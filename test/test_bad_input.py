@@ -61,14 +61,15 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import String
 
 from ioc_worker.arm_model import observe_joint_angles
+from ioc_worker.gpr import WeightGpr
 from ioc_worker.ioc import reach_window
-from ioc_worker.person_model import PersonModel, WeightGpr
+from ioc_worker.person_model import PersonModel
 from msg_adapters.bag_io import read_pose_bag
 from msg_adapters.conversions import distribution_from_point_cloud, stamp_from_nanoseconds
 from msg_adapters.json_messages import prediction_info_from_string
 from reach_ros.ioc_worker_node import IocWorkerNode
-from reach_ros.predictor_node import POSE_QOS, PredictorNode
-from reach_ros.qos import CONVERGED_QOS, INFO_QOS, models_qos
+from reach_ros.predictor_node import PredictorNode
+from reach_ros.qos import CONVERGED_QOS, INFO_QOS, models_qos, POSE_QOS
 from reach_tools.arm_report import default_bag_path
 from reach_tools.ros_common import wait_until as ros_wait_until
 

@@ -8,7 +8,8 @@ from ioc_worker_params import converged_from_trial, ioc_worker_overrides
 import numpy as np
 import pytest
 
-from ioc_worker.person_model import PersonModel, WeightGpr
+from ioc_worker.gpr import WeightGpr
+from ioc_worker.person_model import PersonModel
 
 TIMEOUT_S = 60.0
 
@@ -51,7 +52,8 @@ def test_node_learns_publishes_latched_and_republishes_after_restart(tmp_path, a
     from rclpy.lifecycle import TransitionCallbackReturn
     from std_msgs.msg import String
 
-    from reach_ros.ioc_worker_node import converged_qos, IocWorkerNode, models_qos
+    from reach_ros.ioc_worker_node import IocWorkerNode
+    from reach_ros.qos import CONVERGED_QOS, models_qos
     _, trials = adl003
     ros = RosHarness()
     node = None
@@ -63,7 +65,7 @@ def test_node_learns_publishes_latched_and_republishes_after_restart(tmp_path, a
         assert node.trigger_activate() == TransitionCallbackReturn.SUCCESS
         diagnostics = []
         ros.probe.create_subscription(DiagnosticArray, '/diagnostics', diagnostics.append, 10)
-        publisher = ros.probe.create_publisher(String, 'converged', converged_qos())
+        publisher = ros.probe.create_publisher(String, 'converged', CONVERGED_QOS)
         assert ros.spin_until(lambda: publisher.get_subscription_count() >= 1, 10.0)
         movement = converged_from_trial(trials[0], person_id='node_p1', stamp=5.0)
         started = time.monotonic()
@@ -143,7 +145,7 @@ def test_a_publish_cut_off_by_shutdown_is_told_from_a_failure():
     from rclpy.node import Node
     from std_msgs.msg import String
 
-    from reach_ros.shutdown import cut_off_by_shutdown, RCLError
+    from reach_ros.node_main import cut_off_by_shutdown, RCLError
 
     context, live = Context(), Context()
     rclpy.init(context=context)
@@ -170,7 +172,7 @@ def test_main_runs_the_node_and_stops_on_sigint(tmp_path):
 
     from std_msgs.msg import String
 
-    from reach_ros.ioc_worker_node import models_qos
+    from reach_ros.qos import models_qos
     population = empty_population()
     model = PersonModel.new('stored_p', population, 0.3, 0.28, stamp=1.0).update(
         [1.5, 0.1, 1.4], [1.5, 0.6, 0.8], [0.1, 0.5, 0.2, 0.1, 0.1], stamp=2.0)
@@ -227,7 +229,8 @@ def test_latched_history_keeps_every_persons_latest_model(tmp_path):
     from rclpy.parameter import Parameter
     from std_msgs.msg import String
 
-    from reach_ros.ioc_worker_node import IocWorkerNode, LatchedHistory, models_qos
+    from reach_ros.ioc_worker_node import IocWorkerNode, LatchedHistory
+    from reach_ros.qos import models_qos
     history = LatchedHistory(2)
     assert history.record('a') == [] and history.record('b') == []
     assert history.record('b') == ['a']  # 'a' fell out of the last two messages

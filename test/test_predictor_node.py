@@ -21,7 +21,8 @@ from visualization_msgs.msg import MarkerArray
 from msg_adapters.bag_io import read_pose_bag
 from msg_adapters.conversions import distribution_from_point_cloud, pose_stamped_from_position
 from msg_adapters.json_messages import prediction_info_from_string
-from reach_ros.predictor_node import POSE_QOS, PREDICTION_QOS, PredictorNode
+from reach_ros.predictor_node import PredictorNode
+from reach_ros.qos import POSE_QOS, PREDICTION_QOS
 from reach_tools.arm_report import default_bag_path
 from reach_tools.ros_common import wait_until as ros_wait_until
 
@@ -65,7 +66,7 @@ def ros(request):
                          ids=['paths_every_prediction', 'paths_at_50_hz'])
 def test_real_reach_gives_finite_distributions_and_bad_input_is_dropped(ros):
     node, feeder = ros
-    min_period = node.secondary_min_period_s
+    min_period = node.config.secondary.min_period_s
     streams = read_pose_bag(default_bag_path(),
                             topics=[f'{NAMESPACE}/{j}/pose' for j in JOINTS])
     publishers = {j: feeder.create_publisher(PoseStamped, f'{j}/pose', POSE_QOS)
