@@ -205,7 +205,7 @@ def run_relay(namespace: str) -> None:
     from geometry_msgs.msg import PoseStamped
     from sensor_msgs.msg import PointCloud2
 
-    from msg_adapters.conversions import serialized_point_cloud_from_distribution
+    from msg_adapters import serialized_point_cloud_from_distribution
     from reach_ros.predictor_node import freeze_start_up_objects, make_executor
     from reach_ros.qos import DEFAULT_QOS, POSE_QOS, PREDICTION_QOS
     n_steps = 50
@@ -298,7 +298,7 @@ class Listener:
         self.receive_ns.append(now)
         # A resting output (prediction.publish_resting) holds the posture with the
         # observation noise (0.005 m) for 0.5 s: the same path without the prediction.
-        from msg_adapters.conversions import DISTRIBUTION_DTYPE
+        from msg_adapters import DISTRIBUTION_DTYPE
         cloud = np.frombuffer(bytes(msg.data), dtype=DISTRIBUTION_DTYPE)
         self.resting.append(bool(cloud['t'][-1] == np.float32(RESTING_HORIZON_S)
                                  and cloud['cxx'][0] == RESTING_STD_M ** 2
@@ -372,7 +372,8 @@ def core_costs(rate_hz: float, duration_s: float) -> None:
     from bench_pipeline import InlineExecutor   # (this script's folder is on sys.path)
     from threadpoolctl import threadpool_limits
 
-    from hybrid_predictor.pipeline import PredictorConfig, PredictorCore
+    from hybrid_predictor.config import PredictorConfig
+    from hybrid_predictor.core import PredictorCore
     from ioc_worker.arm_model import arm_params_from_anthropometry
 
     t, x = resampled_stream(rate_hz)

@@ -1,7 +1,7 @@
 """Error classes of the message adapters.
 
 A node catches :class:`MessageError` alone to log, count and drop a bad message: every
-decode error of :mod:`msg_adapters.conversions` and :mod:`msg_adapters.json_messages` is
+decode error of the adapters (poses, point clouds, paths, JSON messages, bags) is
 one of these (including errors of the pure cores' validators, which are re-raised as a
 :class:`JsonMessageError` with the original chained). Encoding refuses bad arrays
 (NaN, wrong shapes, non-PSD covariances) with the same classes, so a node never publishes

@@ -64,8 +64,8 @@ from ioc_worker.arm_model import observe_joint_angles
 from ioc_worker.gpr import WeightGpr
 from ioc_worker.ioc import reach_window
 from ioc_worker.person_model import PersonModel
+from msg_adapters import distribution_from_point_cloud, stamp_from_nanoseconds
 from msg_adapters.bag_io import read_pose_bag
-from msg_adapters.conversions import distribution_from_point_cloud, stamp_from_nanoseconds
 from msg_adapters.json_messages import prediction_info_from_string
 from reach_ros.ioc_worker_node import IocWorkerNode
 from reach_ros.predictor_node import PredictorNode

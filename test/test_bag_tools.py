@@ -33,8 +33,8 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import String
 
 from ioc_worker.converged import converged_movement_from_mean
+from msg_adapters import nanoseconds_from_stamp, point_cloud_from_distribution
 from msg_adapters.bag_io import PoseStream, read_pose_bag, write_pose_bag
-from msg_adapters.conversions import nanoseconds_from_stamp, point_cloud_from_distribution
 from msg_adapters.errors import MessageError
 from msg_adapters.json_messages import (
     PredictionInfo, string_from_converged, string_from_prediction_info,

@@ -15,8 +15,8 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
 
+from msg_adapters import distribution_from_point_cloud, pose_stamped_from_position
 from msg_adapters.bag_io import read_pose_bag
-from msg_adapters.conversions import distribution_from_point_cloud, pose_stamped_from_position
 from reach_ros.qos import POSE_QOS
 from reach_tools.arm_report import default_bag_path
 from reach_tools.ros_common import wait_until

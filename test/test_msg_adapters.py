@@ -26,7 +26,7 @@ from ioc_worker.converged import converged_movement_from_mean, ConvergedMovement
 from ioc_worker.errors import ConvergedError
 from ioc_worker.gpr import WeightGpr
 from ioc_worker.person_model import PersonModel
-from msg_adapters import conversions as cv
+import msg_adapters as ma
 from msg_adapters import json_messages as jm
 from msg_adapters.bag_io import jazzy_typestore
 from msg_adapters.errors import (
@@ -58,7 +58,7 @@ def rng():
 @pytest.fixture
 def cloud(rng):
     t_s, means, cov = random_distribution(rng)
-    return cv.point_cloud_from_distribution(1_700_000_000.25, 'world', t_s, means, cov)
+    return ma.point_cloud_from_distribution(1_700_000_000.25, 'world', t_s, means, cov)
 
 
 # --------------------------------------------------------------------------- stamps
@@ -66,59 +66,59 @@ def cloud(rng):
 
 def test_stamps_round_trip_without_float_drift(rng):
     for t_s in [0.0, 1.5, 1_700_000_000.123456789, 2.0**31 - 1e-6]:
-        back = cv.seconds_from_stamp(cv.stamp_from_seconds(t_s))
+        back = ma.seconds_from_stamp(ma.stamp_from_seconds(t_s))
         assert back == pytest.approx(t_s, abs=5e-10)
     epoch_s = 1_700_000_000.0 + rng.uniform(0.0, 1e6, 1000)
-    back = np.array([cv.seconds_from_stamp(cv.stamp_from_seconds(t)) for t in epoch_s])
+    back = np.array([ma.seconds_from_stamp(ma.stamp_from_seconds(t)) for t in epoch_s])
     np.testing.assert_array_equal(back, epoch_s)  # epoch floats are coarser than 1 ns
-    stamp = cv.stamp_from_seconds(0.9999999999)
+    stamp = ma.stamp_from_seconds(0.9999999999)
     assert (stamp.sec, stamp.nanosec) == (1, 0)  # rounding carries into sec
     t_ns = 1_700_000_000_123_456_789
-    stamp = cv.stamp_from_nanoseconds(t_ns)
+    stamp = ma.stamp_from_nanoseconds(t_ns)
     assert (stamp.sec, stamp.nanosec) == (1_700_000_000, 123_456_789)
-    assert cv.nanoseconds_from_stamp(stamp) == t_ns
-    assert cv.nanoseconds_from_seconds(1.1) == 1_100_000_000
+    assert ma.nanoseconds_from_stamp(stamp) == t_ns
+    assert ma.nanoseconds_from_seconds(1.1) == 1_100_000_000
 
 
 def test_stamps_rejected():
     for bad in [float('nan'), float('inf'), -1.0, 2.0**31, True, '1.0']:
         with pytest.raises(StampError, match='expected'):
-            cv.stamp_from_seconds(bad)
+            ma.stamp_from_seconds(bad)
     with pytest.raises(StampError, match='integer number of ns'):
-        cv.stamp_from_nanoseconds(1.0)
+        ma.stamp_from_nanoseconds(1.0)
     with pytest.raises(StampError, match='nanosec < 1000000000'):
-        cv.seconds_from_stamp(Time(sec=1, nanosec=1_000_000_000))
+        ma.seconds_from_stamp(Time(sec=1, nanosec=1_000_000_000))
     with pytest.raises(StampError, match='sec >= 0'):
-        cv.nanoseconds_from_stamp(Time(sec=-1, nanosec=0))
+        ma.nanoseconds_from_stamp(Time(sec=-1, nanosec=0))
 
 
 # --------------------------------------------------------------------------- poses
 
 
 def test_pose_stamped_round_trip():
-    msg = cv.pose_stamped_from_position(1_700_000_000.5, [0.1, -0.2, 1.3], 'world')
+    msg = ma.pose_stamped_from_position(1_700_000_000.5, [0.1, -0.2, 1.3], 'world')
     assert isinstance(msg, PoseStamped)
     assert msg.pose.orientation.w == 1.0
-    t_s, position, frame_id = cv.position_from_pose_stamped(msg)
+    t_s, position, frame_id = ma.position_from_pose_stamped(msg)
     assert t_s == 1_700_000_000.5 and frame_id == 'world'
     np.testing.assert_array_equal(position, [0.1, -0.2, 1.3])
 
 
 def test_pose_stamped_rejected():
-    msg = cv.pose_stamped_from_position(1.0, [0.0, 0.0, 0.0], 'world')
+    msg = ma.pose_stamped_from_position(1.0, [0.0, 0.0, 0.0], 'world')
     msg.pose.position.y = float('nan')
     with pytest.raises(MessageError, match='finite pose.position'):
-        cv.position_from_pose_stamped(msg)
-    msg = cv.pose_stamped_from_position(1.0, [0.0, 0.0, 0.0], 'world')
+        ma.position_from_pose_stamped(msg)
+    msg = ma.pose_stamped_from_position(1.0, [0.0, 0.0, 0.0], 'world')
     msg.header.frame_id = ''
     with pytest.raises(MessageError, match='non-empty frame_id'):
-        cv.position_from_pose_stamped(msg)
+        ma.position_from_pose_stamped(msg)
     with pytest.raises(MessageError, match='PoseStamped'):
-        cv.position_from_pose_stamped(String())
+        ma.position_from_pose_stamped(String())
     with pytest.raises(MessageError, match=r'shape \(3,\)'):
-        cv.pose_stamped_from_position(1.0, [0.0, 0.0], 'world')
+        ma.pose_stamped_from_position(1.0, [0.0, 0.0], 'world')
     with pytest.raises(MessageError, match='finite position_m'):
-        cv.pose_stamped_from_position(1.0, [0.0, np.inf, 0.0], 'world')
+        ma.pose_stamped_from_position(1.0, [0.0, np.inf, 0.0], 'world')
 
 
 # --------------------------------------------------------------------------- PointCloud2
@@ -126,9 +126,9 @@ def test_pose_stamped_rejected():
 
 def test_distribution_round_trip_is_exact(rng):
     t_s, means, cov = random_distribution(rng)
-    msg = cv.point_cloud_from_distribution(1_700_000_000.25, 'world', t_s, means, cov)
+    msg = ma.point_cloud_from_distribution(1_700_000_000.25, 'world', t_s, means, cov)
     stamp_s, frame_id, t_back, means_back, cov_back, points = (
-        cv.distribution_from_point_cloud(msg))
+        ma.distribution_from_point_cloud(msg))
     assert stamp_s == 1_700_000_000.25 and frame_id == 'world' and points == (0, 1, 2)
     np.testing.assert_allclose(t_back, t_s, rtol=0, atol=1e-6)  # FLOAT32 t
     np.testing.assert_array_equal(t_back, t_s.astype(np.float32))
@@ -136,15 +136,15 @@ def test_distribution_round_trip_is_exact(rng):
     np.testing.assert_array_equal(cov_back, cov)
     assert all(a.flags.writeable and a.flags.c_contiguous for a in (t_back, means_back, cov_back))
     # A subset of points, means in ProMP rollout form (n_steps, n_points * 3).
-    msg = cv.point_cloud_from_distribution(5.0, 'map', t_s[:4], means[:4, 1:].reshape(4, 6),
+    msg = ma.point_cloud_from_distribution(5.0, 'map', t_s[:4], means[:4, 1:].reshape(4, 6),
                                            cov[:4, 1:], points=(1, 2))
-    _, frame_id, _, means_back, cov_back, points = cv.distribution_from_point_cloud(msg)
+    _, frame_id, _, means_back, cov_back, points = ma.distribution_from_point_cloud(msg)
     assert frame_id == 'map' and points == (1, 2) and msg.width == 8
     np.testing.assert_array_equal(means_back, means[:4, 1:])
     np.testing.assert_array_equal(cov_back, cov[:4, 1:])
     # One step, one point.
-    msg = cv.point_cloud_from_distribution(5.0, 'map', [0.0], means[:1, 2:], cov[:1, 2:], (2,))
-    assert cv.distribution_from_point_cloud(msg)[5] == (2,)
+    msg = ma.point_cloud_from_distribution(5.0, 'map', [0.0], means[:1, 2:], cov[:1, 2:], (2,))
+    assert ma.distribution_from_point_cloud(msg)[5] == (2,)
 
 
 def test_distribution_from_a_rosbags_message(cloud):
@@ -165,14 +165,14 @@ def test_distribution_from_a_rosbags_message(cloud):
         is_dense=cloud.is_dense)
     stored = store.deserialize_cdr(store.serialize_cdr(stored, 'sensor_msgs/msg/PointCloud2'),
                                    'sensor_msgs/msg/PointCloud2')
-    live = cv.distribution_from_point_cloud(cloud)
-    for a, b in zip(cv.distribution_from_point_cloud(stored), live):
+    live = ma.distribution_from_point_cloud(cloud)
+    for a, b in zip(ma.distribution_from_point_cloud(stored), live):
         np.testing.assert_array_equal(a, b)
 
 
 def test_distribution_layout_byte_by_byte(rng):
     t_s, means, cov = random_distribution(rng, n_steps=3, n_points=3)
-    msg = cv.point_cloud_from_distribution(12.5, 'world', t_s, means, cov)
+    msg = ma.point_cloud_from_distribution(12.5, 'world', t_s, means, cov)
     assert [(f.name, f.datatype, f.offset, f.count) for f in msg.fields] == [
         (name, datatype, offset, 1) for name, datatype, offset in EXPECTED_LAYOUT]
     assert (msg.height, msg.width, msg.point_step, msg.row_step) == (1, 9, 80, 720)
@@ -195,7 +195,7 @@ def test_distribution_layout_byte_by_byte(rng):
 
 def test_distribution_encoder_refuses_bad_arrays(rng):
     t_s, means, cov = random_distribution(rng, n_steps=5)
-    enc = cv.point_cloud_from_distribution
+    enc = ma.point_cloud_from_distribution
     bad = means.copy()
     bad[2, 1, 0] = np.nan
     with pytest.raises(MessageError, match=r'finite means_m, got nan at index \(2, 1, 0\)'):
@@ -244,8 +244,8 @@ def test_distribution_encoder_refuses_bad_arrays(rng):
     # The documented tolerance: eigenvalues down to -1e-9 * trace pass, below fail.
     rotation = np.linalg.qr(rng.normal(size=(3, 3)))[0]
     for factor, passes in [(0.5, True), (2.0, False)]:
-        eigenvalues = np.array([0.3, 0.1, -factor * cv.COVARIANCE_REL_TOL * 0.4])
-        eigenvalues[2] = -factor * cv.COVARIANCE_REL_TOL * eigenvalues.sum()
+        eigenvalues = np.array([0.3, 0.1, -factor * ma.COVARIANCE_REL_TOL * 0.4])
+        eigenvalues[2] = -factor * ma.COVARIANCE_REL_TOL * eigenvalues.sum()
         near = cov.copy()
         near[2, 1] = rotation @ np.diag(eigenvalues) @ rotation.T
         near[2, 1] = 0.5 * (near[2, 1] + near[2, 1].T)
@@ -288,23 +288,23 @@ def test_distribution_decoder_rejects_other_layouts(cloud):
     ]
     for change, match in cases:
         with pytest.raises(PointCloudLayoutError, match=match):
-            cv.distribution_from_point_cloud(mutated(change))
+            ma.distribution_from_point_cloud(mutated(change))
     with pytest.raises(PointCloudLayoutError, match='width >= 1'):
-        cv.distribution_from_point_cloud(mutated(lambda m: (setattr(m, 'width', 0),
+        ma.distribution_from_point_cloud(mutated(lambda m: (setattr(m, 'width', 0),
                                                             setattr(m, 'row_step', 0),
                                                             setattr(m, 'data', b''))))
     with pytest.raises(PointCloudLayoutError, match='PointCloud2 message, got String'):
-        cv.distribution_from_point_cloud(String())
-    cv.distribution_from_point_cloud(mutated(lambda m: None))  # the copy itself is valid
+        ma.distribution_from_point_cloud(String())
+    ma.distribution_from_point_cloud(mutated(lambda m: None))  # the copy itself is valid
 
 
 def test_distribution_decoder_rejects_bad_values(cloud):
-    records = np.frombuffer(bytes(cloud.data), dtype=cv.DISTRIBUTION_DTYPE).copy()
+    records = np.frombuffer(bytes(cloud.data), dtype=ma.DISTRIBUTION_DTYPE).copy()
 
     def with_records(change):
         changed = records.copy()
         change(changed)
-        msg = cv.point_cloud_from_distribution(1.0, 'world', [0.0], np.zeros((1, 1, 3)),
+        msg = ma.point_cloud_from_distribution(1.0, 'world', [0.0], np.zeros((1, 1, 3)),
                                                np.zeros((1, 1, 3, 3)), (0,))
         msg.header = cloud.header
         msg.width, msg.row_step = cloud.width, cloud.row_step
@@ -332,12 +332,12 @@ def test_distribution_decoder_rejects_bad_values(cloud):
     ]
     for change, match in cases:
         with pytest.raises(MessageError, match=match):
-            cv.distribution_from_point_cloud(with_records(change))
+            ma.distribution_from_point_cloud(with_records(change))
     # Shifting every t back so that t[0] < 0 is rejected too.
     with pytest.raises(MessageError, match='t >= 0'):
-        cv.distribution_from_point_cloud(with_records(
+        ma.distribution_from_point_cloud(with_records(
             lambda r: r.__setitem__('t', r['t'] - 10.0)))
-    cv.distribution_from_point_cloud(with_records(lambda r: None))
+    ma.distribution_from_point_cloud(with_records(lambda r: None))
 
 
 def test_distribution_conversion_speed(rng):
@@ -346,14 +346,14 @@ def test_distribution_conversion_speed(rng):
     Measured on the dev machine: about 0.26 ms / 0.22 ms (see the module docstring).
     """
     t_s, means, cov = random_distribution(rng)
-    msg = cv.point_cloud_from_distribution(1.0, 'world', t_s, means, cov)
+    msg = ma.point_cloud_from_distribution(1.0, 'world', t_s, means, cov)
     pack, unpack = [], []
     for _ in range(200):
         start = time.perf_counter()
-        cv.point_cloud_from_distribution(1.0, 'world', t_s, means, cov)
+        ma.point_cloud_from_distribution(1.0, 'world', t_s, means, cov)
         pack.append(time.perf_counter() - start)
         start = time.perf_counter()
-        cv.distribution_from_point_cloud(msg)
+        ma.distribution_from_point_cloud(msg)
         unpack.append(time.perf_counter() - start)
     print(f'\n100 x 3 distribution cloud: pack {np.median(pack) * 1e3:.3f} ms, unpack '
           f'{np.median(unpack) * 1e3:.3f} ms (median of 200)')
@@ -366,38 +366,38 @@ def test_path_round_trip_with_absolute_stamps(rng):
     t_s = np.cumsum(rng.uniform(0.005, 0.02, 60))
     positions = rng.normal(size=(60, 3))
     stamp_s = 1_700_000_000.125
-    msg = cv.path_from_trajectory(stamp_s, 'world', t_s, positions)
+    msg = ma.path_from_trajectory(stamp_s, 'world', t_s, positions)
     assert msg.header.frame_id == 'world' and len(msg.poses) == 60
     assert all(p.header.frame_id == 'world' for p in msg.poses)
-    pose_ns = cv.nanoseconds_from_stamp(msg.poses[10].header.stamp)
-    assert pose_ns == cv.nanoseconds_from_seconds(stamp_s) + round(t_s[10] * 1e9)
-    stamp_back, frame_id, t_back, positions_back = cv.trajectory_from_path(msg)
+    pose_ns = ma.nanoseconds_from_stamp(msg.poses[10].header.stamp)
+    assert pose_ns == ma.nanoseconds_from_seconds(stamp_s) + round(t_s[10] * 1e9)
+    stamp_back, frame_id, t_back, positions_back = ma.trajectory_from_path(msg)
     assert stamp_back == stamp_s and frame_id == 'world'
     np.testing.assert_allclose(t_back, t_s, rtol=0, atol=1e-9)  # whole ns
     np.testing.assert_array_equal(positions_back, positions)
-    empty = cv.path_from_trajectory(stamp_s, 'world', [], np.empty((0, 3)))
-    assert cv.trajectory_from_path(empty)[2].shape == (0,)
+    empty = ma.path_from_trajectory(stamp_s, 'world', [], np.empty((0, 3)))
+    assert ma.trajectory_from_path(empty)[2].shape == (0,)
 
 
 def test_path_rejected(rng):
     t_s = np.array([0.0, 0.1, 0.2])
     positions = rng.normal(size=(3, 3))
     with pytest.raises(MessageError, match=r'positions_m of shape \(3, 3\)'):
-        cv.path_from_trajectory(1.0, 'world', t_s, positions[:2])
+        ma.path_from_trajectory(1.0, 'world', t_s, positions[:2])
     with pytest.raises(MessageError, match='strictly increasing t_s'):
-        cv.path_from_trajectory(1.0, 'world', t_s[::-1], positions)
+        ma.path_from_trajectory(1.0, 'world', t_s[::-1], positions)
     bad = positions.copy()
     bad[1, 1] = np.nan
     with pytest.raises(MessageError, match='finite positions_m'):
-        cv.path_from_trajectory(1.0, 'world', t_s, bad)
-    msg = cv.path_from_trajectory(1.0, 'world', t_s, positions)
+        ma.path_from_trajectory(1.0, 'world', t_s, bad)
+    msg = ma.path_from_trajectory(1.0, 'world', t_s, positions)
     msg.poses[2].header.frame_id = 'map'
     with pytest.raises(MessageError, match="frame 'world', got 'map' at pose 2"):
-        cv.trajectory_from_path(msg)
-    msg = cv.path_from_trajectory(1.0, 'world', t_s, positions)
+        ma.trajectory_from_path(msg)
+    msg = ma.path_from_trajectory(1.0, 'world', t_s, positions)
     msg.poses[0].header.stamp = Time(sec=0, nanosec=500_000_000)
     with pytest.raises(MessageError, match='header stamp'):
-        cv.trajectory_from_path(msg)
+        ma.trajectory_from_path(msg)
 
 
 # --------------------------------------------------------------------------- markers
@@ -412,29 +412,29 @@ def rotation_from_quaternion(x, y, z, w):
 
 
 def test_chi2_quantile():
-    assert cv.chi2_3_quantile(0.95) == pytest.approx(cv.CHI2_3_95, rel=1e-10)
-    assert cv.chi2_3_quantile(0.5) == pytest.approx(2.365973884375338, rel=1e-10)
+    assert ma.chi2_3_quantile(0.95) == pytest.approx(ma.CHI2_3_95, rel=1e-10)
+    assert ma.chi2_3_quantile(0.5) == pytest.approx(2.365973884375338, rel=1e-10)
     with pytest.raises(MessageError, match=r'probability in \(0, 1\)'):
-        cv.chi2_3_quantile(1.0)
+        ma.chi2_3_quantile(1.0)
 
 
 def test_quaternion_from_rotation_matrix_all_branches(rng):
     for _ in range(200):
         q, r = np.linalg.qr(rng.normal(size=(3, 3)))
         q *= np.sign(np.linalg.det(q))
-        quat = cv.quaternion_from_rotation_matrix(q)
+        quat = ma.quaternion_from_rotation_matrix(q)
         assert np.linalg.norm(quat) == pytest.approx(1.0) and quat[3] >= 0.0
         np.testing.assert_allclose(rotation_from_quaternion(*quat), q, atol=1e-12)
     for angle_axis in np.eye(3):  # 180 degree turns: w = 0, the x, y, z branches
         rot = 2.0 * np.outer(angle_axis, angle_axis) - np.eye(3)
         np.testing.assert_allclose(
-            rotation_from_quaternion(*cv.quaternion_from_rotation_matrix(rot)), rot,
+            rotation_from_quaternion(*ma.quaternion_from_rotation_matrix(rot)), rot,
             atol=1e-12)
 
 
 def test_marker_array_lines_and_ellipsoids(rng):
     t_s, means, cov = random_distribution(rng, n_steps=25)
-    markers = cv.marker_array_from_distribution(3.0, 'world', means, cov,
+    markers = ma.marker_array_from_distribution(3.0, 'world', means, cov,
                                                 ellipsoid_stride=10).markers
     assert markers[0].action == Marker.DELETEALL
     lines = [m for m in markers if m.type == Marker.LINE_STRIP]
@@ -463,24 +463,24 @@ def test_marker_array_lines_and_ellipsoids(rng):
         np.testing.assert_array_equal(
             [sphere.pose.position.x, sphere.pose.position.y, sphere.pose.position.z],
             means[k, j])
-    no_clear = cv.marker_array_from_distribution(3.0, 'world', means[:, :1], cov[:, :1],
+    no_clear = ma.marker_array_from_distribution(3.0, 'world', means[:, :1], cov[:, :1],
                                                  points=(2,), delete_all=False,
                                                  ellipsoid_stride=100, namespace='p1')
     assert [(m.ns, m.id) for m in no_clear.markers] == [
         ('p1/mean', 2), ('p1/covariance/wrist', 0), ('p1/covariance/wrist', 24)]
-    assert cv.delete_all_marker_array().markers[0].action == Marker.DELETEALL
+    assert ma.delete_all_marker_array().markers[0].action == Marker.DELETEALL
 
 
 def test_marker_array_rejected(rng):
     t_s, means, cov = random_distribution(rng, n_steps=4)
     with pytest.raises(MessageError, match='ellipsoid_stride'):
-        cv.marker_array_from_distribution(3.0, 'world', means, cov, ellipsoid_stride=0)
+        ma.marker_array_from_distribution(3.0, 'world', means, cov, ellipsoid_stride=0)
     bad = cov.copy()
     bad[0, 0, 1, 1] = -1.0
     with pytest.raises(MessageError, match='positive semi-definite'):
-        cv.marker_array_from_distribution(3.0, 'world', means, bad)
-    diameters, _ = cv.ellipsoid_from_covariance(np.zeros((3, 3)))
-    np.testing.assert_array_equal(diameters, cv.MIN_ELLIPSOID_DIAMETER_M)
+        ma.marker_array_from_distribution(3.0, 'world', means, bad)
+    diameters, _ = ma.ellipsoid_from_covariance(np.zeros((3, 3)))
+    np.testing.assert_array_equal(diameters, ma.MIN_ELLIPSOID_DIAMETER_M)
 
 
 # --------------------------------------------------------------------------- converged/1
@@ -702,7 +702,7 @@ def test_prediction_info_round_trip_and_rejections():
 def test_adapters_import_no_rclpy_node():
     """msg_adapters use message classes only: no rclpy node, executor or context."""
     script = ('import sys\n'
-              'import msg_adapters.conversions, msg_adapters.json_messages\n'
+              'import msg_adapters\n'
               'print(sorted(m for m in sys.modules if m.startswith("rclpy")))\n')
     result = subprocess.run([sys.executable, '-c', script], capture_output=True, text=True,
                             check=False)

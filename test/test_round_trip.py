@@ -58,8 +58,8 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import String
 
 from ioc_worker.ioc import reach_window
+from msg_adapters import distribution_from_point_cloud
 from msg_adapters.bag_io import read_pose_bag
-from msg_adapters.conversions import distribution_from_point_cloud
 from msg_adapters.json_messages import (
     converged_from_string, person_model_dict_from_json, prediction_info_from_string,
 )

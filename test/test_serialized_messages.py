@@ -8,7 +8,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import PointCloud2
 from visualization_msgs.msg import MarkerArray
 
-from msg_adapters.conversions import (
+from msg_adapters import (
     distribution_from_point_cloud, marker_array_from_distribution, nanoseconds_from_stamp,
     path_from_trajectory, point_cloud_from_distribution, pose_sample_from_serialized,
     position_from_pose_stamped, serialized_marker_array_from_distribution,
