@@ -39,7 +39,7 @@ import numpy as np
 from scipy.stats import chi2
 from threadpoolctl import threadpool_limits
 
-from hybrid_predictor.pipeline import PredictorConfig
+from hybrid_predictor.config import PredictorConfig
 from reach_eval.online_replay import replay_arm
 from reach_eval.online_scoring import (
     accuracy, format_accuracy, load_trials, observed_reach, prediction_at,

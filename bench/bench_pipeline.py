@@ -23,7 +23,8 @@ import time
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from hybrid_predictor.pipeline import PredictionConfig, PredictorConfig, PredictorCore
+from hybrid_predictor.config import PredictionConfig, PredictorConfig
+from hybrid_predictor.core import PredictorCore
 from hybrid_predictor.seeding import CompositeModelSeeder
 from hybrid_predictor.segmentation import segment_recording
 from hybrid_predictor.targets import TargetConfig

@@ -1,7 +1,7 @@
 """Replay observed arms through the online predictor core, as the predictor node runs it.
 
 Without ROS: the samples whose three joints share a stamp, in stamp order, go one by one
-into one :class:`~hybrid_predictor.pipeline.PredictorCore` per namespace with
+into one :class:`~hybrid_predictor.core.PredictorCore` per namespace with
 ``t_s = stamp_ns * 1e-9``, the node's default arm (1.75 m, 75 kg, 'M'), the person id
 and side from the namespace, and no targets configured. Seeds are computed when asked for
 but delivered ``seed_delay_s`` of bag time later, as the node's seed thread delivers them
@@ -21,7 +21,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from hybrid_predictor.pipeline import PredictorConfig, PredictorCore
+from hybrid_predictor.config import PredictorConfig
+from hybrid_predictor.core import PredictorCore
 from ioc_worker.arm_model import arm_params_from_anthropometry
 from reach_eval.recordings import ObservedArm, RecordedPrediction
 

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from threadpoolctl import threadpool_limits
 
-from hybrid_predictor.pipeline import PredictorCore
+from hybrid_predictor.core import PredictorCore
 from ioc_worker.arm_model import arm_params_from_anthropometry
 from msg_adapters.bag_io import read_pose_bag
 

@@ -18,8 +18,8 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import String
 from visualization_msgs.msg import MarkerArray
 
+from msg_adapters import distribution_from_point_cloud, pose_stamped_from_position
 from msg_adapters.bag_io import read_pose_bag
-from msg_adapters.conversions import distribution_from_point_cloud, pose_stamped_from_position
 from msg_adapters.json_messages import prediction_info_from_string
 from reach_ros.predictor_node import PredictorNode
 from reach_ros.qos import POSE_QOS, PREDICTION_QOS
@@ -184,7 +184,7 @@ import json, os, sys
 from concurrent.futures import ProcessPoolExecutor
 import multiprocessing
 from reach_ros.predictor_node import use_realtime_scheduling
-from hybrid_predictor.pipeline import lower_process_priority
+from hybrid_predictor.seed_worker import lower_process_priority
 
 
 def worker_state():

@@ -79,53 +79,10 @@ Threads: all methods are to be called from one thread (the node's callback); the
 thread is the seed executor, which touches nothing but the seeder (under a lock). With a
 :class:`concurrent.futures.ProcessPoolExecutor` injected (the node's default,
 ``seed_executor``) and the default seeder, the seeds run in its worker process instead
-(:func:`seed_in_worker`, one seeder kept per worker): a seed computed in a thread holds the
-GIL for most of its 0.2-1 s and about doubles the per-sample cost meanwhile. BLAS: run
-with one OpenBLAS thread (``OPENBLAS_NUM_THREADS=1`` or ``threadpoolctl``); the small
-Cholesky factorisations of the phase estimation are about 50x slower with two threads on
-the 2-core machines.
-
-Measured (``bench/bench_pipeline.py``, ADL003 right arm from the bundled bag, one BLAS
-thread, default config, shared 2-core machine at load 3-9, so ranges)
-    ``push_sample`` during movements (two targets, both estimated and rolled out): median
-    2.4-3.7 ms, p99 6-14 ms; between movements median 0.04 ms, p99 0.1 ms, the sample
-    that ends a movement (ProMP update, KL) a few ms. A seed run synchronously takes
-    0.6-1.8 s, the reason it runs on the executor; while the seed thread computes, it
-    shares the GIL and the cores with the per-sample path: median 11.7 ms, p99 22 ms
-    during movements (measured with a thread that seeds without pause; a real seed lasts
-    about a second per new target). The minimum-jerk mixture costs x1.18-1.21 in the
-    median, x1.06-1.20 at p99 (``bench_pipeline.py``: two cores, ``minimum_jerk_kappa`` 1
-    and 0, fed interleaved in one process; 3.2 against 2.7 ms median). These figures are
-    from before the issue-4 work on the hot path (commit b77a4ef); after it, the same
-    stream fed interleaved into that commit's core and today's (``bench_pipeline.py
-    --only-base``, load 1.6-2): median 3.23 -> 1.80 ms (x1.80), p99 4.68 -> 3.19 ms
-    (x1.47); with all nine coordinates observed 2.32 / 3.48 ms and outputs equal to the
-    old core's to 2.3e-14. What is left per sample with two targets (about 1.7 ms): the
-    two estimators' 9 bordered 61 x 61 Cholesky factorisations (about 0.2 ms per target)
-    and their bookkeeping (0.15 ms), the MAP conditioning (0.1 ms), roll-out (0.1 ms) and
-    minimum-jerk completion (0.13 ms) of each used target, the output checks and the
-    segmentation (0.1 ms each); the first prediction of a movement builds the estimators
-    (3.2 ms in all), a sample with two used targets costs 2.3 ms.
-
-Accuracy (``bench/bench_online_accuracy.py``: every namespace of a bag through one core
-each, as the node feeds it, scored as ``reach_pipeline`` does; 30 % observed, k >= 2,
-wrist averaged DTW / RMSE, cm, against minimum jerk to the mean earlier end point)
-    Bundled bag (ADL003, ADL008, both arms): forward 0.51 / 0.93 (baseline 0.65 / 1.25),
-    across 0.75 / 1.11 (0.87 / 1.31), pooled 0.63 / 1.02 (0.76 / 1.28), wrist 95 % coverage
-    0.96 (with all nine coordinates observed by the phase estimator, before
-    ``prediction.phase_observed_points``: across 0.83 / 1.22, pooled 0.67 / 1.08); before
-    the fix of the new target's posterior (10 cm seed prior, 15 cm fallback prior, count
-    prior, ``kappa_0`` 1, no minimum-jerk mixture) across 6.12 / 7.57 and pooled 3.36 /
-    4.26, the P of the true target at 30 % 0.51 on the across reaches. ADL001, ADL002,
-    ADL004, ADL005 (a bag made with ``reach_make_bag``, not used for any choice above but
-    the ablations): pooled 1.40 / 1.82 (baseline 0.96 / 1.46; 1.56 / 1.99 with all nine
-    observed), 3.95 / 4.69 before; what remains is the second task's reaches 2-3 of ADL001
-    and ADL004 R, whose 30 % prefix the old target explains as well (P(true) < 0.5 in 4 of
-    64 reaches).
-    The hot path (:mod:`hybrid_predictor.fast_path`, same numbers to 1e-9) against the
-    general code, interleaved at load 6-8: adding a sample to a phase estimator 0.40 ->
-    0.06 ms, the PSD check of the output 0.39 -> 0.04 ms (per-step table:
-    ``bench_pipeline.py``, last blocks).
+(:mod:`hybrid_predictor.seed_worker`): a seed computed in a thread holds the GIL for most
+of its run. BLAS: run with one OpenBLAS thread (``OPENBLAS_NUM_THREADS=1`` or
+``threadpoolctl``); the small Cholesky factorisations of the phase estimation are much
+slower with two threads on two cores.
 
 Coalescing: :meth:`PredictorCore.push_sample` with ``predict=False`` learns from a sample
 without predicting (``coalesced``); :meth:`PredictorCore.predict_latest` predicts on the
@@ -140,456 +97,41 @@ from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPool
 import dataclasses
 from dataclasses import dataclass, field
 import math
-import os
 import pickle
 import threading
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.linalg.lapack import dpotrf, dtrtrs
 
+from hybrid_predictor.config import POINTS, PredictorConfig
 from hybrid_predictor.errors import (
     PhaseEstimationError, PipelineError, ProMPError, TargetError,
 )
-from hybrid_predictor.marginal import observed_marginal, observed_weight_indices
+from hybrid_predictor.evidence import logsumexp, onset_log_density
+from hybrid_predictor.marginal import observed_marginal
 from hybrid_predictor.minimum_jerk import normalised_profile
 from hybrid_predictor.mixture import min_eigenvalue_below, roll_out_targets
 from hybrid_predictor.phase import PhaseEstimator
 from hybrid_predictor.promp import ConvergenceMonitor, ProMP
-from hybrid_predictor.seeding import CompositeModelSeeder, DurationModel, SeedConfig
+from hybrid_predictor.seed_worker import prepare_worker_seeder, seed_in_worker
+from hybrid_predictor.seeding import CompositeModelSeeder, SeedConfig
 from hybrid_predictor.segmentation import (
     Movement, MovementCancelled, MovementEnded, MovementStarted, OnlineSegmenter, Posture,
-    SegmentationConfig, SegmenterReset,
+    SegmenterReset,
 )
-from hybrid_predictor.targets import combine_predictions, TargetConfig, TargetPosterior, TargetSet
+from hybrid_predictor.targets import combine_predictions, TargetPosterior, TargetSet
 from ioc_worker.arm_model import ArmParams, observe_joint_angles
 from ioc_worker.converged import converged_movement_from_mean, ConvergedMovement
 from ioc_worker.errors import ArmModelError, ConvergedError
 
-POINTS = ('shoulder', 'elbow', 'wrist')
 STATUS_PREDICTING = 'predicting'
 STATUS_UNSEEDED = 'predicting_unseeded'
 STATUS_FALLBACK = 'fallback'
 STATUS_RESTING = 'resting'
-_POINT_INDEX = {'shoulder': 0, 'elbow': 1, 'wrist': 2}
 # Bound of the core's cache of sample-free phase estimators (one per target model and the
 # pooled evidence's; stale ones are pruned when a model changes).
 _MAX_ESTIMATOR_TEMPLATES = 256
-
-
-def _positive(value: Any, name: str, integer: bool = False) -> None:
-    ok = (isinstance(value, (int, np.integer)) if integer
-          else isinstance(value, (int, float, np.floating)) and math.isfinite(value))
-    if isinstance(value, bool) or not ok or value <= 0:
-        kind = 'a positive integer' if integer else 'a finite positive number'
-        msg = f'{name}: expected {kind}, got {value!r}'
-        raise PipelineError(msg)
-
-
-def _at_least_two(value: Any, name: str) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 2:
-        msg = f'{name}: expected an integer >= 2, got {value!r}'
-        raise PipelineError(msg)
-
-
-# ------------------------------------------------------------------------------ config
-
-
-@dataclass(frozen=True)
-class ModelConfig:
-    """ProMP learning and convergence (ROS parameters ``promp.<name>``).
-
-    Attributes
-    ----------
-    n_basis : int
-        Basis functions per coordinate of the fallback prior (the seed's come from
-        ``seeding.seed``).
-    noise_std_m : float
-        Observation noise of the fallback prior's ProMP, m.
-    kappa_0 : float
-        Worth of the prior mean (fallback line or composite seed) in demonstrations
-        (:class:`~hybrid_predictor.promp.ProMP`; handed to the default seeder through
-        ``seeding.seed.promp_options`` unless that sets its own). 0.1 as in the offline
-        evaluation (``OursConfig``): with 1 the ProMP of a target learned from one reach
-        is halfway between that reach and the seed.
-    kl_threshold : float
-        KL per weight between successive posteriors below which an update counts as
-        converged, nats (:class:`~hybrid_predictor.promp.ConvergenceMonitor`).
-    kl_n_consecutive : int
-        Consecutive updates below the threshold for convergence.
-    converged_n_samples : int
-        Samples of the converged mean in a ``ConvergedMovement`` (>= 2).
-
-    """
-
-    n_basis: int = 10
-    noise_std_m: float = 0.005
-    kappa_0: float = 0.1
-    kl_threshold: float = 0.01
-    kl_n_consecutive: int = 3
-    converged_n_samples: int = 100
-
-    def __post_init__(self) -> None:
-        """Check every parameter; raise :class:`PipelineError` naming the first bad one."""
-        _positive(self.n_basis, 'promp.n_basis', integer=True)
-        _positive(self.noise_std_m, 'promp.noise_std_m')
-        _positive(self.kappa_0, 'promp.kappa_0')
-        _positive(self.kl_threshold, 'promp.kl_threshold')
-        _positive(self.kl_n_consecutive, 'promp.kl_n_consecutive', integer=True)
-        _at_least_two(self.converged_n_samples, 'promp.converged_n_samples')
-        if self.n_basis < 2:
-            msg = f'promp.n_basis: expected >= 2, got {self.n_basis}'
-            raise PipelineError(msg)
-
-
-@dataclass(frozen=True)
-class SeedingConfig:
-    """Seeding of a new target's ProMP and its fallback prior (``seeding.<name>``).
-
-    Attributes
-    ----------
-    enabled : bool
-        Request composite-model seeds; False keeps the fallback prior for good.
-    fallback_prior_std_m : float
-        Prior std of the fallback ProMP around the minimum-jerk line, m (as the seed's,
-        see ``seed``).
-    fallback_shoulder_ratio, fallback_elbow_ratio : float
-        Shoulder and elbow displacement of the fallback over the wrist displacement (0.23
-        is the seeder's fitted shoulder lean; the elbow about halfway).
-    fallback_n_samples : int
-        Samples of the fallback line handed to ``ProMP.from_seed`` (>= 2).
-    duration : DurationModel
-        Fallback duration from the reach distance when the target has no movement yet.
-    use_previous_durations : bool
-        Seed and fallback durations = mean of the target's previous movements, if any.
-    seed : SeedConfig
-        Configuration of the default :class:`CompositeModelSeeder` (unused when a seeder
-        is injected). Its ``prior_std_m`` is 0.03 here (the seeder's own default 0.1),
-        the setting of the offline evaluation (``OursConfig``). Why it matters online:
-        targets are compared by their ProMPs' prefix evidence, and the NIW posterior
-        covariance after n reaches is ``(Sigma_0 + S) / (1 + n)``, so with a 10 cm prior a
-        target learned from one reach stays about 7 cm wide while one learned from five
-        is about 4 cm wide; the wide model pays an Occam factor (its log-determinant in
-        the directions the prefix fixes) of tens of nats, more than a 30 % prefix
-        separates forward from across reaches. A newly discovered target then lost the
-        posterior to the old one (ADL003 R: P(across) 0.05 at 30 % of its second reach;
-        bundled bag, across reaches k >= 2: mean P(true) 0.51, wrist DTW 6.1 cm). With
-        3 cm (about the spread of repetitions plus the seed's error) P(true) is 0.96 and
-        the DTW 1.2 cm (``bench/bench_online_accuracy.py``).
-
-    """
-
-    enabled: bool = True
-    fallback_prior_std_m: float = 0.03
-    fallback_shoulder_ratio: float = 0.23
-    fallback_elbow_ratio: float = 0.5
-    fallback_n_samples: int = 51
-    duration: DurationModel = field(default_factory=DurationModel)
-    use_previous_durations: bool = True
-    seed: SeedConfig = field(default_factory=SeedConfig)
-
-    def __post_init__(self) -> None:
-        """Check every parameter; raise :class:`PipelineError` naming the first bad one."""
-        for name in ('enabled', 'use_previous_durations'):
-            if not isinstance(getattr(self, name), bool):
-                msg = f'seeding.{name}: expected a bool, got {getattr(self, name)!r}'
-                raise PipelineError(msg)
-        _positive(self.fallback_prior_std_m, 'seeding.fallback_prior_std_m')
-        for name in ('fallback_shoulder_ratio', 'fallback_elbow_ratio'):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and 0.0 <= value <= 1.0):
-                msg = f'seeding.{name}: expected a number in [0, 1], got {value!r}'
-                raise PipelineError(msg)
-        _at_least_two(self.fallback_n_samples, 'seeding.fallback_n_samples')
-        if not isinstance(self.duration, DurationModel):
-            msg = f'seeding.duration: expected a DurationModel, got {self.duration!r}'
-            raise PipelineError(msg)
-        if not isinstance(self.seed, SeedConfig):
-            msg = f'seeding.seed: expected a SeedConfig, got {type(self.seed).__name__}'
-            raise PipelineError(msg)
-
-
-@dataclass(frozen=True)
-class PredictionConfig:
-    """Online prediction (ROS parameters ``prediction.<name>``).
-
-    Attributes
-    ----------
-    n_steps : int
-        Future steps of every output, evenly spaced from just after the newest sample to
-        the predicted end.
-    target_evidence : {'phase', 'posterior'}
-        Evidence of the targets. ``'phase'`` (default): each target's prefix likelihood
-        under its ProMP (absolute positions of ``phase_observed_points``), marginalised over
-        the phase estimator's duration grid with the grid's normalised duration prior,
-        tempered by ``target_evidence_weight``; the estimators are the ones the roll-out
-        uses, so every target is estimated on every sample. ``'posterior'``:
-        :class:`TargetPosterior` (start-aligned prefix of ``targets.observed_points`` at
-        the model's mean duration, tempered by ``targets.evidence_weight``).
-    target_evidence_weight : float
-        Tempering of the ``'phase'`` evidence, in (0, 1]; 1 (default) = the untempered
-        posterior. Measured on all 8 UE-ADL subjects (the bundled bag and a bag of ADL001,
-        002, 004, 005, 006, 007; ``bench/bench_online_accuracy.py --passes 2``, 128 + 160
-        reaches with k >= 2 in pass 1 + 2), 0.5 -> 0.75 -> 1: wrist DTW at 30 % 0.814 ->
-        0.769 -> 0.744 cm in pass 1, 0.538 -> 0.495 -> 0.481 in pass 2; at 30 % the most
-        likely target was wrong in 1 of the 288 reaches with 0.5 (pass 2) and in none with
-        0.75 or 1, P(true target) 0.986 -> 0.992 -> 0.995 in pass 1, log loss 0.016 ->
-        0.009 -> 0.006. At 10 and 20 % the log loss fell with the weight too (10 %, pass 2:
-        0.246 -> 0.194 -> 0.165), the Brier score as well except at 20 % in pass 1 (0.028,
-        0.027, 0.028), with the same wrong counts (10 of 128 at 10 %, pass 1). The
-        tempering was 0.5 before the pooled covariance and the onset window: then 1 was
-        overconfident (P = 0.99 on the wrong target for the second across reach of ADL003 R
-        in pass 2). On the bundled bag alone wrist DTW at 30 % stays 0.61 cm (pass 1).
-    target_prior : {'uniform', 'counts'}
-        Prior over the targets of the ``'phase'`` evidence at each movement onset.
-        ``'uniform'`` (default); ``'counts'``: past movements per target
-        (:meth:`TargetSet.prior`), which favours the target reached most so far: when a
-        person turns to a newly discovered target it starts at 1 : 5 after five reaches
-        to the old one. Measured (``bench/bench_online_accuracy.py``, wrist DTW at 30 %,
-        k >= 2, pooled; 'counts' / 'uniform'): bundled bag 0.77 / 0.67 cm, ADL001, 002,
-        004, 005 1.65 / 1.56 cm (P(true) < 0.5 in 5 / 4 of 64 reaches).
-    target_onset_window_s : float
-        The ``'phase'`` evidence is conditional on the onset posture: each target's prefix
-        log-likelihood minus that of the samples in the first ``target_onset_window_s``
-        after onset (:func:`onset_log_density`), i.e. log p(rest of the prefix | onset
-        samples, target). Where the arm starts is not evidence of where it goes (tasks
-        recorded in blocks share a start posture with the previous block's target); 0 =
-        absolute evidence. Measured (``bench/bench_online_accuracy.py``, wrist DTW at 30 %,
-        k >= 2, pooled, ours / baseline; 0 -> 0.01 -> 0.05 s): bundled bag 0.63 -> 0.62 ->
-        0.62 cm (0.76); ADL001, 002, 004, 005 1.40 -> 1.20 -> 1.16 cm (0.96; P(true) < 0.5
-        in 4 -> 2 -> 1 of 64 reaches).
-    target_evidence_covariance : {'pooled', 'own'}
-        Covariance of the models whose likelihood is the ``'phase'`` target evidence.
-        ``'own'``: each target's ProMP as learned. ``'pooled'`` (default): each target's
-        mean weights under one covariance, the targets' posterior covariances averaged
-        with their inverse-Wishart degrees of freedom (prior strength + demonstrations)
-        as weights, as linear discriminant analysis pools class covariances. A target
-        learned from one reach has a wide covariance dominated by the prior; with its own
-        covariance it pays that width in the evidence against a target learned from
-        five (a larger Occam factor), and the prefix of its next reach was ascribed to
-        the old target. The roll-out always uses each target's own model. Measured
-        (``bench/bench_online_accuracy.py``, 30 %, k >= 2, pooled over trials, ours /
-        baseline, cm; own -> pooled): ADL001, 002, 004, 005 wrist DTW 1.08 -> 0.95 (0.96),
-        RMSE 1.45 -> 1.32 (1.46), elbow DTW 0.79 -> 0.76 (0.76), P(true target) < 0.5 in
-        1 -> 0 of 64 reaches (ADL001 FL2 0.29 -> 0.60, FR2 0.63 -> 0.80, FR3 0.61 ->
-        0.83, ADL004 FR2 0.59 -> 0.69); the bundled bag unchanged (wrist DTW 0.61, elbow
-        0.59). Chosen looking at the ADL001 trials of that bag, so it is no clean
-        hold-out for this choice. Cost: with one covariance for all targets, one
-        factorisation per candidate duration gives every target's evidence
-        (:meth:`~hybrid_predictor.fast_path.PhaseEstimator.log_likelihoods`, the
-        targets' information vectors as extra rows of one bordered Cholesky), on one grid
-        spanning the targets' candidate ranges, each with its own duration prior on it.
-        ``bench/bench_node_latency.py --role core``, 'own' -> one evidence estimator per
-        target -> the shared one: samples with two targets mixed 2.35 -> 3.27 -> 2.8 ms
-        median, p99 of all 2.49 -> 3.34 -> 2.95-3.22 ms (median 1.3 ms throughout); the
-        errors above are the same with both pooled variants. Taking the evidence model's
-        MAP duration for the roll-out instead (one factorisation instead of nine) was
-        cheaper but worse on the bundled bag (elbow DTW 0.59 -> 0.63 cm).
-    target_evidence_candidates : int
-        Candidate durations of the pooled evidence's shared grid (>= 2; the roll-out's
-        estimators keep ``n_phase_candidates``): the evidence sums over them, so a coarse
-        grid serves. Measured with one evidence estimator per target, 5 against 9: the
-        same errors on both bags to the reported digit, p99 of the core 3.34 -> 3.19-3.40
-        ms (within the run-to-run spread); 3: wrist DTW 0.95 -> 0.94 cm on ADL001, 002,
-        004, 005, 0.61 -> 0.62 on the bundled bag.
-    min_target_probability : float
-        Targets below this posterior are left out of the mixture, in [0, 1).
-    target_prune_probability : float
-        With the ``'phase'`` evidence, a target whose posterior falls below this (and is
-        not the most likely) is pruned: its probability counts as 0 and its phase
-        estimate (a Cholesky factor per candidate duration, most of a target's per-sample
-        cost) is skipped, except on every ``target_prune_check_every``-th sample, when it
-        is estimated again and comes back if it has risen above the threshold (the
-        evidence is not monotone: a movement that is none of the targets, e.g. settling
-        after a reach, can turn it round). In [0, min_target_probability], 0 = never.
-    target_prune_check_every : int
-        Samples between two estimates of a pruned target (staggered over the targets).
-    max_mixture_targets : int
-        Most targets rolled out per sample (cost bound; the most likely first).
-    n_phase_candidates : int
-        Candidate durations of the phase estimator. Its batched Cholesky (one 90x90 per
-        candidate and target) is most of the per-sample cost; 9 instead of the estimator's
-        15 cut it by 40 % with the same errors on ADL003 R (mean wrist RMSE at 30 % 2.9 /
-        1.0 cm against 3.0 / 1.0 cm, first / second pass).
-    phase_map_full_every : int
-        A target's roll-out needs only the MAP candidate duration. Its estimator evaluates
-        every candidate on every N-th sample; in between it climbs to a more probable
-        neighbour, from the prior's mode on the first sample of a movement and from the
-        previous MAP after, 3-5 factorisations instead of ``n_phase_candidates``
-        (:meth:`~hybrid_predictor.fast_path.PhaseEstimator.map_conditioned`). 1 =
-        every candidate on every sample. On the bundled bag's ADL003 R stream (at 250 and
-        at 100 Hz) the predictions are those of 1 to the last bit, and the online errors
-        on both bags to the reported digit; the core's median 1.26 -> 1.14 ms.
-    phase_evidence_weight : float
-        Tempering of the phase estimator's likelihood (over its candidate durations), in
-        (0, 1]. 1 (untempered) as chosen offline on ADL001-ADL004 (``OursConfig.
-        evidence_weight``); measured online (``bench/bench_online_accuracy.py``, 30 %,
-        k >= 2, pooled wrist / elbow DTW, cm; 0.1 -> 0.3 -> 1): bundled bag 0.62 / 0.70 ->
-        0.62 / 0.65 -> 0.61 / 0.59 (baseline 0.76 / 0.56); ADL001, 002, 004, 005 1.15 /
-        0.92 -> 1.11 / 0.85 -> 1.08 / 0.79 (baseline 0.96 / 0.76).
-    phase_observed_points : tuple of str
-        Points whose coordinates the phase estimator observes (its likelihood, the
-        ``'phase'`` target evidence and the conditioning, eq. 11); the others are
-        predicted from the conditioned weights of these (exact Gaussian regression of
-        their weights on the observed ones, :mod:`hybrid_predictor.fast_path`).
-        ``('elbow', 'wrist')`` (default), as the offline evaluation's
-        ``OursConfig.observed_points``: the estimator factorises 60 x 60 instead of
-        90 x 90 posterior precisions, and the shoulder, which moves little, adds mostly
-        marker noise to the evidence. Measured (``bench/bench_online_accuracy.py``, 30 %
-        observed, k >= 2, pooled, cm; elbow and wrist / all three observed): bundled bag
-        wrist DTW 0.63 / 0.67, elbow DTW 0.70 / 0.70, shoulder RMSE 0.67 / 0.51 (holding
-        the shoulder where it is: 3.76); ADL001, 002, 004, 005 wrist DTW 1.40 / 1.56,
-        elbow DTW 0.99 / 1.04, shoulder RMSE 0.98 / 0.73 (held: 3.47). The unobserved
-        shoulder is a little worse, the scored points better. Per-sample cost during
-        movements 1.85 / 2.41 ms median (``bench/bench_pipeline.py --only-base``, fed
-        interleaved in one process).
-    minimum_jerk_kappa : float
-        Worth of the minimum-jerk completion in demonstrations (>= 0, 0 = off): each
-        target's roll-out is mixed with a minimum-jerk completion from the observed state
-        to its conditioned end, weight ``kappa / (kappa + n_demos)``
-        (:meth:`~hybrid_predictor.phase.PhaseEstimator.complete_minimum_jerk`; 1 as chosen
-        offline).
-    minimum_jerk_rise : float
-        Growth of that weight with the estimated phase ``phi`` of the newest sample (>= 0,
-        0 = constant): ``beta_0 + (1 - beta_0) phi^r`` (2 as chosen offline,
-        ``reach_eval.evaluation.OursConfig``).
-    min_horizon_s : float
-        Horizon once the predicted end has passed (keeps times strictly increasing), s.
-    fallback_std_m : float
-        Std of each coordinate of a ``'fallback'`` output, m.
-    publish_resting : bool
-        Return a ``'resting'`` output between movements instead of None.
-    resting_horizon_s : float
-        Horizon of a resting output, s.
-    max_abs_position_m : float
-        Predicted coordinates beyond this are invalid (fallback), m.
-
-    """
-
-    n_steps: int = 50
-    target_evidence: str = 'phase'
-    target_evidence_weight: float = 1.0
-    target_prior: str = 'uniform'
-    target_onset_window_s: float = 0.05
-    min_target_probability: float = 0.01
-    target_evidence_covariance: str = 'pooled'
-    target_evidence_candidates: int = 5
-    target_prune_probability: float = 1e-4
-    target_prune_check_every: int = 10
-    max_mixture_targets: int = 3
-    n_phase_candidates: int = 9
-    phase_map_full_every: int = 10
-    phase_evidence_weight: float = 1.0
-    phase_observed_points: tuple[str, ...] = ('elbow', 'wrist')
-    minimum_jerk_kappa: float = 1.0
-    minimum_jerk_rise: float = 2.0
-    min_horizon_s: float = 0.05
-    fallback_std_m: float = 0.1
-    publish_resting: bool = False
-    resting_horizon_s: float = 0.5
-    max_abs_position_m: float = 100.0
-
-    def __post_init__(self) -> None:
-        """Check every parameter; raise :class:`PipelineError` naming the first bad one."""
-        for name in ('n_steps', 'max_mixture_targets', 'target_prune_check_every',
-                     'phase_map_full_every'):
-            _positive(getattr(self, name), f'prediction.{name}', integer=True)
-        for name in ('n_phase_candidates', 'target_evidence_candidates'):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 2:
-                msg = f'prediction.{name}: expected an integer >= 2, got {value!r}'
-                raise PipelineError(msg)
-        if self.target_evidence not in ('phase', 'posterior'):
-            msg = (f"prediction.target_evidence: expected 'phase' or 'posterior', got "
-                   f'{self.target_evidence!r}')
-            raise PipelineError(msg)
-        if self.target_evidence_covariance not in ('own', 'pooled'):
-            msg = (f"prediction.target_evidence_covariance: expected 'own' or 'pooled', got "
-                   f'{self.target_evidence_covariance!r}')
-            raise PipelineError(msg)
-        if self.target_prior not in ('uniform', 'counts'):
-            msg = (f"prediction.target_prior: expected 'uniform' or 'counts', got "
-                   f'{self.target_prior!r}')
-            raise PipelineError(msg)
-        for name in ('phase_evidence_weight', 'target_evidence_weight', 'min_horizon_s',
-                     'fallback_std_m', 'resting_horizon_s', 'max_abs_position_m'):
-            _positive(getattr(self, name), f'prediction.{name}')
-        window = self.target_onset_window_s
-        if (isinstance(window, bool) or not isinstance(window, (int, float))
-                or not math.isfinite(window) or window < 0.0):
-            msg = (f'prediction.target_onset_window_s: expected a finite value >= 0, got '
-                   f'{window!r}')
-            raise PipelineError(msg)
-        for name in ('phase_evidence_weight', 'target_evidence_weight'):
-            if getattr(self, name) > 1.0:
-                msg = (f'prediction.{name}: expected a value in (0, 1], got '
-                       f'{getattr(self, name)}')
-                raise PipelineError(msg)
-        points = self.phase_observed_points
-        if (not isinstance(points, tuple) or not points or len(set(points)) != len(points)
-                or any(p not in _POINT_INDEX for p in points)):
-            msg = (f'prediction.phase_observed_points: expected a non-empty tuple of distinct '
-                   f'names among {POINTS}, got {points!r}')
-            raise PipelineError(msg)
-        for name in ('minimum_jerk_kappa', 'minimum_jerk_rise'):
-            value = getattr(self, name)
-            if (isinstance(value, bool) or not isinstance(value, (int, float))
-                    or not math.isfinite(value) or value < 0.0):
-                msg = f'prediction.{name}: expected a finite value >= 0, got {value!r}'
-                raise PipelineError(msg)
-        p = self.min_target_probability
-        if not (isinstance(p, (int, float)) and 0.0 <= p < 1.0):
-            msg = f'prediction.min_target_probability: expected a value in [0, 1), got {p!r}'
-            raise PipelineError(msg)
-        q = self.target_prune_probability
-        if not (isinstance(q, (int, float)) and not isinstance(q, bool)
-                and 0.0 <= q <= max(p, 0.0)):
-            msg = (f'prediction.target_prune_probability: expected a value in [0, '
-                   f'min_target_probability = {p}], got {q!r}')
-            raise PipelineError(msg)
-        if not isinstance(self.publish_resting, bool):
-            msg = f'prediction.publish_resting: expected a bool, got {self.publish_resting!r}'
-            raise PipelineError(msg)
-
-
-@dataclass(frozen=True)
-class PredictorConfig:
-    """All parameters of :class:`PredictorCore`, one nested config per parameter group.
-
-    Attributes
-    ----------
-    segmentation : SegmentationConfig
-        Movement onset and end detection (``segmentation.*``).
-    targets : TargetConfig
-        Target discovery, the TargetPosterior's evidence and the policy (``targets.*``).
-    promp : ModelConfig
-        Fallback ProMP and convergence (``promp.*``).
-    seeding : SeedingConfig
-        Composite-model seeds and their fallback (``seeding.*``).
-    prediction : PredictionConfig
-        Roll-out, mixture, validation and resting output (``prediction.*``).
-
-    """
-
-    segmentation: SegmentationConfig = field(default_factory=SegmentationConfig)
-    targets: TargetConfig = field(default_factory=TargetConfig)
-    promp: ModelConfig = field(default_factory=ModelConfig)
-    seeding: SeedingConfig = field(default_factory=SeedingConfig)
-    prediction: PredictionConfig = field(default_factory=PredictionConfig)
-
-    def __post_init__(self) -> None:
-        """Check the type of every group."""
-        for name, kind in (('segmentation', SegmentationConfig), ('targets', TargetConfig),
-                           ('promp', ModelConfig), ('seeding', SeedingConfig),
-                           ('prediction', PredictionConfig)):
-            if not isinstance(getattr(self, name), kind):
-                msg = (f'{name}: expected a {kind.__name__}, got '
-                       f'{type(getattr(self, name)).__name__}')
-                raise PipelineError(msg)
-
-
-# ------------------------------------------------------------------------------ outputs
 
 
 @dataclass(frozen=True, eq=False)
@@ -719,97 +261,8 @@ class _InlineFailure(PipelineError):
     """Internal marker: a prediction step produced an unusable result."""
 
 
-def onset_log_density(promp: ProMP, elapsed_s: ArrayLike, positions_m: ArrayLike,
-                      dims: ArrayLike, noise_std_m: ArrayLike, duration_s: float) -> float:
-    """``log N(y | H mu_w, H Sigma_w H^T + Sigma_y)`` of a few onset samples (eq. 12).
-
-    The marginal of the observed coordinates ``dims`` of the ProMP at the phases
-    ``elapsed_s / duration_s``, evaluated in observation space: O((m * len(dims))^3),
-    cheaper than the information form of :meth:`ProMP.log_marginal_likelihood` for the
-    handful of samples of an onset window. One duration for all candidates: the onset
-    sits near phase 0 for each. The observations are ordered coordinate-major, so that
-    ``H = I (x) Phi`` and ``H Sigma_w H^T`` is two matrix products without transposes
-    (13 samples of 6 coordinates at 250 Hz: 0.1 instead of 0.37 ms).
-    """
-    elapsed = np.asarray(elapsed_s, dtype=np.float64)
-    phi = promp.basis_unchecked(elapsed / duration_s)   # (m, K), phases clipped to [0, 1]
-    k = promp.n_basis
-    obs, span = observed_weight_indices(dims, k)
-    n_dims = obs.size // k
-    cov_w = (promp.weight_cov_[span, span] if span is not None
-             else promp.weight_cov_[np.ix_(obs, obs)])
-    y = np.asarray(positions_m, dtype=np.float64)
-    m = y.shape[0]
-    # residual[(a, i)] = y_ia - phi_i . mu_a
-    residual = (y.T - promp.weight_mean_[obs].reshape(n_dims, k) @ phi.T).reshape(-1)
-    # (H Sigma H^T)[(a, i), (b, j)] = sum_kl phi_ik Sigma[(a, k), (b, l)] phi_jl
-    right = (cov_w.reshape(n_dims * k * n_dims, k) @ phi.T).reshape(n_dims, k, n_dims * m)
-    cov = (phi @ right).reshape(n_dims * m, n_dims * m)
-    # (its diagonal through a view of the contiguous buffer: cheaper than cov.flat)
-    cov.reshape(-1)[::n_dims * m + 1] += np.repeat(
-        np.asarray(noise_std_m, dtype=np.float64) ** 2, m)
-    # cov is symmetric: its transpose is the same matrix in Fortran order (no copy for
-    # LAPACK); U^T U = cov, so U^T white = residual.
-    upper, info = dpotrf(cov.T, lower=0, clean=0, overwrite_a=1)
-    if info != 0:
-        msg = 'onset_log_density: the onset covariance is not positive definite'
-        raise PhaseEstimationError(msg)
-    white = dtrtrs(upper, residual, lower=0, trans=1)[0]
-    return float(-0.5 * (white @ white) - np.log(np.diagonal(upper)).sum()
-                 - 0.5 * residual.size * math.log(2.0 * math.pi))
-
-
-def _logsumexp(values: NDArray[np.float64]) -> float:
-    top = float(np.max(values))
-    return top + math.log(float(np.sum(np.exp(values - top))))
-
-
-# The seeder of this process when it is a seed worker: [(key, seeder)].
-_WORKER_SEEDER: list[tuple[bytes, CompositeModelSeeder]] = []
-
-
-def worker_seeder(arm_params: ArmParams, config: SeedConfig) -> CompositeModelSeeder:
-    """Return this process's seeder for an arm and config, built on first use and kept.
-
-    For seed workers (:func:`seed_in_worker`, :func:`prepare_worker_seeder`).
-    """
-    key = pickle.dumps((arm_params, config))
-    if not _WORKER_SEEDER or _WORKER_SEEDER[0][0] != key:
-        _WORKER_SEEDER[:] = [(key, CompositeModelSeeder(arm_params, config=config))]
-    return _WORKER_SEEDER[0][1]
-
-
-def lower_process_priority(nice: int) -> None:
-    """Run this process normally scheduled, ``nice`` steps down: a worker initializer.
-
-    A worker spawned by a realtime (SCHED_FIFO) thread would inherit that policy: it is
-    reset to SCHED_OTHER first. Processes the worker starts inherit the result.
-    """
-    if hasattr(os, 'sched_getscheduler') and os.sched_getscheduler(0) != os.SCHED_OTHER:
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    if nice > 0:
-        os.nice(nice)
-
-
-def prepare_worker_seeder(arm_params: ArmParams, config: SeedConfig) -> None:
-    """Build a worker's seeder (imports, OCP set-up) ahead of its first seed (picklable)."""
-    worker_seeder(arm_params, config)
-
-
-def seed_in_worker(arm_params: ArmParams, config: SeedConfig, start: Posture,
-                   target_m: NDArray[np.float64], side: str, person_model: Any,
-                   durations: list[float] | None) -> Any:
-    """Compute one composite-model seed in an executor's worker process (picklable task)."""
-    return worker_seeder(arm_params, config).seed(
-        start.shoulder_m, start.elbow_m, start.wrist_m, target_m, side,
-        person_model=person_model, previous_durations_s=durations)
-
-
 def _stack(shoulder: NDArray, elbow: NDArray, wrist: NDArray) -> NDArray[np.float64]:
     return np.concatenate([shoulder, elbow, wrist], axis=-1)
-
-
-# ------------------------------------------------------------------------------ core
 
 
 class PredictorCore:
@@ -867,9 +320,9 @@ class PredictorCore:
             except TargetError as err:
                 raise PipelineError(f'targets: {err}') from err
         self._observed_dims = np.concatenate([
-            np.arange(3) + 3 * _POINT_INDEX[p] for p in self.targets.config.observed_points])
+            np.arange(3) + 3 * POINTS.index(p) for p in self.targets.config.observed_points])
         self._phase_dims = np.concatenate([
-            np.arange(3) + 3 * _POINT_INDEX[p]
+            np.arange(3) + 3 * POINTS.index(p)
             for p in self.config.prediction.phase_observed_points])
         self._seeder = seeder
         self._seeder_lock = threading.Lock()
@@ -1608,7 +1061,7 @@ class PredictorCore:
                 estimator = self._estimator(running, index)
                 log_lik = estimator.estimate().log_likelihood - self._onset_log_density(
                     running, index, estimator, None)
-                scores[index] = _logsumexp(weight * log_lik + estimator.normalised_log_prior)
+                scores[index] = logsumexp(weight * log_lik + estimator.normalised_log_prior)
         else:
             # Pooled: the same covariance for every target, so one factorisation per
             # candidate duration serves them all (PhaseEstimator.log_likelihoods).
@@ -1660,7 +1113,7 @@ class PredictorCore:
             stds = np.array([m.duration_std_s_ for m in models])
             log_priors = -0.5 * ((durations_s[None, :] - durations[:, None])
                                  / stds[:, None]) ** 2
-            norms = np.array([_logsumexp(row) for row in log_priors])
+            norms = np.array([logsumexp(row) for row in log_priors])
             setup = (grid, means, log_priors - norms[:, None])
             self._evidence_setup = setup
         return setup

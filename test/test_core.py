@@ -17,14 +17,13 @@ import numpy as np
 import pytest
 from threadpoolctl import threadpool_limits
 
+from hybrid_predictor.config import ModelConfig, PredictionConfig, PredictorConfig, SeedingConfig
+import hybrid_predictor.core as core_module
+from hybrid_predictor.core import PredictorCore, STATUS_PREDICTING, STATUS_UNSEEDED
 from hybrid_predictor.errors import PipelineError
+from hybrid_predictor.evidence import onset_log_density
 from hybrid_predictor.minimum_jerk import normalised_profile
 from hybrid_predictor.phase import PhaseEstimator
-import hybrid_predictor.pipeline as pipeline_module
-from hybrid_predictor.pipeline import (
-    ModelConfig, onset_log_density, PredictionConfig, PredictorConfig, PredictorCore,
-    SeedingConfig, STATUS_PREDICTING, STATUS_UNSEEDED,
-)
 from hybrid_predictor.promp import ProMP
 from hybrid_predictor.seeding import SeedConfig
 from hybrid_predictor.segmentation import segment_recording, SegmentationConfig
@@ -766,7 +765,7 @@ def test_movements_restart_the_estimators_prepared_when_the_models_changed(arm, 
         finally:
             preparing.pop()
 
-    monkeypatch.setattr(pipeline_module, 'PhaseEstimator', Counting)
+    monkeypatch.setattr(core_module, 'PhaseEstimator', Counting)
     monkeypatch.setattr(PredictorCore, '_prepare_estimation', tracked)
     started = cores[1].stats['movements_started']
     outputs += _feed(cores[1], t[half:], x[half:])
