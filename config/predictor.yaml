@@ -287,46 +287,40 @@
         # Samples of the seed trajectory, evenly spaced from 0 to T.
         n_samples: 101
         ocp:
-          # Generate C code of the NLP functions, compile it once and load the library (several
-          # times faster solves). Without a working compiler the solvers fall back to CasADi's
-          # virtual machine with a RuntimeWarning.
+          # Compile the NLP functions to C once and load the library (several times faster
+          # solves)
           codegen: true
-          # C compiler command and optimisation flags (``-O1``: ~1 min compile of a 4 MB source,
-          # solves within 10 % of ``-O2``/``-O3``, which compile no faster).
+          # C compiler command
           compiler: 'gcc'
-          # C compiler command and optimisation flags (``-O1``: ~1 min compile of a 4 MB source,
-          # solves within 10 % of ``-O2``/``-O3``, which compile no faster).
+          # C compiler optimisation flags
           compiler_flags: ['-O1']
-          # IPOPT iteration limit.
+          # IPOPT iteration limit, >= 1
           max_iter: 500
-          # N, shooting intervals of equal length T / N.
+          # Shooting intervals N of equal length T / N, >= 2
           n_intervals: 50
-          # Gauss-Legendre points per interval for the cost integrals.
+          # Gauss-Legendre points per interval for the cost integrals, >= 1
           n_quadrature: 2
-          # Symmetric bounds on joint velocities and accelerations (default: none).
+          # qd limit rad s
           qd_limit_rad_s: inf
-          # Symmetric bounds on joint velocities and accelerations (default: none).
+          # qdd limit rad s2
           qdd_limit_rad_s2: inf
-          # Relative weight of the joint-jerk regulariser of degenerate single-cost problems.
+          # Relative weight of the joint-jerk regulariser of degenerate single-cost problems, >=
+          # 0
           single_cost_regularization: 0.0001
           smoothing:
-            # ``|P|`` of the mechanical power ``P = q'^T tau`` becomes ``sqrt(P^2 + eps^2) -
-            # eps``.
+            # Smoothing of |P| in the energy cost, W, > 0
             energy_eps_w: 0.001
-            # ``sqrt(K2)`` of ``K2 = q'^T M q'`` (twice the kinetic energy, in J) becomes
-            # ``sqrt(K2 + eps^2) - eps``; units sqrt(J).
+            # Smoothing of sqrt(K2) in the geodesic cost, sqrt(J), > 0
             geodesic_eps: 0.001
-          # IPOPT ``tol``; ``constr_viol_tol`` is ``tol`` too.
+          # IPOPT tol and constr_viol_tol, > 0
           tol: 1e-08
-          # Initial barrier parameter of warm-started solves.
+          # Initial barrier parameter of warm-started solves, > 0
           warm_mu_init: 1e-06
         # What to do with a target beyond the limit.
         out_of_reach: 'lean'
-        # Prior std of the ProMP around the seed, m. 0.1 m: the composite model carries no
-        # variance (Sec. 4.3.1) and its seeds miss real reaches by 2-5 cm averaged DTW (see
-        # ``test/test_seeding.py``), so two to five times that keeps the observations well inside
-        # the prior. The predictor core uses 0.03 (``SeedingConfig.seed``: the prefix evidence
-        # that compares targets needs equally wide priors).
+        # Prior std of the ProMP around the seed, m. 0.03 m: about the spread of repetitions plus
+        # the seed's error; the prefix evidence that compares targets needs priors of that width
+        # (``docs/tuning/prediction.md``).
         prior_std_m: 0.03
         # Largest wrist-shoulder distance of the target posture over the arm's reach.
         reach_limit_ratio: 0.98

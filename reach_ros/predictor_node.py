@@ -48,9 +48,11 @@ from threadpoolctl import threadpool_limits
 from visualization_msgs.msg import MarkerArray
 
 from hybrid_predictor.assembly import AssemblyConfig, JOINTS, SampleAssembler
-from hybrid_predictor.pipeline import lower_process_priority, PredictorConfig, PredictorCore
+from hybrid_predictor.config import PredictorConfig
+from hybrid_predictor.core import PredictorCore
+from hybrid_predictor.seed_worker import lower_process_priority
 from ioc_worker.arm_model import check_side
-from msg_adapters.conversions import (
+from msg_adapters import (
     pose_sample_from_serialized, serialized_marker_array_from_distribution,
     serialized_path_from_trajectory, serialized_point_cloud_from_distribution,
 )
@@ -413,7 +415,7 @@ def use_realtime_scheduling(priority: int) -> str:
 
     Called once the node, its executor and the DDS threads exist (threads started later
     inherit the policy); all threads or none. The seed worker, a separate process, keeps
-    normal scheduling (:func:`hybrid_predictor.pipeline.lower_process_priority`). Under
+    normal scheduling (:func:`hybrid_predictor.seed_worker.lower_process_priority`). Under
     SCHED_FIFO a pose callback preempts the normal processes; the kernel's RT throttling
     (``sched_rt_runtime_us``) keeps a runaway thread from freezing the machine.
     """

@@ -147,15 +147,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the report; return the process exit code."""
-    args = build_parser().parse_args(argv)
+    """Run the report; return 0, or exit 2 with ``reach_arm_report: error: ...``."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
     started = time.perf_counter()
     try:
         root = args.dataset_root or default_dataset_root()
-    except DatasetError:
+    except DatasetError as err:
         root = None
         if args.dataset:
-            raise
+            parser.error(str(err))
     summaries = []
     try:
         if args.dataset:
@@ -175,8 +176,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f'reading bag {bag}', file=sys.stderr)
             arms = arms_from_bag(bag, args.gap_s)
             if not arms:
-                print(f'error: no shoulder/elbow/wrist pose topics in {bag}', file=sys.stderr)
-                return 1
+                parser.error(f'no shoulder/elbow/wrist pose topics in {bag}')
             for namespace, movements in arms.items():
                 side = side_of_namespace(namespace, args.side)
                 subject = namespace.strip('/').split('/')[0] or None
@@ -184,8 +184,7 @@ def main(argv: list[str] | None = None) -> int:
                     movements, side, params_for(subject, side, root), namespace))
             source = str(bag)
     except (ArmModelError, DatasetError, FileNotFoundError, ValueError) as err:
-        print(f'error: {err}', file=sys.stderr)
-        return 1
+        parser.error(str(err))
 
     print(f'Observation transform q_obs = G(shoulder, elbow, wrist) on {source}')
     print(format_summary_table(summaries))

@@ -77,7 +77,7 @@ def _client(args):
 
 def fit_population_model(results: list[dict], output: Path) -> str:
     """Fit the population GPR on the successful results and store it; return a summary."""
-    from ioc_worker.person_model import posture_inputs, WeightGpr
+    from ioc_worker.gpr import posture_inputs, WeightGpr
     ok = [r for r in results if r.get('status') == 'ok']
     if len(ok) < 2:
         return 'population GPR: fewer than 2 results, not fitted'
@@ -141,13 +141,13 @@ def print_summary(results: list[dict]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the batch; return the process exit code (1 if any case failed)."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     try:
         cases = trial_cases(args.dataset_root, args.subjects, args.tasks, args.sides,
                             per_target_mean=args.per_target_mean)
     except DatasetError as err:
-        print(f'error: {err}', file=sys.stderr)
-        return 2
+        parser.error(str(err))
     if args.limit is not None:
         cases = cases[:args.limit]
     store = CaseStore(args.output)

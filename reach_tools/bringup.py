@@ -87,12 +87,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Start the nodes and wait; return 0 on a clean stop, 1 if a node failed or was killed."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     try:
         config = config_dir()
     except FileNotFoundError as err:
-        print(f'error: {err}', file=sys.stderr)
-        return 2
+        parser.error(str(err))
     commands = node_commands(args.namespaces, args.model_dir, config,
                              not args.no_ioc_worker, args.predictor_arg, args.use_sim_time)
     processes = []

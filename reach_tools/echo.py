@@ -23,7 +23,7 @@ import numpy as np
 from rclpy.node import Node
 from rclpy.serialization import serialize_message
 
-from msg_adapters.conversions import (
+from msg_adapters import (
     distribution_from_point_cloud, nanoseconds_from_stamp, POINT_NAMES,
     position_from_pose_stamped, trajectory_from_path,
 )
@@ -39,7 +39,6 @@ from reach_tools.ros_common import (
 )
 
 NODE_NAME = 'reach_echo'
-ECHO_DEPTH = 100
 _WRIST = 2
 _TEXT_PREVIEW = 60
 
@@ -146,7 +145,7 @@ class TopicEcho:
         self.type_name = type_name
         self.received = 0
         self.bad = 0
-        self.qos = subscription_qos_for_topic(topic, offered_qos(node, topic), ECHO_DEPTH)
+        self.qos = subscription_qos_for_topic(topic, offered_qos(node, topic))
         self.subscription = node.create_subscription(
             message_class(type_name), topic, self._on_message, self.qos)
 

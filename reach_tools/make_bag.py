@@ -439,8 +439,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             storage=args.storage, compression=args.compression, overwrite=args.overwrite,
             log=print)
     except (DatasetError, BagError, ValueError) as err:
-        print(f'reach_make_bag: error: {err}', file=sys.stderr)
-        return 1
+        parser.error(str(err))
     print(f'wrote {summary.path} ({summary.storage}, compression {summary.compression}): '
           f'{len(segments)} trials, {summary.total_messages} messages')
     for topic, count in summary.message_counts.items():

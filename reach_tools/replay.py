@@ -20,13 +20,8 @@ time) against the requested one. Before the first message the tool waits until
 ``--wait-for-subscribers`` subscriptions are matched on every data topic (or the
 timeout); at the end it waits (bounded) until reliable subscribers acknowledged everything.
 With ``--loop`` the window is played again and again, ``/clock`` jumping back at each
-loop as a real bag loop does.
-
-Measured (2-core machine at load about 3, Fast DDS, loopback; 30 s of the bundled bag,
-12 topics, 12 000 messages, recorded losslessly by ``reach_record`` in another process):
-rate 1: achieved 1.000, 74 late messages (0.6 %), max lateness 32 ms; rate 4: achieved
-4.000, 102 late (0.9 %), max 41 ms. Lateness comes from scheduling stalls, not drift: due
-times are absolute, so a late message does not delay the next ones.
+loop as a real bag loop does. Due times are absolute, so a late message (a scheduling
+stall) does not delay the next ones.
 """
 
 import argparse
@@ -44,7 +39,7 @@ from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 from rosbags.rosbag2 import Reader, ReaderError
 
-from msg_adapters.conversions import stamp_from_nanoseconds
+from msg_adapters import stamp_from_nanoseconds
 from reach_ros.qos import CLOCK_QOS, CLOCK_TOPIC, CLOCK_TYPE, describe_qos, replay_qos_for_topic
 from reach_tools.ros_common import (
     message_class, NS_PER_S, parse_remap, run_tool, StopOnSignal, ToolError, wait_for_subscribers,
@@ -419,8 +414,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--wait-timeout-s', type=float, default=10.0, metavar='S',
                         help='longest wait for those subscribers; plays anyway after it '
                              '(default: 10)')
-    parser.add_argument('--remap', action='append', default=[], metavar='FROM:=TO',
-                        help='publish bag topic FROM (or /clock) as TO; repeatable')
+    parser.add_argument('--remap', nargs='+', action='extend', default=[], metavar='FROM:=TO',
+                        help='publish bag topic FROM (or /clock) as TO (give BAG before '
+                             '--remap)')
     parser.add_argument('--progress-interval-s', type=float, default=1.0, metavar='S',
                         help='wall time between progress lines (default: 1; 0 = none)')
     return parser

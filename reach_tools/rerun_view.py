@@ -32,16 +32,15 @@ message as it arrives.
 
 The pure helpers (:func:`ellipsoid_axes_from_covariances`, :func:`ellipsoids_from_prediction`,
 ...) take numpy arrays and return Rerun archetypes. From bags everything is sent as
-columns (``send_columns``), which made the full bundled run's view (13 568 samples, 3 307
-predictions of 4 arms) 6.8 s instead of 45 s with one ``log`` per prediction (7.2 MB
-``.rrd``). :func:`rrd_entity_rows` reads a file back with
-``rerun.chunk.RrdReader`` (rerun-sdk 0.41) and counts the rows per entity.
+columns (``send_columns``), much faster than one ``log`` per prediction.
+:func:`rrd_entity_rows` reads a file back with ``rerun.chunk.RrdReader`` and counts the
+rows per entity.
 """
 
 from __future__ import annotations
 
 import argparse
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 import os
 from pathlib import Path
@@ -56,11 +55,12 @@ import rerun as rr
 from rosbags.rosbag2 import Reader, ReaderError
 from scipy.spatial.transform import Rotation
 
-from msg_adapters.bag_io import jazzy_typestore, read_pose_bag
-from msg_adapters.conversions import (
+from msg_adapters import (
     chi2_3_quantile, distribution_from_point_cloud, nanoseconds_from_seconds,
 )
+from msg_adapters.bag_io import jazzy_typestore, read_pose_bag
 from msg_adapters.errors import BagError, MessageError
+from reach_eval.recordings import ObservedArm, pose_namespaces, RecordedPrediction
 
 APPLICATION_ID = 'human_reach_prediction'
 TIMELINE = 'stamp'
@@ -73,63 +73,11 @@ MEAN_POINTS = (1, 2)
 DEFAULT_ELLIPSOID_STRIDE = 5
 DEFAULT_PROBABILITY = 0.95
 ELLIPSOID_ALPHA = 90
-_POSE_RE = re.compile(r'^(?P<ns>/.+)/(?P<joint>shoulder|elbow|wrist)/pose$')
 _NS_PER_S = 1_000_000_000
 
 
 class ViewError(Exception):
     """The view cannot be built (missing or unreadable bag, nothing to show)."""
-
-
-@dataclass(frozen=True, eq=False)
-class ObservedArm:
-    """Samples of one namespace where all three joints have the same stamp.
-
-    Attributes
-    ----------
-    namespace : str
-        E.g. ``'/adl003/right'``.
-    stamps_ns : numpy.ndarray, shape (n,), int64
-        Header stamps, ns.
-    joints_m : numpy.ndarray, shape (n, 3, 3)
-        Shoulder, elbow, wrist per sample, world frame, m.
-
-    """
-
-    namespace: str
-    stamps_ns: NDArray[np.int64]
-    joints_m: NDArray[np.float64]
-
-
-@dataclass(frozen=True, eq=False)
-class RecordedPrediction:
-    """One decoded ``prediction/distribution`` message.
-
-    Attributes
-    ----------
-    stamp_ns : int
-        Header stamp (newest observation used), ns.
-    receive_ns : int
-        The recorder's receive time (the bag's log time), ns.
-    t_s : numpy.ndarray, shape (m,)
-        Step times after the stamp, s.
-    means_m : numpy.ndarray, shape (m, P, 3)
-    covariances_m2 : numpy.ndarray, shape (m, P, 3, 3)
-    points : tuple of int
-        Tracked point ids of axis 1 (0 shoulder, 1 elbow, 2 wrist).
-
-    """
-
-    stamp_ns: int
-    receive_ns: int
-    t_s: NDArray[np.float64]
-    means_m: NDArray[np.float64]
-    covariances_m2: NDArray[np.float64]
-    points: tuple[int, ...]
-
-    def point(self, point_id: int) -> int:
-        """Return the index along axis 1 of a tracked point id (ValueError if absent)."""
-        return self.points.index(point_id)
 
 
 @dataclass(frozen=True)
@@ -304,16 +252,6 @@ def arm_columns(stamps_ns: ArrayLike, joints_m: ArrayLike
 
 
 # ----------------------------------------------------------------------------- bag readers
-
-
-def pose_namespaces(topics: Iterable[str]) -> list[str]:
-    """Return the namespaces that have all three pose topics, sorted."""
-    found: dict[str, set[str]] = {}
-    for topic in topics:
-        match = _POSE_RE.match(topic)
-        if match:
-            found.setdefault(match['ns'], set()).add(match['joint'])
-    return sorted(ns for ns, joints in found.items() if joints == set(JOINTS))
 
 
 def observed_arms_from_bag(path: Path | str, namespaces: Sequence[str] | None = None,
@@ -623,9 +561,8 @@ class LiveView:
         from std_msgs.msg import String
 
         # Imported here, not in the callbacks: the first import of json_messages (it pulls
-        # in the person-model stack) inside a callback of the live view hung the process
-        # (measured: after the first prediction/info, no callback ran again).
-        from msg_adapters.conversions import nanoseconds_from_stamp, position_from_pose_stamped
+        # in the person-model stack) inside a callback hung the live view.
+        from msg_adapters import nanoseconds_from_stamp, position_from_pose_stamped
         from msg_adapters.json_messages import prediction_info_from_string
         from reach_ros.qos import subscription_qos_for_topic
 
@@ -897,15 +834,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     from reach_tools.ros_common import split_ros_args
 
-    args = build_parser().parse_args(split_ros_args(argv)[0])
+    parser = build_parser()
+    args = parser.parse_args(split_ros_args(argv)[0])
     if args.save is None and not args.spawn and args.connect is None:
-        print('reach_rerun: error: expected --save FILE.rrd, --spawn or --connect [URL]',
-              file=sys.stderr)
-        return 2
+        parser.error('expected --save FILE.rrd, --spawn or --connect [URL]')
     if args.live:
         if not args.namespaces:
-            print('reach_rerun: error: --live needs --namespaces', file=sys.stderr)
-            return 2
+            parser.error('--live needs --namespaces')
         from reach_tools.ros_common import run_tool
 
         return run_tool('reach_rerun', ['reach_rerun', *argv], build_parser(), 'reach_rerun',

@@ -261,9 +261,8 @@ def run_tool(prog: str, argv: Sequence[str] | None, parser, node_name: str,
     except (KeyboardInterrupt, ExternalShutdownException):
         return 1
     finally:
-        # Diagnostics only: once in CI (loaded machine) reach_echo printed its result and
-        # then did not exit within 30 s. Should the teardown or the interpreter's exit
-        # hang again, every thread's stack goes to stderr after 15 s (armed until exit).
+        # Diagnostics only: should the teardown or the interpreter's exit hang, every
+        # thread's stack goes to stderr after 15 s (armed until exit).
         faulthandler.dump_traceback_later(15.0, exit=False)
         if node is not None:
             node.destroy_node()

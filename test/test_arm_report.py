@@ -51,8 +51,10 @@ def test_report_on_dataset_subset_writes_json(tmp_path, root, capsys, monkeypatc
 
 
 def test_report_missing_bag_is_a_clear_error(tmp_path, capsys):
-    assert arm_report.main([str(tmp_path / 'nope')]) == 1
-    assert 'error' in capsys.readouterr().err
+    with pytest.raises(SystemExit) as info:
+        arm_report.main([str(tmp_path / 'nope')])
+    assert info.value.code == 2
+    assert 'reach_arm_report: error: ' in capsys.readouterr().err
 
 
 def test_report_on_bundled_bag_equals_report_on_its_csv_trials(tmp_path, root):

@@ -21,12 +21,13 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from scipy.spatial.transform import Rotation
 from threadpoolctl import threadpool_limits
 
-from hybrid_predictor.pipeline import PredictorConfig, PredictorCore, SeedingConfig
+from hybrid_predictor.config import PredictorConfig, SeedingConfig
+from hybrid_predictor.core import PredictorCore
 from ioc_worker.arm_model import arm_params_from_anthropometry
-from msg_adapters.bag_io import jazzy_typestore, read_pose_bag
-from msg_adapters.conversions import (
+from msg_adapters import (
     CHI2_3_95, point_cloud_from_distribution, pose_stamped_from_position,
 )
+from msg_adapters.bag_io import jazzy_typestore, read_pose_bag
 from msg_adapters.json_messages import PredictionInfo, string_from_prediction_info
 from reach_tools import rerun_view
 from reach_tools.rerun_view import (
@@ -312,5 +313,7 @@ def test_spawn_without_a_display_and_bad_urls_are_clear_errors(monkeypatch, caps
     assert 'rerun+http://HOST:PORT/proxy' in capsys.readouterr().err
     assert rerun_view.viewer_url('9876') == 'rerun+http://127.0.0.1:9876/proxy'
     assert Path(rerun_view.viewer_executable()).name == 'rerun'
-    assert rerun_view.main([str(BAG)]) == 2
-    assert '--connect' in capsys.readouterr().err
+    with pytest.raises(SystemExit) as info:
+        rerun_view.main([str(BAG)])
+    assert info.value.code == 2
+    assert 'reach_rerun: error: expected --save' in capsys.readouterr().err
