@@ -1,4 +1,4 @@
-"""Issue 5's end-point study: estimators of the end, ours with them, and oracle bounds.
+"""The end-point study: estimators of the end, ours with them, and oracle bounds.
 
 Part 1 (``end``, pure numpy, a second): :func:`reach_eval.endpoint.end_study`: each
 trial's final wrist position (k >= 2) predicted from the trials before it by every
@@ -14,13 +14,12 @@ what ours may not): ``oracle`` pins the current trial's true final wrist positio
 ``leave-one-out`` the mean of the sequence's OTHER trials' ends (later trials included),
 i.e. the best a perfect estimate of the sequence's mean end could do.
 
-Part 3 (``knobs``): the other OursConfig settings of the issue's list, one at a time.
+Part 3 (``knobs``): other OursConfig settings, one at a time.
 
 Part 4 (``ridge``, a second): whether the whole prefix predicts the end's offset from the
 mean earlier end: ridge regression, pooled over the tuning subjects, on the deviation of
-shoulder, elbow and wrist from the earlier trials at 6 times up to the cut; measured:
-worse than the mean at every lambda, tending to it for large ones (tune leave-one-out /
-held 1.36 / 1.31 cm at lambda 1, 1.13 / 0.94 at 1000; the mean 1.12 / 0.93).
+shoulder, elbow and wrist from the earlier trials at 6 times up to the cut, against the
+plain mean. Findings: ``docs/tuning/evaluation.md``.
 
 Usage::
 

@@ -29,7 +29,8 @@ from reach_eval.ours import (
 )
 from reach_eval.recordings import ObservedArm, pose_namespaces, RecordedPrediction
 from reach_eval.results import (
-    BASELINES, EvaluationResult, format_table, METHODS, OURS, pooled, SCHEMA, subset, summarise,
+    BASELINES, EvaluationResult, format_table, LABELS, METHODS, OURS, pooled, SCHEMA, subset,
+    summarise,
 )
 from reach_eval.scoring import aligned_prediction, coverage, score
 from reach_eval.trials import load_sequences, POINTS, reach_trial, ReachTrial, SCORED_POINTS
@@ -38,9 +39,9 @@ from reach_eval.ue_adl import default_dataset_root, load_person, load_subjects, 
 __all__ = [
     'accuracy', 'aligned_prediction', 'alternating_targets', 'BaselineError', 'BASELINES',
     'CompositeSeed', 'condition_end', 'constant_velocity', 'coverage', 'DatasetError',
-    'default_dataset_root', 'DEFAULT_FRACTIONS', 'END_ESTIMATORS', 'end_study',
-    'estimate_end', 'evaluate', 'evaluate_sequence', 'EvaluationConfig', 'EvaluationError',
-    'EvaluationResult', 'format_accuracy', 'format_table', 'load_person', 'load_sequences',
+    'default_dataset_root', 'DEFAULT_FRACTIONS', 'END_ESTIMATORS', 'end_study', 'estimate_end',
+    'evaluate', 'evaluate_sequence', 'EvaluationConfig', 'EvaluationError', 'EvaluationResult',
+    'format_accuracy', 'format_table', 'LABELS', 'load_person', 'load_sequences',
     'load_subjects', 'load_trials', 'METHODS', 'minimum_jerk_from_state',
     'mp_promp_prediction', 'ObservedArm', 'observed_reach', 'OURS', 'ours_end', 'OursConfig',
     'PointPrediction', 'POINTS', 'pooled', 'pose_namespaces', 'predict_baseline',

@@ -23,6 +23,16 @@ BASELINES = ('constant_velocity', 'minjerk_mean_end', 'template', 'mp_promp',
 # Baselines that need no earlier trial (they also run at k = 1).
 NO_HISTORY = ('constant_velocity', 'minjerk_true_end', 'minjerk_known_target')
 METHODS = (OURS,) + BASELINES
+# What each method is, for tables a person reads (the records keep the short names).
+LABELS = {
+    OURS: 'ours (hybrid: ProMP + phase + minimum-jerk completion)',
+    'constant_velocity': 'constant velocity up to the true end time',
+    'minjerk_mean_end': 'minimum jerk to the mean end of earlier reaches',
+    'template': 'mean of earlier reaches, moved onto the cut',
+    'mp_promp': 'movement_primitives ProMP of earlier reaches',
+    'minjerk_true_end': 'minimum jerk to the true end (oracle)',
+    'minjerk_known_target': 'minimum jerk to the known target',
+}
 SCHEMA = 'reach_evaluation/1'
 
 
@@ -145,9 +155,11 @@ def summarise(result: EvaluationResult) -> dict[str, Any]:
 
 def format_table(summary: Mapping[str, Any]) -> str:
     """Format the pooled table (k >= 2, the main fraction) as markdown."""
-    lines = [f'Pooled over trials k >= 2, {int(round(100 * summary["main_fraction"]))} % '
-             'observed (cm; cov = fraction inside the 95 % ellipsoids, in50 = inside the '
-             '50 % ones)', '',
+    lines = [f'Means over the trials with k >= 2 (k: the k-th trial of that subject, arm and '
+             f'task), {int(round(100 * summary["main_fraction"]))} % of each reach observed; '
+             'errors in cm, smaller is better; cov = fraction of the observed remainder '
+             'inside the 95 % ellipsoids, in50 = inside the 50 % ones (- : the method has no '
+             'covariance)', '',
              '| method | n | wrist DTW | wrist RMSE | elbow DTW | elbow RMSE | wrist cov | '
              'elbow cov | wrist in50 | elbow in50 |', '|---|---|---|---|---|---|---|---|---|---|']
 
@@ -156,8 +168,8 @@ def format_table(summary: Mapping[str, Any]) -> str:
 
     for method, row in summary['pooled_k2plus'].items():
         w, e = row['wrist'], row['elbow']
-        lines.append(f'| {method} | {row["n"]} | {cell(w["dtw_cm"])} | {cell(w["rmse_cm"])} | '
-                     f'{cell(e["dtw_cm"])} | {cell(e["rmse_cm"])} | '
+        lines.append(f'| {LABELS[method]} | {row["n"]} | {cell(w["dtw_cm"])} | '
+                     f'{cell(w["rmse_cm"])} | {cell(e["dtw_cm"])} | {cell(e["rmse_cm"])} | '
                      f'{cell(w["coverage"])} | {cell(e["coverage"])} | '
                      f'{cell(w.get("inside_50"))} | {cell(e.get("inside_50"))} |')
     if summary.get('k1'):
@@ -166,7 +178,7 @@ def format_table(summary: Mapping[str, Any]) -> str:
                   "model's):", '']
         for method, row in summary['k1'].items():
             w, e = row['wrist'], row['elbow']
-            lines.append(f'- {method}: wrist DTW {cell(w["dtw_cm"])}, RMSE '
+            lines.append(f'- {LABELS[method]}: wrist DTW {cell(w["dtw_cm"])}, RMSE '
                          f'{cell(w["rmse_cm"])}; elbow DTW {cell(e["dtw_cm"])}, RMSE '
                          f'{cell(e["rmse_cm"])} (n = {row["n"]})')
     if summary.get('target_accuracy'):
@@ -174,5 +186,5 @@ def format_table(summary: Mapping[str, Any]) -> str:
         for label, rows in summary['target_accuracy'].items():
             text = ', '.join(f'{int(round(100 * float(f)))} %: {100 * r["accuracy"]:.1f} % '
                              f'(n = {r["n"]})' for f, r in rows.items())
-            lines.append(f'- {label}: {text}')
+            lines.append(f'- {"k = 1" if label == "k1" else "k >= 2"}: {text}')
     return '\n'.join(lines)
