@@ -43,6 +43,7 @@ import numpy as np
 
 from ioc_worker.arm_model import ArmDynamics, ArmParams, N_JOINTS
 from ioc_worker.errors import OcpInputError
+from reach_common.settings import check_settings, setting
 
 N_STATES = 3 * N_JOINTS
 
@@ -111,20 +112,21 @@ def default_weights() -> np.ndarray:
 
 @dataclass(frozen=True)
 class CostSmoothing:
-    """Smoothing constants of the non-differentiable integrands.
+    """Smoothing constants of the non-differentiable integrands (eq. 2: energy, geodesic).
 
-    Attributes
-    ----------
-    energy_eps_w : float
-        ``|P|`` of the mechanical power ``P = q'^T tau`` becomes
-        ``sqrt(P^2 + eps^2) - eps``.
-    geodesic_eps : float
-        ``sqrt(K2)`` of ``K2 = q'^T M q'`` (twice the kinetic energy, in J) becomes
-        ``sqrt(K2 + eps^2) - eps``; units sqrt(J).
+    ``|P|`` of the mechanical power ``P = q'^T tau`` becomes ``sqrt(P^2 + eps^2) - eps``,
+    and ``sqrt(K2)`` of ``K2 = q'^T M q'`` (twice the kinetic energy) becomes
+    ``sqrt(K2 + eps^2) - eps``.
     """
 
-    energy_eps_w: float = 1e-3
-    geodesic_eps: float = 1e-3
+    energy_eps_w: float = setting(1e-3, 'Smoothing of |P| in the energy cost', unit='W',
+                                  low=0.0, low_open=True)
+    geodesic_eps: float = setting(1e-3, 'Smoothing of sqrt(K2) in the geodesic cost',
+                                  unit='sqrt(J)', low=0.0, low_open=True)
+
+    def __post_init__(self) -> None:
+        """Check both constants; raise :class:`OcpInputError` naming a bad one."""
+        check_settings(self, OcpInputError, 'ocp.smoothing.')
 
 
 def _smooth_abs(value, eps: float):

@@ -27,7 +27,7 @@ range and weights in [0, 1] are comparable.
 from __future__ import annotations
 
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 import multiprocessing
 import os
 import time
@@ -43,6 +43,7 @@ from ioc_worker.costs import BASIC_COSTS, cost_index, N_COSTS
 from ioc_worker.dtw import averaged_dtw, dtw_distance
 from ioc_worker.errors import IocError, OcpSolveError
 from ioc_worker.ocp import OcpConfig, OcpSolution, ReachingOcp, scale_factors_from_optima
+from reach_common.settings import setting
 
 # The paper's start point, in BASIC_COSTS order (HJ, JJ, TC, Geo, Enr).
 PAPER_START = (0.5, 1.0, 0.5, 0.5, 0.5)
@@ -293,70 +294,43 @@ def basic_weights(alpha: Sequence[float]) -> np.ndarray:
 
 @dataclass(frozen=True)
 class IocConfig:
-    """Settings of the upper level (defaults: the paper's).
+    """Settings of the upper level of the bi-level IOC (Sec. 3.2.3; defaults: the paper's).
 
-    Attributes
-    ----------
-    start : tuple of 5 floats
-        Initial weights (HJ, JJ, TC, Geo, Enr); the one equal to 1 is held fixed.
-    radii : tuple of float
-        Initial trust-region radii, one run each.
-    final_radius : float
-        COBYQA's final trust-region radius: the accuracy of the free weights (in the
-        fixed-to-1 coordinates). Measured against 2e-3 (``bench/bench_ioc.py``, with the
-        other defaults): on six real reaches 264 instead of 280 lower-level solves per
-        IOC (medians), alpha* within 0.001 and D (eq. 8) within 1.3e-6 m; on the
-        noise-free synthetic reach of ``test/test_ioc.py`` 180 instead of 281 solves,
-        recovery error 0.020 instead of 0.013 (the test allows 0.03).
-    max_ocp_per_run : int
-        Budget of lower-level solves per run (restarts included).
-    max_restarts : int
-        Restarts with another weight fixed to 1 per run.
-    bound_tol : float
-        A free weight within this of 1 counts as "exceeding 1".
-    parallel : bool
-        Run the radii in parallel worker processes, one per radius (else one after
-        another, as the worker node and the batch IOC do: they run several IOCs at once).
-    identifiability_step : float
-        Move of each weight (in the fixed-to-1 coordinates) for the sensitivity report.
-    restart : {'converged', 'on_bound'}
-        When a run restarts with another weight fixed: ``'converged'`` after COBYQA has
-        converged with a free weight at 1; ``'on_bound'`` as soon as a new best point of
-        the run puts a free weight at 1 that was below 1 at the run's start ("during the
-        optimization process, if any element is found larger than one", Sec. 3.2.3);
-        the last allowed run always converges. Measured on eight real reaches
-        (``bench/bench_ioc.py --cases 8 --restart on_bound``): 129-271 instead of
-        203-418 solves per IOC (medians 177, 267), D never more than ~1e-6 m worse (two
-        cases better by 8e-5 and 3e-4 m), but single runs end in worse local minima and
-        alpha* moves by up to 0.5 where D is flat (e.g. (TC, Enr) = (0.5, 0.5) ->
-        (1, 0)); hence not the default.
-    search_tol : float or None
-        IPOPT tolerance of the lower-level solves during the upper-level search; None:
-        ``ocp.tol``. The result at alpha* and the identifiability report are always
-        solved with ``ocp.tol`` (warm started from the runs' optima). 1e-4 against 1e-8,
-        over one real run of 79 solves: 2.5 instead of 3.8 IPOPT iterations per solve
-        (-19 % CPU), D of the evaluated weights within 3.4e-9 m of the accurate values.
-    warm_single_costs : bool
-        Warm start the single-cost problems (for S, eq. 6) from the joint-jerk optimum
-        (see :meth:`ioc_worker.ocp.ReachingOcp.single_cost_optima`).
-    ocp : OcpConfig
-        Lower-level discretisation; compiled C code by default (four times faster than
-        CasADi's virtual machine; built once and cached on disk, with a fallback when no
-        compiler works).
+    The start weight equal to 1 is held fixed; a run restarts with another weight fixed
+    to 1 when a free weight exceeds 1 (``restart``: ``'converged'`` once COBYQA has
+    converged there, ``'on_bound'`` as soon as a new best point puts one there, as the
+    paper words it; the last allowed run always converges). The result at alpha* and the
+    identifiability report are always solved with ``ocp.tol``, warm started from the runs'
+    optima; ``search_tol`` only loosens the solves during the search.
     """
 
-    start: tuple[float, ...] = PAPER_START
-    radii: tuple[float, ...] = PAPER_RADII
-    final_radius: float = 1e-2
-    max_ocp_per_run: int = 150
-    max_restarts: int = 2
-    bound_tol: float = 1e-3
-    parallel: bool = True
-    identifiability_step: float = 0.1
-    search_tol: float | None = 1e-4
-    restart: str = 'converged'
-    warm_single_costs: bool = True
-    ocp: OcpConfig = field(default_factory=lambda: OcpConfig(codegen=True))
+    start: tuple[float, ...] = setting(PAPER_START, 'Initial weights (HJ, JJ, TC, Geo, Enr)',
+                                       low=0.0)
+    radii: tuple[float, ...] = setting(PAPER_RADII, 'Initial trust-region radii, one run '
+                                                    'each', low=0.0, low_open=True)
+    # 1e-2 rather than 2e-3: fewer lower-level solves for the same alpha* and D (eq. 8).
+    final_radius: float = setting(1e-2, "COBYQA's final trust-region radius: the accuracy "
+                                        'of the free weights', low=0.0, low_open=True)
+    max_ocp_per_run: int = setting(150, 'Budget of lower-level solves per run (restarts '
+                                        'included)', low=1)
+    max_restarts: int = setting(2, 'Restarts with another weight fixed to 1 per run', low=0)
+    bound_tol: float = setting(1e-3, 'A free weight within this of 1 counts as exceeding 1',
+                               low=0.0)
+    parallel: bool = setting(True, 'Run the radii in parallel worker processes, one per '
+                                   'radius')
+    identifiability_step: float = setting(0.1, 'Move of each weight for the sensitivity '
+                                               'report', low=0.0, low_open=True)
+    # Looser search solves cost fewer IPOPT iterations for the same D of each weight.
+    search_tol: float | None = setting(1e-4, 'IPOPT tolerance of the lower-level solves '
+                                             'during the search (None: ocp.tol)',
+                                       low=0.0, low_open=True)
+    restart: str = setting('converged', 'When a run restarts with another weight fixed',
+                           choices=('converged', 'on_bound'))
+    warm_single_costs: bool = setting(True, 'Warm start the single-cost problems (S, eq. 6) '
+                                            'from the joint-jerk optimum')
+    ocp: OcpConfig = setting(description='Lower-level discretisation (compiled C code, '
+                                         'cached on disk)',
+                             default_factory=lambda: OcpConfig(codegen=True))
 
     def __post_init__(self) -> None:
         """Check the options that would otherwise fail late or silently."""

@@ -81,6 +81,7 @@ from ioc_worker.costs import (
     N_COSTS, N_STATES, propagate,
 )
 from ioc_worker.errors import OcpInputError, OcpSolveError
+from reach_common.settings import check_settings, setting
 
 # IPOPT return statuses accepted as a solution.
 _ACCEPTED_STATUS = ('Solve_Succeeded', 'Solved_To_Acceptable_Level')
@@ -90,55 +91,46 @@ _DEGENERATE_ALONE = ('Enr', 'Geo')
 
 @dataclass(frozen=True)
 class OcpConfig:
-    """Discretisation and solver settings, fixed when the NLP is built.
+    """Discretisation and solver settings of the reaching OCP, fixed when the NLP is built.
 
-    Attributes
-    ----------
-    n_intervals : int
-        N, shooting intervals of equal length T / N.
-    n_quadrature : int
-        Gauss-Legendre points per interval for the cost integrals.
-    smoothing : CostSmoothing
-        Smoothing of the absolute work and geodesic integrands.
-    qd_limit_rad_s, qdd_limit_rad_s2 : float
-        Symmetric bounds on joint velocities and accelerations (default: none).
-    tol : float
-        IPOPT ``tol``; ``constr_viol_tol`` is ``tol`` too.
-    max_iter : int
-        IPOPT iteration limit.
-    warm_mu_init : float
-        Initial barrier parameter of warm-started solves.
-    single_cost_regularization : float
-        Relative weight of the joint-jerk regulariser of degenerate single-cost problems.
-    ipopt_options : tuple of (str, object)
-        Further IPOPT options (names without the ``ipopt.`` prefix) for both solvers.
-    codegen : bool
-        Generate C code of the NLP functions, compile it once and load the library
-        (several times faster solves). Without a working compiler the solvers fall back
-        to CasADi's virtual machine with a RuntimeWarning.
-    cache_dir : str, optional
-        Where compiled libraries are kept, named by a hash of the generated code, the
-        compiler and its flags; default ``$XDG_CACHE_HOME/human_reach_prediction`` or
-        ``~/.cache/human_reach_prediction``.
-    compiler, compiler_flags : str, tuple of str
-        C compiler command and optimisation flags (``-O1``: ~1 min compile of a 4 MB
-        source, solves within 10 % of ``-O2``/``-O3``, which compile no faster).
+    ``qd_limit_rad_s`` and ``qdd_limit_rad_s2`` bound joint velocities (rad/s) and
+    accelerations (rad/s^2) symmetrically (inf: no bound). ``ipopt_options`` are further
+    IPOPT options (names without the ``ipopt.`` prefix) for
+    both solvers. With ``codegen`` and no working compiler the solvers fall back to
+    CasADi's virtual machine with a RuntimeWarning. Compiled libraries are kept under
+    ``cache_dir`` (default ``$XDG_CACHE_HOME/human_reach_prediction`` or
+    ``~/.cache/human_reach_prediction``), named by a hash of the generated code, the
+    compiler and its flags.
     """
 
-    n_intervals: int = 50
-    n_quadrature: int = 2
-    smoothing: CostSmoothing = field(default_factory=CostSmoothing)
+    n_intervals: int = setting(50, 'Shooting intervals N of equal length T / N', low=2)
+    n_quadrature: int = setting(2, 'Gauss-Legendre points per interval for the cost '
+                                   'integrals', low=1)
+    smoothing: CostSmoothing = setting(
+        description='Smoothing of the absolute work and geodesic integrands',
+        default_factory=CostSmoothing)
     qd_limit_rad_s: float = math.inf
     qdd_limit_rad_s2: float = math.inf
-    tol: float = 1e-8
-    max_iter: int = 500
-    warm_mu_init: float = 1e-6
-    single_cost_regularization: float = 1e-4
-    ipopt_options: tuple[tuple[str, object], ...] = ()
-    codegen: bool = False
-    cache_dir: str | None = None
-    compiler: str = 'gcc'
-    compiler_flags: tuple[str, ...] = ('-O1',)
+    tol: float = setting(1e-8, 'IPOPT tol and constr_viol_tol', low=0.0, low_open=True)
+    max_iter: int = setting(500, 'IPOPT iteration limit', low=1)
+    warm_mu_init: float = setting(1e-6, 'Initial barrier parameter of warm-started solves',
+                                  low=0.0, low_open=True)
+    single_cost_regularization: float = setting(
+        1e-4, 'Relative weight of the joint-jerk regulariser of degenerate single-cost '
+              'problems', low=0.0)
+    ipopt_options: tuple[tuple[str, object], ...] = setting(
+        (), 'Further IPOPT options as (name, value) pairs')
+    codegen: bool = setting(False, 'Compile the NLP functions to C once and load the '
+                                   'library (several times faster solves)')
+    cache_dir: str | None = setting(None, 'Folder of the compiled libraries (None: the '
+                                          'user cache)')
+    compiler: str = setting('gcc', 'C compiler command')
+    # -O1 compiles a 4 MB source in about a minute and solves about as fast as -O2/-O3.
+    compiler_flags: tuple[str, ...] = setting(('-O1',), 'C compiler optimisation flags')
+
+    def __post_init__(self) -> None:
+        """Check every setting; raise :class:`OcpInputError` naming the first bad one."""
+        check_settings(self, OcpInputError, 'ocp.')
 
 
 @dataclass(frozen=True)
@@ -362,9 +354,6 @@ class ReachingOcp:
     def __init__(self, params: ArmParams | ArmDynamics, config: OcpConfig = OcpConfig()
                  ) -> None:
         """Build the NLP and its cold- and warm-start IPOPT solvers."""
-        if config.n_intervals < 2:
-            msg = f'n_intervals must be >= 2, got {config.n_intervals}'
-            raise OcpInputError(msg)
         self.params = params.params if isinstance(params, ArmDynamics) else params
         self.config = config
         n = config.n_intervals

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 from concurrent.futures import Executor, Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 import json
 import math
 import multiprocessing
@@ -54,6 +54,7 @@ from ioc_worker.model_store import load_person_models, save_person_model
 from ioc_worker.person_model import PersonModel
 from reach_common.json_checks import finite_number, non_negative_int
 from reach_common.persistence import atomic_write_json, fsync_path
+from reach_common.settings import check_settings, setting
 
 JOB_SCHEMA = 'ioc_job/1'
 FAILED_SCHEMA = 'ioc_failed/1'
@@ -71,48 +72,30 @@ SUBMIT_TOO_MANY_PERSONS = 'too_many_persons'
 class IocWorkerConfig:
     """Settings of the IOC worker core.
 
-    Attributes
-    ----------
-    ioc : IocConfig
-        IOC settings of each job; ``parallel`` should be False (the job already runs in a
-        worker process; three more processes per job would oversubscribe the cores).
-    workers : int
-        Worker processes of the core's own pool (ignored with an injected executor).
-    max_persons : int
-        Persons the worker keeps models of; jobs of further persons are refused.
-    side : {'R', 'L'}
-        The observed arm (``converged/1`` does not name it); a left arm is mirrored.
-    population_path : str
-        JSON file of the population model (see :func:`population_from_file`); empty: the
-        prior-only population (the paper's IOC start weights).
-    max_attempts : int
-        Runs of a job whose worker process died (a broken pool) before it counts as failed.
-    worker_nice : int
-        Niceness added to the own pool's worker processes (0-19): an IOC runs for seconds
-        to minutes and must not take a core from the realtime predictor beside it.
+    ``ioc.parallel`` should be False: a job already runs in a worker process, and three
+    more processes per job would oversubscribe the cores. ``population_path`` is read by
+    :func:`population_from_file`.
     """
 
-    ioc: IocConfig = field(default_factory=lambda: IocConfig(parallel=False))
-    workers: int = 1
-    max_persons: int = 64
-    side: str = 'R'
-    population_path: str = ''
-    max_attempts: int = 2
-    worker_nice: int = 10
+    ioc: IocConfig = setting(description='IOC settings of each job',
+                             default_factory=lambda: IocConfig(parallel=False))
+    workers: int = setting(1, 'Worker processes of the own pool (ignored with an injected '
+                              'executor)', low=1)
+    max_persons: int = setting(64, 'Persons the worker keeps models of; jobs of further '
+                                   'persons are refused', low=1)
+    side: str = setting('R', 'The observed arm (converged/1 does not name it); a left arm is '
+                             'mirrored', choices=('R', 'L'))
+    population_path: str = setting('', 'JSON file of the population model (empty: the '
+                                       "paper's IOC start weights)")
+    max_attempts: int = setting(2, 'Runs of a job whose worker process died before it '
+                                   'counts as failed', low=1)
+    # An IOC runs for seconds to minutes: it must not take a core from the predictor.
+    worker_nice: int = setting(10, 'Niceness added to the worker processes of the own pool',
+                               low=0, high=19)
 
     def __post_init__(self) -> None:
-        """Check the settings; raise :class:`IocWorkerError` stating expected vs actual."""
-        if not isinstance(self.ioc, IocConfig):
-            raise IocWorkerError(f'expected ioc as IocConfig, got {type(self.ioc).__name__}')
-        for name in ('workers', 'max_persons', 'max_attempts'):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise IocWorkerError(f'expected {name} as an integer >= 1, got {value!r}')
-        if self.side not in ('R', 'L'):
-            raise IocWorkerError(f"expected side 'R' or 'L', got {self.side!r}")
-        nice = self.worker_nice
-        if isinstance(nice, bool) or not isinstance(nice, int) or not 0 <= nice <= 19:
-            raise IocWorkerError(f'expected worker_nice as an integer 0-19, got {nice!r}')
+        """Check the settings; raise :class:`IocWorkerError` naming the first bad one."""
+        check_settings(self, IocWorkerError)
 
 
 @dataclass(frozen=True)
