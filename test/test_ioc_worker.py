@@ -218,6 +218,16 @@ def test_converged_movement_is_validated_on_construction(adl003):
         ConvergedMovement(**{**fields, 'duration_s': 0.0})
 
 
+def test_the_public_names_import_from_the_package():
+    import ioc_worker
+    assert {'InverseOptimalControl', 'IocConfig', 'ReachingOcp', 'OcpConfig', 'ArmParams',
+            'arm_params_from_anthropometry', 'forward_kinematics', 'observe_joint_angles',
+            'WeightGpr', 'PersonModel', 'IocWorkerCore', 'IocWorkerConfig',
+            'ConvergedMovement', 'averaged_dtw'} <= set(ioc_worker.__all__)
+    for name in ioc_worker.__all__:
+        assert getattr(ioc_worker, name).__module__.startswith('ioc_worker.'), name
+
+
 def test_worker_nice_is_checked():
     with pytest.raises(IocWorkerError, match='worker_nice'):
         IocWorkerConfig(worker_nice=20)

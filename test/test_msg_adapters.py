@@ -699,6 +699,14 @@ def test_prediction_info_round_trip_and_rejections():
         jm.prediction_info_from_json(json.dumps({**data, 'schema': 'prediction_info/2'}))
 
 
+def test_the_public_names_import_from_the_package():
+    for name in ma.__all__:
+        assert getattr(ma, name) is not None, name
+    assert {'point_cloud_from_distribution', 'distribution_from_point_cloud',
+            'string_from_converged', 'converged_from_string', 'read_pose_bag',
+            'MessageError'} <= set(ma.__all__)
+
+
 def test_adapters_import_no_rclpy_node():
     """msg_adapters use message classes only: no rclpy node, executor or context."""
     script = ('import sys\n'
