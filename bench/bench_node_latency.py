@@ -206,7 +206,8 @@ def run_relay(namespace: str) -> None:
     from sensor_msgs.msg import PointCloud2
 
     from msg_adapters import serialized_point_cloud_from_distribution
-    from reach_ros.predictor_node import freeze_start_up_objects, make_executor
+    from reach_ros.node_main import make_executor
+    from reach_ros.predictor_node import freeze_start_up_objects
     from reach_ros.qos import DEFAULT_QOS, POSE_QOS, PREDICTION_QOS
     n_steps = 50
     means = np.tile(np.array([[0.0, -0.2, 1.4], [0.1, -0.3, 1.2], [0.3, -0.3, 1.1]]),

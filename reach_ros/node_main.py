@@ -12,7 +12,8 @@ import sys
 
 import rclpy
 from rclpy.context import Context
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
+from rclpy.experimental import EventsExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.node import Node
 
@@ -37,6 +38,21 @@ def cut_off_by_shutdown(error: BaseException, context: Context) -> bool:
     any other error, or an RCLError while the context is still up, is one.
     """
     return isinstance(error, RCLError) and not context.ok()
+
+
+def make_executor(kind: str = 'events', context: Context | None = None) -> Executor:
+    """Return an ``'events'`` (``rclpy.experimental.EventsExecutor``) or ``'single'`` executor.
+
+    The EventsExecutor is the faster. Spun in a second thread it deadlocked (rclpy 7.1.6,
+    Fast DDS) when a publisher of the same process published to its node or when a
+    subscription was added to its node while spinning; use ``'single'`` there.
+    """
+    if kind == 'events':
+        return EventsExecutor(context=context)
+    if kind == 'single':
+        return SingleThreadedExecutor(context=context)
+    msg = f"executor: expected 'events' or 'single', got {kind!r}"
+    raise ValueError(msg)
 
 
 def run_node(args: Sequence[str] | None, make_node: Callable[[], Node],

@@ -39,8 +39,6 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseArray, PoseStamped
 from nav_msgs.msg import Path
 import numpy as np
-from rclpy.executors import Executor, SingleThreadedExecutor
-from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import String
@@ -62,7 +60,7 @@ from msg_adapters.json_messages import (
     string_from_prediction_info,
 )
 from reach_ros.node_config import PredictorNodeConfig
-from reach_ros.node_main import run_node
+from reach_ros.node_main import make_executor, run_node
 from reach_ros.parameters import config_from_parameters, declare_config
 from reach_ros.qos import (
     CONVERGED_QOS, DEFAULT_QOS, INFO_QOS, models_qos, POSE_QOS, PREDICTION_QOS, TARGETS_QOS,
@@ -440,11 +438,6 @@ def use_realtime_scheduling(priority: int) -> str:
                 pass
         return f'not permitted ({err.strerror}): normal scheduling'
     return f'SCHED_FIFO {priority}, {len(threads)} threads'
-
-
-def make_executor(kind: str) -> Executor:
-    """Return the executor named by the ``executor`` parameter ('events' or 'single')."""
-    return EventsExecutor() if kind == 'events' else SingleThreadedExecutor()
 
 
 def spin(node: PredictorNode) -> None:

@@ -32,10 +32,10 @@ from msg_adapters.json_messages import (
     converged_from_string, CONVERGED_SCHEMA, person_model_dict_from_json, PERSON_MODEL_SCHEMA,
     prediction_info_from_string, PREDICTION_INFO_SCHEMA,
 )
+from reach_ros.node_main import make_executor
 from reach_ros.qos import describe_qos, subscription_qos_for_topic
 from reach_tools.ros_common import (
-    check_type_name, make_executor, message_class, NS_PER_S, offered_qos, run_tool, ToolError,
-    wait_for_topics,
+    check_type_name, message_class, NS_PER_S, offered_qos, run_tool, ToolError, wait_for_topics,
 )
 
 NODE_NAME = 'reach_echo'
@@ -199,7 +199,7 @@ def _run(node: Node, parsed: argparse.Namespace, stop) -> int:
     echo = TopicEcho(node, topic, type_name)
     print(f'echo: {topic} [{type_name}] {describe_qos(echo.qos)}', file=sys.stderr,
           flush=True)
-    executor = make_executor(node.context)
+    executor = make_executor(context=node.context)
     executor.add_node(node)
     deadline = None if parsed.timeout_s is None else time.monotonic() + parsed.timeout_s
     try:

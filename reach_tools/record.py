@@ -42,10 +42,11 @@ from rosbags.interfaces import (
 from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 
 from msg_adapters.bag_io import jazzy_typestore
+from reach_ros.node_main import make_executor
 from reach_ros.qos import describe_qos, PREDICTION_TOPICS, subscription_qos_for_topic
 from reach_tools.ros_common import (
-    make_executor, message_class, NS_PER_S, offered_qos, parse_topic_type, run_tool, StopOnSignal,
-    ToolError, wait_for_topics,
+    message_class, NS_PER_S, offered_qos, parse_topic_type, run_tool, StopOnSignal, ToolError,
+    wait_for_topics,
 )
 
 NODE_NAME = 'reach_record'
@@ -241,7 +242,7 @@ class BagRecorder:
                                         dir=output.parent))
         bag_tmp = staging / output.name
         writer = Writer(bag_tmp, version=BAG_VERSION, storage_plugin=StoragePlugin.MCAP)
-        executor = make_executor(self.node.context)
+        executor = make_executor(context=self.node.context)
         subscriptions = []
         try:
             writer.open()

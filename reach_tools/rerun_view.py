@@ -669,7 +669,7 @@ def _live(node, args: argparse.Namespace, stopper) -> int:
     """Run the live view until the duration is over or a signal; finalise the sink."""
     import time
 
-    from reach_tools.ros_common import make_executor
+    from reach_ros.node_main import make_executor
 
     recording = rr.RecordingStream(APPLICATION_ID)
     tmp = None
@@ -689,7 +689,7 @@ def _live(node, args: argparse.Namespace, stopper) -> int:
     recording.log('/', rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     view = LiveView(node, recording, args.namespaces, ellipsoid_stride=args.ellipsoid_stride,
                     every_n=args.every_n)
-    executor = make_executor(node.context, 'single')
+    executor = make_executor('single', node.context)
     executor.add_node(node)
     deadline = (None if args.live_duration_s is None
                 else time.monotonic() + args.live_duration_s)

@@ -1,6 +1,6 @@
 """Shared pieces of the ROS 2 command-line tools (replay, record, echo, pipeline).
 
-Context / executor set-up, graceful stop on SIGINT and SIGTERM, message classes by type
+Context set-up, graceful stop on SIGINT and SIGTERM, message classes by type
 name, and bounded waits for subscribers and for topics to appear (never sleep-and-hope: a
 publisher that starts before its subscriber is matched loses messages). The QoS table is
 :mod:`reach_ros.qos`.
@@ -18,8 +18,7 @@ from types import FrameType
 
 import rclpy
 from rclpy.context import Context
-from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
-from rclpy.experimental import EventsExecutor
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.publisher import Publisher
 from rclpy.qos import QoSProfile
@@ -122,22 +121,6 @@ def init_context(args: Sequence[str] | None = None) -> Context:
     context = Context()
     rclpy.init(args=list(args) if args is not None else None, context=context)
     return context
-
-
-def make_executor(context: Context, kind: str = 'events') -> Executor:
-    """Return an ``'events'`` (EventsExecutor, the faster) or ``'single'`` executor.
-
-    The tools spin the EventsExecutor in their main thread. Spun in a second thread it
-    deadlocked (rclpy 7.1.6, Fast DDS) when a publisher of the same process published to
-    its node or when a subscription was added to its node while spinning; use
-    ``'single'`` there.
-    """
-    if kind == 'events':
-        return EventsExecutor(context=context)
-    if kind == 'single':
-        return SingleThreadedExecutor(context=context)
-    msg = f'executor: expected events or single, got {kind!r}'
-    raise ToolError(msg)
 
 
 class StopOnSignal:
