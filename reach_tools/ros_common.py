@@ -6,7 +6,7 @@ publisher that starts before its subscriber is matched loses messages). The QoS 
 :mod:`reach_ros.qos`.
 """
 
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Sequence
 import faulthandler
 import importlib
 import re
@@ -200,16 +200,6 @@ def wait_for_topics(node: Node, topics: Iterable[str], timeout_s: float,
 
     wait_until(all_found, timeout_s, stop, poll_s=0.05)
     return found
-
-
-def resolve_topics(node: Node, topics: Iterable[str]) -> list[str]:
-    """Resolve names relative to the node's namespace (remappings included)."""
-    return [node.resolve_topic_name(t) for t in topics]
-
-
-def count_summary(counts: Mapping[str, int]) -> str:
-    """Return ``'topic: n, ...'`` sorted by topic, or ``'none'``."""
-    return ', '.join(f'{t}: {n}' for t, n in sorted(counts.items())) or 'none'
 
 
 def run_tool(prog: str, argv: Sequence[str] | None, parser, node_name: str,
