@@ -19,8 +19,7 @@ All joint angles zero = the arm stretched out horizontally to the side (along -y
 The shoulder roll (humeral rotation) is neglected, as in the paper: the arm plane always
 contains the forward axis through the shoulder. The paper does not fix the joint axes
 beyond their names; of the serial chains that fit those names this one describes the
-real recordings best (median out-of-plane angle 9 deg on the UE-ADL data, against 22 deg
-for a chain whose elbow axis is parallel to the shoulder pitch axis), and its only
+real recordings best (smallest out-of-plane angle on the UE-ADL data), and its only
 kinematic singularity (``q2 = +-pi/2``, upper arm pointing straight forward) lies outside
 the recorded reaches.
 

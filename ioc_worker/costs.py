@@ -243,8 +243,7 @@ def compact_dynamics(params: ArmParams | None = None) -> ca.Function:
     from the Lagrangian written in the arm-plane frame, where the trigonometric products
     of the full rotation matrices collapse (``c2 c23 + s2 s23 = c3``) by hand; CasADi
     does not simplify these, and the cost derivatives (third time derivatives, their
-    Hessians) grow with the size of ``tau``: about 200 operations instead of 1200 for
-    ``tau``. The values agree to rounding (checked in the tests).
+    Hessians) grow with the size of ``tau``. The values agree to rounding (checked in the tests).
 
     With ``w = q1'`` about the forward axis and the in-plane angles ``q2``, ``q2 + q3``,
     the link angular velocities in the link frames are ``(c2 w, -s2 w, q2')`` and
@@ -319,7 +318,7 @@ def integrand_function(smoothing: CostSmoothing = CostSmoothing()) -> ca.Functio
         _smooth_abs(power, smoothing.energy_eps_w),         # Enr
         _smooth_sqrt(speed_sq, smoothing.geodesic_eps),     # Geo
     )
-    # Common-subexpression elimination: ~20 % fewer operations in the NLP's Hessian.
+    # Common-subexpression elimination: fewer operations in the NLP's Hessian.
     outputs = ca.cse([integrands, tau, tau_dot, wrist, wrist_jerk])
     return ca.Function('reach_integrands', [q, qd, qdd, jerk, arm], outputs,
                        ['q', 'qd', 'qdd', 'jerk', 'arm'],

@@ -134,9 +134,8 @@ def observed_reach(t_s: np.ndarray, shoulder_m: np.ndarray, elbow_m: np.ndarray,
         velocity and acceleration (a reach from rest to rest, as in the paper's
         experiment); ``'fit'`` takes value and derivatives of a least-squares cubic fitted
         to the first (last) ``boundary_fit_s`` of the reach, one-sided so that the rest
-        before and after does not bleed in. Measured on noise-free synthetic reaches, the
-        fit is off by ~0.2-0.3 rad/s^2 in q'' at a rest-to-rest boundary (2-3 % of the peak)
-        and makes the degenerate energy-only OCP (for S) much harder, hence the default.
+        before and after does not bleed in (it is biased at a rest-to-rest boundary and
+        makes the degenerate energy-only OCP for S harder, hence the default).
     boundary_fit_s, rest_average_s : float
 
     Returns

@@ -39,8 +39,8 @@ rebuild. Re-solves are warm started from a previous solution, primal and dual, w
 IPOPT's warm-start options. The Hessian is exact (the problem is small and dense per
 interval; IPOPT converges in about 5 iterations cold and 2 warm).
 
-Speed: with ``OcpConfig(codegen=True)`` the NLP functions are compiled C (once, cached on
-disk), about 5x faster than CasADi's virtual machine; see ``bench/bench_ocp.py``.
+With ``OcpConfig(codegen=True)`` the NLP functions are compiled C (once, cached on disk);
+``bench/bench_ocp.py`` times both.
 
 Scale factors (eq. 6)
 ---------------------
@@ -360,7 +360,7 @@ class ReachingOcp:
         self._n = n
         self._arm = arm_parameter_vector(self.params)
         self._integrands = integrand_function(config.smoothing)
-        # Mapped once: building the map on every solve cost ~0.2 ms of Python per solve.
+        # Mapped once, not on every solve (Python overhead per solve).
         self._integrands_nodes = self._integrands.map(n + 1)
         self._costs = discretised_cost_function(n, config.n_quadrature, config.smoothing)
         nlp = self._build_nlp()
@@ -635,11 +635,8 @@ class ReachingOcp:
         costs : sequence of str
         warm_start : bool
             Start the other single-cost problems from the joint-jerk optimum (primal and
-            dual) instead of the quintic guess, with a cold solve if that fails. On six
-            real UE-ADL reaches (``bench/bench_ioc.py``) the energy problem took 97-132
-            IPOPT iterations cold and 6-17 warm; the resulting S differed by at most
-            1e-5 relative, the optima's wrists by at most 9 um; the five solves took
-            0.21 s instead of 0.64 s (medians).
+            dual) instead of the quintic guess, with a cold solve if that fails (far
+            fewer IPOPT iterations for the same S).
 
         Returns
         -------

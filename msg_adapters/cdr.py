@@ -1,7 +1,7 @@
 """Hand-written CDR: serialized messages from templates, for the per-prediction outputs.
 
-Building rclpy message objects costs about 20 us a pose: a 50-pose Path takes several ms,
-a MarkerArray more. The node therefore publishes serialized messages
+Building rclpy message objects costs more than the numbers in them, per pose of a Path
+and per marker of a MarkerArray. The node therefore publishes serialized messages
 (``Publisher.publish`` takes ``bytes``): the CDR bytes of a message of one shape are made
 once by rclpy itself, with a distinct sentinel in every field that changes; later
 messages copy those bytes and write the new values at the sentinels' offsets with numpy.

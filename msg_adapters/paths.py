@@ -119,7 +119,7 @@ def serialized_path_from_trajectory(stamp_s: float, frame_id: str, t_s: ArrayLik
     """Return the serialized ``nav_msgs/Path`` that :func:`path_from_trajectory` builds.
 
     Same parameters, checks and errors as :func:`path_from_trajectory`; for
-    ``Publisher.publish`` (about 6 times faster for 50 poses). Padding bytes may differ
+    ``Publisher.publish``. Padding bytes may differ
     from rclpy's own serialization; the deserialized messages are equal.
     """
     frame_id, stamp_ns, positions, pose_ns = _path_inputs(stamp_s, frame_id, t_s, positions_m)

@@ -256,9 +256,10 @@ def test_overwrite_refused_without_flag(tmp_path: Path, root: Path,
     with pytest.raises(BagError, match='exists .*overwrite=True'):
         write_pose_bag(bag, [second])
     assert len(read_pose_bag(bag)['/a/pose']) == 2
-    code = main([str(bag), '--subjects', 'ADL003', '--tasks', 'F', '--sides', 'R',
-                 '--dataset-root', str(root)])
-    assert code == 1
+    with pytest.raises(SystemExit) as stopped:
+        main([str(bag), '--subjects', 'ADL003', '--tasks', 'F', '--sides', 'R',
+              '--dataset-root', str(root)])
+    assert stopped.value.code == 2
     assert 'overwrite' in capsys.readouterr().err
     write_pose_bag(bag, [second], overwrite=True)
     stream = read_pose_bag(bag)['/a/pose']

@@ -1,10 +1,6 @@
 """Message adapters: round trips, the fixed PointCloud2 layout byte by byte, rejections.
 
 Pure message construction: no rclpy node or context is created.
-
-Speed (see ``test_distribution_conversion_speed``, run with ``-s`` to see the print): a
-100-step x 3-point ``prediction/distribution`` cloud packs in about 0.26 ms and unpacks in
-about 0.22 ms on the 2-core dev machine under load (median of 200 calls each).
 """
 
 import json
@@ -12,7 +8,6 @@ import math
 import struct
 import subprocess
 import sys
-import time
 
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PoseStamped
@@ -338,28 +333,6 @@ def test_distribution_decoder_rejects_bad_values(cloud):
         ma.distribution_from_point_cloud(with_records(
             lambda r: r.__setitem__('t', r['t'] - 10.0)))
     ma.distribution_from_point_cloud(with_records(lambda r: None))
-
-
-def test_distribution_conversion_speed(rng):
-    """Print the median pack and unpack time of a 100-step x 3-point cloud (no assertion).
-
-    Measured on the dev machine: about 0.26 ms / 0.22 ms (see the module docstring).
-    """
-    t_s, means, cov = random_distribution(rng)
-    msg = ma.point_cloud_from_distribution(1.0, 'world', t_s, means, cov)
-    pack, unpack = [], []
-    for _ in range(200):
-        start = time.perf_counter()
-        ma.point_cloud_from_distribution(1.0, 'world', t_s, means, cov)
-        pack.append(time.perf_counter() - start)
-        start = time.perf_counter()
-        ma.distribution_from_point_cloud(msg)
-        unpack.append(time.perf_counter() - start)
-    print(f'\n100 x 3 distribution cloud: pack {np.median(pack) * 1e3:.3f} ms, unpack '
-          f'{np.median(unpack) * 1e3:.3f} ms (median of 200)')
-
-
-# --------------------------------------------------------------------------- Path
 
 
 def test_path_round_trip_with_absolute_stamps(rng):
