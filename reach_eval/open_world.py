@@ -27,10 +27,9 @@ Baselines on the same cut, each told the true onset:
 
 from __future__ import annotations
 
-from concurrent.futures import Executor, Future
 from dataclasses import dataclass, field
 import math
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Iterable, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -42,6 +41,7 @@ from ioc_worker.arm_model import arm_params_from_anthropometry
 from ioc_worker.errors import IocError
 from ioc_worker.ioc import reach_window
 from reach_eval.baselines import constant_velocity, PointPrediction, state_at_cut
+from reach_eval.online_replay import BagTimeExecutor
 from reach_eval.scoring import score
 from reach_eval.trials import ReachTrial
 from reach_eval.ue_adl import load_person, load_subjects, SubjectInfo, Trial
@@ -80,37 +80,6 @@ class OpenWorldConfig:
     wrong_target_m: float = 0.08
     cluster_radius_m: float = 0.08
     n_fit: int = 9
-
-
-class StreamTimeExecutor(Executor):
-    """Run a task when submitted; its future is done ``delay_s`` of stream time later."""
-
-    def __init__(self, delay_s: float) -> None:
-        """Start with nothing pending at stream time -inf."""
-        self.delay_s = delay_s
-        self.now_s = -math.inf
-        self._pending: list[tuple[float, Future, Any, BaseException | None]] = []
-
-    def submit(self, fn: Callable, /, *args: Any, **kwargs: Any) -> Future:
-        """Run ``fn`` now; deliver its result (or error) after the delay."""
-        future: Future = Future()
-        try:
-            result, error = fn(*args, **kwargs), None
-        except Exception as err:  # noqa: B902 - delivered through the future
-            result, error = None, err
-        self._pending.append((self.now_s + self.delay_s, future, result, error))
-        return future
-
-    def advance(self, now_s: float) -> None:
-        """Move stream time to ``now_s`` and complete what is due."""
-        self.now_s = now_s
-        due = [p for p in self._pending if p[0] <= now_s]
-        self._pending = [p for p in self._pending if p[0] > now_s]
-        for _, future, result, error in due:
-            if error is not None:
-                future.set_exception(error)
-            else:
-                future.set_result(result)
 
 
 @dataclass(frozen=True, eq=False)
@@ -167,7 +136,7 @@ def arm_of(info: SubjectInfo, side: str) -> Any:
 
 
 def replay_arm(trials: Sequence[Trial], core: PredictorCore,
-               executor: StreamTimeExecutor) -> list[StreamTrial]:
+               executor: BagTimeExecutor) -> list[StreamTrial]:
     """Feed one arm's trials to ``core`` as one stream; keep each trial's outputs."""
     stream, start_s, counts = [], 0.0, {}
     for trial in trials:
@@ -359,7 +328,7 @@ def evaluate_arm(subject: str, side: str, predictor: PredictorConfig | None = No
     config = config or OpenWorldConfig()
     info = load_subjects(root)[subject]
     trials = alternating_order(t for t in load_person(subject, root) if t.side == side)
-    executor = StreamTimeExecutor(config.seed_delay_s)
+    executor = BagTimeExecutor(config.seed_delay_s)
     core = PredictorCore(subject.lower(), side, arm_of(info, side), predictor,
                          executor=executor)
     try:

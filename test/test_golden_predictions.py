@@ -13,7 +13,6 @@ A change that means to change the predictions rewrites the recording on purpose:
 and says so in its commit.
 """
 
-from concurrent.futures import Executor, Future
 import os
 from pathlib import Path
 
@@ -24,6 +23,7 @@ from threadpoolctl import threadpool_limits
 from hybrid_predictor.core import PredictorCore
 from ioc_worker.arm_model import arm_params_from_anthropometry
 from msg_adapters.bag_io import read_pose_bag
+from reach_eval.online_replay import BagTimeExecutor
 
 ROOT = Path(__file__).resolve().parents[1]
 BAG = ROOT / 'bags' / 'ue_adl_adl003_adl008'
@@ -32,34 +32,6 @@ NAMESPACES = ('/adl003/right', '/adl008/left')
 SEED_DELAY_S = 1.0
 MAX_TARGETS = 8
 STATUSES = ('predicting', 'predicting_unseeded', 'fallback', 'resting')
-
-
-class BagTimeExecutor(Executor):
-    """Run a task at submit; its future is done only ``delay_s`` of bag time later."""
-
-    def __init__(self, delay_s):
-        self.delay_s = delay_s
-        self.now_s = -np.inf
-        self._pending = []
-
-    def submit(self, fn, /, *args, **kwargs):
-        future = Future()
-        try:
-            outcome = (fn(*args, **kwargs), None)
-        except Exception as err:  # noqa: B902 - delivered through the future
-            outcome = (None, err)
-        self._pending.append((self.now_s + self.delay_s, future, outcome))
-        return future
-
-    def advance(self, now_s):
-        self.now_s = now_s
-        due = [p for p in self._pending if p[0] <= now_s]
-        self._pending = [p for p in self._pending if p[0] > now_s]
-        for _, future, (result, error) in due:
-            if error is not None:
-                future.set_exception(error)
-            else:
-                future.set_result(result)
 
 
 def record(namespace):
