@@ -1,5 +1,7 @@
 """The open-world online evaluation (reach_eval.open_world) on a real subject."""
 
+import json
+
 import numpy as np
 import pytest
 from threadpoolctl import threadpool_limits
@@ -62,3 +64,12 @@ def test_the_inferred_target_baseline_heads_for_the_cluster_in_its_direction(row
     cell = rows[3]['30%']['minjerk_online']
     assert cell is not None and cell['wrong_target'] is False
     assert OpenWorldConfig().wrong_target_m == pytest.approx(0.08)
+
+
+def test_reach_evaluate_online_writes_the_report(tmp_path, capsys):
+    from reach_tools.evaluate import main
+    assert main(['--online', '--subjects', 'ADL003', '--out', str(tmp_path)]) == 0
+    document = json.loads((tmp_path / 'open_world.json').read_text())
+    assert document['schema'] == 'reach_open_world/1'
+    assert {r['side'] for r in document['rows']} == {'R', 'L'} and len(document['rows']) == 20
+    assert (tmp_path / 'open_world.md').read_text() in capsys.readouterr().out
