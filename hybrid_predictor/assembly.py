@@ -39,63 +39,48 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass, field
-import math
 
 import numpy as np
 
 from hybrid_predictor.errors import AssemblyError
+from reach_common.settings import check_settings, setting
 
 JOINTS = ('shoulder', 'elbow', 'wrist')
 
 
 @dataclass(frozen=True)
 class AssemblyConfig:
-    """Parameters of :class:`SampleAssembler` (ROS parameters ``assembly.*``).
+    """Stamp matching and frame checks of :class:`SampleAssembler` (``assembly.*``)."""
 
-    Attributes
-    ----------
-    tolerance_ns : int
-        Stamps closer than this are the same frame.
-    max_pending_ns : int
-        How long an incomplete frame waits for its other joints.
-    backward_jump_ns : int
-        A stamp this much older than the newest emitted one means the clock jumped back.
-    max_speed_mps : float
-        Fastest plausible joint speed between accepted frames, m/s; faster is a teleport.
-        Reaches in the bundled bag peak below 0.7 m/s; 10 m/s is beyond any human arm.
-    min_segment_m, max_segment_m : float
-        Plausible shoulder-elbow and elbow-wrist distances, m.
-    max_length_deviation_m : float
-        Largest distance of a segment from its expected length, m (the joint centres of
-        the bundled bag are within 0.05 m of the default 1.75 m body's lengths).
-    """
-
-    tolerance_ns: int = 500_000
-    max_pending_ns: int = 100_000_000
-    backward_jump_ns: int = 1_000_000_000
-    max_speed_mps: float = 10.0
-    min_segment_m: float = 0.05
-    max_segment_m: float = 0.80
-    max_length_deviation_m: float = 0.15
+    tolerance_ns: int = setting(500_000, 'Stamps closer than this are the same frame',
+                                unit='ns', low=0)
+    max_pending_ns: int = setting(100_000_000, 'How long an incomplete frame waits for its '
+                                               'other joints', unit='ns', low=0)
+    backward_jump_ns: int = setting(1_000_000_000, 'A stamp this much older than the newest '
+                                                   'emitted one means the clock jumped back',
+                                    unit='ns', low=0)
+    # Beyond any human arm: only marker swaps and tracking glitches are faster.
+    max_speed_mps: float = setting(10.0, 'Fastest plausible joint speed between accepted '
+                                         'frames; faster is a teleport', unit='m/s', low=0.0,
+                                   low_open=True)
+    min_segment_m: float = setting(0.05, 'Shortest plausible shoulder-elbow and elbow-wrist '
+                                         'distance', unit='m', low=0.0, low_open=True)
+    max_segment_m: float = setting(0.80, 'Longest plausible shoulder-elbow and elbow-wrist '
+                                         'distance', unit='m', low=0.0, low_open=True)
+    max_length_deviation_m: float = setting(0.15, 'Largest distance of a segment from its '
+                                                  'expected length', unit='m', low=0.0,
+                                            low_open=True)
 
     def __post_init__(self) -> None:
-        """Check that all durations are non-negative and all limits consistent."""
-        if min(self.tolerance_ns, self.max_pending_ns, self.backward_jump_ns) < 0:
-            msg = f'assembly durations must be >= 0 ns, got {self}'
-            raise AssemblyError(msg)
+        """Check every setting and that the limits are consistent."""
+        check_settings(self, AssemblyError, 'assembly.')
         if self.backward_jump_ns <= self.tolerance_ns:
-            msg = (f'backward_jump_ns must exceed tolerance_ns, got {self.backward_jump_ns} '
-                   f'<= {self.tolerance_ns}')
+            msg = (f'assembly.backward_jump_ns: expected to exceed tolerance_ns '
+                   f'({self.tolerance_ns}), got {self.backward_jump_ns}')
             raise AssemblyError(msg)
-        for name in ('max_speed_mps', 'min_segment_m', 'max_segment_m',
-                     'max_length_deviation_m'):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                msg = f'assembly.{name}: expected a finite positive number, got {value!r}'
-                raise AssemblyError(msg)
         if self.min_segment_m >= self.max_segment_m:
-            msg = (f'assembly.min_segment_m must be below max_segment_m, got '
-                   f'{self.min_segment_m} >= {self.max_segment_m}')
+            msg = (f'assembly.min_segment_m: expected below max_segment_m '
+                   f'({self.max_segment_m}), got {self.min_segment_m}')
             raise AssemblyError(msg)
 
 

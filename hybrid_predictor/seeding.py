@@ -26,18 +26,15 @@ onset (0) to the end (T), which is how :meth:`ProMP.from_seed` reads a seed.
 
 Shoulder (a documented deviation from a fixed shoulder)
 -------------------------------------------------------
-The arm model has no torso. On the UE-ADL reaches the shoulder moves 4-14 cm (median
-7 cm) between onset and end, and 107 of the 160 final wrist positions are farther from the
-*start* shoulder than the person's arm is long (up to 1.17 arm lengths): with the shoulder
-held at its start, two thirds of the real targets are out of reach. The seeder therefore
-moves the shoulder along the straight line ``shoulder_lean_ratio * (target - start wrist)``
-with a minimum-jerk time course, the least-squares fit of the observed shoulder
-displacement against the wrist displacement over all 160 reaches (ratio 0.230; it halves
-the median shoulder end error, 7.4 -> 3.8 cm). ``shoulder_lean_ratio = 0`` keeps the
+The arm model has no torso, yet on real reaches the shoulder moves several cm and many
+targets lie beyond the arm's length from the *start* shoulder. The seeder therefore moves
+the shoulder along the straight line ``shoulder_lean_ratio * (target - start wrist)`` with
+a minimum-jerk time course (the ratio is a least-squares fit of the observed shoulder
+displacement against the wrist displacement). ``shoulder_lean_ratio = 0`` keeps the
 shoulder fixed at its observed position, as the paper's relative trajectories do.
 
-A target still beyond ``reach_limit_ratio`` of the arm's reach (0.98: the largest final
-wrist-shoulder distance observed was 0.98 arm lengths) is handled by ``out_of_reach``:
+A target still beyond ``reach_limit_ratio`` of the arm's reach is handled by
+``out_of_reach``:
 
 - ``'lean'`` (default): the shoulder moves further towards the target until it is within
   the limit (the trunk leans); the wrist still ends exactly at the target;
@@ -49,35 +46,19 @@ Elbow swivel
 ------------
 The 3-DoF model's arm plane contains the forward axis through the shoulder, so its elbow
 is fixed by the wrist; a real elbow also turns about the shoulder-wrist axis (the swivel
-angle, humeral rotation). Drawn as the model places it, the seed's elbow missed the UE-ADL
-first trials by 5.3 cm averaged DTW (up to 10.6 cm on across reaches) and ended 6.1 cm
-from the observed final elbow. With ``elbow_swivel='least_motion'`` (default) every elbow
-of the seed is turned about its shoulder-wrist axis to the point of its circle nearest the
+angle, humeral rotation). With ``elbow_swivel='least_motion'`` (default) every elbow of the
+seed is turned about its shoulder-wrist axis to the point of its circle nearest the
 observed start elbow (:func:`least_motion_elbow`): the segment lengths and the wrist stay,
 and the elbow moves as little as the wrist and shoulder allow, the Cartesian counterpart of
-the inverse kinematics' least joint excursion. Elbow 2.3 cm averaged DTW, final elbow 3.1
-cm off (the shoulder's lean estimate accounts for part of the rest: over all 160 reach
-windows the rule's final elbow is 3.8 cm off with the estimated final shoulder, 2.8 cm with
-the observed one; a throw-away study).
+the inverse kinematics' least joint excursion.
 
 Start anchoring
 ---------------
 ``q_s`` drawn with the person's measured lengths differs from the observed elbow and wrist
-by the difference between the observed and the measured segment lengths (0.95-1.01 of the
-measured arm length on UE-ADL, i.e. up to 2.5 cm). With ``anchor_start`` the start offsets of
-elbow and wrist are added with weight ``1 - s(t / T)`` (``s`` the minimum-jerk profile), so
-the seed starts exactly at the observed posture and the wrist still ends at the target.
-
-Measured (``bench/bench_seeding.py``)
--------------------------------------
-First trial of every UE-ADL subject, task and arm (32 reaches), seeded with the observed
-start posture, final wrist position and duration, before any observation of the task:
-averaged DTW of the seed's wrist mean to the observed reach 1.45 cm mean (0.5-3.3 cm)
-against 1.67 cm for a minimum-jerk straight line to the same target (seed/min-jerk median
-0.87, within 1.10 for 31 of 32); shoulder 1.95 cm and elbow 2.24 cm median (elbow up to
-4.6 cm; with the model's own elbow swivel 4.6 cm median, up to 10.6 cm). A seed takes
-about 0.3-0.5 s, of which 0.4 s are the five single-cost OCPs of the scale factors; the
-composite OCP itself 30 ms cold, 22 ms warm.
+by the difference between the observed and the measured segment lengths. With
+``anchor_start`` the start offsets of elbow and wrist are added with weight ``1 - s(t / T)``
+(``s`` the minimum-jerk profile), so the seed starts exactly at the observed posture and
+the wrist still ends at the target.
 
 Inverse kinematics
 ------------------
@@ -92,7 +73,7 @@ branch).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 import math
 import time
 from typing import Any, Sequence
@@ -112,6 +93,7 @@ from ioc_worker.gpr import posture_inputs
 from ioc_worker.ioc import basic_weights, sample_solution
 from ioc_worker.ocp import OcpConfig, OcpSolution, ReachingOcp
 from ioc_worker.person_model import PersonModel
+from reach_common.settings import check_settings, setting
 
 # Number of the ProMP's coordinates: shoulder, elbow, wrist xyz (PointCloud2 points 0-2).
 SEED_DIMS = 9
@@ -133,34 +115,24 @@ _SWIVEL_TOL_M = 1e-9
 class DurationModel:
     """Reach duration from the wrist travel distance: ``T = a + b * d`` (Sec. 4.3.1).
 
-    Fitted by least squares on the 160 UE-ADL reach windows (onset to offset of
-    :func:`ioc_worker.ioc.reach_window`; 8 subjects, forward and across, both arms):
-    ``a = 0.497 s``, ``b = 1.793 s/m``, RMS error 0.25 s against a duration standard
-    deviation of 0.28 s (the person matters more than the distance; a Fitts-like
-    ``a + b log2(1 + d / 5 cm)`` fits no better, RMS 0.25 s). Use a person's previous
-    durations whenever there are some.
-
-    Attributes
-    ----------
-    intercept_s : float
-        ``a``.
-    slope_s_per_m : float
-        ``b``.
-    min_duration_s, max_duration_s : float
-        Clip of the result (observed reach windows: 0.48-2.72 s).
+    Use a person's previous durations whenever there are some: the person matters more
+    than the distance.
     """
 
-    intercept_s: float = 0.497
-    slope_s_per_m: float = 1.793
-    min_duration_s: float = 0.3
-    max_duration_s: float = 3.0
+    # a and b: least-squares fit on the UE-ADL reach windows (docs/tuning/prediction.md).
+    intercept_s: float = setting(0.497, 'Duration a of a reach over no distance', unit='s')
+    slope_s_per_m: float = setting(1.793, 'Duration b per metre of wrist travel', unit='s/m')
+    min_duration_s: float = setting(0.3, 'Shortest predicted duration', unit='s', low=0.0,
+                                    low_open=True)
+    max_duration_s: float = setting(3.0, 'Longest predicted duration', unit='s', low=0.0,
+                                    low_open=True)
 
     def __post_init__(self) -> None:
-        """Check that the clip range is positive and ordered."""
-        if not (0.0 < self.min_duration_s <= self.max_duration_s
-                and math.isfinite(self.max_duration_s)):
-            msg = (f'expected 0 < min_duration_s <= max_duration_s < inf, got '
-                   f'{self.min_duration_s}, {self.max_duration_s}')
+        """Check every setting and that the clip range is ordered."""
+        check_settings(self, SeedingError, 'duration.')
+        if self.min_duration_s > self.max_duration_s:
+            msg = (f'duration.min_duration_s: expected <= max_duration_s '
+                   f'({self.max_duration_s}), got {self.min_duration_s}')
             raise SeedingError(msg)
 
     def duration_s(self, distance_m: float) -> float:
@@ -171,129 +143,68 @@ class DurationModel:
 
 @dataclass(frozen=True)
 class SeedConfig:
-    """Settings of :class:`CompositeModelSeeder`.
+    """Settings of :class:`CompositeModelSeeder` (``seeding.seed.*``).
 
-    Attributes
-    ----------
-    prior_std_m : float
-        Prior std of the ProMP around the seed, m. 0.03 m: about the spread of repetitions
-        plus the seed's error; the prefix evidence that compares targets needs priors of
-        that width (``docs/tuning/prediction.md``).
-    n_basis : int
-        ProMP basis functions per coordinate.
-    n_samples : int
-        Samples of the seed trajectory, evenly spaced from 0 to T.
-    duration : DurationModel
-        Duration without a given one and without previous durations.
-    default_weights : tuple of 5 float
-        alpha in ``BASIC_COSTS`` order (HJ, JJ, TC, Geo, Enr) without a person model:
-        torque change with a little joint jerk, (0, 0.02, 0.98, 0, 0), as the IOC finds
-        TC-dominated weights on the UE-ADL reaches. Seeding the first trial of every
-        subject, task and arm (32 reaches) with the observed start, end and duration, the
-        seed's wrist is 1.45 cm (mean averaged DTW) from the observation with these
-        weights, 1.54 cm with (0.05, 0.05, 0.8, 0.05, 0.05) and 1.94 cm with
-        ``ioc_worker.person_model.PAPER_START_WEIGHTS`` (the empty GPR's prior mean); a
-        minimum-jerk straight line to the same target is 1.67 cm
-        (``bench/bench_seeding.py``). The three test trials are among the 32.
-    shoulder_lean_ratio : float
-        Shoulder displacement over the wrist displacement (see the module docstring).
-    reach_limit_ratio : float
-        Largest wrist-shoulder distance of the target posture over the arm's reach.
-    out_of_reach : {'lean', 'clamp', 'raise'}
-        What to do with a target beyond the limit.
-    anchor_start : bool
-        Blend the observed-minus-model start offset out over the reach.
-    elbow_swivel : {'least_motion', 'model'}
-        Where the elbow sits on its circle about the shoulder-wrist axis (the swivel
-        angle: the degree of freedom the 3-DoF model lacks, its arm plane contains the
-        forward axis; see the module docstring). ``'least_motion'``: at every instant the
-        model's elbow is turned about that axis to the point of its circle nearest to the
-        observed start elbow (the least elbow displacement); ``'model'``: the model's own
-        elbow. First trials of the 32 UE-ADL sequences (``bench/bench_seeding.py``): elbow
-        averaged DTW 5.3 -> 2.3 cm mean, final elbow 6.1 -> 3.1 cm off; the wrist is the
-        same.
-    task_scales : bool
-        Scale factors S of eq. 6 for the task (five single-cost OCPs, balancing form, as
-        the IOC uses them); False takes S = 1 (faster, but alpha then means something else
-        than in the IOC).
-    ocp : OcpConfig
-        The OCP's discretisation (built once per arm and process).
-    promp_options : tuple of (str, object)
-        Further :class:`ProMP` constructor arguments (``kappa_0``, ``noise_std_m``, ...).
-    spread_samples : int
-        0 (default): the prior std is ``prior_std_m``. n > 0 with a person model: n weight
-        vectors are drawn from the GPR's predictive distribution at (q_s, q_e), each one's
-        OCP is solved (warm started, same S) and drawn like the seed; the RMS deviation of
-        these trajectories from the seed (``Seed.weight_spread_m``) is added in quadrature:
-        ``sqrt(prior_std_m^2 + spread^2)``: what the model lacks plus what the weights
-        leave open. Costs n warm OCP solves (about 25 ms each). Measured: 0.1 mm RMS for
-        10 samples of a 4-point GPR on a 0.9 s forward reach (TC-dominated mixtures draw
-        nearly the same path; even TC against the paper's start weights differs by 2 mm
-        RMS), negligible next to what the model lacks, hence off by default.
-    spread_random_state : int
-        Seed of the weight samples.
-    target_std_m : float or None
-        The target is known: the ProMP prior is tightened at the wrist's end to this std
-        around the target (``ProMP(end_std_m=..., end_dims=wrist)``), m. 0.01: about the
-        scatter of the final wrist position between repetitions of a UE-ADL task (1.0 cm
-        mean distance from the earlier repetitions' mean end); a prior 3-10 cm wide there
-        lets the conditioning on the prefix drag the predicted end away from a target that
-        is known. None: the end is as uncertain as the rest of the seed.
+    With ``spread_samples`` n > 0 and a person model, n weight vectors are drawn from the
+    GPR's predictive distribution at (q_s, q_e) and each one's OCP is solved (warm started,
+    same S); the RMS deviation of these trajectories from the seed
+    (``Seed.weight_spread_m``) is added to ``prior_std_m`` in quadrature.
     """
 
-    prior_std_m: float = 0.03
-    n_basis: int = 10
-    n_samples: int = 101
-    duration: DurationModel = field(default_factory=DurationModel)
-    default_weights: tuple[float, ...] = (0.0, 0.02, 0.98, 0.0, 0.0)
-    shoulder_lean_ratio: float = 0.230
-    reach_limit_ratio: float = 0.98
-    out_of_reach: str = 'lean'
-    anchor_start: bool = True
-    elbow_swivel: str = 'least_motion'
-    task_scales: bool = True
-    ocp: OcpConfig = field(default_factory=lambda: OcpConfig(codegen=True))
-    promp_options: tuple[tuple[str, Any], ...] = ()
-    spread_samples: int = 0
-    spread_random_state: int = 0
-    target_std_m: float | None = 0.01
+    # About the spread of repetitions plus the seed's error (docs/tuning/prediction.md).
+    prior_std_m: float = setting(0.03, 'Prior std of the ProMP around the seed', unit='m',
+                                 low=0.0, low_open=True)
+    n_basis: int = setting(10, 'ProMP basis functions per coordinate', low=2)
+    n_samples: int = setting(101, 'Samples of the seed trajectory, evenly spaced from 0 to T',
+                             low=2)
+    duration: DurationModel = setting(description='Duration without a given one and without '
+                                                  'previous durations',
+                                      default_factory=DurationModel)
+    # Torque change with a little joint jerk: the IOC finds TC-dominated weights on UE-ADL.
+    default_weights: tuple[float, ...] = setting((0.0, 0.02, 0.98, 0.0, 0.0),
+                                                 'alpha (HJ, JJ, TC, Geo, Enr) without a '
+                                                 'person model', low=0.0)
+    shoulder_lean_ratio: float = setting(0.230, 'Shoulder over wrist displacement of the seed '
+                                                '(0: fixed shoulder)', low=0.0, high=1.0,
+                                         high_open=True)
+    # The largest final wrist-shoulder distance observed on UE-ADL, in arm lengths.
+    reach_limit_ratio: float = setting(0.98, 'Largest wrist-shoulder distance of the target '
+                                             "posture over the arm's reach", low=0.0,
+                                       low_open=True, high=1.0)
+    out_of_reach: str = setting('lean', 'What to do with a target beyond reach_limit_ratio',
+                                choices=OUT_OF_REACH_POLICIES)
+    anchor_start: bool = setting(True, 'Blend the observed-minus-model start offset out over '
+                                       'the reach')
+    elbow_swivel: str = setting('least_motion', 'Elbow on its circle about the shoulder-wrist '
+                                                'axis: nearest the observed start elbow or the '
+                                                "model's", choices=ELBOW_SWIVEL_POLICIES)
+    task_scales: bool = setting(True, 'Scale factors S of eq. 6 for the task (five single-cost '
+                                      'OCPs); false: S = 1, faster')
+    ocp: OcpConfig = setting(description="The OCP's discretisation (built once per arm and "
+                                         'process)',
+                             default_factory=lambda: OcpConfig(codegen=True))
+    promp_options: tuple[tuple[str, Any], ...] = setting((), 'Further ProMP constructor '
+                                                             'arguments as (name, value) pairs')
+    # Off: the weights' spread is negligible next to what the model lacks.
+    spread_samples: int = setting(0, 'GPR weight samples whose OCP spread widens the prior '
+                                     '(0: prior_std_m alone)', low=0)
+    spread_random_state: int = setting(0, 'Seed of the weight samples')
+    # About the scatter of the final wrist position between repetitions of a task.
+    target_std_m: float | None = setting(0.01, "Prior std of the wrist's end at the known "
+                                               'target (None: unconstrained)',
+                                         unit='m', low=0.0, low_open=True)
 
     def __post_init__(self) -> None:
-        """Check the ranges of the settings."""
-        if not (math.isfinite(self.prior_std_m) and self.prior_std_m > 0.0):
-            msg = f'prior_std_m: expected a finite positive std, got {self.prior_std_m!r}'
-            raise SeedingError(msg)
-        if not (isinstance(self.spread_samples, int) and self.spread_samples >= 0):
-            msg = f'spread_samples: expected an integer >= 0, got {self.spread_samples!r}'
-            raise SeedingError(msg)
-        if self.n_samples < 2:
-            msg = f'n_samples: expected >= 2, got {self.n_samples!r}'
-            raise SeedingError(msg)
-        if self.target_std_m is not None and not (
-                isinstance(self.target_std_m, (int, float)) and math.isfinite(self.target_std_m)
-                and self.target_std_m > 0.0):
-            msg = ('target_std_m: expected None or a finite positive std, got '
-                   f'{self.target_std_m!r}')
-            raise SeedingError(msg)
-        weights = np.asarray(self.default_weights, dtype=float)
-        if (weights.shape != (len(BASIC_COSTS),) or not np.all(np.isfinite(weights))
-                or np.any(weights < 0.0) or not np.any(weights > 0.0)):
-            msg = (f'default_weights: expected {len(BASIC_COSTS)} non-negative weights '
-                   f'{BASIC_COSTS}, not all zero, got {self.default_weights!r}')
-            raise SeedingError(msg)
-        if not (math.isfinite(self.shoulder_lean_ratio) and 0.0 <= self.shoulder_lean_ratio < 1.0):
-            msg = f'shoulder_lean_ratio: expected in [0, 1), got {self.shoulder_lean_ratio!r}'
-            raise SeedingError(msg)
-        if not 0.0 < self.reach_limit_ratio <= 1.0:
-            msg = f'reach_limit_ratio: expected in (0, 1], got {self.reach_limit_ratio!r}'
-            raise SeedingError(msg)
-        if self.elbow_swivel not in ELBOW_SWIVEL_POLICIES:
-            msg = (f'elbow_swivel: expected one of {ELBOW_SWIVEL_POLICIES}, got '
-                   f'{self.elbow_swivel!r}')
-            raise SeedingError(msg)
-        if self.out_of_reach not in OUT_OF_REACH_POLICIES:
-            msg = (f'out_of_reach: expected one of {OUT_OF_REACH_POLICIES}, got '
-                   f'{self.out_of_reach!r}')
+        """Check every setting; raise :class:`SeedingError` naming the first bad one."""
+        if self.target_std_m is None:
+            # No end constraint: the copy checks every other setting.
+            replace(self, target_std_m=self.prior_std_m)
+            return
+        check_settings(self, SeedingError, 'seeding.seed.')
+        weights = self.default_weights
+        if len(weights) != len(BASIC_COSTS) or not any(w > 0.0 for w in weights):
+            msg = (f'seeding.seed.default_weights: expected {len(BASIC_COSTS)} weights '
+                   f'{BASIC_COSTS}, not all zero, got {weights!r}')
             raise SeedingError(msg)
 
 

@@ -12,30 +12,27 @@ Hand speed
     (``(filter_window - 1) / 2`` samples back on a regular grid): onset and end times are
     then free of the filter's delay, only their detection waits for it. An optional
     exponential smoother (``speed_smoothing_tau_s``, off by default) adds about ``tau`` of
-    uncompensated delay. With the default 9 samples at 100 Hz, 1 mm white noise per axis
-    gives a speed noise of about 0.03 m/s and a 4 Hz, 2 mm tremor a peak of about
-    0.045 m/s, both below the 0.10 m/s onset level.
+    uncompensated delay.
 
 Onset (hysteresis, backdated)
     A movement starts when the speed stays above ``onset_speed_mps`` for
     ``onset_min_duration_s``. The onset time is then backdated to the start of the
-    contiguous run above the lower ``backdate_speed_mps`` that contains the detection (the
-    dataset README's onset definition uses 0.05 m/s), so that a ProMP's phase starts where
-    the movement did. :class:`MovementStarted` reports the detection time, the latency
-    and the samples from the onset to the detection. Measured on the 160 UE-ADL trials
-    (default configuration): latency median 0.14 s (p10 0.12 s, p90 0.19 s, max 0.32 s).
+    contiguous run above the lower ``backdate_speed_mps`` that contains the detection, so
+    that a ProMP's phase (Sec. 4.1) starts where the movement did. :class:`MovementStarted`
+    reports the detection time, the latency and the samples from the onset to the
+    detection.
 
 End (dwell, pause tolerance)
     Inside a movement, a *moving run* is a stretch of speed above ``end_speed_mps`` that
     lasts at least ``resume_min_duration_s`` (or the onset run itself). The movement ends
     ``end_dwell_s`` after the last moving run, and its end time is the last sample of that
-    run. Rule for pauses: a pause shorter than ``end_dwell_s`` (0.3 s by default) followed
-    by a moving run is merged into the movement; speed blips shorter than
-    ``resume_min_duration_s`` at the target (small corrections, marker noise) neither
-    extend nor split it. A movement shorter than ``min_duration_s`` or whose wrist moved
-    less than ``min_displacement_m`` from start to end is cancelled; one longer than
-    ``max_duration_s`` is cancelled and the segmenter waits for the hand to rest
-    (``end_dwell_s`` below ``end_speed_mps``) before it accepts a new onset.
+    run. Rule for pauses: a pause shorter than ``end_dwell_s`` followed by a moving run is
+    merged into the movement; speed blips shorter than ``resume_min_duration_s`` at the
+    target (small corrections, marker noise) neither extend nor split it. A movement
+    shorter than ``min_duration_s`` or whose wrist moved less than ``min_displacement_m``
+    from start to end is cancelled; one longer than ``max_duration_s`` is cancelled and the
+    segmenter waits for the hand to rest (``end_dwell_s`` below ``end_speed_mps``) before
+    it accepts a new onset.
 
 Stream faults
     A sample with a non-finite coordinate (a missing marker) is skipped. A stamp equal to
@@ -60,6 +57,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from hybrid_predictor.errors import SegmentationError
+from reach_common.settings import check_settings, setting
 
 # Tolerance when matching effective (filter) times with sample stamps, s.
 _TIME_EPS_S = 1e-9
@@ -70,72 +68,46 @@ TargetAssigner = Callable[[NDArray[np.float64]], 'int | None']
 
 @dataclass(frozen=True)
 class SegmentationConfig:
-    """Parameters of :class:`OnlineSegmenter` (ROS parameters ``segmentation.<name>``).
+    """Thresholds and times of :class:`OnlineSegmenter` (parameters ``segmentation.*``)."""
 
-    Attributes
-    ----------
-    filter_window : int
-        Samples of the causal least-squares slope (>= 3); 9 = 80 ms at 100 Hz.
-    speed_smoothing_tau_s : float
-        Time constant of an extra exponential smoother on the speed, s; 0 = off.
-    onset_speed_mps : float
-        Speed that must be exceeded for ``onset_min_duration_s`` to detect an onset, m/s.
-    onset_min_duration_s : float
-        How long the speed must stay above ``onset_speed_mps``, s.
-    backdate_speed_mps : float
-        Lower level the onset is backdated to (<= ``onset_speed_mps``), m/s.
-    end_speed_mps : float
-        Below this speed the hand counts as resting (<= ``onset_speed_mps``), m/s.
-    end_dwell_s : float
-        Rest time after the last moving run that ends a movement: the pause tolerance, s.
-    resume_min_duration_s : float
-        Minimal length of a run above ``end_speed_mps`` to count as motion inside a
-        movement (shorter blips are ignored), s.
-    min_duration_s, max_duration_s : float
-        Accepted movement durations (onset to end), s.
-    min_displacement_m : float
-        Minimal wrist distance between start and end posture, m.
-    max_gap_s : float
-        Largest accepted interval between valid samples; longer resets, s.
-    backdate_max_s : float
-        History kept for backdating the onset, s.
-
-    """
-
-    filter_window: int = 9
-    speed_smoothing_tau_s: float = 0.0
-    onset_speed_mps: float = 0.10
-    onset_min_duration_s: float = 0.05
-    backdate_speed_mps: float = 0.05
-    end_speed_mps: float = 0.05
-    end_dwell_s: float = 0.30
-    resume_min_duration_s: float = 0.10
-    min_duration_s: float = 0.30
-    max_duration_s: float = 4.0
-    min_displacement_m: float = 0.05
-    max_gap_s: float = 0.10
-    backdate_max_s: float = 1.0
+    # 9 samples = 80 ms at 100 Hz: speed noise well below the onset level.
+    filter_window: int = setting(9, 'Samples of the causal least-squares slope of the wrist',
+                                 low=3)
+    speed_smoothing_tau_s: float = setting(0.0, 'Time constant of an extra exponential '
+                                                'smoother on the speed (0: off)', unit='s',
+                                           low=0.0)
+    onset_speed_mps: float = setting(0.10, 'Speed to exceed for onset_min_duration_s to '
+                                           'detect an onset', unit='m/s', low=0.0,
+                                     low_open=True)
+    onset_min_duration_s: float = setting(0.05, 'How long the speed must stay above '
+                                                'onset_speed_mps', unit='s', low=0.0,
+                                          low_open=True)
+    # The dataset's own onset definition uses 0.05 m/s.
+    backdate_speed_mps: float = setting(0.05, 'Lower level the onset is backdated to (<= '
+                                              'onset_speed_mps)', unit='m/s', low=0.0,
+                                        low_open=True)
+    end_speed_mps: float = setting(0.05, 'Speed below which the hand counts as resting (<= '
+                                         'onset_speed_mps)', unit='m/s', low=0.0,
+                                   low_open=True)
+    end_dwell_s: float = setting(0.30, 'Rest after the last moving run that ends a movement: '
+                                       'the pause tolerance', unit='s', low=0.0, low_open=True)
+    resume_min_duration_s: float = setting(0.10, 'Shortest run above end_speed_mps that counts '
+                                                 'as motion inside a movement', unit='s',
+                                           low=0.0, low_open=True)
+    min_duration_s: float = setting(0.30, 'Shortest accepted movement, onset to end', unit='s',
+                                    low=0.0, low_open=True)
+    max_duration_s: float = setting(4.0, 'Longest accepted movement, onset to end', unit='s',
+                                    low=0.0, low_open=True)
+    min_displacement_m: float = setting(0.05, 'Shortest wrist distance between start and end '
+                                              'posture', unit='m', low=0.0, low_open=True)
+    max_gap_s: float = setting(0.10, 'Longest interval between valid samples; a longer one '
+                                     'resets', unit='s', low=0.0, low_open=True)
+    backdate_max_s: float = setting(1.0, 'History kept for backdating the onset', unit='s',
+                                    low=0.0, low_open=True)
 
     def __post_init__(self) -> None:
-        """Check every parameter; raise :class:`SegmentationError` naming the first bad one."""
-        if (not isinstance(self.filter_window, (int, np.integer))
-                or isinstance(self.filter_window, bool) or self.filter_window < 3):
-            msg = ('segmentation.filter_window: expected an integer >= 3, got '
-                   f'{self.filter_window!r}')
-            raise SegmentationError(msg)
-        positive = ('onset_speed_mps', 'onset_min_duration_s', 'backdate_speed_mps',
-                    'end_speed_mps', 'end_dwell_s', 'resume_min_duration_s', 'min_duration_s',
-                    'max_duration_s', 'min_displacement_m', 'max_gap_s', 'backdate_max_s')
-        for name in positive + ('speed_smoothing_tau_s',):
-            value = getattr(self, name)
-            ok = (isinstance(value, (int, float, np.floating)) and not isinstance(value, bool)
-                  and math.isfinite(value)
-                  and (value > 0.0 or (name == 'speed_smoothing_tau_s' and value == 0.0)))
-            if not ok:
-                expected = ('a finite number >= 0' if name == 'speed_smoothing_tau_s'
-                            else 'a finite positive number')
-                msg = f'segmentation.{name}: expected {expected}, got {value!r}'
-                raise SegmentationError(msg)
+        """Check every setting; raise :class:`SegmentationError` naming the first bad one."""
+        check_settings(self, SegmentationError, 'segmentation.')
         for name in ('backdate_speed_mps', 'end_speed_mps'):
             if getattr(self, name) > self.onset_speed_mps:
                 msg = (f'segmentation.{name}: expected <= onset_speed_mps '

@@ -4,13 +4,11 @@ Candidates
     :class:`TargetSet` holds candidate target positions (world frame, m) and how many past
     movements ended at each. Targets are *known* (from configuration or the ``targets``
     topic, :meth:`TargetSet.set_known`) or *discovered* by clustering movement end points
-    online: an end point within ``cluster_radius_m`` (default 8 cm) of the nearest target
-    joins it, otherwise it founds a new target (leader clustering). A discovered target's
-    position is the running mean of its end points; a known one never moves. The result
-    depends on the order of the end points only when clusters are closer than about two
-    radii; reach targets are tens of cm apart while a person's end points for one target
-    lie within a few cm (UE-ADL: per task and arm, within 2-4 cm), so the radius separates
-    them. With discovery off (``discover = False``) an end point away from every target is
+    online: an end point within ``cluster_radius_m`` of the nearest target joins it,
+    otherwise it founds a new target (leader clustering). A discovered target's position is
+    the running mean of its end points; a known one never moves. The result depends on the
+    order of the end points only when clusters are closer than about two radii. With
+    discovery off (``discover = False``) an end point away from every target is
     *unknown* (``None``).
 
 Posterior while a movement unfolds
@@ -23,9 +21,8 @@ Posterior while a movement unfolds
       elapsed time over the model's mean duration (``duration_mean_s_``, clipped to 1).
       With ``align_start`` the prefix is translated so that its first sample lies on the
       model's mean start (``mean_trajectory``): where the movement starts says nothing
-      about where it goes, only the displacement does. ``evidence_weight`` (0.1) tempers
-      the likelihood as in :mod:`hybrid_predictor.phase`: 100 Hz samples are far from
-      independent given a ProMP fitted on a few movements.
+      about where it goes, only the displacement does. ``evidence_weight`` tempers the
+      likelihood as in :mod:`hybrid_predictor.phase`.
     - a target without a model gets a geometric, von Mises-Fisher-like score of the wrist
       displacement ``d`` since the onset against the unit direction ``u`` from the start
       to the target: ``kappa * (cos(angle(d, u)) - 1)`` with
@@ -64,6 +61,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from hybrid_predictor.errors import TargetError
+from reach_common.settings import check_settings, setting
 
 POLICIES = ('mixture', 'most_likely')
 _POINTS = ('shoulder', 'elbow', 'wrist')
@@ -78,73 +76,42 @@ class TargetModel(Protocol):
 
 @dataclass(frozen=True)
 class TargetConfig:
-    """Parameters of target discovery and inference (ROS parameters ``targets.<name>``).
+    """Target discovery, the :class:`TargetPosterior` and the policy (``targets.*``)."""
 
-    Attributes
-    ----------
-    cluster_radius_m : float
-        Assignment / clustering radius around a target, m.
-    discover : bool
-        Found new targets from end points away from every target.
-    prior_pseudo_count : float
-        Dirichlet pseudo-count added to every target's count for the prior (> 0).
-    evidence_weight : float
-        Tempering of the models' log-likelihood, in (0, 1].
-    default_duration_s : float
-        Phase scale for a model without ``duration_mean_s_``, s.
-    align_start : bool
-        Translate the prefix onto the model's mean start before scoring.
-    direction_noise_m : float
-        Noise of the wrist displacement in the geometric fallback, m.
-    path_angle_sd_rad : float
-        Spread of the displacement direction around the target direction, rad.
-    overshoot_sd_m : float
-        Scale of the penalty for progress beyond a target, m.
-    observed_points : tuple of str
-        Points stacked (in this order) into a model's observation vector.
-    policy : str
-        Published policy, ``'mixture'`` or ``'most_likely'``.
-
-    """
-
-    cluster_radius_m: float = 0.08
-    discover: bool = True
-    prior_pseudo_count: float = 1.0
-    evidence_weight: float = 0.1
-    default_duration_s: float = 1.0
-    align_start: bool = True
-    direction_noise_m: float = 0.01
-    path_angle_sd_rad: float = 0.35
-    overshoot_sd_m: float = 0.05
-    observed_points: tuple[str, ...] = ('elbow', 'wrist')
-    policy: str = 'mixture'
+    # A person's end points for one target lie within a few cm, targets tens of cm apart.
+    cluster_radius_m: float = setting(0.08, 'Assignment and clustering radius around a target',
+                                      unit='m', low=0.0, low_open=True)
+    discover: bool = setting(True, 'Found new targets from end points away from every target')
+    prior_pseudo_count: float = setting(1.0, "Dirichlet pseudo-count added to every target's "
+                                             'count for the prior', low=0.0, low_open=True)
+    # 100 Hz samples are far from independent given a ProMP fitted on a few movements.
+    evidence_weight: float = setting(0.1, "Tempering of the models' log-likelihood", low=0.0,
+                                     low_open=True, high=1.0)
+    default_duration_s: float = setting(1.0, 'Phase scale of a model without duration_mean_s_',
+                                        unit='s', low=0.0, low_open=True)
+    align_start: bool = setting(True, "Translate the prefix onto the model's mean start before "
+                                      'scoring')
+    direction_noise_m: float = setting(0.01, 'Noise of the wrist displacement in the geometric '
+                                             'score', unit='m', low=0.0, low_open=True)
+    path_angle_sd_rad: float = setting(0.35, 'Spread of the displacement direction around the '
+                                             'target direction', unit='rad', low=0.0,
+                                       low_open=True)
+    overshoot_sd_m: float = setting(0.05, 'Scale of the penalty for progress beyond a target',
+                                    unit='m', low=0.0, low_open=True)
+    observed_points: tuple[str, ...] = setting(('elbow', 'wrist'), 'Points stacked, in this '
+                                                                   "order, into a model's "
+                                                                   'observation vector',
+                                               choices=_POINTS)
+    policy: str = setting('mixture', 'Published policy: moment-matched mixture or the '
+                                     'most likely target', choices=POLICIES)
 
     def __post_init__(self) -> None:
-        """Check every parameter; raise :class:`TargetError` naming the first bad one."""
-        for name in ('cluster_radius_m', 'prior_pseudo_count', 'evidence_weight',
-                     'default_duration_s', 'direction_noise_m', 'path_angle_sd_rad',
-                     'overshoot_sd_m'):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float, np.floating)) and not isinstance(value, bool)
-                    and math.isfinite(value) and value > 0.0):
-                msg = f'targets.{name}: expected a finite positive number, got {value!r}'
-                raise TargetError(msg)
-        if self.evidence_weight > 1.0:
-            msg = ('targets.evidence_weight: expected a value in (0, 1], got '
-                   f'{self.evidence_weight}')
-            raise TargetError(msg)
-        for name in ('discover', 'align_start'):
-            if not isinstance(getattr(self, name), bool):
-                msg = f'targets.{name}: expected a bool, got {getattr(self, name)!r}'
-                raise TargetError(msg)
+        """Check every setting; raise :class:`TargetError` naming the first bad one."""
+        check_settings(self, TargetError, 'targets.')
         points = self.observed_points
-        if (not isinstance(points, tuple) or not points or len(set(points)) != len(points)
-                or any(p not in _POINTS for p in points)):
-            msg = (f'targets.observed_points: expected a non-empty tuple of distinct names '
-                   f'among {", ".join(_POINTS)}, got {points!r}')
-            raise TargetError(msg)
-        if self.policy not in POLICIES:
-            msg = f'targets.policy: expected one of {", ".join(POLICIES)}, got {self.policy!r}'
+        if not points or len(set(points)) != len(points):
+            msg = (f'targets.observed_points: expected a non-empty tuple of distinct names, '
+                   f'got {points!r}')
             raise TargetError(msg)
 
 

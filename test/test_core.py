@@ -515,7 +515,7 @@ def test_config_validation(arm):
         SeedingConfig(fallback_elbow_ratio=2.0)
     with pytest.raises(PipelineError, match='prediction.target_onset_window_s'):
         PredictionConfig(target_onset_window_s=-0.1)
-    with pytest.raises(PipelineError, match=r'converged_n_samples: expected an integer >= 2'):
+    with pytest.raises(PipelineError, match='converged_n_samples: expected >= 2'):
         ModelConfig(converged_n_samples=1)
     with pytest.raises(PipelineError, match='promp.kl_threshold'):
         ModelConfig(kl_threshold=float('nan'))
