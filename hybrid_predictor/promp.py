@@ -27,9 +27,6 @@ set through quantities a user can judge:
   ``kappa_0`` has no effect on the mean);
 - ``end_std_m`` (optional): the seed's end point is known to within this std (the known
   target of the wrist): ``Sigma_0`` is conditioned on the end of those coordinates.
-  On UE-ADL at k = 1 (seed only, 30 % observed) a 1 cm end std (about the scatter of the
-  final wrist position between repetitions, 1.0 cm) takes the wrist's averaged DTW from
-  0.86 to 0.73 cm.
 
 The weight distribution is the posterior mean of ``(mu_w, Sigma_w)``::
 
@@ -51,11 +48,11 @@ Only positions are modelled: eq. (10) stacks velocities too, but the observation
 positions and velocities follow from the same weights.
 
 Defaults and why: K = 10 basis functions with width = centre spacing (a ~1 s reach is
-smooth; 8-14 gave the same leave-one-out errors on the UE-ADL data), observation noise
-5 mm, ``prior_std_m`` 5 cm for a ProMP learned from demonstrations only and 3 cm around a
-seed (the predictor node's: targets compared by their prefix evidence need equally wide
-priors), ``prior_length_scale`` 0.25, ``kappa_0`` 0.1 (the seed's mean is worth a tenth of
-a demonstration, the node's) and ``prior_strength`` 1, duration prior sd 0.15 s.
+smooth), observation noise 5 mm, ``prior_std_m`` 5 cm for a ProMP learned from
+demonstrations only and 3 cm around a seed (the predictor node's: targets compared by
+their prefix evidence need equally wide priors), ``prior_length_scale`` 0.25, ``kappa_0``
+0.1 (the seed's mean is worth a tenth of a demonstration, the node's) and
+``prior_strength`` 1, duration prior sd 0.15 s.
 
 Frame: the ProMP does not care; it models whatever coordinates it is given. The product
 feeds world-frame positions (REP-103: x forward, y left, z up, metres); a seed from the
@@ -322,7 +319,7 @@ class ProMP:
         [0, 1], so it is relative to about ``n_samples / K``).
     noise_std_m : float or sequence of float
         Observation noise std per coordinate (eq. 10: ``Sigma_y``), m; the default 5 mm is
-        about the marker-reconstruction error of the dataset (forearm-length SD 4 mm).
+        about the marker-reconstruction error of the dataset.
     prior_std_m : float
         Prior std of each coordinate at every phase, m (see the module docstring).
     prior_length_scale : float
