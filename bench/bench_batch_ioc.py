@@ -1,6 +1,6 @@
 """Batch IOC on a Dask local cluster: speed-up of 2 workers over 1 on the same cases.
 
-Target of the issue: >= 1.8x with 2 workers. Cluster start-up and each worker's OCP
+Target: >= 1.8x with 2 workers. Cluster start-up and each worker's OCP
 build are excluded (a warm-up case per worker runs first). The baseline printed first is
 the machine's own ceiling: the throughput of two CPU-bound processes of a plain loop
 against one (on the 2-core machines here it measured 1.23x, not 2x).

@@ -1,6 +1,6 @@
 """One full IOC (three upper-level runs) on real UE-ADL reaches: time per trajectory.
 
-Target of issue 3: <= 5 s median per trajectory on a 2-core machine. Compares, in the same
+Target: <= 5 s median per trajectory on a 2-core machine. Compares, in the same
 process and interleaved case by case (so that the load of a shared machine hits both
 alike), the settings before the speed-up (``OLD``) with the current defaults
 (``IocConfig()``), each with the three runs one after another (as the worker node and the

@@ -184,9 +184,9 @@
           n_intervals: 50
           # Gauss-Legendre points per interval for the cost integrals, >= 1
           n_quadrature: 2
-          # qd limit rad s
+          # Bound on every joint velocity (inf: none), rad/s, > 0
           qd_limit_rad_s: inf
-          # qdd limit rad s2
+          # Bound on every joint acceleration (inf: none), rad/s^2, > 0
           qdd_limit_rad_s2: inf
           # Relative weight of the joint-jerk regulariser of degenerate single-cost problems, >=
           # 0

@@ -73,7 +73,7 @@ branch).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 import math
 import time
 from typing import Any, Sequence
@@ -192,14 +192,10 @@ class SeedConfig:
     # About the scatter of the final wrist position between repetitions of a task.
     target_std_m: float | None = setting(0.01, "Prior std of the wrist's end at the known "
                                                'target (None: unconstrained)',
-                                         unit='m', low=0.0, low_open=True)
+                                         unit='m', low=0.0, low_open=True, optional=True)
 
     def __post_init__(self) -> None:
         """Check every setting; raise :class:`SeedingError` naming the first bad one."""
-        if self.target_std_m is None:
-            # No end constraint: the copy checks every other setting.
-            replace(self, target_std_m=self.prior_std_m)
-            return
         check_settings(self, SeedingError, 'seeding.seed.')
         weights = self.default_weights
         if len(weights) != len(BASIC_COSTS) or not any(w > 0.0 for w in weights):

@@ -43,7 +43,7 @@ from ioc_worker.costs import BASIC_COSTS, cost_index, N_COSTS
 from ioc_worker.dtw import averaged_dtw, dtw_distance
 from ioc_worker.errors import IocError, OcpSolveError
 from ioc_worker.ocp import OcpConfig, OcpSolution, ReachingOcp, scale_factors_from_optima
-from reach_common.settings import setting
+from reach_common.settings import check_settings, setting
 
 # The paper's start point, in BASIC_COSTS order (HJ, JJ, TC, Geo, Enr).
 PAPER_START = (0.5, 1.0, 0.5, 0.5, 0.5)
@@ -322,7 +322,7 @@ class IocConfig:
     # Looser search solves cost fewer IPOPT iterations for the same D of each weight.
     search_tol: float | None = setting(1e-4, 'IPOPT tolerance of the lower-level solves '
                                              'during the search (None: ocp.tol)',
-                                       low=0.0, low_open=True)
+                                       low=0.0, low_open=True, optional=True)
     restart: str = setting('converged', 'When a run restarts with another weight fixed',
                            choices=('converged', 'on_bound'))
     warm_single_costs: bool = setting(True, 'Warm start the single-cost problems (S, eq. 6) '
@@ -332,14 +332,8 @@ class IocConfig:
                              default_factory=lambda: OcpConfig(codegen=True))
 
     def __post_init__(self) -> None:
-        """Check the options that would otherwise fail late or silently."""
-        if self.restart not in ('converged', 'on_bound'):
-            msg = f"restart must be 'converged' or 'on_bound', got {self.restart!r}"
-            raise IocError(msg)
-        if self.search_tol is not None and not (
-                np.isfinite(self.search_tol) and self.search_tol > 0.0):
-            msg = f'search_tol must be None or finite and > 0, got {self.search_tol!r}'
-            raise IocError(msg)
+        """Check every setting; raise :class:`IocError` naming the first bad one."""
+        check_settings(self, IocError, 'ioc.')
 
 
 @dataclass(frozen=True)

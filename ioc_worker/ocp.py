@@ -93,8 +93,7 @@ _DEGENERATE_ALONE = ('Enr', 'Geo')
 class OcpConfig:
     """Discretisation and solver settings of the reaching OCP, fixed when the NLP is built.
 
-    ``qd_limit_rad_s`` and ``qdd_limit_rad_s2`` bound joint velocities (rad/s) and
-    accelerations (rad/s^2) symmetrically (inf: no bound). ``ipopt_options`` are further
+    The joint velocity and acceleration limits are symmetric. ``ipopt_options`` are further
     IPOPT options (names without the ``ipopt.`` prefix) for
     both solvers. With ``codegen`` and no working compiler the solvers fall back to
     CasADi's virtual machine with a RuntimeWarning. Compiled libraries are kept under
@@ -109,8 +108,10 @@ class OcpConfig:
     smoothing: CostSmoothing = setting(
         description='Smoothing of the absolute work and geodesic integrands',
         default_factory=CostSmoothing)
-    qd_limit_rad_s: float = math.inf
-    qdd_limit_rad_s2: float = math.inf
+    qd_limit_rad_s: float = setting(math.inf, 'Bound on every joint velocity (inf: none)',
+                                    unit='rad/s', low=0.0, low_open=True, allow_inf=True)
+    qdd_limit_rad_s2: float = setting(math.inf, 'Bound on every joint acceleration (inf: none)',
+                                      unit='rad/s^2', low=0.0, low_open=True, allow_inf=True)
     tol: float = setting(1e-8, 'IPOPT tol and constr_viol_tol', low=0.0, low_open=True)
     max_iter: int = setting(500, 'IPOPT iteration limit', low=1)
     warm_mu_init: float = setting(1e-6, 'Initial barrier parameter of warm-started solves',

@@ -39,6 +39,10 @@ class Setting:
         The bound itself is excluded.
     choices : tuple or None
         The allowed values of a string (or of every item of a tuple of strings).
+    optional : bool
+        None is also accepted (it means the feature is off or a default applies).
+    allow_inf : bool
+        Infinity is accepted within the bounds (it means no limit).
 
     """
 
@@ -49,6 +53,8 @@ class Setting:
     low_open: bool = False
     high_open: bool = False
     choices: tuple | None = None
+    optional: bool = False
+    allow_inf: bool = False
 
     def range_text(self) -> str:
         """Return the valid range as text, e.g. ``'> 0'``, ``'[0, 1]'``; '' if none."""
@@ -80,7 +86,7 @@ class Setting:
                 if self.low is None and self.high is None:
                     continue
                 return f'expected a number {self.range_text()}'
-            if not math.isfinite(item):
+            if math.isnan(item) or (math.isinf(item) and not self.allow_inf):
                 return 'expected a finite number'
             if self.low is not None and (item < self.low or (self.low_open
                                                              and item == self.low)):
@@ -93,11 +99,11 @@ class Setting:
 
 def setting(default: Any = dataclasses.MISSING, description: str = '', *, unit: str = '',
             low: float | None = None, high: float | None = None, low_open: bool = False,
-            high_open: bool = False, choices: tuple | None = None,
-            default_factory: Any = dataclasses.MISSING) -> Any:
+            high_open: bool = False, choices: tuple | None = None, optional: bool = False,
+            allow_inf: bool = False, default_factory: Any = dataclasses.MISSING) -> Any:
     """Return a dataclass field whose metadata holds its :class:`Setting`."""
     meta = {_KEY: Setting(description, unit, low, high, low_open, high_open,
-                          None if choices is None else tuple(choices))}
+                          None if choices is None else tuple(choices), optional, allow_inf)}
     if default_factory is not dataclasses.MISSING:
         return dataclasses.field(default_factory=default_factory, metadata=meta)
     return dataclasses.field(default=default, metadata=meta)
@@ -119,9 +125,11 @@ def check_settings(config: Any, error: type[Exception], prefix: str = '') -> Non
     for field in dataclasses.fields(config):
         value = getattr(config, field.name)
         name = f'{prefix}{field.name}'
+        spec = setting_of(field)
+        if value is None and spec is not None and spec.optional:
+            continue
         default = defaults.get(field.name, dataclasses.MISSING)
         problem = _type_problem(value, default)
-        spec = setting_of(field)
         if problem is None and spec is not None:
             problem = spec.problem(value)
         if problem is not None:

@@ -3,8 +3,8 @@
 Each field of a (nested) config dataclass becomes one parameter named by its dotted path
 (``segmentation.onset_speed_mps``), with the field's default as the parameter default.
 Its description and range come from the field's :class:`reach_common.settings.Setting`
-(a ``FloatingPointRange`` / ``IntegerRange`` where both bounds are given), or else from the
-dataclass's numpydoc ``Attributes`` section. Values are read once at start and turned at
+(a ``FloatingPointRange`` / ``IntegerRange`` where both bounds are given); a field without
+one cannot become a parameter. Values are read once at start and turned at
 once into a new frozen config, so cores never read ROS parameters; the config's own
 validation reports a bad value with its name.
 """
@@ -12,7 +12,6 @@ validation reports a bad value with its name.
 from __future__ import annotations
 
 import dataclasses
-import re
 import textwrap
 from typing import Any
 
@@ -21,40 +20,6 @@ from rcl_interfaces.msg import (
 )
 
 from reach_common.settings import Setting, setting_of
-
-_ATTRIBUTE_LINE = re.compile(r'^(\s*)([a-z_][a-z0-9_, ]*) : (.+)$')
-
-
-def attribute_descriptions(cls: type) -> dict[str, str]:
-    """Return {field name: description} from a class's numpydoc ``Attributes`` section."""
-    doc = cls.__doc__ or ''
-    lines = doc.splitlines()
-    try:
-        start = next(i for i, line in enumerate(lines) if line.strip() == 'Attributes')
-    except StopIteration:
-        return {}
-    descriptions: dict[str, str] = {}
-    kinds: dict[str, str] = {}
-    names: list[str] = []
-    indent = None
-    for line in lines[start + 2:]:
-        match = _ATTRIBUTE_LINE.match(line)
-        if match and (indent is None or len(match.group(1)) == indent):
-            indent = len(match.group(1))
-            names = [n.strip() for n in match.group(2).split(',')]
-            for name in names:
-                kinds[name] = match.group(3).strip()
-                descriptions[name] = ''
-            continue
-        if not line.strip():
-            if names:
-                continue
-            break
-        if indent is not None and len(line) - len(line.lstrip()) <= indent:
-            break
-        for name in names:
-            descriptions[name] = f'{descriptions[name]} {line.strip()}'.strip()
-    return {name: descriptions[name] or kinds[name] for name in descriptions}
 
 
 def _parameter_type(value: Any) -> int | None:
@@ -74,12 +39,14 @@ def _parameter_type(value: Any) -> int | None:
     return None
 
 
-def _descriptor(name: str, kind: int, spec: Setting | None,
-                fallback: str) -> ParameterDescriptor:
+def _descriptor(name: str, kind: int, spec: Setting | None) -> ParameterDescriptor:
     """Return a read-only descriptor with the setting's one line and range."""
+    if spec is None:
+        msg = f'{name}: a ROS parameter needs a setting(...) field (description, unit, range)'
+        raise TypeError(msg)
     descriptor = ParameterDescriptor(name=name, type=kind, read_only=True,
-                                     description=fallback if spec is None else spec.summary())
-    if spec is None or spec.low is None or spec.high is None:
+                                     description=spec.summary())
+    if spec.low is None or spec.high is None:
         return descriptor
     if kind == ParameterType.PARAMETER_DOUBLE:
         descriptor.floating_point_range = [FloatingPointRange(
@@ -102,7 +69,6 @@ def declare_config(node: Any, config: Any, prefix: str = '') -> None:
     prefix : str
         Group of this config (``'segmentation.'``), empty at the top.
     """
-    descriptions = attribute_descriptions(type(config))
     for field in dataclasses.fields(config):
         value = getattr(config, field.name)
         name = f'{prefix}{field.name}'
@@ -112,8 +78,7 @@ def declare_config(node: Any, config: Any, prefix: str = '') -> None:
         kind = _parameter_type(value)
         if kind is None:
             continue
-        descriptor = _descriptor(name, kind, setting_of(field),
-                                 descriptions.get(field.name, field.name.replace('_', ' ')))
+        descriptor = _descriptor(name, kind, setting_of(field))
         default = list(value) if isinstance(value, tuple) else value
         if kind == ParameterType.PARAMETER_DOUBLE_ARRAY:
             default = [float(v) for v in default]

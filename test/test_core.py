@@ -263,7 +263,7 @@ def _probability_at(outputs, movement, target, fraction=FRACTION):
 
 
 def test_new_target_takes_the_posterior(run, stream, arm):
-    """After F1-5 and A1, the prefix of A2 (and A3) at 30 % puts A first (issue 4)."""
+    """After F1-5 and A1, the prefix of A2 (and A3) at 30 % puts A first."""
     core, outputs = run
     t, x, _ = stream
     movements = _movements(t, x)

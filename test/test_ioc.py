@@ -116,7 +116,7 @@ def test_input_errors():
         basic_weights([0.1, -0.2, 0.3, 0.4, 0.5])
     with pytest.raises(IocError, match='no reach'):
         reach_window(np.arange(50) * 0.01, np.zeros((50, 3)))
-    with pytest.raises(IocError, match="restart must be 'converged' or 'on_bound'"):
+    with pytest.raises(IocError, match="ioc.restart: expected one of 'converged', 'on_bound'"):
         IocConfig(restart='never')
-    with pytest.raises(IocError, match='search_tol must be None or finite and > 0'):
+    with pytest.raises(IocError, match='ioc.search_tol: expected > 0'):
         IocConfig(search_tol=0.0)

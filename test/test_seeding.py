@@ -33,7 +33,7 @@ REAL_TRIALS = (('ADL003', 'FR1'), ('ADL003', 'AR1'), ('ADL008', 'FL1'))
 # arms; bench_seeding.py). What remains is what the model lacks: trunk motion beyond the
 # fitted lean, shoulder roll, the person's own timing. 3.5 cm is 1.3x the worst of the three.
 SEED_DTW_BOUND_M = 0.035
-# Seed over minimum-jerk averaged DTW, per trial: the issue asks for at most 1.10 at k = 1
+# Seed over minimum-jerk averaged DTW, per trial: the target is at most 1.10 at k = 1
 # (measured 0.90-0.95 here).
 MIN_JERK_RATIO_BOUND = 1.10
 # Averaged DTW of the seed's elbow mean to the observed elbow, elbow_swivel='least_motion'

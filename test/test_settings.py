@@ -49,3 +49,26 @@ def test_bad_values_are_refused_by_name(changes, match):
 
 def test_good_values_pass():
     assert Example(speed_mps=2, share=1.0, count=1, kind='slow').speed_mps == 2
+
+
+@dataclass(frozen=True)
+class Limits:
+    tol: float = setting(1e-4, 'Tolerance (None: the default)', low=0.0, low_open=True,
+                         optional=True)
+    limit: float = setting(float('inf'), 'Bound (inf: none)', low=0.0, allow_inf=True)
+
+    def __post_init__(self):
+        check_settings(self, ConfigError, 'limits.')
+
+
+def test_optional_takes_none_and_allow_inf_takes_infinity_but_never_nan():
+    assert Limits(tol=None).tol is None
+    assert Limits(limit=2.0).limit == 2.0
+    with pytest.raises(ConfigError, match='limits.tol: expected > 0'):
+        Limits(tol=0.0)
+    with pytest.raises(ConfigError, match='limits.limit: expected a finite number'):
+        Limits(limit=float('nan'))
+    with pytest.raises(ConfigError, match='limits.limit: expected >= 0'):
+        Limits(limit=float('-inf'))
+    with pytest.raises(ConfigError, match='speed_mps: expected a finite number'):
+        Example(speed_mps=float('inf'))
