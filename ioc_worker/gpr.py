@@ -1,52 +1,30 @@
 """GPR from start and end postures to cost weights: alpha* = GPR(q_s, q_e) (paper eq. 9).
 
-The IOC gives, for one observed reach, a weight vector alpha* over the five basic costs of
-eq. 4, in the order of :data:`COST_NAMES`, non-negative and summing to one. This module maps
-the start and end postures ``(q_s, q_e)`` (arm model joints, rad) to such a weight vector
-with Gaussian process regression, mean and variance: :class:`WeightGpr` for the population,
-:class:`PersonGpr` for one person (Sec. 4.3.3).
+The IOC gives, per observed reach, weights alpha* over the five basic costs of eq. 4 (order
+:data:`COST_NAMES`, non-negative, summing to one). :class:`WeightGpr` (population) and
+:class:`PersonGpr` (one person, Sec. 4.3.3) map ``(q_s, q_e)`` (arm model joints, rad) to
+such weights, with mean and variance.
 
-Coordinates
------------
-A GP on the raw weights would predict negative weights and sums other than one. The
-weights are therefore modelled in isometric log-ratio (ILR) coordinates of the 5-part
-simplex: ``z = V^T log(alpha)`` with ``V`` (5, 4) an orthonormal (Helmert) basis of the
-sum-zero subspace, and mapped back by ``alpha = softmax(V z)``, which is always a valid
-weight vector. The IOC may return exact zeros; every weight is floored at
-``weight_floor`` (default 1e-4) and the vector renormalised before the log, so a zero
-weight becomes "1e-4 of the total", log(2000) = 7.6 below an equal share (0.2). The ILR basis
-is isometric, and all four coordinates share one kernel, so the model does not depend on
-which basis or which reference cost is chosen (an additive log-ratio would single one
-out). The predictive mean on the simplex is the back-transformed mean (the centre of the
-logistic-normal distribution); the spread on the simplex is given by the delta method
-(:meth:`predict` with ``return_cov=True``) or by samples (:meth:`sample`).
+Coordinates: the weights are modelled in isometric log-ratio (ILR) coordinates of the
+5-part simplex, ``z = V^T log(alpha)`` with ``V`` (5, 4) an orthonormal (Helmert) basis of
+the sum-zero subspace, and mapped back by ``alpha = softmax(V z)``, so every prediction is
+a valid weight vector. Weights are floored at ``weight_floor`` and renormalised before the
+log, because the IOC may return exact zeros. The basis is isometric and the four
+coordinates share one kernel, so no reference cost is singled out. The spread on the
+simplex is given by the delta method (:meth:`predict`) or by samples (:meth:`sample`).
 
-Kernel
-------
-``k = c * RBF(x, x'; l_1..l_6) + w * delta(x, x')`` on inputs normalised by fixed, physical
-ranges (:data:`INPUT_OFFSET_RAD`, :data:`INPUT_SCALE_RAD`, the joint ranges of real reaches
-mapped to [-1, 1]), not by the training data, so one or two points are normalised the same
-way as a thousand. Hyperparameters are fitted by maximising the marginal likelihood within
-bounds that keep one to three points sane (length scales in [0.1, 100] normalised units,
-amplitude c >= 0.1, noise w >= 1e-5, in squared log-ratio units: one point cannot
-claim the map is constant to better than a log-ratio std of 0.3).
+Kernel: ``k = c * RBF(x, x'; l_1..l_6) + w * delta(x, x')`` on inputs normalised by fixed
+physical joint ranges (:data:`INPUT_OFFSET_RAD`, :data:`INPUT_SCALE_RAD`), not by the
+training data, so one point is normalised as a thousand are; the marginal-likelihood fit is
+bounded so that one to three points stay sane.
 
-Population and persons
-----------------------
-:class:`WeightGpr` is the population model: constant mean (the mean log-ratio of its data)
-plus the GP above. With no data at all it predicts :data:`PAPER_START_WEIGHTS`, the
-paper's IOC start (0.5, 1, 0.5, 0.5, 0.5) normalised (Sec. 3.2.3: joint jerk weighted 1 gave
-the best results in most cases), which is also where the IOC begins its search.
-
-:class:`PersonGpr` is a person's model: the population prediction plus a person GP on the
-log-ratio residuals with prior mean zero, kernel ``c0 + c1 * RBF(l_pop) + w`` (a
-person-wide offset ``c0``, a posture-dependent deviation ``c1`` with the population's
-length scales, and the per-reach IOC scatter ``w``). With no personal data it returns the
-population; a few results shrink towards the population (with the prior ``c0 + c1 = w``
-one result moves halfway at its own posture, two results two thirds); as results
-accumulate it follows the person. Below ``min_points_to_optimize`` results the person
-hyperparameters are the prior ones (marginal likelihood cannot separate person offset from
-scatter with one or two points); from there on ``c0, c1, w`` are fitted.
+:class:`WeightGpr` has a constant mean (its data's mean log-ratio); without data it
+predicts :data:`PAPER_START_WEIGHTS`, the paper's IOC start (Sec. 3.2.3). :class:`PersonGpr`
+adds to the population prediction a person GP on the log-ratio residuals with prior mean
+zero and kernel ``c0 + c1 * RBF(l_pop) + w`` (person-wide offset, posture-dependent
+deviation, per-reach IOC scatter): few results shrink towards the population, many follow
+the person. Below ``min_points_to_optimize`` results ``c0, c1, w`` keep their prior values
+(the marginal likelihood cannot separate offset from scatter with one or two points).
 """
 
 from __future__ import annotations
@@ -207,9 +185,14 @@ def _check_training_data(x_rad: Any, alpha: Any) -> tuple[np.ndarray, np.ndarray
     return x, a
 
 
-def _fit_gp(kernel, x_norm: np.ndarray, y: np.ndarray, optimize: bool, n_restarts: int,
-            random_state: int) -> GaussianProcessRegressor:
-    """Fit one sklearn GP, quietly at hyperparameter bounds, with a hint on failure."""
+def _fit_gp(kernel, params: Mapping[str, str], x_norm: np.ndarray, y: np.ndarray,
+            optimize: bool, n_restarts: int,
+            random_state: int) -> tuple[GaussianProcessRegressor, dict[str, Any]]:
+    """Fit one sklearn GP, quietly at hyperparameter bounds, with a hint on failure.
+
+    ``params`` maps each kernel key to its sklearn parameter path in ``kernel``; the fitted
+    values of these paths are returned as kernel hyperparameters.
+    """
     gp = GaussianProcessRegressor(
         kernel=kernel, optimizer='fmin_l_bfgs_b' if optimize else None,
         n_restarts_optimizer=n_restarts if optimize else 0, normalize_y=False,
@@ -224,11 +207,50 @@ def _fit_gp(kernel, x_norm: np.ndarray, y: np.ndarray, optimize: bool, n_restart
         raise GprFitError(
             f'GPR fit failed on {x_norm.shape[0]} points ({exc}); raise the lower bound '
             'of the noise level or remove duplicate inputs with conflicting weights') from exc
-    return gp
+    fitted = gp.kernel_.get_params()
+    return gp, {key: ([float(v) for v in np.atleast_1d(fitted[path])]
+                      if key == 'length_scales' else float(fitted[path]))
+                for key, path in params.items()}
 
 
 class _SimplexPredictionMixin:
-    """Predictions on the simplex from ``predict_log_ratio`` (shared by both GPRs)."""
+    """Predictions of both GPRs; each supplies ``_log_ratio_base`` (its prior and inputs)."""
+
+    def predict_log_ratio(self, x_rad: Any,
+                          include_noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Predict in ILR coordinates.
+
+        Parameters
+        ----------
+        x_rad : array_like, shape (m, 6)
+            Inputs ``[q_s, q_e]``, rad.
+        include_noise : bool
+            True: variance of a new IOC result (latent + white noise); False: latent only.
+
+        Returns
+        -------
+        mean : numpy.ndarray, shape (m, 4)
+            Predictive mean of the ILR coordinates.
+        var : numpy.ndarray, shape (m,)
+            Predictive variance, the same for the four coordinates (shared kernel); a
+            person's adds the population's latent variance (their correlation through the
+            residuals is neglected).
+        """
+        check_is_fitted(self, 'kernel_params_')
+        x = check_inputs(x_rad)
+        mean, base_var, prior_var, x_norm = self._log_ratio_base(x)
+        noise = self.kernel_params_['noise_level']
+        if self.gp_ is None:
+            var = np.full(x.shape[0], prior_var)
+        else:
+            resid, std = self.gp_.predict(x_norm, return_std=True)
+            std = np.asarray(std)
+            std = std[:, 0] if std.ndim == 2 else std
+            mean = mean + np.reshape(resid, mean.shape)
+            # sklearn's std includes the WhiteKernel term; remove it for the latent map.
+            var = np.maximum(std ** 2 - noise, 0.0)
+        var = base_var + var
+        return mean, var + noise if include_noise else var
 
     def predict(self, x_rad: Any, return_cov: bool = False):
         """Predict weight vectors alpha* = GPR(q_s, q_e) (eq. 9).
@@ -336,7 +358,7 @@ class WeightGpr(_SimplexPredictionMixin, BaseEstimator):
         return (x_rad - self.input_offset_) / self.input_scale_
 
     def fit(self, x_rad: Any, alpha: Any) -> WeightGpr:
-        """Fit the GPR to IOC results.
+        """Fit the GPR to IOC results; return self.
 
         Parameters
         ----------
@@ -344,11 +366,6 @@ class WeightGpr(_SimplexPredictionMixin, BaseEstimator):
             Inputs ``[q_s, q_e]``, rad; n may be 0 (the model is then the prior).
         alpha : array_like, shape (n, 5)
             IOC weight vectors on the simplex.
-
-        Returns
-        -------
-        WeightGpr
-            self, fitted.
         """
         x, a = _check_training_data(x_rad, alpha)
         prior = PAPER_START_WEIGHTS if self.prior_weights is None else self.prior_weights
@@ -385,49 +402,17 @@ class WeightGpr(_SimplexPredictionMixin, BaseEstimator):
                   'fixed' if fixed else self.length_scale_bounds)
             + WhiteKernel(self.kernel_params_['noise_level'],
                           'fixed' if fixed else self.noise_bounds))
-        self.gp_ = _fit_gp(kernel, self.normalise_inputs(x), z - self.mean_log_ratio_,
-                           self.optimize, self.n_restarts_optimizer, self.random_state)
-        fitted = self.gp_.kernel_
-        self.kernel_params_ = {
-            'amplitude': float(fitted.k1.k1.constant_value),
-            'length_scales': [float(v) for v in np.atleast_1d(fitted.k1.k2.length_scale)],
-            'noise_level': float(fitted.k2.noise_level),
-        }
+        self.gp_, self.kernel_params_ = _fit_gp(
+            kernel, {'amplitude': 'k1__k1__constant_value', 'length_scales':
+                     'k1__k2__length_scale', 'noise_level': 'k2__noise_level'},
+            self.normalise_inputs(x), z - self.mean_log_ratio_, self.optimize,
+            self.n_restarts_optimizer, self.random_state)
         return self
 
-    def predict_log_ratio(self, x_rad: Any,
-                          include_noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
-        """Predict in ILR coordinates.
-
-        Parameters
-        ----------
-        x_rad : array_like, shape (m, 6)
-            Inputs ``[q_s, q_e]``, rad.
-        include_noise : bool
-            True: variance of a new IOC result (latent + white noise); False: variance of
-            the latent map only.
-
-        Returns
-        -------
-        mean : numpy.ndarray, shape (m, 4)
-            Predictive mean of the ILR coordinates.
-        var : numpy.ndarray, shape (m,)
-            Predictive variance, the same for each of the four coordinates (shared kernel).
-        """
-        check_is_fitted(self, 'kernel_params_')
-        x = check_inputs(x_rad)
-        noise = self.kernel_params_['noise_level']
-        if self.gp_ is None:
-            mean = np.tile(self.mean_log_ratio_, (x.shape[0], 1))
-            var = np.full(x.shape[0], self.kernel_params_['amplitude'])
-        else:
-            resid, std = self.gp_.predict(self.normalise_inputs(x), return_std=True)
-            std = np.asarray(std)
-            std = std[:, 0] if std.ndim == 2 else std
-            mean = self.mean_log_ratio_ + np.reshape(resid, (x.shape[0], N_COSTS - 1))
-            # sklearn's std includes the WhiteKernel term; remove it for the latent map.
-            var = np.maximum(std ** 2 - noise, 0.0)
-        return mean, var + noise if include_noise else var
+    def _log_ratio_base(self, x: np.ndarray) -> tuple[np.ndarray, Any, float, np.ndarray]:
+        """Return the constant mean (m, 4), no base variance, the prior variance, x_norm."""
+        mean = np.tile(self.mean_log_ratio_, (x.shape[0], 1))
+        return mean, 0.0, self.kernel_params_['amplitude'], self.normalise_inputs(x)
 
     def to_dict(self) -> dict[str, Any]:
         """Return the fitted model as plain JSON-ready data (training data, kernel)."""
@@ -489,7 +474,7 @@ class PersonGpr(_SimplexPredictionMixin, BaseEstimator):
         self.random_state = random_state
 
     def fit(self, x_rad: Any, alpha: Any) -> PersonGpr:
-        """Fit the person GP to the person's IOC results.
+        """Fit the person GP to the person's IOC results; return self.
 
         Parameters
         ----------
@@ -497,11 +482,6 @@ class PersonGpr(_SimplexPredictionMixin, BaseEstimator):
             Inputs ``[q_s, q_e]``, rad; n may be 0 (the model is then the population).
         alpha : array_like, shape (n, 5)
             The person's IOC weight vectors on the simplex.
-
-        Returns
-        -------
-        PersonGpr
-            self, fitted.
         """
         x, a = _check_training_data(x_rad, alpha)
         pop = self.population
@@ -534,53 +514,21 @@ class PersonGpr(_SimplexPredictionMixin, BaseEstimator):
             * RBF(np.array(self.kernel_params_['length_scales']), 'fixed')
             + WhiteKernel(self.kernel_params_['noise_level'],
                           self.noise_bounds if optimize else 'fixed'))
-        self.gp_ = _fit_gp(kernel, pop.normalise_inputs(x), residual, optimize,
-                           self.n_restarts_optimizer, self.random_state)
-        fitted = self.gp_.kernel_
-        self.kernel_params_ = {
-            'offset_variance': float(fitted.k1.k1.constant_value),
-            'amplitude': float(fitted.k1.k2.k1.constant_value),
-            'length_scales': [float(v) for v in np.atleast_1d(fitted.k1.k2.k2.length_scale)],
-            'noise_level': float(fitted.k2.noise_level),
-        }
+        self.gp_, self.kernel_params_ = _fit_gp(
+            kernel, {'offset_variance': 'k1__k1__constant_value',
+                     'amplitude': 'k1__k2__k1__constant_value',
+                     'length_scales': 'k1__k2__k2__length_scale',
+                     'noise_level': 'k2__noise_level'},
+            pop.normalise_inputs(x), residual, optimize, self.n_restarts_optimizer,
+            self.random_state)
         return self
 
-    def predict_log_ratio(self, x_rad: Any,
-                          include_noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
-        """Predict in ILR coordinates: population mean + person residual.
-
-        Parameters
-        ----------
-        x_rad : array_like, shape (m, 6)
-            Inputs ``[q_s, q_e]``, rad.
-        include_noise : bool
-            True: variance of a new IOC result of this person; False: latent only.
-
-        Returns
-        -------
-        mean : numpy.ndarray, shape (m, 4)
-            Predictive mean of the ILR coordinates.
-        var : numpy.ndarray, shape (m,)
-            Population latent variance + person GP variance (their correlation through the
-            residuals is neglected).
-        """
-        check_is_fitted(self, 'kernel_params_')
-        x = check_inputs(x_rad)
+    def _log_ratio_base(self, x: np.ndarray) -> tuple[np.ndarray, Any, float, np.ndarray]:
+        """Return the population's latent mean (m, 4) and variance (m,), c0 + c1, x_norm."""
         pop_mean, pop_var = self.population.predict_log_ratio(x, include_noise=False)
         params = self.kernel_params_
-        noise = params['noise_level']
-        if self.gp_ is None:
-            resid = np.zeros_like(pop_mean)
-            var = np.full(x.shape[0], params['offset_variance'] + params['amplitude'])
-        else:
-            resid, std = self.gp_.predict(self.population.normalise_inputs(x),
-                                          return_std=True)
-            std = np.asarray(std)
-            std = std[:, 0] if std.ndim == 2 else std
-            resid = np.reshape(resid, pop_mean.shape)
-            var = np.maximum(std ** 2 - noise, 0.0)
-        var = pop_var + var
-        return pop_mean + resid, var + noise if include_noise else var
+        return (pop_mean, pop_var, params['offset_variance'] + params['amplitude'],
+                self.population.normalise_inputs(x))
 
 
 POPULATION_KERNEL_KEYS = ('amplitude', 'length_scales', 'noise_level')
