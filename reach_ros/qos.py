@@ -18,47 +18,35 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 CLOCK_TOPIC = '/clock'
 CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
 
-# Subscription profiles of the architecture table (what our nodes use).
-# Poses: BEST_EFFORT connects to reliable and best-effort drivers; depth 100 outlasts a
-# 100 ms stall of the machine at 3 x 250 Hz.
-POSE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
-                      reliability=ReliabilityPolicy.BEST_EFFORT,
-                      durability=DurabilityPolicy.VOLATILE)
-TARGETS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                         reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
-PREDICTION_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2,
-                            reliability=ReliabilityPolicy.RELIABLE,
-                            durability=DurabilityPolicy.VOLATILE)
-INFO_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE)
-CONVERGED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
-                           reliability=ReliabilityPolicy.RELIABLE,
-                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
-MODELS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
-                        reliability=ReliabilityPolicy.RELIABLE,
-                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+def _profile(depth: int, reliable: bool = True, latched: bool = False) -> QoSProfile:
+    """Return a KEEP_LAST profile: RELIABLE or BEST_EFFORT, TRANSIENT_LOCAL or VOLATILE."""
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=depth,
+        reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+
+
+# Subscription profiles of the architecture table (what our nodes use). Poses: BEST_EFFORT
+# connects to reliable and best-effort drivers; depth 100 outlasts a 100 ms stall at 750 Hz.
+POSE_QOS = _profile(100, reliable=False)
+TARGETS_QOS = _profile(1, latched=True)
+PREDICTION_QOS = _profile(2)
+INFO_QOS = _profile(10)
+CONVERGED_QOS = _profile(100, latched=True)
+MODELS_QOS = _profile(100, latched=True)
+# Also /diagnostics' profile (rclpy's default: depth 10).
+DEFAULT_QOS = _profile(10)
 
 
 def models_qos(max_persons: int) -> QoSProfile:
     """Return the ``models`` QoS: RELIABLE, TRANSIENT_LOCAL, one slot per person."""
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=max(1, int(max_persons)),
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    return _profile(max(1, int(max_persons)), latched=True)
 
 
-# Also /diagnostics' profile (rclpy's default: depth 10).
-DEFAULT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
-                         reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.VOLATILE)
-
-# Tool profiles. Depths are deep because a 100 ms stall of a 2-core machine must not
-# overflow a queue at replay rates of several hundred messages per second per topic.
+# Tool profiles: deep, so a 100 ms stall does not overflow a queue at replay rates.
 TOOL_DEPTH = 1000
-CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
-                       reliability=ReliabilityPolicy.RELIABLE,
-                       durability=DurabilityPolicy.VOLATILE)
+CLOCK_QOS = _profile(100)
 
 # Relative topic names (the tail of a resolved name) -> table profile and message type.
 _POSE_TAILS = ('shoulder/pose', 'elbow/pose', 'wrist/pose')
@@ -104,11 +92,8 @@ def replay_qos_for_topic(topic: str) -> QoSProfile:
     late subscriber does not get a burst of stale poses.
     """
     table = table_qos_for_topic(topic)
-    durability = (DurabilityPolicy.TRANSIENT_LOCAL
-                  if table is not None and table.durability == DurabilityPolicy.TRANSIENT_LOCAL
-                  else DurabilityPolicy.VOLATILE)
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=TOOL_DEPTH,
-                      reliability=ReliabilityPolicy.RELIABLE, durability=durability)
+    return _profile(TOOL_DEPTH, latched=(
+        table is not None and table.durability == DurabilityPolicy.TRANSIENT_LOCAL))
 
 
 def subscription_qos_for_topic(topic: str, offered: Sequence[QoSProfile] = (),
@@ -140,11 +125,7 @@ def subscription_qos_for_topic(topic: str, offered: Sequence[QoSProfile] = (),
         reliable = table.reliability == ReliabilityPolicy.RELIABLE and reliable_pubs
     latched = (table.durability == DurabilityPolicy.TRANSIENT_LOCAL
                and all(p.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in offered))
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST, depth=max(depth, table.depth),
-        reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
-        durability=(DurabilityPolicy.TRANSIENT_LOCAL if latched
-                    else DurabilityPolicy.VOLATILE))
+    return _profile(max(depth, table.depth), reliable=reliable, latched=latched)
 
 
 def describe_qos(profile: QoSProfile) -> str:

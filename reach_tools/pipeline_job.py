@@ -67,7 +67,6 @@ import numpy as np
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosbags.rosbag2 import Reader, ReaderError
 
 from msg_adapters.bag_io import jazzy_typestore
@@ -79,7 +78,8 @@ from reach_eval.online_scoring import (
 )
 from reach_eval.recordings import pose_namespaces
 from reach_ros.qos import (
-    CLOCK_TOPIC, CLOCK_TYPE, CONVERGED_QOS, INFO_QOS, models_qos, PREDICTION_TOPICS,
+    CLOCK_TOPIC, CLOCK_TYPE, CONVERGED_QOS, models_qos, PREDICTION_TOPICS,
+    subscription_qos_for_topic,
 )
 from reach_tools.replay import BagReplayer, ReplayOptions
 from reach_tools.rerun_view import (
@@ -261,11 +261,9 @@ class Monitor:
         for ns in namespaces:
             self.node.create_subscription(String, f'{ns}/prediction/info',
                                           lambda _, ns=ns: self._on_info(ns),
-                                          QoSProfile(depth=1000,
-                                                     reliability=INFO_QOS.reliability))
+                                          subscription_qos_for_topic(f'{ns}/prediction/info'))
         self.node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics,
-                                      QoSProfile(depth=100,
-                                                 reliability=ReliabilityPolicy.RELIABLE))
+                                      subscription_qos_for_topic(DIAGNOSTICS_TOPIC, depth=100))
         self.node.create_subscription(String, '/converged', self._on_converged, CONVERGED_QOS)
         self.node.create_subscription(String, '/models', self._on_model, models_qos(64))
         self.executor = SingleThreadedExecutor(context=context)
