@@ -80,20 +80,17 @@ class PoseStream:
                    f'{stamps.dtype} and shape {stamps.shape}')
             raise BagError(msg)
         stamps = stamps.astype(np.int64)
-        positions = np.asarray(self.positions_m, dtype=np.float64)
-        if positions.shape != (stamps.shape[0], 3):
-            msg = (f'{self.topic}: expected positions_m of shape ({stamps.shape[0]}, 3), got '
-                   f'{positions.shape}')
-            raise BagError(msg)
         object.__setattr__(self, 'stamps_ns', stamps)
-        object.__setattr__(self, 'positions_m', positions)
-        if self.orientations_xyzw is not None:
-            quats = np.asarray(self.orientations_xyzw, dtype=np.float64)
-            if quats.shape != (stamps.shape[0], 4):
-                msg = (f'{self.topic}: expected orientations_xyzw of shape '
-                       f'({stamps.shape[0]}, 4), got {quats.shape}')
+        for name, width in (('positions_m', 3), ('orientations_xyzw', 4)):
+            value = getattr(self, name)
+            if value is None and name == 'orientations_xyzw':
+                continue
+            arr = np.asarray(value, dtype=np.float64)
+            if arr.shape != (stamps.shape[0], width):
+                msg = (f'{self.topic}: expected {name} of shape ({stamps.shape[0]}, {width}), '
+                       f'got {arr.shape}')
                 raise BagError(msg)
-            object.__setattr__(self, 'orientations_xyzw', quats)
+            object.__setattr__(self, name, arr)
 
     def __len__(self) -> int:
         """Return the number of samples."""
@@ -364,18 +361,17 @@ def read_pose_bag(path: Path | str,
             by_topic: dict[str, list[Connection]] = {}
             for connection in reader.connections:
                 by_topic.setdefault(connection.topic, []).append(connection)
+            found = ', '.join(sorted(by_topic)) or 'none'
             if topics is None:
                 wanted = [t for t, conns in by_topic.items()
                           if all(c.msgtype == POSE_STAMPED for c in conns)]
                 if not wanted:
-                    found = ', '.join(sorted(by_topic)) or 'none'
                     msg = f'{path}: expected at least one {POSE_STAMPED} topic, got: {found}'
                     raise BagError(msg)
             else:
                 wanted = list(dict.fromkeys(topics))
                 for topic in wanted:
                     if topic not in by_topic:
-                        found = ', '.join(sorted(by_topic)) or 'none'
                         msg = f'{path}: expected a topic {topic!r}, the bag has: {found}'
                         raise BagError(msg)
                     other = sorted({c.msgtype for c in by_topic[topic]} - {POSE_STAMPED})

@@ -40,6 +40,20 @@ def _path_inputs(stamp_s: float, frame_id: str, t_s: ArrayLike, positions_m: Arr
     return frame_id, stamp_ns, positions, pose_ns
 
 
+def _pose_stamped(frame_id: str, sec: int, nanosec: int, x: float, y: float,
+                  z: float) -> PoseStamped:
+    """Return a pose at (x, y, z) m, identity orientation, stamped ``sec``, ``nanosec``."""
+    # Filling a default-constructed message costs half of building it from keyword
+    # sub-messages.
+    pose = PoseStamped()
+    pose.header.frame_id = frame_id
+    pose.header.stamp.sec, pose.header.stamp.nanosec = sec, nanosec
+    point = pose.pose.position
+    point.x, point.y, point.z = x, y, z
+    pose.pose.orientation.w = 1.0
+    return pose
+
+
 def path_from_trajectory(stamp_s: float, frame_id: str, t_s: ArrayLike,
                          positions_m: ArrayLike) -> Path:
     """Build a ``nav_msgs/Path`` of a predicted mean with absolute future stamps.
@@ -58,35 +72,18 @@ def path_from_trajectory(stamp_s: float, frame_id: str, t_s: ArrayLike,
     """
     frame_id, _, positions, pose_ns = _path_inputs(stamp_s, frame_id, t_s, positions_m)
     header = Header(stamp=stamp_from_seconds(stamp_s), frame_id=frame_id)
-    poses = []
-    # Filling default-constructed messages costs half of building them from keyword
-    # sub-messages (about 20 us a pose on the dev machine).
     secs, nanosecs = np.divmod(pose_ns, NS_PER_S)
-    for sec, nanosec, (x, y, z) in zip(secs.tolist(), nanosecs.tolist(), positions.tolist()):
-        pose = PoseStamped()
-        pose.header.frame_id = frame_id
-        pose.header.stamp.sec, pose.header.stamp.nanosec = sec, nanosec
-        point = pose.pose.position
-        point.x, point.y, point.z = x, y, z
-        pose.pose.orientation.w = 1.0
-        poses.append(pose)
-    return Path(header=header, poses=poses)
+    return Path(header=header, poses=[
+        _pose_stamped(frame_id, sec, nanosec, *xyz)
+        for sec, nanosec, xyz in zip(secs.tolist(), nanosecs.tolist(), positions.tolist())])
 
 
 def trajectory_from_path(msg: Path) -> tuple[float, str, NDArray[np.float64],
                                              NDArray[np.float64]]:
     """Read a ``nav_msgs/Path`` with absolute pose stamps (inverse of the builder).
 
-    Returns
-    -------
-    stamp_s : float
-        ``header.stamp``, s.
-    frame_id : str
-        ``header.frame_id``.
-    t_s : numpy.ndarray, shape (n,), float64
-        Pose stamps minus the header stamp (in integer ns, then s).
-    positions_m : numpy.ndarray, shape (n, 3), float64
-        Positions, m.
+    Returns ``(stamp_s, frame_id, t_s, positions_m)``: the header stamp, s; the header frame
+    id; pose stamps minus the header stamp, s, shape (n,); positions, m, shape (n, 3).
 
     Raises
     ------
@@ -118,8 +115,7 @@ def serialized_path_from_trajectory(stamp_s: float, frame_id: str, t_s: ArrayLik
                                     positions_m: ArrayLike) -> bytes:
     """Return the serialized ``nav_msgs/Path`` that :func:`path_from_trajectory` builds.
 
-    Same parameters, checks and errors as :func:`path_from_trajectory`; for
-    ``Publisher.publish``. Padding bytes may differ
+    Same parameters, checks and errors, for ``Publisher.publish``. Padding bytes may differ
     from rclpy's own serialization; the deserialized messages are equal.
     """
     frame_id, stamp_ns, positions, pose_ns = _path_inputs(stamp_s, frame_id, t_s, positions_m)
@@ -129,15 +125,9 @@ def serialized_path_from_trajectory(stamp_s: float, frame_id: str, t_s: ArrayLik
         path = Path()
         path.header.frame_id = frame_id
         path.header.stamp.sec, path.header.stamp.nanosec = int_sentinel(0), int_sentinel(1)
-        for k in range(n):
-            pose = PoseStamped()
-            pose.header.frame_id = frame_id
-            pose.header.stamp.sec = int_sentinel(2 + 2 * k)
-            pose.header.stamp.nanosec = int_sentinel(3 + 2 * k)
-            point = pose.pose.position
-            point.x, point.y, point.z = (double_sentinel(3 * k + i) for i in range(3))
-            pose.pose.orientation.w = 1.0
-            path.poses.append(pose)
+        path.poses = [_pose_stamped(frame_id, int_sentinel(2 + 2 * k), int_sentinel(3 + 2 * k),
+                                    *(double_sentinel(3 * k + i) for i in range(3)))
+                      for k in range(n)]
         return path, 3 * n, 2 + 2 * n
 
     template = serialized_template(('path', frame_id, n), build)

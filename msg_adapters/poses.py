@@ -56,18 +56,9 @@ _POSE_POSITION = struct.Struct('<3d')
 def pose_sample_from_serialized(data: bytes) -> tuple[int, NDArray[np.float64], str]:
     """Read one position sample from a SERIALIZED ``geometry_msgs/PoseStamped``.
 
-    What :func:`position_from_pose_stamped` reads, with the same checks, straight from the
-    CDR bytes a raw subscription hands over (``create_subscription(..., raw=True)``):
-    building the rclpy message object costs more than the rest of the sample's path.
-
-    Returns
-    -------
-    stamp_ns : int
-        Header stamp, ns.
-    position_m : numpy.ndarray, shape (3,), float64
-        Position, m.
-    frame_id : str
-        Header frame id.
+    :func:`position_from_pose_stamped` with the stamp in integer ns, the same checks, and
+    straight from the CDR bytes of a raw subscription (``create_subscription(...,
+    raw=True)``): building the rclpy message costs more than the rest of the sample's path.
 
     Raises
     ------
@@ -117,11 +108,6 @@ def pose_stamped_from_position(t_s: float, position_m: ArrayLike, frame_id: str)
         raise MessageError(f'expected position_m of shape (3,), got {position.shape}')
     check_finite(position, 'position_m')
     header = Header(stamp=stamp_from_seconds(t_s), frame_id=check_frame_id(frame_id))
-    return PoseStamped(header=header, pose=_pose(position))
-
-
-def _pose(position: NDArray[np.float64]) -> Pose:
-    """Return a Pose at ``position`` (3,) with identity orientation."""
-    return Pose(position=Point(x=float(position[0]), y=float(position[1]),
-                               z=float(position[2])),
-                orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
+    x, y, z = position.tolist()
+    return PoseStamped(header=header, pose=Pose(position=Point(x=x, y=y, z=z),
+                                                orientation=Quaternion(w=1.0)))
