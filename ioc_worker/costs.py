@@ -72,6 +72,18 @@ def cost_index(name: str) -> int:
         raise OcpInputError(msg) from None
 
 
+def check_vector(value, size: int, what: str, hint: str = '') -> np.ndarray:
+    """Return ``value`` as a finite float array of shape (size,), else raise OcpInputError."""
+    array = np.asarray(value, dtype=float)
+    if array.shape != (size,):
+        msg = f'{what} must have shape ({size},){hint}, got {array.shape}'
+        raise OcpInputError(msg)
+    if not np.all(np.isfinite(array)):
+        msg = f'{what} must be finite, got {array}'
+        raise OcpInputError(msg)
+    return array
+
+
 def cost_vector(values: Mapping[str, float] | Sequence[float] | np.ndarray,
                 what: str = 'weights') -> np.ndarray:
     """Turn a {cost name: value} mapping or a (7,) sequence into a (7,) array.
@@ -91,14 +103,8 @@ def cost_vector(values: Mapping[str, float] | Sequence[float] | np.ndarray,
         vector = np.zeros(N_COSTS)
         for name, value in values.items():
             vector[cost_index(name)] = value
-    else:
-        vector = np.asarray(values, dtype=float)
-    if vector.shape != (N_COSTS,):
-        msg = f'{what} must have shape ({N_COSTS},) in the order {COST_NAMES}, got {vector.shape}'
-        raise OcpInputError(msg)
-    if not np.all(np.isfinite(vector)):
-        msg = f'{what} must be finite, got {vector}'
-        raise OcpInputError(msg)
+        values = vector
+    vector = check_vector(values, N_COSTS, what, f' in the order {COST_NAMES}')
     if np.any(vector < 0.0):
         msg = f'{what} must be non-negative, got {vector}'
         raise OcpInputError(msg)

@@ -76,9 +76,9 @@ import numpy as np
 
 from ioc_worker.arm_model import ArmDynamics, ArmParams, N_JOINTS
 from ioc_worker.costs import (
-    arm_parameter_vector, BASIC_COSTS, cost_index, COST_NAMES, cost_vector, CostSmoothing,
-    discretised_cost_function, integrand_function, interval_cost_function, N_ARM_PARAMETERS,
-    N_COSTS, N_STATES, propagate,
+    arm_parameter_vector, BASIC_COSTS, check_vector, cost_index, COST_NAMES, cost_vector,
+    CostSmoothing, discretised_cost_function, integrand_function, interval_cost_function,
+    N_ARM_PARAMETERS, N_COSTS, N_STATES, propagate,
 )
 from ioc_worker.errors import OcpInputError, OcpSolveError
 from reach_common.settings import check_settings, setting
@@ -288,17 +288,6 @@ def compiled_nlp_library(nlp: dict, config: OcpConfig) -> Path:
     return library
 
 
-def _as_vector(value, size: int, what: str) -> np.ndarray:
-    array = np.asarray(value, dtype=float)
-    if array.shape != (size,):
-        msg = f'{what} must have shape ({size},), got {array.shape}'
-        raise OcpInputError(msg)
-    if not np.all(np.isfinite(array)):
-        msg = f'{what} must be finite, got {array}'
-        raise OcpInputError(msg)
-    return array
-
-
 def quintic_guess(x_start: np.ndarray, x_end: np.ndarray, duration_s: float,
                   n_intervals: int) -> tuple[np.ndarray, np.ndarray]:
     """Joint-space quintic through both boundary states: the joint-jerk optimum without limits.
@@ -465,7 +454,7 @@ class ReachingOcp:
         if array.shape == (N_JOINTS,):
             # A posture alone means the arm is at rest there.
             array = np.concatenate([array, np.zeros(2 * N_JOINTS)])
-        state = _as_vector(array, N_STATES, what)
+        state = check_vector(array, N_STATES, what)
         q = state[:N_JOINTS]
         outside = (q < self.params.q_min_rad) | (q > self.params.q_max_rad)
         if np.any(outside):
