@@ -39,153 +39,17 @@ import argparse
 import json
 import os
 from pathlib import Path
-import random
 import subprocess
 import sys
 import time
 
+from node_bench_common import (
+    bench_environment, diag_int, feed, JOINTS, NAMESPACE, node_and_listener, normal_scheduling,
+    percentiles_ms, resampled_stream, ROOT, start_node,
+)
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-BAG = ROOT / 'bags' / 'ue_adl_adl003_adl008'
-SOURCE = '/adl003/right'
-NAMESPACE = '/bench/right'
-JOINTS = ('shoulder', 'elbow', 'wrist')
-GAP_S = 0.5
-RESTING_HORIZON_S = 0.5   # the node's default prediction.resting_horizon_s
-RESTING_STD_M = 0.005     # its promp.noise_std_m, the resting outputs' std
 MOVEMENT_START_PREDICTIONS = 30   # where the tail falls (by_position)
-
-
-def ros_environment() -> dict[str, str]:
-    """Return os.environ with a private domain id (kept if already set) and loopback only."""
-    env = dict(os.environ)
-    env.setdefault('ROS_DOMAIN_ID', str(random.randint(101, 200)))
-    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    env['OPENBLAS_NUM_THREADS'] = '1'
-    return env
-
-
-def start_node(env: dict[str, str], executor: str, namespace: str = NAMESPACE,
-               extra: list[str] | None = None, tree: Path | None = None,
-               relay: bool = False) -> subprocess.Popen:
-    """Start the predictor node process (ADL003's anthropometry, default config).
-
-    ``tree``: run the node of another source tree (``python -m`` puts the working
-    directory first on ``sys.path``, so its packages shadow the installed ones).
-    ``relay``: the stand-in of :func:`run_relay` instead (the floor).
-    """
-    if relay:
-        cmd = [sys.executable, str(Path(__file__).resolve()), '--role', 'relay',
-               '--namespace', namespace]
-        return subprocess.Popen(cmd, env=env, cwd=str(ROOT), preexec_fn=normal_scheduling)
-    cmd = [sys.executable, '-m', 'reach_ros.predictor_node', '--ros-args',
-           '-r', f'__ns:={namespace}', '-p', 'person_id:=adl003', '-p', 'side:=R',
-           '-p', f'executor:={executor}', '-p', 'diagnostics.period_s:=0.5',
-           '-p', 'arm.height_m:=1.8', '-p', 'arm.mass_kg:=80.0', '--log-level', 'warn']
-    # Normal scheduling whatever this process runs under (--listener-priority): the node
-    # sets its own (realtime.priority).
-    return subprocess.Popen(cmd + list(extra or []), env=env, cwd=str(tree or ROOT),
-                            preexec_fn=normal_scheduling)
-
-
-def normal_scheduling() -> None:
-    """Reset the calling process to SCHED_OTHER (a ``preexec_fn``)."""
-    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-
-
-def resampled_stream(rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
-    """Return the bag's stream resampled to ``rate_hz``: play times (s) and (n, 3, 3) m."""
-    from msg_adapters.bag_io import read_pose_bag
-    topics = [f'{SOURCE}/{j}/pose' for j in JOINTS]
-    streams = read_pose_bag(BAG, topics)
-    t = streams[topics[0]].stamps_ns * 1e-9
-    x = np.stack([streams[k].positions_m for k in topics], axis=1)
-    breaks = np.flatnonzero(np.diff(t) > 0.1) + 1
-    times, positions, offset = [], [], 0.0
-    for seg in np.split(np.arange(t.size), breaks):
-        ts, xs = t[seg] - t[seg[0]], x[seg]
-        grid = np.arange(0.0, ts[-1], 1.0 / rate_hz)
-        interp = np.stack([[np.interp(grid, ts, xs[:, p, c]) for c in range(3)]
-                           for p in range(3)]).transpose(2, 0, 1)
-        times.append(grid + offset)
-        positions.append(interp)
-        offset += ts[-1] + GAP_S
-    return np.concatenate(times), np.concatenate(positions)
-
-
-# ------------------------------------------------------------------------------ feeder
-
-
-def run_feeder(rate_hz: float, duration_s: float, namespace: str, start_s: float) -> None:
-    """Publish the resampled stream with wall-clock stamps; print a JSON summary."""
-    import rclpy
-    from geometry_msgs.msg import PoseStamped
-
-    from reach_ros.qos import replay_qos_for_topic
-    times, positions = resampled_stream(rate_hz)
-    rclpy.init()
-    node = rclpy.create_node('bench_feeder')
-    topics = [f'{namespace}/{j}/pose' for j in JOINTS]
-    pubs = [node.create_publisher(PoseStamped, t, replay_qos_for_topic(t)) for t in topics]
-    deadline = time.monotonic() + 20.0
-    while any(p.get_subscription_count() == 0 for p in pubs) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    time.sleep(0.5)   # discovery settles both ways
-    msgs = [PoseStamped() for _ in JOINTS]
-    for m in msgs:
-        m.header.frame_id = 'world'
-        m.pose.orientation.w = 1.0
-    first = int(np.searchsorted(times, start_s))
-    # Play times from the first frame on, looping the stream (wall-clock stamps keep
-    # increasing across the loop).
-    play = np.concatenate([times[first:] - times[first],
-                           times + times[-1] - times[first] + GAP_S])
-    play = play[play <= duration_s]
-    order = np.concatenate([np.arange(first, times.size), np.arange(times.size)])
-    t0 = time.monotonic()
-    sent, skipped, k = 0, 0, 0
-    last_ns, min_spacing_ns = None, 10**18
-    while k < play.size:
-        wait = t0 + play[k] - time.monotonic()
-        if wait > 0:
-            time.sleep(wait)
-        elif wait < -0.5 / rate_hz:
-            # Over half a period late (the machine stalled): skip to the frame due now
-            # instead of publishing a burst of frames stamped a few us apart.
-            # (then wait for that frame's time: publishing it at once would stamp it a
-            # few us after the previous one).
-            due = int(np.searchsorted(play, time.monotonic() - t0))
-            skipped += max(due - k, 0)
-            k = max(due, k + 1)
-            continue
-        if last_ns is not None:
-            # Frames at least half a period apart, whatever the sleeps and skips did.
-            spacing = last_ns + 0.5e9 / rate_hz - time.time_ns()
-            if spacing > 0:
-                time.sleep(spacing * 1e-9)
-        stamp_ns = time.time_ns()
-        if last_ns is not None:
-            min_spacing_ns = min(min_spacing_ns, stamp_ns - last_ns)
-        last_ns = stamp_ns
-        sec, nanosec = divmod(stamp_ns, 1_000_000_000)
-        index = order[k]
-        for j, (pub, msg) in enumerate(zip(pubs, msgs)):
-            msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nanosec
-            p = positions[index, j]
-            msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (
-                float(p[0]), float(p[1]), float(p[2]))
-            pub.publish(msg)
-        sent += 1
-        k += 1
-    elapsed = time.monotonic() - t0
-    print(json.dumps({'frames_sent': sent, 'elapsed_s': elapsed,
-                      'rate_hz': sent / max(elapsed, 1e-9), 'skipped_frames': skipped,
-                      'min_stamp_spacing_ms': min_spacing_ns * 1e-6}),
-          flush=True)
-    time.sleep(0.5)
-    node.destroy_node()
-    rclpy.try_shutdown()
 
 
 # ------------------------------------------------------------------------------- relay
@@ -255,119 +119,6 @@ def run_relay(namespace: str) -> None:
         rclpy.try_shutdown()
 
 
-# ------------------------------------------------------------------------------ listener
-
-
-class Listener:
-    """Latency of ``prediction/distribution`` and the node's diagnostics, in this process."""
-
-    def __init__(self, namespace: str) -> None:
-        """Create a node in a private context with the two subscriptions."""
-        import rclpy
-        from diagnostic_msgs.msg import DiagnosticArray
-        from rclpy.context import Context
-        from sensor_msgs.msg import PointCloud2
-
-        from reach_ros.qos import DEFAULT_QOS, PREDICTION_QOS
-        self.context = Context()
-        rclpy.init(context=self.context)
-        self.node = rclpy.create_node('bench_listener', context=self.context)
-        self.namespace = namespace
-        self.latencies_ns: list[int] = []
-        self.published_ns: list[int] = []
-        self.delivered_ns: list[int] = []
-        self.receive_ns: list[int] = []
-        self.resting: list[bool] = []
-        self.diagnostics: dict[str, str] = {}
-        self.node.create_subscription(PointCloud2, f'{namespace}/prediction/distribution',
-                                      self._on_cloud, PREDICTION_QOS)
-        self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag,
-                                      DEFAULT_QOS)
-        from rclpy.executors import SingleThreadedExecutor
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-
-    def _on_cloud(self, msg, info) -> None:
-        now = time.time_ns()
-        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-        self.latencies_ns.append(now - stamp)
-        # The middleware's own stamps (system clock, the same clock as header.stamp on one
-        # machine): source = when the node's publisher wrote the sample, received = when
-        # this process's DDS reader got it, before this executor ran the callback.
-        self.published_ns.append(int(info['source_timestamp']) - stamp)
-        self.delivered_ns.append(int(info['received_timestamp']) - stamp)
-        self.receive_ns.append(now)
-        # A resting output (prediction.publish_resting) holds the posture with the
-        # observation noise (0.005 m) for 0.5 s: the same path without the prediction.
-        from msg_adapters import DISTRIBUTION_DTYPE
-        cloud = np.frombuffer(bytes(msg.data), dtype=DISTRIBUTION_DTYPE)
-        self.resting.append(bool(cloud['t'][-1] == np.float32(RESTING_HORIZON_S)
-                                 and cloud['cxx'][0] == RESTING_STD_M ** 2
-                                 and cloud['cxy'][0] == 0.0))
-
-    def _on_diag(self, msg) -> None:
-        for status in msg.status:
-            if status.name.startswith(self.namespace.lstrip('/').replace('/', '.')) or \
-                    status.name.startswith(self.namespace):
-                self.diagnostics = {kv.key: kv.value for kv in status.values}
-
-    def spin_for(self, seconds: float) -> None:
-        """Spin the listener for a while."""
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            self.executor.spin_once(timeout_sec=0.05)
-
-    def reset(self) -> None:
-        """Forget the latencies so far."""
-        self.latencies_ns, self.receive_ns, self.resting = [], [], []
-        self.published_ns, self.delivered_ns = [], []
-
-    def close(self) -> None:
-        """Destroy the node and shut the private context down."""
-        import rclpy
-        self.executor.shutdown()
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
-
-
-def wait_for_node(listener: Listener, timeout_s: float = 60.0) -> bool:
-    """Wait until the node publishes its diagnostics (it is up and its topics exist)."""
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end and not listener.diagnostics:
-        listener.spin_for(0.2)
-    return bool(listener.diagnostics)
-
-
-def diag_int(diag: dict[str, str], key: str) -> int:
-    """Return an integer diagnostics value (0 when absent)."""
-    try:
-        return int(float(diag.get(key, '0')))
-    except ValueError:
-        return 0
-
-
-def feed(env: dict[str, str], listener: Listener, rate_hz: float, duration_s: float,
-         namespace: str, start_s: float = 0.0) -> dict:
-    """Run one feeder process to its end while the listener spins; return its summary."""
-    cmd = [sys.executable, str(Path(__file__).resolve()), '--role', 'feeder',
-           '--rate-hz', str(rate_hz), '--duration-s', str(duration_s),
-           '--namespace', namespace, '--start-s', str(start_s)]
-    feeder = subprocess.Popen(cmd, env=env, cwd=str(ROOT), stdout=subprocess.PIPE, text=True)
-    while feeder.poll() is None:
-        listener.spin_for(0.1)
-    out = feeder.stdout.read().strip().splitlines()
-    return json.loads(out[-1]) if out else {}
-
-
-def percentiles_ms(latencies_ns: list[int]) -> dict[str, float]:
-    """p50, p95, p99 and max of latencies, ms."""
-    if not latencies_ns:
-        return {}
-    lat = np.asarray(latencies_ns) * 1e-6
-    return {'p50': float(np.percentile(lat, 50)), 'p95': float(np.percentile(lat, 95)),
-            'p99': float(np.percentile(lat, 99)), 'max': float(lat.max()), 'n': int(lat.size)}
-
-
 def core_costs(rate_hz: float, duration_s: float) -> None:
     """Time the node's core on the feeder's stream, without ROS; print cost by kind."""
     from bench_pipeline import InlineExecutor   # (this script's folder is on sys.path)
@@ -416,11 +167,14 @@ def one_run(env: dict[str, str], executor: str, rate_hz: float, duration_s: floa
             relay: bool = False) -> dict:
     """Start a node, feed it for ``duration_s``, print and return the figures."""
     import psutil
-    namespace = NAMESPACE
-    node = start_node(env, executor, namespace, node_args, tree, relay)
-    listener = Listener(namespace)
-    try:
-        if not wait_for_node(listener):
+    if relay:
+        node = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), '--role',
+                                 'relay', '--namespace', NAMESPACE],
+                                env=env, cwd=str(ROOT), preexec_fn=normal_scheduling)
+    else:
+        node = start_node(env, executor, NAMESPACE, node_args, tree)
+    with node_and_listener(node, NAMESPACE) as listener:
+        if listener is None:
             print(f'{label}: the node did not come up')
             return {}
         proc = psutil.Process(node.pid)
@@ -428,18 +182,11 @@ def one_run(env: dict[str, str], executor: str, rate_hz: float, duration_s: floa
         cpu0, wall0 = proc.cpu_times(), time.monotonic()
         wall_start_ns = time.time_ns()
         listener.reset()
-        summary = feed(env, listener, rate_hz, duration_s, namespace)
+        summary = feed(env, listener, rate_hz, duration_s, NAMESPACE)
         cpu1, wall1 = proc.cpu_times(), time.monotonic()
         listener.spin_for(1.5)   # the last diagnostics
         after = listener.diagnostics
         rss_mb = proc.memory_info().rss / 2**20
-    finally:
-        listener.close()
-        node.terminate()
-        try:
-            node.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            node.kill()
     cpu_s = (cpu1.user + cpu1.system) - (cpu0.user + cpu0.system)
     wall = wall1 - wall0
     resting = np.asarray(listener.resting, dtype=bool)
@@ -542,17 +289,15 @@ def print_result(r: dict) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument('--role', choices=('bench', 'feeder', 'core', 'relay'),
-                        default='bench',
+    parser.add_argument('--role', choices=('bench', 'core', 'relay'), default='bench',
                         help="'core': no ROS, the node's core fed the same resampled stream "
                              'in this process (seeds inline, not timed), per-prediction cost '
-                             "by kind; 'feeder' and 'relay': the processes the bench starts")
+                             "by kind; 'relay': the process the bench starts for --floor")
     parser.add_argument('--rate-hz', type=float, default=250.0)
     parser.add_argument('--duration-s', type=float, default=30.0)
     parser.add_argument('--executor', default='events', choices=('events', 'single'))
     parser.add_argument('--repeat', type=int, default=2)
     parser.add_argument('--namespace', default=NAMESPACE)
-    parser.add_argument('--start-s', type=float, default=0.0)
     parser.add_argument('--baseline', action='store_true',
                         help='after each run, one with coalesce.max_messages:=0 (predict on '
                              'every sample: the node before coalescing)')
@@ -579,18 +324,13 @@ def main() -> None:
                              'that DDS, rclpy and the machine leave')
     parser.add_argument('--json', type=Path, help='write the results here')
     args = parser.parse_args()
-    if args.role == 'feeder':
-        run_feeder(args.rate_hz, args.duration_s, args.namespace, args.start_s)
-        return
     if args.role == 'core':
         core_costs(args.rate_hz, args.duration_s)
         return
     if args.role == 'relay':
         run_relay(args.namespace)
         return
-    env = ros_environment()
-    os.environ.update(env)
-    print(f'ROS_DOMAIN_ID={env["ROS_DOMAIN_ID"]}, load average {os.getloadavg()}')
+    env = bench_environment()
     if args.listener_priority:
         from reach_ros.predictor_node import use_realtime_scheduling
         print(f'listener and feeder: {use_realtime_scheduling(args.listener_priority)}')

@@ -19,12 +19,10 @@ import subprocess
 import sys
 import time
 
-import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_node_latency import (  # noqa: E402, I100, I202
-    BAG, diag_int, Listener, ROOT, ros_environment, start_node, wait_for_node,
+from node_bench_common import (
+    BAG, bench_environment, diag_int, node_and_listener, ROOT, start_node, stop_process,
 )
+import numpy as np
 
 NAMESPACE = '/adl003/right'
 
@@ -37,15 +35,10 @@ def main() -> None:
     parser.add_argument('--executor', default='events', choices=('events', 'single'))
     parser.add_argument('--fit-last-s', type=float, default=480.0)
     args = parser.parse_args()
-    env = ros_environment()
-    import os
-    os.environ.update(env)
-    print(f'ROS_DOMAIN_ID={env["ROS_DOMAIN_ID"]}, load average {os.getloadavg()}', flush=True)
+    env = bench_environment()
     node = start_node(env, args.executor, NAMESPACE)
-    listener = Listener(NAMESPACE)
-    replay = None
-    try:
-        if not wait_for_node(listener):
+    with node_and_listener(node, NAMESPACE) as listener:
+        if listener is None:
             print('the node did not come up')
             return
         replay = subprocess.Popen(
@@ -53,29 +46,22 @@ def main() -> None:
              '--topics', f'{NAMESPACE}/*', '--wait-for-subscribers', '1',
              '--progress-interval-s', '0', '--no-clock'],
             env=env, cwd=str(ROOT), stdout=subprocess.DEVNULL)
-        proc = psutil.Process(node.pid)
-        start = time.monotonic()
-        times, rss = [], []
-        while time.monotonic() - start < args.duration_s:
-            times.append(time.monotonic() - start)
-            rss.append(proc.memory_info().rss / 2**20)
-            d = listener.diagnostics
-            print(f'  t = {times[-1]:6.1f} s  RSS {rss[-1]:7.1f} MB  resets '
-                  f'{diag_int(d, "core.reset:time_backwards")}  movements '
-                  f'{diag_int(d, "core.movements_ended")}  predictions '
-                  f'{diag_int(d, "predictions")}', flush=True)
-            listener.spin_for(args.interval_s)
-        diag = dict(listener.diagnostics)
-    finally:
-        if replay is not None:
-            replay.terminate()
-            replay.wait(timeout=10)
-        listener.close()
-        node.terminate()
         try:
-            node.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            node.kill()
+            proc = psutil.Process(node.pid)
+            start = time.monotonic()
+            times, rss = [], []
+            while time.monotonic() - start < args.duration_s:
+                times.append(time.monotonic() - start)
+                rss.append(proc.memory_info().rss / 2**20)
+                d = listener.diagnostics
+                print(f'  t = {times[-1]:6.1f} s  RSS {rss[-1]:7.1f} MB  resets '
+                      f'{diag_int(d, "core.reset:time_backwards")}  movements '
+                      f'{diag_int(d, "core.movements_ended")}  predictions '
+                      f'{diag_int(d, "predictions")}', flush=True)
+                listener.spin_for(args.interval_s)
+            diag = dict(listener.diagnostics)
+        finally:
+            stop_process(replay)
     t, m = np.asarray(times), np.asarray(rss)
     last = t >= t[-1] - args.fit_last_s
     slope = float(np.polyfit(t[last] / 60.0, m[last], 1)[0]) if last.sum() >= 2 else float('nan')

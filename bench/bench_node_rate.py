@@ -15,16 +15,11 @@ Run: ``.venv/bin/python bench/bench_node_rate.py [--rates 250 500 1000 2000]
 from __future__ import annotations
 
 import argparse
-import os
-from pathlib import Path
-import subprocess
-import sys
 import time
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_node_latency import (  # noqa: E402, I100, I202
-    diag_int, feed, JOINTS, Listener, NAMESPACE, percentiles_ms, ros_environment, start_node,
-    wait_for_node,
+from node_bench_common import (
+    bench_environment, diag_int, feed, JOINTS, Listener, NAMESPACE, node_and_listener,
+    percentiles_ms, start_node,
 )
 
 
@@ -47,15 +42,11 @@ def main() -> None:
     parser.add_argument('--step-s', type=float, default=15.0)
     parser.add_argument('--executor', default='events', choices=('events', 'single'))
     args = parser.parse_args()
-    env = ros_environment()
-    os.environ.update(env)
-    print(f'ROS_DOMAIN_ID={env["ROS_DOMAIN_ID"]}, load average {os.getloadavg()}, '
-          f'executor {args.executor}', flush=True)
+    env = bench_environment(f', executor {args.executor}')
     node = start_node(env, args.executor, NAMESPACE)
-    listener = Listener(NAMESPACE)
     rows = []
-    try:
-        if not wait_for_node(listener):
+    with node_and_listener(node, NAMESPACE) as listener:
+        if listener is None:
             print('the node did not come up')
             return
         proc = psutil.Process(node.pid)
@@ -88,13 +79,6 @@ def main() -> None:
                   f"{row['coalesced']}; CPU {100 * row['cpu']:.0f} %; latency p50 "
                   f"{lat.get('p50', float('nan')):.2f} ms, p99 {lat.get('p99', float('nan')):.2f}"
                   f' ms', flush=True)
-    finally:
-        listener.close()
-        node.terminate()
-        try:
-            node.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            node.kill()
     held = [r['rate'] for r in rows if r['lost'] <= 0]
     print(f'held without input loss: {held or "none"} Hz per topic; highest '
           f'{max(held) if held else "none"}')
