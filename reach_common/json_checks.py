@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import math
 import re
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -157,31 +157,36 @@ def check_finite(arr: NDArray[np.float64], name: str, error: type[ValueError]) -
         raise error(f'expected finite {name}, got {arr[index]} at index {index}')
 
 
-def finite_vector(value: ArrayLike, name: str, length: int | None,
-                  error: type[ValueError]) -> NDArray[np.float64]:
-    """Return a read-only finite float64 vector, shape (length,) (any length if None)."""
+def _read_only_finite(value: ArrayLike, name: str, error: type[ValueError],
+                      fits: Callable[[NDArray[np.float64]], bool],
+                      expected: str) -> NDArray[np.float64]:
+    """Return ``value`` as a read-only finite float64 array if ``fits(array)``."""
     arr = np.array(value, dtype=np.float64) if _numeric(value) else None
-    if arr is None or arr.ndim != 1 or (length is not None and arr.shape[0] != length):
+    if arr is None or not fits(arr):
         shape = np.shape(value) if arr is not None else type(value).__name__
-        raise error(f'expected {name} as {length or "n"} finite numbers, got {shape}')
+        raise error(f'expected {name} {expected}, got {shape}')
     check_finite(arr, name, error)
     arr.setflags(write=False)
     return arr
+
+
+def finite_vector(value: ArrayLike, name: str, length: int | None,
+                  error: type[ValueError]) -> NDArray[np.float64]:
+    """Return a read-only finite float64 vector, shape (length,) (any length if None)."""
+    return _read_only_finite(
+        value, name, error, lambda a: a.ndim == 1 and length in (None, a.shape[0]),
+        f'as {length or "n"} finite numbers')
 
 
 def finite_matrix(value: ArrayLike, name: str, n_rows: int | None, n_cols: int,
                   error: type[ValueError]) -> NDArray[np.float64]:
     """Return a read-only finite float64 array, shape (n_rows, n_cols) (any rows if None)."""
-    arr = np.array(value, dtype=np.float64) if _numeric(value) else None
-    if arr is not None and arr.size == 0 and n_rows is None:
-        arr = arr.reshape(0, n_cols)
-    if arr is None or arr.ndim != 2 or arr.shape[1] != n_cols or (
-            n_rows is not None and arr.shape[0] != n_rows):
-        shape = np.shape(value) if arr is not None else type(value).__name__
-        raise error(f'expected {name} of shape ({n_rows or "n"}, {n_cols}), got {shape}')
-    check_finite(arr, name, error)
-    arr.setflags(write=False)
-    return arr
+    if n_rows is None and _numeric(value) and np.size(value) == 0:
+        value = np.empty((0, n_cols))
+    return _read_only_finite(
+        value, name, error,
+        lambda a: a.ndim == 2 and a.shape[1] == n_cols and n_rows in (None, a.shape[0]),
+        f'of shape ({n_rows or "n"}, {n_cols})')
 
 
 def finite_number(value: Any, name: str, error: type[ValueError],
