@@ -11,6 +11,7 @@ them. The store of these records is :mod:`ioc_worker.model_store`.
 
 from __future__ import annotations
 
+from functools import partial
 import json
 from typing import Any, Mapping
 
@@ -30,20 +31,10 @@ MAX_JSON_BYTES = 5_000_000
 _E = PersonModelError
 
 
-def _require(data: Mapping[str, Any], key: str, kind: type | tuple[type, ...],
-             where: str) -> Any:
-    """Return ``data[key]`` of the JSON type ``kind`` (else :class:`PersonModelError`)."""
-    return require(data, key, kind, where, _E)
-
-
-def _number(value: Any, name: str) -> float:
-    """Return a finite number as float (else :class:`PersonModelError`)."""
-    return finite_number(value, name, _E)
-
-
-def _vector(values: list[Any], name: str, length: int) -> np.ndarray:
-    """Return ``length`` finite numbers as a float array (else :class:`PersonModelError`)."""
-    return finite_vector(values, name, length, _E)
+# The JSON checks, raising PersonModelError.
+_require = partial(require, error=_E)
+_number = partial(finite_number, error=_E)
+_vector = partial(finite_vector, error=_E)
 
 
 def check_person_model_dict(data: Any) -> dict[str, Any]:
@@ -247,17 +238,12 @@ class PersonModel:
             raise PersonModelError(
                 f'expected one IOC result (3,), (3,), (5,), got {x_new.shape[0]} postures '
                 f'and {a_new.shape[0]} weight vectors')
-        old = self.gpr
-        # optimize=None: the usual rule (fit from min_points_to_optimize results on), also
-        # for a loaded model whose stored kernel was held fixed when it was rebuilt.
-        gpr = PersonGpr(
-            old.population, optimize=None,
-            min_points_to_optimize=old.min_points_to_optimize,
-            prior_offset_variance=old.prior_offset_variance,
-            prior_amplitude=old.prior_amplitude, prior_noise_level=old.prior_noise_level,
-            amplitude_bounds=old.amplitude_bounds, noise_bounds=old.noise_bounds,
-            n_restarts_optimizer=old.n_restarts_optimizer, random_state=old.random_state,
-        ).fit(np.vstack([self.inputs_rad, x_new]), np.vstack([self.outputs, a_new]))
+        # The same settings from the prior kernel on; optimize=None: the usual rule (fit from
+        # min_points_to_optimize results on), also for a loaded model whose stored kernel
+        # was held fixed when it was rebuilt.
+        settings = {**self.gpr.get_params(deep=False), 'kernel': None, 'optimize': None}
+        gpr = PersonGpr(**settings).fit(np.vstack([self.inputs_rad, x_new]),
+                                        np.vstack([self.outputs, a_new]))
         return PersonModel(self.person_id, self.version + 1, gpr, self.upper_arm_m,
                            self.forearm_m, _number(stamp, 'stamp'))
 
