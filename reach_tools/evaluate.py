@@ -28,72 +28,43 @@ from typing import Any
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from msg_adapters.bag_io import read_pose_bag
 from reach_common.persistence import atomic_write_bytes
 import reach_eval as ev
 from reach_eval import open_world
 from reach_eval.errors import DatasetError, EvaluationError
-from reach_eval.ue_adl import default_dataset_root, Trial, UE_ADL_RATE_HZ
+from reach_eval.ue_adl import default_dataset_root
 from reach_tools.rerun_view import observed_arms_from_bag, ViewError
 
 DEFAULT_HELD_OUT = ('ADL005', 'ADL006', 'ADL007', 'ADL008')
-TRIALS_FORMAT = 'human_reach_prediction/ue_adl_trials/1'
-JOINTS = ('shoulder', 'elbow', 'wrist')
 
 
 def load_bag_sequences(bag_dir: Path, subjects: list[str] | None = None
                        ) -> dict[tuple[str, str, str], list[ev.ReachTrial]]:
-    """Cut a bag into trials with its ``trials.json`` sidecar (see ``bags/README.md``).
+    """Cut a bag into reach trials with its ``trials.json`` sidecar (see ``bags/README.md``).
 
-    Per listed trial the shoulder, elbow and wrist samples of its namespace between its
-    first and last stamp are matched on identical stamps (a stamp missing for one joint
-    is dropped), then cut to the reach window like a dataset trial. Sequences per
-    (subject, side, task) are ordered by the listed repetition k.
+    Each listed trial is cut as the online scoring cuts it (:func:`reach_eval.observed_reach`);
+    sequences per (subject, side, task) are ordered by the listed repetition k.
 
     Raises
     ------
     EvaluationError
-        No or malformed ``trials.json``, or a listed trial without samples.
+        No or malformed ``trials.json``, or a listed trial without a reach in the bag.
+    ViewError
+        The bag cannot be read or has no pose topics.
 
     """
-    sidecar = Path(bag_dir) / 'trials.json'
-    try:
-        listing = json.loads(sidecar.read_text())
-    except (OSError, ValueError) as error:
-        msg = f'{sidecar}: expected a readable trials.json sidecar, got {error}'
-        raise EvaluationError(msg) from error
-    if not isinstance(listing, dict) or listing.get('format') != TRIALS_FORMAT:
-        got = listing.get('format') if isinstance(listing, dict) else type(listing).__name__
-        msg = f'{sidecar}: expected format {TRIALS_FORMAT!r}, got {got!r}'
-        raise EvaluationError(msg)
-    streams = read_pose_bag(bag_dir)
-    entries = sorted((e for e in listing.get('trials', [])
-                      if subjects is None or e['subject'] in subjects),
-                     key=lambda e: (e['subject'], e['side'], e['task'], int(e['k'])))
+    truths = sorted((t for t in ev.load_trials(Path(bag_dir) / 'trials.json')
+                     if subjects is None or t.subject in subjects),
+                    key=lambda t: (t.subject, t.side, t.task, t.k))
+    arms = observed_arms_from_bag(bag_dir)
     sequences: dict[tuple[str, str, str], list[ev.ReachTrial]] = {}
-    for entry in entries:
-        parts = []
-        for joint in JOINTS:
-            stream = streams.get(f'{entry["namespace"]}/{joint}/pose')
-            if stream is None:
-                msg = f'{entry["name"]}: expected topic {entry["namespace"]}/{joint}/pose'
-                raise EvaluationError(msg)
-            keep = ((stream.stamps_ns >= entry['first_stamp_ns'])
-                    & (stream.stamps_ns <= entry['last_stamp_ns']))
-            parts.append((stream.stamps_ns[keep], stream.positions_m[keep]))
-        stamps = parts[0][0]
-        for other, _ in parts[1:]:
-            stamps = np.intersect1d(stamps, other)
-        if stamps.size < 20:
-            msg = f'{entry["subject"]} {entry["name"]}: expected samples in the bag, got none'
+    for truth in truths:
+        arm = arms.get(truth.namespace)
+        reach = None if arm is None else ev.observed_reach(arm, truth)
+        if reach is None:
+            msg = f'{truth.subject} {truth.name}: expected a reach on {truth.namespace} in the bag'
             raise EvaluationError(msg)
-        joints = [positions[np.searchsorted(own, stamps)] for own, positions in parts]
-        trial = Trial(entry['subject'], entry['task'], entry['side'], int(entry['k']),
-                      (stamps - stamps[0]) * 1e-9, joints[0], joints[1], joints[2],
-                      np.full_like(joints[2], np.nan), UE_ADL_RATE_HZ, Path(entry['source']))
-        key = (entry['subject'], entry['side'], entry['task'])
-        seq = sequences.setdefault(key, [])
-        seq.append(ev.reach_trial(trial, len(seq) + 1))
+        sequences.setdefault((truth.subject, truth.side, truth.task), []).append(reach[0])
     return sequences
 
 

@@ -25,7 +25,6 @@ recording), so ``OUTPUT_DIR`` is either absent or a complete bag with its
 import argparse
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-import os
 from pathlib import Path
 import shutil
 import sys
@@ -42,6 +41,7 @@ from rosbags.interfaces import (
 from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 
 from msg_adapters.bag_io import jazzy_typestore
+from reach_common.persistence import fsync_path
 from reach_ros.node_main import make_executor
 from reach_ros.qos import describe_qos, PREDICTION_TOPICS, subscription_qos_for_topic
 from reach_tools.ros_common import (
@@ -129,15 +129,6 @@ class RecordStats:
     def total(self) -> int:
         """Messages written over all topics."""
         return sum(self.counts.values())
-
-
-def _fsync(path: Path) -> None:
-    flags = (os.O_RDONLY | getattr(os, 'O_DIRECTORY', 0)) if path.is_dir() else os.O_RDONLY
-    fd = os.open(path, flags)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def bag_qos_from_profile(profile: QoSProfile) -> Qos:
@@ -323,14 +314,14 @@ class BagRecorder:
                         f'in {staging}')
             return None
         for item in bag_tmp.iterdir():
-            _fsync(item)
-        _fsync(bag_tmp)
+            fsync_path(item)
+        fsync_path(bag_tmp)
         if output.exists():
             self._print(f'record: error: {output} appeared while recording; the bag is kept '
                         f'in {bag_tmp}')
             return bag_tmp
         bag_tmp.rename(output)
-        _fsync(output.parent)
+        fsync_path(output.parent)
         shutil.rmtree(staging, ignore_errors=True)
         return output
 
