@@ -25,8 +25,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from ioc_worker.errors import ConvergedError, ConvergedUnknownKeysError
 from reach_common.json_checks import (
-    check_keys, finite_matrix, finite_number, finite_vector, identifier, non_negative_int,
-    number_list, number_rows, require,
+    check_keys, finite_matrix, finite_number, finite_vector, identifier, Kind,
+    non_negative_int, number_list, number_rows, require,
 )
 
 CONVERGED_SCHEMA = 'converged/1'
@@ -137,22 +137,23 @@ class ConvergedMovement:
         samples = require(data, 'samples', dict, '', _E)
         check_keys(samples, _SAMPLE_KEYS, 'samples.', _E, ConvergedUnknownKeysError)
 
-        def rows(name: str) -> list[list[float]]:
-            return number_rows(require(samples, name, list, 'samples.', _E),
-                               f'samples.{name}', 3, _E)
+        def get(key: str, kind: Kind, where: str = '') -> Any:
+            return require(samples if where else data, key, kind, where, _E)
 
+        def numbers(key: str, where: str = '') -> list[float]:
+            return number_list(get(key, list, where), where + key, _E)
+
+        def rows(name: str) -> list[list[float]]:
+            return number_rows(get(name, list, 'samples.'), f'samples.{name}', 3, _E)
+
+        number = (int, float)
         return cls(
-            person_id=require(data, 'person_id', str, '', _E),
-            target_id=require(data, 'target_id', int, '', _E),
-            q_start_rad=number_list(require(data, 'q_start', list, '', _E), 'q_start', _E),
-            q_end_rad=number_list(require(data, 'q_end', list, '', _E), 'q_end', _E),
-            duration_s=require(data, 'duration_s', (int, float), '', _E),
-            t_s=number_list(require(samples, 't', list, 'samples.', _E), 'samples.t', _E),
+            person_id=get('person_id', str), target_id=get('target_id', int),
+            q_start_rad=numbers('q_start'), q_end_rad=numbers('q_end'),
+            duration_s=get('duration_s', number), t_s=numbers('t', 'samples.'),
             shoulder_m=rows('shoulder'), elbow_m=rows('elbow'), wrist_m=rows('wrist'),
-            n_observations=require(data, 'n_observations', int, '', _E),
-            kl_last=require(data, 'kl_last', (int, float), '', _E),
-            stamp_s=require(data, 'stamp', (int, float), '', _E),
-        )
+            n_observations=get('n_observations', int), kl_last=get('kl_last', number),
+            stamp_s=get('stamp', number))
 
 
 def converged_movement_from_mean(person_id: str, target_id: int, q_start_rad: ArrayLike,
