@@ -274,7 +274,7 @@ def test_overwrite_refused_without_flag(tmp_path: Path, root: Path,
 def test_read_errors(tmp_path: Path) -> None:
     with pytest.raises(BagNotFoundError, match='not found'):
         read_pose_bag(tmp_path / 'missing')
-    with pytest.raises(FileNotFoundError):
+    with pytest.raises(FileNotFoundError, match='not found'):  # BagNotFoundError is one
         read_pose_bag(tmp_path / 'missing')
     with pytest.raises(BagError, match='expected a readable rosbag2 bag'):
         read_pose_bag(tmp_path)

@@ -34,7 +34,7 @@ def test_store_is_atomic_and_skips_unreadable(tmp_path):
     assert store.load('b') is None and not store.done('b')
     assert [r['case_id'] for r in store.results()] == ['a']
     assert not list(store.directory.glob('*.tmp'))
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match='not JSON compliant'):
         atomic_write_json(tmp_path / 'x.json', {'bad': float('nan')})
 
 

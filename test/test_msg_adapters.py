@@ -229,7 +229,7 @@ def test_distribution_encoder_refuses_bad_arrays(rng):
         enc(1.0, 'world', [], means[:0], cov[:0])
     with pytest.raises(MessageError, match='frame_id'):
         enc(1.0, '', t_s, means, cov)
-    with pytest.raises(StampError):
+    with pytest.raises(StampError, match='finite stamp'):
         enc(float('nan'), 'world', t_s, means, cov)
     # Round-off asymmetry and tiny negative eigenvalues of a rank-deficient PSD pass.
     v = rng.normal(size=(5, 3, 3, 1))
@@ -584,19 +584,20 @@ def test_converged_rejected(rng):
 def test_drop_reason_names_the_kind_of_bad_json(rng):
     good = converged(rng).to_dict()
     cases = [
-        (' ' * 1_000_001, 'oversized'),
-        (b' ' * 1_000_001, 'oversized'),
-        (json.dumps({**good, 'schema': 'converged/0'}), 'schema_version'),
-        (json.dumps({**good, 'extra': 1}), 'unknown_fields'),
-        (json.dumps({**good, 'samples': {**good['samples'], 'hand': []}}), 'unknown_fields'),
-        ('{"schema": "converged/1", "person_id": 3', 'invalid_message'),
-        (json.dumps({k: v for k, v in good.items() if k != 'kl_last'}), 'invalid_message'),
+        (' ' * 1_000_001, 'oversized', 'at most 1000000 bytes'),
+        (b' ' * 1_000_001, 'oversized', 'at most 1000000 bytes'),
+        (json.dumps({**good, 'schema': 'converged/0'}), 'schema_version', "'converged/0'"),
+        (json.dumps({**good, 'extra': 1}), 'unknown_fields', r"\['extra'\]"),
+        (json.dumps({**good, 'samples': {**good['samples'], 'hand': []}}), 'unknown_fields',
+         'samples.hand'),
+        ('{"schema": "converged/1", "person_id": 3', 'invalid_message', 'valid JSON'),
+        (json.dumps({k: v for k, v in good.items() if k != 'kl_last'}), 'invalid_message',
+         'missing key.*kl_last'),
     ]
-    for text, reason in cases:
-        with pytest.raises(MessageError) as info:
+    for text, reason, message in cases:
+        with pytest.raises(JsonMessageError, match=message) as info:
             jm.converged_from_json(text)
         assert jm.drop_reason(info.value) == reason, text[:80]
-    assert isinstance(info.value, JsonMessageError)
 
 
 # --------------------------------------------------------------------------- person_model/1

@@ -395,7 +395,7 @@ def test_estimators_follow_scikit_learn_conventions(population, train):
     assert not hasattr(fresh, 'gp_')
     assert fresh.fit(*train) is fresh
     assert fresh.kernel_params_ == population.kernel_params_
-    with pytest.raises(NotFittedError):
+    with pytest.raises(NotFittedError, match='WeightGpr instance is not fitted'):
         WeightGpr().predict(np.zeros((1, 6)))
-    with pytest.raises(NotFittedError):
+    with pytest.raises(NotFittedError, match='WeightGpr instance is not fitted'):
         PersonGpr(WeightGpr()).fit(np.empty((0, 6)), np.empty((0, 5)))

@@ -35,7 +35,7 @@ def test_serialized_path_is_the_path_message():
         assert len(data) == len(serialize_message(reference))
     assert deserialize_message(serialized_path_from_trajectory(1.0, 'world', [], np.empty((0, 3))),
                                Path) == path_from_trajectory(1.0, 'world', [], np.empty((0, 3)))
-    with pytest.raises(MessageError):
+    with pytest.raises(MessageError, match='finite'):
         serialized_path_from_trajectory(1.0, 'world', t, np.full((50, 3), np.nan))
 
 
@@ -102,5 +102,5 @@ def test_pose_sample_from_serialized_reads_what_the_message_holds():
         pose_sample_from_serialized(serialize_message(_pose(sec=-3)))
     data = serialize_message(_pose())
     for broken in (data[:40], b'\x00\x00' + data[2:], b'', 'text'):
-        with pytest.raises(MessageError):
+        with pytest.raises(MessageError, match='expected (a little-endian CDR|serialized bytes)'):
             pose_sample_from_serialized(broken)
