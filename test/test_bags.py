@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from rosbags.rosbag2 import Writer
 from rosbags.typesys import get_typestore, Stores
+from test_ue_adl import SHEET_COLUMNS, synthetic_values, write_trial
 
 from msg_adapters.bag_io import PoseStream, read_pose_bag, write_pose_bag
 from msg_adapters.errors import BagError, BagNotFoundError
@@ -117,25 +118,12 @@ def check_bag(bag_dir: Path, expected: dict[str, tuple[np.ndarray, np.ndarray]])
 
 def write_synthetic_dataset(root: Path, values_by_name: dict[str, np.ndarray]) -> None:
     """Write a one-subject dataset ADL900 (HandtoStart R, Forward before Across)."""
-    columns = ['Participant', 'Age', 'Gender', 'Height', 'Weight', 'HandtoStart', 'Task1',
-               'Task2', 'Task3', 'Task4', 'measured_RUA_m', 'measured_RLA_m',
-               'measured_LUA_m', 'measured_LLA_m']
     row = ['ADL900', '30', 'M', '1.8', '80', 'R', 'Forward', 'Comb', 'Across', 'Drink',
            '0.3', '0.25', '0.3', '0.25']
     (root / 'ADL900').mkdir(parents=True)
-    (root / 'subjects.csv').write_text(','.join(columns) + '\n' + ','.join(row) + '\n')
+    (root / 'subjects.csv').write_text(','.join(SHEET_COLUMNS) + '\n' + ','.join(row) + '\n')
     for name, values in values_by_name.items():
-        lines = [','.join(TRIAL_HEADER)]
-        lines += [','.join('nan' if np.isnan(v) else f'{v:.5f}' for v in r) for r in values]
-        (root / 'ADL900' / f'{name}.csv').write_text('\n'.join(lines) + '\n')
-
-
-def synthetic_values(n: int, seed: int) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    values = np.empty((n, 13))
-    values[:, 0] = np.arange(n) / 100.0
-    values[:, 1:] = np.round(rng.uniform(-0.5, 0.5, size=(n, 12)), 5)
-    return values
+        write_trial(root / 'ADL900' / f'{name}.csv', values)
 
 
 def test_small_bag_from_one_subject(tmp_path: Path, root: Path,
