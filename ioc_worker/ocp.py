@@ -1,61 +1,29 @@
 """Optimal control problem of a human reach (paper Sec. 3.2.1-3.2.2, eq. 3-6).
 
-Problem
--------
-Find the motion of the 3-DoF arm (eq. 1) from ``x(0) = x_s`` to ``x(T) = x_e``, with
-``x = (q, q', q'')``, inside the joint limits ``q_min <= q <= q_max``, that minimises the
-composite cost ``J = sum_i S_i alpha_i J_i`` (eq. 5) of the basic costs of Table 1.
+Problem: find the motion of the 3-DoF arm (eq. 1) from ``x(0) = x_s`` to ``x(T) = x_e``,
+``x = (q, q', q'')``, within the joint limits, that minimises ``J = sum_i S_i alpha_i J_i``
+(eq. 5) of the basic costs of Table 1.
 
-Formulation chosen
-------------------
-The paper's control is the torque derivative ``u = tau'``. Here the control is the joint
-jerk ``q'''`` instead, piecewise constant on ``N`` equal intervals, and the torque and its
-derivative are functions of the state and control: ``tau = M q'' + C q' + G`` (eq. 1) and
-``tau' = d tau / dt`` by the exact chain rule along ``(q', q'', q''')`` (see
-:mod:`ioc_worker.costs`). For a given state ``tau' = M(q) q''' + r(q, q', q'')``, and M is
-invertible, so ``q''' <-> tau'`` is a bijection: the set of admissible motions and every
-cost value are the same as with ``u = tau'``; it is the same optimal control problem.
-Why jerk: the state chain q -> q' -> q'' -> q''' becomes a linear triple integrator, which
-multiple shooting (the paper's method) integrates exactly in closed form, so the
-continuity constraints ``x_{k+1} = A(h) x_k + B(h) j_k`` are linear and carry no
-integration error; all nonlinearity sits in the costs. (With ``u = tau'`` piecewise
-constant, each shooting interval would need a numerical integrator of the forward
-dynamics.) The two discretisations of the control differ, but both converge to the same
-continuous optimum.
+Formulation: the control is the joint jerk ``q'''``, piecewise constant on ``N`` equal
+intervals, instead of the paper's ``u = tau'``. For a given state ``tau' = M(q) q''' +
+r(q, q', q'')`` with M invertible, so the admissible motions and every cost value are those
+of the paper's problem. With jerk as control the state chain is a linear triple integrator,
+so the multiple-shooting continuity ``x_{k+1} = A(h) x_k + B(h) j_k`` is exact and linear;
+all nonlinearity sits in the costs (:mod:`ioc_worker.costs`).
 
-NLP
----
-Variables ``w = (x_0, j_0, x_1, j_1, ..., j_{N-1}, x_N)`` (9 (N+1) + 3 N); equality
-constraints: the N linear continuity conditions; simple bounds: the joint limits on every
-node (the cubic between nodes is not bounded, as usual with node-wise path constraints),
-optional large velocity and acceleration bounds (the paper sets them "to a large range":
-unbounded by default), and ``x_0 = x_s``, ``x_N = x_e`` as fixed variables.
+NLP: variables ``w = (x_0, j_0, x_1, ..., j_{N-1}, x_N)`` (9 (N+1) + 3 N); the N linear
+continuity conditions; node-wise joint limits, optional velocity and acceleration bounds
+(the paper's "large range": unbounded by default), and ``x_0 = x_s``, ``x_N = x_e`` as
+fixed variables. It is built once per configuration with ``alpha`` (7,), ``S`` (7,), ``T``
+and the arm's 13 physical parameters as parameters, so a new task, weights or person need
+no rebuild; re-solves are warm started, primal and dual; the Hessian is exact.
+``OcpConfig(codegen=True)`` compiles the NLP functions to C once and caches them on disk.
 
-The NLP is built once per configuration; ``alpha`` (7,), ``S`` (7,), ``T`` and the arm's
-13 physical parameters are its parameters, and the boundary states enter through the
-variable bounds (IPOPT removes fixed variables: the same problem as parameters in
-equality constraints, and cheaper), so a new task, new weights or a new person need no
-rebuild. Re-solves are warm started from a previous solution, primal and dual, with
-IPOPT's warm-start options. The Hessian is exact (the problem is small and dense per
-interval; IPOPT converges in about 5 iterations cold and 2 warm).
-
-With ``OcpConfig(codegen=True)`` the NLP functions are compiled C (once, cached on disk);
-``bench/bench_ocp.py`` times both.
-
-Scale factors (eq. 6)
----------------------
-The paper takes, for each basic cost, the range ``[0, J_i,max]`` of its values over the
-optimal trajectories ``x_k*`` of the single-cost problems and sets
-``S_i = J_i,max / J_JJ,max``. It does not say which trajectories the maximum runs over;
-here ``J_i,max = max_k J_i(x_k*)`` over the five single-cost optima (of HJ, JJ, TC, Geo,
-Enr): the range a cost spans over the candidate solutions. Geodesic and energy alone
-leave the timing along the path (nearly) free, so these single-cost problems are
-degenerate (on the test reaches the energy optimum equals the potential-energy
-difference, reached by a whole family of speed profiles); they are solved with a small
-joint-jerk regulariser weighted so that it is ``single_cost_regularization`` times the
-cost itself on the joint-jerk optimum. 1e-4 changes the cost's own optimal value by less
-than 1e-4 relative; 1e-6 would be too weak: IPOPT then needs 20-70 iterations and the
-returned member of the family (hence J_JJ,max and S) depends on the iteration path.
+Scale factors (eq. 6): ``S_i = J_i,max / J_JJ,max`` with ``J_i,max = max_k J_i(x_k*)`` over
+the five single-cost optima (the paper leaves open which trajectories the maximum runs
+over). Geodesic and energy alone leave the timing along the path free (degenerate), so
+they get a small joint-jerk regulariser, ``single_cost_regularization`` times the cost
+itself on the joint-jerk optimum.
 """
 
 from __future__ import annotations

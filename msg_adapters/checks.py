@@ -87,8 +87,7 @@ def check_covariances(covariances_m2: ArrayLike,
     A matrix ``C`` passes if ``|C - C^T| <= tol`` element-wise and its smallest eigenvalue
     is ``>= -tol``, with ``tol = COVARIANCE_REL_TOL * trace(C) + COVARIANCE_ABS_TOL_M2``
     (round-off of a ProMP rollout passes; a sign error does not). The eigenvalue bound is
-    checked without an eigen-decomposition (10x faster): ``C + tol I`` must have positive
-    LDL^T pivots, which holds exactly when every eigenvalue of ``C`` is above ``-tol``.
+    checked by LDL^T pivots (:func:`_not_psd`), cheaper than an eigen-decomposition.
 
     Parameters
     ----------
@@ -143,8 +142,8 @@ def _not_psd(xx, xy, xz, yy, yz, zz, tol) -> NDArray[np.intp]:
     """
     d1 = xx + tol
     if d1.min() > 0.0:
-        # The common case, every pivot positive, without np.errstate (10 us a message):
-        # each pivot is tested before it divides.
+        # The common case, every pivot positive, without the cost of np.errstate: each
+        # pivot is tested before it divides.
         l21, l31 = xy / d1, xz / d1
         d2 = yy + tol - l21 * xy
         if d2.min() > 0.0:
