@@ -152,7 +152,7 @@ class IocWorkerNode(LifecycleNode):
         # Drained first: models() below already holds every update made so far.
         self.core.poll()
         for model in self.core.models().values():
-            self._publish_model(model)
+            self.publish_model(model)
         self._timers = [
             self.create_timer(self.config.poll_period_s, self._publish_updates),
             self.create_timer(self.config.diagnostics_period_s, self._publish_diagnostics),
@@ -232,7 +232,7 @@ class IocWorkerNode(LifecycleNode):
         elif status != SUBMIT_QUEUED:
             self._drop(status, f'person {movement.person_id!r}')
 
-    def _publish_model(self, model) -> None:
+    def publish_model(self, model) -> None:
         """Publish a model on ``models``, and republish any the history would lose."""
         self._latest[model.person_id] = model
         todo = [model]
@@ -260,7 +260,7 @@ class IocWorkerNode(LifecycleNode):
         if self.core is None:
             return
         for model in self.core.poll():
-            self._publish_model(model)
+            self.publish_model(model)
 
     def diagnostic_status(self) -> DiagnosticStatus:
         """Build the node's diagnostic status from the core's stats and the drop counts."""

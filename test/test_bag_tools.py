@@ -475,7 +475,7 @@ def test_echo_summaries_without_ros_graph():
         "string (5 chars) 'hello'")
     bad_cloud = distribution_cloud()
     bad_cloud.point_step = 40
-    with pytest.raises(MessageError):
+    with pytest.raises(MessageError, match='expected point_step 80, got 40'):
         summarize(bad_cloud, 'sensor_msgs/msg/PointCloud2', '/h1/prediction/distribution')
     clock = Clock()
     clock.clock.sec = 5

@@ -253,8 +253,8 @@ def test_latched_history_keeps_every_persons_latest_model(tmp_path):
         assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
         assert node.trigger_activate() == TransitionCallbackReturn.SUCCESS
         # B is updated twice: without republishing A, A would leave the depth-2 history.
-        node._publish_model(model('B', 2))
-        node._publish_model(model('B', 3))
+        node.publish_model(model('B', 2))
+        node.publish_model(model('B', 3))
         late = []
         ros.probe.create_subscription(String, 'models', late.append, models_qos(2))
         assert ros.spin_until(lambda: len(late) >= 2, 10.0)

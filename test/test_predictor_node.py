@@ -34,6 +34,24 @@ def wait_until(condition, timeout_s=30.0):
     return ros_wait_until(condition, timeout_s)
 
 
+def feed_first_two_reaches(publishers, node, lag):
+    """Publish FR1 and FR2 of ADL003's right arm (348 + 391 frames); return the frame count.
+
+    Every 20 frames it waits until the node has received all but ``lag`` of the messages.
+    """
+    streams = read_pose_bag(default_bag_path(),
+                            topics=[f'{NAMESPACE}/{j}/pose' for j in JOINTS])
+    n = 348 + 391
+    for i in range(n):
+        for joint in JOINTS:
+            stream = streams[f'{NAMESPACE}/{joint}/pose']
+            publishers[joint].publish(pose_stamped_from_position(
+                stream.stamps_ns[i] * 1e-9, stream.positions_m[i], 'world'))
+        if i % 20 == 19:
+            wait_until(lambda: sum(node.received.values()) >= 3 * (i + 1) - lag, 5.0)
+    return n
+
+
 @pytest.fixture()
 def ros(request):
     # The feeder below publishes far faster than real time; coalescing (the default)
@@ -67,8 +85,6 @@ def ros(request):
 def test_real_reach_gives_finite_distributions_and_bad_input_is_dropped(ros):
     node, feeder = ros
     min_period = node.config.secondary.min_period_s
-    streams = read_pose_bag(default_bag_path(),
-                            topics=[f'{NAMESPACE}/{j}/pose' for j in JOINTS])
     publishers = {j: feeder.create_publisher(PoseStamped, f'{j}/pose', POSE_QOS)
                   for j in JOINTS}
     clouds, infos, diagnostics = [], [], []
@@ -102,14 +118,7 @@ def test_real_reach_gives_finite_distributions_and_bad_input_is_dropped(ros):
 
     # The first two real trials of ADL003's right arm (FR1, FR2: 348 + 391 samples). No
     # target is known: the first reach's end point becomes one, the second is predicted.
-    shoulder, elbow, wrist = (streams[f'{NAMESPACE}/{j}/pose'] for j in JOINTS)
-    n = 348 + 391
-    for i in range(n):
-        for joint, stream in zip(JOINTS, (shoulder, elbow, wrist)):
-            publishers[joint].publish(pose_stamped_from_position(
-                stream.stamps_ns[i] * 1e-9, stream.positions_m[i], 'world'))
-        if i % 20 == 0:
-            wait_until(lambda: sum(node.received.values()) >= 3 * (i + 1) - 30, 5.0)
+    feed_first_two_reaches(publishers, node, lag=30)
     assert wait_until(lambda: node.core.stats.get('movements_ended', 0) >= 2, 60.0)
     assert len(clouds) > 10, (node.n_predictions, node.core.stats, dict(node.dropped))
     for msg in clouds[::5]:
@@ -148,8 +157,6 @@ def test_real_reach_gives_finite_distributions_and_bad_input_is_dropped(ros):
 @pytest.mark.parametrize('ros', [300], indirect=True)
 def test_bursts_teach_every_sample_and_predict_on_the_newest(ros):
     node, feeder = ros
-    streams = read_pose_bag(default_bag_path(),
-                            topics=[f'{NAMESPACE}/{j}/pose' for j in JOINTS])
     publishers = {j: feeder.create_publisher(PoseStamped, f'{j}/pose', POSE_QOS)
                   for j in JOINTS}
     clouds = []
@@ -158,14 +165,7 @@ def test_bursts_teach_every_sample_and_predict_on_the_newest(ros):
     assert wait_until(lambda: all(p.get_subscription_count() for p in publishers.values())
                       and node.distribution_pub.get_subscription_count())
     # FR1 and FR2 in bursts of 20 frames (5x faster than the 100 Hz recording at least).
-    shoulder, elbow, wrist = (streams[f'{NAMESPACE}/{j}/pose'] for j in JOINTS)
-    n = 348 + 391
-    for i in range(n):
-        for joint, stream in zip(JOINTS, (shoulder, elbow, wrist)):
-            publishers[joint].publish(pose_stamped_from_position(
-                stream.stamps_ns[i] * 1e-9, stream.positions_m[i], 'world'))
-        if i % 20 == 19:
-            wait_until(lambda: sum(node.received.values()) >= 3 * (i + 1), 5.0)
+    n = feed_first_two_reaches(publishers, node, lag=0)
     assert wait_until(lambda: node.core.stats.get('samples', 0) >= n, 30.0), (
         node.core.stats, dict(node.received), dict(node.dropped), node.assembler.dropped)
     stats = node.core.stats
