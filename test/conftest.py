@@ -1,5 +1,8 @@
 """Fixtures shared by the test modules."""
 
+import threading
+import time
+
 import numpy as np
 import pytest
 
@@ -39,3 +42,36 @@ def promp(reaches):
     model = ProMP.from_seed(x0[::4], float(t0[-1]), prior_std_m=0.1, n_basis=10,
                             noise_std_m=0.005)
     return model.update(*reaches[1])
+
+
+# ------------------------------------------------------------ ROS probes of the node tests
+
+
+class ReceivedMessages:
+    """What a probe node received: message lists and the latest ``/diagnostics`` per status."""
+
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.diagnostics = {}
+        self.diagnostics_received = {}
+
+    def keep(self, target, stamped=False):
+        """Return a callback appending each message, as (receipt time, msg) if ``stamped``."""
+        def callback(msg):
+            with self.lock:
+                target.append((time.monotonic(), msg) if stamped else msg)
+        return callback
+
+    def on_diagnostics(self, msg):
+        with self.lock:
+            for status in msg.status:
+                self.diagnostics[status.name] = {kv.key: kv.value for kv in status.values}
+                self.diagnostics_received[status.name] = time.monotonic()
+
+    def diag(self, name_part):
+        """Latest /diagnostics values of the status whose name contains ``name_part``."""
+        with self.lock:
+            for name, values in self.diagnostics.items():
+                if name_part in name:
+                    return dict(values)
+        return {}

@@ -47,6 +47,7 @@ import json
 import threading
 import time
 
+from conftest import ReceivedMessages
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from ioc_worker_params import ioc_worker_overrides
@@ -115,7 +116,7 @@ def load_trials():
     return trials
 
 
-class Harness:
+class Harness(ReceivedMessages):
     """The nodes, a feeder/probe node, an executor thread and what was received."""
 
     def __init__(self, model_dir):
@@ -131,22 +132,20 @@ class Harness:
         self.executor = SingleThreadedExecutor(context=self.context)
         for node in (self.node, self.worker, self.probe):
             self.executor.add_node(node)
-        self.lock = threading.Lock()
+        super().__init__()
         self.clouds, self.infos, self.models_seen = [], [], []
-        self.diagnostics = {}
-        self.diagnostics_received = {}
         self.publishers = {j: self.probe.create_publisher(PoseStamped, f'{j}/pose', POSE_QOS)
                            for j in JOINTS}
         self.models_pub = self.probe.create_publisher(String, 'models', models_qos(16))
         self.converged_pub = self.probe.create_publisher(String, '/converged', CONVERGED_QOS)
         self.probe.create_subscription(
-            PointCloud2, 'prediction/distribution', self._append(self.clouds),
+            PointCloud2, 'prediction/distribution', self.keep(self.clouds),
             QoSProfile(depth=2000, reliability=ReliabilityPolicy.RELIABLE))
-        self.probe.create_subscription(String, 'prediction/info', self._append(self.infos),
+        self.probe.create_subscription(String, 'prediction/info', self.keep(self.infos),
                                        QoSProfile(depth=2000, reliability=INFO_QOS.reliability))
-        self.probe.create_subscription(String, '/models', self._append(self.models_seen),
+        self.probe.create_subscription(String, '/models', self.keep(self.models_seen),
                                        models_qos(16))
-        self.probe.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics,
+        self.probe.create_subscription(DiagnosticArray, '/diagnostics', self.on_diagnostics,
                                        100)
         self.thread = threading.Thread(target=self.executor.spin, daemon=True)
         self.thread.start()
@@ -154,18 +153,6 @@ class Harness:
         self.cursor_ns = 1_609_459_200_000_000_000
         self.published = 0
         self.checked_clouds = 0
-
-    def _append(self, target):
-        def callback(msg):
-            with self.lock:
-                target.append(msg)
-        return callback
-
-    def _on_diagnostics(self, msg):
-        with self.lock:
-            for status in msg.status:
-                self.diagnostics[status.name] = {kv.key: kv.value for kv in status.values}
-                self.diagnostics_received[status.name] = time.monotonic()
 
     def close(self):
         self.executor.shutdown(timeout_sec=5.0)
@@ -175,14 +162,6 @@ class Harness:
         self.thread.join(timeout=5.0)
 
     # ------------------------------------------------------------------ reading
-
-    def diag(self, name_part):
-        """Latest /diagnostics values of the status whose name contains ``name_part``."""
-        with self.lock:
-            for name, values in self.diagnostics.items():
-                if name_part in name:
-                    return dict(values)
-        return {}
 
     def predictor_diag(self):
         """Return the predictor's first /diagnostics values published after this call."""

@@ -48,6 +48,7 @@ import sys
 import threading
 import time
 
+from conftest import ReceivedMessages
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import rclpy
@@ -83,48 +84,30 @@ def stamp_ns(msg):
     return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
 
 
-class Listener:
+class Listener(ReceivedMessages):
     """Everything the test needs from the live topics, with receipt times."""
 
     def __init__(self):
         self.context = rclpy.Context()
         rclpy.init(context=self.context)
         self.node = Node('round_trip_listener', context=self.context)
-        self.lock = threading.Lock()
+        super().__init__()
         self.converged, self.models, self.infos, self.clouds = [], [], [], []
-        self.diagnostics = {}
         reliable = QoSProfile(depth=2000, reliability=ReliabilityPolicy.RELIABLE)
         node = self.node
-        node.create_subscription(String, '/converged', self._keep(self.converged),
+        node.create_subscription(String, '/converged', self.keep(self.converged, stamped=True),
                                  CONVERGED_QOS)
-        node.create_subscription(String, '/models', self._keep(self.models), models_qos(16))
+        node.create_subscription(String, '/models', self.keep(self.models, stamped=True),
+                                 models_qos(16))
         node.create_subscription(String, f'{NAMESPACE}/prediction/info',
-                                 self._keep(self.infos), reliable)
+                                 self.keep(self.infos, stamped=True), reliable)
         node.create_subscription(PointCloud2, f'{NAMESPACE}/prediction/distribution',
-                                 self._keep(self.clouds), reliable)
-        node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics, 100)
+                                 self.keep(self.clouds, stamped=True), reliable)
+        node.create_subscription(DiagnosticArray, '/diagnostics', self.on_diagnostics, 100)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(node)
         self.thread = threading.Thread(target=self.executor.spin, daemon=True)
         self.thread.start()
-
-    def _keep(self, target):
-        def callback(msg):
-            with self.lock:
-                target.append((time.monotonic(), msg))
-        return callback
-
-    def _on_diagnostics(self, msg):
-        with self.lock:
-            for status in msg.status:
-                self.diagnostics[status.name] = {kv.key: kv.value for kv in status.values}
-
-    def diag(self, name_part):
-        with self.lock:
-            for name, values in self.diagnostics.items():
-                if name_part in name:
-                    return dict(values)
-        return {}
 
     def snapshot(self, items):
         with self.lock:
