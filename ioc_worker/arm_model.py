@@ -2,34 +2,24 @@
 
 Joints and frames
 -----------------
-The model frame has its origin at the shoulder and the axes of the world frame
-(REP-103: x forward, y left, z up). The model is a right arm; a left arm is mirrored
-into it (y -> -y) before the transform and mirrored back after it, so one set of joint
-conventions serves both sides.
+Model frame: origin at the shoulder, world axes (REP-103: x forward, y left, z up). The
+model is a right arm; a left arm is mirrored (y -> -y) in and out. All angles zero: arm
+stretched horizontally to the side (along -y).
 
-All joint angles zero = the arm stretched out horizontally to the side (along -y).
+- ``q1`` shoulder pitch: arm plane about the forward axis; positive lowers the arm,
+  ``pi/2`` hangs down.
+- ``q2`` shoulder yaw: upper arm within the plane; positive swings it forward.
+- ``q3`` elbow flexion within the same plane; 0 is the straight arm.
 
-- ``q1`` shoulder pitch: rotation of the arm plane about the forward axis (world x)
-  through the shoulder; positive lowers the arm, ``q1 = pi/2`` is the arm hanging down.
-- ``q2`` shoulder yaw: rotation of the upper arm within the arm plane, about the plane's
-  normal; positive swings the upper arm forward.
-- ``q3`` elbow: flexion of the forearm within the same plane, about the same normal
-  through the elbow; positive is flexion, 0 is the straight arm.
-
-The shoulder roll (humeral rotation) is neglected, as in the paper: the arm plane always
-contains the forward axis through the shoulder. The paper does not fix the joint axes
-beyond their names; of the serial chains that fit those names this one describes the
-real recordings best (smallest out-of-plane angle on the UE-ADL data), and its only
-kinematic singularity (``q2 = +-pi/2``, upper arm pointing straight forward) lies outside
-the recorded reaches.
+Shoulder roll is neglected, as in the paper. Of the chains fitting the paper's joint names
+this one fits the UE-ADL recordings best; its only singularity (``q2 = +-pi/2``, upper arm
+straight forward) lies outside the recorded reaches.
 
 Dynamics
 --------
-``tau = M(q) q'' + C(q, q') q' + G(q)`` (paper eq. 1) of two rigid links (upper arm;
-forearm with the hand rigidly attached, as the wrist is not modelled), with segment
-parameters from de Leva (1996), who adjusted Zatsiorsky-Seluyanov's data: mass
-fractions, centre-of-mass positions and radii of gyration scaled by body mass and
-segment length. Measured segment lengths override the stature-based ones.
+``tau = M(q) q'' + C(q, q') q' + G(q)`` (eq. 1) of two rigid links (upper arm; forearm with
+the hand rigidly attached), segment parameters from de Leva (1996) scaled by body mass and
+segment length; measured lengths override the stature-based ones.
 """
 
 from __future__ import annotations
@@ -45,12 +35,9 @@ from ioc_worker.errors import ArmModelError
 GRAVITY_MPS2 = 9.81
 N_JOINTS = 3
 
-# de Leva (1996), Table 4: segment length (mm) of the reference sample, mass (% body
-# mass), centre of mass (% of the length from the proximal joint), radii of gyration
-# (% of the length) about the sagittal (flexion) axis, the transverse axis and the long
-# axis. Reference statures: 1741 mm (male), 1735 mm (female). Upper arm: shoulder joint
-# centre to elbow joint centre; forearm: elbow to wrist joint centre; hand: wrist joint
-# centre to the third metacarpale.
+# de Leva (1996), Table 4: reference length (mm), mass (% body mass), centre of mass (%
+# length from the proximal joint), radii of gyration (% length) about the sagittal, transverse
+# and long axes. Hand: wrist joint centre to the third metacarpale.
 _DE_LEVA_1996 = {
     'M': {
         'stature_mm': 1741.0,
@@ -66,9 +53,8 @@ _DE_LEVA_1996 = {
     },
 }
 
-# Joint limits (rad). q1: from the arm 60 deg above horizontal to 60 deg past hanging
-# down (across the body); q2: 60 deg extension to 150 deg flexion within the arm plane;
-# q3: straight to 150 deg elbow flexion (no hyperextension).
+# Joint limits (rad): q1 60 deg above horizontal to 60 deg past hanging down; q2 60 deg
+# extension to 150 deg flexion; q3 straight to 150 deg flexion (no hyperextension).
 DEFAULT_Q_MIN_RAD = np.radians([-60.0, -60.0, 0.0])
 DEFAULT_Q_MAX_RAD = np.radians([150.0, 150.0, 150.0])
 
@@ -77,20 +63,9 @@ DEFAULT_Q_MAX_RAD = np.radians([150.0, 150.0, 150.0])
 class Segment:
     """Rigid-body parameters of one link, expressed in its joint frame.
 
-    The link lies along the frame's -y axis from its proximal joint; z is the flexion
-    axis (normal to the arm plane), x the in-plane transverse axis.
-
-    Attributes
-    ----------
-    length_m : float
-        Joint-to-joint (or joint-to-wrist) length.
-    mass_kg : float
-        Mass of the link.
-    com_m : float
-        Distance of the centre of mass from the proximal joint along the link.
-    inertia_kgm2 : tuple of float
-        Principal moments about the centre of mass, (I_x transverse, I_y long axis,
-        I_z flexion axis).
+    The link lies along -y from its proximal joint; z is the flexion axis, x transverse.
+    ``com_m``: centre of mass from the proximal joint; ``inertia_kgm2``: principal moments
+    about it, (I_x transverse, I_y long axis, I_z flexion axis).
     """
 
     length_m: float
@@ -103,16 +78,8 @@ class Segment:
 class ArmParams:
     """Parameters of the 3-DoF arm model.
 
-    Attributes
-    ----------
-    upper_arm : Segment
-        Shoulder to elbow.
-    forearm : Segment
-        Elbow to wrist, with the hand's mass and inertia rigidly attached.
-    q_min_rad, q_max_rad : ndarray, shape (3,)
-        Joint limits.
-    gravity_mps2 : float
-        Magnitude of gravity, acting along -z of the model frame.
+    ``forearm`` includes the hand's mass and inertia; ``q_min_rad``, ``q_max_rad`` have
+    shape (3,); gravity acts along -z.
     """
 
     upper_arm: Segment
@@ -162,21 +129,9 @@ def arm_params_from_anthropometry(
 ) -> ArmParams:
     """Build arm parameters from body height and mass with de Leva's (1996) tables.
 
-    Parameters
-    ----------
-    height_m, mass_kg : float
-        Stature and body mass of the person.
-    sex : {'M', 'F'}
-        Selects the table.
-    upper_arm_m, forearm_m : float, optional
-        Measured segment lengths (shoulder-elbow, elbow-wrist joint centres). They replace
-        the stature-based lengths; centres of mass and radii of gyration stay the same
-        fractions of the length.
-
-    Returns
-    -------
-    ArmParams
-        The forearm segment includes the hand, attached rigidly beyond the wrist.
+    ``sex`` ('M' or 'F') selects the table. Measured ``upper_arm_m``, ``forearm_m`` (joint
+    centres) replace the stature-based lengths; centres of mass and radii of gyration stay
+    the same fractions. The forearm includes the hand. Raises :class:`ArmModelError`.
     """
     if sex not in _DE_LEVA_1996:
         msg = f"sex must be 'M' or 'F', got {sex!r}"
@@ -195,7 +150,6 @@ def arm_params_from_anthropometry(
         length = ref_mm * scale / 1000.0 if length_m is None else float(length_m)
         check_length(length, f'{name} length')
         mass = mass_pct / 100.0 * mass_kg
-        # Principal moments about the CoM: (in-plane transverse, long axis, flexion axis).
         radii = np.array([r_trans, r_long, r_sag]) / 100.0 * length
         return length, mass, com_pct / 100.0 * length, mass * radii ** 2
 
@@ -206,8 +160,7 @@ def arm_params_from_anthropometry(
     hand_scale = 1.0 if forearm_m is None else l2 / (table['forearm'][0] * scale / 1000.0)
     lh, mh, ch, ih = segment('hand', hand_ref_mm * scale / 1000.0 * hand_scale)
 
-    # Forearm + hand as one rigid body: combined centre of mass along the link and the
-    # parallel-axis theorem for the two transverse axes.
+    # Forearm + hand as one body: combined CoM, parallel-axis theorem on transverse axes.
     m_fh = m2 + mh
     hand_com = l2 + ch
     c_fh = (m2 * c2 + mh * hand_com) / m_fh
@@ -245,16 +198,7 @@ def forward_kinematics(q_rad: np.ndarray, lengths_m: tuple[float, float]
                        ) -> tuple[np.ndarray, np.ndarray]:
     """Elbow and wrist positions in the model frame (the function delta of Sec. 3.2.3).
 
-    Parameters
-    ----------
-    q_rad : array_like, shape (..., 3)
-        Joint angles.
-    lengths_m : (float, float)
-        Upper-arm and forearm lengths.
-
-    Returns
-    -------
-    elbow_m, wrist_m : ndarray, shape (..., 3)
+    ``q_rad`` has shape (..., 3); returns elbow and wrist, each (..., 3).
     """
     q = np.asarray(q_rad, dtype=float)
     upper, fore = _directions(q[..., 0], q[..., 1], q[..., 2], np.sin, np.cos)
@@ -264,10 +208,7 @@ def forward_kinematics(q_rad: np.ndarray, lengths_m: tuple[float, float]
 
 
 def mirror_for_side(points_m: np.ndarray, side: str) -> np.ndarray:
-    """Map world-axis points of the given arm side to the right-arm model (y -> -y for L).
-
-    The map is its own inverse, so it also takes model points back to a left arm.
-    """
+    """Map world-axis points of an arm side to the right-arm model (y -> -y for L; involution)."""
     side = check_side(side)
     points = np.asarray(points_m, dtype=float)
     if side == 'R':
@@ -295,13 +236,11 @@ class Observation:
     upper_arm_m, forearm_m : ndarray, shape (n,)
         Observed segment lengths |shoulder-elbow|, |elbow-wrist| per sample.
     residual_m : ndarray, shape (n,)
-        RMS distance of the observed elbow and wrist from the model posture ``q_rad``
-        drawn with the observed lengths: how far the observed arm is from the model.
+        RMS distance of observed elbow and wrist from ``q_rad`` drawn with observed lengths.
     out_of_plane_rad : ndarray, shape (n,)
-        Angle between the observed arm plane and the nearest plane the model can reach.
+        Angle of the observed arm plane to the nearest reachable one.
     singular : ndarray, shape (n,) of bool
-        Samples where q1 was not observable (the arm points along the pitch axis) and
-        was carried over from the previous sample.
+        q1 unobservable (arm along the pitch axis), carried over from the previous sample.
     """
 
     q_rad: np.ndarray
@@ -322,31 +261,18 @@ def observe_joint_angles(
 ) -> Observation:
     """Observation transform q_obs = G(t_s, t_e, t_w) (Sec. 3.2.3, step 2).
 
-    The arm plane of the model contains the forward axis through the shoulder; q1 is the
-    plane through that axis nearest (least squares) to the observed elbow and wrist, q2 and
-    q3 the in-plane angles of the upper arm and forearm projected onto it. For a posture
-    the model can reach this is exact; otherwise the residual says how far off it is.
-
-    Near the straight arm the plane is still defined by the arm's line, but the elbow's
-    bending direction is not: there the branch nearest the previous sample's q1 is kept
-    (the elbow does not hyperextend, so a bent arm always takes the branch with q3 >= 0).
-    When both elbow and wrist lie on the pitch axis (the arm straight forward) q1 is not
-    observable and is carried over from the previous sample.
+    q1 is the plane through the forward axis nearest (least squares) to elbow and wrist;
+    q2, q3 the in-plane angles projected onto it (exact for reachable postures). A bent arm
+    takes the branch with q3 >= 0, a near-straight one the branch nearest the previous q1;
+    with elbow and wrist within ``singular_tol_m`` of the pitch axis q1 is carried over
+    (``q1_initial_rad`` before the first observable sample).
 
     Parameters
     ----------
     shoulder_m, elbow_m, wrist_m : array_like, shape (n, 3) or (3,)
-        World positions of the joint centres.
+        World positions of the joint centres, finite.
     side : {'R', 'L'}
         The observed arm; a left arm is mirrored into the right-arm model.
-    q1_initial_rad : float
-        Prior for q1 before the first observable sample (default: arm hanging down).
-    singular_tol_m : float
-        Distance from the pitch axis below which elbow and wrist count as on it.
-
-    Returns
-    -------
-    Observation
     """
     s = np.atleast_2d(np.asarray(shoulder_m, dtype=float))
     e_w = np.atleast_2d(np.asarray(elbow_m, dtype=float))
@@ -367,16 +293,12 @@ def observe_joint_angles(
         msg = 'zero-length arm segment in the observation (coincident joint positions)'
         raise ArmModelError(msg)
 
-    # Plane through the pitch axis (x) nearest to elbow and wrist: its normal in the
-    # y-z plane is the eigenvector of the smaller eigenvalue of sum(p p^T) over p in
-    # {e_yz, w_yz}. Closed form for the 2x2 symmetric case.
+    # Nearest plane through x: major axis of sum(p p^T), p in {e_yz, w_yz} (closed form).
     syy = e[:, 1] ** 2 + w[:, 1] ** 2
     szz = e[:, 2] ** 2 + w[:, 2] ** 2
     syz = e[:, 1] * e[:, 2] + w[:, 1] * w[:, 2]
-    # Angle of the major axis (the in-plane direction) in the y-z plane.
     major = 0.5 * np.arctan2(2.0 * syz, syy - szz)
-    # The model plane's in-plane unit vector perpendicular to x is Rx(q1) (0, -1, 0)
-    # = (0, -cos q1, -sin q1); so the major axis angle m gives q1 = m + pi (mod pi).
+    # In-plane direction Rx(q1) (0, -1, 0) = (0, -cos q1, -sin q1): q1 = m + pi (mod pi).
     q1_mod_pi = np.mod(major + np.pi, np.pi)
     observable = np.sqrt(np.maximum(syy + szz, 0.0)) > singular_tol_m
 
@@ -393,8 +315,6 @@ def observe_joint_angles(
             best = None
             for q1 in candidates:
                 q2, q3 = _in_plane_angles(q1, e[i], f[i])
-                # Branch rule: a bent elbow flexes (q3 >= 0); a near-straight one keeps
-                # continuity with the previous sample.
                 bent = abs(q3) > np.radians(5.0)
                 key = (0 if (not bent or q3 >= 0.0) else 1,
                        abs(_wrap(q1 - previous_q1)))
@@ -440,15 +360,7 @@ def _wrap(angle: float) -> float:
 def relative_end_effector(q_rad: np.ndarray, params: ArmParams) -> np.ndarray:
     """Relative end-effector trajectory t = delta(q) with the model's lengths (step 3).
 
-    Parameters
-    ----------
-    q_rad : array_like, shape (n, 3)
-    params : ArmParams
-
-    Returns
-    -------
-    ndarray, shape (n, 3)
-        Wrist positions in the model frame (shoulder at the origin).
+    ``q_rad`` (n, 3) -> model-frame wrist positions (n, 3), shoulder at the origin.
     """
     return forward_kinematics(q_rad, params.lengths_m)[1]
 
@@ -482,12 +394,11 @@ def _rot_z(a):
 class ArmDynamics:
     """Symbolic and numeric rigid-body dynamics of the arm model.
 
-    Build with :func:`arm_dynamics`. The CasADi functions take and return column vectors
-    (``casadi.DM``); use them inside an OCP with symbolic arguments, or numerically.
+    Build with :func:`arm_dynamics`. The CasADi functions take and return column vectors,
+    symbolic (inside an OCP) or numeric.
 
     Attributes
     ----------
-    params : ArmParams
     mass_matrix : casadi.Function
         ``M(q) -> (3, 3)``.
     coriolis_matrix : casadi.Function
@@ -576,8 +487,7 @@ def arm_dynamics(params: ArmParams) -> ArmDynamics:
                 acc += 0.5 * (dmass[j][k, i] + dmass[i][k, j] - dmass[j][i, k]) * qd[i]
             coriolis[k, j] = acc
 
-    # Common-subexpression elimination halves the expression graphs (fewer operations
-    # per evaluation inside an OCP).
+    # Common-subexpression elimination: cheaper evaluations inside an OCP.
     torque = ca.cse(mass @ qdd + coriolis @ qd + gravity)
     accel = ca.cse(ca.solve(mass, tau - coriolis @ qd - gravity))
     mass, coriolis, gravity = ca.cse(mass), ca.cse(coriolis), ca.cse(gravity)

@@ -2,35 +2,25 @@
 
 Trajectory representation
 -------------------------
-A reach of duration ``T`` is cut into ``N`` equal intervals of length ``h = T / N``. The
-state at node k is ``x_k = (q_k, q'_k, q''_k)`` (9,) and the joint jerk ``q'''`` is constant
-on each interval (``j_k``, (3,)). The chain q -> q' -> q'' -> q''' is a linear triple
-integrator, so inside interval k the motion is the exact cubic
+A reach of duration ``T`` has ``N`` intervals of ``h = T / N``; node states are
+``x_k = (q_k, q'_k, q''_k)`` (9,) and the joint jerk ``j_k`` (3,) is constant per interval.
+The triple integrator makes the motion inside interval k the exact cubic
 
     q(t_k + s) = q_k + s q'_k + s^2/2 q''_k + s^3/6 j_k,    0 <= s <= h,
 
-and the node-to-node map ``x_{k+1} = A(h) x_k + B(h) j_k`` (:func:`propagate`) is exact: it
-is the multiple-shooting continuity condition of the OCP without integration error.
+so ``x_{k+1} = A(h) x_k + B(h) j_k`` (:func:`propagate`) is an exact shooting condition.
 
 Cost integrands
 ---------------
-Every quantity of Table 1 is a function of ``(q, q', q'', q''')`` along this motion:
+- ``tau(q, q', q'')`` is the inverse dynamics of eq. 1;
+- time derivatives are exact chain rules along the state chain (``q'''' = 0`` inside an
+  interval), so ``tau'`` and the hand jerk are true derivatives, not finite differences;
+- ``|P|`` (absolute work) and the geodesic's square root, not differentiable at rest, are
+  smoothed as ``sqrt(y^2 + eps^2) - eps``: zero at zero, within ``eps`` of the exact
+  integrand (:class:`CostSmoothing`).
 
-- the torque ``tau(q, q', q'')`` is the inverse dynamics of eq. 1;
-- time derivatives are exact chain rules along the state chain, ``d/dt e(q, q', q'') =
-  de/dq q' + de/dq' q'' + de/dq'' q'''`` (``q'''' = 0`` inside an interval), so the torque
-  change ``tau'`` and the hand jerk ``d^3/dt^3 p(q)`` of the model-frame wrist position
-  ``p`` are the true derivatives of the piecewise-cubic motion, not finite differences;
-- the absolute value in the absolute work and the square root of the geodesic are not
-  differentiable at zero (at rest, which every reach passes through at its ends). They are
-  smoothed as ``sqrt(y^2 + eps^2) - eps``: differentiable everywhere, zero at zero, and
-  within ``eps`` of the exact integrand (so the integral is off by at most ``eps T``). The
-  defaults, ``eps = 1e-3 W`` for the power and ``1e-3 sqrt(J)`` for ``sqrt(q'^T M q')``,
-  are about 1e-3 of the peak values of a 1 s reach of an adult arm.
-
-The integrals are Gauss-Legendre quadratures inside every interval (two points by default:
-exact for the polynomial integrands of the joint acceleration and joint jerk, and far
-below the discretisation error for the others at N = 50).
+Integrals use Gauss-Legendre quadrature per interval (two points by default: exact for the
+joint acceleration and jerk integrands).
 """
 
 from __future__ import annotations
@@ -88,16 +78,8 @@ def cost_vector(values: Mapping[str, float] | Sequence[float] | np.ndarray,
                 what: str = 'weights') -> np.ndarray:
     """Turn a {cost name: value} mapping or a (7,) sequence into a (7,) array.
 
-    Parameters
-    ----------
-    values : mapping or array_like, shape (7,)
-        Per-cost values in :data:`COST_NAMES` order; missing names of a mapping are 0.
-    what : str
-        Name of the argument, for error messages.
-
-    Returns
-    -------
-    ndarray, shape (7,)
+    Sequences are in :data:`COST_NAMES` order; names missing from a mapping are 0; values
+    must be non-negative. ``what`` names the argument in errors (:class:`OcpInputError`).
     """
     if isinstance(values, Mapping):
         vector = np.zeros(N_COSTS)
@@ -120,9 +102,8 @@ def default_weights() -> np.ndarray:
 class CostSmoothing:
     """Smoothing constants of the non-differentiable integrands (eq. 2: energy, geodesic).
 
-    ``|P|`` of the mechanical power ``P = q'^T tau`` becomes ``sqrt(P^2 + eps^2) - eps``,
-    and ``sqrt(K2)`` of ``K2 = q'^T M q'`` (twice the kinetic energy) becomes
-    ``sqrt(K2 + eps^2) - eps``.
+    ``|P|``, ``P = q'^T tau``, becomes ``sqrt(P^2 + eps^2) - eps``; ``sqrt(K2)``,
+    ``K2 = q'^T M q'``, becomes ``sqrt(K2 + eps^2) - eps``.
     """
 
     energy_eps_w: float = setting(1e-3, 'Smoothing of |P| in the energy cost', unit='W',
@@ -145,8 +126,7 @@ def _smooth_sqrt(value, eps: float):
     return ca.sqrt(value + eps ** 2) - eps
 
 
-# Physical parameters of the arm as one vector, so that a single NLP (and a single compiled
-# library) serves every person: lengths and segment data enter as NLP parameters.
+# The arm's physical parameters as one NLP parameter vector: one compiled NLP for everyone.
 ARM_PARAMETER_NAMES = (
     'upper_arm_m', 'forearm_m', 'upper_mass_kg', 'upper_com_m', 'upper_ixx_kgm2',
     'upper_iyy_kgm2', 'upper_izz_kgm2', 'fore_mass_kg', 'fore_com_m', 'fore_ixx_kgm2',
@@ -175,8 +155,7 @@ def _compact_dynamics_expr(q, qd, qdd, arm):
     omega_fore = ca.vertcat(c23 * qd[0], -s23 * qd[0], w_fore)
     kinetic = (0.5 * ca.dot(omega_upper, inertia_u * omega_upper)
                + 0.5 * ca.dot(omega_fore, inertia_f * omega_fore))
-    # Centre-of-mass speeds: in-plane motion plus the swing of the plane about x, whose
-    # lever arm is the centre's in-plane coordinate along the plane's -y axis.
+    # CoM speeds: in-plane motion plus the plane's swing about x (lever: in-plane -y coord).
     kinetic += 0.5 * m_u * c_u ** 2 * (qd[1] ** 2 + (c2 * qd[0]) ** 2)
     lever_fore = l1 * c2 + c_f * c23
     kinetic += 0.5 * m_f * (l1 ** 2 * qd[1] ** 2 + c_f ** 2 * w_fore ** 2
@@ -212,12 +191,9 @@ def _unit_derivative_factors(rate, accel, jerk):
 def _hand_jerk_expr(q, qd, qdd, jerk, l1, l2):
     """Third time derivative of the model-frame wrist position, and its squared norm.
 
-    The in-plane wrist point is ``r_x - i r_y = i (l1 exp(-i q2) + l2 exp(-i (q2 + q3)))``
-    and ``p = (r_x, c1 r_y, s1 r_y)``, i.e. ``p_y + i p_z = r_y exp(i q1)``. Derivatives
-    of ``exp(i phi(t))`` are ``exp(i phi)`` times short polynomials in phi', phi'',
-    phi''', so the chain rule in complex form stays small, and the unit factor
-    ``exp(i q1)`` drops out of the norm. The same values as three nested ``jtimes`` of the
-    wrist position (checked in the tests) with fewer operations in the Hessian.
+    With ``r_x - i r_y = i (l1 exp(-i q2) + l2 exp(-i (q2 + q3)))`` and
+    ``p_y + i p_z = r_y exp(i q1)``, derivatives of ``exp(i phi)`` are short polynomials in
+    phi', phi'', phi''' times itself: same values as nested ``jtimes``, a smaller Hessian.
     """
     point = [[0.0, 0.0] for _ in range(4)]  # (r_x^(m), r_y^(m)), m = 0..3
     for length, angle, rate, accel, jerk_phi in (
@@ -245,29 +221,14 @@ def _hand_jerk_expr(q, qd, qdd, jerk, l1, l2):
 def compact_dynamics(params: ArmParams | None = None) -> ca.Function:
     """Derive eq. 1 of the arm in a compact symbolic form, for use inside the OCP.
 
-    The same equations of motion as :func:`ioc_worker.arm_model.arm_dynamics`, derived
-    from the Lagrangian written in the arm-plane frame, where the trigonometric products
-    of the full rotation matrices collapse (``c2 c23 + s2 s23 = c3``) by hand; CasADi
-    does not simplify these, and the cost derivatives (third time derivatives, their
-    Hessians) grow with the size of ``tau``. The values agree to rounding (checked in the tests).
+    Same equations as :func:`ioc_worker.arm_model.arm_dynamics`, from the Lagrangian in
+    the arm-plane frame, where products like ``c2 c23 + s2 s23 = c3`` collapse by hand
+    (CasADi does not simplify them, and the cost derivatives grow with ``tau``):
+    ``tau = M q'' + M' q' - dT/dq + dV/dq``.
 
-    With ``w = q1'`` about the forward axis and the in-plane angles ``q2``, ``q2 + q3``,
-    the link angular velocities in the link frames are ``(c2 w, -s2 w, q2')`` and
-    ``(c23 w, -s23 w, q2' + q3')``; the centres of mass move in the arm plane and with
-    it about the forward axis. Then ``tau = M q'' + M' q' - dT/dq + dV/dq`` (Lagrange's
-    equation, identical to ``M q'' + C q' + G``).
-
-    Parameters
-    ----------
-    params : ArmParams, optional
-        With it the physical parameters are constants of the function; without it they
-        are its fourth input ``arm`` (13,) (:func:`arm_parameter_vector`).
-
-    Returns
-    -------
-    casadi.Function
-        ``(q, qd, qdd[, arm]) -> (tau (3,), M (3, 3), wrist (3,))``, wrist in the model
-        frame.
+    Without ``params`` the physical parameters are a fourth input ``arm`` (13,)
+    (:func:`arm_parameter_vector`). Returns ``(q, qd, qdd[, arm]) -> (tau (3,), M (3, 3),
+    wrist (3,))``, wrist in the model frame.
     """
     q = ca.SX.sym('q', N_JOINTS)
     qd = ca.SX.sym('qd', N_JOINTS)
@@ -285,18 +246,10 @@ def compact_dynamics(params: ArmParams | None = None) -> ca.Function:
 def integrand_function(smoothing: CostSmoothing = CostSmoothing()) -> ca.Function:
     """Build the pointwise integrands of Table 1 and the derived signals.
 
-    Parameters
-    ----------
-    smoothing : CostSmoothing
-
-    Returns
-    -------
-    casadi.Function
-        ``(q (3,), qd (3,), qdd (3,), jerk (3,), arm (13,)) -> (integrands (7,), tau (3,),
-        tau_dot (3,), wrist (3,), wrist_jerk (3,))``; the integrands in
-        :data:`COST_NAMES` order, i.e. ``|p'''|^2, |q''|^2, |q'''|^2, |tau'|^2, |tau|^2,
-        |q'^T tau|, sqrt(q'^T M q')`` (the last two smoothed); ``arm`` from
-        :func:`arm_parameter_vector`.
+    Returns ``(q (3,), qd (3,), qdd (3,), jerk (3,), arm (13,)) -> (integrands (7,),
+    tau (3,), tau_dot (3,), wrist (3,), wrist_jerk (3,))``, integrands in :data:`COST_NAMES`
+    order: ``|p'''|^2, |q''|^2, |q'''|^2, |tau'|^2, |tau|^2, |q'^T tau|, sqrt(q'^T M q')``
+    (the last two smoothed).
     """
     q = ca.SX.sym('q', N_JOINTS)
     qd = ca.SX.sym('qd', N_JOINTS)
@@ -334,19 +287,8 @@ def integrand_function(smoothing: CostSmoothing = CostSmoothing()) -> ca.Functio
 def propagate(x, jerk, step_s):
     """Advance the triple integrator exactly over one interval of constant jerk.
 
-    Works on numbers and on CasADi expressions alike.
-
-    Parameters
-    ----------
-    x : array_like or casadi expression, shape (9,)
-        ``(q, q', q'')`` at the start of the interval.
-    jerk : array_like or casadi expression, shape (3,)
-    step_s : float or casadi expression
-        Time advanced, ``0 <= s <= h``.
-
-    Returns
-    -------
-    same type as ``x``, shape (9,)
+    ``x`` (9,) is ``(q, q', q'')``, ``jerk`` (3,), ``0 <= step_s <= h``; numbers or CasADi
+    expressions alike. Returns the state (9,), same type as ``x``.
     """
     q, qd, qdd = x[0:3], x[3:6], x[6:9]
     s = step_s
@@ -368,18 +310,8 @@ def interval_cost_function(n_quadrature: int = 2,
                            smoothing: CostSmoothing = CostSmoothing()) -> ca.Function:
     """Build the seven cost integrals of Table 1 over one interval of constant jerk.
 
-    Parameters
-    ----------
-    n_quadrature : int
-        Gauss-Legendre points on the interval.
-    smoothing : CostSmoothing
-
-    Returns
-    -------
-    casadi.Function
-        ``(x (9,), jerk (3,), step_s, arm (13,)) -> costs (7,)``: the integrals over
-        ``[t_k, t_k + step_s]`` from the state ``x`` at ``t_k``, in :data:`COST_NAMES`
-        order.
+    Returns ``(x (9,), jerk (3,), step_s, arm (13,)) -> costs (7,)``: integrals over
+    ``[t_k, t_k + step_s]`` from state ``x`` at ``t_k``, :data:`COST_NAMES` order.
     """
     if n_quadrature < 1:
         msg = f'need n_quadrature >= 1, got {n_quadrature}'
@@ -401,20 +333,9 @@ def discretised_cost_function(n_intervals: int, n_quadrature: int = 2,
                               smoothing: CostSmoothing = CostSmoothing()) -> ca.Function:
     """Build the seven cost integrals of Table 1 as a function of the discretised trajectory.
 
-    Parameters
-    ----------
-    n_intervals : int
-        N, the number of intervals.
-    n_quadrature : int
-        Gauss-Legendre points per interval.
-    smoothing : CostSmoothing
-
-    Returns
-    -------
-    casadi.Function
-        ``(x (9, N+1), jerk (3, N), duration_s, arm (13,)) -> costs (7,)``, the integrals
-        in :data:`COST_NAMES` order. Column k of ``x`` is the state at ``t_k = k T / N``;
-        column k of ``jerk`` the joint jerk on ``[t_k, t_k+1)``.
+    Returns ``(x (9, N+1), jerk (3, N), duration_s, arm (13,)) -> costs (7,)``
+    (:data:`COST_NAMES` order); column k of ``x`` is the state at ``t_k = k T / N``, of
+    ``jerk`` the jerk on ``[t_k, t_k+1)``.
     """
     if n_intervals < 1:
         msg = f'need n_intervals >= 1, got {n_intervals}'
@@ -435,21 +356,8 @@ def evaluate_costs(params: ArmParams | ArmDynamics, x_nodes: np.ndarray, jerk: n
                    smoothing: CostSmoothing = CostSmoothing()) -> dict[str, float]:
     """Evaluate all seven costs of Table 1 on a numeric discretised trajectory.
 
-    Parameters
-    ----------
-    params : ArmParams or ArmDynamics
-    x_nodes : array_like, shape (N+1, 9)
-        States ``(q, q', q'')`` at the nodes.
-    jerk : array_like, shape (N, 3)
-        Piecewise-constant joint jerk.
-    duration_s : float
-    n_quadrature : int
-    smoothing : CostSmoothing
-
-    Returns
-    -------
-    dict
-        {cost name: value} for all names in :data:`COST_NAMES`.
+    ``x_nodes`` (N+1, 9): node states ``(q, q', q'')``; ``jerk`` (N, 3): piecewise-constant
+    joint jerk. Returns {cost name: value} for all :data:`COST_NAMES`.
     """
     if isinstance(params, ArmDynamics):
         params = params.params

@@ -1,27 +1,20 @@
 """Inverse optimal control as a bi-level optimisation (paper Sec. 3.2.3, eq. 2, 7, 8).
 
 Lower level: the composite-cost OCP of :mod:`ioc_worker.ocp` (eq. 5) for weights alpha.
-Upper level: ``min_alpha D(t*_alpha, t_obs)`` (eq. 8), the DTW distance between the
-optimal and the observed relative end-effector trajectories, with a derivative-free
-trust-region method: scipy's COBYQA (Powell's line of quadratic-model methods, which
-CONDOR, the paper's optimiser, also builds on).
+Upper level: ``min_alpha D(t*_alpha, t_obs)`` (eq. 8), the DTW distance of optimal and
+observed relative end-effector trajectories, by scipy's COBYQA (a derivative-free
+trust-region method like CONDOR, the paper's optimiser).
 
-The upper level follows the paper: the joint-jerk weight is fixed to 1 and the others are
-searched in [0, 1], starting from (HJ, JJ, TC, Geo, Enr) = (0.5, 1, 0.5, 0.5, 0.5); when a
-weight ends at its upper bound (it "exceeds 1" relative to the fixed one), the run is
-restarted with that weight fixed to 1 instead; three runs with initial trust-region radii
-0.15, 0.3 and 0.45 run in parallel processes and the best is kept; alpha* is normalised
-to sum to 1.
+As in the paper, the joint-jerk weight is fixed to 1, the others searched in [0, 1] from
+(HJ, JJ, TC, Geo, Enr) = (0.5, 1, 0.5, 0.5, 0.5); a weight ending at 1 ("exceeding" the fixed
+one) restarts the run with it fixed instead. Three runs (initial radii 0.15, 0.3, 0.45) run
+in parallel, the best is kept, alpha* is normalised to sum 1. Search solves are warm started
+from the nearest solved weights at a loose tolerance (``IocConfig.search_tol``); alpha* and
+the identifiability report are solved again at the OCP's own.
 
-Cost of one IOC: about 250-300 lower-level solves (three runs of 60-150, restarts
-included), each warm started from the nearest solved weights at a loose IPOPT tolerance
-(``IocConfig.search_tol``); alpha* and the identifiability report are solved again at the
-OCP's own tolerance. Figures old against new settings: ``bench/bench_ioc.py``.
-
-Scale factors S (eq. 6) are computed once per observed reach from the single-cost optima,
-in the balancing form (``S_i = J_JJ,max / J_i,max``, see
-:meth:`ioc_worker.ocp.ReachingOcp.scale_factors`), so that every ``S_i J_i`` spans the same
-range and weights in [0, 1] are comparable.
+Scale factors S (eq. 6) come once per reach from the single-cost optima in balancing form
+(``S_i = J_JJ,max / J_i,max``, :meth:`ioc_worker.ocp.ReachingOcp.scale_factors`), so weights
+in [0, 1] are comparable.
 """
 
 from __future__ import annotations
@@ -87,9 +80,8 @@ def reach_window(t_s: np.ndarray, wrist_m: np.ndarray, threshold_mps: float = 0.
                  min_run: int = 10) -> tuple[int, int]:
     """Return the first and last sample of the reach: wrist speed above a threshold.
 
-    The speed is that of the centred 5-sample moving average of the wrist position; only
-    runs of at least ``min_run`` samples above ``threshold_mps`` count (the definition
-    of onset and offset in the UE-ADL dataset README).
+    Speed of the centred 5-sample moving average of the wrist; only runs of >= ``min_run``
+    samples count (UE-ADL's onset/offset definition). Raises :class:`IocError`.
     """
     t = np.asarray(t_s, dtype=float)
     wrist = np.asarray(wrist_m, dtype=float)
@@ -123,24 +115,14 @@ def observed_reach(t_s: np.ndarray, shoulder_m: np.ndarray, elbow_m: np.ndarray,
     ----------
     t_s : array_like, shape (n,)
     shoulder_m, elbow_m, wrist_m : array_like, shape (n, 3)
-        World positions, finite samples only, uniformly sampled.
-    side : {'R', 'L'}
-    params : ArmParams
-        The model's lengths draw t_obs.
+        World positions, finite, uniformly sampled.
     window : (int, int), optional
         First and last sample of the reach; default :func:`reach_window`.
     boundary : {'rest', 'fit'}
-        Boundary states x_s, x_e: ``'rest'`` takes the observed postures with zero
-        velocity and acceleration (a reach from rest to rest, as in the paper's
-        experiment); ``'fit'`` takes value and derivatives of a least-squares cubic fitted
-        to the first (last) ``boundary_fit_s`` of the reach, one-sided so that the rest
-        before and after does not bleed in (it is biased at a rest-to-rest boundary and
-        makes the degenerate energy-only OCP for S harder, hence the default).
-    boundary_fit_s, rest_average_s : float
-
-    Returns
-    -------
-    ObservedReach
+        ``'rest'``: observed postures (averaged over ``rest_average_s`` of rest outside the
+        reach) with zero velocity and acceleration, as in the paper. ``'fit'``: one-sided
+        least-squares cubic over ``boundary_fit_s``; biased at rest-to-rest boundaries and
+        harder for the energy-only OCP, hence not the default.
     """
     t = np.asarray(t_s, dtype=float)
     obs = observe_joint_angles(shoulder_m, elbow_m, wrist_m, side=side)
@@ -155,10 +137,8 @@ def observed_reach(t_s: np.ndarray, shoulder_m: np.ndarray, elbow_m: np.ndarray,
         msg = f'the reach has {len(q)} samples; at least {2 * m} are needed'
         raise IocError(msg)
     if boundary == 'rest':
-        # The hand rests before the onset and after the end: averaging the joint
-        # positions of the rest just outside the reach, then transforming the mean
-        # posture, beats one noisy sample and avoids the bias of averaging angles of
-        # noisy postures; at a recording edge fewer samples are averaged.
+        # Average joint positions of the rest outside the reach, then transform: less
+        # noise than one sample, no bias of averaging angles (fewer at a recording edge).
         n_rest = max(1, int(round(rest_average_s / dt)))
         joints = [np.asarray(a, dtype=float) for a in (shoulder_m, elbow_m, wrist_m)]
         boundary_q = []
@@ -218,25 +198,10 @@ def synthetic_observation(ocp: ReachingOcp, x_start: np.ndarray, x_end: np.ndarr
                           rng: np.random.Generator | None = None) -> dict:
     """Generate a ground-truth reach: the OCP optimum for a known alpha, plus noise.
 
-    Parameters
-    ----------
-    ocp : ReachingOcp
-    x_start, x_end : array_like, shape (9,)
-    duration_s : float
-    alpha : sequence of 5 floats
-        Weights in ``BASIC_COSTS`` order.
-    noise_m : float
-        Standard deviation of white Gaussian noise on elbow and wrist positions.
-    rate_hz : float
-        Sampling rate of the generated recording.
-    rest_s : float
-        Rest before and after the reach, at the boundary postures.
-    shoulder_m : sequence of 3 floats
-        World position of the (fixed) shoulder.
-    side : {'R', 'L'}
-    scales : ndarray, shape (7,), optional
-        S; default: computed for this task (balancing form).
-    rng : numpy.random.Generator, optional
+    ``x_start``, ``x_end``: shape (9,); ``alpha``: 5 weights, ``BASIC_COSTS`` order;
+    ``noise_m``: std of white Gaussian noise on elbow and wrist; ``rest_s``: rest before and
+    after at the boundary postures; ``shoulder_m``: fixed shoulder (world); ``scales``: S,
+    shape (7,), default computed for this task.
 
     Returns
     -------
@@ -295,19 +260,16 @@ def basic_weights(alpha: Sequence[float]) -> np.ndarray:
 class IocConfig:
     """Settings of the upper level of the bi-level IOC (Sec. 3.2.3; defaults: the paper's).
 
-    The start weight equal to 1 is held fixed; a run restarts with another weight fixed
-    to 1 when a free weight exceeds 1 (``restart``: ``'converged'`` once COBYQA has
-    converged there, ``'on_bound'`` as soon as a new best point puts one there, as the
-    paper words it; the last allowed run always converges). The result at alpha* and the
-    identifiability report are always solved with ``ocp.tol``, warm started from the runs'
-    optima; ``search_tol`` only loosens the solves during the search.
+    ``restart``: ``'converged'`` restarts once COBYQA converged with a free weight at 1,
+    ``'on_bound'`` as soon as a new best point puts one there (the paper's wording); the
+    last allowed run always converges. ``search_tol`` only loosens the search solves.
     """
 
     start: tuple[float, ...] = setting(PAPER_START, 'Initial weights (HJ, JJ, TC, Geo, Enr)',
                                        low=0.0)
     radii: tuple[float, ...] = setting(PAPER_RADII, 'Initial trust-region radii, one run '
                                                     'each', low=0.0, low_open=True)
-    # 1e-2 rather than 2e-3: fewer lower-level solves for the same alpha* and D (eq. 8).
+    # 1e-2, not finer: fewer lower-level solves for the same alpha* and D (eq. 8).
     final_radius: float = setting(1e-2, "COBYQA's final trust-region radius: the accuracy "
                                         'of the free weights', low=0.0, low_open=True)
     max_ocp_per_run: int = setting(150, 'Budget of lower-level solves per run (restarts '
@@ -319,7 +281,6 @@ class IocConfig:
                                    'radius')
     identifiability_step: float = setting(0.1, 'Move of each weight for the sensitivity '
                                                'report', low=0.0, low_open=True)
-    # Looser search solves cost fewer IPOPT iterations for the same D of each weight.
     search_tol: float | None = setting(1e-4, 'IPOPT tolerance of the lower-level solves '
                                              'during the search (None: ocp.tol)',
                                        low=0.0, low_open=True, optional=True)
@@ -357,20 +318,15 @@ class IocResult:
     alpha : ndarray, shape (5,)
         alpha*, normalised to sum 1, ``BASIC_COSTS`` order.
     dtw_m : float
-        D(t*_alpha, t_obs) of eq. 8 (both resampled to the OCP's N + 1 nodes).
+        D(t*_alpha, t_obs) of eq. 8 (both resampled to the OCP's N + 1 nodes), m.
     averaged_dtw_m : float
-        Mean distance of DTW-matched points (the paper's reported error), metres.
-    solution : OcpSolution
-        The optimal reach for alpha*.
+        Mean distance of DTW-matched points (the paper's reported error), m.
     scales : ndarray, shape (7,)
-    runs : list of IocRun
     n_ocp : int
-        Lower-level solves in all runs (single-cost solves for S included).
-    wall_time_s : float
+        Lower-level solves in all, single-cost solves for S included.
     identifiability : dict
-        Per weight name: ``dtw_increase_m`` when the weight moves by +-step (the
-        smaller of the two: a small value means the data do not pin it down), and
-        ``spread`` (standard deviation over the runs of the normalised weight).
+        Per weight: ``dtw_increase_m``, the smaller increase for a move of +-step (small:
+        not pinned down by the data), and ``spread``, its std over the runs.
     """
 
     alpha: np.ndarray
@@ -392,15 +348,10 @@ class IocResult:
 class _Evaluator:
     """Lower-level solves for one task with warm starts and an evaluation counter.
 
-    A weight vector whose only non-zero weights are degenerate costs (energy, geodesic:
-    the timing along the path is free) gets the same tiny joint-jerk regulariser as the
-    single-cost problems (``OcpConfig.single_cost_regularization``, relative). A solve
-    that still fails scores a penalty (ten times the worst distance seen) so that the
-    upper level steps away instead of stopping.
-
-    Every solve is warm started from the solved weights nearest to the new ones (among
-    this evaluator's solves and those given to :meth:`add_warm_start`); results are
-    memoised by weight vector. ``tol`` is IPOPT's tolerance (None: the OCP's own).
+    Degenerate weights (only energy/geodesic: timing free) get the single-cost problems'
+    tiny joint-jerk regulariser; a failed solve scores ten times the worst distance so the
+    upper level steps away. Solves are warm started from the nearest solved weights and
+    memoised. ``tol``: IPOPT's tolerance (None: the OCP's own).
     """
 
     def __init__(self, ocp: ReachingOcp, reach: ObservedReach, scales: np.ndarray,
@@ -449,8 +400,7 @@ class _Evaluator:
         reach = self.reach
         weights = self.weights(alpha5)
         sol = None
-        # Warm start from the solved weights nearest to these (COBYQA's interpolation
-        # points jump by the trust radius; the last solve is often not the closest).
+        # Nearest, not last: COBYQA's interpolation points jump by the trust radius.
         nearest = self._nearest(alpha5)
         for warm in (nearest, None) if nearest is not None else (None,):
             try:
@@ -495,8 +445,7 @@ def _run_upper_level(evaluator: _Evaluator, config: IocConfig, radius: float
     for attempt in range(config.max_restarts + 1):
         free0 = np.delete(alpha, fixed_index)
         full0 = _full_alpha(np.clip(free0, 0.0, 1.0), fixed_index)
-        # Weights at the bound already at the start (the previously fixed one) do not
-        # count as newly "found larger than one" by an early restart.
+        # Weights at the bound from the start (the previous fixed one) do not count.
         watch = [i for i in range(len(full0))
                  if i != fixed_index and full0[i] < 1.0 - config.bound_tol]
         early = config.restart == 'on_bound' and attempt < config.max_restarts
@@ -572,11 +521,7 @@ def _worker_run(params: ArmParams, config: IocConfig, reach: ObservedReach,
 class InverseOptimalControl:
     """Bi-level IOC for one arm (eq. 2, 7, 8).
 
-    Parameters
-    ----------
-    params : ArmParams
-        The arm model (lengths draw t_obs and t*_alpha, dynamics enter the costs).
-    config : IocConfig
+    ``params``' lengths draw t_obs and t*_alpha; its dynamics enter the costs.
     """
 
     def __init__(self, params: ArmParams, config: IocConfig = IocConfig()):
@@ -588,8 +533,7 @@ class InverseOptimalControl:
 
     def _executor(self) -> ProcessPoolExecutor:
         if self._pool is None:
-            # One process per run even on fewer cores: three runs of similar length on two
-            # cores then end together after ~1.5 run times, not 2 (two, then the third).
+            # One process per run even on fewer cores: similar-length runs end together.
             workers = len(self.config.radii)
             self._pool = ProcessPoolExecutor(
                 max_workers=workers, mp_context=multiprocessing.get_context('spawn'))
@@ -610,16 +554,10 @@ class InverseOptimalControl:
         self.close()
 
     def solve(self, reach: ObservedReach) -> IocResult:
-        """Find alpha* for an observed reach.
-
-        Returns
-        -------
-        IocResult
-        """
+        """Find alpha* for an observed reach; return an :class:`IocResult`."""
         started = time.perf_counter()
-        # The single-cost optima give S (eq. 6) and are candidates themselves: a one-hot
-        # alpha is a composite model too, so the result is never worse than the best
-        # single cost, whatever local optimum the upper-level runs end in.
+        # Single-cost optima give S (eq. 6) and are candidates (one-hot alpha): the
+        # result is never worse than the best single cost.
         optima = self.ocp.single_cost_optima(reach.x_start, reach.x_end, reach.duration_s,
                                              warm_start=self.config.warm_single_costs)
         scales = scale_factors_from_optima(optima, normalise=True)
@@ -635,8 +573,7 @@ class InverseOptimalControl:
                 evaluator = _Evaluator(self.ocp, reach, scales, tol=self.config.search_tol)
                 outcomes.append(_run_upper_level(evaluator, self.config, radius))
         runs = [run for run, _ in outcomes]
-        # From here on the OCP's own tolerance: the result and the report are accurate
-        # solves, warm started from the runs' optima and the single-cost optima.
+        # Now the OCP's own tolerance, warm started from the runs' and single-cost optima.
         evaluator = _Evaluator(self.ocp, reach, scales)
         for run, run_solution in outcomes:
             if run_solution is not None:
@@ -699,14 +636,8 @@ def compare_with_single_costs(ocp: ReachingOcp, reach: ObservedReach,
                               result: IocResult) -> dict:
     """End-effector and joint-angle errors of the composite vs each single-cost model.
 
-    The paper's Fig. 6: averaged DTW distance to the observation of the composite optimum
-    and of each single-cost optimum, in the end-effector trajectory (m) and in the joint
-    angles (rad).
-
-    Returns
-    -------
-    dict
-        {model name: {'end_effector_m': float, 'joint_rad': float}}, 'composite' included.
+    As the paper's Fig. 6: averaged DTW to the observation. Returns {model name:
+    {'end_effector_m': m, 'joint_rad': rad}}, 'composite' included.
     """
     n = ocp.n_intervals + 1
     target_ee = resample(reach.t_s, reach.end_effector_m, n)

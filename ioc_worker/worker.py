@@ -1,27 +1,24 @@
 """IOC worker core: converged ProMP means -> IOC -> per-person GPR updates (Sec. 4.3.3).
 
-A converged movement (the ``converged/1`` message as plain data) is a job: the IOC of
-:mod:`ioc_worker.ioc` explains the converged mean with a weight vector alpha*, which is
-added to that person's GPR (:meth:`ioc_worker.person_model.PersonModel.update`) at its
-start and end postures. The IOC runs in worker processes (seconds per job); the GPR update
-and the persistence run on one applier thread of the core, so a caller (a ROS callback)
-never waits for either.
+Each converged movement (``converged/1`` as plain data) is a job: the IOC
+(:mod:`ioc_worker.ioc`) explains its mean with weights alpha*, added to the person's GPR
+(:meth:`ioc_worker.person_model.PersonModel.update`) at its start and end postures. IOCs run
+in worker processes; GPR updates and persistence on one applier thread, so a caller (a ROS
+callback) never waits.
 
-Persistence layout under ``model_dir``::
+Store layout under ``model_dir``::
 
     <person_id>.json            person_model/1, written atomically, never older over newer
     pending/<job_id>.json       ioc_job/1: accepted, not yet applied (written FIRST)
     failed/<job_id>.json        ioc_failed/1: the job (or the unreadable file) and the error
     ledger/<person_id>.json     ioc_ledger/1: job id -> model version that applied it
 
-A job id is ``<person_id>__t<target_id>__<stamp in ns>``: the same movement delivered twice
-(a TRANSIENT_LOCAL history replayed to a restarted worker) has the same id. Completion
-writes, in this order, the ledger entry, the model, then deletes the pending file. A job
-counts as applied when its ledger version is at most the stored model's version, so a
-crash between any two steps leaves either the pending job (run again on the next start:
-nothing learned is lost) or a model that holds it (the pending file is then just deleted:
-nothing is applied twice). Failed jobs (IOC or GPR errors) are kept with their error and
-not retried; unreadable pending files are moved there too.
+Job ids are ``<person_id>__t<target_id>__<stamp in ns>``, so a replayed movement
+(TRANSIENT_LOCAL) keeps its id. Completion writes the ledger entry, the model, then deletes
+the pending file; a job is applied when its ledger version is <= the stored model's, so a
+crash between steps either reruns the job or just deletes its pending file (nothing lost,
+nothing applied twice). Failed jobs and unreadable pending files go to ``failed/``, never
+retried.
 """
 
 from __future__ import annotations
@@ -60,7 +57,7 @@ JOB_SCHEMA = 'ioc_job/1'
 FAILED_SCHEMA = 'ioc_failed/1'
 LEDGER_SCHEMA = 'ioc_ledger/1'
 MAX_FILE_BYTES = 5_000_000
-# Kept of an unreadable pending file in its failed/ record, for a human to look at.
+# Chars of an unreadable pending file kept in its failed/ record.
 MAX_QUARANTINED_CHARS = 4096
 
 SUBMIT_QUEUED = 'queued'
@@ -72,9 +69,8 @@ SUBMIT_TOO_MANY_PERSONS = 'too_many_persons'
 class IocWorkerConfig:
     """Settings of the IOC worker core.
 
-    ``ioc.parallel`` should be False: a job already runs in a worker process, and three
-    more processes per job would oversubscribe the cores. ``population_path`` is read by
-    :func:`population_from_file`.
+    ``ioc.parallel`` should be False: jobs already run in worker processes.
+    ``population_path`` is read by :func:`population_from_file`.
     """
 
     ioc: IocConfig = setting(description='IOC settings of each job',
@@ -89,7 +85,7 @@ class IocWorkerConfig:
                                        "paper's IOC start weights)")
     max_attempts: int = setting(2, 'Runs of a job whose worker process died before it '
                                    'counts as failed', low=1)
-    # An IOC runs for seconds to minutes: it must not take a core from the predictor.
+    # Long IOCs must not take a core from the predictor.
     worker_nice: int = setting(10, 'Niceness added to the worker processes of the own pool',
                                low=0, high=19)
 
@@ -107,21 +103,15 @@ class IocWorkerStats:
     queue_length : int
         Accepted jobs not yet applied or failed (running ones included).
     n_submitted, n_resumed, n_applied, n_failed, n_duplicate, n_rejected, n_retried : int
-        Jobs accepted by :meth:`IocWorkerCore.submit`, resumed from ``pending/`` at start,
-        applied to a model, failed, ignored as duplicates, refused (too many persons),
-        rerun after their worker process died.
-    last_ioc_wall_time_s, last_dtw_m, last_averaged_dtw_m : float
-        Of the last applied job: IOC wall time, eq. 8 DTW distance and averaged DTW (NaN
-        before the first).
+        Jobs submitted, resumed from ``pending/``, applied, failed, duplicate, refused (too
+        many persons), rerun after their worker process died.
+    last_ioc_wall_time_s, last_dtw_m, last_averaged_dtw_m, last_latency_s : float
+        Of the last applied job (NaN before): IOC wall time, eq. 8 DTW, averaged DTW, and
+        acceptance-to-model latency (s).
     last_applied_wall_s : float
-        When the last job was applied (its IOC finished and the model was stored), Unix
-        time, s (NaN before the first).
-    last_latency_s : float
-        Of the last applied job: from its acceptance to the model being available, s.
+        Unix time (s) the last job's model was stored (NaN before the first).
     last_error : str
         The last job failure, empty if none.
-    model_versions : dict of str to int
-        Current model version per person.
     problems : dict of str to str
         Files skipped at start (unreadable models, corrupt pending jobs) and why.
     """
@@ -155,13 +145,7 @@ def job_id_for(person_id: str, target_id: int, stamp_s: float) -> str:
 def movement_from_job_data(data: Any) -> ConvergedMovement:
     """Return ``data`` (a movement or its ``converged/1`` dict) as a validated movement.
 
-    The node validates the message itself (``msg_adapters``); this check keeps the core
-    safe on its own and on files read back from ``pending/``.
-
-    Raises
-    ------
-    IocJobError
-        Stating what was expected and what was found (the record's error chained).
+    Also guards files read back from ``pending/``. Raises :class:`IocJobError`.
     """
     if isinstance(data, ConvergedMovement):
         return data
@@ -213,16 +197,10 @@ def _remove(path: Path) -> None:
 def population_from_file(path: str | os.PathLike) -> WeightGpr:
     """Load the population model from a JSON file.
 
-    Two forms are read: a ``person_model/1`` record (its embedded population is used), or
-    a population object ``{"inputs_rad": [[6 numbers]...], "outputs": [[5 weights]...],
-    "kernel": {...}, "prior_weights": [5]}`` (``WeightGpr.to_dict()``; ``kernel`` and
-    ``prior_weights`` optional). With a kernel the stored hyperparameters are kept, without
-    one they are fitted by marginal likelihood.
-
-    Raises
-    ------
-    IocWorkerError
-        The file is missing, unreadable or not one of these forms.
+    Either a ``person_model/1`` record (its embedded population) or ``WeightGpr.to_dict()``
+    output ``{"inputs_rad": [[6]...], "outputs": [[5]...], "kernel": {...},
+    "prior_weights": [5]}``; without ``kernel`` the hyperparameters are fitted by marginal
+    likelihood. Raises :class:`IocWorkerError` if missing, unreadable or neither form.
     """
     try:
         data = _read_json(Path(path))
@@ -245,8 +223,7 @@ def population_from_file(path: str | os.PathLike) -> WeightGpr:
 
 # --------------------------------------------------------------------------- worker process
 
-# Per-process IOC solvers by (arm, settings): building the OCP costs about a second (tens of
-# seconds once per machine when its C code is compiled), a job's solve a few seconds.
+# Per-process IOC solvers by (arm, settings): building an OCP is slow, so reuse them.
 _SOLVERS: dict[str, InverseOptimalControl] = {}
 _MAX_SOLVERS = 8
 
@@ -255,22 +232,10 @@ def run_ioc_job(converged: Mapping[str, Any], params: ArmParams, side: str,
                 config: IocConfig) -> dict[str, Any]:
     """Run the IOC of one converged movement in this process (Sec. 3.2.3 on Sec. 4.3.3).
 
-    Parameters
-    ----------
-    converged : dict
-        Validated ``converged/1`` content; its samples are the whole reach (onset to end).
-    params : ArmParams
-        The person's arm.
-    side : {'R', 'L'}
-        The observed arm.
-    config : IocConfig
-        IOC settings (``parallel=False`` inside a worker process).
-
-    Returns
-    -------
-    dict
-        ``alpha`` (5, BASIC_COSTS order, sums to 1), ``dtw_m``, ``averaged_dtw_m``,
-        ``n_ocp``, ``ioc_wall_time_s``, ``job_wall_time_s``, ``worker_pid``.
+    ``converged`` is validated ``converged/1`` content whose samples are the whole reach
+    (onset to end); ``side`` is 'R' or 'L'. Returns a dict: ``alpha`` (5, BASIC_COSTS order,
+    sums to 1), ``dtw_m``, ``averaged_dtw_m``, ``n_ocp``, ``ioc_wall_time_s``,
+    ``job_wall_time_s``, ``worker_pid``.
     """
     started = time.perf_counter()
     samples = converged['samples']
@@ -294,10 +259,7 @@ def run_ioc_job(converged: Mapping[str, Any], params: ArmParams, side: str,
 
 
 def _start_worker_process(nice: int) -> None:
-    """Set up a worker process: below the parent's priority, Ctrl-C ignored.
-
-    Ctrl-C reaches the parent only: it stops the worker; a job is not failed by it.
-    """
+    """Set up a worker process: lower priority, Ctrl-C ignored (the parent handles it)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if nice > 0:
         os.nice(nice)
@@ -317,26 +279,20 @@ class IocWorkerCore:
     Parameters
     ----------
     model_dir : path-like
-        Store folder (layout in the module docstring); created if missing.
-    config : IocWorkerConfig
-        Settings.
+        Store folder (see module docstring); created if missing.
     arm_params_for : callable, optional
-        ``arm_params_for(person_id) -> ArmParams``, called on the caller's thread and on
-        the core's applier thread (so it must be thread-safe; it should be cheap);
-        default :func:`default_arm_params`.
+        ``arm_params_for(person_id) -> ArmParams``; called on the caller's and the applier
+        thread, so thread-safe and cheap. Default :func:`default_arm_params`.
     executor : concurrent.futures.Executor, optional
-        Runs :func:`run_ioc_job`; it must not be the caller's thread. Default: the core's
-        own ``ProcessPoolExecutor`` (spawn context, ``config.workers`` processes), shut
-        down by :meth:`close`; an injected executor is left running.
+        Runs :func:`run_ioc_job`, not on the caller's thread. Default: an own spawn-context
+        ``ProcessPoolExecutor`` shut down by :meth:`close`; an injected one is left running.
 
     Notes
     -----
-    At start the core loads every stored model (:meth:`models`, to republish), moves
-    unreadable pending files to ``failed/`` (:attr:`IocWorkerStats.problems`) and resumes
-    every other pending job. The own pool spawns its processes (no fork of a process that
-    runs threads or DDS), so a script that builds a core needs the
-    ``if __name__ == '__main__':`` guard; without it the jobs stay pending (reported in
-    :attr:`IocWorkerStats.last_error`).
+    At start the core loads all stored models, quarantines unreadable pending files
+    (:attr:`IocWorkerStats.problems`) and resumes the other pending jobs. The own pool spawns
+    (no fork of threads or DDS), so scripts need the ``if __name__ == '__main__':`` guard;
+    without it jobs stay pending (:attr:`IocWorkerStats.last_error`).
     """
 
     def __init__(self, model_dir: str | os.PathLike, config: IocWorkerConfig | None = None,
@@ -388,24 +344,11 @@ class IocWorkerCore:
     def submit(self, converged: Any) -> str:
         """Accept a converged movement: persist it as a pending job, then start its IOC.
 
-        Parameters
-        ----------
-        converged : ConvergedMovement or dict
-            The movement, or its ``converged/1`` form (see :func:`movement_from_job_data`).
-
-        Returns
-        -------
-        str
-            ``'queued'``; ``'duplicate'`` when the job is pending, applied or failed
-            already (nothing is done); ``'too_many_persons'`` when it would add a person
-            beyond ``config.max_persons`` (refused).
-
-        Raises
-        ------
-        IocJobError
-            The movement is malformed.
-        IocWorkerError
-            The core is closed, or the job cannot be written to ``pending/``.
+        ``converged`` is a movement or its ``converged/1`` dict. Returns ``'queued'``,
+        ``'duplicate'`` (already pending, applied or failed: nothing done) or
+        ``'too_many_persons'`` (beyond ``config.max_persons``: refused). Raises
+        :class:`IocJobError` (malformed movement) or :class:`IocWorkerError` (closed, or
+        ``pending/`` not writable).
         """
         movement = movement_from_job_data(converged)
         person_id = movement.person_id
@@ -469,9 +412,8 @@ class IocWorkerCore:
     def close(self) -> None:
         """Stop accepting jobs; shut down the own pool; stop the applier thread.
 
-        Running IOCs finish and are applied; jobs still queued are cancelled and stay in
-        ``pending/`` for the next start. An injected executor is left running (its jobs
-        that finish later are applied on the next start from ``pending/``).
+        Running IOCs finish and are applied; queued jobs are cancelled and stay in
+        ``pending/`` for the next start. An injected executor is left running.
         """
         with self._lock:
             if self._closed:
@@ -644,8 +586,7 @@ class IocWorkerCore:
             self._done(job_id)
             return
         if model is None:
-            # Paper Sec. 4.3.3: an unknown person starts from the population (version 0);
-            # the update below makes it version 1.
+            # Sec. 4.3.3: a new person starts from the population (version 0).
             upper_arm_m, forearm_m = self._arm_params_for(person_id).lengths_m
             model = PersonModel.new(person_id, self._population, upper_arm_m, forearm_m,
                                     stamp=job['stamp'])
