@@ -1,11 +1,9 @@
 """Console script ``reach_arm_report``: the arm model applied to recorded reaches.
 
-Reads shoulder/elbow/wrist poses from a rosbag2 bag (default: the bundled real bag) or
-the UE-ADL CSV dataset, assembles the three joints by stamp, splits the stream into
-movements at gaps, applies the observation transform q_obs = G(t_s, t_e, t_w) of the
-3-DoF arm model and prints, per person and arm, the joint-angle ranges against the
-model's limits, the distance of the observed arm from the model and the measured
-segment lengths.
+Reads shoulder/elbow/wrist poses from a rosbag2 bag (default: the bundled real bag) or the
+UE-ADL CSVs, splits them into movements at gaps, applies the observation transform
+q_obs = G(t_s, t_e, t_w) of the 3-DoF arm model and prints, per person and arm, joint-angle
+ranges against the model's limits, the distance from the model and the segment lengths.
 """
 
 from __future__ import annotations
@@ -54,12 +52,10 @@ def default_bag_path() -> Path:
 
 
 def arms_from_bag(path: Path, gap_s: float) -> dict[str, list[tuple[np.ndarray, ...]]]:
-    """Group a bag's pose topics into arms and movements.
+    """Group a bag's ``<namespace>/{shoulder,elbow,wrist}/pose`` topics into arms and movements.
 
-    Topics named ``<namespace>/<joint>/pose`` with joint in shoulder/elbow/wrist form one
-    arm per namespace; the three joints are matched on identical header stamps (samples
-    of a joint missing at a stamp drop that stamp) and the matched stream is split into
-    movements wherever consecutive stamps are more than ``gap_s`` apart.
+    Joints are matched on identical header stamps (a stamp missing a joint is dropped); the
+    stream is split into movements where consecutive stamps are more than ``gap_s`` apart.
 
     Returns
     -------
@@ -105,7 +101,7 @@ def side_of_namespace(namespace: str, default: str | None) -> str:
 
 
 def params_for(subject: str | None, side: str, root: Path | None) -> ArmParams:
-    """Arm parameters from the subject sheet if the subject is known, else defaults."""
+    """Return arm parameters from the subject sheet if the subject is known, else defaults."""
     if subject is not None and root is not None:
         try:
             info = load_subjects(root).get(subject.upper())

@@ -1,10 +1,9 @@
 """Console script ``reach_batch_ioc``: IOC over a dataset of reaches on a Dask cluster.
 
-Every case (a reaching trial, or a person's per-target mean) runs the full bi-level IOC on
-a Dask worker; results are persisted per case as they finish, a rerun skips finished
-cases, a failing case is reported and the batch goes on. At the end: a summary table,
-the composite vs single-cost comparison (paper Fig. 6), alpha per subject, and a
-population GPR (eq. 9) trained from the results.
+Every case (a trial, or a person's per-target mean) runs the full bi-level IOC on a Dask
+worker; results persist per case as they finish, a rerun skips finished cases, a failing
+case is reported and the batch goes on. At the end: summary table, composite vs single-cost
+comparison (paper Fig. 6), alpha per subject, and a population GPR (eq. 9) from the results.
 """
 
 from __future__ import annotations

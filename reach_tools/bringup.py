@@ -1,11 +1,10 @@
 """Console script ``reach_bringup``: the predictor node(s) and the IOC worker in one command.
 
-There is no ``ros2 launch`` on PyPI; this starts each node as its own process with the
-``config/`` parameter files, one predictor per person namespace, and the IOC worker in the
-root namespace. The predictors' ``converged`` and ``models`` topics are remapped to the
-absolute ``/converged`` and ``/models`` so that one worker serves every person. Ctrl-C (or
-SIGTERM) stops all nodes; if one node exits, the others are stopped and the exit code says
-which failed.
+There is no ``ros2 launch`` on PyPI; each node runs as its own process with the ``config/``
+parameter files: one predictor per person namespace, the IOC worker in the root namespace.
+Predictors' ``converged`` / ``models`` are remapped to ``/converged`` / ``/models`` so one
+worker serves every person. SIGINT/SIGTERM stops all; if one node exits, the others are
+stopped and the exit code says which failed.
 """
 
 from __future__ import annotations
@@ -132,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
             process.kill()
             process.wait()
             killed = True
-    # A node that had to be killed did not stop cleanly: that is a failure too.
+    # A node that had to be killed did not stop cleanly: a failure too.
     return 1 if killed or (failed and failed[1] not in (0, -signal.SIGINT)) else 0
 
 

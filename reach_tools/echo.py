@@ -1,15 +1,11 @@
 """``reach_echo``: print the messages of one topic as readable one-line summaries.
 
-Decoded with :mod:`msg_adapters`: ``prediction/distribution`` clouds (steps, tracked
-points, horizon, first and last predicted wrist, covariance trace of the last wrist), the
-JSON ``std_msgs/String`` messages by their ``schema`` (``converged/1``, ``person_model/1``,
-``prediction_info/1``), ``PoseStamped`` and ``Path``. Other types get a generic summary
-(type, header if any, serialized size). A message that fails validation is printed as
-``BAD`` with the reason and counted; it never stops the tool.
-
-The subscription QoS follows the architecture table and never requests more than the
-discovered publishers offer (:func:`reach_ros.qos.subscription_qos_for_topic`),
-so latched ``converged`` / ``models`` messages published earlier are printed too.
+Decoded with :mod:`msg_adapters`: ``prediction/distribution`` clouds (steps, points, horizon,
+first and last wrist, covariance trace of the last wrist), JSON ``std_msgs/String`` by its
+``schema``, ``PoseStamped`` and ``Path``; other types get type, header and serialized size.
+An invalid message is printed as ``BAD`` with the reason and counted; it never stops the tool.
+The QoS follows :func:`reach_ros.qos.subscription_qos_for_topic`, so latched ``converged`` /
+``models`` messages published earlier are printed too.
 """
 
 import argparse
@@ -107,14 +103,7 @@ def summarize_generic(msg: Any, type_name: str) -> str:
 
 
 def summarize(msg: Any, type_name: str, topic: str = '') -> str:
-    """Return the one-line summary of a message.
-
-    Raises
-    ------
-    MessageError
-        The message is of a known kind and fails its validation.
-
-    """
+    """Return the one-line summary of a message (MessageError: known kind, invalid)."""
     if type_name == 'sensor_msgs/msg/PointCloud2' and topic.endswith('distribution'):
         return summarize_distribution(msg)
     if type_name == 'std_msgs/msg/String':

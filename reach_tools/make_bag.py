@@ -1,12 +1,10 @@
 """``reach_make_bag``: turn UE_ADL reaching trials into a rosbag2 bag of joint poses.
 
-For each subject the selected trials are put, in recorded order, on one timeline: trial j
-starts one sample period plus ``--trial-gap-s`` after the last sample of trial j - 1. Each
-subject's timeline starts at ``--start-stamp-s``, so subjects overlap in time like two
-people in one workspace. The shoulder, elbow and wrist of the moving arm are published as
-``geometry_msgs/msg/PoseStamped`` on ``/<subject>/<right|left>/<joint>/pose``. A
-``trials.json`` file inside the bag directory records where every trial lies on the
-timeline.
+For each subject the selected trials go, in recorded order, on one timeline starting at
+``--start-stamp-s`` (subjects overlap like people in one workspace): trial j starts one sample
+period plus ``--trial-gap-s`` after the last sample of trial j - 1. The moving arm's shoulder,
+elbow and wrist are ``geometry_msgs/msg/PoseStamped`` on ``/<subject>/<right|left>/<joint>/pose``;
+``trials.json`` in the bag directory records where every trial lies.
 """
 
 import argparse
@@ -44,20 +42,15 @@ class TrialSegment:
 
     Attributes
     ----------
-    subject, task, side : str
-        E.g. ``'ADL003'``, ``'F'``, ``'R'``.
-    k : int
-        Repetition number.
-    name : str
-        ``<task><side><k>``, e.g. ``'FR1'``.
+    subject, task, side, k, name : str, str, str, int, str
+        E.g. ``'ADL003'``, ``'F'``, ``'R'``, repetition ``1``, ``'FR1'``.
     source : str
         Source CSV relative to the dataset folder, e.g. ``'ADL003/FR1.csv'``.
     namespace : str
         Topic namespace of the arm, e.g. ``'/adl003/right'``.
-    n_frames : int
-        Rows of the source CSV.
-    n_samples : int
-        Messages written per joint topic (rows with finite shoulder, elbow and wrist).
+    n_frames, n_samples : int
+        Rows of the source CSV; messages written per joint topic (rows with finite shoulder,
+        elbow and wrist).
     window_start_ns, window_end_ns : int
         Stamps of the trial's first and last row (written or not).
     first_stamp_ns, last_stamp_ns : int or None
@@ -83,15 +76,7 @@ class TrialSegment:
 def seconds_to_ns(value: float | str | Decimal) -> int:
     """Convert seconds to integer nanoseconds through decimal arithmetic (no float error).
 
-    Parameters
-    ----------
-    value : float, str or decimal.Decimal
-        Seconds; a float is taken by its shortest decimal representation.
-
-    Returns
-    -------
-    int
-        Nanoseconds, rounded half to even.
+    A float is taken by its shortest decimal representation; rounds half to even.
 
     Raises
     ------
@@ -113,18 +98,8 @@ def seconds_to_ns(value: float | str | Decimal) -> int:
 def frames_to_ns(frames: NDArray[np.int64], rate_hz: float) -> NDArray[np.int64]:
     """Convert frame counts to nanoseconds exactly: ``round(frames * 1e9 / rate_hz)``.
 
-    Parameters
-    ----------
-    frames : numpy.ndarray, shape (n,), int
-        Frame counts (>= 0).
-    rate_hz : float
-        Sampling rate, taken by its shortest decimal representation (100.0 -> 100).
-
-    Returns
-    -------
-    numpy.ndarray, shape (n,), int64
-        Nanoseconds, rounded half up, computed in integer arithmetic.
-
+    ``frames`` (shape (n,), >= 0) become int64 ns, rounded half up in integer arithmetic;
+    ``rate_hz`` is taken by its shortest decimal representation (100.0 -> 100).
     """
     rate = Fraction(str(rate_hz))
     numerator = np.asarray(frames, dtype=object) * (2 * _NS_PER_S * rate.denominator)
@@ -134,26 +109,15 @@ def frames_to_ns(frames: NDArray[np.int64], rate_hz: float) -> NDArray[np.int64]
 
 def trial_stamps_ns(trials: Sequence[Trial], *, start_stamp_ns: int,
                     trial_gap_ns: int) -> list[NDArray[np.int64]]:
-    """Place trials one after another on one timeline.
+    """Place trials one after another on one timeline (see the module docstring).
 
-    Trial 0's first row is at ``start_stamp_ns``; trial j's first row is one sample period
-    plus ``trial_gap_ns`` after trial j - 1's last row. Within a trial, row i is at
-    ``frames_to_ns(frame_i - frame_0)`` after its first row, with ``frame = rint(t_s *
-    rate_hz)``, so no float error accumulates.
-
-    Parameters
-    ----------
-    trials : sequence of Trial
-        In the order they go on the timeline.
-    start_stamp_ns : int
-        Stamp of the first row of the first trial.
-    trial_gap_ns : int
-        Empty time between trials (>= 0).
+    Within a trial, row i is at ``frames_to_ns(frame_i - frame_0)`` after its first row,
+    with ``frame = rint(t_s * rate_hz)``, so no float error accumulates.
 
     Returns
     -------
     list of numpy.ndarray, each shape (n_j,), int64
-        Stamp of every row of every trial.
+        Stamp of every row of every trial, in the order of ``trials``.
 
     """
     stamps: list[NDArray[np.int64]] = []
@@ -175,25 +139,15 @@ def joint_topic(subject: str, side: str, joint: str) -> str:
 def subject_streams(trials: Sequence[Trial], *, start_stamp_ns: int,
                     trial_gap_ns: int,
                     root: Path | None = None) -> tuple[list[PoseStream], list[TrialSegment]]:
-    """Build the pose streams and trial segments of one subject's trials.
+    """Build the pose streams and trial segments of one subject's trials (recorded order).
 
     Rows where shoulder, elbow or wrist is missing are left out of all three streams.
-
-    Parameters
-    ----------
-    trials : sequence of Trial
-        One subject's trials in recorded order.
-    start_stamp_ns : int
-        Stamp of the first row of the first trial.
-    trial_gap_ns : int
-        Empty time between trials.
-    root : pathlib.Path, optional
-        Dataset folder, to name sources relative to it (else ``<subject>/<file>``).
+    ``root`` (the dataset folder) names sources relative to it, else ``<subject>/<file>``.
 
     Returns
     -------
     streams : list of PoseStream
-        Per side present and joint, in the order R before L, shoulder, elbow, wrist.
+        Per side present and joint: R before L; shoulder, elbow, wrist.
     segments : list of TrialSegment
         One per trial, in the given order.
 
@@ -248,31 +202,23 @@ def make_bag(output_dir: Path | str, subjects: Iterable[str] | None = None, *,
 
     Parameters
     ----------
-    output_dir : pathlib.Path or str
-        The bag directory to create.
     subjects : iterable of str, optional
         Subject ids; default all subjects of ``subjects.csv``.
     root : pathlib.Path or str, optional
         Dataset folder; default :func:`reach_eval.ue_adl.default_dataset_root`.
     sides, tasks : iterable of str
-        Which sides (``R``, ``L``) and tasks (``F``, ``A``) to include.
-    trial_gap_s : float or str
-        Empty time between consecutive trials of a subject (>= 0).
-    start_stamp_s : float or str
-        Stamp of each subject's first sample, in s since the epoch.
-    storage : str
-        ``'mcap'`` or ``'sqlite3'``.
-    compression : str, optional
-        ``'none'`` or ``'zstd'`` (MCAP chunks); default zstd for MCAP, none for SQLite3.
-    overwrite : bool
-        Replace an existing bag at ``output_dir``.
+        Sides (``R``, ``L``) and tasks (``F``, ``A``) to include.
+    trial_gap_s, start_stamp_s : float or str
+        Empty time between a subject's trials (>= 0); stamp of each subject's first sample,
+        s since the epoch.
+    storage, compression : str
+        ``'mcap'`` or ``'sqlite3'``; ``'none'`` or ``'zstd'`` (default zstd for MCAP only).
     log : callable, optional
         Receives one progress line per subject.
 
     Returns
     -------
     summary : BagSummary
-        What was written.
     segments : list of TrialSegment
         The content of ``trials.json``.
 
@@ -333,17 +279,7 @@ def make_bag(output_dir: Path | str, subjects: Iterable[str] | None = None, *,
 
 
 def load_segments(bag_dir: Path | str) -> list[TrialSegment]:
-    """Read ``trials.json`` of a bag written by :func:`make_bag`.
-
-    Parameters
-    ----------
-    bag_dir : pathlib.Path or str
-        The bag directory.
-
-    Returns
-    -------
-    list of TrialSegment
-        In file order.
+    """Read ``trials.json`` of a bag written by :func:`make_bag` (segments in file order).
 
     Raises
     ------

@@ -1,49 +1,28 @@
 """``reach_pipeline``: the end-to-end main job on a real bag, over ROS 2.
 
-Steps (each prints a line; the replay prints its progress):
+Steps: (1) plan: namespaces of the bag (or ``--namespaces``), window (``--duration-s`` /
+``--max-trials``), ``trials.json`` next to the bag (ground truth); (2) ``reach_bringup`` child
+(a predictor per namespace, IOC worker with a fresh ``OUT/models`` unless ``--keep-models``;
+logs in ``OUT/logs``); (3) ``reach_record`` child into ``OUT/predictions`` (MCAP:
+``prediction/*``, ``/converged``, ``/models``, ``/diagnostics``, ``/clock``), waiting until
+all are matched; (4) replay with ``/clock`` at ``--rate``
+(:class:`~reach_tools.replay.BagReplayer`, in this process); (5) wait until every predictor's
+count stops growing and (bounded by ``--ioc-wait-s``) the IOC queue is empty, then SIGINT to
+the children, whose exit codes are checked; (6) summary from the recorded bag:
+``OUT/summary.{json,md}``, ``OUT/pipeline.rrd``.
 
-1. Plan: the person namespaces of the bag (``<ns>/{shoulder,elbow,wrist}/pose``, or
-   ``--namespaces``), the replayed window (``--duration-s`` / ``--max-trials``), the ground
-   truth ``trials.json`` next to the bag (needed for the accuracy summary).
-2. Nodes: ``reach_bringup`` in its own process (one predictor per namespace, the IOC
-   worker with a fresh model folder ``OUT/models`` unless ``--keep-models``); logs in
-   ``OUT/logs/nodes.log``.
-3. Recorder: ``reach_record`` in its own process into ``OUT/predictions`` (MCAP): every
-   namespace's ``prediction/*``, ``/converged``, ``/models``, ``/diagnostics`` and
-   ``/clock``; the job waits until the graph shows every predictor, the worker and the
-   recorder matched.
-4. Replay: the window of the bag onto live topics with ``/clock`` at ``--rate``
-   (:class:`reach_tools.replay.BagReplayer`, in this process), after the predictors'
-   pose subscriptions are matched.
-5. Tail: waits until every predictor's prediction count stops growing (its own
-   ``/diagnostics`` count equals the ``prediction/info`` messages seen) and, bounded by
-   ``--ioc-wait-s``, until the IOC worker's queue is empty; then SIGINT to the nodes and
-   the recorder, whose exit codes are checked.
-6. Summary from the recorded bag: accuracy, latency, model round trip (below), written to
-   ``OUT/summary.json`` and ``OUT/summary.md``; ``OUT/pipeline.rrd`` by
-   :mod:`reach_tools.rerun_view`.
+Accuracy: :mod:`reach_eval.online_scoring` per reach of ``trials.json`` at 30 % and 50 %
+observed, against minimum jerk to the mean earlier end.
 
-Accuracy: :mod:`reach_eval.online_scoring` scores the recorded predictions per reach of
-``trials.json`` at 30 % and 50 % observed against minimum jerk to the mean earlier end.
+Latency: ``node`` is the predictor's own ``latency_ms.p50`` / ``p99`` from ``/diagnostics``
+over its last 2000 predictions (pose callback to all ``prediction/*`` published; middleware
+waits excluded). ``end_to_end`` is the recorder's receive time of ``prediction/distribution``
+minus its receive time of the ``/clock`` carrying that header stamp (published just before
+those poses), both on the recorder's clock. Header stamps are bag time; the nodes run on the
+wall clock (no ``use_sim_time``) so their timers go on after the replay ends.
 
-Latency, what is measured:
-
-- ``node``: the predictor's own ``latency_ms.p50`` / ``p99`` of its last ``/diagnostics``
-  (entry of the pose callback that completes a sample to all five ``prediction/*``
-  outputs published, ``time.perf_counter`` inside the node, over its last 2000
-  predictions; time a pose waits in the middleware or the executor is not in it);
-- ``end_to_end``: the recorder's receive time of each ``prediction/distribution`` minus
-  the recorder's receive time of the ``/clock`` message that carries the prediction's
-  header stamp. The replay publishes that ``/clock`` just before the poses of that stamp,
-  so this is pose published -> DDS -> predictor (assembly, conditioning, roll-out) -> DDS
-  -> recorder, both ends on the recorder's clock; the recorder's own delay in receiving
-  ``/clock`` is subtracted, not added. Header stamps are bag time and cannot be compared
-  with any wall clock; the nodes run on the wall clock (no ``use_sim_time``) so their
-  timers (diagnostics, the worker's polling) go on after the replay ends.
-
-``--loops N`` replays the window N times; every recorded message is assigned to its loop
-through the recorded ``/clock`` (:class:`LoopClock`); the accuracy table is the last
-loop's, the first loop's pooled figures come next to it.
+``--loops N`` replays the window N times; messages are assigned to loops through the
+recorded ``/clock`` (:class:`LoopClock`); the accuracy table is the last loop's.
 """
 
 from __future__ import annotations
@@ -616,11 +595,9 @@ def read_recording(path: Path) -> dict[str, Any]:
 class LoopClock:
     """The recorded ``/clock`` split into replay loops (at each jump back of its value).
 
-    Per loop the values (sorted) and the recorder's receive times of each ``/clock``; a
-    message with header stamp ``s`` received at ``r`` belongs to the latest loop whose
-    ``/clock`` carried ``s`` (within :data:`CLOCK_MATCH_NS`, the node's stamps went through
-    float seconds) and was received before ``r``: a prediction cannot arrive before the
-    poses it used, and it arrives long before the next loop plays the same stamp again.
+    A message with header stamp ``s`` received at ``r`` belongs to the latest loop whose
+    ``/clock`` carried ``s`` (within :data:`CLOCK_MATCH_NS`: stamps went through float
+    seconds) and was received before ``r``.
     """
 
     def __init__(self, values_ns: np.ndarray, recv_ns: np.ndarray) -> None:
@@ -651,7 +628,7 @@ class LoopClock:
 def split_loops(recorded: dict[str, RecordedPredictions], clock: LoopClock
                 ) -> tuple[list[dict[str, RecordedPredictions]], dict[str, list[float]],
                            dict[str, int]]:
-    """Assign predictions and infos to replay loops; end-to-end latencies on the way.
+    """Assign predictions and infos to replay loops; collect end-to-end latencies.
 
     Returns
     -------

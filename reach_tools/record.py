@@ -1,25 +1,20 @@
 """``reach_record``: record live ROS 2 topics into a rosbag2 MCAP bag.
 
-Subscriptions are raw (serialized): each message's CDR bytes go unchanged into the bag
-(rosbags' rosbag2 Writer, format version 9, MCAP storage), under the topic's type name, with
-the receive time (system clock, ns) as log time; header stamps are inside the bytes.
+Subscriptions are raw: each message's CDR bytes go unchanged into the bag (rosbags' Writer,
+format version 9, MCAP) with the receive time (system clock, ns) as log time.
 
 Types come from ``--topics T:=pkg/msg/Type``, from the architecture table for
-``--all-prediction-topics``, or from the ROS graph (the tool waits, bounded by
-``--discovery-timeout-s``, until every topic has appeared).
+``--all-prediction-topics``, or from the ROS graph (bounded by ``--discovery-timeout-s``).
 
-QoS per topic (:func:`reach_ros.qos.subscription_qos_for_topic`): the table's
-profile with depth 1000, never requesting more than the discovered publishers offer, so
-the subscription always matches: pose topics BEST_EFFORT, or RELIABLE when every publisher
-is RELIABLE (lossless recording of a replay); prediction topics RELIABLE; ``converged``,
-``models`` and ``targets`` RELIABLE + TRANSIENT_LOCAL (latched messages published before the
-recorder started are recorded too). The choice is made once, when subscribing.
+QoS per topic (:func:`reach_ros.qos.subscription_qos_for_topic`): the table's profile, depth
+1000, never requesting more than the discovered publishers offer (chosen once, when
+subscribing), so it always matches: poses BEST_EFFORT, or RELIABLE when every publisher is
+(lossless recording of a replay); predictions RELIABLE; ``converged``, ``models`` and
+``targets`` also TRANSIENT_LOCAL (latched messages from before the start are recorded).
 
-The bag is written into a hidden temporary sibling of ``OUTPUT_DIR`` and renamed to it when
-the writer is closed, on every exit path (duration over, SIGINT, SIGTERM, an error while
-recording), so ``OUTPUT_DIR`` is either absent or a complete bag with its
-``metadata.yaml``. On a stop, messages already received by the middleware are drained
-(bounded) before closing.
+The bag is written into a hidden temporary sibling and renamed to ``OUTPUT_DIR`` on every exit
+path (duration, SIGINT, SIGTERM, error), so ``OUTPUT_DIR`` is absent or complete. On a stop,
+messages the middleware already holds are drained (bounded) before closing.
 """
 
 import argparse
@@ -67,12 +62,9 @@ class RecordOptions:
         Topic names (relative ones resolved in the node's namespace) and optional types.
     all_prediction_topics : bool
         Add the predictor's and worker's output topics of the architecture table.
-    duration_s : float or None
-        Stop after this much wall time of recording, s (None = until a signal).
-    discovery_timeout_s : float
-        Longest wait for topics of unknown type to appear, s.
-    progress_interval_s : float
-        Wall time between progress lines, s (0 = none).
+    duration_s, discovery_timeout_s, progress_interval_s : float
+        Wall s: recording time (None = until a signal); longest wait for topics of unknown
+        type; between progress lines (0 = none).
 
     """
 
@@ -102,17 +94,15 @@ class RecordStats:
 
     Attributes
     ----------
-    counts : dict of str to int
-        Messages written per topic.
-    types : dict of str to str
-        Type name per topic.
+    counts, types : dict of str to int, dict of str to str
+        Messages written and type name per topic.
     wall_s : float
         Recording time, s.
     drained : int
         Messages taken after the stop request.
     stop_reason : str
-        ``'duration'``, ``'stop'`` (the command line names the signal, ``'SIGINT'``
-        or ``'SIGTERM'``), ``'error'`` or ``'stopped before recording'``.
+        ``'duration'``, ``'stop'`` (the command line names the signal), ``'error'`` or
+        ``'stopped before recording'``.
     path : pathlib.Path or None
         Where the finished bag is.
 
@@ -157,17 +147,8 @@ class BagRecorder:
                  stop: threading.Event | None = None, out: TextIO = sys.stdout) -> None:
         """Store the node and options; :meth:`run` does the work.
 
-        Parameters
-        ----------
-        node : rclpy.node.Node
-            Node that owns the subscriptions (spun by :meth:`run`).
-        options : RecordOptions
-            What to record.
-        stop : threading.Event, optional
-            Set it to stop recording (signal handlers do).
-        out : text stream
-            Where progress and the summary go.
-
+        :meth:`run` spins ``node``; setting ``stop`` (signal handlers do) stops recording;
+        progress and the summary go to ``out``.
         """
         self.node = node
         self.options = options
@@ -240,8 +221,7 @@ class BagRecorder:
             typestore = jazzy_typestore()
             for topic, type_name in sorted(types.items()):
                 offered = offered_qos(self.node, topic)
-                # The publishers' profiles go into metadata.yaml, so ros2 bag play offers
-                # them again (latched topics stay latched).
+                # Offered profiles go into metadata.yaml so ros2 bag play keeps latched topics.
                 connection = writer.add_connection(
                     topic, type_name, typestore=typestore,
                     offered_qos_profiles=[bag_qos_from_profile(p) for p in offered])

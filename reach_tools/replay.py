@@ -1,27 +1,19 @@
 """``reach_replay``: play a rosbag2 bag (MCAP or SQLite3) into live ROS 2 topics.
 
-Each message is published on its topic (after ``--remap``) at its recorded log time, scaled
-by ``--rate``, with ``/clock`` (``rosgraph_msgs/msg/Clock``, the bag's log times) published
-before each new log time when ``--clock`` is on. Any type of the Jazzy message packages
-installed here works: the bag's CDR bytes are published as they are (a serialized
-publish, the same bytes ``rclpy.serialization.serialize_message`` would produce), after
-the first message of each topic was deserialised with rclpy to check that the bytes fit the
-type.
+Each message is published on its topic (after ``--remap``) at its recorded log time scaled
+by ``--rate``; with ``--clock``, ``/clock`` (the bag's log times) goes out before each new log
+time. The bag's CDR bytes are published as they are (serialized publish), after the first
+message of each topic was deserialised with rclpy to check that the bytes fit the type.
 
-QoS: every publisher offers RELIABLE, KEEP_LAST depth 1000 (:data:`TOOL_DEPTH`), so
-RELIABLE and BEST_EFFORT subscriptions both connect (a pose subscriber of the predictor is
-BEST_EFFORT); TRANSIENT_LOCAL on ``targets``, ``converged`` and ``models`` (their
-subscribers are TRANSIENT_LOCAL), VOLATILE elsewhere. ``/clock`` is RELIABLE, depth 100.
+QoS: publishers offer RELIABLE, KEEP_LAST :data:`TOOL_DEPTH`, so RELIABLE and BEST_EFFORT
+subscriptions both connect; TRANSIENT_LOCAL on ``targets``, ``converged`` and ``models``,
+VOLATILE elsewhere. ``/clock`` is RELIABLE, depth 100.
 
-Timing: a monotonic clock; the tool sleeps until each message's due time
-``t0_wall + (t_bag - t_window_start) / rate``; a message sent more than 5 ms after its due
-time counts as late. The summary reports the achieved rate (bag time played over wall
-time) against the requested one. Before the first message the tool waits until
-``--wait-for-subscribers`` subscriptions are matched on every data topic (or the
-timeout); at the end it waits (bounded) until reliable subscribers acknowledged everything.
-With ``--loop`` the window is played again and again, ``/clock`` jumping back at each
-loop as a real bag loop does. Due times are absolute, so a late message (a scheduling
-stall) does not delay the next ones.
+Timing: monotonic, absolute due times ``t0_wall + (t_bag - t_window_start) / rate`` (a stall
+does not delay the next messages); more than 5 ms after due counts as late. Before playing,
+waits (bounded) for ``--wait-for-subscribers`` matches on every data topic; at the end,
+(bounded) for reliable acknowledgements. ``--loop`` replays the window, ``/clock`` jumping
+back at each loop.
 """
 
 import argparse
@@ -52,7 +44,7 @@ NODE_NAME = 'reach_replay'
 
 @dataclass(frozen=True)
 class ReplayOptions:
-    """What to play and how (the command line, validated).
+    """What to play and how (the command line, validated; times in s of bag time).
 
     Attributes
     ----------
@@ -60,26 +52,19 @@ class ReplayOptions:
         Bag directory (or a single .mcap / .db3 file).
     rate : float
         Playback speed factor, > 0 (2.0 = twice as fast).
-    loop : bool
-        Play the window again and again (until stopped or ``max_loops``).
-    max_loops : int
-        Loops to play with ``loop`` (0 = no limit).
-    start_offset_s : float
-        Skip this much bag time after the bag's first message, s.
-    duration_s : float or None
-        Play at most this much bag time after the start offset, s (None = to the end).
+    loop, max_loops : bool, int
+        Play the window again and again, at most ``max_loops`` times (0 = no limit).
+    start_offset_s, duration_s : float, float or None
+        Skip after the bag's first message; play at most this much (None = to the end).
     topics : tuple of str
         Bag topics (or fnmatch patterns) to play; empty = all.
-    clock : bool
-        Publish ``/clock``.
-    wait_for_subscribers : int
-        Matched subscriptions to wait for on every data topic before playing.
-    wait_timeout_s : float
-        Longest wait for them, s; playing starts anyway after it.
+    wait_for_subscribers, wait_timeout_s : int, float
+        Matched subscriptions to wait for on every data topic; playing starts anyway after
+        the timeout (wall s).
     remaps : tuple of (str, str)
         Bag topic -> published topic.
     progress_interval_s : float
-        Wall time between progress lines, s (0 = no progress lines).
+        Wall time between progress lines (0 = none).
 
     """
 
@@ -115,30 +100,19 @@ class ReplayOptions:
 
 @dataclass
 class ReplayStats:
-    """What a replay did.
+    """What a replay did (times in s; ``wall_s`` and ``bag_s`` summed over loops).
 
     Attributes
     ----------
     counts : dict of str to int
         Messages published per (published) topic.
-    clock_messages : int
-        ``/clock`` messages published.
-    loops : int
-        Completed passes over the window.
-    wall_s : float
-        Wall time from the first to the last message, s (summed over loops).
-    bag_s : float
-        Bag time from the window start to the last message played, s (summed over loops).
-    late : int
-        Messages sent more than :data:`LATE_THRESHOLD_S` after their due time.
-    max_late_s : float
-        Largest lateness, s.
-    matched : bool
-        The subscriber wait succeeded (True when none was asked for).
-    acked : bool
-        All reliable subscribers acknowledged every message at the end.
-    stopped : bool
-        Stopped by a signal before the end.
+    wall_s, bag_s : float
+        Wall time first to last message; bag time window start to last message played.
+    late, max_late_s : int, float
+        Messages sent more than :data:`LATE_THRESHOLD_S` after due; the largest lateness.
+    matched, acked, stopped : bool
+        Subscriber wait succeeded (True if none asked); reliable subscribers acknowledged
+        everything at the end; stopped by a signal before the end.
 
     """
 
@@ -185,16 +159,8 @@ class BagReplayer:
                  stop: threading.Event | None = None, out: TextIO = sys.stdout) -> None:
         """Open the bag, check the selection and types, create the publishers.
 
-        Parameters
-        ----------
-        node : rclpy.node.Node
-            Node that owns the publishers (need not be spun: publishing needs no executor).
-        options : ReplayOptions
-            What to play.
-        stop : threading.Event, optional
-            Set it to stop playing (signal handlers do).
-        out : text stream
-            Where progress and the summary go.
+        ``node`` owns the publishers and need not be spun; setting ``stop`` (signal
+        handlers do) stops playing; progress and the summary go to ``out``.
 
         Raises
         ------
@@ -305,8 +271,7 @@ class BagReplayer:
                     connections=connections, start=self.window_start_ns,
                     stop=self.window_stop_ns):
                 if last_t_ns is None:
-                    # The wall clock starts at the first message read, so opening the bag
-                    # and seeking to the offset do not make the first messages late.
+                    # Wall clock starts at the first message read: opening and seeking is not late.
                     wall0_ns = last_wall_ns = time.monotonic_ns()
                     next_progress_ns = wall0_ns + round(interval_s * NS_PER_S)
                 due_ns = wall0_ns + round((t_ns - self.window_start_ns) / rate)

@@ -1,40 +1,23 @@
 """``reach_rerun``: a Rerun view of observed arms, predicted means and covariance ellipsoids.
 
-Reads an input pose bag (``<ns>/{shoulder,elbow,wrist}/pose``, ``geometry_msgs/PoseStamped``)
-and, optionally, a bag of recorded predictions (``<ns>/prediction/distribution`` and
-``<ns>/prediction/info``, as ``reach_record`` or ``reach_pipeline`` write them), both with
-rosbags (no ROS graph needed), and logs them to Rerun on the timeline ``stamp``: the header
-stamps (bag time, ns since the epoch). Entities per namespace ``<ns>`` (e.g.
-``adl003/right``):
+Reads a pose bag (``<ns>/{shoulder,elbow,wrist}/pose``) and optionally a recorded predictions
+bag (``<ns>/prediction/{distribution,info}``, from ``reach_record`` / ``reach_pipeline``)
+with rosbags (no ROS graph), and logs them on the timeline ``stamp`` (header stamps, ns).
+Entities per ``<ns>`` (e.g. ``adl003/right``):
 
-- ``<ns>/observed/joints``: Points3D, shoulder, elbow and wrist of each sample;
-- ``<ns>/observed/arm``: LineStrips3D shoulder-elbow-wrist of each sample;
-- ``<ns>/prediction/elbow_mean``, ``<ns>/prediction/wrist_mean``: LineStrips3D of the
-  predicted mean from the newest observation to the predicted end, one per prediction;
-- ``<ns>/prediction/ellipsoids``: Ellipsoids3D of the elbow and wrist covariances at every
-  ``ellipsoid_stride``-th predicted step (95 % by default: the eigen-decomposition of each
-  3x3 covariance gives the axes, semi-axes ``sqrt(chi2_3(p) * lambda_i)``);
-- ``<ns>/info/phase`` and ``<ns>/info/target_probability/<i>``: Scalars from
-  ``prediction/info``.
+- ``<ns>/observed/joints`` (Points3D) and ``<ns>/observed/arm`` (LineStrips3D);
+- ``<ns>/prediction/{elbow,wrist}_mean``: LineStrips3D, newest observation to predicted end;
+- ``<ns>/prediction/ellipsoids``: Ellipsoids3D of elbow and wrist covariances at every
+  ``ellipsoid_stride``-th step (95 % by default);
+- ``<ns>/info/phase`` and ``<ns>/info/target_probability/<i>``: Scalars.
 
-A prediction holds (latest-at) until the next one, so scrubbing the timeline shows the
-prediction that was current at that stamp. Sinks: ``--save FILE.rrd`` writes a file
-(headless, the default of the main job; written to a temporary sibling and renamed);
-``--spawn`` starts the Rerun viewer of this environment (the ``rerun`` next to the
-interpreter, so an unactivated venv works) and streams to it: it needs a display
-(``DISPLAY`` or ``WAYLAND_DISPLAY``), without one the command says so and exits 2 before
-reading anything; ``--connect [URL]`` streams to a viewer or gRPC proxy that already runs
-(``rerun`` on a workstation, ``rerun --serve-grpc``, or ``rerun --save FILE.rrd`` as a
-recording sink; a bare port means ``rerun+http://127.0.0.1:PORT/proxy``); an unreachable
-one is an error (exit 2) after ``--connect-timeout-s``. ``--live --namespaces NS ...``
-subscribes to the live pose and prediction topics instead (:class:`LiveView`) and logs each
-message as it arrives.
-
-The pure helpers (:func:`ellipsoid_axes_from_covariances`, :func:`ellipsoids_from_prediction`,
-...) take numpy arrays and return Rerun archetypes. From bags everything is sent as
-columns (``send_columns``), much faster than one ``log`` per prediction.
-:func:`rrd_entity_rows` reads a file back with ``rerun.chunk.RrdReader`` and counts the
-rows per entity.
+A prediction holds (latest-at) until the next one. Sinks: ``--save FILE.rrd`` (headless,
+atomic rename); ``--spawn`` starts the ``rerun`` next to the interpreter and needs a display
+(else exit 2 before reading); ``--connect [URL]`` streams to a running viewer or gRPC proxy
+(a bare port means ``rerun+http://127.0.0.1:PORT/proxy``; unreachable: exit 2 after
+``--connect-timeout-s``). ``--live --namespaces NS ...`` subscribes to live topics instead
+(:class:`LiveView`). From bags everything is sent as columns (``send_columns``), much faster
+than one ``log`` per prediction.
 """
 
 from __future__ import annotations
@@ -164,19 +147,14 @@ def ellipsoid_arrays(means_m: ArrayLike, covariances_m2: ArrayLike, points: Sequ
                      probability: float = DEFAULT_PROBABILITY
                      ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64],
                                 NDArray[np.uint8]]:
-    """Return the ellipsoids of every ``stride``-th step of the tracked points ``show``.
+    """Return the ellipsoids of every ``stride``-th step (and the last) of the points ``show``.
 
     Parameters
     ----------
     means_m : array_like, shape (m, P, 3)
     covariances_m2 : array_like, shape (m, P, 3, 3)
     points : sequence of int, length P
-        Tracked point ids of axis 1.
-    show : sequence of int
-        Point ids to draw (those not tracked are skipped).
-    stride : int
-        Every ``stride``-th step from the first, and always the last one.
-    probability : float
+        Tracked point ids of axis 1; ids of ``show`` not tracked are skipped.
 
     Returns
     -------
@@ -218,7 +196,7 @@ def _time_column(stamps_ns: ArrayLike) -> rr.TimeColumn:
 
 def arm_columns(stamps_ns: ArrayLike, joints_m: ArrayLike
                 ) -> tuple[rr.TimeColumn, list, list]:
-    """Return the time column and the column batches of observed joints and arm strips.
+    """Return the ``stamp`` time column and the columns of observed joints and arm strips.
 
     Parameters
     ----------
@@ -228,11 +206,8 @@ def arm_columns(stamps_ns: ArrayLike, joints_m: ArrayLike
     Returns
     -------
     time : rerun.TimeColumn
-        ``stamp`` timestamps.
-    joints : list of columns
-        Points3D columns, three points per row, coloured per joint.
-    arm : list of columns
-        LineStrips3D columns, one strip of three vertices per row.
+    joints, arm : list of columns
+        Points3D (three points per row) and LineStrips3D (one strip per row).
 
     """
     stamps = np.asarray(stamps_ns, dtype=np.int64)
@@ -259,14 +234,8 @@ def observed_arms_from_bag(path: Path | str, namespaces: Sequence[str] | None = 
                            ) -> dict[str, ObservedArm]:
     """Read the observed arms of a pose bag (samples whose three joints share a stamp).
 
-    Parameters
-    ----------
-    path : pathlib.Path or str
-        Input bag.
-    namespaces : sequence of str, optional
-        Namespaces to read (default: every one with all three pose topics).
-    start_ns, stop_ns : int, optional
-        Keep stamps in ``[start_ns, stop_ns]``.
+    ``namespaces`` defaults to every one with all three pose topics; stamps are kept in
+    ``[start_ns, stop_ns]``.
 
     Raises
     ------
@@ -323,9 +292,8 @@ def predictions_from_bag(path: Path | str, namespaces: Sequence[str] | None = No
                          ) -> dict[str, RecordedPredictions]:
     """Read ``<ns>/prediction/distribution`` and ``<ns>/prediction/info`` of a recorded bag.
 
-    A message that fails validation is counted in ``bad`` and skipped. Messages are in
-    the order the recorder received them (one predictor publishes in stamp order; a looped
-    replay starts again at earlier stamps).
+    Invalid messages are counted in ``bad`` and skipped. Order is the recorder's receive
+    order (a looped replay starts again at earlier stamps).
 
     Raises
     ------
@@ -399,9 +367,7 @@ def prediction_columns(predictions: Sequence[RecordedPrediction], *,
                        probability: float = DEFAULT_PROBABILITY) -> dict[str, Any]:
     """Return ``{entity tail: columns}`` of predicted means and ellipsoids, one row each.
 
-    Tails: ``prediction/elbow_mean``, ``prediction/wrist_mean`` (LineStrips3D, one strip
-    per row) and ``prediction/ellipsoids`` (Ellipsoids3D, the ellipsoids of one prediction
-    per row); every prediction must track the elbow and the wrist.
+    Every prediction must track the elbow and the wrist.
     """
     out: dict[str, Any] = {}
     n = len(predictions)
@@ -463,9 +429,8 @@ def build_view(recording: rr.RecordingStream, input_bag: Path | str,
                recorded: dict[str, RecordedPredictions] | None = None) -> ViewStats:
     """Log the observed arms and (optionally) the recorded predictions to ``recording``.
 
-    ``arms`` and ``recorded`` (as :func:`observed_arms_from_bag` and
-    :func:`predictions_from_bag` return them) skip reading the bags again; the observations
-    are cut to ``[start_ns, stop_ns]`` either way.
+    Pass ``arms`` / ``recorded`` (from the ``*_from_bag`` readers) to skip reading the bags
+    again; observations are cut to ``[start_ns, stop_ns]`` either way.
     """
     if every_n < 1:
         raise ViewError(f'--every-n: expected >= 1, got {every_n}')
@@ -491,10 +456,7 @@ def build_view(recording: rr.RecordingStream, input_bag: Path | str,
 def write_rrd(output: Path | str, input_bag: Path | str,
               predictions_bag: Path | str | None = None,
               namespaces: Sequence[str] | None = None, **options) -> ViewStats:
-    """Write the view into an ``.rrd`` file (atomically: temporary sibling, fsync, rename).
-
-    ``options`` go to :func:`build_view`.
-    """
+    """Write the view to an ``.rrd`` atomically; ``options`` go to :func:`build_view`."""
     output = Path(output)
     output.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=f'.{output.name}.', suffix='.tmp',
@@ -520,10 +482,9 @@ def write_rrd(output: Path | str, input_bag: Path | str,
 
 
 def rrd_entity_rows(path: Path | str) -> dict[str, int]:
-    """Read an ``.rrd`` back (rerun.chunk.RrdReader) and return rows per entity path.
+    """Read an ``.rrd`` back and return rows per entity path (no leading ``/``).
 
-    Entity paths are given without the leading ``/``; static rows (view coordinates, the
-    ellipsoids' fill mode) and Rerun's own ``__properties`` are left out.
+    Static rows (view coordinates, fill mode) and Rerun's ``__properties`` are left out.
     """
     from rerun.chunk import RrdReader
 
@@ -546,11 +507,9 @@ def rrd_entity_rows(path: Path | str) -> dict[str, int]:
 class LiveView:
     """Log poses and predictions of live topics to a recording as they arrive.
 
-    Per namespace: the three pose topics (BEST_EFFORT, depth 1000, so reliable and
-    best-effort publishers connect), ``prediction/distribution`` and ``prediction/info``
-    (RELIABLE). A sample is logged when all three joints of one stamp have arrived
-    (older incomplete stamps are dropped); a message that fails validation is counted in
-    ``bad`` and dropped. Callbacks run on the executor that spins ``node``.
+    A sample is logged once its three joints of one stamp are in (older incomplete stamps
+    are dropped); invalid messages are counted in ``bad``. Callbacks run on the executor
+    that spins ``node``.
     """
 
     def __init__(self, node, recording: rr.RecordingStream, namespaces: Sequence[str], *,
@@ -560,8 +519,7 @@ class LiveView:
         from sensor_msgs.msg import PointCloud2
         from std_msgs.msg import String
 
-        # Imported here, not in the callbacks: the first import of json_messages (it pulls
-        # in the person-model stack) inside a callback hung the live view.
+        # Imported here: a first import of json_messages inside a callback hung the view.
         from msg_adapters import nanoseconds_from_stamp, position_from_pose_stamped
         from msg_adapters.json_messages import prediction_info_from_string
         from reach_ros.qos import subscription_qos_for_topic
