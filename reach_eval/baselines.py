@@ -1,21 +1,18 @@
 """Baseline predictors of the remaining reach motion (the comparison of paper Sec. 5.2.2.1).
 
-Every baseline sees the observed prefix of a reach (samples from the onset up to the cut)
-and, for the learned ones, the earlier trials of the same person, arm and task (k >= 2).
-It returns a :class:`PointPrediction`: mean positions of several points (e.g. elbow and
-wrist) on its own time axis, from just after the cut to its predicted end.
+Each baseline sees the observed prefix (onset to cut) and, if learned, the earlier trials
+of the same person, arm and task (k >= 2). It returns a :class:`PointPrediction` of P points
+(e.g. elbow and wrist) from just after the cut to its predicted end. Positions are (n, P, 3)
+or (n, 3), m; times s.
 
-- :func:`constant_velocity`: the velocity of the last ``n_last`` prefix samples (least
-  squares slope), extrapolated linearly up to a given end time (the evaluation uses the
-  true remaining duration: a horizon the baseline could not know, in its favour).
-- :func:`minimum_jerk_from_state`: the Flash & Hogan (1985) minimum hand-jerk quintic from
-  the state at the cut (position, velocity and, optionally, acceleration; default zero
-  acceleration, see there) to an end point at rest, over a given remaining duration.
-- :func:`template_prediction`: the mean of the earlier trials on normalised time (phase
-  0 at onset, 1 at offset), read from the phase at the cut to 1, translated so that it
-  starts at the observed point at the cut, on the earlier trials' mean duration.
-- :func:`mp_promp_prediction`: movement_primitives' ProMP learned on the earlier trials
-  (normalised time) and conditioned on the last observed point at the cut's phase.
+- :func:`constant_velocity`: least-squares velocity of the last samples, extrapolated to a
+  given end (the evaluation passes the true end: in the baseline's favour).
+- :func:`minimum_jerk_from_state`: Flash & Hogan (1985) quintic from the state at the cut to
+  an end point at rest over a given remaining duration.
+- :func:`template_prediction`: mean of the earlier trials on normalised time (0 onset,
+  1 offset) from the cut's phase on, translated to the observed cut point.
+- :func:`mp_promp_prediction`: movement_primitives' ProMP of the earlier trials, conditioned
+  on the cut point at the cut's phase.
 
 Pure code: numpy (movement_primitives only inside :func:`mp_promp_prediction`).
 """
@@ -32,7 +29,7 @@ from numpy.typing import ArrayLike, NDArray
 from hybrid_predictor.minimum_jerk import quintic
 from reach_eval.errors import BaselineError
 
-# Step of the predicted time axes, s (the dataset's 100 Hz sampling).
+# Step of the predicted time axes, s (the dataset's 100 Hz).
 DEFAULT_DT_S = 0.01
 
 
@@ -43,11 +40,10 @@ class PointPrediction:
     Attributes
     ----------
     times_s : numpy.ndarray, shape (m,)
-        Strictly increasing times of the predicted steps, s (same clock as the prefix).
+        Strictly increasing, s, the prefix's clock.
     mean_m : numpy.ndarray, shape (m, P, 3)
-        Predicted mean positions, m.
     cov_m2 : numpy.ndarray, shape (m, P, 3, 3), or None
-        Predicted covariance per point and step, m^2 (None for deterministic baselines).
+        m^2; None for deterministic baselines.
 
     """
 
@@ -65,13 +61,7 @@ def future_times(cut_time_s: float, end_time_s: float,
                  dt_s: float = DEFAULT_DT_S) -> NDArray[np.float64]:
     """Return steps ``dt_s`` apart after ``cut_time_s`` ending exactly at ``end_time_s``.
 
-    At least one step; if ``end_time_s <= cut_time_s`` the single step is
-    ``cut_time_s + dt_s``.
-
-    Returns
-    -------
-    numpy.ndarray, shape (m,)
-
+    At least one step: ``cut_time_s + dt_s`` if ``end_time_s <= cut_time_s``.
     """
     if not (dt_s > 0.0 and math.isfinite(dt_s)):
         msg = f'dt_s: expected a finite positive step, got {dt_s!r}'
@@ -110,24 +100,7 @@ def constant_velocity(times_s: ArrayLike, positions_m: ArrayLike, end_time_s: fl
                       n_last: int = 5, dt_s: float = DEFAULT_DT_S) -> PointPrediction:
     """Extrapolate the velocity of the last ``n_last`` prefix samples up to ``end_time_s``.
 
-    Parameters
-    ----------
-    times_s : array_like, shape (n,)
-        Prefix times, s.
-    positions_m : array_like, shape (n, P, 3) or (n, 3)
-        Prefix positions, m.
-    end_time_s : float
-        End of the extrapolation (same clock), s.
-    n_last : int
-        Samples of the velocity fit (least-squares slope, >= 2).
-    dt_s : float
-        Step of the predicted time axis, s.
-
-    Returns
-    -------
-    PointPrediction
-        Starts at the last observed point, moves at the fitted velocity.
-
+    The least-squares slope needs ``n_last >= 2``; the prediction starts at the last point.
     """
     if n_last < 2:
         msg = f'n_last: expected >= 2 samples, got {n_last!r}'
@@ -147,20 +120,9 @@ def state_at_cut(times_s: ArrayLike, positions_m: ArrayLike,
                  n_fit: int = 9) -> tuple[NDArray[np.float64], ...]:
     """Estimate position, velocity and acceleration at the last prefix sample.
 
-    Position: the last observed sample. Velocity and acceleration: a least-squares
-    quadratic over the last ``n_fit`` samples, differentiated at the last time.
-
-    Parameters
-    ----------
-    times_s : array_like, shape (n,)
-    positions_m : array_like, shape (n, P, 3) or (n, 3)
-    n_fit : int
-        Samples of the fit (>= 3; fewer if the prefix is shorter, then linear for 2).
-
-    Returns
-    -------
-    position_m, velocity_mps, acceleration_mps2 : numpy.ndarray, each shape (P, 3)
-
+    Position: the last sample; velocity, acceleration: a least-squares quadratic over the
+    last ``n_fit >= 3`` samples (fewer if the prefix is shorter; linear for 2). Returns
+    position_m, velocity_mps, acceleration_mps2, each (P, 3).
     """
     if n_fit < 3:
         msg = f'n_fit: expected >= 3 samples, got {n_fit!r}'
@@ -182,26 +144,8 @@ def minimum_jerk_from_state(times_s: ArrayLike, positions_m: ArrayLike, end_m: A
                             dt_s: float = DEFAULT_DT_S) -> PointPrediction:
     """Predict by minimum jerk from the state at the cut to ``end_m`` in ``remaining_s``.
 
-    Parameters
-    ----------
-    times_s : array_like, shape (n,)
-    positions_m : array_like, shape (n, P, 3) or (n, 3)
-        The observed prefix.
-    end_m : array_like, shape (P, 3) or (3,)
-        End point of each point, m.
-    remaining_s : float
-        Time from the cut to the end, s.
-    n_fit : int
-        Samples of the state estimate (:func:`state_at_cut`).
-    use_acceleration : bool
-        Start with the fitted acceleration; default False: start with zero acceleration
-        (the acceleration of a short quadratic fit is noisy on real reaches).
-    dt_s : float
-
-    Returns
-    -------
-    PointPrediction
-
+    ``end_m`` is (P, 3) or (3,); ``n_fit`` as in :func:`state_at_cut`. ``use_acceleration``
+    is off by default: a short quadratic fit's acceleration is noisy on real reaches.
     """
     times, positions = _check_prefix(times_s, positions_m, 2)
     end = np.asarray(end_m, dtype=np.float64).reshape(positions.shape[1:])
@@ -218,10 +162,7 @@ def resample_normalised(times_s: ArrayLike, positions_m: ArrayLike,
                         phases: ArrayLike) -> NDArray[np.float64]:
     """Resample a trajectory (onset first, offset last) at normalised phases in [0, 1].
 
-    Returns
-    -------
-    numpy.ndarray, shape (len(phases), P, 3) for positions (n, P, 3), or (len, 3)
-
+    Returns shape (len(phases), P, 3) for positions (n, P, 3), or (len(phases), 3).
     """
     times = np.asarray(times_s, dtype=np.float64)
     positions = np.asarray(positions_m, dtype=np.float64)
@@ -243,25 +184,18 @@ def template_prediction(earlier: Sequence[tuple[ArrayLike, ArrayLike]], cut_time
                         dt_s: float = DEFAULT_DT_S) -> PointPrediction:
     """Predict by the time-normalised mean of the earlier trials, from the cut's phase on.
 
+    The prediction lasts ``(1 - phase)`` times the earlier trials' mean duration.
+
     Parameters
     ----------
     earlier : sequence of (times_s (n_i,), positions_m (n_i, P, 3))
         Earlier trials, each from onset to offset.
-    cut_time_s : float
-        Time of the cut, s.
     cut_position_m : array_like, shape (P, 3)
         Observed position at the cut; the template is translated to start there.
     phase : float
-        Phase of the cut in the template (the fraction of the reach observed), in [0, 1).
+        Fraction of the reach observed at the cut, in [0, 1).
     n_phases : int
         Resolution of the normalised mean.
-    dt_s : float
-
-    Returns
-    -------
-    PointPrediction
-        Over ``(1 - phase)`` times the earlier trials' mean duration.
-
     """
     _check_earlier(earlier)
     if not 0.0 <= phase < 1.0:
@@ -284,26 +218,10 @@ def mp_promp_prediction(earlier: Sequence[tuple[ArrayLike, ArrayLike]], cut_time
                         dt_s: float = DEFAULT_DT_S) -> PointPrediction:
     """Predict with movement_primitives' ProMP conditioned on the last observed point.
 
-    The ProMP (all ``P * 3`` coordinates) is learned by its EM (``imitate``) from the
-    earlier trials resampled at ``n_phases`` normalised times in [0, 1]; it is conditioned
-    on the observed position at the cut at ``t = phase`` with an observation covariance of
-    ``position_std_m**2`` (the library's default 0 is singular with one demonstration), and
-    its mean is read from ``phase`` to 1 on the earlier trials' mean duration.
-
-    Parameters
-    ----------
-    earlier, cut_time_s, cut_position_m, phase, n_phases, dt_s
-        As in :func:`template_prediction`.
-    n_weights_per_dim : int
-        Basis functions per coordinate of the library's ProMP.
-    position_std_m : float
-        Std of the conditioning observation, m.
-
-    Returns
-    -------
-    PointPrediction
-        With the conditioned ProMP's per-point covariance.
-
+    Arguments as in :func:`template_prediction`. The ProMP (``n_weights_per_dim`` bases per
+    coordinate) is learned by ``imitate`` on the earlier trials at ``n_phases`` normalised
+    times and conditioned at ``t = phase`` with observation std ``position_std_m`` (m; the
+    library's default 0 is singular with one demonstration).
     """
     from movement_primitives.promp import ProMP as MpProMP
 

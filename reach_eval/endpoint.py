@@ -1,13 +1,9 @@
 """End point of the coming reach from the person's earlier reaches of the same task.
 
-The end point is where the hybrid predictor's remaining error on UE-ADL comes from. This
-module holds end-point estimators, the study that compares them with the plain mean of the
-earlier ends (:func:`end_study`, ``bench/bench_evaluation_endpoint.py``; its findings are
-in ``docs/tuning/evaluation.md``), and the conditioning that pins a ProMP's end on an
-estimate (:func:`condition_end`, used by ``OursConfig.end_estimator``).
-
-Estimators of the k-th end from the ends ``e_1 .. e_{k-1}`` of the earlier trials (oldest
-first; online: the data storage of Sec. 4.3.2, the seed's known target is ``e_1``):
+Estimators, a study comparing them (:func:`end_study`, ``docs/tuning/evaluation.md``), and
+:func:`condition_end`, which pins a ProMP's end (``OursConfig.end_estimator``). The k-th end
+is estimated from the earlier ends ``e_1 .. e_{k-1}``, oldest first (Sec. 4.3.2's data
+storage; ``e_1`` is the seed's known target):
 
 - ``mean``: ``sum e_j / (k - 1)`` (what the ProMP's mean end converges to);
 - ``ewma``: exponentially weighted mean, weight ``decay ** (k - 1 - j)`` (recency);
@@ -56,19 +52,8 @@ def estimate_end(ends_m: ArrayLike, method: str = 'mean', decay: float = 0.3
                  ) -> NDArray[np.float64]:
     """Estimate the next reach's end from the earlier ends (module docstring).
 
-    Parameters
-    ----------
-    ends_m : array_like, shape (n, D)
-        End positions of the earlier reaches, oldest first, m.
-    method : {'mean', 'ewma', 'last'}
-    decay : float
-        Weight ratio between successive earlier ends for ``ewma``, in (0, 1]
-        (1 = the mean; towards 0 = the last end).
-
-    Returns
-    -------
-    numpy.ndarray, shape (D,)
-
+    ``ends_m`` (n, D), oldest first, m; returns (D,). ``decay`` in (0, 1] is the ``ewma``
+    weight ratio of successive ends (1: the mean; towards 0: the last).
     """
     ends = check_ends(ends_m)
     if method == 'mean':
@@ -88,18 +73,7 @@ def estimate_end(ends_m: ArrayLike, method: str = 'mean', decay: float = 0.3
 def spatial_offset(paths_m: Sequence[ArrayLike], point_m: ArrayLike) -> NDArray[np.float64]:
     """Mean offset of ``point_m`` from the nearest point of each earlier path, m.
 
-    A deviation of the current reach from the earlier ones that needs no timing (the
-    phase at the cut is unknown online).
-
-    Parameters
-    ----------
-    paths_m : sequence of array_like, each shape (n_i, 3)
-    point_m : array_like, shape (3,)
-
-    Returns
-    -------
-    numpy.ndarray, shape (3,)
-
+    Needs no timing (the phase at the cut is unknown online). Paths (n_i, 3), point (3,).
     """
     point = np.asarray(point_m, dtype=np.float64).reshape(-1)
     if not paths_m:
@@ -119,27 +93,10 @@ def condition_end(promp: ProMP, end_m: ArrayLike, dims: Sequence[int],
                   end_std_m: float) -> ProMP:
     """Return ``promp`` conditioned on its end (phase 1) at ``end_m`` (a pinned end).
 
-    Gaussian conditioning of the weights on one observation at phase 1 of the ``dims``
-    coordinates with noise ``end_std_m`` (eq. 10-11 with ``Sigma_y = end_std_m^2 I``).
-    The result keeps a read-only view of ``promp``'s stored demonstrations so that the
-    phase estimator's minimum-jerk weight ``kappa / (kappa + n)`` still counts them; it
-    is marked conditioned (``update`` is refused: update ``promp`` itself).
-
-    Parameters
-    ----------
-    promp : ProMP
-        A fitted ProMP.
-    end_m : array_like, shape (len(dims),)
-        The end to pin, m.
-    dims : sequence of int
-        Pinned coordinates.
-    end_std_m : float
-        Std of the pinned end, m (> 0).
-
-    Returns
-    -------
-    ProMP
-
+    Eq. 10-11 at phase 1 on coordinates ``dims`` with ``Sigma_y = end_std_m^2 I``
+    (``end_m`` shape (len(dims),), m; ``end_std_m > 0``). The result shares ``promp``'s
+    demonstrations read-only, so the minimum-jerk weight ``kappa / (kappa + n)`` still
+    counts them; it refuses ``update`` (update ``promp`` itself).
     """
     if not (isinstance(end_std_m, (int, float, np.floating)) and math.isfinite(end_std_m)
             and end_std_m > 0.0):
@@ -167,8 +124,8 @@ def end_study(sequences: Mapping[Any, Sequence[TrialLike]], fraction: float = 0.
               gains: Sequence[float] = (0.25, 0.5)) -> dict[str, dict[str, Any]]:
     """Measure end-point estimators: predict each trial's end (k >= 2) from trials < k.
 
-    Pure numpy on the reach windows (no ProMP): the distance of each estimate from the
-    true final position of ``point`` (2 = wrist), cm, per group of subjects and per k.
+    Error: distance (cm) of each estimate from the true end of ``point`` (0 shoulder,
+    1 elbow, 2 wrist), per subject group (default one group ``all``) and k.
 
     Parameters
     ----------
@@ -176,14 +133,8 @@ def end_study(sequences: Mapping[Any, Sequence[TrialLike]], fraction: float = 0.
         ``key -> trials k = 1..`` in recorded order (``evaluation.load_sequences``).
     fraction : float
         Fraction of the current trial observed (for the estimators that read the cut).
-    groups : mapping, optional
-        Group name -> subjects; default one group ``all``.
-    point : int
-        Scored point (0 shoulder, 1 elbow, 2 wrist).
-    decays : sequence of float
-        ``ewma`` decays to measure.
     gains : sequence of float
-        Gains of the spatial-offset estimator (``mean + gain * spatial_offset``).
+        Of the spatial-offset estimator ``mean + gain * spatial_offset``.
 
     Returns
     -------

@@ -1,14 +1,11 @@
 """Ours, the hybrid predictor as the offline experiment runs it (paper Sec. 4, 5.2.2.1).
 
-A 9-coordinate ProMP (shoulder, elbow, wrist, world frame) per subject, arm and task,
-seeded at k = 1 by a seed function (the composite model with the trial's final wrist
-position as the known target, Sec. 4.3.1, or a stand-in), conditioned on the prefix of
-elbow and wrist with the duration estimated online by
-:class:`hybrid_predictor.phase.PhaseEstimator` (the onset is known, the fraction observed
-is not given to it); its mean is mixed with a minimum-jerk completion from the observed
-state to the ProMP's end point, and its covariance is scaled by a calibration learned
-online from the sequence's earlier predictions. After each trial the ProMP is updated with
-the whole trial (Sec. 4.3.2).
+A 9-coordinate ProMP (shoulder, elbow, wrist, world frame) per subject, arm and task, seeded
+at k = 1 (composite model to the trial's final wrist position as known target, Sec. 4.3.1,
+or a stand-in), conditioned on the elbow and wrist prefix with the duration estimated online
+by :class:`hybrid_predictor.phase.PhaseEstimator` (onset known, fraction observed not). Its
+mean is mixed with a minimum-jerk completion to the ProMP's end, its covariance scaled by a
+calibration learned online; after each trial the ProMP is updated with it (Sec. 4.3.2).
 """
 
 from __future__ import annotations
@@ -39,8 +36,8 @@ WRIST_DIMS = (6, 7, 8)
 class OursConfig:
     """Hyperparameters of the hybrid predictor (ProMP and phase estimator).
 
-    The defaults were chosen on subjects ADL001-ADL004 only (30 % observed, k = 2..5), so
-    that ADL005-ADL008 stay held out; the choices are in ``docs/tuning/evaluation.md``.
+    Defaults were tuned on ADL001-ADL004 only, keeping ADL005-ADL008 held out
+    (``docs/tuning/evaluation.md``).
     """
 
     n_basis: int = setting(10, 'Basis functions per coordinate', low=1)
@@ -50,7 +47,7 @@ class OursConfig:
                                         'centres', unit='phase', low=0.0, low_open=True)
     noise_std_m: float = setting(0.005, 'Observation noise std Sigma_y', unit='m', low=0.0,
                                  low_open=True)
-    # Low, so that the seed mean does not linger once the person's reaches are learned.
+    # Low: the seed mean must not linger once the person's reaches are learned.
     kappa_0: float = setting(0.1, 'Prior worth of the seed mean, in demonstrations',
                              low=0.0, low_open=True)
     prior_strength: float = setting(1.0, 'Prior worth of the seed covariance, in '
@@ -66,13 +63,13 @@ class OursConfig:
                             'duration')
     observed_points: tuple[str, ...] = setting(SCORED_POINTS, 'Distinct points of the prefix '
                                                'the ProMP is conditioned on', choices=POINTS)
-    # The scatter of the final wrist position between repetitions (about 1 cm).
+    # The scatter of the final wrist position between repetitions.
     target_std_m: float = setting(0.01, "Std of the seed's wrist end around the known target "
                                   '(SeedConfig.target_std_m)', unit='m', low=0.0,
                                   low_open=True)
     minimum_jerk_kappa: float = setting(1.0, 'Worth of the minimum-jerk completion, in '
                                         'demonstrations (0: the ProMP alone)', low=0.0)
-    # 2: the smallest rise that gains late in the reach and costs nothing at 10 %.
+    # 2: the smallest rise that helps late in the reach without costing early.
     minimum_jerk_rise: float = setting(2.0, "Exponent r of the completion weight's rise "
                                        'beta_0 + (1 - beta_0) phi^r with the phase phi '
                                        '(0: constant)', low=0.0)
@@ -114,8 +111,7 @@ class OursConfig:
                 'duration_prior_std_s': self.duration_prior_std_s}
 
 
-# A seed function: the k = 1 trial of a sequence (its start and final wrist position are
-# the known task) and the hyperparameters -> a fitted 9-coordinate ProMP prior.
+# (k = 1 trial: its start and final wrist position are the known task, config) -> ProMP prior.
 SeedFunction = Callable[[ReachTrial, OursConfig], ProMP]
 
 
@@ -123,16 +119,8 @@ def straight_line_seed(trial: ReachTrial, config: OursConfig, duration_s: float 
                        n_samples: int = 100) -> ProMP:
     """Stand-in seed: minimum-jerk straight lines to the known target, wide variance.
 
-    The wrist moves on a straight minimum-jerk path from its start to the trial's final
-    wrist position (the known target); the elbow follows half of the wrist's displacement,
-    the shoulder stays; ``duration_s`` is a fixed guess of the reach duration (the
-    UE-ADL reaches last 1.0-1.8 s). No person data besides the start and the target.
-
-    Returns
-    -------
-    ProMP
-        ``ProMP.from_seed`` with ``config.prior_std_m``.
-
+    Wrist straight to the trial's final wrist position, elbow half its displacement, shoulder
+    still, over a fixed guess ``duration_s``; ``ProMP.from_seed`` with ``config.prior_std_m``.
     """
     start = trial.joints_m[0]
     shift = trial.joints_m[-1, 2] - start[2]
@@ -148,17 +136,9 @@ def straight_line_seed(trial: ReachTrial, config: OursConfig, duration_s: float 
 class CompositeSeed:
     """Seed function of the composite model (Sec. 4.3.1, :mod:`hybrid_predictor.seeding`).
 
-    Per subject and arm a :class:`~hybrid_predictor.seeding.CompositeModelSeeder` with the
-    arm built from the participant sheet (height, mass, gender, measured segment lengths);
-    the seed starts at the trial's observed start posture and ends at the known target
-    (the trial's final wrist position); the duration comes from the seeder's duration
-    model (the true duration is not given); no person model (default weights).
-
-    Parameters
-    ----------
-    root : pathlib.Path or str, optional
-        Dataset folder (for ``subjects.csv``).
-
+    One :class:`~hybrid_predictor.seeding.CompositeModelSeeder` per subject and arm, the arm
+    from ``subjects.csv`` under ``root``; from the observed start posture to the known
+    target, duration from the seeder's model (not the true one), default weights.
     """
 
     __name__ = 'composite_model_seed'
@@ -202,27 +182,21 @@ def predict_ours(promp: ProMP, trial: ReachTrial, cut: int, config: OursConfig,
 
     Parameters
     ----------
-    promp : ProMP
-        The sequence's current 9-coordinate ProMP.
-    trial : ReachTrial
     cut : int
         Last prefix sample.
-    config : OursConfig
     dt_s : float
         Approximate step of the roll-out, s.
     cov_scale : float or sequence of float
-        Calibration scale of the predicted covariance (movement and noise), one for all
-        or one per scored point (elbow, wrist).
+        Covariance calibration scale, one for all or per scored point (elbow, wrist).
     end_m : numpy.ndarray, shape (3,), optional
-        Final wrist position to pin the ProMP's end on (std ``config.end_std_m``) before
-        the prefix is added; None: the ProMP's own end.
+        Final wrist position to pin the ProMP's end on first (``config.end_std_m``).
 
     Returns
     -------
     prediction : PointPrediction
-        Elbow and wrist, ``cov_m2`` including the observation noise, times ``cov_scale``.
+        Elbow and wrist; ``cov_m2`` includes the observation noise, times ``cov_scale``.
     duration_s : float
-        Estimated duration of the movement, s.
+        Estimated movement duration, s.
 
     """
     dims = [3 * POINTS.index(p) + i for p in config.observed_points for i in range(3)]
@@ -247,8 +221,7 @@ def predict_ours(promp: ProMP, trial: ReachTrial, cut: int, config: OursConfig,
     return PointPrediction(prediction.times_s, mean, cov), float(prediction.duration_s)
 
 
-# Diagnostics only (oracle bounds of bench/bench_evaluation_endpoint.py; never in ours):
-# (earlier trials, current trial) -> the final wrist position ours pins its end on.
+# Diagnostics only (oracle bounds in bench/, never in ours): (earlier, current) -> pinned end.
 EndFunction = Callable[[Sequence[ReachTrial], ReachTrial], NDArray[np.float64] | None]
 
 

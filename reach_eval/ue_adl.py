@@ -1,10 +1,8 @@
 """Reader of the extracted UE_ADLdatabase reaching trials (joint trajectories as CSV).
 
-The dataset folder (see its ``README.md``) holds one folder per subject, ``ADL001`` ..
-``ADL008``, with one file ``<task><side><k>.csv`` per trial (task ``F`` forward or ``A``
-across, side ``R`` or ``L`` = the moving arm, k = 1..5), sampled at 100 Hz, positions in
-metres in a REP-103 world frame (x forward, y left, z up), gaps written as ``nan``; and a
-participant sheet ``subjects.csv``.
+One folder per subject (``ADL001`` ..), one ``<task><side><k>.csv`` per trial (task ``F``
+forward or ``A`` across, side ``R``/``L`` the moving arm, k = 1..5) at 100 Hz, positions in
+m in a REP-103 world frame (x forward, y left, z up), gaps ``nan``; plus ``subjects.csv``.
 
 Pure code: numpy and the standard library only.
 """
@@ -23,19 +21,11 @@ from numpy.typing import NDArray
 
 from reach_eval.errors import DatasetError
 
-# Environment variable that overrides the dataset location.
+# Overrides the dataset location.
 ROOT_ENV_VAR = 'HRP_UE_ADL_ROOT'
-
-# Sampling rate of every trial of the extracted dataset (Vicon export rate).
 UE_ADL_RATE_HZ = 100.0
-
-# Tasks present in the extracted dataset: F = reach forward, A = reach across.
 TASKS = ('F', 'A')
-
-# Sides (the moving arm): R = right, L = left.
 SIDES = ('R', 'L')
-
-# Exact header of a trial CSV file.
 TRIAL_HEADER = (
     't',
     'shoulder_x', 'shoulder_y', 'shoulder_z',
@@ -44,16 +34,15 @@ TRIAL_HEADER = (
     'fingertip_x', 'fingertip_y', 'fingertip_z',
 )
 
-# Trials k = 1..5 per subject, task and side.
 TRIALS_PER_SIDE = 5
 
 _SUBJECT_RE = re.compile(r'^ADL\d{3}$')
 _TRIAL_RE = re.compile(r'^(?P<task>[FA])(?P<side>[RL])(?P<k>[1-9][0-9]*)\.csv$')
 # Sheet task names; only F and A trials were extracted, the others are dropped.
 _TASK_LETTERS = {'forward': 'F', 'across': 'A', 'drink': 'D', 'comb': 'C'}
-# Relative location of the dataset next to the repository (parents[2] of this file).
+# Relative to parents[2] of this file.
 _RELATIVE_ROOT = Path('shared') / 'datasets' / 'ue_adl'
-# Maximal distance, in frames, of t * rate_hz from an integer (t is written with 5 decimals).
+# Max distance of t * rate_hz from an integer, frames (t is written with 5 decimals).
 _GRID_TOLERANCE_FRAMES = 0.01
 
 
@@ -61,24 +50,14 @@ _GRID_TOLERANCE_FRAMES = 0.01
 class Trial:
     """One reaching trial: joint positions of the moving arm over time.
 
+    ``subject`` e.g. ``'ADL003'``, ``task`` 'F'/'A', ``side`` 'R'/'L', ``index`` k >= 1.
+
     Attributes
     ----------
-    subject : str
-        Subject id, e.g. ``'ADL003'``.
-    task : str
-        ``'F'`` (reach forward) or ``'A'`` (reach across).
-    side : str
-        ``'R'`` or ``'L'``: the moving arm.
-    index : int
-        Repetition k = 1, 2, ...
     t_s : numpy.ndarray, shape (n,)
         Sample times in s, strictly increasing, 0 at the first exported frame.
     shoulder_m, elbow_m, wrist_m, fingertip_m : numpy.ndarray, shape (n, 3)
         Joint centre / fingertip positions in m (x forward, y left, z up); NaN where missing.
-    rate_hz : float
-        Sampling rate.
-    path : pathlib.Path
-        The CSV file the trial was read from.
 
     """
 
@@ -122,25 +101,16 @@ class SubjectInfo:
 
     Attributes
     ----------
-    subject : str
-        Subject id, e.g. ``'ADL003'``.
-    age_years : int
-        Age from the sheet.
     gender : str
-        Gender letter from the sheet (``'F'`` or ``'M'``).
-    height_m : float
-        Body height.
+        ``'F'`` or ``'M'``.
     mass_kg : float
-        Body mass (the sheet's ``Weight``).
+        The sheet's ``Weight``.
     hand_to_start : str
         ``'R'`` or ``'L'``: the arm that performed each task first.
     task_order : tuple of str
-        Letters of the extracted tasks (``'F'``, ``'A'``) in the sheet's Task1..Task4 order;
-        the other tasks (drinking, comb hair) are dropped.
-    upper_arm_m : Mapping[str, float]
-        Measured mean shoulder-elbow distance per side (keys ``'R'``, ``'L'``).
-    forearm_m : Mapping[str, float]
-        Measured mean elbow-wrist distance per side (keys ``'R'``, ``'L'``).
+        ``'F'``, ``'A'`` in the sheet's Task1..Task4 order (other tasks dropped).
+    upper_arm_m, forearm_m : Mapping[str, float]
+        Measured mean shoulder-elbow / elbow-wrist distance per side (``'R'``, ``'L'``).
 
     """
 
@@ -158,17 +128,8 @@ class SubjectInfo:
 def default_dataset_root() -> Path:
     """Locate the extracted UE_ADL dataset folder.
 
-    Returns
-    -------
-    pathlib.Path
-        ``$HRP_UE_ADL_ROOT`` if that variable is set, else the first existing candidate
-        beside the repository: ``<repo>/../shared/datasets/ue_adl``.
-
-    Raises
-    ------
-    DatasetError
-        If the variable names a missing folder or no candidate exists.
-
+    ``$HRP_UE_ADL_ROOT`` if set, else ``<repo>/../shared/datasets/ue_adl``. Raises
+    :class:`DatasetError` if the folder does not exist.
     """
     env_value = os.environ.get(ROOT_ENV_VAR)
     if env_value:
@@ -227,18 +188,8 @@ def _parse_values(path: Path, rows: list[list[str]]) -> NDArray[np.float64]:
 def load_trial(path: Path | str, rate_hz: float = UE_ADL_RATE_HZ) -> Trial:
     """Read one trial CSV file.
 
-    Parameters
-    ----------
-    path : pathlib.Path or str
-        ``<root>/<subject>/<task><side><k>.csv``; subject, task, side and k come from the path.
-    rate_hz : float
-        Sampling rate; the ``t`` column must lie on its frame grid.
-
-    Returns
-    -------
-    Trial
-        Positions of shape (n, 3), NaN where the file says ``nan`` (or another non-finite
-        value).
+    ``path`` is ``<root>/<subject>/<task><side><k>.csv`` (the trial's identity comes from
+    it); ``t`` must lie on the ``rate_hz`` frame grid. Non-finite positions become NaN.
 
     Raises
     ------
@@ -354,23 +305,10 @@ def _task_order(path: Path, subject: str, row: Mapping[str, str]) -> tuple[str, 
 
 
 def load_subjects(root: Path | str | None = None) -> dict[str, SubjectInfo]:
-    """Read the participant sheet ``subjects.csv``.
+    """Read the participant sheet ``subjects.csv``; return {subject id: info} in row order.
 
-    Parameters
-    ----------
-    root : pathlib.Path or str, optional
-        Dataset folder; default :func:`default_dataset_root`.
-
-    Returns
-    -------
-    dict of str to SubjectInfo
-        Keyed by subject id, in the file's row order.
-
-    Raises
-    ------
-    DatasetError
-        Missing file or column, a malformed value or a duplicate subject.
-
+    ``root`` defaults to :func:`default_dataset_root` (here and below). Raises
+    :class:`DatasetError` on a missing file or column, a malformed value or a duplicate.
     """
     path = _resolve_root(root) / 'subjects.csv'
     try:
@@ -430,27 +368,9 @@ def list_trials(root: Path | str | None = None, subjects: Iterable[str] | None =
                 sides: Iterable[str] | None = None) -> list[Path]:
     """List trial files, optionally filtered.
 
-    Parameters
-    ----------
-    root : pathlib.Path or str, optional
-        Dataset folder; default :func:`default_dataset_root`.
-    subjects : iterable of str, optional
-        Subject ids (each must have a folder); default all ``ADLnnn`` folders.
-    tasks : iterable of str, optional
-        Subset of ``'F'``, ``'A'``; default both.
-    sides : iterable of str, optional
-        Subset of ``'R'``, ``'L'``; default both.
-
-    Returns
-    -------
-    list of pathlib.Path
-        Sorted paths of the matching ``<task><side><k>.csv`` files.
-
-    Raises
-    ------
-    DatasetError
-        Unknown task or side letter, or a requested subject without a folder.
-
+    ``subjects`` default to all ``ADLnnn`` folders, ``tasks`` and ``sides`` to all. Returns
+    sorted trial paths. Raises :class:`DatasetError` on an unknown task or side letter, or a
+    requested subject without a folder.
     """
     root = _resolve_root(root)
     task_set = _check_choices('tasks', tasks, TASKS)
@@ -482,21 +402,9 @@ def list_trials(root: Path | str | None = None, subjects: Iterable[str] | None =
 def recorded_order(info: SubjectInfo) -> list[str]:
     """Trial names of a subject in the order in which they were (presumably) recorded.
 
-    Assumption: the dataset gives no wall-clock times between trials, so the order is
-    reconstructed from the participant sheet: tasks in the sheet's Task1..Task4 order (only
-    F and A are in this dataset), within a task first the side named in ``HandtoStart`` and
-    then the other side, within a side the repetitions k = 1..5.
-
-    Parameters
-    ----------
-    info : SubjectInfo
-        The subject's sheet row.
-
-    Returns
-    -------
-    list of str
-        Names like ``['FR1', ..., 'FR5', 'FL1', ..., 'AL5']``.
-
+    Assumed from the sheet (the dataset has no times between trials): tasks in Task1..Task4
+    order, per task ``HandtoStart``'s side first, per side k = 1..5. Returns names like
+    ``['FR1', ..., 'FR5', 'FL1', ..., 'AL5']``.
     """
     other = 'L' if info.hand_to_start == 'R' else 'R'
     return [f'{task}{side}{k}'
@@ -510,21 +418,7 @@ def load_person(subject: str, root: Path | str | None = None, *,
                 sides: Iterable[str] | None = None) -> list[Trial]:
     """Load all trials of one subject in recorded order (see :func:`recorded_order`).
 
-    Trials of the recorded order whose file is absent are skipped.
-
-    Parameters
-    ----------
-    subject : str
-        Subject id, e.g. ``'ADL003'``.
-    root : pathlib.Path or str, optional
-        Dataset folder; default :func:`default_dataset_root`.
-    tasks, sides : iterable of str, optional
-        Filters as in :func:`list_trials`.
-
-    Returns
-    -------
-    list of Trial
-        In recorded order.
+    Absent files are skipped; ``tasks``, ``sides`` filter as in :func:`list_trials`.
 
     Raises
     ------
