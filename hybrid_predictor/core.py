@@ -1,92 +1,65 @@
 """Predictor core: segmentation, target inference, phase, roll-out and learning (Sec. 4.3).
 
-:class:`PredictorCore` is the pure part of the predictor node. The node feeds it one
-time-assembled sample (shoulder, elbow, wrist, world frame) per call of
-:meth:`PredictorCore.push_sample` and publishes what comes back; between calls it may poll
-:meth:`PredictorCore.pop_events` for ``converged/1`` messages. No ROS, no messages.
+:class:`PredictorCore` is the ROS-free part of the predictor node: one time-assembled
+sample (shoulder, elbow, wrist, world frame) per :meth:`PredictorCore.push_sample`; between
+calls :meth:`PredictorCore.pop_events` yields ``converged/1`` events.
 
-Per sample (the realtime path)
-    The sample goes through :class:`~hybrid_predictor.segmentation.OnlineSegmenter`. During
-    a movement the phase and duration are estimated per candidate target with its ProMP
-    (:class:`~hybrid_predictor.phase.PhaseEstimator`, incremental, elbow and wrist
-    observed, ``prediction.phase_observed_points``); the target posterior is the prior
-    (``prediction.target_prior``) times each target's tempered prefix likelihood
-    marginalised over its duration grid (``prediction.target_evidence = 'phase'``, default)
-    or :class:`~hybrid_predictor.targets.TargetPosterior` (``'posterior'``); each used
-    target's ProMP is conditioned on the prefix and the rest of the movement is rolled out
-    on ``prediction.n_steps`` steps up to the predicted end: mean and 3x3 covariance of
-    shoulder, elbow and wrist. Before the first target exists nothing is predicted.
+Per sample
+    :class:`~hybrid_predictor.segmentation.OnlineSegmenter`; during a movement each target's
+    :class:`~hybrid_predictor.phase.PhaseEstimator` (``prediction.phase_observed_points``)
+    gives phase and duration. Target posterior: ``prediction.target_prior`` times each
+    target's tempered prefix likelihood over its duration grid (``target_evidence =
+    'phase'``) or :class:`~hybrid_predictor.targets.TargetPosterior` (``'posterior'``). Used
+    targets are conditioned and rolled out on ``prediction.n_steps`` steps to the predicted
+    end (mean and 3x3 covariance per point). No target yet: no prediction.
 
 Target policy (``targets.policy``)
-    ``'mixture'`` (default): the targets with posterior >= ``prediction.min_target_probability``
-    (at most ``prediction.max_mixture_targets``, the most likely always included, weights
-    renormalised) are each rolled out on ONE common time grid and moment-matched
-    (:func:`~hybrid_predictor.targets.combine_predictions`): the published covariance then
-    covers every likely target while the posterior is ambiguous and shrinks to that of one
-    target as it concentrates. The common grid ends at the probability-weighted mean of the
-    targets' predicted ends; a target whose own end comes earlier holds its end posture
-    (phase clipped to 1). ``'most_likely'``: the argmax target alone (cheaper, overconfident
-    while ambiguous).
+    ``'mixture'``: targets with posterior >= ``prediction.min_target_probability`` (at most
+    ``max_mixture_targets``, the best always in, renormalised) rolled out on ONE time grid
+    ending at their probability-weighted mean end (an earlier end holds its posture) and
+    moment-matched (:func:`~hybrid_predictor.targets.combine_predictions`), so the
+    covariance covers every likely target while ambiguous. ``'most_likely'``: the argmax
+    alone (cheaper, overconfident while ambiguous).
 
-Models per (person, target) and seeding (Sec. 4.3.1)
-    A target gets its ProMP when it first appears: at the :class:`MovementEnded` that
-    discovers it, or, for a known target, at the first :class:`MovementStarted` (the start
-    posture is needed). Its prior is a *fallback*, built on the spot: a minimum-jerk straight
-    line of the wrist from the movement's start posture to the target, with the shoulder and
-    elbow moving along by ``seeding.fallback_shoulder_ratio`` and
-    ``seeding.fallback_elbow_ratio`` of the wrist displacement, duration from the target's
-    previous movements or the distance model, prior ``seeding.fallback_prior_std_m``.
-    At the same time the composite-model seed (OCP, 0.3-1 s) is submitted to the injected
-    ``executor`` (default one background thread); nothing on the per-sample path waits for
-    it. Each call polls the finished futures (``Future.done``, no wait); a ready seed
-    replaces the prior and the stored movements are replayed onto it (the data storage holds
-    all observations, Sec. 4.3.2), the convergence monitor is rebuilt from the replayed
-    posteriors. A running movement keeps the models it started with. A failed seed is
-    counted (``seed_failed:<error class>``) and the target keeps its fallback prior.
+Seeding (Sec. 4.3.1)
+    A target gets its ProMP at the :class:`MovementEnded` that discovers it or, if known, at
+    the first :class:`MovementStarted` (the start posture is needed). First a *fallback*
+    prior: a minimum-jerk wrist line from the start posture to the target, shoulder and
+    elbow moving by ``seeding.fallback_*_ratio`` of it, duration from previous movements or
+    the distance model. Meanwhile the composite-model seed runs on the ``executor``
+    (default one thread) and is polled without waiting (``Future.done``); a ready seed
+    replaces the prior, the stored movements are replayed onto it (Sec. 4.3.2) and the
+    monitor rebuilt. A running movement keeps its models. A failed seed is counted
+    (``seed_failed:<error class>``) and the fallback stays.
 
-Learning and convergence (Sec. 4.3.2-4.3.3)
-    At each :class:`MovementEnded` the end wrist position is assigned to a target
-    (``TargetSet.observe``: discovery by clustering), the movement (shoulder, elbow, wrist
-    from onset to end) updates that target's ProMP and the
-    :class:`~hybrid_predictor.promp.ConvergenceMonitor` compares the new posterior with the
-    previous one. When it reports convergence (and the prior is the composite seed, or
-    seeding is off or failed for the target) a
-    :class:`~ioc_worker.converged.ConvergedMovement` is queued, once per convergence
-    (re-armed when the monitor stops reporting convergence).
+Learning (Sec. 4.3.2-4.3.3)
+    At each :class:`MovementEnded` the end wrist is assigned to a target
+    (``TargetSet.observe``), the movement updates its ProMP and the
+    :class:`~hybrid_predictor.promp.ConvergenceMonitor` checks convergence; once converged
+    with a final prior (seeded, or seeding off or failed) one
+    :class:`~ioc_worker.converged.ConvergedMovement` is queued (re-armed when it unconverges).
 
 Output
-    During a movement every accepted sample returns a :class:`StepOutput` (status
-    ``'predicting'``: the used targets' ProMPs are seeded, ``'predicting_unseeded'``: some
-    used target still has its fallback prior, ``'fallback'``: the prediction failed or was
-    not finite; the output then holds the newest posture over the remaining predicted time
-    with ``prediction.fallback_std_m``). Between movements :meth:`push_sample` returns None
-    (nothing to predict; the node publishes nothing), unless ``prediction.publish_resting``,
-    then a ``'resting'`` output that holds the newest posture for
-    ``prediction.resting_horizon_s`` with the observation noise. A movement while no target
-    is known yet (the very first movement of a discovering person) returns None and is
-    counted as ``no_target``. Every output is validated (finite, strictly increasing times,
-    symmetric covariances with non-negative eigenvalues); a failure is counted under
-    ``fallback:<reason>``.
+    During a movement a :class:`StepOutput` per sample: ``'predicting'`` (used targets
+    seeded), ``'predicting_unseeded'``, or ``'fallback'`` (failed or invalid prediction: the
+    newest posture held with ``prediction.fallback_std_m``). Between movements None, or with
+    ``prediction.publish_resting`` a ``'resting'`` hold for ``resting_horizon_s``. No target
+    known: None, counted ``no_target``. Outputs are validated (finite, increasing times, PSD
+    covariances); failures count as ``fallback:<reason>``.
 
 Resets
-    A stamp earlier than the previous one (a bag loop) calls :meth:`PredictorCore.reset`
-    (``reset:time_backwards``); a gap resets the segmenter itself (``reset:gap``). A reset
-    drops the transient state (segmenter, running movement, phase) and keeps the targets,
-    the learned models and the pending seeds. Non-finite samples are dropped
-    (``dropped_nonfinite``), duplicate stamps ignored (``duplicates``).
+    A backwards stamp calls :meth:`PredictorCore.reset` (``reset:time_backwards``), a gap
+    resets the segmenter (``reset:gap``); both keep targets, models and pending seeds.
+    Non-finite samples (``dropped_nonfinite``) and duplicate stamps (``duplicates``) drop.
 
-Threads: all methods are to be called from one thread (the node's callback); the only other
-thread is the seed executor, which touches nothing but the seeder (under a lock). With a
-:class:`concurrent.futures.ProcessPoolExecutor` injected (the node's default,
-``seed_executor``) and the default seeder, the seeds run in its worker process instead
-(:mod:`hybrid_predictor.seed_worker`): a seed computed in a thread holds the GIL for most
-of its run. BLAS: run with one OpenBLAS thread (``OPENBLAS_NUM_THREADS=1`` or
-``threadpoolctl``); the small Cholesky factorisations of the phase estimation are much
-slower with two threads on two cores.
+Threads: call every method from one thread. The seed executor touches only the seeder
+(under a lock); with a :class:`concurrent.futures.ProcessPoolExecutor` and the default
+seeder the seeds run in a worker process (:mod:`hybrid_predictor.seed_worker`), as a seed
+holds the GIL. Run with ``OPENBLAS_NUM_THREADS=1`` (small Cholesky factorisations slow down
+with more threads).
 
-Coalescing: :meth:`PredictorCore.push_sample` with ``predict=False`` learns from a sample
-without predicting (``coalesced``); :meth:`PredictorCore.predict_latest` predicts on the
-newest. The node uses them when input arrives faster than it can predict.
+Coalescing: ``push_sample(..., predict=False)`` learns without predicting (``coalesced``);
+:meth:`PredictorCore.predict_latest` then predicts on the newest sample.
 """
 
 from __future__ import annotations
@@ -129,8 +102,7 @@ STATUS_PREDICTING = 'predicting'
 STATUS_UNSEEDED = 'predicting_unseeded'
 STATUS_FALLBACK = 'fallback'
 STATUS_RESTING = 'resting'
-# Bound of the core's cache of sample-free phase estimators (one per target model and the
-# pooled evidence's; stale ones are pruned when a model changes).
+# Bound of the cache of sample-free phase estimators (stale ones are pruned anyway).
 _MAX_ESTIMATOR_TEMPLATES = 256
 
 
@@ -142,25 +114,20 @@ class StepOutput:
     ----------
     person_id : str
     stamp_s : float
-        Stamp of the newest sample used, s.
+        Newest sample used, s.
     t_s : numpy.ndarray, shape (n_steps,)
-        Step times after ``stamp_s``, s, strictly increasing, > 0.
+        After ``stamp_s``, s, strictly increasing, > 0.
     means_m : numpy.ndarray, shape (n_steps, 3, 3)
-        Mean of (shoulder, elbow, wrist) xyz per step, world frame, m.
+        (shoulder, elbow, wrist) xyz, world frame, m.
     covariances_m2 : numpy.ndarray, shape (n_steps, 3, 3, 3)
-        3x3 covariance of each point per step, m^2.
+        Per point, m^2.
     target_probabilities : numpy.ndarray, shape (k,)
-        Posterior per target index (the prior when resting); empty without targets.
+        Posterior (the prior when resting); empty without targets.
     most_likely_target : int or None
-    phase : float or None
-        Elapsed time over the predicted duration, in [0, 1]; None when resting.
-    duration_s : float or None
-        Predicted duration of the movement, s.
-    movement_id : int or None
-        Number of the running movement (0, 1, ...); None when resting.
+    phase, duration_s, movement_id : float, float, int or None
+        Phase in [0, 1], predicted duration (s), movement number; None when resting.
     model_version : int or None
-        Version of the person model that seeded the most likely target's ProMP; None for
-        the default (population) weights or a target not seeded yet.
+        Person model that seeded the best target; None = default weights or unseeded.
     status : str
         ``'predicting'``, ``'predicting_unseeded'``, ``'fallback'`` or ``'resting'``.
 
@@ -238,21 +205,18 @@ class _Running:
     versions: list[int | None]
     times_s: list[float] = field(default_factory=list)
     positions_m: list[NDArray[np.float64]] = field(default_factory=list)
-    # The models whose likelihood is the target evidence: ``models`` itself, or the same
-    # means under a pooled covariance (``prediction.target_evidence_covariance``), then
-    # all estimated at once on one candidate grid, that of ``evidence_grid``.
+    # Target evidence models: ``models``, or their means under a pooled covariance
+    # (``prediction.target_evidence_covariance``) estimated on ``evidence_grid``'s grid.
     evidence_models: list[ProMP] = field(default_factory=list)
     evidence_grid: ProMP | None = None
-    # Phase estimators by target (-1: evidence_grid's); each gets the samples added since
-    # its last use when it is used (a pruned target's in one batch at its next check).
+    # Phase estimators by target (-1: evidence_grid's), caught up with samples when used.
     estimators: dict[int, PhaseEstimator] = field(default_factory=dict)
     synced: dict[int, int] = field(default_factory=dict)
     onset_log_density: dict[int, float] = field(default_factory=dict)
     pruned: set[int] = field(default_factory=set)
-    # The targets rolled out on the previous sample (synced together on the next).
+    # Targets rolled out on the previous sample (synced together on the next).
     last_used: list[int] = field(default_factory=list)
-    # Pooled evidence, fixed for the movement: every target's observed weight mean (J, S)
-    # and its duration prior normalised over the shared grid (J, C).
+    # Pooled evidence: observed weight means (J, S), duration log priors on the grid (J, C).
     evidence_means: NDArray[np.float64] | None = None
     evidence_log_priors: NDArray[np.float64] | None = None
 
@@ -271,18 +235,16 @@ class PredictorCore:
     Parameters
     ----------
     person_id : str
-        Person the core predicts (``converged/1`` and ``prediction/info``).
     side : {'R', 'L'}
-        The tracked arm.
     arm_params : ArmParams
-        The person's arm model (seeding; ``G`` of the converged postures).
+        For seeding and the converged postures.
     config : PredictorConfig, optional
     targets : TargetSet or array_like of shape (k, 3), optional
-        Known candidate targets (world frame, m); default none (all discovered).
+        Known targets (world frame, m); default none (all discovered).
     seeder : object with ``seed(...)`` like :class:`CompositeModelSeeder`, optional
         Default: a :class:`CompositeModelSeeder` built on the executor at the first seed.
     executor : concurrent.futures.Executor, optional
-        Runs the seeds; default a single background thread owned (and closed) by the core.
+        Runs the seeds; default one thread owned (and closed) by the core.
 
     """
 
@@ -342,13 +304,13 @@ class PredictorCore:
         self._stats: Counter[str] = Counter()
         self._evidence_cache: tuple[tuple[int, ...], list[ProMP], ProMP,
                                     list[ProMP]] | None = None
-        # Sample-free phase estimators per model (and kind), restarted at each onset.
+        # Sample-free phase estimators per (model, shared), restarted at each onset.
         self._estimator_templates: dict[tuple[int, bool],
                                         tuple[ProMP, PhaseEstimator]] = {}
         self._noise_m = self.config.promp.noise_std_m
-        # The pooled evidence's fixed parts for the current models (_evidence_setup_for).
+        # See _evidence_setup_for.
         self._evidence_setup: tuple[ProMP, NDArray[np.float64], NDArray[np.float64]] | None = None
-        # The roll-out grid as fractions of the horizon, (n_steps,).
+        # Roll-out steps as fractions of the horizon, (n_steps,).
         n_steps = self.config.prediction.n_steps
         self._steps = np.arange(1, n_steps + 1) / n_steps
 
@@ -356,17 +318,17 @@ class PredictorCore:
 
     @property
     def stats(self) -> dict[str, int]:
-        """Counters (samples, drops, resets and fallbacks by reason, seeds, events), a copy."""
+        """Return a copy of the counters (samples, drops, resets, fallbacks, seeds, events)."""
         return dict(self._stats)
 
     @property
     def in_movement(self) -> bool:
-        """True while a movement is running."""
+        """Return whether a movement is running."""
         return self._running is not None
 
     @property
     def model_version(self) -> int | None:
-        """Version of the newest accepted person model; None = default weights."""
+        """Return the newest accepted person model's version; None = default weights."""
         return None if self.person_model is None else int(self.person_model.version)
 
     def target_promp(self, target_id: int) -> ProMP | None:
@@ -390,10 +352,7 @@ class PredictorCore:
         return events
 
     def set_person_model(self, model: Any) -> bool:
-        """Accept a newer person model; return whether it is used (older/equal ignored).
-
-        Seeds requested from now on use its weights; existing ProMPs are kept.
-        """
+        """Accept a newer person model for future seeds; return whether it is used."""
         version = getattr(model, 'version', None)
         if (not isinstance(version, (int, np.integer)) or isinstance(version, bool)
                 or not callable(getattr(model, 'predict', None))):
@@ -414,9 +373,8 @@ class PredictorCore:
     def set_targets(self, positions_m: ArrayLike) -> None:
         """Replace the candidate targets by known ones (e.g. a ``targets`` message).
 
-        A new target within ``targets.cluster_radius_m`` of an old one takes over its
-        learned model and count; the others get a model at the next movement start. During
-        a movement the change waits for the movement's end, cancel or reset.
+        A new target within ``targets.cluster_radius_m`` of an old one inherits its model;
+        during a movement the change waits for its end, cancel or reset.
         """
         positions = np.asarray(positions_m, dtype=np.float64)
         if positions.ndim == 1 and positions.size == 0:
@@ -476,9 +434,8 @@ class PredictorCore:
     def warm_up_seeder(self) -> Future | None:
         """Build the default seeder in an injected process pool's worker now.
 
-        With a :class:`~concurrent.futures.ProcessPoolExecutor` and the default seeder, the
-        worker's imports and the OCP set-up (a few seconds) then happen at start-up, not
-        at the first new target. Returns the future (None when there is nothing to do).
+        Only with a :class:`~concurrent.futures.ProcessPoolExecutor` and the default seeder
+        (else returns None): the OCP set-up then happens at start-up. Returns the future.
         """
         if (self._seeder is not None or self._closed or not self.config.seeding.enabled
                 or not isinstance(self._executor, ProcessPoolExecutor)):
@@ -510,18 +467,14 @@ class PredictorCore:
         t_s : float
             Acquisition stamp, s.
         shoulder_m, elbow_m, wrist_m : array_like, shape (3,)
-            Joint centres, world frame, m; a non-finite value drops the sample.
+            World frame, m; a non-finite value drops the sample.
         predict : bool
-            False: learn from the sample (segmentation, phase statistics, models) but
-            predict nothing and return None (counted as ``coalesced``). For a caller that
-            has newer samples waiting: it predicts once, on the newest, with
-            :meth:`predict_latest` or a last ``push_sample``.
+            False: learn only and return None (module docstring, coalescing).
 
         Returns
         -------
         StepOutput or None
-            During a movement (with a target) a validated prediction; between movements
-            None, or a resting output with ``prediction.publish_resting``.
+            See the module docstring (Output).
 
         """
         self._stats['samples'] += 1
@@ -557,11 +510,7 @@ class PredictorCore:
         return self.predict_latest()
 
     def predict_latest(self) -> StepOutput | None:
-        """Return the prediction for the newest accepted sample (as ``push_sample``).
-
-        None before any sample, between movements (unless ``prediction.publish_resting``)
-        and during a movement while no target is known (counted as ``no_target``).
-        """
+        """Return the prediction for the newest accepted sample (as ``push_sample``)."""
         if self._last_t is None:
             return None
         t = self._last_t
@@ -627,27 +576,22 @@ class PredictorCore:
     def _evidence_models(self, models: list[ProMP]) -> tuple[list[ProMP], ProMP | None]:
         """Return the models of the target evidence and their shared grid's model.
 
-        ``'own'`` (or a single target): the models themselves, no grid. ``'pooled'``: each
-        target's mean under the pooled covariance, and one more model with that
-        covariance whose duration distribution spans every target's candidate range, for
-        the shared estimator (built once per change of the models).
+        ``'own'`` (or one target): the models, no grid. ``'pooled'``: their means under the
+        pooled covariance, plus a grid model spanning every target's duration range.
         """
         if self.config.prediction.target_evidence_covariance == 'own' or len(models) < 2:
             return list(models), None
         key = tuple(id(m) for m in models)
         if self._evidence_cache is None or self._evidence_cache[0] != key:
-            # Pooled as inverse-Wishart posteriors pool: weighted by their degrees of
-            # freedom (prior strength + demonstrations), so a target learned from five
-            # reaches counts more than one seeded a reach ago.
+            # Weighted by inverse-Wishart degrees of freedom (prior strength + demos).
             dof = np.array([m.prior_strength + m.demo_weights_.shape[0] for m in models],
                            float)
             pooled = np.einsum('i,ijk->jk', dof / dof.sum(),
                                np.stack([m.weight_cov_ for m in models]))
             pooled = 0.5 * (pooled + pooled.T)
             evidence = [m.with_weight_distribution(m.weight_mean_, pooled) for m in models]
-            # The union of the candidate ranges PhaseEstimator gives each target (mean +-
-            # span_sd = 3 std, at least min_duration_s = 0.1 s), as one duration
-            # distribution whose range is exactly that union.
+            # A duration distribution whose grid is the union of the targets' grids (mean
+            # +- span_sd = 3 std, at least min_duration_s = 0.1 s).
             step = self.config.prediction.min_horizon_s
             lows = [max(0.1, m.duration_mean_s_ - 3.0 * m.duration_std_s_) for m in models]
             highs = [max(m.duration_mean_s_ + 3.0 * m.duration_std_s_, low + step)
@@ -656,7 +600,7 @@ class PredictorCore:
             grid = evidence[0].with_weight_distribution(evidence[0].weight_mean_, pooled)
             grid.duration_mean_s_ = 0.5 * (low + high)
             grid.duration_std_s_ = (high - low) / 6.0
-            # (the models are kept alive by the cache, so their ids stay theirs)
+            # (the cache keeps the models alive, so their ids stay theirs)
             self._evidence_cache = (key, evidence, grid, list(models))
         return list(self._evidence_cache[1]), self._evidence_cache[2]
 
@@ -669,7 +613,7 @@ class PredictorCore:
     def _estimator(self, running: _Running, index: int) -> PhaseEstimator:
         """Return target ``index``'s phase estimator, given every sample so far.
 
-        ``index`` -1: the pooled evidence models' shared estimator (``_evidence_grid``).
+        ``index`` -1: the pooled evidence's shared estimator.
         """
         estimator = running.estimators.get(index)
         if estimator is None:
@@ -695,24 +639,17 @@ class PredictorCore:
         return estimator
 
     def _sync_estimators(self, running: _Running) -> None:
-        """Give the newest sample at once to the estimators this sample will use.
-
-        Those of the target evidence and of the targets rolled out on the previous sample
-        (most often this one's), if they had every sample before, in one
-        :func:`add_sample_to_each`: the same numbers as their own ``add_sample``. The others
-        catch up when used (:meth:`_estimator`; a pruned target's at its next check).
-        """
+        """Give the newest sample to the likely-used estimators in one batch; others catch up."""
         if len(running.models) < 2:
             return
         n = len(running.times_s)
-        # At a movement's first prediction nothing was rolled out yet: every target.
+        # First prediction of a movement: every target.
         rolled = running.last_used or range(len(running.models))
         wanted = list(dict.fromkeys(self._evidence_indices(running) + [
             index for index in rolled if index not in running.pruned]))
         new = [index for index in wanted if index not in running.estimators]
         if len(new) >= 2:
-            # The movement's samples so far (the onset backlog), to all of them at once
-            # (as _estimator would, one by one).
+            # The onset backlog to all of them at once.
             estimators = [self._new_estimator(running, index) for index in new]
             if n == 1:
                 PhaseEstimator.add_sample_to_each(
@@ -733,12 +670,9 @@ class PredictorCore:
             running.synced[index] = n
 
     def _estimator_template(self, model: ProMP, shared: bool) -> PhaseEstimator:
-        """Return ``model``'s sample-free phase estimator (built once per model).
+        """Return ``model``'s sample-free phase estimator, restarted per movement.
 
-        ``shared``: the pooled evidence's estimator (its own candidate grid). Movements
-        restart it (:meth:`~hybrid_predictor.phase.PhaseEstimator.restarted`): the
-        constructor's set-up, about 0.25 ms per target, is done when a model changes
-        (:meth:`_prepare_estimation`), not at the first prediction of a movement.
+        ``shared``: the pooled evidence's (own candidate grid).
         """
         key = (id(model), shared)
         cached = self._estimator_templates.get(key)
@@ -810,8 +744,7 @@ class PredictorCore:
                 state.future = self._executor.submit(
                     self._seed_task(start, target_m.copy(), person_model, durations))
         except (RuntimeError, pickle.PicklingError) as err:
-            # An injected executor that was shut down (or a person model that cannot go
-            # to a worker process): keep the fallback prior.
+            # Executor shut down or unpicklable person model: keep the fallback prior.
             state.seed_error = f'{type(err).__name__}: {err}'
             self._stats['seed_failed:executor'] += 1
             return
@@ -885,11 +818,9 @@ class PredictorCore:
         self._stats['seeds_applied'] += 1
 
     def _prepare_estimation(self, promp: ProMP) -> None:
-        """Build a new ProMP's phase estimator (its weights' split included) now.
+        """Build a changed model's estimator now, not at a movement's first prediction.
 
-        When a model changes, not at the first prediction of the next movement, where it
-        cost about a millisecond per target (the split) and 0.25 ms (the rest). Templates
-        of models no target holds any more are dropped.
+        Templates of models no target holds are dropped.
         """
         try:
             self._estimator_template(promp, False)   # (its observed_marginal too)
@@ -897,8 +828,7 @@ class PredictorCore:
             pass   # raised again, and handled, where the estimator is built
         keep = {(id(state.promp), False) for state in self._states.values()}
         keep.add((id(promp), False))
-        # The pooled evidence models change with it: build them and prepare their shared
-        # estimator now too.
+        # The pooled evidence models change with it: prepare their estimator too.
         k = self.targets.n_targets
         if (self.config.prediction.target_evidence_covariance == 'pooled' and k >= 2
                 and all(i in self._states for i in range(k))):
@@ -914,13 +844,7 @@ class PredictorCore:
 
     @staticmethod
     def _release_movements(state: _TargetState) -> None:
-        """Forget a target's raw movements once its prior is final (bounded memory).
-
-        They are kept only to replay them onto a composite seed that is still to come
-        (Sec. 4.3.2); once the seed is applied, failed or never requested, the ProMP
-        posterior holds all they taught, and nothing reads them again. Without this, the
-        storage grew by about 30 kB per learned movement for as long as the node ran.
-        """
+        """Forget a target's raw movements (kept for a seed replay) once its prior is final."""
         if state.final_prior and state.times_s:
             state.times_s.clear()
             state.positions_m.clear()
@@ -1008,16 +932,15 @@ class PredictorCore:
             horizon = end - elapsed
             if not (math.isfinite(horizon) and horizon > 0.0):
                 raise _InlineFailure('times')
-            # Strictly increasing, positive and finite (as horizon > 0 and the steps are).
+            # Strictly increasing, positive and finite, as horizon > 0.
             offsets = horizon * self._steps
             times = elapsed + offsets
-            # Every target's roll-out and minimum-jerk completion, batched over the targets.
+            # Roll-outs and minimum-jerk completions, batched over the targets.
             means, covs = roll_out_targets([self._estimator(running, i) for i in used],
                                            conditioned, durations, times)
             means = means.reshape(len(used), cfg.n_steps, 3, 3)
             if len(used) == 1:
-                # One target: the mixture is that target (combine_predictions would add
-                # and subtract m m^T, losing digits for nothing).
+                # One target: skip combine_predictions (its m m^T round trip loses digits).
                 mean, cov = means[0], covs[0]
             else:
                 mean, cov = combine_predictions(weights, means, covs, 'mixture')
@@ -1040,19 +963,16 @@ class PredictorCore:
 
     def _phase_probabilities(self, running: _Running) -> NDArray[np.float64]:
         if len(running.models) == 1:
-            # One candidate target: its posterior is 1 whatever the evidence (the phase
-            # estimate the prediction needs is computed by the roll-out).
+            # One candidate: posterior 1 whatever the evidence.
             return np.ones(1)
         if self._in_onset_window(running):
-            # log p(rest of the prefix | onset samples, target) with no rest yet: no
-            # evidence, the posterior is the prior (and nothing is estimated for it).
+            # Only onset samples: no evidence, the posterior is the prior.
             return running.prior.copy()
         weight = self.config.prediction.target_evidence_weight
         scores = [-math.inf] * len(running.models)
         estimated = self._estimated_targets(running)
         if len(estimated) == 1 and running.pruned:
-            # The others are pruned and not checked on this sample: the posterior is the
-            # survivor's without estimating anything for it.
+            # The others are pruned and unchecked now: the survivor takes it all.
             post = np.zeros(len(scores))
             post[estimated[0]] = 1.0
             return post
@@ -1063,8 +983,7 @@ class PredictorCore:
                     running, index, estimator, None)
                 scores[index] = logsumexp(weight * log_lik + estimator.normalised_log_prior)
         else:
-            # Pooled: the same covariance for every target, so one factorisation per
-            # candidate duration serves them all (PhaseEstimator.log_likelihoods).
+            # Pooled: one factorisation per candidate serves every target.
             shared = self._estimator(running, -1)
             if running.evidence_means is None:
                 _, running.evidence_means, running.evidence_log_priors = (
@@ -1082,8 +1001,7 @@ class PredictorCore:
             sums = np.exp(values - tops[:, None]).sum(axis=1)
             for index, top, total in zip(estimated, tops.tolist(), sums.tolist()):
                 scores[index] = top + math.log(total)
-        # Prior times evidence, normalised, in Python floats (a few targets); a target
-        # whose score is not finite gets 0.
+        # Prior times evidence, normalised; a non-finite score gets 0.
         log_post = []
         for prior, score in zip(running.prior.tolist(), scores):
             value = (math.log(prior) if prior > 0.0 else -math.inf) + score
@@ -1099,11 +1017,9 @@ class PredictorCore:
     def _evidence_setup_for(self, models: list[ProMP], grid: ProMP,
                             durations_s: NDArray[np.float64]
                             ) -> tuple[ProMP, NDArray[np.float64], NDArray[np.float64]]:
-        """Return the pooled evidence's fixed parts for these models, computed once.
+        """Return (grid, observed weight means (J, S), normalised duration log priors (J, C)).
 
-        (grid, every target's observed weight mean (J, S), its duration prior on the
-        shared grid ``durations_s`` normalised over it (J, C)): they depend on the models
-        only, so they are computed when the models change (:meth:`_prepare_estimation`).
+        Cached until the models change.
         """
         setup = self._evidence_setup
         if setup is None or setup[0] is not grid:
@@ -1119,7 +1035,7 @@ class PredictorCore:
         return setup
 
     def _estimated_targets(self, running: _Running) -> list[int]:
-        """Targets whose evidence this sample estimates: the unpruned, and pruned on check."""
+        """Return the targets this sample estimates: the unpruned, and pruned on check."""
         every = self.config.prediction.target_prune_check_every
         n_samples = len(running.times_s)
         return [i for i in range(len(running.models))
@@ -1131,7 +1047,7 @@ class PredictorCore:
         return window > 0.0 and running.times_s[-1] - running.onset_s < window
 
     def _evidence_indices(self, running: _Running) -> list[int]:
-        """Estimators (-1: the pooled one) the target evidence of this sample will use."""
+        """Return the estimators (-1: the pooled one) this sample's target evidence uses."""
         if (running.posterior is not None or len(running.models) == 1
                 or self._in_onset_window(running)):
             return []
@@ -1157,14 +1073,10 @@ class PredictorCore:
 
     def _onset_log_density(self, running: _Running, index: int,
                            estimator: PhaseEstimator, duration_s: float | None) -> float:
-        """Log density of the onset samples under target ``index`` (0 when switched off).
+        """Return the onset samples' log density under target ``index`` (0 when off).
 
-        ``estimator`` gives the observed coordinates and their noise; ``duration_s`` the
-        phase of the onset samples (None: the median of the estimator's candidates).
-
-        Used once the onset window has passed (within it the evidence is 0 and nothing
-        is estimated, :meth:`_in_onset_window`), and cached per movement and target; were
-        the window not complete it would cover the samples so far, uncached.
+        ``estimator``: observed coordinates and noise; ``duration_s``: phases of the onset
+        samples (None: the candidates' median). Cached once the onset window is complete.
         """
         window = self.config.prediction.target_onset_window_s
         if window <= 0.0:
@@ -1188,7 +1100,7 @@ class PredictorCore:
             return [best]
         cfg = self.config.prediction
         order = [int(i) for i in np.argsort(-probs, kind='stable')]
-        # (> 0: a pruned target's 0 stays out even with min_target_probability = 0)
+        # (> 0: pruned targets stay out even with min_target_probability = 0)
         used = [i for i in order if probs[i] >= cfg.min_target_probability and probs[i] > 0]
         used = used[:cfg.max_mixture_targets]
         return used if best in used else [best] + used[:cfg.max_mixture_targets - 1]

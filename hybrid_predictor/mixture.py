@@ -1,12 +1,10 @@
 """Roll-outs of conditioned ProMPs as per-point covariance blocks, batched over targets.
 
-:func:`rollout_point_blocks` evaluates only the 3x3 covariance blocks of each point (eq. 12
-without ``Sigma_y``): 27 of the 81 entries of every step's 9x9 covariance, as one GEMM of
-the per-step basis outer products with the block-diagonal part of ``Sigma_w``.
-:func:`roll_out_targets` does it, and the minimum-jerk completion
-(:meth:`hybrid_predictor.phase.PhaseEstimator.complete_minimum_jerk`), for all the targets
-of a mixture at once. :func:`min_eigenvalue_below` checks the blocks for positive
-semi-definiteness.
+:func:`rollout_point_blocks` evaluates only each point's 3x3 blocks (eq. 12 without
+``Sigma_y``) as one GEMM with the block-diagonal part of ``Sigma_w``;
+:func:`roll_out_targets` adds the minimum-jerk completion
+(:meth:`hybrid_predictor.phase.PhaseEstimator.complete_minimum_jerk`) for all targets at
+once; :func:`min_eigenvalue_below` checks the blocks' positive semi-definiteness.
 """
 
 from __future__ import annotations
@@ -23,13 +21,9 @@ from hybrid_predictor.promp import ProMP
 
 
 def block_diagonal_weight_cov(promp: ProMP, group_size: int = 3) -> NDArray[np.float64]:
-    """Rearrange the point-diagonal blocks of ``Sigma_w`` for :func:`rollout_point_blocks`.
+    """Return the point-diagonal blocks of ``Sigma_w`` as (K*K, G*g*g).
 
-    Returns
-    -------
-    numpy.ndarray, shape (K*K, G*g*g)
-        Entry ``[k*K + l, (j*g + a)*g + b]`` = ``Sigma_w[(j*g + a)*K + k, (j*g + b)*K + l]``.
-
+    Entry ``[k*K + l, (j*g + a)*g + b]`` = ``Sigma_w[(j*g + a)*K + k, (j*g + b)*K + l]``.
     """
     d, k, g = promp.n_dims, promp.n_basis, group_size
     n_groups = d // g
@@ -41,24 +35,9 @@ def block_diagonal_weight_cov(promp: ProMP, group_size: int = 3) -> NDArray[np.f
 
 def rollout_point_blocks(promp: ProMP, phases: ArrayLike, group_size: int = 3
                          ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Mean and per-point covariance blocks at phases, as :meth:`ProMP.rollout` (eq. 12).
+    """Return mean (n, D) m and blocks (n, D // g, g, g) m^2 at phases, as ``ProMP.rollout``.
 
-    Parameters
-    ----------
-    promp : ProMP
-        A fitted (or conditioned) ProMP whose ``n_dims`` is a multiple of ``group_size``.
-    phases : array_like, shape (n,)
-        Phases; clipped to [0, 1] like :meth:`ProMP.basis`.
-    group_size : int
-        Coordinates per point (3 for xyz).
-
-    Returns
-    -------
-    mean : numpy.ndarray, shape (n, D)
-        m.
-    blocks : numpy.ndarray, shape (n, D // group_size, group_size, group_size)
-        m^2, without ``Sigma_y``.
-
+    ``group_size`` g must divide ``promp.n_dims``; phases (n,) are clipped to [0, 1].
     """
     if group_size < 1 or promp.n_dims % group_size:
         msg = f'group_size: expected a divisor of n_dims={promp.n_dims}, got {group_size}'
@@ -72,8 +51,7 @@ def rollout_point_blocks(promp: ProMP, phases: ArrayLike, group_size: int = 3
     return mean, blocks.reshape(n, n_groups, group_size, group_size)
 
 
-# Rows: the t^3, t^4, t^5 coefficients (times T^3, T^4, T^5) of the rest-to-rest part of a
-# quintic from [d, -v T] (quintic_from_velocity).
+# t^3..t^5 coefficients (times T^3..T^5) of a quintic from [d, -v T] (quintic_from_velocity).
 _QUINTIC_FROM_GAPS = np.array([[10.0, -4.0], [-15.0, 7.0], [6.0, -3.0]])
 
 
@@ -82,34 +60,25 @@ def roll_out_targets(estimators: Sequence[PhaseEstimator], conditioned: Sequence
                      group_size: int = 3) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Roll out and complete several targets' conditioned ProMPs on one time grid, batched.
 
-    For each target j the same numbers as :func:`rollout_point_blocks` at the phases
-    ``min(times_s / durations_s[j], 1)`` followed by
-    ``estimators[j].complete_minimum_jerk(times_s, ...)`` (eq. 12 and the minimum-jerk
-    completion), with one basis evaluation for every target's roll-out, state and end point,
-    one product each for the means, the covariance blocks and the quintics, and the observed
-    state (newest sample, fitted velocity) computed once when the estimators hold the same
-    recent samples (the targets of one movement). This is the pipeline's mixture over
-    targets: about a hundred numpy calls per target become about a hundred in all.
+    Per target j the same numbers as :func:`rollout_point_blocks` at phases
+    ``min(times_s / durations_s[j], 1)`` then ``estimators[j].complete_minimum_jerk``.
 
     Parameters
     ----------
     estimators : sequence of PhaseEstimator
-        Per target, the estimator whose MAP gave ``conditioned[j]`` (its samples give the
-        completion's start state, its ProMP the completion's weight).
+        Per target, the one whose MAP gave ``conditioned[j]``.
     conditioned : sequence of ProMP
-        Per target, the ProMP conditioned on the prefix; one basis (``n_basis``, width) and
-        ``n_dims`` for all (else they are rolled out one by one, same numbers).
+        Batched if all share basis and ``n_dims`` (else one by one, same numbers).
     durations_s : sequence of float
-        Per target, the duration of its roll-out's phases, s.
+        Per target, s.
     times_s : numpy.ndarray, shape (n,)
-        Times since the onset, s, after the newest sample.
+        Since the onset, after the newest sample, s.
     group_size : int
-        Coordinates per point (3 for xyz).
 
     Returns
     -------
     means_m : numpy.ndarray, shape (J, n, D)
-    blocks_m2 : numpy.ndarray, shape (J, n, D // group_size, group_size, group_size)
+    blocks_m2 : numpy.ndarray, shape (J, n, D // g, g, g)
 
     """
     first = conditioned[0]
@@ -123,8 +92,7 @@ def roll_out_targets(estimators: Sequence[PhaseEstimator], conditioned: Sequence
         raise PhaseEstimationError(msg)
     durations = np.array([float(x) for x in durations_s])
     nows = np.array([e.elapsed_s for e in estimators])
-    # Per target: the n roll-out phases, the state's three (now and +-1e-4, as
-    # PhaseEstimator.state_now) and the end (phase 1); _basis clips them to [0, 1].
+    # Per target: n roll-out phases, now and +-1e-4 (as state_now), the end (phase 1).
     state_step = 1e-4
     phases = np.empty((n_targets, n + 4))
     phases[:, :n] = times_s[None, :] / durations[:, None]
@@ -139,7 +107,7 @@ def roll_out_targets(estimators: Sequence[PhaseEstimator], conditioned: Sequence
     weights = np.array([c.weight_mean_ for c in conditioned]).reshape(n_targets, d, k)
     points = phi @ weights.transpose(0, 2, 1)                        # (J, n + 4, D)
     mean = points[:, :n]
-    # The point-diagonal blocks of every target's Sigma_w (block_diagonal_weight_cov).
+    # As block_diagonal_weight_cov, for every target.
     n_groups = d // g
     index = np.arange(n_groups)
     cov = np.array([c.weight_cov_ for c in conditioned]).reshape(
@@ -154,22 +122,20 @@ def roll_out_targets(estimators: Sequence[PhaseEstimator], conditioned: Sequence
                  for e, now, duration in zip(estimators, nows, durations)]
     if max(beta_list) <= 0.0:
         return mean, blocks
-    # The completion's start state (PhaseEstimator.state_now) and end (phase 1).
+    # The completion's start state (as state_now).
     position = points[:, n + 1].copy()
     span = around[:, 2] - around[:, 0]
     ended = span <= 0.0
     divisor = np.where(ended, 1.0, span) * durations
     velocity = (points[:, n + 2] - points[:, n]) / divisor[:, None]
-    # Past the end (all three phases clipped to 1) the mean is constant: velocity 0 (not
-    # the last bits of one GEMM row against another over a tiny span).
+    # Past the end (phases clipped to 1) the mean is constant: velocity exactly 0.
     velocity[ended] = 0.0
     for j, (estimator, observed) in enumerate(
             zip(estimators, PhaseEstimator.observed_states(estimators))):
         if observed is not None:
             position[j, estimator.dims], velocity[j, estimator.dims] = observed
     end = points[:, n + 3]
-    # Minimum-jerk quintics (quintic_from_velocity), each from its target's state to its
-    # end point at the last roll-out time.
+    # Quintics (quintic_from_velocity) from each state to its end at the last time.
     remaining = [max(float(times_s[-1]) - float(now), e.min_step_s)
                  for now, e in zip(nows, estimators)]
     for value in remaining:
@@ -187,7 +153,7 @@ def roll_out_targets(estimators: Sequence[PhaseEstimator], conditioned: Sequence
     gaps[:, 1] *= -1.0
     t_powers = np.array([[t ** 3, t ** 4, t ** 5] for t in remaining])
     coeffs[:, 3:] = (_QUINTIC_FROM_GAPS @ gaps) / t_powers[:, :, None]
-    # The powers 1, tau, ..., tau^5 by successive products (as numpy.vander).
+    # Powers 1, tau, ..., tau^5 (as numpy.vander).
     powers = np.empty((n_targets, n, 6))
     powers[..., 0] = 1.0
     powers[..., 1] = tau
@@ -224,13 +190,9 @@ def _roll_out_one_by_one(estimators: Sequence[PhaseEstimator], conditioned: Sequ
 def min_eigenvalue_below(cov: NDArray[np.float64], tol: float) -> bool:
     """Return whether any symmetric 3x3 matrix in ``cov`` (..., 3, 3) has an eigenvalue < -tol.
 
-    ``C + tol I`` is positive definite exactly when every eigenvalue of ``C`` exceeds
-    ``-tol``; its LDL^T pivots decide that (all positive), vectorised over the matrices.
-    ``tol`` must be > 0 and well above ``eps * trace(C)`` for the pivots to be accurate
-    (unlike the leading minors, which are not for a rank-deficient ``C`` at the cm scale:
-    ``tol^2 trace`` drowns in the ``eps |C|^3`` of the determinant). Each pivot is tested
-    before it divides, so no division by a non-positive one (nor ``np.errstate``, 10 us
-    here) is needed. NaN counts as below.
+    Vectorised LDL^T pivots of ``C + tol I`` (all positive iff every eigenvalue > -tol),
+    accurate for ``tol`` > 0 well above ``eps * trace(C)`` (leading minors are not, for a
+    rank-deficient C). Pivots are tested before dividing; NaN counts as below.
     """
     c = cov.reshape(-1, 9)
     xx, xy, xz, yy, yz, zz = c[:, 0], c[:, 1], c[:, 2], c[:, 4], c[:, 5], c[:, 8]

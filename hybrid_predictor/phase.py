@@ -1,36 +1,29 @@
 """Online phase and duration estimation for a ProMP, and prediction of the remaining motion.
 
-Online, the fraction of the movement observed so far is unknown (the paper conditions on
-"the first 30%", Sec. 5.2.2). Given the movement onset (from the caller's segmentation),
-the samples since then and a learned ProMP, the total duration ``T`` is estimated on a
-grid of candidates ``T_c`` around the ProMP's duration distribution::
+The observed fraction of the movement is unknown online (the paper conditions on "the
+first 30%", Sec. 5.2.2). From the onset (caller's segmentation), the samples since and a
+learned ProMP, the duration is estimated on a grid of candidates ``T_c``::
 
     p(T_c | y_1..m) ∝ p(y_1..m | phases t_i / T_c) ** evidence_weight * N(T_c; mu_T, sd_T)
 
-where the first factor is the prefix's marginal likelihood under the ProMP (eq. 11
-integrated over the weights, eq. 12 with the observation noise ``Sigma_y``; samples after a
-candidate's end sit at phase 1). The phase now is ``elapsed / T``; the prediction of the
-remaining motion is the ProMP conditioned on the prefix (at the MAP candidate's phases) and
-rolled out from now to the predicted end (eq. 12).
+the first factor being the prefix's marginal likelihood (eq. 11 integrated over the
+weights, eq. 12 with ``Sigma_y``; samples past a candidate's end sit at phase 1). The
+prediction is the ProMP conditioned on the prefix at the MAP candidate's phases, rolled
+out to the predicted end (eq. 12).
 
-Incremental: per candidate the estimator keeps the sufficient statistics
-``G_c = sum phi phi^T`` (K, K) and ``sum phi y^T`` (K, D_obs). One basis is shared by all
-coordinates and ``Sigma_y`` is diagonal, so the posterior precision of the observed
-weights is ``Lambda_c = Sigma_OO^-1 + diag(r) (x) G_c`` (:mod:`hybrid_predictor.marginal`
-for the observed coordinates' prior); one LAPACK ``potrf`` per candidate on a matrix
-bordered by the information vector gives the Cholesky factor and the whitened information
-at once, so the cost per sample does not grow with the prefix length.
+Per candidate the statistics ``G_c = sum phi phi^T`` (K, K) and ``sum phi y^T`` (K, D_obs)
+are kept, so the observed weights' precision is ``Lambda_c = Sigma_OO^-1 + diag(r) (x) G_c``
+(prior from :mod:`hybrid_predictor.marginal`); one ``potrf`` per candidate on a matrix
+bordered by the information vector yields factor and whitened information: the cost per
+sample does not grow with the prefix.
 
-Minimum-jerk completion (``minimum_jerk_kappa`` > 0): the predicted mean is the
-moment-matched mixture of the conditioned ProMP's roll-out and a minimum-jerk completion
-(Flash & Hogan) from the observed state now (last sample; velocity from a quadratic over
-the last ``state_n_fit`` samples; zero acceleration) to the conditioned ProMP's end point
-over the estimated remaining duration. The completion is a shape prior worth
-``minimum_jerk_kappa`` demonstrations, so its weight is ``beta_0 = kappa / (kappa + n)``
-with ``n`` the ProMP's stored demonstrations; with ``minimum_jerk_rise`` r > 0 it also
-grows with the estimated phase ``phi = min(now / T, 1)`` of the newest sample:
-``beta = beta_0 + (1 - beta_0) phi^r`` (late in a reach what is left is set by where the
-hand is and how fast it moves). The covariance adds the spread of the two members,
+Minimum-jerk completion (``minimum_jerk_kappa`` > 0): the mean is the moment-matched
+mixture of the roll-out and a minimum-jerk completion (Flash & Hogan) from the observed
+state (last sample, velocity of a quadratic over ``state_n_fit`` samples, zero
+acceleration) to the conditioned end point. Its weight is ``beta_0 = kappa / (kappa + n)``
+(a shape prior worth kappa of the n stored demonstrations), raised with the phase
+``phi = min(now / T, 1)`` to ``beta_0 + (1 - beta_0) phi^r`` (``minimum_jerk_rise`` r > 0:
+late in a reach the hand's state decides the rest); the covariance adds
 ``beta (1 - beta) (m_mj - m_promp)^2``.
 """
 
@@ -59,21 +52,16 @@ class PhaseEstimate:
     Attributes
     ----------
     elapsed_s : float
-        Time of the newest sample since the onset, s.
-    durations_s : numpy.ndarray, shape (C,)
-        Candidate durations, s.
-    posterior : numpy.ndarray, shape (C,)
-        Posterior probability of each candidate (sums to one).
-    log_likelihood : numpy.ndarray, shape (C,)
-        Untempered log marginal likelihood of the prefix per candidate.
+        Newest sample since the onset, s.
+    durations_s, posterior, log_likelihood : numpy.ndarray, shape (C,)
+        Candidates (s), their posterior (sums to one), untempered prefix log-likelihood.
     duration_map_s, duration_mean_s, duration_std_s : float
-        MAP, posterior mean and posterior std of the duration, s.
+        s.
     phase_map, phase_mean : float
-        ``elapsed / T`` for the MAP and the posterior mean duration, clipped to [0, 1].
+        ``elapsed / T`` for the MAP and mean duration, clipped to [0, 1].
     remaining_s : float
-        ``duration_mean_s - elapsed_s`` (may be negative once the movement overran).
+        ``duration_mean_s - elapsed_s`` (negative once the movement overran).
     n_samples : int
-        Samples used.
 
     """
 
@@ -96,22 +84,18 @@ class Prediction:
 
     Attributes
     ----------
-    times_s : numpy.ndarray, shape (n,)
-        Time of each step since the onset, s, strictly increasing, all after the newest
-        sample.
-    phases : numpy.ndarray, shape (n,)
-        Phase of each step under ``duration_s``.
+    times_s, phases : numpy.ndarray, shape (n,)
+        Since the onset, s, strictly increasing, after the newest sample; phases under
+        ``duration_s``.
     mean_m : numpy.ndarray, shape (n, D)
-        Predicted mean positions (all ProMP coordinates), m.
     cov_blocks_m2 : numpy.ndarray, shape (n, D // g, g, g)
-        Covariance of each point (``g`` = group size, 3 for xyz) per step, m^2.
+        Per point (g = 3 for xyz), m^2.
     duration_s : float
-        Predicted duration the steps run up to: the MAP candidate, or the posterior mean
-        for a mixture prediction.
+        The MAP candidate, or the posterior mean for a mixture prediction, s.
     conditioned : ProMP
-        The ProMP conditioned on the prefix at the MAP candidate's phases.
+        Conditioned at the MAP candidate's phases.
     minimum_jerk_weight : float
-        Weight ``beta`` of the minimum-jerk completion in ``mean_m`` (0: the ProMP alone).
+        ``beta`` of the completion in ``mean_m`` (0: the ProMP alone).
 
     """
 
@@ -146,12 +130,10 @@ def _same(a: NDArray[np.float64], b: NDArray[np.float64]) -> bool:
 
 
 def _slope_at_last(t: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Slope at the newest sample of the least-squares quadratic (linear for two samples).
+    """Return the slope at the newest sample of the least-squares quadratic (linear for two).
 
-    The normal equations of the time scaled to [-1, 0] (well conditioned, as ``polyfit``
-    scales its columns); the slope is the middle row of their inverse (cofactors) times
-    the moments of ``y``, i.e. one weight per sample (``c10 + c11 s + c12 s^2``) times
-    ``y``. The moments of the few scaled times are summed in Python floats.
+    Time is scaled to [-1, 0] for conditioning; the slope is the middle cofactor row of the
+    normal equations applied to the moments of ``y``.
     """
     if t.size < 3:
         return (y[-1] - y[0]) / (t[-1] - t[0])
@@ -173,47 +155,36 @@ def _slope_at_last(t: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np
 class PhaseEstimator:
     """Estimate duration and phase of one movement online and predict its remainder.
 
-    The defaults are the predictor node's (``PredictionConfig``).
+    Defaults are the predictor node's (``PredictionConfig``).
 
     Parameters
     ----------
     promp : ProMP
-        Fitted ProMP of this person and task (duration distribution included).
+        Fitted, with its duration distribution.
     onset_time_s : float
-        Movement onset on the caller's clock, s.
+        On the caller's clock, s.
     dims : sequence of int, optional
-        ProMP coordinates that are observed (columns of the samples); default all.
-    n_candidates : int
-        Number of candidate durations (>= 2).
-    span_sd : float
-        The grid spans ``mu_T +- span_sd * sd_T`` (clipped below at ``min_duration_s``).
-    min_duration_s : float
-        Shortest candidate, s.
+        Observed ProMP coordinates (the samples' columns); default all.
+    n_candidates, span_sd, min_duration_s : int, float, float
+        Grid of >= 2 durations over ``mu_T +- span_sd * sd_T``, at least ``min_duration_s`` s.
     noise_std_m : float or sequence of float, optional
-        Observation noise std per ProMP coordinate, m; default the ProMP's.
+        Per ProMP coordinate, m; default the ProMP's.
     evidence_weight : float
-        Exponent of the likelihood (see the module docstring), in (0, 1].
+        Likelihood exponent, in (0, 1].
     min_step_s : float
-        Length of the predicted horizon once the movement has reached its predicted end
-        (so that predicted times stay strictly increasing), s.
-    minimum_jerk_kappa : float
-        Worth of the minimum-jerk completion in demonstrations (>= 0; 0 = off).
-    minimum_jerk_rise : float
-        Exponent ``r`` of the completion weight's growth with the phase (>= 0; 0 = a
-        constant weight).
+        Horizon once the predicted end has passed (times stay increasing), s.
+    minimum_jerk_kappa, minimum_jerk_rise : float
+        Completion worth in demonstrations and phase exponent r (>= 0; kappa 0 = off).
     state_n_fit : int
-        Newest samples of the velocity fit of the minimum-jerk completion (>= 3).
+        Samples of the completion's velocity fit (>= 3).
     map_full_every : int
-        :meth:`map_conditioned` evaluates every candidate on every ``map_full_every``-th
-        sample; in between it climbs to a more probable neighbouring candidate (1: always
-        every candidate).
+        :meth:`map_conditioned` evaluates all candidates every this many samples and
+        hill-climbs in between (1: always all).
 
     Attributes
     ----------
-    durations_s : numpy.ndarray, shape (C,)
-        Candidate durations, s.
-    log_prior, normalised_log_prior : numpy.ndarray, shape (C,)
-        Log prior of each candidate, unnormalised and normalised over the grid.
+    durations_s, log_prior, normalised_log_prior : numpy.ndarray, shape (C,)
+        Candidates (s) and their log prior, unnormalised and normalised over the grid.
 
     """
 
@@ -305,11 +276,9 @@ class PhaseEstimator:
         self._map_full_at = self._map_seen = 0
 
     def restarted(self, onset_time_s: float) -> PhaseEstimator:
-        """Return a copy with no sample, for a movement whose onset is ``onset_time_s``.
+        """Return a fresh copy for a movement with onset ``onset_time_s`` (no set-up cost).
 
-        The same ProMP, grid, prior and settings (shared: nothing changes them after the
-        constructor), fresh per-sample statistics: what a new estimator with the same
-        arguments would be, without the constructor's set-up.
+        ProMP, grid and settings are shared (never changed after construction).
         """
         if not (isinstance(onset_time_s, (int, float, np.floating))
                 and math.isfinite(onset_time_s)):
@@ -332,23 +301,11 @@ class PhaseEstimator:
 
     @property
     def recent_samples(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """The newest ``state_n_fit`` samples kept for the completion: (m,) s, (m, len(dims)) m.
-
-        Empty while the completion is off.
-        """
+        """Return the newest ``state_n_fit`` samples, (m,) s and (m, len(dims)) m; empty if off."""
         return self._recent_t, self._recent_y
 
     def add_sample(self, time_s: float, position_m: ArrayLike) -> None:
-        """Add one observed sample (absolute time on the onset's clock, observed coordinates).
-
-        Parameters
-        ----------
-        time_s : float
-            Sample time, s; not earlier than the previous sample.
-        position_m : array_like, shape (len(dims),)
-            Observed coordinates, m.
-
-        """
+        """Add one sample: ``time_s`` on the onset's clock (non-decreasing), (len(dims),) m."""
         y, elapsed = self._checked_sample(time_s, position_m)
         phi = self.promp.basis_unchecked(elapsed * self._inv_durations)   # (C, K)
         self._gram += phi[:, :, None] * phi[:, None, :]
@@ -381,15 +338,7 @@ class PhaseEstimator:
         return y, elapsed
 
     def add_samples(self, times_s: ArrayLike, positions_m: ArrayLike) -> None:
-        """Add several samples at once; see :meth:`add_sample`.
-
-        Parameters
-        ----------
-        times_s : array_like, shape (m,)
-            Non-decreasing sample times, s.
-        positions_m : array_like, shape (m, len(dims))
-
-        """
+        """Add samples (m,) s, non-decreasing, and (m, len(dims)) m; see :meth:`add_sample`."""
         self._add_backlog([self], times_s, positions_m)
 
     @classmethod
@@ -397,12 +346,9 @@ class PhaseEstimator:
                            position_m: ArrayLike) -> None:
         """Add one sample to several estimators: ``e.add_sample(time_s, position_m)`` for each.
 
-        The same numbers, batched for estimators of one basis observing the same
-        coordinates (the targets of one movement and their pooled evidence): one basis
-        evaluation over all their candidate grids, one product each for the Gram and
-        projection updates, and the recent samples of the completion's state built once
-        and shared by the estimators that held the same ones (they are replaced on every
-        add, never written in place). Every estimator is checked before any changes.
+        Batched for estimators sharing basis and observed coordinates (one movement's
+        targets): one basis evaluation, shared recent-sample arrays (replaced, never written
+        in place). Every estimator is checked before any changes.
         """
         batched = cls._batchable(estimators, lambda e: e.add_sample(time_s, position_m))
         if not batched:
@@ -415,8 +361,7 @@ class PhaseEstimator:
         y_sq = y * y
         cls._add_statistics(batched, phi[:, :, None] * phi[:, None, :], phi[:, :, None] * y,
                             lambda inv_var: float(y_sq @ inv_var), elapsed, 1)
-        # The recent samples before this one of the first estimator that keeps them, and
-        # after: (keep, old t, old y, new t, new y).
+        # First keeper's recent samples before and after: (keep, old t, old y, new t, new y).
         recent: tuple[int, Any, Any, Any, Any] | None = None
         for estimator, value in zip(batched, elapsed):
             if estimator.minimum_jerk_kappa > 0.0:
@@ -437,10 +382,7 @@ class PhaseEstimator:
                             positions_m: ArrayLike) -> None:
         """Add several samples to several estimators: ``e.add_samples(...)`` for each.
 
-        As :meth:`add_sample_to_each`, for the samples before a movement was detected
-        that every new estimator of the movement takes at its first prediction: one
-        validation, one basis evaluation and one product each for the Gram and projection
-        updates over all the estimators' candidate grids.
+        As :meth:`add_sample_to_each`, for the backlog before a movement was detected.
         """
         batched = cls._batchable(estimators, lambda e: e.add_samples(times_s, positions_m))
         if batched:
@@ -460,8 +402,7 @@ class PhaseEstimator:
                 msg = (f'add_samples: expected non-decreasing times, got {times[0]!r} after '
                        f'{estimator._elapsed_s + estimator.onset_time_s!r}')
                 raise PhaseEstimationError(msg)
-        # Phases of every sample under every candidate of every estimator, (sum C, m),
-        # finite (the times are, the durations positive); the basis clips them to [0, 1].
+        # Phases of every sample under every candidate, (sum C, m); the basis clips them.
         phases = np.concatenate([values[None, :] / e.durations_s[:, None]
                                  for e, values in zip(batched, elapsed)])
         k = first.promp.n_basis
@@ -491,8 +432,7 @@ class PhaseEstimator:
     def _batchable(estimators: Sequence[PhaseEstimator], alone: Any) -> list[PhaseEstimator]:
         """Return the estimators that share the first one's basis and observed coordinates.
 
-        Each other estimator is handed to ``alone`` (its own add). A single batchable
-        estimator is handed to ``alone`` too (nothing to share), and the list is then empty.
+        The others, or a lone batchable one (then the list is empty), go to ``alone``.
         """
         if not estimators:
             return []
@@ -516,10 +456,8 @@ class PhaseEstimator:
                         elapsed_s: Sequence[float], n_added: int) -> None:
         """Add stacked per-candidate Gram and projection updates to each one's statistics.
 
-        ``gram`` and ``proj`` hold every estimator's candidates in turn; ``weighted_sq``
-        gives the weighted square of the samples for an inverse noise variance (computed
-        once for all estimators that share the first one's); ``elapsed_s``: each one's
-        newest time.
+        ``gram``/``proj`` stack every estimator's candidates; ``weighted_sq(inv_var)`` gives
+        the samples' weighted square; ``elapsed_s``: each one's newest time.
         """
         first_inv_var = batched[0]._inv_var
         shared_sq = weighted_sq(first_inv_var)
@@ -539,9 +477,7 @@ class PhaseEstimator:
     def _evaluate(self) -> tuple[PhaseEstimate, NDArray[np.float64], NDArray[np.float64]]:
         """Return the estimate, per candidate the Cholesky factor and ``L^-1 eta``.
 
-        The factors are of the observed weights' posterior precision
-        ``Lambda_c = Sigma_OO^-1 + diag(r) (x) G_c`` (eq. 11 in information form), lower
-        triangle valid, upper triangle garbage.
+        Factors of ``Lambda_c`` (module docstring), upper triangle garbage.
         """
         if self._cache is not None:
             return self._cache
@@ -556,11 +492,9 @@ class PhaseEstimator:
                 candidates: NDArray[np.int64] | None = None) -> NDArray[np.float64]:
         """Factorise every candidate's posterior precision, bordered by information rows.
 
-        ``prior_information`` (J, S): prior information vectors ``Sigma_OO^-1 mu_j`` of J
-        means under this estimator's prior covariance (one: its own). Returns (C, S + J,
-        S + J) whose lower triangle holds ``L_c`` (``L_c L_c^T = Lambda_c``) and, in the
-        last J rows, ``(L_c^-1 eta_jc)^T``; the rest is garbage. ``candidates``: only
-        these candidate durations (indices), in this order (None: all).
+        ``prior_information`` (J, S): ``Sigma_OO^-1 mu_j`` of J means. Returns (C, S + J,
+        S + J) holding ``L_c`` in the lower triangle and ``(L_c^-1 eta_jc)^T`` in the last
+        J rows, garbage elsewhere; ``candidates``: these indices only (None: all).
         """
         marginal = self._marginal
         gram, proj = self._gram, self._proj
@@ -570,11 +504,8 @@ class PhaseEstimator:
         size = marginal.precision.shape[0]
         n_rows = prior_information.shape[0]
         n = size + n_rows
-        # Per candidate the bordered matrix [[Lambda_c, .], [eta_c^T, s I]] (lower
-        # triangle; C order): its Cholesky factor's last rows are (L^-1 eta_jc)^T, so one
-        # potrf gives the factor and the whitened information vectors without a
-        # triangular solve. s = 1e300 keeps the last pivots positive whatever |L^-1 eta|^2
-        # is; they are unused.
+        # Bordered [[Lambda_c, .], [eta_c^T, s I]]: potrf's last rows are (L^-1 eta)^T, no
+        # triangular solve; s = 1e300 keeps the (unused) last pivots positive.
         bordered = np.empty((n_cand, n, n))
         if n_rows == 1:
             bordered[...] = marginal.bordered_prior
@@ -582,8 +513,7 @@ class PhaseEstimator:
             bordered[...] = 0.0
             bordered[:, :size, :size] = marginal.precision
             bordered[:, size:, size:] = 1e300 * np.eye(n_rows)
-        # Lambda_c = Sigma_OO^-1 + diag(r) (x) G_c: the Gram matrices go onto the diagonal
-        # K x K blocks, all at once through a strided view of them, (C, len(dims), K, K).
+        # Gram matrices onto the diagonal K x K blocks via a strided view (C, dims, K, K).
         step = bordered.itemsize
         diagonal_blocks = np.ndarray(
             (n_cand, self.dims.size, k, k), dtype=np.float64, buffer=bordered,
@@ -592,10 +522,7 @@ class PhaseEstimator:
         data = (proj * self._inv_var).transpose(0, 2, 1).reshape(n_cand, size)
         bordered[:, size:, :size] = prior_information[None, :, :] + data[:, None, :]
         for c in range(n_cand):
-            # bordered[c] is symmetric where it matters: its C-order buffer read in Fortran
-            # order is its transpose, whose upper triangle is the lower one here, so potrf
-            # on bordered[c].T factorises in place; the upper factor U read in C order is
-            # the lower factor L = U^T (upper triangle left as garbage).
+            # The transpose is Fortran order: upper potrf in place; U read in C order = L.
             column_major = bordered[c].T
             factor, info = dpotrf(column_major, lower=0, clean=0, overwrite_a=1)
             if info != 0 and info <= size:
@@ -610,14 +537,13 @@ class PhaseEstimator:
                         whitened: NDArray[np.float64]) -> NDArray[np.float64]:
         """Return the prefix log-likelihood of the candidates whose factors are given.
 
-        ``lower`` (n, S, S): Cholesky factors of their posterior precisions (lower
-        triangle read); ``whitened`` (n, S): ``L^-1 eta``.
+        ``lower`` (n, S, S): precision factors; ``whitened`` (n, S): ``L^-1 eta``.
         """
         logdet_post = 2.0 * np.log(np.diagonal(lower, axis1=1, axis2=2)).sum(axis=1)
         quad = (self._weighted_sq + self._marginal.const
                 - np.einsum('ij,ij->i', whitened, whitened))
         n_obs = self._n_samples * self.dims.size
-        # Equation (12) integrated over the prefix, via the matrix determinant lemma.
+        # Eq. 12 integrated over the prefix (matrix determinant lemma).
         return -0.5 * (n_obs * math.log(2.0 * math.pi)
                        + self._n_samples * self._logdet_noise_per_sample
                        + logdet_post + quad)
@@ -653,11 +579,9 @@ class PhaseEstimator:
     def log_likelihoods(self, observed_means: ArrayLike) -> NDArray[np.float64]:
         """Return the prefix log-likelihood per mean and candidate duration, (J, C).
 
-        Eq. 12 integrated over the prefix, as ``estimate().log_likelihood``, for each row
-        of ``observed_means`` (J, S: the observed weights' means, in this estimator's
-        observed order ``observed_marginal(...).obs_index``) under this estimator's prior
-        covariance. For models that share one covariance and differ in their means (the
-        pooled target evidence) this is one factorisation per candidate for all of them.
+        As ``estimate().log_likelihood`` for each row of ``observed_means`` (J, S, in the
+        order ``observed_marginal(...).obs_index``) under this estimator's covariance: one
+        factorisation per candidate for models differing only in their means.
         """
         if self._n_samples == 0:
             msg = 'log_likelihoods: expected at least one sample since the onset, got none'
@@ -682,16 +606,11 @@ class PhaseEstimator:
     def map_conditioned(self) -> tuple[ProMP, float]:
         """Return the ProMP conditioned at the MAP duration's phases, and that duration.
 
-        The ``conditioned`` and ``duration_s`` of ``predict(n)`` (``mixture=False``)
-        without its roll-out. Between full evaluations (``map_full_every``) the MAP is
-        found by climbing over neighbouring candidates: on the first call from the prior's
-        mode, then from the previous MAP. It is the grid's MAP whenever the posterior over
-        the grid has one mode or the MAP stays in the previous one's. Every candidate is
-        evaluated on every ``map_full_every``-th sample and when several samples came
-        since the previous call.
+        As ``predict(n)`` (``mixture=False``) without the roll-out. Between full
+        evaluations (every ``map_full_every`` samples, or after several new samples) it
+        hill-climbs from the prior's mode or the previous MAP: exact for a unimodal grid.
         """
-        # Full on schedule, and when more than one sample came since the last MAP (a
-        # pruned target's estimator catching up): the old MAP may be far from the new.
+        # Several samples since the last MAP (a catching-up estimator): it may have moved far.
         first = self._map_index is None
         full_due = not first and (self._n_samples - self._map_full_at >= self.map_full_every
                                   or self._n_samples - self._map_seen > 1)
@@ -702,8 +621,7 @@ class PhaseEstimator:
             self._map_index, self._map_full_at = best, self._n_samples
             return self._conditioned(lower[best], whitened[best]), estimate.duration_map_s
         if first:
-            # The first samples of a movement say little about its duration: the posterior
-            # is near the prior, a Gaussian in the duration, whose mode starts the climb.
+            # Early on the posterior is near the prior: climb from its mode.
             self._map_index, self._map_full_at = int(np.argmax(self.log_prior)), self._n_samples
         best, lower, whitened = self._climb(self._map_index)
         self._map_index = best
@@ -742,8 +660,7 @@ class PhaseEstimator:
                      whitened: NDArray[np.float64]) -> ProMP:
         """Return the ProMP conditioned on the prefix, all coordinates (eq. 11).
 
-        ``lower`` and ``whitened`` of one candidate from :meth:`_evaluate`; the unobserved
-        coordinates' weights by the regression of :mod:`hybrid_predictor.marginal`.
+        One candidate's factors; hidden weights via :mod:`hybrid_predictor.marginal`.
         """
         upper = lower.T   # Fortran-contiguous view: Lambda = U^T U with U = L^T
         mean_obs = dtrtrs(upper, whitened, lower=0, trans=0)[0]
@@ -790,23 +707,19 @@ class PhaseEstimator:
         Parameters
         ----------
         n_steps : int
-            Future steps, evenly spaced in time from just after the newest sample to the
-            predicted end (``min_step_s`` long if that end has passed).
+            Steps evenly spaced in time to the predicted end (``min_step_s`` if passed).
         group_size : int
-            Coordinates per point for the covariance blocks (3 = xyz).
+            Coordinates per point of the covariance blocks.
         mixture : bool
-            False: the ProMP conditioned at the MAP duration, up to that duration. True: the
-            moment-matched mixture over the candidates with posterior >= ``min_weight``
-            (renormalised), each conditioned at its own phases and evaluated at the same
-            times, up to the posterior mean duration; its covariance includes the spread
-            of the candidates' means (timing uncertainty).
+            False: conditioned at the MAP duration, up to it. True: moment-matched mixture
+            of the candidates with posterior >= ``min_weight`` (renormalised), up to the
+            mean duration; the covariance includes the timing spread.
         min_weight : float
-            Smallest posterior weight of a candidate in the mixture.
 
         Returns
         -------
         Prediction
-            ``conditioned`` is always the MAP candidate's conditioned ProMP.
+            ``conditioned`` is always the MAP candidate's.
 
         """
         if not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
@@ -849,8 +762,7 @@ class PhaseEstimator:
     def minimum_jerk_weight(self, phase: float = 0.0) -> float:
         """Return the completion's weight at ``phase`` of the newest sample (0 when off).
 
-        ``beta_0 = kappa / (kappa + n_demos)``, plus ``(1 - beta_0) phase^r`` with
-        ``r = minimum_jerk_rise`` > 0 (module docstring); ``phase`` is clipped to [0, 1].
+        See the module docstring; ``phase`` is clipped to [0, 1].
         """
         if self.minimum_jerk_kappa <= 0.0:
             return 0.0
@@ -861,21 +773,16 @@ class PhaseEstimator:
         return beta
 
     def observed_state(self) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
-        """Newest observed position and its fitted velocity, each (len(dims),); None if empty.
+        """Return the newest observed position and fitted velocity, (len(dims),); None if empty.
 
-        The velocity is the slope of a least-squares quadratic over the recent samples
-        (linear for two, zero for one or a zero time span).
+        Velocity: quadratic fit slope (linear for two samples, zero for one or no time span).
         """
         return self.observed_states([self])[0]
 
     @staticmethod
     def observed_states(estimators: Sequence[PhaseEstimator]
                         ) -> list[tuple[NDArray[np.float64], NDArray[np.float64]] | None]:
-        """:meth:`observed_state` of each estimator, fitted once for those sharing samples.
-
-        The targets of one movement hold the same recent samples (the same arrays after
-        :meth:`add_sample_to_each`): the fit of the first serves them all.
-        """
+        """Return :meth:`observed_state` of each, fitted once for those sharing samples."""
         states: list[tuple[NDArray[np.float64], NDArray[np.float64]] | None] = []
         shared: tuple[PhaseEstimator, Any] | None = None
         for estimator in estimators:
@@ -899,15 +806,9 @@ class PhaseEstimator:
 
     def state_now(self, conditioned: ProMP, duration_s: float
                   ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Position and velocity of every ProMP coordinate at the newest sample.
+        """Return position and velocity, each (D,), of every coordinate at the newest sample.
 
-        Observed coordinates: :meth:`observed_state`. The others: the conditioned ProMP's
-        mean and its time derivative at the current phase.
-
-        Returns
-        -------
-        position_m, velocity_mps : numpy.ndarray, each shape (D,)
-
+        Observed coordinates from :meth:`observed_state`, others from the conditioned mean.
         """
         now = max(self._elapsed_s, 0.0)
         step = 1e-4
@@ -930,29 +831,9 @@ class PhaseEstimator:
                               ) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
         """Mix a roll-out of ``conditioned`` with the minimum-jerk completion.
 
-        The completion runs from the state at the newest sample (:meth:`state_now`) to
-        ``conditioned``'s end point, arriving at the last of ``times_s`` (the predicted
-        end); see the module docstring for the weight.
-
-        Parameters
-        ----------
-        times_s : numpy.ndarray, shape (n,)
-            Times of the roll-out since the onset, s, after the newest sample.
-        mean_m : numpy.ndarray, shape (n, D)
-        cov_blocks_m2 : numpy.ndarray, shape (n, D // g, g, g)
-        conditioned : ProMP
-            The ProMP conditioned on the prefix (``Prediction.conditioned``).
-        duration_s : float
-            The duration the roll-out's phases were computed with, s.
-        group_size : int
-
-        Returns
-        -------
-        mean_m, cov_blocks_m2 : numpy.ndarray
-            The mixture (the inputs themselves when the weight is 0).
-        beta : float
-            Weight of the completion.
-
+        From :meth:`state_now` to ``conditioned``'s end, arriving at ``times_s[-1]`` (n,) s;
+        ``mean_m`` (n, D), ``cov_blocks_m2`` (n, D // g, g, g), ``duration_s`` the
+        roll-out's. Returns the mixture (the inputs when beta is 0) and beta.
         """
         now = max(self._elapsed_s, 0.0)
         beta = self.minimum_jerk_weight(now / duration_s)

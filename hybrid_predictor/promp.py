@@ -1,63 +1,42 @@
 """Probabilistic movement primitives over a phase variable (paper Sec. 4.1, eq. 10-12).
 
-A trajectory of ``D`` coordinates (e.g. 6 = elbow xyz + wrist xyz, or 9 with the
-shoulder) is ``y(z) = Psi(z)^T w + eps``, with ``z in [0, 1]`` the phase (time since the
-movement onset over the movement duration), normalised Gaussian basis functions ``phi(z)``
-(``K`` of them) and one weight block of length ``K`` per coordinate. The weights
-``w in R^(D*K)`` are Gaussian, ``p(w) = N(mu_w, Sigma_w)`` (eq. 11), with the FULL
-cross-covariance between coordinates.
+``y(z) = Psi(z)^T w + eps`` for ``D`` coordinates (6 = elbow + wrist xyz, 9 with the
+shoulder), phase ``z in [0, 1]`` (time since onset / duration), ``K`` normalised Gaussian
+basis functions ``phi(z)`` per coordinate and ``p(w) = N(mu_w, Sigma_w)`` (eq. 11) with the
+full cross-covariance. Only positions are modelled (velocities follow from the weights).
 
-Weight layout: coordinate-major, ``w[d*K + k]`` is basis ``k`` of coordinate ``d`` (as in
-movement_primitives). Trajectories are returned as ``(n_steps, D)`` arrays; the full joint
-covariance of a roll-out is ordered time-major, index ``t*D + d``.
+Layout: ``w[d*K + k]`` is basis ``k`` of coordinate ``d`` (as in movement_primitives);
+trajectories are ``(n_steps, D)``; a roll-out's joint covariance is time-major, ``t*D + d``.
 
-Learning from few demonstrations (Sec. 4.3): the pair ``(mu_w, Sigma_w)`` gets a conjugate
-normal-inverse-Wishart prior ``NIW(mu_0, kappa_0, Psi_0, nu_0)``. Its hyperparameters are
-set through quantities a user can judge:
+Prior (Sec. 4.3): ``(mu_w, Sigma_w) ~ NIW(mu_0, kappa_0, Psi_0, nu_0)`` set through
 
-- ``prior_std_m``: the prior standard deviation of every coordinate at every phase; the
-  prior weight covariance ``Sigma_0`` is ``prior_std_m**2`` times a squared-exponential
-  correlation over the basis centres (length ``prior_length_scale`` in phase units, plus a
-  small nugget), block-diagonal over coordinates (the data bring the cross-covariance);
-- ``prior_strength`` ``= nu_0 - d - 1 > 0``: how many demonstrations the prior covariance
-  is worth, ``Psi_0 = prior_strength * Sigma_0`` so that ``E[Sigma_w] = Sigma_0`` a priori;
-- ``kappa_0``: how many demonstrations the prior mean is worth;
-- ``mu_0``: the weights of a seed trajectory (``ProMP.from_seed``, Sec. 4.3.1: the
-  composite-model solution), or, without a seed, the mean of the demonstrations (then
-  ``kappa_0`` has no effect on the mean);
-- ``end_std_m`` (optional): the seed's end point is known to within this std (the known
-  target of the wrist): ``Sigma_0`` is conditioned on the end of those coordinates.
+- ``prior_std_m``: prior std of every coordinate at every phase; ``Sigma_0`` is its square
+  times a squared-exponential correlation over the centres (``prior_length_scale``, phase
+  units, plus a nugget), block-diagonal over coordinates;
+- ``prior_strength = nu_0 - d - 1 > 0``: demonstrations the prior covariance is worth
+  (``Psi_0 = prior_strength * Sigma_0``, so ``E[Sigma_w] = Sigma_0``);
+- ``kappa_0``: demonstrations the prior mean is worth;
+- ``mu_0``: a seed's weights (``ProMP.from_seed``, Sec. 4.3.1), else the demonstrations'
+  mean (then ``kappa_0`` does not affect the mean);
+- ``end_std_m`` (optional): ``Sigma_0`` conditioned on a known end point (wrist target).
 
-The weight distribution is the posterior mean of ``(mu_w, Sigma_w)``::
+The weight distribution is the posterior mean, positive definite for every n >= 0::
 
     mu_w    = (kappa_0 mu_0 + n w_bar) / (kappa_0 + n)
     Sigma_w = (Psi_0 + S + kappa_0 n / (kappa_0 + n) (w_bar - mu_0)(...)^T)
               / (prior_strength + n)
 
-which is positive definite for every n >= 0 because ``Sigma_0`` is. The duration ``T`` of
-the movement gets the analogous normal-inverse-gamma treatment (prior mean = seed duration
-or the demonstrations' mean, prior sd ``duration_prior_std_s``, same pseudo-counts).
+The duration gets the normal-inverse-gamma analogue (prior sd ``duration_prior_std_s``).
+Demonstrations become weights by ridge regression at phases ``(t - t_0) / (t_end - t_0)``;
+their weights and durations are the data storage (Sec. 4.3.2). ``update`` and conditioning
+return NEW ProMPs, so successive posteriors can be compared (KL divergence, Fig. 10E).
 
-A demonstration becomes weights by ridge regression on the basis at phases
-``(t - t_0) / (t_end - t_0)``. The data storage of Sec. 4.3.2 is the list of demonstration
-weights and durations (sufficient for the posterior with a fixed basis); ``update`` returns
-a NEW ProMP with one more demonstration, so a caller can compare successive posteriors
-(KL divergence, Fig. 10E). Conditioning on an observed prefix also returns a new ProMP.
+Defaults: K = 10, width = centre spacing, noise 5 mm, ``prior_std_m`` 5 cm (3 cm around a
+seed: targets compared by prefix evidence need equally wide priors), length scale 0.25,
+``kappa_0`` 0.1, ``prior_strength`` 1, duration prior sd 0.15 s.
 
-Only positions are modelled: eq. (10) stacks velocities too, but the observations here are
-positions and velocities follow from the same weights.
-
-Defaults and why: K = 10 basis functions with width = centre spacing (a ~1 s reach is
-smooth), observation noise 5 mm, ``prior_std_m`` 5 cm for a ProMP learned from
-demonstrations only and 3 cm around a seed (the predictor node's: targets compared by
-their prefix evidence need equally wide priors), ``prior_length_scale`` 0.25, ``kappa_0``
-0.1 (the seed's mean is worth a tenth of a demonstration, the node's) and
-``prior_strength`` 1, duration prior sd 0.15 s.
-
-Frame: the ProMP does not care; it models whatever coordinates it is given. The product
-feeds world-frame positions (REP-103: x forward, y left, z up, metres); a seed from the
-composite model must first be brought into the same frame (the arm-model frame has its
-origin at the shoulder, Sec. 3.2.3).
+Frame-agnostic; the product feeds world-frame positions (REP-103, m), so a composite-model
+seed must first leave the shoulder-origin arm frame (Sec. 3.2.3).
 """
 
 from __future__ import annotations
@@ -78,9 +57,8 @@ from hybrid_predictor.errors import ProMPError, ProMPNotFittedError, ProMPNumeri
 PROMP_SCHEMA = 'promp/1'
 CONVERGENCE_SCHEMA = 'promp_convergence/1'
 
-# Relative nugget added to the squared-exponential prior correlation: the SE matrix over
-# closely spaced centres is numerically singular; 1e-2 keeps its condition number near 1e3
-# (independent per-weight std of 0.1 * prior_std_m, invisible in the roll-outs).
+# Relative nugget on the SE prior correlation, which is numerically singular over close
+# centres (an independent per-weight std of 0.1 * prior_std_m).
 _PRIOR_NUGGET = 1e-2
 
 # Default number of samples of the mean trajectory handed to the IOC (Sec. 4.3.3).
@@ -88,19 +66,7 @@ _DEFAULT_N_STEPS = 100
 
 
 def check_phases(phases: ArrayLike, name: str = 'phases') -> NDArray[np.float64]:
-    """Validate phases: a finite 1-D array.
-
-    Parameters
-    ----------
-    phases : array_like, shape (n,)
-        Phase values; values outside [0, 1] are clipped to it by the basis.
-    name : str
-        Argument name for the error message.
-
-    Returns
-    -------
-    numpy.ndarray, shape (n,)
-        The phases as float64.
+    """Return ``phases`` as a finite float64 (n,) array (the basis clips to [0, 1]).
 
     Raises
     ------
@@ -122,23 +88,9 @@ def check_phases(phases: ArrayLike, name: str = 'phases') -> NDArray[np.float64]
 
 def check_positions(positions_m: ArrayLike, n_rows: int | None, n_cols: int,
                     name: str = 'positions_m') -> NDArray[np.float64]:
-    """Validate a finite ``(n_rows, n_cols)`` array of positions.
+    """Return positions (m) as a finite float64 ``(n_rows, n_cols)`` array.
 
-    Parameters
-    ----------
-    positions_m : array_like, shape (n_rows, n_cols)
-        Positions in m.
-    n_rows : int or None
-        Expected number of rows; None accepts any positive number.
-    n_cols : int
-        Expected number of columns (coordinates).
-    name : str
-        Argument name for the error message.
-
-    Returns
-    -------
-    numpy.ndarray, shape (n_rows, n_cols)
-        The positions as float64.
+    ``n_rows`` None accepts any positive number of rows.
 
     Raises
     ------
@@ -174,13 +126,11 @@ def normalized_basis(phases: ArrayLike, n_basis: int, width: float) -> NDArray[n
     Parameters
     ----------
     phases : array_like, shape (n,)
-        Phases z; clipped to [0, 1] (before the onset the arm is at the start, after the
-        end at the target).
+        Clipped to [0, 1] (at the start before onset, at the target after the end).
     n_basis : int
-        Number of basis functions K, centres evenly spaced over [0, 1].
+        K, centres evenly spaced over [0, 1].
     width : float
-        Standard deviation of each Gaussian, in phase units (>= 1/20 of the centre
-        spacing, so that the nearest activation never underflows).
+        Gaussian std, phase units (>= 1/20 of the centre spacing, see :func:`check_width`).
 
     Returns
     -------
@@ -215,9 +165,8 @@ def check_width(width: float, n_basis: int) -> None:
 
 def _basis_unchecked(z: NDArray[np.float64], centres: NDArray[np.float64],
                      inv_width: float) -> NDArray[np.float64]:
-    # The hot path of online prediction: as few numpy calls as possible. With width >=
-    # spacing / 20 the nearest centre's exponent is >= -50, so no max-shift is needed.
-    # minimum(maximum()) is np.clip without its dispatch overhead (same values).
+    # Online hot path. width >= spacing / 20 keeps the nearest exponent >= -50 (no
+    # max-shift); minimum(maximum()) is np.clip without its dispatch overhead.
     activations = np.subtract.outer(np.minimum(np.maximum(z, 0.0), 1.0), centres)
     activations *= activations
     activations *= -0.5 * inv_width * inv_width
@@ -227,19 +176,7 @@ def _basis_unchecked(z: NDArray[np.float64], centres: NDArray[np.float64],
 
 
 def group_blocks(full: NDArray[np.float64], group_size: int) -> NDArray[np.float64]:
-    """Cut per-step D x D covariances into the blocks of each point.
-
-    Parameters
-    ----------
-    full : numpy.ndarray, shape (n, D, D)
-    group_size : int
-        Coordinates per point (3 for xyz), a divisor of D.
-
-    Returns
-    -------
-    numpy.ndarray, shape (n, D // group_size, group_size, group_size)
-
-    """
+    """Cut (n, D, D) covariances into per-point blocks, (n, D // g, g, g); g divides D."""
     n_groups = full.shape[1] // group_size
     out = np.empty((full.shape[0], n_groups, group_size, group_size))
     for j in range(n_groups):
@@ -258,11 +195,9 @@ def _cholesky(matrix: NDArray[np.float64], what: str) -> tuple[NDArray[np.float6
 
 
 def cholesky_lower(matrix: NDArray[np.float64], what: str) -> NDArray[np.float64]:
-    """Lower Cholesky factor of a symmetric positive-definite matrix (LAPACK ``potrf``).
+    """Return the lower Cholesky factor of an SPD matrix (LAPACK ``potrf``).
 
-    The same factorisation as ``scipy.linalg.cho_factor`` without its wrapper overhead
-    (about 15 us per call here, a tenth of the per-sample budget); the upper triangle of the
-    result is garbage, as with ``cho_factor``.
+    ``cho_factor`` without its wrapper overhead; the upper triangle is garbage.
 
     Raises
     ------
@@ -285,7 +220,7 @@ def cholesky_solve(lower: NDArray[np.float64], rhs: NDArray[np.float64]) -> NDAr
 
 
 def inverse_from_cholesky(lower: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Symmetric inverse of A from its lower Cholesky factor (LAPACK ``potri``), (n, n)."""
+    """Return the symmetric inverse of A from its lower Cholesky factor (LAPACK ``potri``)."""
     inverse, _ = dpotri(lower, lower=1)
     # potri fills the lower triangle only.
     return np.tril(inverse) + np.tril(inverse, -1).T
@@ -308,52 +243,35 @@ class ProMP:
 
     Parameters
     ----------
-    n_dims : int
-        Number of coordinates D (6 = elbow + wrist, 9 with the shoulder).
-    n_basis : int
-        Basis functions per coordinate K (>= 2).
+    n_dims, n_basis : int
+        D and K (>= 2); the other priors are explained in the module docstring.
     width : float, optional
-        Basis width (std in phase units); default the centre spacing ``1 / (K - 1)``.
+        Basis std, phase units; default the centre spacing ``1 / (K - 1)``.
     ridge : float
-        Ridge coefficient of the demonstration -> weights regression (basis values are in
-        [0, 1], so it is relative to about ``n_samples / K``).
+        Ridge coefficient of the demonstration -> weights regression.
     noise_std_m : float or sequence of float
-        Observation noise std per coordinate (eq. 10: ``Sigma_y``), m; the default 5 mm is
-        about the marker-reconstruction error of the dataset.
-    prior_std_m : float
-        Prior std of each coordinate at every phase, m (see the module docstring).
-    prior_length_scale : float
-        Correlation length of the prior over the basis centres, phase units.
-    kappa_0 : float
-        Prior mean worth, in demonstrations (> 0).
-    prior_strength : float
-        Prior covariance worth, in demonstrations: ``nu_0 - d - 1`` (> 0).
-    duration_prior_std_s : float
-        Prior std of the movement duration, s.
+        Observation noise std per coordinate (``Sigma_y``, eq. 10), m.
+    prior_std_m, prior_length_scale, kappa_0, prior_strength, duration_prior_std_s : float
+        m, phase units, demonstrations, demonstrations, s.
     end_std_m : float, optional
-        The prior mean's end point is known to within this std, m (a known target): the
-        prior covariance ``Sigma_0`` is conditioned on an observation of the end (phase 1)
-        of the ``end_dims`` coordinates with this noise. Only the covariance changes
-        (conditioning on the prior mean's own end moves no mean). None (default): no such
-        knowledge.
+        Std of the known end (phase 1) of the ``end_dims`` coordinates (default all), m;
+        changes ``Sigma_0`` only, not the mean.
     end_dims : sequence of int, optional
-        Coordinates whose end is known; default all.
 
     Attributes
     ----------
     weight_mean_ : numpy.ndarray, shape (D*K,)
     weight_cov_ : numpy.ndarray, shape (D*K, D*K)
     duration_mean_s_, duration_std_s_ : float
-        Posterior mean duration and its std (spread of T over movements), s.
+        Posterior duration mean and spread over movements, s.
     demo_weights_ : numpy.ndarray, shape (n_demos, D*K)
-        The data storage (Sec. 4.3.2): weights of all demonstrations so far.
     demo_durations_s_ : numpy.ndarray, shape (n_demos,)
+        The data storage (Sec. 4.3.2).
     prior_mean_ : numpy.ndarray, shape (D*K,), or None
-        Seed weights mu_0; None = the demonstrations' mean.
     prior_duration_s_ : float or None
-        Seed duration; None = the demonstrations' mean.
+        Seed weights and duration; None = the demonstrations' mean.
     conditioned_ : bool
-        True for the result of a conditioning (no storage; ``update`` is refused).
+        Result of a conditioning (no storage; ``update`` is refused).
 
     """
 
@@ -415,18 +333,18 @@ class ProMP:
 
     @property
     def n_weights(self) -> int:
-        """Length of the weight vector, D*K."""
+        """Return D*K, the length of the weight vector."""
         return self.n_dims * self.n_basis
 
     @property
     def basis_width(self) -> float:
-        """Basis width actually used (std in phase units)."""
+        """Return the basis width in use (std, phase units)."""
         return default_width(self.n_basis) if self.width is None else self.width
 
     @property
     def noise_std_per_dim_m(self) -> NDArray[np.float64]:
-        """Observation noise std per coordinate, (D,) m."""
-        # Cached because it runs per conditioning; recomputed if the attribute was reset.
+        """Return the observation noise std per coordinate, (D,) m."""
+        # Cached (runs per conditioning); recomputed if the attribute was reset.
         if self._noise_cache[0] is not self.noise_std_m:
             self._noise_cache = (self.noise_std_m, _as_noise(self.noise_std_m, self.n_dims))
         return self._noise_cache[1]
@@ -460,7 +378,7 @@ class ProMP:
             raise ProMPNotFittedError(msg)
 
     def prior_cov(self) -> NDArray[np.float64]:
-        """Prior weight covariance ``Sigma_0`` (see the module docstring), (D*K, D*K)."""
+        """Return the prior weight covariance ``Sigma_0``, (D*K, D*K)."""
         centres = basis_centres(self.n_basis)
         diff = (centres[:, None] - centres[None, :]) / self.prior_length_scale
         block = np.exp(-0.5 * diff ** 2) + _PRIOR_NUGGET * np.eye(self.n_basis)
@@ -468,8 +386,7 @@ class ProMP:
         block *= self.prior_std_m ** 2
         cov = np.kron(np.eye(self.n_dims), block)
         if self.end_std_m is not None:
-            # Known end (eq. 12 conditioning at phase 1): the prior is block-diagonal, so
-            # each known coordinate's block gets the same rank-one update.
+            # Known end (eq. 12 at phase 1): same rank-one update on each known block.
             phi = self.basis_unchecked(np.ones(1))[0]
             gain = block @ phi
             known = block - np.outer(gain, gain) / (phi @ gain + self.end_std_m ** 2)
@@ -488,10 +405,8 @@ class ProMP:
         Parameters
         ----------
         times_s : array_like, shape (n,)
-            Strictly increasing sample times, s; the demonstration spans onset (first) to
-            end (last), so its duration is ``times_s[-1] - times_s[0]``.
+            Strictly increasing, s, from onset (first) to end (last).
         positions_m : array_like, shape (n, D)
-            Positions, m.
 
         Returns
         -------
@@ -518,19 +433,8 @@ class ProMP:
             positions_m: Sequence[ArrayLike]) -> ProMP:
         """Learn the weight and duration distributions from demonstrations.
 
-        Replaces the data storage by these demonstrations; the prior (seed) is kept.
-
-        Parameters
-        ----------
-        times_s : sequence of array_like, each shape (n_i,)
-            Sample times of each demonstration (onset to end), s.
-        positions_m : sequence of array_like, each shape (n_i, D)
-            Positions of each demonstration, m.
-
-        Returns
-        -------
-        ProMP
-            self.
+        Replaces the data storage, keeps the prior (seed). ``times_s[i]`` (n_i,) s and
+        ``positions_m[i]`` (n_i, D) m as in :meth:`weights_from_demo`. Returns self.
 
         Raises
         ------
@@ -558,18 +462,7 @@ class ProMP:
     def update(self, times_s: ArrayLike, positions_m: ArrayLike) -> ProMP:
         """Return a NEW ProMP whose storage holds one more demonstration (Sec. 4.3.2).
 
-        The posterior is recomputed from the prior and all stored demonstrations; this
-        ProMP is unchanged, so the caller can compare the two (``kl_divergence``).
-
-        Parameters
-        ----------
-        times_s : array_like, shape (n,)
-        positions_m : array_like, shape (n, D)
-
-        Returns
-        -------
-        ProMP
-
+        This ProMP is unchanged; arguments as in :meth:`weights_from_demo`.
         """
         if self.conditioned_:
             msg = ('update: expected a learned ProMP, got a conditioned one; update the '
@@ -591,19 +484,18 @@ class ProMP:
         Parameters
         ----------
         seed_positions_m : array_like, shape (n, D)
-            Seed trajectory (the composite model's ``t*_alpha``), sampled evenly from onset
-            to end, m.
+            The composite model's ``t*_alpha``, evenly sampled from onset to end, m.
         duration_s : float
-            Duration of the seed movement, s: the prior mean of the duration.
+            Seed duration (the prior mean duration), s.
         prior_std_m : float
-            Prior std around the seed, m (wide: the seed carries no variance information).
+            Prior std around the seed, m.
         **hyperparameters
-            Other constructor arguments (``n_basis``, ``kappa_0``, ...).
+            Other constructor arguments.
 
         Returns
         -------
         ProMP
-            Fitted with zero demonstrations: mean = seed weights, covariance = Sigma_0.
+            Zero demonstrations: mean = seed weights, covariance = Sigma_0.
 
         """
         seed = np.asarray(seed_positions_m, dtype=np.float64)
@@ -671,21 +563,9 @@ class ProMP:
     def from_weight_distribution(self, mean: ArrayLike, cov: ArrayLike,
                                  duration_mean_s: float = 1.0,
                                  duration_std_s: float = 0.15) -> ProMP:
-        """Set the weight distribution directly (no storage, like a conditioned ProMP).
+        """Set the weight distribution directly, as if conditioned; return self.
 
-        Parameters
-        ----------
-        mean : array_like, shape (D*K,)
-        cov : array_like, shape (D*K, D*K)
-            Positive definite.
-        duration_mean_s, duration_std_s : float
-            Duration distribution, s.
-
-        Returns
-        -------
-        ProMP
-            self.
-
+        ``mean`` (D*K,), ``cov`` (D*K, D*K) positive definite, durations in s.
         """
         mean = np.asarray(mean, dtype=np.float64)
         cov = np.asarray(cov, dtype=np.float64)
@@ -721,47 +601,33 @@ class ProMP:
         return self._precision_cache
 
     def mean_from_basis(self, phi: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Mean positions for a precomputed basis ``phi`` (n, K) -> (n, D) (eq. 12)."""
+        """Return mean positions for a precomputed basis ``phi`` (n, K), (n, D) (eq. 12)."""
         self._check_fitted()
         return phi @ self.weight_mean_.reshape(self.n_dims, self.n_basis).T
 
     def cov_blocks_from_basis(self, phi: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Per-step D x D covariance for a precomputed basis (n, K) -> (n, D, D), m^2.
-
-        Eq. (12) without ``Sigma_y``: the uncertainty of the movement itself.
-        """
+        """Return the per-step covariance for a basis (n, K), (n, D, D) m^2, eq. 12 w/o Sigma_y."""
         self._check_fitted()
         n, k = phi.shape
         d = self.n_dims
-        # cov[t, a, b] = sum_kl phi[t, k] phi[t, l] S[a, k, b, l]: one GEMM of the per-step
-        # outer products (n, K*K) with S reordered to (K*K, D*D), instead of D*D small ones.
+        # cov[t, a, b] = sum_kl phi[t, k] phi[t, l] S[a, k, b, l] as one GEMM.
         outer = (phi[:, :, None] * phi[:, None, :]).reshape(n, k * k)
         cov = self.weight_cov_.reshape(d, k, d, k).transpose(1, 3, 0, 2).reshape(k * k, d * d)
         return (outer @ cov).reshape(n, d, d)
 
     def mean_trajectory(self, phases: ArrayLike) -> NDArray[np.float64]:
-        """Mean positions at phases, (n, D) m (eq. 12)."""
+        """Return mean positions at phases, (n, D) m (eq. 12)."""
         return self.mean_from_basis(self.basis(phases))
 
     def var_trajectory(self, phases: ArrayLike) -> NDArray[np.float64]:
-        """Per-coordinate variance at phases, (n, D) m^2 (eq. 12 without Sigma_y)."""
+        """Return per-coordinate variance at phases, (n, D) m^2."""
         blocks = self.cov_blocks_from_basis(self.basis(phases))
         return np.maximum(np.diagonal(blocks, axis1=1, axis2=2), 0.0)
 
     def cov_blocks(self, phases: ArrayLike, group_size: int = 3) -> NDArray[np.float64]:
-        """Per-step covariance of each point (groups of ``group_size`` coordinates).
+        """Return per-point covariance blocks at phases, (n, D // g, g, g) m^2.
 
-        Parameters
-        ----------
-        phases : array_like, shape (n,)
-        group_size : int
-            Coordinates per point (3 for xyz); must divide D.
-
-        Returns
-        -------
-        numpy.ndarray, shape (n, D // group_size, group_size, group_size)
-            m^2; block ``[t, j]`` is the covariance of point j (e.g. 0 = elbow, 1 = wrist).
-
+        ``group_size`` g (3 for xyz) must divide D; block ``[t, j]`` is point j (0 = elbow).
         """
         return self._group_blocks(self.cov_blocks_from_basis(self.basis(phases)), group_size)
 
@@ -772,7 +638,7 @@ class ProMP:
         return group_blocks(full, group_size)
 
     def trajectory_basis(self, phases: ArrayLike) -> NDArray[np.float64]:
-        """Joint observation matrix of a roll-out, time-major rows, (n*D, D*K)."""
+        """Return the joint observation matrix of a roll-out, time-major, (n*D, D*K)."""
         phi = self.basis(phases)
         n = phi.shape[0]
         psi = np.zeros((n, self.n_dims, self.n_dims, self.n_basis))
@@ -781,7 +647,7 @@ class ProMP:
         return psi.reshape(n * self.n_dims, self.n_weights)
 
     def cov_trajectory(self, phases: ArrayLike) -> NDArray[np.float64]:
-        """Full joint covariance of the positions at phases, (n*D, n*D) m^2, time-major."""
+        """Return the joint covariance of positions at phases, (n*D, n*D) m^2, time-major."""
         self._check_fitted()
         psi = self.trajectory_basis(phases)
         cov = psi @ self.weight_cov_ @ psi.T
@@ -789,14 +655,14 @@ class ProMP:
 
     def rollout(self, phases: ArrayLike,
                 group_size: int = 3) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Mean and per-point covariance blocks at phases: (n, D) m and (n, G, g, g) m^2."""
+        """Return mean (n, D) m and per-point covariance blocks (n, G, g, g) m^2."""
         phi = self.basis(phases)
         return (self.mean_from_basis(phi),
                 self._group_blocks(self.cov_blocks_from_basis(phi), group_size))
 
     def sample_trajectories(self, phases: ArrayLike, n_samples: int,
                             rng: np.random.Generator) -> NDArray[np.float64]:
-        """Draw trajectories: weights from ``N(mu_w, Sigma_w)``, (n_samples, n, D) m."""
+        """Draw trajectories from ``N(mu_w, Sigma_w)``, (n_samples, n, D) m."""
         self._check_fitted()
         factor = _cholesky(self.weight_cov_, 'weight covariance')[0]
         lower = np.tril(factor)
@@ -808,19 +674,10 @@ class ProMP:
     def mean_duration_trajectory(
             self, n_samples: int = _DEFAULT_N_STEPS
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Mean trajectory ``t_m`` over the mean duration (Sec. 4.3.3, input of the IOC).
+        """Return the mean trajectory ``t_m`` over the mean duration (Sec. 4.3.3, IOC input).
 
-        Parameters
-        ----------
-        n_samples : int
-            Evenly spaced samples from onset to end (>= 2).
-
-        Returns
-        -------
-        times_s : numpy.ndarray, shape (n_samples,)
-            From 0 to ``duration_mean_s_``.
-        positions_m : numpy.ndarray, shape (n_samples, D)
-
+        ``n_samples`` (>= 2) even samples: times (n_samples,) s from 0 to
+        ``duration_mean_s_`` and positions (n_samples, D) m.
         """
         self._check_fitted()
         if n_samples < 2:
@@ -858,25 +715,9 @@ class ProMP:
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
         """Return the posterior precision, information vector and ``y^T R^-1 y``.
 
-        ``Lambda = Sigma_w^-1 + H^T R^-1 H`` and ``eta = Sigma_w^-1 mu_w + H^T R^-1 y``;
-        ``H^T R^-1 H`` is block-diagonal (``phi^T phi / sigma_d^2`` on each observed
-        coordinate), so this costs O(m K^2) plus one copy of the precision.
-
-        Parameters
-        ----------
-        phi : numpy.ndarray, shape (m, K)
-            Basis at the observed phases.
-        positions_m : numpy.ndarray, shape (m, len(dims))
-        dims : numpy.ndarray of int, shape (len(dims),)
-            Observed coordinates.
-        noise_std_m : numpy.ndarray, shape (len(dims),)
-
-        Returns
-        -------
-        precision : numpy.ndarray, shape (D*K, D*K)
-        info_vector : numpy.ndarray, shape (D*K,)
-        weighted_sq : float
-
+        ``Lambda = Sigma_w^-1 + H^T R^-1 H`` (D*K, D*K), ``eta = Sigma_w^-1 mu_w + H^T R^-1 y``
+        (D*K,); O(m K^2) as ``H^T R^-1 H`` is block-diagonal. ``phi`` (m, K), ``positions_m``
+        (m, len(dims)), ``noise_std_m`` (len(dims),).
         """
         precision, precision_mean = self.weight_precision()
         inv_var = 1.0 / noise_std_m ** 2
@@ -895,23 +736,20 @@ class ProMP:
         Parameters
         ----------
         phases : array_like, shape (m,)
-            Phases of the observations (time since onset / duration).
         positions_m : array_like, shape (m, len(dims))
-            Observed positions, m.
+            m.
         dims : sequence of int, optional
             Observed coordinates; default all D.
         noise_std_m : float or sequence of float (D,), optional
-            Observation noise std; default the ProMP's ``noise_std_m``.
+            Default the ProMP's ``noise_std_m``.
         method : {'information', 'standard'}
-            ``'information'``: ``Sigma' = (Sigma_w^-1 + H^T R^-1 H)^-1``, a (D*K)^2 Cholesky
-            whatever m is; ``'standard'``: gain form with the ``(m*len(dims))^2``
-            innovation covariance ``H Sigma_w H^T + R``. Both give the same result.
+            Same result: a (D*K)^2 Cholesky of the precision, or the gain form with the
+            ``(m*len(dims))^2`` innovation covariance.
 
         Returns
         -------
         ProMP
-            A new, conditioned ProMP (``conditioned_`` True) with the same duration
-            distribution.
+            New, ``conditioned_`` True, same duration distribution.
 
         """
         phi, y, dim_index, noise = self._observation_setup(phases, positions_m, dims,
@@ -929,21 +767,8 @@ class ProMP:
                                  cov: NDArray[np.float64]) -> ProMP:
         """Return a NEW conditioned ProMP with this weight distribution (not validated).
 
-        For results of a conditioning done elsewhere (the phase estimator's information
-        form): a shallow copy keeps the hyperparameters, the prior and the duration
-        distribution without re-validating them, as this runs once per sample online.
-
-        Parameters
-        ----------
-        mean : numpy.ndarray, shape (D*K,)
-        cov : numpy.ndarray, shape (D*K, D*K)
-            Symmetric positive definite (the caller's responsibility).
-
-        Returns
-        -------
-        ProMP
-            ``conditioned_`` True, no storage.
-
+        For a conditioning done elsewhere (the phase estimator), once per sample online: a
+        shallow copy. ``mean`` (D*K,), ``cov`` (D*K, D*K) must be SPD (caller's duty).
         """
         new = copy.copy(self)
         new.weight_mean_ = mean
@@ -979,22 +804,9 @@ class ProMP:
     def log_marginal_likelihood(self, phases: ArrayLike, positions_m: ArrayLike, *,
                                 dims: Sequence[int] | None = None,
                                 noise_std_m: float | Sequence[float] | None = None) -> float:
-        """Log density of observations under the ProMP, ``log N(y | H mu_w, H Sigma_w H^T + R)``.
+        """Return ``log N(y | H mu_w, H Sigma_w H^T + R)`` (natural log) of observations.
 
-        Computed in information form (matrix determinant lemma), O((D*K)^3) for any m.
-
-        Parameters
-        ----------
-        phases : array_like, shape (m,)
-        positions_m : array_like, shape (m, len(dims))
-        dims, noise_std_m
-            As in :meth:`condition_position`.
-
-        Returns
-        -------
-        float
-            Natural log.
-
+        Information form, O((D*K)^3) for any m; arguments as in :meth:`condition_position`.
         """
         phi, y, dim_index, noise = self._observation_setup(phases, positions_m, dims,
                                                            noise_std_m)
@@ -1013,11 +825,7 @@ class ProMP:
     # ------------------------------------------------------------------ persistence
 
     def to_dict(self) -> dict[str, Any]:
-        """Return the JSON-serialisable state (hyperparameters, prior, storage).
-
-        A learned ProMP is stored by its data storage (the posterior is recomputed on
-        load); a conditioned one by its weight distribution.
-        """
+        """Return the JSON state: storage if learned, weight distribution if conditioned."""
         self._check_fitted()
         state: dict[str, Any] = {
             'schema': PROMP_SCHEMA,
@@ -1083,26 +891,14 @@ def add_observation_information(lam: NDArray[np.float64], eta: NDArray[np.float6
                                 n_basis: int) -> None:
     """Add ``H^T R^-1 H`` and ``H^T R^-1 y`` of observations in place.
 
-    Parameters
-    ----------
-    lam : numpy.ndarray, shape (D*K, D*K) or (C, D*K, D*K)
-        Precision(s), updated in place (C: a batch, e.g. candidate durations).
-    eta : numpy.ndarray, shape (D*K,) or (C, D*K)
-        Information vector(s), updated in place.
-    gram : numpy.ndarray, shape (K, K) or (C, K, K)
-        ``sum_i phi_i phi_i^T`` over the observed samples.
-    proj : numpy.ndarray, shape (K, len(dims)) or (C, K, len(dims))
-        ``sum_i phi_i y_i^T``.
-    dims : numpy.ndarray of int, shape (len(dims),)
-    inv_var : numpy.ndarray, shape (len(dims),)
-        ``1 / sigma_d^2`` of the observed coordinates.
-    n_basis : int
-
+    ``lam`` (D*K, D*K) and ``eta`` (D*K,), optionally with a leading batch axis C (e.g.
+    candidate durations) shared by ``gram = sum phi phi^T`` (K, K) and ``proj = sum phi y^T``
+    (K, len(dims)); ``inv_var`` is ``1 / sigma_d^2`` of the observed ``dims``.
     """
     n_weights = lam.shape[-1]
     n_dims = n_weights // n_basis
     batch = lam.shape[:-2]
-    # One fancy-indexed add for all observed coordinates instead of a loop over them.
+    # One fancy-indexed add for all observed coordinates.
     lam_blocks = lam.reshape(batch + (n_dims, n_basis, n_dims, n_basis))
     eta_blocks = eta.reshape(batch + (n_dims, n_basis))
     scaled_gram = gram[..., None, :, :] * inv_var[:, None, None]  # (..., len(dims), K, K)
@@ -1121,21 +917,9 @@ def _logdet_spd(matrix: NDArray[np.float64]) -> float:
 
 
 def kl_divergence(p: ProMP, q: ProMP) -> float:
-    """KL divergence ``KL(p || q)`` between the weight distributions of two ProMPs, nats.
+    """Return ``KL(p || q)`` (nats, >= 0) of the weight distributions of two ProMPs.
 
-    ``0.5 [tr(Sq^-1 Sp) + (mu_q - mu_p)^T Sq^-1 (mu_q - mu_p) - d + ln det Sq - ln det Sp]``
-    (Fig. 10E compares each updated distribution with the previous one).
-
-    Parameters
-    ----------
-    p, q : ProMP
-        Fitted, with the same number of weights.
-
-    Returns
-    -------
-    float
-        >= 0; 0 for identical distributions.
-
+    Both fitted, same weight count; Fig. 10E compares each update with its predecessor.
     """
     p._check_fitted()
     q._check_fitted()
@@ -1155,26 +939,9 @@ def kl_divergence(p: ProMP, q: ProMP) -> float:
 class ConvergenceMonitor:
     """Decide when successive ProMP posteriors have converged (Sec. 4.3.3, Fig. 10E).
 
-    Rule: converged once the KL divergence between each posterior and the previous one,
-    divided by the number of weights D*K, has stayed below ``threshold`` for
-    ``n_consecutive`` consecutive updates. Per weight, because the KL of a d-dimensional
-    Gaussian grows with d. For a stationary stream the successive KL per weight falls
-    roughly like ``1 / (2 n^2)`` plus the scatter of single demonstrations, so the defaults
-    (0.01 nats per weight, 3 in a row) fire after about 10-15 updates, the paper's
-    "after around 10 iterations" (Fig. 10E); a stream whose behaviour keeps wandering
-    (each movement far outside the current distribution) keeps the KL above it.
-
-    Parameters
-    ----------
-    threshold : float
-        KL per weight, nats (> 0).
-    n_consecutive : int
-        Consecutive updates below the threshold (>= 1).
-
-    Attributes
-    ----------
-    kl_history_ : list of float
-        ``KL(new || previous)`` (total, nats) of each update against its predecessor.
+    Converged once ``KL(new || previous) / (D*K)`` (per weight: the KL grows with the
+    dimension) stayed below ``threshold`` (nats, > 0) for ``n_consecutive`` (>= 1) updates.
+    ``kl_history_`` holds the total KL (nats) of each update.
 
     """
 
@@ -1205,11 +972,7 @@ class ConvergenceMonitor:
                 and all(kl / n_weights < self.threshold for kl in recent))
 
     def to_dict(self) -> dict[str, Any]:
-        """Return the JSON-serialisable state (rule parameters and KL history).
-
-        The previous posterior is not included: persist the ProMP itself with
-        :meth:`ProMP.to_dict` and hand it back to :meth:`from_dict`.
-        """
+        """Return the JSON state; the previous posterior is not included (persist it apart)."""
         return {'schema': CONVERGENCE_SCHEMA, 'threshold': self.threshold,
                 'n_consecutive': self.n_consecutive, 'kl_history': list(self.kl_history_)}
 

@@ -1,74 +1,39 @@
 """Seed a ProMP for a new task from the composite model (paper Sec. 4.3.1, Fig. 4).
 
-For a new reaching task the start posture is observed and the target is known as a world
-wrist position. The seeder runs the chain of Fig. 4:
+From the observed start posture and a known target wrist position (world frame):
 
-1. ``q_s = G(t_s, t_e, t_w)``: the observation transform of the start posture
-   (Sec. 3.2.3, :func:`ioc_worker.arm_model.observe_joint_angles`);
-2. ``q_e``: inverse kinematics of the arm model for the target wrist position relative to
-   the shoulder, with the person's segment lengths (:func:`inverse_kinematics`);
-3. ``alpha* = GPR(q_s, q_e)`` (eq. 9): the mean of the person's weight model, or default
-   weights without one; only the mean is used, as in Sec. 4.3.1;
-4. the duration ``T``: given, the mean of the person's previous durations, or a linear
-   model of the reach distance fitted on the UE-ADL reaches (:class:`DurationModel`);
-5. the OCP (eq. 3, 5) for ``alpha*`` with the task's scale factors (eq. 6, balancing form,
-   as the IOC identified alpha with them) gives ``q*_alpha(t)``; forward kinematics with
-   the person's lengths gives elbow and wrist in the model frame, mapped to the world frame
-   at the shoulder;
-6. :meth:`hybrid_predictor.promp.ProMP.from_seed` centres the ProMP prior on that
-   trajectory with a wide variance (``prior_std_m``).
+1. ``q_s = G(t_s, t_e, t_w)`` (Sec. 3.2.3, :func:`ioc_worker.arm_model.observe_joint_angles`);
+2. ``q_e``: inverse kinematics for the target relative to the shoulder
+   (:func:`inverse_kinematics`);
+3. ``alpha* = GPR(q_s, q_e)`` (eq. 9): the person model's mean, else default weights;
+4. ``T``: given, the mean of previous durations, or :class:`DurationModel`;
+5. the OCP (eq. 3, 5) with the task's scale factors (eq. 6, as in the IOC) gives
+   ``q*_alpha(t)``, drawn in the world frame by forward kinematics;
+6. :meth:`hybrid_predictor.promp.ProMP.from_seed` centres a wide prior on it.
 
-ProMP coordinates
------------------
-Nine, world frame: shoulder xyz, elbow xyz, wrist xyz (the points 0, 1, 2 of the published
-``prediction/distribution`` PointCloud2), sampled at ``n_samples`` evenly spaced times from
-onset (0) to the end (T), which is how :meth:`ProMP.from_seed` reads a seed.
+The ProMP has nine world-frame coordinates, shoulder, elbow, wrist xyz (points 0-2 of
+``prediction/distribution``), sampled evenly from onset (0) to T.
 
-Shoulder (a documented deviation from a fixed shoulder)
--------------------------------------------------------
-The arm model has no torso, yet on real reaches the shoulder moves several cm and many
-targets lie beyond the arm's length from the *start* shoulder. The seeder therefore moves
-the shoulder along the straight line ``shoulder_lean_ratio * (target - start wrist)`` with
-a minimum-jerk time course (the ratio is a least-squares fit of the observed shoulder
-displacement against the wrist displacement). ``shoulder_lean_ratio = 0`` keeps the
-shoulder fixed at its observed position, as the paper's relative trajectories do.
+Shoulder (a documented deviation): the model has no torso, but real shoulders move and
+targets often lie beyond the arm from the start shoulder. The shoulder therefore moves by
+``shoulder_lean_ratio * (target - start wrist)`` (least-squares fit on observed reaches)
+with a minimum-jerk profile; 0 keeps it fixed, as in the paper. A target still beyond
+``reach_limit_ratio`` of the reach is handled by ``out_of_reach``: ``'lean'`` (the shoulder
+moves further, the wrist ends at the target), ``'clamp'`` (the target moves onto the
+reachable sphere, see ``Seed.target_shortfall_m``) or ``'raise'``
+(:class:`UnreachableTargetError`).
 
-A target still beyond ``reach_limit_ratio`` of the arm's reach is handled by
-``out_of_reach``:
+Elbow swivel: the 3-DoF model fixes the elbow by the wrist; a real one also turns about the
+shoulder-wrist axis. ``elbow_swivel='least_motion'`` turns each seed elbow to the point of
+that circle nearest the observed start elbow (:func:`least_motion_elbow`).
 
-- ``'lean'`` (default): the shoulder moves further towards the target until it is within
-  the limit (the trunk leans); the wrist still ends exactly at the target;
-- ``'clamp'``: the target is moved onto the reachable sphere; ``Seed.target_shortfall_m``
-  says by how much;
-- ``'raise'``: :class:`UnreachableTargetError`.
+Start anchoring (``anchor_start``): the observed-minus-model start offsets of elbow and
+wrist (measured vs. observed segment lengths) are added with weight ``1 - s(t / T)``, so the
+seed starts at the observed posture and still ends at the target.
 
-Elbow swivel
-------------
-The 3-DoF model's arm plane contains the forward axis through the shoulder, so its elbow
-is fixed by the wrist; a real elbow also turns about the shoulder-wrist axis (the swivel
-angle, humeral rotation). With ``elbow_swivel='least_motion'`` (default) every elbow of the
-seed is turned about its shoulder-wrist axis to the point of its circle nearest the
-observed start elbow (:func:`least_motion_elbow`): the segment lengths and the wrist stay,
-and the elbow moves as little as the wrist and shoulder allow, the Cartesian counterpart of
-the inverse kinematics' least joint excursion.
-
-Start anchoring
----------------
-``q_s`` drawn with the person's measured lengths differs from the observed elbow and wrist
-by the difference between the observed and the measured segment lengths. With
-``anchor_start`` the start offsets of elbow and wrist are added with weight ``1 - s(t / T)``
-(``s`` the minimum-jerk profile), so the seed starts exactly at the observed posture and
-the wrist still ends at the target.
-
-Inverse kinematics
-------------------
-The wrist fixes the elbow angle by the law of cosines and the arm plane (it contains the
-forward axis through the shoulder and the wrist); the elbow then has two branches in the
-plane, and every posture has a second description with ``q1 + pi``. Of the candidates
-inside the joint limits the one closest to the start posture in joint space (least sum of
-squared angle changes) is taken: the smallest joint excursion, which keeps the elbow on the
-side it started on (with ``q3 >= 0`` by the limits only one description survives per
-branch).
+Inverse kinematics: the wrist fixes the elbow angle (law of cosines) and the arm plane;
+of the in-limit candidates (two elbow branches, ``q1 + pi`` descriptions) the one with the
+least squared joint change from the start posture is taken, keeping the elbow's side.
 """
 
 from __future__ import annotations
@@ -95,9 +60,8 @@ from ioc_worker.ocp import OcpConfig, OcpSolution, ReachingOcp
 from ioc_worker.person_model import PersonModel
 from reach_common.settings import check_settings, setting
 
-# Number of the ProMP's coordinates: shoulder, elbow, wrist xyz (PointCloud2 points 0-2).
 SEED_DIMS = 9
-# The wrist's coordinates among them (the known target is a wrist position).
+# The wrist's coordinates (the known target).
 WRIST_DIMS = (6, 7, 8)
 OUT_OF_REACH_POLICIES = ('lean', 'clamp', 'raise')
 ELBOW_SWIVEL_POLICIES = ('least_motion', 'model')
@@ -113,10 +77,9 @@ _SWIVEL_TOL_M = 1e-9
 
 @dataclass(frozen=True)
 class DurationModel:
-    """Reach duration from the wrist travel distance: ``T = a + b * d`` (Sec. 4.3.1).
+    """Reach duration from the wrist travel: ``T = a + b * d`` (Sec. 4.3.1).
 
-    Use a person's previous durations whenever there are some: the person matters more
-    than the distance.
+    Prefer a person's previous durations when there are some.
     """
 
     # a and b: least-squares fit on the UE-ADL reach windows (docs/tuning/prediction.md).
@@ -145,10 +108,9 @@ class DurationModel:
 class SeedConfig:
     """Settings of :class:`CompositeModelSeeder` (``seeding.seed.*``).
 
-    With ``spread_samples`` n > 0 and a person model, n weight vectors are drawn from the
-    GPR's predictive distribution at (q_s, q_e) and each one's OCP is solved (warm started,
-    same S); the RMS deviation of these trajectories from the seed
-    (``Seed.weight_spread_m``) is added to ``prior_std_m`` in quadrature.
+    ``spread_samples`` n > 0 (with a person model): the RMS deviation of the OCP solutions
+    of n GPR weight samples (``Seed.weight_spread_m``) is added to ``prior_std_m`` in
+    quadrature.
     """
 
     # About the spread of repetitions plus the seed's error (docs/tuning/prediction.md).
@@ -211,37 +173,29 @@ class Seed:
     Attributes
     ----------
     promp : ProMP
-        9 coordinates (shoulder, elbow, wrist xyz, world frame), no demonstration yet.
+        9 world-frame coordinates, no demonstration yet.
     q_start_rad, q_end_rad : ndarray, shape (3,)
-        ``q_s`` (observed, clipped into the joint limits) and ``q_e`` (inverse kinematics).
+        ``q_s`` (clipped into the joint limits) and ``q_e``.
     alpha : ndarray, shape (5,)
         ``alpha*`` in ``BASIC_COSTS`` order, on the simplex.
     duration_s : float
-        T.
     duration_source : str
         ``'given'``, ``'previous'`` or ``'model'``.
     t_s : ndarray, shape (n,)
-        Sample times of the seed, 0 to T.
+        0 to T, s.
     positions_m : ndarray, shape (n, 9)
-        The seed trajectory ``t*_alpha``: shoulder, elbow, wrist, world frame.
-    target_m : ndarray, shape (3,)
-        The wrist end actually used (the target, or its clamp).
+        ``t*_alpha``, world frame.
+    target_m, shoulder_end_m : ndarray, shape (3,)
+        The wrist end used (the target or its clamp) and the final shoulder.
     target_shortfall_m : float
         Distance from the requested target to ``target_m`` (0 unless clamped).
-    shoulder_end_m : ndarray, shape (3,)
-        Shoulder position at the end of the seed.
     scales : ndarray, shape (7,)
-        S of the OCP (eq. 6).
+        S (eq. 6).
     solution : OcpSolution
-    prior_std_m : float
-        Prior std the ProMP was built with, m.
-    weight_spread_m : float
-        RMS deviation of the OCP trajectories of sampled weights from the seed, m (0 without
-        ``spread_samples`` or without a person model).
-    solve_time_s : float
-        Wall time of the OCP solves (scale factors and spread samples included).
-    total_time_s : float
-        Wall time of the whole seed.
+    prior_std_m, weight_spread_m : float
+        The ProMP's prior std and the weight spread added to it (0 if off), m.
+    solve_time_s, total_time_s : float
+        Wall time of the OCP solves and of the whole seed, s.
     """
 
     promp: ProMP
@@ -264,17 +218,17 @@ class Seed:
 
     @property
     def wrist_m(self) -> np.ndarray:
-        """Seed wrist trajectory, shape (n, 3), world frame."""
+        """Return the seed wrist trajectory, (n, 3) world frame."""
         return self.positions_m[:, 6:9]
 
     @property
     def elbow_m(self) -> np.ndarray:
-        """Seed elbow trajectory, shape (n, 3), world frame."""
+        """Return the seed elbow trajectory, (n, 3) world frame."""
         return self.positions_m[:, 3:6]
 
     @property
     def shoulder_m(self) -> np.ndarray:
-        """Seed shoulder trajectory, shape (n, 3), world frame."""
+        """Return the seed shoulder trajectory, (n, 3) world frame."""
         return self.positions_m[:, 0:3]
 
 
@@ -319,23 +273,11 @@ def _representatives(angle: float, low: float, high: float, tol: float) -> list[
 
 def ik_candidates(wrist_model_m: Any, params: ArmParams, q1_free_rad: float = math.pi / 2,
                   tol_rad: float = 1e-9) -> np.ndarray:
-    """All arm-model postures inside the joint limits whose wrist is at a given point.
+    """Return all in-limit arm-model postures, (m, 3) (possibly empty), with the wrist there.
 
-    Parameters
-    ----------
-    wrist_model_m : array_like, shape (3,)
-        Wrist position in the model frame (shoulder at the origin, right arm).
-    params : ArmParams
-        Segment lengths and joint limits.
-    q1_free_rad : float
-        q1 when it is not determined (the wrist on the forward axis through the shoulder).
-    tol_rad : float
-        Slack on the joint limits.
-
-    Returns
-    -------
-    ndarray, shape (m, 3)
-        Candidate ``q`` (m >= 0; empty when the limits exclude every solution).
+    ``wrist_model_m`` (3,) is in the model frame (shoulder origin, right arm);
+    ``q1_free_rad`` is q1 when undetermined (wrist on the forward axis); ``tol_rad`` is
+    the slack on the joint limits.
 
     Raises
     ------
@@ -375,23 +317,12 @@ def ik_candidates(wrist_model_m: Any, params: ArmParams, q1_free_rad: float = ma
 
 def inverse_kinematics(wrist_model_m: Any, params: ArmParams,
                        q_reference_rad: Any | None = None) -> np.ndarray:
-    """Arm-model posture with its wrist at a given point, closest to a reference posture.
+    """Return the (3,) posture with the wrist there closest to ``q_reference_rad``.
 
-    Parameters
-    ----------
-    wrist_model_m : array_like, shape (3,)
-        Wrist position in the model frame (shoulder at the origin, right arm; mirror a left
-        arm with :func:`ioc_worker.arm_model.mirror_for_side` first).
-    params : ArmParams
-    q_reference_rad : array_like, shape (3,), optional
-        Posture to stay close to (the start posture q_s); default the arm hanging with a
-        right-angle elbow, ``(pi/2, 0, pi/2)``.
-
-    Returns
-    -------
-    ndarray, shape (3,)
-        The candidate of :func:`ik_candidates` with the least squared joint change from the
-        reference.
+    ``wrist_model_m`` (3,) in the model frame (shoulder origin, right arm: mirror a left
+    arm with :func:`ioc_worker.arm_model.mirror_for_side`); the reference defaults to
+    ``(pi/2, 0, pi/2)`` (arm hanging, elbow at a right angle). Least squared joint change
+    among :func:`ik_candidates`.
 
     Raises
     ------
@@ -421,23 +352,9 @@ def least_motion_elbow(shoulder_m: np.ndarray, elbow_m: np.ndarray, wrist_m: np.
                        reference_m: np.ndarray) -> np.ndarray:
     """Turn each elbow about its shoulder-wrist axis to the point nearest ``reference_m``.
 
-    The shoulder and wrist fix the elbow to a circle about the axis through them (the
-    segment lengths stay); of that circle the point nearest to a reference elbow is the
-    one in the direction of the reference's component normal to the axis. Each elbow is
-    rotated about the axis (Rodrigues) by the signed angle from its own normal component
-    to the reference's; where either normal component vanishes (within 1 nm) the elbow
-    stays.
-
-    Parameters
-    ----------
-    shoulder_m, elbow_m, wrist_m : ndarray, shape (n, 3)
-    reference_m : ndarray, shape (3,)
-        The elbow to stay nearest to (the observed start elbow), same frame.
-
-    Returns
-    -------
-    ndarray, shape (n, 3)
-
+    Segment lengths and wrist stay (Rodrigues rotation towards the reference's normal
+    component); an elbow on the axis (within 1 nm) stays. Inputs (n, 3) and reference
+    (3,), same frame; returns (n, 3).
     """
     axis = wrist_m - shoulder_m
     axis = axis / np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-12)
@@ -515,14 +432,7 @@ class CompositeModelSeeder:
 
     def place_target(self, shoulder_m: np.ndarray, wrist_m: np.ndarray,
                      target_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-        """Shoulder at the end, wrist target used, and shortfall (see the module docstring).
-
-        Returns
-        -------
-        shoulder_end_m : ndarray, shape (3,)
-        target_used_m : ndarray, shape (3,)
-        shortfall_m : float
-        """
+        """Return the final shoulder (3,), the wrist target used (3,) and the shortfall, m."""
         cfg = self.config
         shoulder_end = shoulder_m + cfg.shoulder_lean_ratio * (target_m - wrist_m)
         r_min, r_max = reach_range_m(self.arm_params)
@@ -654,22 +564,15 @@ class CompositeModelSeeder:
 
         Parameters
         ----------
-        start_shoulder_m, start_elbow_m, start_wrist_m : array_like, shape (3,)
-            Observed start posture, world frame, m.
-        target_wrist_m : array_like, shape (3,)
-            Target wrist position, world frame, m.
+        start_shoulder_m, start_elbow_m, start_wrist_m, target_wrist_m : array_like, shape (3,)
+            World frame, m.
         side : {'R', 'L'}
-            The reaching arm (a left arm is mirrored into the right-arm model).
+            A left arm is mirrored into the right-arm model.
         person_model : PersonModel or WeightGpr or PersonGpr, optional
-            The person's weight model; None takes ``config.default_weights``.
+            None takes ``config.default_weights``.
         duration_s : float, optional
-            T; default the mean of ``previous_durations_s``, else ``config.duration``.
+            T; default the mean of ``previous_durations_s`` (s), else ``config.duration``.
         previous_durations_s : sequence of float, optional
-            The person's earlier reach durations, s.
-
-        Returns
-        -------
-        Seed
 
         Raises
         ------

@@ -1,53 +1,36 @@
 """Reach targets: known or discovered candidates, assignment, and the online target posterior.
 
 Candidates
-    :class:`TargetSet` holds candidate target positions (world frame, m) and how many past
-    movements ended at each. Targets are *known* (from configuration or the ``targets``
-    topic, :meth:`TargetSet.set_known`) or *discovered* by clustering movement end points
-    online: an end point within ``cluster_radius_m`` of the nearest target joins it,
-    otherwise it founds a new target (leader clustering). A discovered target's position is
-    the running mean of its end points; a known one never moves. The result depends on the
-    order of the end points only when clusters are closer than about two radii. With
-    discovery off (``discover = False``) an end point away from every target is
-    *unknown* (``None``).
+    :class:`TargetSet` holds target positions (world frame, m) and past-movement counts.
+    Targets are *known* (configuration or the ``targets`` topic,
+    :meth:`TargetSet.set_known`; they never move) or *discovered* by leader clustering of
+    end points: within ``cluster_radius_m`` of the nearest target an end point joins it
+    (a discovered target is the mean of its end points), otherwise it founds a new one, or
+    is *unknown* (``None``) with ``discover = False``. Order matters only for clusters
+    closer than about two radii.
 
 Posterior while a movement unfolds
-    :class:`TargetPosterior` combines a prior (past counts per target, Dirichlet-smoothed
-    by ``prior_pseudo_count``) with the evidence of the samples since the onset:
+    :class:`TargetPosterior`: a prior (counts smoothed by ``prior_pseudo_count``) times the
+    evidence since the onset:
 
-    - a target with a model (an object with ``log_marginal_likelihood(phases,
-      positions_m)``, e.g. :class:`hybrid_predictor.promp.ProMP` over the
-      ``observed_points``) scores ``evidence_weight * log p(prefix | model)``, phases =
-      elapsed time over the model's mean duration (``duration_mean_s_``, clipped to 1).
-      With ``align_start`` the prefix is translated so that its first sample lies on the
-      model's mean start (``mean_trajectory``): where the movement starts says nothing
-      about where it goes, only the displacement does. ``evidence_weight`` tempers the
-      likelihood as in :mod:`hybrid_predictor.phase`.
-    - a target without a model gets a geometric, von Mises-Fisher-like score of the wrist
-      displacement ``d`` since the onset against the unit direction ``u`` from the start
-      to the target: ``kappa * (cos(angle(d, u)) - 1)`` with
-      ``kappa = 1 / (direction_noise_m**2 / |d|**2 + path_angle_sd_rad**2)`` (the
-      direction of a short displacement is noise, that of a long one is as reliable as
-      reaching paths are straight), minus ``0.5 * (overshoot / overshoot_sd_m)**2`` for
-      progress beyond the target along ``u`` (distance progress).
+    - with a model (``log_marginal_likelihood(phases, positions_m)``, e.g. a ProMP over
+      ``observed_points``): ``evidence_weight * log p(prefix | model)`` at phases elapsed /
+      ``duration_mean_s_`` (clipped to 1); ``align_start`` moves the prefix's first sample
+      onto the model's mean start (only the displacement says where a movement goes);
+    - without: a von Mises-Fisher-like score of the wrist displacement ``d`` against the
+      unit direction ``u`` to the target, ``kappa * (cos(angle(d, u)) - 1)`` with
+      ``kappa = 1 / (direction_noise_m**2 / |d|**2 + path_angle_sd_rad**2)`` (a short
+      displacement's direction is noise), minus ``0.5 * (overshoot / overshoot_sd_m)**2``
+      for progress beyond the target along ``u``.
 
-    Scores of models and of the geometric fallback are not on one scale, so when only some
-    targets have a model the geometric score is used for all, and the model targets share
-    their group's weight by their relative model evidence (each model score minus the
-    log-mean-exp of the model scores). Near the onset every score tends to 0 (no
-    displacement, the aligned prefix fits every model), so the posterior stays close to
-    the prior.
+    The two scores differ in scale: if only some targets have a model, all use the
+    geometric score and the model targets share their group's weight by relative model
+    evidence (score minus the log-mean-exp). Near the onset every score tends to 0.
 
 Published policy
-    ``'mixture'`` (default): the predictions of the targets are combined by moment matching
-    (:func:`combine_predictions`) with the posterior weights. The published distribution is
-    one Gaussian per step; with an ambiguous posterior, the most likely target's prediction
-    would carry the covariance of one target while the person may go to another, whereas
-    the moment-matched covariance covers every likely target; it becomes that of a single
-    target as the posterior concentrates. ``'most_likely'``: the prediction of the argmax
-    target (a plausible single path, overconfident while the posterior is ambiguous).
-
-Pure code: numpy only.
+    ``'mixture'``: moment matching (:func:`combine_predictions`) with the posterior weights,
+    so the one Gaussian per step covers every likely target while ambiguous.
+    ``'most_likely'``: the argmax target (overconfident while ambiguous).
 """
 
 from __future__ import annotations
@@ -78,7 +61,7 @@ class TargetModel(Protocol):
 class TargetConfig:
     """Target discovery, the :class:`TargetPosterior` and the policy (``targets.*``)."""
 
-    # A person's end points for one target lie within a few cm, targets tens of cm apart.
+    # One target's end points lie within a few cm, targets tens of cm apart.
     cluster_radius_m: float = setting(0.08, 'Assignment and clustering radius around a target',
                                       unit='m', low=0.0, low_open=True)
     discover: bool = setting(True, 'Found new targets from end points away from every target')
@@ -127,7 +110,7 @@ def _as_positions(positions_m: ArrayLike, name: str) -> NDArray[np.float64]:
 
 def _as_point(point_m: ArrayLike, name: str) -> NDArray[np.float64]:
     point = np.asarray(point_m, dtype=np.float64)
-    # A sum is cheaper than isfinite + all, and NaN or inf propagates through it.
+    # A sum is cheaper than isfinite + all; NaN and inf propagate through it.
     if point.shape != (3,) or not math.isfinite(float(point.sum())):
         msg = f'{name}: expected a finite position of shape (3,), got {point!r}'
         raise TargetError(msg)
@@ -137,12 +120,7 @@ def _as_point(point_m: ArrayLike, name: str) -> NDArray[np.float64]:
 class TargetSet:
     """Candidate targets with past-movement counts; known or discovered online.
 
-    Parameters
-    ----------
-    positions_m : array_like, shape (k, 3), optional
-        Known targets (world frame, m); default none (all discovered).
-    config : TargetConfig, optional
-
+    ``positions_m`` (k, 3): known targets (world frame, m); default none.
     """
 
     def __init__(self, positions_m: ArrayLike | None = None,
@@ -158,29 +136,29 @@ class TargetSet:
 
     @property
     def n_targets(self) -> int:
-        """Number of candidate targets."""
+        """Return the number of candidate targets."""
         return int(self._positions.shape[0])
 
     @property
     def positions_m(self) -> NDArray[np.float64]:
-        """Target positions, (k, 3) m (a copy)."""
+        """Return a copy of the target positions, (k, 3) m."""
         return self._positions.copy()
 
     @property
     def counts(self) -> NDArray[np.int64]:
-        """Movements assigned to each target so far, (k,) (a copy)."""
+        """Return a copy of the movements assigned to each target, (k,)."""
         return self._counts.copy()
 
     @property
     def known(self) -> NDArray[np.bool_]:
-        """True for targets from configuration / topic, False for discovered ones, (k,)."""
+        """Return which targets are known rather than discovered, (k,) bool."""
         return self._known.copy()
 
     def set_known(self, positions_m: ArrayLike) -> None:
         """Replace all targets by known ones (e.g. a new ``targets`` message).
 
-        A new target inherits the count of the old targets within ``cluster_radius_m`` of
-        it, so the prior survives a re-publication of the same targets.
+        A new target inherits the counts of old ones within ``cluster_radius_m`` (the prior
+        survives a re-publication).
         """
         new = _as_positions(positions_m, 'positions_m')
         counts = np.zeros(new.shape[0], dtype=np.int64)
@@ -206,14 +184,13 @@ class TargetSet:
         return (index if distance <= self.config.cluster_radius_m else None), distance
 
     def assign(self, point_m: ArrayLike) -> int | None:
-        """Target of an end point, without changing the set: nearest within radius or None."""
+        """Return an end point's target (nearest within radius, or None); no change."""
         return self.nearest(point_m)[0]
 
     def observe(self, point_m: ArrayLike) -> int | None:
         """Record a movement's end point; return its target (new if discovered) or None.
 
-        The target's count grows by one; a discovered target's position becomes the mean of
-        its end points. Usable as the segmenter's ``assign_target``.
+        Usable as the segmenter's ``assign_target``.
         """
         point = _as_point(point_m, 'point_m')
         index, _ = self.nearest(point)
@@ -232,7 +209,7 @@ class TargetSet:
         return index
 
     def prior(self) -> NDArray[np.float64]:
-        """Prior over the targets, ``(counts + pseudo_count) / sum``, (k,)."""
+        """Return the prior ``(counts + pseudo_count) / sum``, (k,)."""
         weights = self._counts + self.config.prior_pseudo_count
         return weights / weights.sum()
 
@@ -248,12 +225,11 @@ class TargetPosterior:
     Parameters
     ----------
     targets_m : array_like, shape (k, 3)
-        Candidate target positions (world frame, m).
+        World frame, m.
     models : sequence of (TargetModel or None), length k, optional
-        Per target a model of the ``observed_points`` trajectory, or None for the geometric
-        fallback; default None for every target.
+        None (default for all): the geometric score.
     prior : array_like, shape (k,), optional
-        Prior probabilities (or counts); default uniform.
+        Probabilities or counts; default uniform.
     config : TargetConfig, optional
 
     """
@@ -317,12 +293,12 @@ class TargetPosterior:
 
     @property
     def n_targets(self) -> int:
-        """Number of candidate targets."""
+        """Return the number of candidate targets."""
         return int(self.targets_m.shape[0])
 
     @property
     def n_samples(self) -> int:
-        """Samples of the running movement seen so far."""
+        """Return the number of samples of the running movement."""
         return len(self._times)
 
     def start(self, t_onset_s: float) -> None:
@@ -348,7 +324,7 @@ class TargetPosterior:
                                                   for p in self.config.observed_points]))
         self._wrists.append(joints['wrist'])
         if len(self._wrists) == 1:
-            # Direction and distance from the start to every target, fixed per movement.
+            # Start-to-target directions and distances, fixed per movement.
             to_target = self.targets_m - joints['wrist']
             self._distance_m = np.linalg.norm(to_target, axis=1)
             self._direction = to_target / np.maximum(self._distance_m, 1e-9)[:, None]
@@ -361,7 +337,7 @@ class TargetPosterior:
         return self.probabilities()
 
     def scores(self) -> NDArray[np.float64]:
-        """Evidence score of each target (log-likelihood up to a common constant), (k,)."""
+        """Return each target's evidence score (log-likelihood + a constant), (k,)."""
         k = self.n_targets
         if not self._times:
             return np.zeros(k)
@@ -371,8 +347,7 @@ class TargetPosterior:
         if np.all(self._has_model):
             return model_scores
         geometric = self._geometric_scores()
-        # Mixed: geometry weighs the model group against the fallback targets; inside the
-        # group the models' relative evidence redistributes that weight.
+        # Mixed: see the module docstring.
         inside = model_scores[self._has_model]
         relative = inside - (_logsumexp(inside) - math.log(inside.size))
         out = geometric.copy()
@@ -380,7 +355,7 @@ class TargetPosterior:
         return out
 
     def probabilities(self) -> NDArray[np.float64]:
-        """Posterior over the targets, prior times evidence, normalised, (k,)."""
+        """Return the posterior over the targets, (k,)."""
         if self._cache is None:
             log_post = self._log_prior + self.scores()
             finite = np.isfinite(log_post)
@@ -391,7 +366,7 @@ class TargetPosterior:
         return self._cache.copy()
 
     def most_likely(self) -> int:
-        """Index of the most probable target."""
+        """Return the index of the most probable target."""
         return int(np.argmax(self.probabilities()))
 
     def _model_scores(self) -> NDArray[np.float64]:
@@ -432,22 +407,8 @@ def combine_predictions(probabilities: ArrayLike, means: ArrayLike, covariances:
                         ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Combine per-target predictions into the published one (see the module docstring).
 
-    Parameters
-    ----------
-    probabilities : array_like, shape (k,)
-        Posterior over the targets.
-    means : array_like, shape (k, ..., d)
-        Predicted means per target, e.g. (k, n_steps, n_points, 3) m.
-    covariances : array_like, shape (k, ..., d, d)
-        Matching covariance blocks, m^2.
-    policy : {'mixture', 'most_likely'}
-        Moment-matched mixture, or the prediction of the most probable target.
-
-    Returns
-    -------
-    mean : numpy.ndarray, shape (..., d)
-    covariance : numpy.ndarray, shape (..., d, d)
-
+    ``probabilities`` (k,), ``means`` (k, ..., d) m, ``covariances`` (k, ..., d, d) m^2;
+    returns mean (..., d) and covariance (..., d, d).
     """
     weights = np.asarray(probabilities, dtype=np.float64)
     mu = np.asarray(means, dtype=np.float64)
@@ -464,7 +425,7 @@ def combine_predictions(probabilities: ArrayLike, means: ArrayLike, covariances:
         msg = f'policy: expected one of {", ".join(POLICIES)}, got {policy!r}'
         raise TargetError(msg)
     weights = weights / weights.sum()
-    # Sums over the few targets as a loop (np.tensordot's set-up cost more, online).
+    # A loop over the few targets (cheaper than np.tensordot's set-up).
     mean = weights[0] * mu[0]
     for weight, member in zip(weights[1:], mu[1:]):
         mean += weight * member
