@@ -45,9 +45,13 @@ setup(
         'eval': [
             'matplotlib',
             'movement-primitives',
+            # The study command: ANOVA tables and the progress bar.
+            'statsmodels',
+            'tqdm',
         ],
         'test': [
             'pytest',
+            'hypothesis',
             'flake8',
             'flake8-docstrings',
             'flake8-import-order',
