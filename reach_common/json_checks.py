@@ -17,7 +17,15 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-ID_PATTERN = re.compile(r'^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$')
+# Matched in full (``re.fullmatch``): ``$`` would let a trailing newline through.
+ID_PATTERN = re.compile(r'[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}')
+# Largest integer a JSON reader in any language holds exactly (IEEE double): 2**53 - 1.
+MAX_JSON_INT = 2**53 - 1
+# Stamps fit ``builtin_interfaces/Time.sec`` (int32): [0, 2**31) s.
+MAX_STAMP_S = float(2**31)
+# Digits of the longest integer literal parsed (2**63 has 19); longer ones are refused
+# before Python converts them (that costs quadratic time and raises past 4300 digits).
+_MAX_INT_DIGITS = 20
 _TYPE_NAMES = {str: 'string', int: 'integer', float: 'number', list: 'array', dict: 'object',
                type(None): 'null', bool: 'boolean'}
 
@@ -30,8 +38,8 @@ def load_json(text: str | bytes, max_bytes: int, error: type[ValueError],
 
     Refused, with ``error``: other types than ``str``/``bytes``, invalid UTF-8 or JSON, the
     non-standard constants ``NaN``/``Infinity``, duplicate keys in an object, a nesting too
-    deep for the parser; with ``size_error`` (default ``error``): more than ``max_bytes``
-    (checked before parsing).
+    deep for the parser, integer literals of more than 20 digits; with ``size_error``
+    (default ``error``): more than ``max_bytes`` (checked before parsing).
     """
     size_error = size_error or error
     if isinstance(text, (bytes, bytearray)):
@@ -60,8 +68,15 @@ def load_json(text: str | bytes, max_bytes: int, error: type[ValueError],
             data[key] = value
         return data
 
+    def bounded_int(literal: str) -> int:
+        if len(literal.lstrip('-')) > _MAX_INT_DIGITS:
+            raise error(f'expected integers of at most {_MAX_INT_DIGITS} digits, got one of '
+                        f'{len(literal.lstrip("-"))}')
+        return int(literal)
+
     try:
-        return json.loads(text, parse_constant=reject_constant, object_pairs_hook=unique_keys)
+        return json.loads(text, parse_constant=reject_constant, object_pairs_hook=unique_keys,
+                          parse_int=bounded_int)
     except json.JSONDecodeError as exc:
         raise error(f'expected valid JSON, got: {exc}') from exc
     except RecursionError:
@@ -202,13 +217,24 @@ def finite_number(value: Any, name: str, error: type[ValueError],
     return number
 
 
-def non_negative_int(value: Any, name: str, error: type[ValueError]) -> int:
-    """Return an integer >= 0 as int (bool refused)."""
+def non_negative_int(value: Any, name: str, error: type[ValueError],
+                     high: int = MAX_JSON_INT) -> int:
+    """Return an integer in ``[0, high]`` as int (bool refused; ``high`` 2**53 - 1)."""
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
         raise error(f'expected {name} as an integer, got {type(value).__name__}')
     if value < 0:
         raise error(f'expected {name} >= 0, got {value}')
+    if value > high:
+        raise error(f'expected {name} <= {high}, got {value}')
     return int(value)
+
+
+def stamp_seconds(value: Any, name: str, error: type[ValueError]) -> float:
+    """Return a stamp, s, as float: finite, in ``[0, 2**31)`` (``builtin_interfaces/Time``)."""
+    number = finite_number(value, name, error, 0.0)
+    if number >= MAX_STAMP_S:
+        raise error(f'expected {name} below 2**31 s, got {number!r}')
+    return number
 
 
 def identifier(value: Any, name: str, error: type[ValueError]) -> str:
@@ -216,7 +242,7 @@ def identifier(value: Any, name: str, error: type[ValueError]) -> str:
 
     Ids name files (``<person_id>.json``), so a path such as ``../etc`` is refused.
     """
-    if not isinstance(value, str) or not ID_PATTERN.match(value):
+    if not isinstance(value, str) or not ID_PATTERN.fullmatch(value):
         raise error(f'expected {name} of 1-64 characters [A-Za-z0-9_.-] not starting with a '
                     f'dot or dash, got {value!r}')
     return value

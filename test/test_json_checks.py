@@ -5,7 +5,7 @@ import pytest
 
 from reach_common.json_checks import (
     check_keys, finite_matrix, finite_number, finite_vector, identifier, load_json,
-    non_negative_int, number_list, number_rows, require,
+    MAX_JSON_INT, non_negative_int, number_list, number_rows, require, stamp_seconds,
 )
 
 
@@ -71,3 +71,24 @@ def test_strict_parsing():
         load_json(b'\xff', 100, BadInput)
     with pytest.raises(BadInput, match='valid JSON'):
         load_json('{', 100, BadInput)
+
+
+def test_an_id_with_a_trailing_newline_is_refused():
+    # It would name the file 'p01\n.json'.
+    with pytest.raises(BadInput, match='person_id of 1-64 characters'):
+        identifier('p01\n', 'person_id', BadInput)
+
+
+def test_huge_numbers_are_refused_before_arithmetic():
+    # A 5000-digit integer: Python's int() would raise a bare ValueError.
+    with pytest.raises(BadInput, match='at most 20 digits, got one of 5000'):
+        load_json('[' + '9' * 5000 + ']', 10_000, BadInput)
+    assert load_json('[-9223372036854775808]', 100, BadInput) == [-2**63]
+    assert non_negative_int(MAX_JSON_INT, 'x', BadInput) == MAX_JSON_INT
+    with pytest.raises(BadInput, match='x <= 9007199254740991'):
+        non_negative_int(MAX_JSON_INT + 1, 'x', BadInput)
+    assert stamp_seconds(1.7e9, 'stamp', BadInput) == 1.7e9
+    for bad, match in ((1e300, 'below 2\\*\\*31 s'), (2.0**31, 'below'), (-1.0, '>= 0'),
+                       (float('inf'), 'finite')):
+        with pytest.raises(BadInput, match=match):
+            stamp_seconds(bad, 'stamp', BadInput)
