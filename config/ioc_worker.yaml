@@ -15,7 +15,8 @@
       mass_kg: 75.0
       # Anthropometric table, one of 'M', 'F'
       sex: 'M'
-      # Observed arm (a left arm is mirrored), one of 'R', 'L'
+      # Arm of a converged/1 movement (converged/2 names its own; a left arm is mirrored), one of
+      # 'R', 'L'
       side: 'R'
       # Measured shoulder-elbow length; 0 = from the height, m, [0, 1]
       upper_arm_m: 0.0
@@ -38,7 +39,7 @@
     model_dir: '~/.local/share/human_reach_prediction/person_models'
     # Period of publishing updated models, s, [0.01, 10]
     poll_period_s: 0.2
-    # Population GPR JSON (person_model/1 or WeightGpr data); '' = the paper's IOC start weights
+    # Population GPR JSON (person_model/2 or WeightGpr data); '' = the paper's IOC start weights
     population_model_path: ''
     # If enabled, start the ~/get_type_description service.
     start_type_description_service: true

@@ -50,7 +50,7 @@
     models:
       # Depth of the latched models subscription, [1, 10000]
       max_persons: 16
-    # Person id in converged/1 and prediction/info; '' = the first namespace component, else
+    # Person id in converged/2 and prediction/info; '' = the first namespace component, else
     # 'person'
     person_id: ''
     prediction:

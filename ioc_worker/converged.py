@@ -3,37 +3,50 @@
 When a (person, target) ProMP has converged, its mean trajectory is the demonstration
 the IOC explains (eq. 8). :class:`ConvergedMovement` is that record, validated on
 construction; :meth:`~ConvergedMovement.to_dict` and :meth:`~ConvergedMovement.from_dict`
-give its ``converged/1`` JSON form::
+give its ``converged/2`` JSON form::
 
-    {"schema": "converged/1", "person_id": "p01", "target_id": 2,
+    {"schema": "converged/2", "person_id": "p01", "side": "L", "target_id": 2,
+     "arm": {"height_m": 1.8, "mass_kg": 100.0, "sex": "M",       # the arm model used
+             "upper_arm_m": 0.31, "forearm_m": 0.29},               # (ioc_worker.anthropometry)
      "q_start": [q1, q2, q3], "q_end": [q1, q2, q3],          # rad, arm model
      "duration_s": 1.02,
      "samples": {"t": [...],                                   # s from onset, increasing
                  "shoulder": [[x, y, z], ...], "elbow": [...], "wrist": [...]},  # m, world
      "n_observations": 57, "kl_last": 0.003, "stamp": 1700000000.25}   # stamp: s
 
+``converged/1`` is the same without ``side`` and ``arm``. It is still read, as a movement
+whose arm is not known (``side`` and ``anthropometry`` None); the worker then uses its own
+``arm.side`` and ``arm.*`` settings, as it did for every movement before the arm was sent.
+A movement without an arm (as the predictor core builds it) is written as ``converged/1``;
+:meth:`~ConvergedMovement.with_arm` attaches one.
+
 The wire (size limit, strict parsing, schema versions) is :mod:`msg_adapters.json_messages`.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Mapping
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ioc_worker.errors import ConvergedError, ConvergedUnknownKeysError
+from ioc_worker.anthropometry import Anthropometry
+from ioc_worker.arm_model import check_side
+from ioc_worker.errors import ArmModelError, ConvergedError, ConvergedUnknownKeysError
 from reach_common.json_checks import (
     check_keys, finite_matrix, finite_number, finite_vector, identifier, Kind,
     non_negative_int, number_list, number_rows, require,
 )
 
-CONVERGED_SCHEMA = 'converged/1'
+CONVERGED_SCHEMA = 'converged/2'
+CONVERGED_SCHEMA_V1 = 'converged/1'
+CONVERGED_SCHEMAS = (CONVERGED_SCHEMA, CONVERGED_SCHEMA_V1)
 # A bound on the IOC's work per job; a ProMP mean needs far fewer samples.
 MAX_SAMPLES = 10_000
 _KEYS = ('schema', 'person_id', 'target_id', 'q_start', 'q_end', 'duration_s', 'samples',
          'n_observations', 'kl_last', 'stamp')
+_KEYS_V2 = _KEYS + ('side', 'arm')
 _SAMPLE_KEYS = ('t', 'shoulder', 'elbow', 'wrist')
 _E = ConvergedError
 
@@ -65,6 +78,10 @@ class ConvergedMovement:
         Last KL divergence between successive posteriors, nats, >= 0.
     stamp_s : float
         Time of the sample at which the convergence was found, s, >= 0.
+    side : str or None
+        ``'R'`` or ``'L'``: the arm the movement is of; None (``converged/1``) = not known.
+    anthropometry : Anthropometry or None
+        The arm model the predictor used; None exactly when ``side`` is None.
     """
 
     person_id: str
@@ -79,6 +96,8 @@ class ConvergedMovement:
     n_observations: int
     kl_last: float
     stamp_s: float
+    side: str | None = None
+    anthropometry: Anthropometry | None = None
 
     def __post_init__(self) -> None:
         """Validate every field; store arrays as read-only float64 copies."""
@@ -105,11 +124,31 @@ class ConvergedMovement:
                                                       _E))
         set_(self, 'kl_last', finite_number(self.kl_last, 'kl_last', _E, 0.0))
         set_(self, 'stamp_s', finite_number(self.stamp_s, 'stamp', _E, 0.0))
+        if (self.side is None) != (self.anthropometry is None):
+            raise _E(f'expected side and anthropometry both given or both None, got '
+                     f'{self.side!r} and {self.anthropometry!r}')
+        if self.side is not None:
+            try:
+                set_(self, 'side', check_side(self.side))
+            except ArmModelError as exc:
+                raise _E(f'invalid side: {exc}') from exc
+            if not isinstance(self.anthropometry, Anthropometry):
+                raise _E(f'expected anthropometry as an Anthropometry, got '
+                         f'{type(self.anthropometry).__name__}')
+
+    @property
+    def schema(self) -> str:
+        """``converged/2`` with an arm, ``converged/1`` without."""
+        return CONVERGED_SCHEMA_V1 if self.side is None else CONVERGED_SCHEMA
+
+    def with_arm(self, side: str, anthropometry: Anthropometry) -> ConvergedMovement:
+        """Return a copy of this movement of arm ``side`` with ``anthropometry``."""
+        return replace(self, side=side, anthropometry=anthropometry)
 
     def to_dict(self) -> dict[str, Any]:
-        """Return the ``converged/1`` form as plain JSON data."""
-        return {
-            'schema': CONVERGED_SCHEMA, 'person_id': self.person_id,
+        """Return the ``converged/2`` form (``converged/1`` without an arm) as JSON data."""
+        data = {
+            'schema': self.schema, 'person_id': self.person_id,
             'target_id': self.target_id, 'q_start': self.q_start_rad.tolist(),
             'q_end': self.q_end_rad.tolist(), 'duration_s': self.duration_s,
             'samples': {'t': self.t_s.tolist(), 'shoulder': self.shoulder_m.tolist(),
@@ -117,23 +156,29 @@ class ConvergedMovement:
             'n_observations': self.n_observations, 'kl_last': self.kl_last,
             'stamp': self.stamp_s,
         }
+        if self.side is not None:
+            data.update(side=self.side, arm=self.anthropometry.to_dict())
+        return data
 
     @classmethod
     def from_dict(cls, data: Any) -> ConvergedMovement:
-        """Build the movement from decoded ``converged/1`` JSON data.
+        """Build the movement from decoded ``converged/2`` or ``converged/1`` JSON data.
 
         Raises
         ------
         ConvergedError
             On another schema, missing keys, wrong JSON types or any invalid field;
-            :class:`~ioc_worker.errors.ConvergedUnknownKeysError` on keys ``converged/1``
+            :class:`~ioc_worker.errors.ConvergedUnknownKeysError` on keys the version
             does not define.
         """
         if not isinstance(data, Mapping):
             raise _E(f'expected a {CONVERGED_SCHEMA} object, got {type(data).__name__}')
-        if data.get('schema') != CONVERGED_SCHEMA:
-            raise _E(f'expected schema {CONVERGED_SCHEMA!r}, got {data.get("schema")!r}')
-        check_keys(data, _KEYS, '', _E, ConvergedUnknownKeysError)
+        schema = data.get('schema')
+        if schema not in CONVERGED_SCHEMAS:
+            raise _E(f'expected schema {CONVERGED_SCHEMA!r} or {CONVERGED_SCHEMA_V1!r}, got '
+                     f'{schema!r}')
+        v2 = schema == CONVERGED_SCHEMA
+        check_keys(data, _KEYS_V2 if v2 else _KEYS, '', _E, ConvergedUnknownKeysError)
         samples = require(data, 'samples', dict, '', _E)
         check_keys(samples, _SAMPLE_KEYS, 'samples.', _E, ConvergedUnknownKeysError)
 
@@ -153,13 +198,18 @@ class ConvergedMovement:
             duration_s=get('duration_s', number), t_s=numbers('t', 'samples.'),
             shoulder_m=rows('shoulder'), elbow_m=rows('elbow'), wrist_m=rows('wrist'),
             n_observations=get('n_observations', int), kl_last=get('kl_last', number),
-            stamp_s=get('stamp', number))
+            stamp_s=get('stamp', number), side=get('side', str) if v2 else None,
+            anthropometry=(Anthropometry.from_dict(get('arm', dict), 'arm', _E,
+                                                   ConvergedUnknownKeysError)
+                           if v2 else None))
 
 
 def converged_movement_from_mean(person_id: str, target_id: int, q_start_rad: ArrayLike,
                                  q_end_rad: ArrayLike, t_s: ArrayLike, mean_m: ArrayLike,
                                  n_observations: int, kl_last: float, stamp_s: float,
-                                 duration_s: float | None = None) -> ConvergedMovement:
+                                 duration_s: float | None = None, side: str | None = None,
+                                 anthropometry: Anthropometry | None = None
+                                 ) -> ConvergedMovement:
     """Build a converged movement from a ProMP mean of shoulder, elbow and wrist.
 
     Parameters
@@ -182,6 +232,8 @@ def converged_movement_from_mean(person_id: str, target_id: int, q_start_rad: Ar
         Time of convergence, s.
     duration_s : float or None
         Movement duration, s; None is ``t_s[-1] - t_s[0]``.
+    side, anthropometry : str, Anthropometry or None
+        The arm (see :class:`ConvergedMovement`); None writes ``converged/1``.
 
     Raises
     ------
@@ -196,4 +248,4 @@ def converged_movement_from_mean(person_id: str, target_id: int, q_start_rad: Ar
         person_id=person_id, target_id=target_id, q_start_rad=q_start_rad,
         q_end_rad=q_end_rad, duration_s=duration_s, t_s=t, shoulder_m=mean[:, 0:3],
         elbow_m=mean[:, 3:6], wrist_m=mean[:, 6:9], n_observations=n_observations,
-        kl_last=kl_last, stamp_s=stamp_s)
+        kl_last=kl_last, stamp_s=stamp_s, side=side, anthropometry=anthropometry)

@@ -1,8 +1,10 @@
-"""The person-model store: one ``<person_id>.json`` per person, never older over newer.
+"""The person-model store: one ``<person_id>.<side>.json`` per arm, never older over newer.
 
-Records are ``person_model/1`` (:mod:`ioc_worker.person_model`), written atomically
-(:mod:`reach_common.persistence`); a lock file per person makes compare-and-replace atomic
-across processes, so two workers never replace a newer version by an older one.
+Records are ``person_model/2`` (:mod:`ioc_worker.person_model`), written atomically
+(:mod:`reach_common.persistence`); a lock file per model makes compare-and-replace atomic
+across processes, so two workers never replace a newer version by an older one. A
+``person_model/1`` file ``<person_id>.json`` of an older store is loaded as that person's
+right arm (``<person_id>.R``); a newer version under the new name wins over it.
 """
 
 from __future__ import annotations
@@ -13,7 +15,9 @@ import os
 from pathlib import Path
 
 from ioc_worker.errors import GprFitError, PersonModelError
-from ioc_worker.person_model import check_person_model_dict, MAX_JSON_BYTES, PersonModel
+from ioc_worker.person_model import (
+    check_person_model_dict, MAX_JSON_BYTES, PersonModel, SCHEMA_V1,
+)
 from reach_common.persistence import atomic_write_text
 
 
@@ -30,9 +34,10 @@ def _stored_version(path: Path) -> int | None:
 
 
 def save_person_model(directory: str | os.PathLike, model: PersonModel) -> bool:
-    """Write ``<directory>/<person_id>.json`` atomically unless it holds a newer version.
+    """Write ``<directory>/<key>.json`` atomically unless it holds a newer version.
 
-    A lock file per person (``.<person_id>.lock``) makes compare-and-replace atomic across
+    ``key`` is the model's :attr:`~ioc_worker.person_model.PersonModel.key`. A lock file
+    per model (``.<key>.lock``) makes compare-and-replace atomic across
     processes. A corrupt existing file is replaced.
 
     Parameters
@@ -51,8 +56,8 @@ def save_person_model(directory: str | os.PathLike, model: PersonModel) -> bool:
     check_person_model_dict(json.loads(text))
     folder = Path(directory)
     folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f'{model.person_id}.json'
-    with open(folder / f'.{model.person_id}.lock', 'a', encoding='utf-8') as lock:
+    path = folder / f'{model.key}.json'
+    with open(folder / f'.{model.key}.lock', 'a', encoding='utf-8') as lock:
         fcntl.flock(lock.fileno(), fcntl.LOCK_EX)
         stored = _stored_version(path)
         if stored is not None and stored >= model.version:
@@ -73,10 +78,11 @@ def load_person_models(
     Returns
     -------
     models : dict of str to PersonModel
-        By person id.
+        By model key (``<person_id>.<side>``); of two records of one key (an old
+        ``person_model/1`` file beside a new one), the higher version.
     problems : dict of str to str
-        File name -> why it was skipped (unreadable, invalid, or its person_id does not
-        match the file name).
+        File name -> why it was skipped (unreadable, invalid, or its key does not match
+        the file name).
     """
     folder = Path(directory)
     models: dict[str, PersonModel] = {}
@@ -88,13 +94,18 @@ def load_person_models(
             if path.stat().st_size > MAX_JSON_BYTES:
                 raise PersonModelError(
                     f'expected at most {MAX_JSON_BYTES} bytes, got {path.stat().st_size}')
-            model = PersonModel.from_json(path.read_bytes())
-            if model.person_id != path.stem:
+            text = path.read_bytes()
+            model = PersonModel.from_json(text)
+            legacy = (json.loads(text).get('schema') == SCHEMA_V1
+                      and model.person_id == path.stem)
+            if model.key != path.stem and not legacy:
                 raise PersonModelError(
-                    f'expected person_id {path.stem!r} (the file name), got '
-                    f'{model.person_id!r}')
+                    f'expected the model {path.stem!r} (the file name), got person_id '
+                    f'{model.person_id!r}, side {model.side!r}')
         except (OSError, UnicodeDecodeError, PersonModelError, GprFitError) as exc:
             problems[path.name] = str(exc)
             continue
-        models[model.person_id] = model
+        known = models.get(model.key)
+        if known is None or known.version < model.version:
+            models[model.key] = model
     return models, problems

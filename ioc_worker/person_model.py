@@ -1,12 +1,23 @@
-"""A person's weight model and its ``person_model/1`` record (paper eq. 9, Sec. 4.3.3).
+"""A person's weight model of one arm and its ``person_model/2`` record (eq. 9, Sec. 4.3.3).
 
-:class:`PersonModel` is what the IOC worker learns and the predictors use: a person id, a
-version (monotonic per person), the person's GPR (:class:`~ioc_worker.gpr.PersonGpr` on top
-of the population's :class:`~ioc_worker.gpr.WeightGpr`) and the arm segment lengths. Its
-JSON form ``person_model/1`` (``architecture.md``) holds the personal training data, the
-kernel hyperparameters, the embedded population data, the arm and a stamp; loading
-rebuilds the exact same predictor from the stored hyperparameters without re-optimising
-them. The store of these records is :mod:`ioc_worker.model_store`.
+:class:`PersonModel` is what the IOC worker learns and the predictors use: a person id, the
+arm side, a version (monotonic per person and arm), the GPR
+(:class:`~ioc_worker.gpr.PersonGpr` on top of the population's
+:class:`~ioc_worker.gpr.WeightGpr`) and the anthropometrics of the arm model the IOC used.
+Models are kept per person and arm (:func:`model_key`): a left arm's reaches, mirrored into
+the right-arm model, are another person's data as far as the GPR goes. The JSON form
+``person_model/2`` (``architecture.md``) holds the personal training data, the kernel
+hyperparameters, the embedded population data, the arm and a stamp::
+
+    {"schema": "person_model/2", "person_id": "p01", "side": "L", "version": 3,
+     "stamp": 12.5, "arm": {"height_m": 1.8, "mass_kg": 100.0, "sex": "M",
+                            "upper_arm_m": 0.31, "forearm_m": 0.29},
+     "gpr": {...}}
+
+``person_model/1`` (no ``side``; ``arm`` holds only the two lengths) is still read, as the
+right arm (the worker's default side then) of de Leva's 1.75 m, 75 kg man with the stored
+lengths. Loading rebuilds the exact same predictor from the stored hyperparameters without
+re-optimising them. The store of these records is :mod:`ioc_worker.model_store`.
 """
 
 from __future__ import annotations
@@ -17,7 +28,9 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ioc_worker.errors import PersonModelError
+from ioc_worker.anthropometry import Anthropometry
+from ioc_worker.arm_model import check_side
+from ioc_worker.errors import ArmModelError, PersonModelError
 from ioc_worker.gpr import (
     check_kernel_params, check_weights, COST_NAMES, MAX_TRAINING_POINTS, N_COSTS, N_INPUTS,
     PERSON_KERNEL_KEYS, PersonGpr, POPULATION_KERNEL_KEYS, posture_inputs, WeightGpr,
@@ -26,7 +39,9 @@ from reach_common.json_checks import (
     finite_matrix, finite_number, finite_vector, identifier, load_json, number_rows, require,
 )
 
-SCHEMA = 'person_model/1'
+SCHEMA = 'person_model/2'
+SCHEMA_V1 = 'person_model/1'
+SCHEMAS = (SCHEMA, SCHEMA_V1)
 MAX_JSON_BYTES = 5_000_000
 _E = PersonModelError
 
@@ -37,8 +52,17 @@ _number = partial(finite_number, error=_E)
 _vector = partial(finite_vector, error=_E)
 
 
+def model_key(person_id: str, side: str) -> str:
+    """Return the key of a person's arm model, ``<person_id>.<side>`` (e.g. ``p01.L``).
+
+    It names the stored file; the side is always the last two characters, so the key is
+    unambiguous whatever dots the person id holds.
+    """
+    return f'{person_id}.{check_side(side)}'
+
+
 def check_person_model_dict(data: Any) -> dict[str, Any]:
-    """Validate a decoded ``person_model/1`` message; return the normalised content.
+    """Validate a decoded ``person_model/2`` (or ``/1``) message; return the content.
 
     Checks the schema string, required keys and their types, finite numbers, consistent
     shapes, outputs on the simplex and the training-set size limit.
@@ -51,9 +75,10 @@ def check_person_model_dict(data: Any) -> dict[str, Any]:
     Returns
     -------
     dict
-        ``person_id`` (str), ``version`` (int), ``stamp`` (float), ``upper_arm_m``,
-        ``forearm_m`` (float), ``inputs_rad`` (n, 6), ``outputs`` (n, 5), ``kernel``,
-        ``weight_floor``, ``input_offset_rad`` (6,), ``input_scale_rad`` (6,) and
+        ``person_id`` (str), ``side`` ('R' or 'L'), ``key`` (:func:`model_key`),
+        ``version`` (int), ``stamp`` (float), ``anthropometry`` (Anthropometry),
+        ``upper_arm_m``, ``forearm_m`` (float), ``inputs_rad`` (n, 6), ``outputs`` (n, 5),
+        ``kernel``, ``weight_floor``, ``input_offset_rad`` (6,), ``input_scale_rad`` (6,) and
         ``population`` (``prior_weights`` (5,), ``inputs_rad``, ``outputs``, ``kernel``).
 
     Raises
@@ -64,11 +89,12 @@ def check_person_model_dict(data: Any) -> dict[str, Any]:
     if not isinstance(data, Mapping):
         raise PersonModelError(f'expected a JSON object, got {type(data).__name__}')
     schema = data.get('schema')
-    if schema != SCHEMA:
+    if schema not in SCHEMAS:
         if isinstance(schema, str) and schema.startswith('person_model/'):
-            raise PersonModelError(
-                f'unsupported schema version {schema!r}: this code reads {SCHEMA!r} only')
+            raise PersonModelError(f'unsupported schema version {schema!r}: this code reads '
+                                   f'{SCHEMA!r} and {SCHEMA_V1!r} only')
         raise PersonModelError(f'expected schema {SCHEMA!r}, got {schema!r}')
+    v2 = schema == SCHEMA
     person_id = identifier(_require(data, 'person_id', str, ''), 'person_id', _E)
     version = _require(data, 'version', int, '')
     if version < 0:
@@ -81,6 +107,16 @@ def check_person_model_dict(data: Any) -> dict[str, Any]:
         if not 0.0 < value < 2.0:
             raise PersonModelError(f'expected arm.{key} in (0, 2) m, got {value}')
         out[key] = value
+    if v2:
+        try:
+            out['side'] = check_side(_require(data, 'side', str, ''))
+        except ArmModelError as exc:
+            raise PersonModelError(f'invalid side: {exc}') from exc
+        out['anthropometry'] = Anthropometry.from_dict(arm, 'arm', _E)
+    else:
+        out['side'] = 'R'
+        out['anthropometry'] = _default_anthropometry(out['upper_arm_m'], out['forearm_m'])
+    out['key'] = model_key(person_id, out['side'])
     gpr = _require(data, 'gpr', dict, '')
     names = _require(gpr, 'cost_names', list, 'gpr.')
     if tuple(names) != COST_NAMES:
@@ -109,6 +145,14 @@ def check_person_model_dict(data: Any) -> dict[str, Any]:
                                       POPULATION_KERNEL_KEYS, 'gpr.population.kernel'),
     }
     return out
+
+
+def _default_anthropometry(upper_arm_m: float, forearm_m: float) -> Anthropometry:
+    """Return de Leva's 1.75 m, 75 kg man with these lengths (a record without a body)."""
+    try:
+        return Anthropometry.from_body(upper_arm_m=upper_arm_m, forearm_m=forearm_m)
+    except ArmModelError as exc:
+        raise PersonModelError(f'invalid arm lengths: {exc}') from exc
 
 
 def _check_simplex(a: np.ndarray, where: str) -> np.ndarray:
@@ -142,7 +186,7 @@ def _check_data_block(block: Mapping[str, Any], where: str) -> tuple[np.ndarray,
 
 
 class PersonModel:
-    """A person's weight model and its stored record (schema ``person_model/1``).
+    """A person's weight model of one arm and its stored record (``person_model/2``).
 
     Immutable by convention: :meth:`update` returns a new model with version + 1 and
     leaves this one untouched, so a predictor may keep using a model while the IOC worker
@@ -161,10 +205,16 @@ class PersonModel:
         Arm segment lengths, m.
     stamp : float
         Time of the last update, s.
+    side : str
+        ``'R'`` or ``'L'``: the arm whose reaches the model learned from.
+    anthropometry : Anthropometry or None
+        Body and lengths of the arm model the IOC used; None is de Leva's 1.75 m, 75 kg
+        man with ``upper_arm_m`` and ``forearm_m``.
     """
 
     def __init__(self, person_id: str, version: int, gpr: PersonGpr, upper_arm_m: float,
-                 forearm_m: float, stamp: float) -> None:
+                 forearm_m: float, stamp: float, side: str = 'R',
+                 anthropometry: Anthropometry | None = None) -> None:
         """Store the fields (see the class docstring)."""
         self.person_id = person_id
         self.version = version
@@ -172,13 +222,23 @@ class PersonModel:
         self.upper_arm_m = upper_arm_m
         self.forearm_m = forearm_m
         self.stamp = stamp
+        self.side = side
+        self.anthropometry = (_default_anthropometry(upper_arm_m, forearm_m)
+                              if anthropometry is None else anthropometry)
+
+    @property
+    def key(self) -> str:
+        """The model's key, ``<person_id>.<side>`` (:func:`model_key`)."""
+        return model_key(self.person_id, self.side)
 
     @classmethod
     def new(cls, person_id: str, population: WeightGpr, upper_arm_m: float,
-            forearm_m: float, stamp: float = 0.0) -> PersonModel:
-        """Start a person at version 0 with no personal data (predicts the population)."""
+            forearm_m: float, stamp: float = 0.0, side: str = 'R',
+            anthropometry: Anthropometry | None = None) -> PersonModel:
+        """Start a person's arm at version 0 with no personal data (the population's)."""
         gpr = PersonGpr(population).fit(np.empty((0, N_INPUTS)), np.empty((0, N_COSTS)))
-        model = cls(person_id, 0, gpr, float(upper_arm_m), float(forearm_m), float(stamp))
+        model = cls(person_id, 0, gpr, float(upper_arm_m), float(forearm_m), float(stamp),
+                    side, anthropometry)
         check_person_model_dict(model.to_dict())
         return model
 
@@ -245,17 +305,20 @@ class PersonModel:
         gpr = PersonGpr(**settings).fit(np.vstack([self.inputs_rad, x_new]),
                                         np.vstack([self.outputs, a_new]))
         return PersonModel(self.person_id, self.version + 1, gpr, self.upper_arm_m,
-                           self.forearm_m, _number(stamp, 'stamp'))
+                           self.forearm_m, _number(stamp, 'stamp'), self.side,
+                           self.anthropometry)
 
     def to_dict(self) -> dict[str, Any]:
-        """Return the ``person_model/1`` message as plain data."""
+        """Return the ``person_model/2`` message as plain data."""
         pop = self.gpr.population
         return {
             'schema': SCHEMA,
             'person_id': self.person_id,
+            'side': self.side,
             'version': int(self.version),
             'stamp': float(self.stamp),
-            'arm': {'upper_arm_m': float(self.upper_arm_m), 'forearm_m': float(self.forearm_m)},
+            'arm': {**self.anthropometry.to_dict(), 'upper_arm_m': float(self.upper_arm_m),
+                    'forearm_m': float(self.forearm_m)},
             'gpr': {
                 'cost_names': list(COST_NAMES),
                 'weight_floor': float(pop.weight_floor),
@@ -274,7 +337,7 @@ class PersonModel:
 
     @classmethod
     def from_dict(cls, data: Any) -> PersonModel:
-        """Rebuild a model from a ``person_model/1`` message, without re-optimising.
+        """Rebuild a model from a ``person_model/2`` (or ``/1``) message, without re-optimising.
 
         Both GPs are refitted with the stored hyperparameters held fixed, which reproduces
         the stored predictor exactly.
@@ -290,7 +353,8 @@ class PersonModel:
         gpr = PersonGpr(population, kernel=content['kernel'], optimize=False).fit(
             content['inputs_rad'], content['outputs'])
         return cls(content['person_id'], content['version'], gpr, content['upper_arm_m'],
-                   content['forearm_m'], content['stamp'])
+                   content['forearm_m'], content['stamp'], content['side'],
+                   content['anthropometry'])
 
     @classmethod
     def from_json(cls, text: str | bytes) -> PersonModel:

@@ -1,19 +1,22 @@
 """IOC worker core: converged ProMP means -> IOC -> per-person GPR updates (Sec. 4.3.3).
 
-Each converged movement (``converged/1`` as plain data) is a job: the IOC
-(:mod:`ioc_worker.ioc`) explains its mean with weights alpha*, added to the person's GPR
-(:meth:`ioc_worker.person_model.PersonModel.update`) at its start and end postures. IOCs run
+Each converged movement (``converged/2`` as plain data) is a job: the IOC
+(:mod:`ioc_worker.ioc`) explains its mean with weights alpha*, added to the GPR of the
+person's arm (:meth:`ioc_worker.person_model.PersonModel.update`) at its start and end
+postures. Each job uses its own arm side and anthropometrics; a ``converged/1`` movement
+(no arm) uses ``config.side`` and ``arm_params_for``/``anthropometry_for`` instead. IOCs run
 in worker processes; GPR updates and persistence on one applier thread, so a caller (a ROS
 callback) never waits.
 
 Store layout under ``model_dir``::
 
-    <person_id>.json            person_model/1, written atomically, never older over newer
+    <person_id>.<side>.json     person_model/2, written atomically, never older over newer
     pending/<job_id>.json       ioc_job/1: accepted, not yet applied (written FIRST)
     failed/<job_id>.json        ioc_failed/1: the job (or the unreadable file) and the error
-    ledger/<person_id>.json     ioc_ledger/1: job id -> model version that applied it
+    ledger/<person_id>.<side>.json   ioc_ledger/1: job id -> model version that applied it
 
-Job ids are ``<person_id>__t<target_id>__<stamp in ns>``, so a replayed movement
+Job ids are ``<person_id>.<side>__t<target_id>__<stamp in ns>`` (``<person_id>__t...``
+for a ``converged/1`` movement), so a replayed movement
 (TRANSIENT_LOCAL) keeps its id. Completion writes the ledger entry, the model, then deletes
 the pending file; a job is applied when its ledger version is <= the stored model's, so a
 crash between steps either reruns the job or just deletes its pending file (nothing lost,
@@ -40,6 +43,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
+from ioc_worker.anthropometry import Anthropometry
 from ioc_worker.arm_model import arm_params_from_anthropometry, ArmParams
 from ioc_worker.converged import ConvergedMovement
 from ioc_worker.errors import (
@@ -48,7 +52,7 @@ from ioc_worker.errors import (
 from ioc_worker.gpr import N_COSTS, N_INPUTS, WeightGpr
 from ioc_worker.ioc import InverseOptimalControl, IocConfig, observed_reach
 from ioc_worker.model_store import load_person_models, save_person_model
-from ioc_worker.person_model import PersonModel
+from ioc_worker.person_model import model_key, PersonModel, SCHEMAS as PERSON_MODEL_SCHEMAS
 from reach_common.json_checks import finite_number, non_negative_int
 from reach_common.persistence import atomic_write_json, fsync_path
 from reach_common.settings import check_settings, setting
@@ -79,8 +83,8 @@ class IocWorkerConfig:
                               'executor)', low=1)
     max_persons: int = setting(64, 'Persons the worker keeps models of; jobs of further '
                                    'persons are refused', low=1)
-    side: str = setting('R', 'The observed arm (converged/1 does not name it); a left arm is '
-                             'mirrored', choices=('R', 'L'))
+    side: str = setting('R', 'The arm of a converged/1 movement (converged/2 names its '
+                             'own); a left arm is mirrored', choices=('R', 'L'))
     population_path: str = setting('', 'JSON file of the population model (empty: the '
                                        "paper's IOC start weights)")
     max_attempts: int = setting(2, 'Runs of a job whose worker process died before it '
@@ -137,9 +141,14 @@ class IocWorkerStats:
 # --------------------------------------------------------------------------- jobs
 
 
-def job_id_for(person_id: str, target_id: int, stamp_s: float) -> str:
-    """Return the job id of a movement: ``<person_id>__t<target_id>__<stamp in ns>``."""
-    return f'{person_id}__t{int(target_id)}__{int(round(float(stamp_s) * 1e9))}'
+def job_id_for(person_id: str, target_id: int, stamp_s: float,
+               side: str | None = None) -> str:
+    """Return the job id of a movement: ``<person_id>.<side>__t<target_id>__<stamp in ns>``.
+
+    ``side`` None (a ``converged/1`` movement) leaves out ``.<side>``.
+    """
+    owner = person_id if side is None else model_key(person_id, side)
+    return f'{owner}__t{int(target_id)}__{int(round(float(stamp_s) * 1e9))}'
 
 
 def movement_from_job_data(data: Any) -> ConvergedMovement:
@@ -161,7 +170,8 @@ def _check_job(data: Any, file_stem: str) -> dict[str, Any]:
         found = data.get('schema') if isinstance(data, dict) else type(data).__name__
         raise IocJobError(f'expected a {JOB_SCHEMA} object, got {found!r}')
     converged = movement_from_job_data(data.get('converged'))
-    job_id = job_id_for(converged.person_id, converged.target_id, converged.stamp_s)
+    job_id = job_id_for(converged.person_id, converged.target_id, converged.stamp_s,
+                        converged.side)
     if data.get('job_id') != job_id or file_stem != job_id:
         raise IocJobError(f'expected job id {job_id!r} (from the movement) in the file and its '
                           f'name, got {data.get("job_id")!r} in {file_stem!r}')
@@ -197,15 +207,15 @@ def _remove(path: Path) -> None:
 def population_from_file(path: str | os.PathLike) -> WeightGpr:
     """Load the population model from a JSON file.
 
-    Either a ``person_model/1`` record (its embedded population) or ``WeightGpr.to_dict()``
-    output ``{"inputs_rad": [[6]...], "outputs": [[5]...], "kernel": {...},
+    Either a ``person_model/2`` (or ``/1``) record (its embedded population) or
+    ``WeightGpr.to_dict()`` output ``{"inputs_rad": [[6]...], "outputs": [[5]...], "kernel": {...},
     "prior_weights": [5]}``; without ``kernel`` the hyperparameters are fitted by marginal
     likelihood. Raises :class:`IocWorkerError` if missing, unreadable or neither form.
     """
     try:
         data = _read_json(Path(path))
         extra: dict[str, Any] = {}
-        if isinstance(data, dict) and data.get('schema') == 'person_model/1':
+        if isinstance(data, dict) and data.get('schema') in PERSON_MODEL_SCHEMAS:
             return PersonModel.from_dict(data).population
         if not isinstance(data, dict):
             raise PersonModelError(f'expected a JSON object, got {type(data).__name__}')
@@ -232,7 +242,7 @@ def run_ioc_job(converged: Mapping[str, Any], params: ArmParams, side: str,
                 config: IocConfig) -> dict[str, Any]:
     """Run the IOC of one converged movement in this process (Sec. 3.2.3 on Sec. 4.3.3).
 
-    ``converged`` is validated ``converged/1`` content whose samples are the whole reach
+    ``converged`` is validated ``converged/2`` content whose samples are the whole reach
     (onset to end); ``side`` is 'R' or 'L'. Returns a dict: ``alpha`` (5, BASIC_COSTS order,
     sums to 1), ``dtw_m``, ``averaged_dtw_m``, ``n_ocp``, ``ioc_wall_time_s``,
     ``job_wall_time_s``, ``worker_pid``.
@@ -270,6 +280,18 @@ def default_arm_params(person_id: str) -> ArmParams:
     return arm_params_from_anthropometry()
 
 
+def job_arm(movement: ConvergedMovement, side: str,
+            arm_params_for: Callable[[str], ArmParams]) -> tuple[str, ArmParams]:
+    """Return the side and arm model a job's IOC uses: the movement's, else the defaults.
+
+    A ``converged/2`` movement names its arm side and anthropometrics; a ``converged/1``
+    one does not, so ``side`` and ``arm_params_for(person_id)`` stand in for them.
+    """
+    if movement.side is None:
+        return side, arm_params_for(movement.person_id)
+    return movement.side, movement.anthropometry.arm_params()
+
+
 # --------------------------------------------------------------------------- core
 
 
@@ -281,8 +303,13 @@ class IocWorkerCore:
     model_dir : path-like
         Store folder (see module docstring); created if missing.
     arm_params_for : callable, optional
-        ``arm_params_for(person_id) -> ArmParams``; called on the caller's and the applier
+        ``arm_params_for(person_id) -> ArmParams`` of a ``converged/1`` movement (a
+        ``converged/2`` one carries its own); called on the caller's and the applier
         thread, so thread-safe and cheap. Default :func:`default_arm_params`.
+    anthropometry_for : callable, optional
+        ``anthropometry_for(person_id) -> Anthropometry`` recorded in the new model of a
+        ``converged/1`` movement's arm; default de Leva's 1.75 m, 75 kg man with the
+        lengths of ``arm_params_for``.
     executor : concurrent.futures.Executor, optional
         Runs :func:`run_ioc_job`, not on the caller's thread. Default: an own spawn-context
         ``ProcessPoolExecutor`` shut down by :meth:`close`; an injected one is left running.
@@ -297,7 +324,8 @@ class IocWorkerCore:
 
     def __init__(self, model_dir: str | os.PathLike, config: IocWorkerConfig | None = None,
                  arm_params_for: Callable[[str], ArmParams] | None = None,
-                 executor: Executor | None = None) -> None:
+                 executor: Executor | None = None,
+                 anthropometry_for: Callable[[str], Anthropometry] | None = None) -> None:
         """Load the store, start the applier thread and resume pending jobs."""
         self.config = IocWorkerConfig() if config is None else config
         self.model_dir = Path(model_dir)
@@ -311,6 +339,7 @@ class IocWorkerCore:
             raise IocWorkerError(f'cannot create the model store in {self.model_dir}: '
                                  f'{exc}') from exc
         self._arm_params_for = default_arm_params if arm_params_for is None else arm_params_for
+        self._anthropometry_for = anthropometry_for
         self._population = (population_from_file(self.config.population_path)
                             if self.config.population_path
                             else WeightGpr().fit(np.empty((0, N_INPUTS)),
@@ -344,25 +373,27 @@ class IocWorkerCore:
     def submit(self, converged: Any) -> str:
         """Accept a converged movement: persist it as a pending job, then start its IOC.
 
-        ``converged`` is a movement or its ``converged/1`` dict. Returns ``'queued'``,
-        ``'duplicate'`` (already pending, applied or failed: nothing done) or
-        ``'too_many_persons'`` (beyond ``config.max_persons``: refused). Raises
+        ``converged`` is a movement or its ``converged/2`` (or ``/1``) dict. Returns
+        ``'queued'``, ``'duplicate'`` (already pending, applied or failed: nothing done) or
+        ``'too_many_persons'`` (a new arm beyond ``config.max_persons`` models: refused). Raises
         :class:`IocJobError` (malformed movement) or :class:`IocWorkerError` (closed, or
         ``pending/`` not writable).
         """
         movement = movement_from_job_data(converged)
-        person_id = movement.person_id
-        job_id = job_id_for(person_id, movement.target_id, movement.stamp_s)
-        job = {'schema': JOB_SCHEMA, 'job_id': job_id, 'person_id': person_id,
+        job_id = job_id_for(movement.person_id, movement.target_id, movement.stamp_s,
+                            movement.side)
+        job = {'schema': JOB_SCHEMA, 'job_id': job_id, 'person_id': movement.person_id,
                'target_id': movement.target_id, 'stamp': movement.stamp_s,
                'received_wall_s': time.time(), 'attempt': 0, 'converged': movement.to_dict()}
+        # Models are kept per person and arm: the key is the model's.
+        person_id = self._model_of(job)
         with self._lock:
             if self._closed:
                 raise IocWorkerError('the IOC worker core is closed')
             if self._known(job_id, person_id):
                 self._counts['duplicate'] += 1
                 return SUBMIT_DUPLICATE
-            persons = set(self._models) | {j['person_id'] for j in self._in_flight.values()}
+            persons = set(self._models) | {self._model_of(j) for j in self._in_flight.values()}
             if person_id not in persons and len(persons) >= self.config.max_persons:
                 self._counts['rejected'] += 1
                 return SUBMIT_TOO_MANY_PERSONS
@@ -383,7 +414,7 @@ class IocWorkerCore:
         return updates
 
     def models(self) -> dict[str, PersonModel]:
-        """Return the current model of every person (the stored ones and later updates)."""
+        """Return the current model of every person's arm, by key (``<person_id>.<side>``)."""
         with self._lock:
             return dict(self._models)
 
@@ -426,6 +457,10 @@ class IocWorkerCore:
 
     # ------------------------------------------------------------------ internals
 
+    def _model_of(self, job: dict[str, Any]) -> str:
+        """Return the key of the model a job updates (its arm, else ``config.side``)."""
+        return model_key(job['person_id'], job['converged'].get('side') or self.config.side)
+
     def _new_executor(self) -> Executor:
         """Build the own process pool (spawn: no forked copies of threads or ROS state)."""
         return ProcessPoolExecutor(max_workers=self.config.workers,
@@ -458,9 +493,11 @@ class IocWorkerCore:
             except (OSError, ValueError, TypeError) as exc:
                 self._problems[f'ledger/{path.name}'] = f'{type(exc).__name__}: {exc}'
                 continue
-            model = self._models.get(path.stem)
+            # An older store's ledger/<person_id>.json is that person's right arm.
+            key = path.stem if path.stem[-2:] in ('.R', '.L') else model_key(path.stem, 'R')
+            model = self._models.get(key)
             stored = -1 if model is None else model.version
-            self._ledgers[path.stem] = {k: v for k, v in applied.items() if v <= stored}
+            self._ledgers[key] = {k: v for k, v in applied.items() if v <= stored}
 
     def _resume_pending(self) -> None:
         """Resume pending jobs left by a stopped or killed worker; quarantine bad files."""
@@ -473,7 +510,7 @@ class IocWorkerCore:
                 self._quarantine(path, f'{type(exc).__name__}: {exc}')
                 continue
             with self._lock:
-                done = self._known(job['job_id'], job['person_id'])
+                done = self._known(job['job_id'], self._model_of(job))
                 if not done:
                     self._in_flight[job['job_id']] = job
                     self._counts['resumed'] += 1
@@ -502,9 +539,10 @@ class IocWorkerCore:
         """Start the IOC of a job; its result goes to the applier thread."""
         executor = self._executor
         try:
-            params = self._arm_params_for(job['person_id'])
-            future = executor.submit(run_ioc_job, job['converged'], params,
-                                     self.config.side, self.config.ioc)
+            side, params = job_arm(movement_from_job_data(job['converged']), self.config.side,
+                                   self._arm_params_for)
+            future = executor.submit(run_ioc_job, job['converged'], params, side,
+                                     self.config.ioc)
         except (BrokenProcessPool, RuntimeError) as exc:
             # Shut down or broken pool: the job stays pending for the next start.
             self._leave_pending(job, f'{type(exc).__name__}: {exc}')
@@ -576,7 +614,7 @@ class IocWorkerCore:
 
     def _apply(self, job: dict[str, Any], result: dict[str, Any]) -> None:
         """Add one IOC result to the person's GPR; persist ledger, model; drop pending."""
-        person_id, job_id = job['person_id'], job['job_id']
+        person_id, job_id = self._model_of(job), job['job_id']
         converged = job['converged']
         with self._lock:
             model = self._models.get(person_id)
@@ -586,10 +624,8 @@ class IocWorkerCore:
             self._done(job_id)
             return
         if model is None:
-            # Sec. 4.3.3: a new person starts from the population (version 0).
-            upper_arm_m, forearm_m = self._arm_params_for(person_id).lengths_m
-            model = PersonModel.new(person_id, self._population, upper_arm_m, forearm_m,
-                                    stamp=job['stamp'])
+            # Sec. 4.3.3: a new person's arm starts from the population (version 0).
+            model = self._new_model(job)
         updated = model.update(converged['q_start'], converged['q_end'], result['alpha'],
                                stamp=job['stamp'])
         ledger = dict(self._ledgers.get(person_id, {}))
@@ -614,6 +650,17 @@ class IocWorkerCore:
                               latency_s=now - job['received_wall_s'], applied_wall_s=now)
             self._in_flight.pop(job_id, None)
             self._changed.notify_all()
+
+    def _new_model(self, job: dict[str, Any]) -> PersonModel:
+        """Return version 0 of the model of a job's person and arm, with its arm."""
+        movement = movement_from_job_data(job['converged'])
+        side, params = job_arm(movement, self.config.side, self._arm_params_for)
+        anthropometry = movement.anthropometry
+        if anthropometry is None and self._anthropometry_for is not None:
+            anthropometry = self._anthropometry_for(movement.person_id)
+        upper_arm_m, forearm_m = params.lengths_m
+        return PersonModel.new(movement.person_id, self._population, upper_arm_m, forearm_m,
+                               stamp=job['stamp'], side=side, anthropometry=anthropometry)
 
     def _done(self, job_id: str) -> None:
         """Forget a job that needed nothing more."""

@@ -1,4 +1,4 @@
-"""JSON messages on ``std_msgs/String`` topics: ``converged/1``, ``person_model/1``, info.
+"""JSON messages on ``std_msgs/String`` topics: ``converged/2``, ``person_model/2``, info.
 
 Every message is a JSON object with ``"schema": "<name>/<version>"``. This module does the
 wire part: the text is a ``str``/``bytes`` of at most the schema's size limit
@@ -14,7 +14,10 @@ one class to log, count and drop; :func:`drop_reason` names the kind it counts u
 (``oversized``, ``schema_version``, ``unknown_fields``, ``invalid_message``). Encoding
 writes with ``allow_nan=False``; Python's float ``repr`` makes number round trips exact.
 
-``converged/1`` (predictor -> IOC worker) is documented in :mod:`ioc_worker.converged`.
+``converged/2`` (predictor -> IOC worker) is documented in :mod:`ioc_worker.converged`;
+``converged/1`` (no arm side, no anthropometrics) is still read, by the rule given there.
+``person_model/2`` is documented in :mod:`ioc_worker.person_model`; ``person_model/1`` is
+still read (as a right arm).
 
 ``prediction_info/1`` (``prediction/info``)::
 
@@ -33,12 +36,13 @@ from typing import Any
 
 from std_msgs.msg import String
 
-from ioc_worker.converged import CONVERGED_SCHEMA, ConvergedMovement
+from ioc_worker.converged import CONVERGED_SCHEMA, CONVERGED_SCHEMAS, ConvergedMovement
 from ioc_worker.errors import (
     ConvergedError, ConvergedUnknownKeysError, GprFitError, PersonModelError,
 )
 from ioc_worker.person_model import (
     check_person_model_dict, MAX_JSON_BYTES as PERSON_MODEL_MAX_JSON_BYTES, PersonModel,
+    SCHEMA as PERSON_MODEL_SCHEMA, SCHEMAS as PERSON_MODEL_SCHEMAS,
 )
 from msg_adapters.errors import (
     JsonMessageError, JsonSizeError, MessageError, SchemaVersionError, UnknownKeysError,
@@ -49,7 +53,6 @@ from reach_common.json_checks import (
 )
 
 MAX_JSON_BYTES = 1_000_000
-PERSON_MODEL_SCHEMA = 'person_model/1'
 PREDICTION_INFO_SCHEMA = 'prediction_info/1'
 _STATUS_PATTERN = re.compile(r'^[a-z][a-z0-9_]{0,31}$')
 _INFO_KEYS = ('schema', 'person_id', 'movement_id', 'phase', 'target_probabilities',
@@ -62,15 +65,18 @@ _E = JsonMessageError
 
 
 def json_from_converged(movement: ConvergedMovement) -> str:
-    """Encode a converged movement as ``converged/1`` JSON text (at most 1 MB)."""
+    """Encode a converged movement as ``converged/2`` JSON text (at most 1 MB).
+
+    A movement without an arm (``side`` None) is written as ``converged/1``.
+    """
     if not isinstance(movement, ConvergedMovement):
         raise JsonMessageError(
             f'expected a ConvergedMovement, got {type(movement).__name__}')
-    return _dump(movement.to_dict(), CONVERGED_SCHEMA, MAX_JSON_BYTES)
+    return _dump(movement.to_dict(), movement.schema, MAX_JSON_BYTES)
 
 
 def converged_from_json(text: str | bytes) -> ConvergedMovement:
-    """Decode ``converged/1`` JSON text and build the core's validated record.
+    """Decode ``converged/2`` (or ``converged/1``) JSON text and build the core's record.
 
     Raises
     ------
@@ -79,7 +85,7 @@ def converged_from_json(text: str | bytes) -> ConvergedMovement:
         unknown keys as :class:`UnknownKeysError`).
     """
     data = load_json(text, MAX_JSON_BYTES, _E, JsonSizeError)
-    _check_schema(data, CONVERGED_SCHEMA)
+    _check_schema(data, CONVERGED_SCHEMAS)
     try:
         return ConvergedMovement.from_dict(data)
     except ConvergedUnknownKeysError as exc:
@@ -102,7 +108,7 @@ def converged_from_string(msg: String) -> ConvergedMovement:
 
 
 def person_model_dict_from_json(text: str | bytes) -> dict[str, Any]:
-    """Decode ``person_model/1`` JSON and validate it with the core's checker.
+    """Decode ``person_model/2`` (or ``/1``) JSON and validate it with the core's checker.
 
     Cheap enough to compare ``version`` before rebuilding the GPR with
     :func:`person_model_from_json`.
@@ -119,7 +125,7 @@ def person_model_dict_from_json(text: str | bytes) -> dict[str, Any]:
         Size, JSON, schema version or any :class:`PersonModelError` of the core (chained).
     """
     data = load_json(text, PERSON_MODEL_MAX_JSON_BYTES, _E, JsonSizeError)
-    _check_schema(data, PERSON_MODEL_SCHEMA)
+    _check_schema(data, PERSON_MODEL_SCHEMAS)
     try:
         return check_person_model_dict(data)
     except PersonModelError as exc:
@@ -136,7 +142,7 @@ def person_model_from_json(text: str | bytes) -> PersonModel:
         (:class:`GprFitError`, chained).
     """
     data = load_json(text, PERSON_MODEL_MAX_JSON_BYTES, _E, JsonSizeError)
-    _check_schema(data, PERSON_MODEL_SCHEMA)
+    _check_schema(data, PERSON_MODEL_SCHEMAS)
     try:
         return PersonModel.from_dict(data)
     except (PersonModelError, GprFitError) as exc:
@@ -241,7 +247,7 @@ class PredictionInfo:
 
 def check_prediction_info_dict(data: Any) -> PredictionInfo:
     """Validate decoded ``prediction_info/1`` JSON data and build the info."""
-    _check_schema(data, PREDICTION_INFO_SCHEMA)
+    _check_schema(data, (PREDICTION_INFO_SCHEMA,))
     check_keys(data, _INFO_KEYS, '', _E, UnknownKeysError)
     return PredictionInfo(
         person_id=require(data, 'person_id', str, '', _E),
@@ -317,17 +323,18 @@ def _dump(data: dict[str, Any], schema: str, max_bytes: int) -> str:
     return text
 
 
-def _check_schema(data: Any, schema: str) -> None:
-    """Check a decoded message is an object with exactly the supported schema string."""
+def _check_schema(data: Any, schemas: tuple[str, ...]) -> None:
+    """Check a decoded message is an object with one of the supported schema strings."""
+    schema = ' or '.join(repr(s) for s in schemas)
     if not isinstance(data, dict):
         raise JsonMessageError(f'expected a JSON object, got {json_type(data)}')
     if 'schema' not in data:
-        raise JsonMessageError(f"expected key 'schema' ({schema!r}), got keys {sorted(data)}")
+        raise JsonMessageError(f"expected key 'schema' ({schema}), got keys {sorted(data)}")
     found = data['schema']
-    if found == schema:
+    if found in schemas:
         return
-    name = schema.split('/')[0]
+    name = schemas[0].split('/')[0]
     if isinstance(found, str) and found.split('/')[0] == name:
         raise SchemaVersionError(
-            f'unsupported schema version {found!r}: this code reads {schema!r} only')
-    raise JsonMessageError(f'expected schema {schema!r}, got {found!r}')
+            f'unsupported schema version {found!r}: this code reads {schema} only')
+    raise JsonMessageError(f'expected schema {schema}, got {found!r}')

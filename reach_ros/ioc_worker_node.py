@@ -8,12 +8,12 @@ pending jobs), the converged subscription and the publishers. on_activate republ
 every stored model, then a timer publishes each model the core updates.
 
 Topics (relative, so a namespace works):
-  in   converged     std_msgs/String converged/1, latched; accepted also while inactive
+  in   converged     std_msgs/String converged/2 (or /1), latched; accepted also while inactive
                      (persisted as a job); a bad one is logged, counted and dropped
-  out  models        std_msgs/String person_model/1, latched, depth max_persons: a
-                     late-joining predictor gets the latest model of every person
+  out  models        std_msgs/String person_model/2, latched, depth max_persons: a
+                     late-joining predictor gets the latest model of every person's arm
   out  /diagnostics  queue_length, job counts, the last IOC's wall time (s), age (s) and
-                     DTW (m, eq. 8), model_version.<person>, dropped.<reason>
+                     DTW (m, eq. 8), model_version.<person>.<side>, dropped.<reason>
 
 Threading: the IOC runs in the core's worker processes, never on the executor thread; a
 callback only validates, persists the job and returns. A converged movement of a person
@@ -31,6 +31,7 @@ import rclpy
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from std_msgs.msg import String
 
+from ioc_worker.anthropometry import Anthropometry
 from ioc_worker.arm_model import ArmParams
 from ioc_worker.errors import IocJobError, IocWorkerError
 from ioc_worker.worker import IocWorkerCore, SUBMIT_DUPLICATE, SUBMIT_QUEUED
@@ -73,10 +74,10 @@ class LatchedHistory:
         self._order.clear()
         self._persons.clear()
 
-    def record(self, person_id: str) -> list[str]:
-        """Note one publication; return the persons to republish (sorted)."""
-        self._order.append(person_id)
-        self._persons.add(person_id)
+    def record(self, key: str) -> list[str]:
+        """Note one publication of a model (its key: person and arm); return those to republish."""
+        self._order.append(key)
+        self._persons.add(key)
         del self._order[:-self.depth]
         kept = set(self._order)
         return sorted(self._persons - kept)
@@ -112,8 +113,15 @@ class IocWorkerNode(LifecycleNode):
         self._history = LatchedHistory(1)
 
     def arm_params_for(self, person_id: str) -> ArmParams:
-        """Return the arm of a person: the ``arm.*`` parameters (the same for everyone)."""
+        """Return the arm of a ``converged/1`` movement: the ``arm.*`` parameters.
+
+        A ``converged/2`` movement carries its own arm side and anthropometrics.
+        """
         return self.config.arm.arm_params()
+
+    def anthropometry_for(self, person_id: str) -> Anthropometry:
+        """Return the anthropometrics of a ``converged/1`` movement: ``arm.*``."""
+        return self.config.arm.anthropometry()
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -123,7 +131,8 @@ class IocWorkerNode(LifecycleNode):
             self.config = config_from_parameters(self, IocWorkerNodeConfig())
             store = Path(self.config.model_dir).expanduser()
             self.core = IocWorkerCore(store, self.config.worker_config(),
-                                      arm_params_for=self.arm_params_for)
+                                      arm_params_for=self.arm_params_for,
+                                      anthropometry_for=self.anthropometry_for)
         except IocWorkerError as exc:
             self.get_logger().error(f'cannot configure: {exc}')
             self.config = None
@@ -234,7 +243,7 @@ class IocWorkerNode(LifecycleNode):
 
     def publish_model(self, model) -> None:
         """Publish a model on ``models``, and republish any the history would lose."""
-        self._latest[model.person_id] = model
+        self._latest[model.key] = model
         todo = [model]
         # Bounded: each round publishes only persons missing from the last `depth` messages.
         for _ in range(len(self._latest) + 1):
@@ -247,12 +256,12 @@ class IocWorkerNode(LifecycleNode):
                 except MessageError as exc:
                     self._dropped['unpublishable_model'] = (
                         self._dropped.get('unpublishable_model', 0) + 1)
-                    self.get_logger().error(f'cannot publish model {item.person_id}: {exc}',
+                    self.get_logger().error(f'cannot publish model {item.key}: {exc}',
                                             throttle_duration_sec=LOG_THROTTLE_S)
-                    self._latest.pop(item.person_id, None)
+                    self._latest.pop(item.key, None)
                     continue
                 self._published += 1
-                evicted = self._history.record(item.person_id)
+                evicted = self._history.record(item.key)
             todo = [self._latest[p] for p in evicted if p in self._latest]
 
     def _publish_updates(self) -> None:

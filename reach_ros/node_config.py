@@ -8,6 +8,7 @@
 from dataclasses import dataclass, field, fields, is_dataclass
 import os
 
+from ioc_worker.anthropometry import Anthropometry
 from ioc_worker.arm_model import arm_params_from_anthropometry, ArmParams
 from ioc_worker.errors import ArmModelError, IocWorkerError
 from ioc_worker.ioc import IocConfig
@@ -42,6 +43,12 @@ class ArmSettings:
         return arm_params_from_anthropometry(self.height_m, self.mass_kg, self.sex,
                                              upper_arm_m=self.upper_arm_m or None,
                                              forearm_m=self.forearm_m or None)
+
+    def anthropometry(self) -> Anthropometry:
+        """Return the anthropometrics of these settings, with the lengths the model uses."""
+        return Anthropometry.from_body(self.height_m, self.mass_kg, self.sex,
+                                       upper_arm_m=self.upper_arm_m or None,
+                                       forearm_m=self.forearm_m or None)
 
 
 @dataclass(frozen=True)
@@ -108,7 +115,7 @@ class PredictorNodeConfig:
     """The predictor node's own parameters (the core's are ``PredictorConfig``'s)."""
 
     person_id: str = setting(
-        '', "Person id in converged/1 and prediction/info; '' = the first namespace "
+        '', "Person id in converged/2 and prediction/info; '' = the first namespace "
         "component, else 'person'")
     side: str = setting('', "Tracked arm; '' = L for a namespace ending in left, else R",
                         choices=('', 'R', 'L'))
@@ -136,9 +143,10 @@ class PredictorNodeConfig:
 
 @dataclass(frozen=True)
 class WorkerArmSettings(ArmSettings):
-    """The arm model of every person the IOC worker learns, and which arm is observed."""
+    """The arm of a ``converged/1`` movement, which names none (``converged/2`` does)."""
 
-    side: str = setting('R', 'Observed arm (a left arm is mirrored)', choices=('R', 'L'))
+    side: str = setting('R', 'Arm of a converged/1 movement (converged/2 names its own; a '
+                             'left arm is mirrored)', choices=('R', 'L'))
 
 
 @dataclass(frozen=True)
@@ -164,7 +172,7 @@ class IocWorkerNodeConfig:
     # An IOC must not take a core from the realtime predictor beside it.
     worker_nice: int = setting(10, 'Niceness added to the IOC worker processes', low=0,
                                high=19)
-    population_model_path: str = setting('', 'Population GPR JSON (person_model/1 or '
+    population_model_path: str = setting('', 'Population GPR JSON (person_model/2 or '
                                          "WeightGpr data); '' = the paper's IOC start weights")
     autostart: bool = setting(True, 'main() configures and activates the node at start')
     poll_period_s: float = setting(0.2, 'Period of publishing updated models', unit='s',

@@ -7,12 +7,12 @@ by header stamp into samples, pushed through the core, and its outputs published
 Topics (relative, so one namespace per person and arm works, e.g. /adl003/right):
   in   shoulder/pose, elbow/pose, wrist/pose   geometry_msgs/PoseStamped, world frame, m
   in   targets                  geometry_msgs/PoseArray, latched: known reach targets
-  in   models                   std_msgs/String person_model/1, latched: from the IOC worker
+  in   models                   std_msgs/String person_model/2, latched: from the IOC worker
   out  prediction/distribution  sensor_msgs/PointCloud2: mean (m), covariance (m^2) per step
   out  prediction/wrist_path, prediction/elbow_path   nav_msgs/Path: the predicted mean
   out  prediction/markers       visualization_msgs/MarkerArray: means and ellipsoids
   out  prediction/info          std_msgs/String prediction_info/1: phase, target odds
-  out  converged                std_msgs/String converged/1, latched: to the IOC worker
+  out  converged                std_msgs/String converged/2 (with this arm), latched
   out  /diagnostics             rates, drops, latency percentiles (ms)
 
 Threading: one executor thread runs every callback. A pose callback takes the pose
@@ -94,6 +94,8 @@ class PredictorNode(Node):
         #: The realtime priority in effect ('off', or the error that prevented it).
         self.realtime_state = 'off'
         arm = self.config.arm.arm_params()
+        #: The arm's anthropometrics, sent with every converged movement.
+        self.anthropometry = self.config.arm.anthropometry()
         core_config = config_from_parameters(self, PredictorConfig())
         known = np.asarray(self.config.targets.positions_m, dtype=float)
         known = known.reshape(-1, 3) if known.size >= 3 and known.size % 3 == 0 else None
@@ -298,6 +300,8 @@ class PredictorNode(Node):
             self._secondary_timer.cancel()
 
     def _publish_converged(self, movement) -> None:
+        # converged/2: the worker learns this arm's model with this arm's anthropometrics.
+        movement = movement.with_arm(self.side, self.anthropometry)
         try:
             msg = string_from_converged(movement)
         except MessageError as err:
@@ -318,6 +322,10 @@ class PredictorNode(Node):
         if model.person_id != self.person_id:
             # One worker serves every predictor: another person's model is not ours.
             self.dropped['other_person'] += 1
+            return
+        if model.side != self.side:
+            # Models are kept per arm: the other arm's model is not ours either.
+            self.dropped['other_arm'] += 1
             return
         if self.core.set_person_model(model):
             self.get_logger().info(f'using person model version {model.version}')

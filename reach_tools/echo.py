@@ -25,8 +25,9 @@ from msg_adapters import (
 )
 from msg_adapters.errors import MessageError
 from msg_adapters.json_messages import (
-    converged_from_string, CONVERGED_SCHEMA, person_model_dict_from_json, PERSON_MODEL_SCHEMA,
-    prediction_info_from_string, PREDICTION_INFO_SCHEMA,
+    converged_from_string, CONVERGED_SCHEMA, CONVERGED_SCHEMAS, person_model_dict_from_json,
+    PERSON_MODEL_SCHEMA, PERSON_MODEL_SCHEMAS, prediction_info_from_string,
+    PREDICTION_INFO_SCHEMA,
 )
 from reach_ros.node_main import make_executor
 from reach_ros.qos import describe_qos, subscription_qos_for_topic
@@ -68,15 +69,16 @@ def summarize_json_string(msg: Any) -> str:
         raise MessageError(f'expected JSON text, got {len(text)} chars that do not parse: '
                            f'{err}') from err
     schema = data.get('schema') if isinstance(data, dict) else None
-    if schema == CONVERGED_SCHEMA:
+    if schema in CONVERGED_SCHEMAS:
         m = converged_from_string(msg)
-        return (f'{CONVERGED_SCHEMA} person={m.person_id} target={m.target_id} '
+        side = '' if m.side is None else f' side={m.side}'
+        return (f'{schema} person={m.person_id}{side} target={m.target_id} '
                 f'samples={m.t_s.shape[0]} duration={m.duration_s:.3f}s '
                 f'n_observations={m.n_observations} kl_last={m.kl_last:.3g} '
                 f'wrist_end={_vec(m.wrist_m[-1])} stamp={m.stamp_s:.3f}')
-    if schema == PERSON_MODEL_SCHEMA:
+    if schema in PERSON_MODEL_SCHEMAS:
         d = person_model_dict_from_json(text)
-        return (f'{PERSON_MODEL_SCHEMA} person={d["person_id"]} version={d["version"]} '
+        return (f'{schema} person={d["person_id"]} side={d["side"]} version={d["version"]} '
                 f'training_points={len(d["inputs_rad"])} upper_arm={d["upper_arm_m"]:.3f}m '
                 f'forearm={d["forearm_m"]:.3f}m stamp={d["stamp"]:.3f}')
     if schema == PREDICTION_INFO_SCHEMA:

@@ -516,7 +516,7 @@ def test_ioc_worker_bad_converged_and_a_new_person(ros):
                 'dropped.unknown_fields'):
         assert ros.wait_count(key, 1, worker=True) == 1, key
     # The worker is alive and learns: the unknown person gets a model, version 1 ...
-    assert ros.wait_count('model_version.newcomer', 1, worker=True, timeout_s=90.0) == 1
+    assert ros.wait_count('model_version.newcomer.R', 1, worker=True, timeout_s=90.0) == 1
     values = ros.diag('IOC worker')
     assert values['queue_length'] == '0' and float(values['last_dtw_m']) > 0.0
 

@@ -70,21 +70,21 @@ def test_jobs_update_the_person_model_and_persist(tmp_path, adl003, pool):
         assert [(m.person_id, m.version) for m in updates] == [('ADL003', 1)]
         assert not (tmp_path / 'pending' / f'{job_id}.json').exists()
         stored, problems = load_person_models(tmp_path)
-        assert problems == {} and stored['ADL003'].version == 1
-        assert stored['ADL003'].upper_arm_m == pytest.approx(params.lengths_m[0])
+        assert problems == {} and stored['ADL003.R'].version == 1
+        assert stored['ADL003.R'].upper_arm_m == pytest.approx(params.lengths_m[0])
         stats = core.stats()
         assert stats.n_applied == 1 and stats.queue_length == 0
         assert 0.0 < stats.last_ioc_wall_time_s < TIMEOUT_S
         assert 0.0 < stats.last_averaged_dtw_m < 0.05
         assert 0.0 < stats.last_dtw_m and 0.0 <= time.time() - stats.last_applied_wall_s < 5.0
-        assert stats.model_versions == {'ADL003': 1}
+        assert stats.model_versions == {'ADL003.R': 1}
 
         # The same movement again (a replayed TRANSIENT_LOCAL history) is not applied.
         assert core.submit(first) == SUBMIT_DUPLICATE
         assert core.submit(converged_from_trial(trials[1], stamp=101.0)) == SUBMIT_QUEUED
         assert core.wait_idle(TIMEOUT_S)
         assert [m.version for m in core.poll()] == [2]
-        model = core.models()['ADL003']
+        model = core.models()['ADL003.R']
         assert model.inputs_rad.shape == (2, 6)
         np.testing.assert_allclose(model.inputs_rad[0, :3], first['q_start'])
         assert core.stats().n_duplicate == 1
@@ -93,7 +93,7 @@ def test_jobs_update_the_person_model_and_persist(tmp_path, adl003, pool):
     # A new core (a restarted node) knows both models and still refuses the duplicate.
     again = make_core(tmp_path, params, pool)
     try:
-        assert again.models()['ADL003'].version == 2
+        assert again.models()['ADL003.R'].version == 2
         assert again.submit(converged_from_trial(trials[0], stamp=100.0)) == SUBMIT_DUPLICATE
         assert again.stats().queue_length == 0 and again.poll() == []
     finally:
@@ -140,7 +140,7 @@ def test_crash_after_the_model_was_stored_does_not_apply_twice(tmp_path, adl003,
     again = make_core(tmp_path, params, NeverRuns())
     try:
         assert again.stats().n_resumed == 0 and again.stats().queue_length == 0
-        assert again.models()['p3'].version == 1
+        assert again.models()['p3.R'].version == 1
         assert list((tmp_path / 'pending').glob('*.json')) == []
     finally:
         again.close()
@@ -164,7 +164,7 @@ def test_failing_job_is_kept_and_the_worker_goes_on(tmp_path, adl003, pool):
         third = converged_from_trial(trials[0], person_id='p6')
         assert core.wait_idle(TIMEOUT_S)
         assert core.submit(third) == SUBMIT_TOO_MANY_PERSONS
-        assert core.stats().model_versions == {'p5': 1}
+        assert core.stats().model_versions == {'p5.R': 1}
         with pytest.raises(IocJobError, match='person_id'):
             core.submit({**third, 'person_id': '../etc'})
         with pytest.raises(IocJobError, match='finite'):
@@ -195,7 +195,7 @@ def test_killed_worker_process_is_replaced_and_the_job_rerun(tmp_path, adl003):
         assert core.wait_idle(TIMEOUT_S)
         stats = core.stats()
         assert stats.n_retried == 1 and stats.n_applied == 1 and stats.n_failed == 0
-        assert stats.model_versions == {'p7': 1}
+        assert stats.model_versions == {'p7.R': 1}
     finally:
         core.close()
 
@@ -207,7 +207,7 @@ def test_converged_movement_is_validated_on_construction(adl003):
     assert not movement.wrist_m.flags.writeable
     with pytest.raises(ConvergedUnknownKeysError, match=r"unknown key\(s\) \['extra'\]"):
         ConvergedMovement.from_dict({**data, 'extra': 1})
-    with pytest.raises(ConvergedError, match="expected schema 'converged/1'"):
+    with pytest.raises(ConvergedError, match="expected schema 'converged/2' or 'converged/1'"):
         ConvergedMovement.from_dict({**data, 'schema': 'converged/0'})
     fields = {name: getattr(movement, name) for name in ConvergedMovement.__dataclass_fields__}
     with pytest.raises(ConvergedError, match='at most 10000'):

@@ -84,7 +84,7 @@ def test_node_learns_publishes_latched_and_republishes_after_restart(tmp_path, a
             if not diagnostics:
                 return {}
             return {kv.key: kv.value for kv in diagnostics[-1].status[0].values}
-        assert ros.spin_until(lambda: diag_values().get('model_version.node_p1') == '1',
+        assert ros.spin_until(lambda: diag_values().get('model_version.node_p1.R') == '1',
                               10.0)
         values = diag_values()
         assert values['dropped.invalid_message'] == '1'
@@ -97,12 +97,12 @@ def test_node_learns_publishes_latched_and_republishes_after_restart(tmp_path, a
         # The same movement again is a duplicate: counted, not learned twice.
         publisher.publish(String(data=json.dumps(movement)))
         assert ros.spin_until(lambda: diag_values().get('dropped.duplicate') == '1', 10.0)
-        assert node.core.models()['node_p1'].version == 1
+        assert node.core.models()['node_p1.R'].version == 1
         # Warm latency: the worker process and its solver exist now.
         warm_started = time.monotonic()
         publisher.publish(String(data=json.dumps(
             converged_from_trial(trials[1], person_id='node_p1', stamp=6.0))))
-        assert ros.spin_until(lambda: diag_values().get('model_version.node_p1') == '2',
+        assert ros.spin_until(lambda: diag_values().get('model_version.node_p1.R') == '2',
                               TIMEOUT_S)
         warm_latency_s = time.monotonic() - warm_started
 
@@ -176,7 +176,7 @@ def test_main_runs_the_node_and_stops_on_sigint(tmp_path):
     population = empty_population()
     model = PersonModel.new('stored_p', population, 0.3, 0.28, stamp=1.0).update(
         [1.5, 0.1, 1.4], [1.5, 0.6, 0.8], [0.1, 0.5, 0.2, 0.1, 0.1], stamp=2.0)
-    (tmp_path / 'stored_p.json').write_text(model.to_json())
+    (tmp_path / 'stored_p.R.json').write_text(model.to_json())
     ros = RosHarness()
     process = subprocess.Popen(
         [sys.executable, '-m', 'reach_ros.ioc_worker_node', '--ros-args', '-p',
@@ -243,7 +243,7 @@ def test_latched_history_keeps_every_persons_latest_model(tmp_path):
                              [0.1, 0.5, 0.2, 0.1, 0.1], stamp=2.0 + k)
         return out
     for person in ('A', 'B'):
-        (tmp_path / f'{person}.json').write_text(model(person, 1).to_json())
+        (tmp_path / f'{person}.R.json').write_text(model(person, 1).to_json())
     ros = RosHarness()
     node = None
     try:

@@ -514,10 +514,11 @@ def test_converged_rejected(rng):
         return lambda d: d['samples'].__setitem__(key, value)
 
     cases = [
-        (put('schema', 'converged/2'), SchemaVersionError,
-         'unsupported schema version .converged/2.: this code reads .converged/1. only'),
+        (put('schema', 'converged/3'), SchemaVersionError,
+         "unsupported schema version .converged/3.: this code reads 'converged/2' or "
+         "'converged/1' only"),
         (put('schema', 'converged/0'), SchemaVersionError, 'unsupported schema version'),
-        (put('schema', 'person_model/1'), JsonMessageError, "expected schema 'converged/1'"),
+        (put('schema', 'person_model/1'), JsonMessageError, "expected schema 'converged/2'"),
         (drop('schema'), JsonMessageError, "expected key 'schema'"),
         (drop('kl_last'), JsonMessageError, r"missing key\(s\) \['kl_last'\]"),
         (lambda d: d['samples'].pop('elbow'), JsonMessageError, 'samples.elbow'),
@@ -616,7 +617,7 @@ def person_model():
 
 def test_person_model_round_trip(person_model):
     msg = jm.string_from_person_model(person_model)
-    assert json.loads(msg.data)['schema'] == 'person_model/1'
+    assert json.loads(msg.data)['schema'] == 'person_model/2'
     back = jm.person_model_from_string(msg)
     assert (back.person_id, back.version, back.stamp) == ('subject_01', 1, 101.0)
     q_start, q_end = [1.7, 0.3, 1.0], [1.9, 0.4, 1.5]
@@ -628,13 +629,13 @@ def test_person_model_round_trip(person_model):
 
 def test_person_model_rejected(person_model):
     data = person_model.to_dict()
-    with pytest.raises(SchemaVersionError, match="'person_model/2'"):
-        jm.person_model_from_json(json.dumps({**data, 'schema': 'person_model/2'}))
-    with pytest.raises(JsonMessageError, match="expected schema 'person_model/1'"):
+    with pytest.raises(SchemaVersionError, match="'person_model/3'"):
+        jm.person_model_from_json(json.dumps({**data, 'schema': 'person_model/3'}))
+    with pytest.raises(JsonMessageError, match="expected schema 'person_model/2'"):
         jm.person_model_dict_from_json(json.dumps({**data, 'schema': 'converged/1'}))
-    with pytest.raises(JsonMessageError, match='invalid person_model/1: .*version >= 0'):
+    with pytest.raises(JsonMessageError, match='invalid person_model/2: .*version >= 0'):
         jm.person_model_from_json(json.dumps({**data, 'version': -1}))
-    with pytest.raises(JsonMessageError, match='invalid person_model/1'):
+    with pytest.raises(JsonMessageError, match='invalid person_model/2'):
         jm.person_model_dict_from_json(json.dumps({**data, 'person_id': 5}))
     with pytest.raises(JsonMessageError, match='JSON constant NaN'):
         jm.person_model_from_json(json.dumps(data).replace('"stamp": 101.0', '"stamp": NaN'))

@@ -249,9 +249,10 @@ def test_json_round_trip_is_exact(person_history, n_results):
     np.testing.assert_allclose(mean_loaded, mean, rtol=0, atol=1e-12)
     np.testing.assert_allclose(cov_loaded, cov, rtol=0, atol=1e-12)
     data = json.loads(text)
-    assert data['schema'] == 'person_model/1'
+    assert data['schema'] == 'person_model/2' and data['side'] == 'R'
     assert data['person_id'] == 'subject_01' and data['version'] == n_results
-    assert data['arm'] == {'upper_arm_m': 0.30, 'forearm_m': 0.27}
+    assert data['arm'] == {'upper_arm_m': 0.30, 'forearm_m': 0.27, 'height_m': 1.75,
+                           'mass_kg': 75.0, 'sex': 'M'}
     assert len(data['gpr']['inputs_rad']) == n_results
     assert len(data['gpr']['population']['outputs']) == 30
 
@@ -277,9 +278,11 @@ def broken(valid_dict, change):
 
 
 @pytest.mark.parametrize('change, message', [
-    (lambda d: d.update(schema='arm_model/1'), "expected schema 'person_model/1'"),
+    (lambda d: d.update(schema='arm_model/1'), "expected schema 'person_model/2'"),
     (lambda d: d.update(schema='person_model/0'), "unsupported schema version 'person_model/0'"),
-    (lambda d: d.update(schema='person_model/2'), "unsupported schema version 'person_model/2'"),
+    (lambda d: d.update(schema='person_model/3'), "unsupported schema version 'person_model/3'"),
+    (lambda d: d.update(side='X'), "invalid side: side must be 'R'/'right' or 'L'/'left'"),
+    (lambda d: d['arm'].update(mass_kg=5.0), r'invalid arm: mass_kg must be in \[20, 250\] kg'),
     (lambda d: d.pop('version'), r"missing key\(s\) \['version'\]"),
     (lambda d: d.update(version=True), 'version of JSON type integer, got boolean'),
     (lambda d: d.update(version=-1), 'version >= 0'),
@@ -351,7 +354,7 @@ def read_version(path):
 def test_store_never_replaces_a_newer_version(tmp_path, person_history):
     models = person_history[2]
     assert save_person_model(tmp_path, models[3])
-    path = tmp_path / 'subject_01.json'
+    path = tmp_path / 'subject_01.R.json'
     assert read_version(path) == 3
     assert not save_person_model(tmp_path, models[2])
     assert not save_person_model(tmp_path, models[3])
@@ -359,13 +362,14 @@ def test_store_never_replaces_a_newer_version(tmp_path, person_history):
     assert save_person_model(tmp_path, models[4])
     assert read_version(path) == 4
     # Only the model file and the lock file remain: no temp files left behind.
-    assert sorted(p.name for p in tmp_path.iterdir()) == ['.subject_01.lock', 'subject_01.json']
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['.subject_01.R.lock',
+                                                          'subject_01.R.json']
 
 
 def test_store_replaces_a_corrupt_file(tmp_path, person_history):
-    (tmp_path / 'subject_01.json').write_text('{"schema": "person_mo')
+    (tmp_path / 'subject_01.R.json').write_text('{"schema": "person_mo')
     assert save_person_model(tmp_path, person_history[2][1])
-    assert read_version(tmp_path / 'subject_01.json') == 1
+    assert read_version(tmp_path / 'subject_01.R.json') == 1
 
 
 def test_load_skips_and_reports_bad_files(tmp_path, person_history, valid_dict):
@@ -380,12 +384,12 @@ def test_load_skips_and_reports_bad_files(tmp_path, person_history, valid_dict):
     (tmp_path / 'renamed.json').write_text(json.dumps(renamed))
     os.mkfifo(tmp_path / 'ignored.fifo')
     loaded, problems = load_person_models(tmp_path)
-    assert sorted(loaded) == ['subject_01', 'subject_02']
-    assert loaded['subject_01'].version == 2 and loaded['subject_02'].version == 7
+    assert sorted(loaded) == ['subject_01.R', 'subject_02.R']
+    assert loaded['subject_01.R'].version == 2 and loaded['subject_02.R'].version == 7
     assert sorted(problems) == ['corrupt.json', 'old_schema.json', 'renamed.json']
     assert 'expected valid JSON' in problems['corrupt.json']
     assert 'unsupported schema version' in problems['old_schema.json']
-    assert "expected person_id 'renamed'" in problems['renamed.json']
+    assert "expected the model 'renamed'" in problems['renamed.json']
     assert load_person_models(tmp_path / 'missing') == ({}, {})
 
 
