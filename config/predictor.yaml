@@ -20,6 +20,15 @@
     assembly:
       # A stamp this much older than the newest emitted one means the clock jumped back, ns, >= 0
       backward_jump_ns: 1000000000
+      # A stamp this much newer than the newest emitted one means the clock jumped ahead, ns, >=
+      # 0
+      forward_jump_ns: 5000000000
+      # Complete frames of a jumped clock, in a row, that adopt it (fewer: its stamps are
+      # dropped), [1, 1000]
+      jump_confirm_frames: 3
+      # Longest gap between two samples of a separately stamped joint that is interpolated to the
+      # wrist's stamp; 0 = stamps must match, ns, >= 0
+      max_interpolation_gap_ns: 50000000
       # Largest distance of a segment from its expected length, m, > 0
       max_length_deviation_m: 0.15
       # How long an incomplete frame waits for its other joints, ns, >= 0

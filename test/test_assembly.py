@@ -60,13 +60,92 @@ def test_stamps_within_tolerance_are_one_frame():
     assert len(assembler.add('wrist', 100 * MS - MS // 2, ARM['wrist']).samples) == 1
 
 
-def test_backward_time_jump_resets():
+def test_backward_time_jump_resets_once_confirmed():
+    # A bag loop: the clock goes back and stays there.
     assembler = SampleAssembler()
     for k in range(10):
         frame(assembler, (5000 + 10 * k) * MS)
-    result = assembler.add('shoulder', 10 * MS, ARM['shoulder'])
-    assert result.reset and assembler.n_resets == 1
-    assert len(frame(assembler, 10 * MS, ('elbow', 'wrist'))) == 1
+    results = [assembler.add(joint, (10 + 10 * k) * MS, ARM[joint])
+               for k in range(3) for joint in ('shoulder', 'elbow', 'wrist')]
+    assert not any(r.reset or r.samples for r in results[:-1])
+    assert results[-1].reset and assembler.n_resets == 1 == assembler.n_clock_jumps
+    # The confirming frames are not lost: they come with the reset.
+    assert [s.stamp_ns for s in results[-1].samples] == [10 * MS, 20 * MS, 30 * MS]
+    assert len(frame(assembler, 40 * MS)) == 1
+    assert 'stamp_jump' not in assembler.dropped
+
+
+def test_one_stray_stamp_is_dropped_never_adopted():
+    # One pose stamped 2**31 - 1 s blinded the predictor (every later frame incomplete);
+    # one stamped 0 reset the running movement.
+    for stray in (2**31 * 10**9 - 1, 0):
+        assembler = SampleAssembler()
+        for k in range(5):
+            assert len(frame(assembler, (5000 + 10 * k) * MS)) == 1
+        result = assembler.add('wrist', stray, ARM['wrist'])
+        assert not result.reset and result.samples == [] and assembler.n_held == 1
+        out = []
+        for k in range(5, 20):
+            out += frame(assembler, (5000 + 10 * k) * MS)
+        assert len(out) == 15 and assembler.n_resets == 0
+        assert assembler.dropped == {'stamp_jump': 1} and assembler.n_held == 0
+
+
+def test_a_pause_of_the_stream_is_adopted_without_a_reset():
+    assembler = SampleAssembler()
+    frame(assembler, 1000 * MS)
+    out = []
+    for k in range(4):  # 60 s later
+        results = [assembler.add(j, (61_000 + 10 * k) * MS, ARM[j]) for j in ARM]
+        assert not any(r.reset for r in results)
+        out += [s for r in results for s in r.samples]
+    assert [s.stamp_ns for s in out] == [(61_000 + 10 * k) * MS for k in range(4)]
+    assert assembler.n_clock_jumps == 1 and not assembler.dropped
+
+
+def test_separately_stamped_joints_are_interpolated_to_the_wrist_stamp():
+    # Shoulder, elbow and wrist stamped 3 ms apart at 100 Hz, the arm moving at 0.5 m/s.
+    assembler = SampleAssembler()
+    velocity = np.array([0.5, 0.0, 0.0])
+    out = []
+    for k in range(30):
+        for offset, joint in enumerate(('shoulder', 'elbow', 'wrist')):
+            t_ns = (10 * k + 3 * offset) * MS
+            out += assembler.add(joint, t_ns, ARM[joint] + velocity * t_ns * 1e-9).samples
+    assert len(out) == 29 and not assembler.dropped
+    for sample in out:
+        t_s = sample.stamp_ns * 1e-9
+        np.testing.assert_allclose(sample.shoulder_m, ARM['shoulder'] + velocity * t_s)
+        np.testing.assert_allclose(sample.elbow_m, ARM['elbow'] + velocity * t_s)
+        np.testing.assert_array_equal(sample.wrist_m, ARM['wrist'] + velocity * t_s)
+    # Too far apart to interpolate: nothing completes, which the node reports.
+    apart = SampleAssembler(AssemblyConfig(max_interpolation_gap_ns=5 * MS))
+    for k in range(30):
+        for offset, joint in enumerate(('shoulder', 'elbow', 'wrist')):
+            apart.add(joint, (10 * k + 3 * offset) * MS, ARM[joint])
+    assert apart.n_emitted == 0 and apart.messages_since_frame == 90
+    assert apart.dropped['incomplete'] >= 15 and apart.dropped['unmatched'] >= 30
+    assert apart.n_pending <= 12
+
+
+def test_a_lost_sample_of_a_joint_stamped_with_the_wrist_is_not_interpolated():
+    assembler = SampleAssembler()
+    for k in range(6):
+        order = ('shoulder', 'wrist') if k == 3 else ('shoulder', 'elbow', 'wrist')
+        frame(assembler, 10 * k * MS, order)
+    # The shoulder of that frame is counted with it, not again as unmatched.
+    assert assembler.n_emitted == 5 and assembler.dropped == {'incomplete': 1}
+
+
+def test_buffers_stay_bounded_on_garbage_stamps():
+    rng = np.random.default_rng(0)
+    assembler = SampleAssembler()
+    for _ in range(3000):
+        joint = ('shoulder', 'elbow', 'wrist')[rng.integers(3)]
+        assembler.add(joint, int(rng.integers(0, 2**62)), ARM[joint])
+        assert assembler.n_pending <= 1000 and assembler.n_held <= 3000
+    # Every message is in a frame, waiting, held, or counted under one reason.
+    assert assembler.n_emitted * 3 + sum(assembler.dropped.values()) <= 3000
 
 
 def test_teleport_is_dropped_and_does_not_become_the_reference():
