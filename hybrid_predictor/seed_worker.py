@@ -7,6 +7,7 @@ initializer of a :class:`concurrent.futures.ProcessPoolExecutor`.
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import pickle
 from typing import Any
@@ -17,6 +18,7 @@ from numpy.typing import NDArray
 from hybrid_predictor.seeding import CompositeModelSeeder, SeedConfig
 from hybrid_predictor.segmentation import Posture
 from ioc_worker.arm_model import ArmParams
+from reach_common.processes import die_with_parent
 
 
 # The seeder of this process when it is a seed worker: [(key, seeder)].
@@ -37,9 +39,12 @@ def worker_seeder(arm_params: ArmParams, config: SeedConfig) -> CompositeModelSe
 def lower_process_priority(nice: int) -> None:
     """Run this process normally scheduled, ``nice`` steps down: a worker initializer.
 
-    A worker spawned by a realtime (SCHED_FIFO) thread would inherit that policy: it is
-    reset to SCHED_OTHER first. Processes the worker starts inherit the result.
+    The worker dies with the node that spawned it (no orphan after a kill -9). A worker
+    spawned by a realtime (SCHED_FIFO) thread would inherit that policy: it is reset to
+    SCHED_OTHER first. Processes the worker starts inherit the result.
     """
+    parent = multiprocessing.parent_process()
+    die_with_parent(None if parent is None else parent.pid)
     if hasattr(os, 'sched_getscheduler') and os.sched_getscheduler(0) != os.SCHED_OTHER:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     if nice > 0:

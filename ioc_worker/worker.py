@@ -14,6 +14,8 @@ Store layout under ``model_dir``::
     pending/<job_id>.json       ioc_job/1: accepted, not yet applied (written FIRST)
     failed/<job_id>.json        ioc_failed/1: the job (or the unreadable file) and the error
     ledger/<person_id>.<side>.json   ioc_ledger/1: job id -> model version that applied it
+    quarantine/<stem>.v<N>.<UTC time>.json   a corrupt or unreadable model or ledger, kept
+    .worker.lock                the worker's exclusive lock (ioc_worker.store_guard)
 
 Job ids are ``<person_id>.<side>__t<target_id>__<stamp in ns>`` (``<person_id>__t...``
 for a ``converged/1`` movement), so a replayed movement
@@ -22,6 +24,14 @@ the pending file; a job is applied when its ledger version is <= the stored mode
 crash between steps either reruns the job or just deletes its pending file (nothing lost,
 nothing applied twice). Failed jobs and unreadable pending files go to ``failed/``, never
 retried.
+
+History is never lost: a model or ledger file that cannot be read is moved to
+``quarantine/``, not overwritten, and a person's next model continues from the highest
+version seen (models, ledgers, quarantine). A second worker on the folder refuses to start.
+A write that fails (disk full) is retried every ``store_retry_s`` with the IOC result kept
+in memory (:attr:`IocWorkerStats.store_error`); a folder that cannot be written at start
+leaves the worker read-only (:attr:`IocWorkerStats.read_only`): it serves the stored
+models and refuses jobs until the folder is writable again.
 """
 
 from __future__ import annotations
@@ -29,7 +39,6 @@ from __future__ import annotations
 from concurrent.futures import Executor, Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
-import json
 import math
 import multiprocessing
 import os
@@ -53,8 +62,13 @@ from ioc_worker.gpr import N_COSTS, N_INPUTS, WeightGpr
 from ioc_worker.ioc import InverseOptimalControl, IocConfig, observed_reach
 from ioc_worker.model_store import load_person_models, save_person_model
 from ioc_worker.person_model import model_key, PersonModel, SCHEMAS as PERSON_MODEL_SCHEMAS
-from reach_common.json_checks import finite_number, non_negative_int
+from ioc_worker.store_guard import (
+    NOT_WRITABLE, quarantine_file, quarantined_versions, StoreLock, StoreReadOnlyError,
+    version_in_text,
+)
+from reach_common.json_checks import finite_number, load_json, non_negative_int, stamp_seconds
 from reach_common.persistence import atomic_write_json, fsync_path
+from reach_common.processes import die_with_parent
 from reach_common.settings import check_settings, setting
 
 JOB_SCHEMA = 'ioc_job/1'
@@ -92,6 +106,8 @@ class IocWorkerConfig:
     # Long IOCs must not take a core from the predictor.
     worker_nice: int = setting(10, 'Niceness added to the worker processes of the own pool',
                                low=0, high=19)
+    store_retry_s: float = setting(2.0, 'Wait before a failed model-store write (disk full) '
+                                        'is retried', unit='s', low=0.0, low_open=True)
 
     def __post_init__(self) -> None:
         """Check the settings; raise :class:`IocWorkerError` naming the first bad one."""
@@ -118,6 +134,11 @@ class IocWorkerStats:
         The last job failure, empty if none.
     problems : dict of str to str
         Files skipped at start (unreadable models, corrupt pending jobs) and why.
+    store_error : str
+        The last failed write to the store, empty once a write succeeds again; the results
+        it held wait in memory and are retried (``n_store_retries``).
+    read_only : str
+        Why the store cannot be written (jobs are refused), empty if it can.
     """
 
     queue_length: int
@@ -136,6 +157,9 @@ class IocWorkerStats:
     model_versions: dict[str, int]
     problems: dict[str, str]
     last_applied_wall_s: float = math.nan
+    store_error: str = ''
+    n_store_retries: int = 0
+    read_only: str = ''
 
 
 # --------------------------------------------------------------------------- jobs
@@ -148,7 +172,10 @@ def job_id_for(person_id: str, target_id: int, stamp_s: float,
     ``side`` None (a ``converged/1`` movement) leaves out ``.<side>``.
     """
     owner = person_id if side is None else model_key(person_id, side)
-    return f'{owner}__t{int(target_id)}__{int(round(float(stamp_s) * 1e9))}'
+    # Range-checked first: a stamp of 1e300 s would overflow the integer ns.
+    target = non_negative_int(target_id, 'target_id', IocJobError)
+    stamp = stamp_seconds(stamp_s, 'stamp', IocJobError)
+    return f'{owner}__t{target}__{int(round(stamp * 1e9))}'
 
 
 def movement_from_job_data(data: Any) -> ConvergedMovement:
@@ -188,11 +215,15 @@ def _check_job(data: Any, file_stem: str) -> dict[str, Any]:
 
 
 def _read_json(path: Path) -> Any:
-    """Read a JSON file of at most :data:`MAX_FILE_BYTES` (raises OSError or ValueError)."""
+    """Read a JSON file of at most :data:`MAX_FILE_BYTES` (raises OSError or ValueError).
+
+    Strictly (:func:`reach_common.json_checks.load_json`): a nesting too deep for the
+    parser is an :class:`IocJobError`, not a RecursionError.
+    """
     size = path.stat().st_size
     if size > MAX_FILE_BYTES:
         raise IocJobError(f'expected at most {MAX_FILE_BYTES} bytes, got {size}')
-    return json.loads(path.read_bytes().decode('utf-8'))
+    return load_json(path.read_bytes(), MAX_FILE_BYTES, IocJobError)
 
 
 def _remove(path: Path) -> None:
@@ -268,8 +299,9 @@ def run_ioc_job(converged: Mapping[str, Any], params: ArmParams, side: str,
             'job_wall_time_s': time.perf_counter() - started, 'worker_pid': os.getpid()}
 
 
-def _start_worker_process(nice: int) -> None:
-    """Set up a worker process: lower priority, Ctrl-C ignored (the parent handles it)."""
+def _start_worker_process(nice: int, parent_pid: int | None = None) -> None:
+    """Set up a worker process: dies with its parent, lower priority, Ctrl-C ignored."""
+    die_with_parent(parent_pid)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if nice > 0:
         os.nice(nice)
@@ -332,12 +364,9 @@ class IocWorkerCore:
         self._pending_dir = self.model_dir / 'pending'
         self._failed_dir = self.model_dir / 'failed'
         self._ledger_dir = self.model_dir / 'ledger'
-        try:
-            for folder in (self._pending_dir, self._failed_dir, self._ledger_dir):
-                folder.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise IocWorkerError(f'cannot create the model store in {self.model_dir}: '
-                                 f'{exc}') from exc
+        self._store_lock: StoreLock | None = None
+        self._read_only = ''
+        self._take_store()
         self._arm_params_for = default_arm_params if arm_params_for is None else arm_params_for
         self._anthropometry_for = anthropometry_for
         self._population = (population_from_file(self.config.population_path)
@@ -349,8 +378,16 @@ class IocWorkerCore:
         models, problems = load_person_models(self.model_dir)
         self._models: dict[str, PersonModel] = models
         self._problems: dict[str, str] = dict(problems)
+        # The highest version each model ever had (models, ledgers, quarantine): a new
+        # model of a quarantined key continues from there.
+        self._version_floor: dict[str, int] = quarantined_versions(self.model_dir)
+        for name in problems:
+            self._quarantine_model_file(self.model_dir / name, problems[name])
         self._ledgers: dict[str, dict[str, int]] = {}
         self._load_ledgers()
+        self._store_error = ''
+        self._store_retries = 0
+        self._deferred: list[tuple[float, dict[str, Any], dict[str, Any]]] = []
         self._in_flight: dict[str, dict[str, Any]] = {}
         self._updates: list[PersonModel] = []
         self._counts = dict.fromkeys(('submitted', 'resumed', 'applied', 'failed',
@@ -366,7 +403,8 @@ class IocWorkerCore:
         self._applier = threading.Thread(target=self._apply_loop, name='ioc_worker_applier',
                                          daemon=True)
         self._applier.start()
-        self._resume_pending()
+        if not self._read_only:
+            self._resume_pending()
 
     # ------------------------------------------------------------------ public API
 
@@ -376,8 +414,9 @@ class IocWorkerCore:
         ``converged`` is a movement or its ``converged/2`` (or ``/1``) dict. Returns
         ``'queued'``, ``'duplicate'`` (already pending, applied or failed: nothing done) or
         ``'too_many_persons'`` (a new arm beyond ``config.max_persons`` models: refused). Raises
-        :class:`IocJobError` (malformed movement) or :class:`IocWorkerError` (closed, or
-        ``pending/`` not writable).
+        :class:`IocJobError` (malformed movement), :class:`StoreReadOnlyError` (the store
+        cannot be written) or :class:`IocWorkerError` (closed). A job whose pending file
+        cannot be written (disk full) runs from memory and is reported in ``store_error``.
         """
         movement = movement_from_job_data(converged)
         job_id = job_id_for(movement.person_id, movement.target_id, movement.stamp_s,
@@ -387,6 +426,8 @@ class IocWorkerCore:
                'received_wall_s': time.time(), 'attempt': 0, 'converged': movement.to_dict()}
         # Models are kept per person and arm: the key is the model's.
         person_id = self._model_of(job)
+        if self._read_only and not self._retake_store():
+            raise StoreReadOnlyError(f'job {job_id} refused: {self._read_only}')
         with self._lock:
             if self._closed:
                 raise IocWorkerError('the IOC worker core is closed')
@@ -400,7 +441,11 @@ class IocWorkerCore:
             try:
                 # Persisted before anything runs: a crash from here on loses nothing.
                 atomic_write_json(self._pending_dir / f'{job_id}.json', job, indent=None)
-            except (OSError, ValueError, TypeError) as exc:
+            except OSError as exc:
+                # Disk full: the job runs from memory (after a crash the latched movement
+                # comes again); the model write is retried until it succeeds.
+                self._store_error = f'cannot persist job {job_id}: {exc}'
+            except (ValueError, TypeError) as exc:
                 raise IocWorkerError(f'cannot persist job {job_id}: {exc}') from exc
             self._in_flight[job_id] = job
             self._counts['submitted'] += 1
@@ -433,7 +478,9 @@ class IocWorkerCore:
                 last_latency_s=self._last['latency_s'], last_error=self._last_error,
                 model_versions={p: m.version for p, m in sorted(self._models.items())},
                 problems=dict(self._problems),
-                last_applied_wall_s=self._last['applied_wall_s'])
+                last_applied_wall_s=self._last['applied_wall_s'],
+                store_error=self._store_error, n_store_retries=self._store_retries,
+                read_only=self._read_only)
 
     def wait_idle(self, timeout_s: float) -> bool:
         """Wait until no job is queued or running; return False on timeout."""
@@ -454,8 +501,61 @@ class IocWorkerCore:
             self._executor.shutdown(wait=True, cancel_futures=True)
         self._results.put(None)
         self._applier.join()
+        if self._store_lock is not None:
+            self._store_lock.release()
+            self._store_lock = None
 
     # ------------------------------------------------------------------ internals
+
+    def _take_store(self) -> None:
+        """Create the store's folders and take its lock; a store not writable is read-only.
+
+        Raises :class:`IocWorkerError` if another worker holds the lock, or if the folder
+        cannot be created at all.
+        """
+        try:
+            for folder in (self._pending_dir, self._failed_dir, self._ledger_dir):
+                folder.mkdir(parents=True, exist_ok=True)
+            self._store_lock = StoreLock(self.model_dir)
+        except StoreReadOnlyError as exc:
+            self._read_only = str(exc)
+            return
+        except OSError as exc:
+            if exc.errno in NOT_WRITABLE and self.model_dir.is_dir():
+                self._read_only = f'cannot write {self.model_dir}: {exc.strerror}'
+                return
+            raise IocWorkerError(f'cannot create the model store in {self.model_dir}: '
+                                 f'{exc}') from exc
+        self._read_only = ''
+
+    def _retake_store(self) -> bool:
+        """Try again to make a read-only store writable; resume its jobs if it now is."""
+        try:
+            self._take_store()
+        except IocWorkerError as exc:
+            self._read_only = str(exc)
+        if self._read_only:
+            return False
+        self._resume_pending()
+        return True
+
+    def _quarantine_model_file(self, path: Path, reason: str) -> None:
+        """Move a model file that cannot be loaded to ``quarantine/``; keep its version."""
+        if self._read_only or path.parent != self.model_dir or not path.exists():
+            return
+        try:
+            version = version_in_text(path.read_bytes()[:MAX_FILE_BYTES])
+        except OSError:
+            version = None
+        stem = path.stem
+        if version is not None:
+            self._version_floor[stem] = max(self._version_floor.get(stem, 0), version)
+        try:
+            moved = quarantine_file(self.model_dir, path, stem, version)
+        except OSError as exc:
+            self._problems[path.name] = f'{reason}; not moved to quarantine: {exc}'
+            return
+        self._problems[path.name] = f'{reason}; moved to {moved.relative_to(self.model_dir)}'
 
     def _model_of(self, job: dict[str, Any]) -> str:
         """Return the key of the model a job updates (its arm, else ``config.side``)."""
@@ -466,7 +566,7 @@ class IocWorkerCore:
         return ProcessPoolExecutor(max_workers=self.config.workers,
                                    mp_context=multiprocessing.get_context('spawn'),
                                    initializer=_start_worker_process,
-                                   initargs=(self.config.worker_nice,))
+                                   initargs=(self.config.worker_nice, os.getpid()))
 
     def _known(self, job_id: str, person_id: str) -> bool:
         """Return whether a job is in flight, applied or failed (call with the lock)."""
@@ -481,7 +581,10 @@ class IocWorkerCore:
         return version is not None and model is not None and version <= model.version
 
     def _load_ledgers(self) -> None:
-        """Read ``ledger/``; drop entries of versions that never got stored (a crash)."""
+        """Read ``ledger/``; drop entries of versions that never got stored (a crash).
+
+        A corrupt ledger goes to ``quarantine/`` (it would be overwritten by the next job).
+        """
         for path in sorted(self._ledger_dir.glob('*.json')):
             try:
                 data = _read_json(path)
@@ -489,14 +592,28 @@ class IocWorkerCore:
                         or data.get('person_id') != path.stem
                         or not isinstance(data.get('applied'), dict)):
                     raise IocJobError(f'expected a {LEDGER_SCHEMA} object of {path.stem!r}')
-                applied = {str(k): int(v) for k, v in data['applied'].items()}
+                applied = {str(k): non_negative_int(v, f'applied[{k!r}]', IocJobError)
+                           for k, v in data['applied'].items()}
             except (OSError, ValueError, TypeError) as exc:
-                self._problems[f'ledger/{path.name}'] = f'{type(exc).__name__}: {exc}'
+                reason = f'{type(exc).__name__}: {exc}'
+                self._problems[f'ledger/{path.name}'] = reason
+                if not self._read_only:
+                    try:
+                        moved = quarantine_file(self.model_dir, path, f'ledger.{path.stem}',
+                                                None)
+                        self._problems[f'ledger/{path.name}'] = (
+                            f'{reason}; moved to {moved.relative_to(self.model_dir)}')
+                    except OSError as move_error:
+                        self._problems[f'ledger/{path.name}'] = (
+                            f'{reason}; not moved to quarantine: {move_error}')
                 continue
             # An older store's ledger/<person_id>.json is that person's right arm.
             key = path.stem if path.stem[-2:] in ('.R', '.L') else model_key(path.stem, 'R')
             model = self._models.get(key)
             stored = -1 if model is None else model.version
+            if applied:
+                self._version_floor[key] = max(self._version_floor.get(key, 0),
+                                               max(applied.values()), stored)
             self._ledgers[key] = {k: v for k, v in applied.items() if v <= stored}
 
     def _resume_pending(self) -> None:
@@ -564,12 +681,31 @@ class IocWorkerCore:
     def _apply_loop(self) -> None:
         """Apply finished jobs one at a time (one writer per person model)."""
         while True:
-            item = self._results.get()
+            with self._lock:
+                due = min((d[0] for d in self._deferred), default=None)
+            try:
+                timeout = None if due is None else max(0.0, due - time.monotonic())
+                item = self._results.get(timeout=timeout)
+            except queue.Empty:
+                self._retry_deferred()
+                continue
             if item is None:
                 return
             job, future, executor = item
             try:
                 self._finish(job, future, executor)
+            except Exception as exc:  # noqa: BLE001 - one bad job must not stop the worker
+                self._fail(job, exc)
+
+    def _retry_deferred(self) -> None:
+        """Retry the store writes whose time has come (their IOC results were kept)."""
+        now = time.monotonic()
+        with self._lock:
+            ready = [d for d in self._deferred if d[0] <= now]
+            self._deferred = [d for d in self._deferred if d[0] > now]
+        for _, job, result in ready:
+            try:
+                self._apply(job, result)
             except Exception as exc:  # noqa: BLE001 - one bad job must not stop the worker
                 self._fail(job, exc)
 
@@ -624,22 +760,28 @@ class IocWorkerCore:
             self._done(job_id)
             return
         if model is None:
-            # Sec. 4.3.3: a new person's arm starts from the population (version 0).
+            # Sec. 4.3.3: a new person's arm starts from the population (version 0) ...
             model = self._new_model(job)
+            # ... numbered after any version it had before (quarantined): predictors drop
+            # a model whose version is not above the one they hold.
+            model.version = max(model.version, self._version_floor.get(person_id, 0))
         updated = model.update(converged['q_start'], converged['q_end'], result['alpha'],
                                stamp=job['stamp'])
         ledger = dict(self._ledgers.get(person_id, {}))
         ledger[job_id] = updated.version
-        # Order matters (module docstring): ledger intent, model, then the pending file.
-        atomic_write_json(self._ledger_dir / f'{person_id}.json',
-                          {'schema': LEDGER_SCHEMA, 'person_id': person_id,
-                           'applied': ledger})
-        if not save_person_model(self.model_dir, updated):
-            raise IocWorkerError(
-                f'{self.model_dir / (person_id + ".json")} holds a version >= '
-                f'{updated.version}: another process writes this store')
-        _remove(self._pending_dir / f'{job_id}.json')
+        try:
+            self._persist(person_id, job_id, updated, ledger)
+        except OSError as exc:
+            # Disk full or the like: keep the result, retry later; nothing half-written
+            # is ever read back (atomic writes), and the job stays in flight.
+            with self._changed:
+                self._store_error = f'{job_id}: {type(exc).__name__}: {exc}'
+                self._store_retries += 1
+                self._deferred.append((time.monotonic() + self.config.store_retry_s, job,
+                                       result))
+            return
         with self._changed:
+            self._store_error = ''
             self._models[person_id] = updated
             self._ledgers[person_id] = ledger
             self._updates.append(updated)
@@ -650,6 +792,29 @@ class IocWorkerCore:
                               latency_s=now - job['received_wall_s'], applied_wall_s=now)
             self._in_flight.pop(job_id, None)
             self._changed.notify_all()
+
+    def _persist(self, key: str, job_id: str, updated: PersonModel,
+                 ledger: dict[str, int]) -> None:
+        """Write a job's ledger entry and model, then drop its pending file (raises OSError)."""
+        path = self.model_dir / f'{key}.json'
+        try:
+            stored = _read_json(path)
+            unreadable = not (isinstance(stored, dict) and isinstance(stored.get('version'), int))
+        except FileNotFoundError:
+            unreadable = False
+        except (OSError, ValueError):
+            unreadable = True
+        if unreadable:
+            # Corrupted since the start: kept aside, never overwritten.
+            self._quarantine_model_file(path, f'unreadable before version {updated.version}')
+        # Order matters (module docstring): ledger intent, model, then the pending file.
+        atomic_write_json(self._ledger_dir / f'{key}.json',
+                          {'schema': LEDGER_SCHEMA, 'person_id': key, 'applied': ledger})
+        if not save_person_model(self.model_dir, updated):
+            raise IocWorkerError(
+                f'{path} holds a version >= {updated.version}: another process writes this '
+                f'store')
+        _remove(self._pending_dir / f'{job_id}.json')
 
     def _new_model(self, job: dict[str, Any]) -> PersonModel:
         """Return version 0 of the model of a job's person and arm, with its arm."""

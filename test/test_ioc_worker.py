@@ -106,7 +106,9 @@ def test_pending_job_of_a_killed_worker_is_resumed(tmp_path, adl003, pool):
     assert killed.submit(converged_from_trial(trials[0], person_id='p2')) == SUBMIT_QUEUED
     assert killed.stats().queue_length == 1
     assert len(list((tmp_path / 'pending').glob('*.json'))) == 1
-    # No close(): the process died mid-IOC. A bad file is left next to the good job.
+    # Closed mid-IOC, the job stays pending as after a kill (a real kill -9: test_faults).
+    killed.close()
+    # A bad file is left next to the good job.
     (tmp_path / 'pending' / 'garbage.json').write_text('{"schema": "ioc_job/1", ')
     core = make_core(tmp_path, params, pool)
     try:
