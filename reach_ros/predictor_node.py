@@ -68,6 +68,8 @@ from reach_ros.qos import (
 
 # Longest slice of path / marker / info publishing per executor event, s.
 _SECONDARY_SLICE_S = 0.0005
+# Pose messages without a complete frame that make the diagnostics warn (1 s at 30 Hz).
+STALLED_MESSAGES = 90
 
 
 def _stamp_of(pose: tuple[str, int, np.ndarray]) -> int:
@@ -216,7 +218,8 @@ class PredictorNode(Node):
             self._drop(result.dropped, f'{joint} at stamp {stamp_ns} ns')
         if result.reset:
             self.core.reset('time_backwards')
-            self.get_logger().info('time jumped backwards: transient state reset, '
+            self.get_logger().info('time jumped backwards (confirmed by '
+                                   f'{len(result.samples)} frames): transient state reset, '
                                    'learned models kept')
         return list(result.samples)
 
@@ -371,9 +374,20 @@ class PredictorNode(Node):
             values[f'core.{key}'] = str(count)
         values['predictions'] = str(self.n_predictions)
         values['model_version'] = str(self.core.model_version)
+        level, message = DiagnosticStatus.OK, f'person {self.person_id}'
+        stalled = self.assembler.messages_since_frame
+        values['assembly.messages_since_frame'] = str(stalled)
+        values['assembly.clock_jumps'] = str(self.assembler.n_clock_jumps)
+        if stalled >= STALLED_MESSAGES:
+            # Poses arrive but never make a frame (stamps that match no wrist stamp).
+            level = DiagnosticStatus.WARN
+            message = (f'no complete frame from the last {stalled} pose messages: their stamps '
+                       'match no wrist stamp within assembly.tolerance_ns and cannot be '
+                       'interpolated within assembly.max_interpolation_gap_ns')
+            self.get_logger().warning(message, throttle_duration_sec=5.0)
         status = DiagnosticStatus(
-            level=DiagnosticStatus.OK, name=f'{self.get_fully_qualified_name()}',
-            message=f'person {self.person_id}', hardware_id=self.person_id,
+            level=level, name=f'{self.get_fully_qualified_name()}',
+            message=message, hardware_id=self.person_id,
             values=[KeyValue(key=k, value=v) for k, v in values.items()])
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()

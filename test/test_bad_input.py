@@ -35,6 +35,10 @@ Semantics tested (implemented in :mod:`hybrid_predictor.assembly`, the predictor
   reaches segmentation (the reach is still one movement).
 - Wrong frame_id: ``wrong_frame``.
 - Implausible arm (zero or 1.5 m segment): ``implausible_arm``.
+- One stray stamp (a wrist at 2**31 - 1 s, a shoulder at 0): ``stamp_jump``; predicting
+  goes on and nothing is reset.
+- Joints stamped separately (shoulder, elbow, wrist 3 ms apart): assembled at the wrist's
+  stamps (interpolated), predicted as usual.
 - ``models``: malformed, oversized, older schema version (``invalid_model`` and
   ``invalid_model:<kind>``), another person's model (``other_person``), an older model
   version (``old_model_version``); the newest own version is used.
@@ -48,7 +52,7 @@ import threading
 import time
 
 from conftest import ReceivedMessages
-from diagnostic_msgs.msg import DiagnosticArray
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped
 from ioc_worker_params import ioc_worker_overrides
 import numpy as np
@@ -443,6 +447,68 @@ def test_implausible_arm(ros):
         return messages
     ros.feed_and_expect_predictions('FR3', corrupt)
     assert ros.wait_count('dropped.implausible_arm', before + 4) == before + 4
+
+
+def test_one_stray_stamp_neither_blinds_nor_resets(ros):
+    diag = ros.predictor_diag()
+    before = int(diag.get('dropped.stamp_jump', '0'))
+    resets = int(diag.get('core.reset:time_backwards', '0'))
+
+    def restamp(stamp_ns):
+        return lambda m: pose(stamp_ns, position_of(m))
+
+    def corrupt(i, messages):
+        if i == 60:
+            return replace('wrist', restamp(2**31 * 10**9 - 1))(messages)
+        if i == 120:
+            return replace('shoulder', restamp(0))(messages)
+        return messages
+    stamps, clouds = ros.feed_and_expect_predictions('FR2', corrupt)
+    assert ros.wait_count('dropped.stamp_jump', before + 2) == before + 2
+    assert ros.predictor_diag().get('core.reset:time_backwards', '0') == str(resets)
+    # Predicted after both, with stamps of the stream's own clock.
+    after = [c.header.stamp.sec * 10**9 + c.header.stamp.nanosec for c in clouds]
+    assert max(after) > stamps[120] and max(after) <= stamps[-1]
+
+
+def test_separately_stamped_joints_are_predicted(ros):
+    before = ros.predictor_diag()
+    offsets = {'shoulder': -6 * MS, 'elbow': -3 * MS, 'wrist': 0}
+
+    def corrupt(i, messages):
+        return [(j, pose(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec + offsets[j],
+                         position_of(m))) for j, m in messages]
+    start = ros.n_clouds()
+    ros.feed_and_expect_predictions('FR3', corrupt, min_clouds=20)
+    after = ros.predictor_diag()
+    # Frames complete (a few at the edges of the stretch at most are given up).
+    assert int(after.get('dropped.incomplete', '0')) - int(
+        before.get('dropped.incomplete', '0')) <= 2
+    assert ros.n_clouds() - start >= 20
+    assert int(after['assembly.messages_since_frame']) < 10
+
+
+def test_frames_that_never_complete_are_reported(ros):
+    statuses = []
+    subscription = ros.probe.create_subscription(
+        DiagnosticArray, '/diagnostics',
+        lambda msg: statuses.extend((s.level, s.message) for s in msg.status), 100)
+
+    def corrupt(i, messages):
+        # The shoulder 300 ms ahead of the others: no wrist stamp ever finds it.
+        return replace('shoulder', lambda m: pose(
+            m.header.stamp.sec * 10**9 + m.header.stamp.nanosec + 300 * MS,
+            position_of(m)))(messages)
+    try:
+        start = ros.n_clouds()
+        ros.feed('AR1', corrupt, n=150)
+        assert wait_until(lambda: any(level == DiagnosticStatus.WARN and 'no complete frame'
+                                      in message for level, message in statuses), 5.0)
+        assert int(ros.predictor_diag()['assembly.messages_since_frame']) >= 300
+        assert ros.n_clouds() == start
+    finally:
+        ros.probe.destroy_subscription(subscription)
+    ros.feed_and_expect_predictions('AR2')
 
 
 def person_model(person_id, version):
