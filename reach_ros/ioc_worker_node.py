@@ -5,7 +5,9 @@ A thin shell over ioc_worker's IocWorkerCore (paper Sec. 4.3.3): converged -> IO
 Parameters are declared at construction and become a frozen IocWorkerNodeConfig in
 on_configure, which also creates the core (it loads the stored models and resumes the
 pending jobs), the converged subscription and the publishers. on_activate republishes
-every stored model, then a timer publishes each model the core updates.
+every stored model, then a timer publishes each model the core updates. Any failure to
+configure (a parameter, the store folder, another worker on it) is logged and published
+as an ERROR status; main() then exits 1.
 
 Topics (relative, so a namespace works):
   in   converged     std_msgs/String converged/2 (or /1), latched; accepted also while inactive
@@ -13,7 +15,9 @@ Topics (relative, so a namespace works):
   out  models        std_msgs/String person_model/2, latched, depth max_persons: a
                      late-joining predictor gets the latest model of every person's arm
   out  /diagnostics  queue_length, job counts, the last IOC's wall time (s), age (s) and
-                     DTW (m, eq. 8), model_version.<person>.<side>, dropped.<reason>
+                     DTW (m, eq. 8), model_version.<person>.<side>, dropped.<reason>,
+                     problem.<file> (skipped or quarantined files); ERROR while the
+                     store cannot be written (store_error, read_only)
 
 Threading: the IOC runs in the core's worker processes, never on the executor thread; a
 callback only validates, persists the job and returns. A converged movement of a person
@@ -34,6 +38,7 @@ from std_msgs.msg import String
 from ioc_worker.anthropometry import Anthropometry
 from ioc_worker.arm_model import ArmParams
 from ioc_worker.errors import IocJobError, IocWorkerError
+from ioc_worker.store_guard import StoreReadOnlyError
 from ioc_worker.worker import IocWorkerCore, SUBMIT_DUPLICATE, SUBMIT_QUEUED
 from msg_adapters.errors import MessageError
 from msg_adapters.json_messages import (
@@ -46,6 +51,8 @@ from reach_ros.qos import CONVERGED_QOS, DEFAULT_QOS, models_qos
 
 NODE_NAME = 'ioc_worker'
 LOG_THROTTLE_S = 5.0
+# How long main() keeps reporting a failed configuration on /diagnostics before it exits 1.
+FAILURE_REPORT_S = 3.0
 
 
 class LatchedHistory:
@@ -111,6 +118,9 @@ class IocWorkerNode(LifecycleNode):
         self._published = 0
         self._latest: dict = {}
         self._history = LatchedHistory(1)
+        #: Why the last configuration failed ('' if it did not).
+        self.configure_error = ''
+        self._failure_pub = None
 
     def arm_params_for(self, person_id: str) -> ArmParams:
         """Return the arm of a ``converged/1`` movement: the ``arm.*`` parameters.
@@ -133,13 +143,19 @@ class IocWorkerNode(LifecycleNode):
             self.core = IocWorkerCore(store, self.config.worker_config(),
                                       arm_params_for=self.arm_params_for,
                                       anthropometry_for=self.anthropometry_for)
-        except IocWorkerError as exc:
-            self.get_logger().error(f'cannot configure: {exc}')
+        except Exception as exc:  # noqa: BLE001 - every failure is logged and reported
+            # A bad file or folder, not only a bad parameter: say which, never fail silently.
+            self.configure_error = f'{type(exc).__name__}: {exc}'
+            self.get_logger().error(f'cannot configure: {self.configure_error}')
             self.config = None
+            self.publish_failure()
             return TransitionCallbackReturn.FAILURE
+        self.configure_error = ''
         stats = self.core.stats()
         for name, problem in stats.problems.items():
             self.get_logger().warning(f'skipped {name}: {problem}')
+        if stats.read_only:
+            self.get_logger().error(f'model store read-only, jobs refused: {stats.read_only}')
         self.get_logger().info(
             f'model store {store}: {len(stats.model_versions)} model(s), '
             f'{stats.n_resumed} pending job(s) resumed')
@@ -233,8 +249,14 @@ class IocWorkerNode(LifecycleNode):
         except IocJobError as exc:
             self._drop('invalid_movement', str(exc))
             return
+        except StoreReadOnlyError as exc:
+            self._drop('store_read_only', str(exc))
+            return
         except IocWorkerError as exc:
             self._drop('worker_error', str(exc))
+            return
+        except Exception as exc:  # noqa: BLE001 - one message must not stop the worker
+            self._drop('internal_error', f'{type(exc).__name__}: {exc}')
             return
         if status == SUBMIT_DUPLICATE:
             self._dropped['duplicate'] = self._dropped.get('duplicate', 0) + 1
@@ -292,6 +314,8 @@ class IocWorkerNode(LifecycleNode):
             'last_averaged_dtw_m': figure(stats.last_averaged_dtw_m),
             'last_latency_s': figure(stats.last_latency_s),
             'last_error': stats.last_error,
+            'store_error': stats.store_error, 'store_retries': str(stats.n_store_retries),
+            'read_only': stats.read_only,
             'dropped': str(sum(self._dropped.values())),
         }
         values.update({f'dropped.{k}': str(v) for k, v in sorted(self._dropped.items())})
@@ -299,12 +323,31 @@ class IocWorkerNode(LifecycleNode):
                        for p, v in stats.model_versions.items()})
         values.update({f'problem.{k}': v for k, v in stats.problems.items()})
         warn = stats.n_failed > 0 or bool(stats.problems)
+        level = DiagnosticStatus.WARN if warn else DiagnosticStatus.OK
+        message = (f'{stats.queue_length} job(s) queued, {len(stats.model_versions)} '
+                   f'model(s), {stats.n_failed} failed')
+        if stats.read_only or stats.store_error:
+            # Nothing learned is lost (results wait in memory), but nothing is stored.
+            level = DiagnosticStatus.ERROR
+            message = (f'model store read-only: {stats.read_only}' if stats.read_only else
+                       f'model store write failed, retrying: {stats.store_error}')
         return DiagnosticStatus(
-            level=DiagnosticStatus.WARN if warn else DiagnosticStatus.OK,
-            name=f'{self.get_fully_qualified_name()}: IOC worker', hardware_id='',
-            message=(f'{stats.queue_length} job(s) queued, {len(stats.model_versions)} '
-                     f'model(s), {stats.n_failed} failed'),
+            level=level, name=f'{self.get_fully_qualified_name()}: IOC worker',
+            hardware_id='', message=message,
             values=[KeyValue(key=k, value=v) for k, v in values.items()])
+
+    def publish_failure(self) -> None:
+        """Publish an ERROR status on ``/diagnostics`` saying why configuring failed."""
+        if self._failure_pub is None:
+            self._failure_pub = self.create_publisher(DiagnosticArray, '/diagnostics',
+                                                      DEFAULT_QOS)
+        status = DiagnosticStatus(
+            level=DiagnosticStatus.ERROR, name=f'{self.get_fully_qualified_name()}: IOC worker',
+            hardware_id='', message=f'cannot configure: {self.configure_error}',
+            values=[KeyValue(key='configure_error', value=self.configure_error)])
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self._failure_pub.publish(array)
 
     def _publish_diagnostics(self) -> None:
         """Publish the diagnostic status on ``/diagnostics``."""
@@ -316,12 +359,22 @@ class IocWorkerNode(LifecycleNode):
 
 
 def spin(node: IocWorkerNode) -> None:
-    """Configure and activate the node unless ``autostart`` is false, then spin it."""
+    """Configure and activate the node unless ``autostart`` is false, then spin it.
+
+    With ``autostart``, a failed configuration is reported on ``/diagnostics`` for
+    :data:`FAILURE_REPORT_S` and ends the process with exit code 1, so that
+    ``reach_bringup`` notices (and restarts it).
+    """
     if node.autostart:
         started = time.monotonic()
-        if node.trigger_configure() == TransitionCallbackReturn.SUCCESS:
-            node.trigger_activate()
-            node.get_logger().info(f'active after {time.monotonic() - started:.2f} s')
+        if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+            deadline = time.monotonic() + FAILURE_REPORT_S
+            while time.monotonic() < deadline and node.context.ok():
+                node.publish_failure()
+                rclpy.spin_once(node, timeout_sec=0.5)
+            raise SystemExit(1)
+        node.trigger_activate()
+        node.get_logger().info(f'active after {time.monotonic() - started:.2f} s')
     rclpy.spin(node)
 
 
