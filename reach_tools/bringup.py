@@ -3,13 +3,17 @@
 There is no ``ros2 launch`` on PyPI; each node runs as its own process with the ``config/``
 parameter files: one predictor per person namespace, the IOC worker in the root namespace.
 Predictors' ``converged`` / ``models`` are remapped to ``/converged`` / ``/models`` so one
-worker serves every person. SIGINT/SIGTERM stops all; if one node exits, the others are
-stopped and the exit code says which failed.
+worker serves every person. SIGINT/SIGTERM stops all. A node that exits is restarted with
+backoff, as launch's ``respawn=True`` does (1 s, doubling up to 30 s; back to 1 s after a
+minute of running), and reported; the others go on. With ``--no-respawn``, one node's exit
+stops the others and the exit code says which failed. The nodes die with this process
+(``PR_SET_PDEATHSIG``), so a kill -9 of it leaves no orphan.
 """
 
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass
 import os
 from pathlib import Path
 import signal
@@ -17,7 +21,14 @@ import subprocess
 import sys
 import time
 
+from reach_common.processes import die_with_parent
+
 PACKAGE = 'human_reach_prediction'
+# Restart backoff of a node that exited: first, largest, and how long a node must run for
+# the next restart to wait only the first again (s).
+RESTART_FIRST_S = 1.0
+RESTART_MAX_S = 30.0
+RESTART_STABLE_S = 60.0
 
 
 def config_dir() -> Path:
@@ -76,12 +87,52 @@ def build_parser() -> argparse.ArgumentParser:
                              "file's, ~/.local/share/human_reach_prediction/person_models)")
     parser.add_argument('--no-ioc-worker', action='store_true',
                         help='start the predictors only')
+    parser.add_argument('--no-respawn', action='store_true',
+                        help='stop every node when one exits (default: restart it, with '
+                             'backoff)')
     parser.add_argument('--use-sim-time', action='store_true',
                         help='nodes follow /clock (set this when replaying a bag)')
     parser.add_argument('--predictor-arg', action='append', default=[],
                         help='extra --ros-args item for every predictor, e.g. '
                              '--predictor-arg=-p --predictor-arg=prediction.n_steps:=30')
     return parser
+
+
+@dataclass
+class ManagedNode:
+    """One node process under bringup, with its restart history."""
+
+    label: str
+    command: list[str]
+    process: subprocess.Popen | None = None
+    started_s: float = 0.0
+    restart_at_s: float | None = None
+    backoff_s: float = 0.0
+    restarts: int = 0
+
+
+def _start(node: ManagedNode, env: dict[str, str]) -> None:
+    """Start a node's process; it gets SIGTERM (a clean stop) when bringup dies."""
+    parent = os.getpid()
+    node.process = subprocess.Popen(
+        node.command, env=env,
+        preexec_fn=lambda: die_with_parent(parent, signal.SIGTERM))
+    node.started_s = time.monotonic()
+    node.restart_at_s = None
+    print(f'{node.label}: pid {node.process.pid}', file=sys.stderr, flush=True)
+
+
+def _schedule_restart(node: ManagedNode, code: int) -> None:
+    """Note a node's exit and when it restarts (backoff doubling, reset when it ran long)."""
+    now = time.monotonic()
+    ran_s = now - node.started_s
+    node.backoff_s = (RESTART_FIRST_S if ran_s >= RESTART_STABLE_S or not node.backoff_s
+                      else min(2.0 * node.backoff_s, RESTART_MAX_S))
+    node.restarts += 1
+    node.process = None
+    node.restart_at_s = now + node.backoff_s
+    print(f'{node.label} exited with code {code} after {ran_s:.1f} s; restarting in '
+          f'{node.backoff_s:.0f} s (restart {node.restarts})', file=sys.stderr, flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -94,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(err))
     commands = node_commands(args.namespaces, args.model_dir, config,
                              not args.no_ioc_worker, args.predictor_arg, args.use_sim_time)
-    processes = []
+    nodes = [ManagedNode(label, command) for label, command in commands]
     stopping = False
 
     def stop(signum=None, frame=None):
@@ -104,33 +155,45 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, stop)
     signal.signal(signal.SIGTERM, stop)
     env = dict(os.environ, OPENBLAS_NUM_THREADS=os.environ.get('OPENBLAS_NUM_THREADS', '1'))
-    for label, command in commands:
-        print(f'starting {label}: {" ".join(command[1:])}', file=sys.stderr)
-        processes.append((label, subprocess.Popen(command, env=env)))
+    for node in nodes:
+        print(f'starting {node.label}: {" ".join(node.command[1:])}', file=sys.stderr)
+        _start(node, env)
     failed = None
     while not stopping:
-        for label, process in processes:
-            if process.poll() is not None:
-                failed = (label, process.returncode)
+        for node in nodes:
+            if node.process is None:
+                if time.monotonic() >= node.restart_at_s:
+                    _start(node, env)
+                continue
+            code = node.process.poll()
+            if code is None:
+                continue
+            if args.no_respawn:
+                failed = (node.label, code)
                 stopping = True
                 break
+            _schedule_restart(node, code)
         time.sleep(0.2)
     if failed:
         print(f'{failed[0]} exited with code {failed[1]}; stopping the others',
               file=sys.stderr)
-    for _, process in processes:
-        if process.poll() is None:
-            process.send_signal(signal.SIGINT)
+    running = [node for node in nodes if node.process is not None]
+    for node in running:
+        if node.process.poll() is None:
+            node.process.send_signal(signal.SIGINT)
     deadline = time.monotonic() + 20.0
     killed = False
-    for label, process in processes:
+    for node in running:
         try:
-            process.wait(timeout=max(0.1, deadline - time.monotonic()))
+            node.process.wait(timeout=max(0.1, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
-            print(f'{label} did not stop in time; killing it', file=sys.stderr)
-            process.kill()
-            process.wait()
+            print(f'{node.label} did not stop in time; killing it', file=sys.stderr)
+            node.process.kill()
+            node.process.wait()
             killed = True
+    restarted = [f'{node.label} {node.restarts}' for node in nodes if node.restarts]
+    if restarted:
+        print(f'restarts: {", ".join(restarted)}', file=sys.stderr)
     # A node that had to be killed did not stop cleanly: a failure too.
     return 1 if killed or (failed and failed[1] not in (0, -signal.SIGINT)) else 0
 

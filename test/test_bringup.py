@@ -2,6 +2,7 @@
 
 import os
 from pathlib import Path
+import re
 import signal
 import subprocess
 import sys
@@ -75,3 +76,66 @@ def test_bringup_predicts_real_poses_and_stops_cleanly(tmp_path):
     assert bringup.returncode == 0, output
     assert 'starting predictor /adl008/right' in output and 'starting ioc_worker' in output
     assert not list(Path(tmp_path).glob('models/pending/*.json'))
+
+
+class OutputLines:
+    """The lines a process writes, read on a thread; wait for one matching a pattern."""
+
+    def __init__(self, process):
+        self.lines = []
+        self.lock = threading.Lock()
+        self.thread = threading.Thread(target=self._read, args=(process,), daemon=True)
+        self.thread.start()
+
+    def _read(self, process):
+        for line in process.stdout:
+            with self.lock:
+                self.lines.append(line)
+
+    def wait_for(self, pattern, timeout_s, after=0):
+        """Return (index, match) of the first line from ``after`` matching ``pattern``."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self.lock:
+                for i, line in enumerate(self.lines[after:], after):
+                    match = re.search(pattern, line)
+                    if match:
+                        return i, match
+            time.sleep(0.1)
+        raise AssertionError(f'no line matching {pattern!r}:\n{self.text()}')
+
+    def text(self):
+        with self.lock:
+            return ''.join(self.lines)
+
+
+def test_bringup_restarts_a_killed_node_and_the_others_go_on(tmp_path):
+    bringup = subprocess.Popen(
+        [sys.executable, '-m', 'reach_tools.bringup', '--no-ioc-worker',
+         '--namespaces', '/killed/right', '/other/right'],
+        env=dict(os.environ), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    output = OutputLines(bringup)
+    try:
+        _, killed = output.wait_for(r'predictor /killed/right: pid (\d+)', 30.0)
+        _, other = output.wait_for(r'predictor /other/right: pid (\d+)', 30.0)
+        output.wait_for(r"predicting person 'killed'", 60.0)
+        output.wait_for(r"predicting person 'other'", 60.0)
+        os.kill(int(killed[1]), signal.SIGKILL)
+        i, _ = output.wait_for(r'predictor /killed/right exited with code -9 after .*; '
+                               r'restarting in 1 s \(restart 1\)', 10.0)
+        _, again = output.wait_for(r'predictor /killed/right: pid (\d+)', 10.0, after=i)
+        assert again[1] != killed[1]
+        output.wait_for(r"predicting person 'killed'", 60.0, after=i)
+        # The other node was not touched.
+        os.kill(int(other[1]), 0)
+        assert output.text().count('predictor /other/right: pid') == 1
+    finally:
+        bringup.send_signal(signal.SIGINT)
+        try:
+            bringup.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            bringup.kill()
+            bringup.wait()
+        output.thread.join(timeout=5.0)
+    assert bringup.returncode == 0, output.text()
+    assert 'restarts: predictor /killed/right 1' in output.text()
