@@ -618,8 +618,11 @@ class IocWorkerCore:
 
     def _resume_pending(self) -> None:
         """Resume pending jobs left by a stopped or killed worker; quarantine bad files."""
-        for stale in self._pending_dir.glob('.*.tmp'):
-            stale.unlink(missing_ok=True)
+        # Temp files of writes killed before their rename (this worker holds the lock: no
+        # other writer's); they were never read.
+        for folder in (self._pending_dir, self._ledger_dir, self.model_dir):
+            for stale in folder.glob('.*.tmp'):
+                stale.unlink(missing_ok=True)
         for path in sorted(self._pending_dir.glob('*.json')):
             try:
                 job = _check_job(_read_json(path), path.stem)
