@@ -20,9 +20,10 @@ import numpy as np
 
 from ioc_worker.arm_model import arm_params_from_anthropometry, ArmParams
 from ioc_worker.costs import BASIC_COSTS
+from ioc_worker.errors import OcpSolveError
 from ioc_worker.ioc import (
     compare_with_single_costs, InverseOptimalControl, IocConfig, observed_reach,
-    reach_window,
+    reach_window, weight_covariance,
 )
 from reach_common.persistence import atomic_write_json
 
@@ -69,6 +70,14 @@ class IocCase:
 _SOLVERS: dict[str, InverseOptimalControl] = {}
 
 
+def case_solver(params: ArmParams, config: IocConfig) -> InverseOptimalControl:
+    """Return this process's IOC solver for an arm and settings, built on first use."""
+    key = repr((params, config))
+    if key not in _SOLVERS:
+        _SOLVERS[key] = InverseOptimalControl(params, config)
+    return _SOLVERS[key]
+
+
 def run_case(case: IocCase, config: IocConfig | None = None,
              compare: bool = True) -> dict:
     """Run the IOC of one case in this process and return its JSON-ready result.
@@ -82,15 +91,16 @@ def run_case(case: IocCase, config: IocConfig | None = None,
             'side': case.side, 'task': case.task, 'worker_pid': os.getpid()}
     try:
         params = case.params()
-        key = repr((params, config))
-        if key not in _SOLVERS:
-            _SOLVERS[key] = InverseOptimalControl(params, config)
-        solver = _SOLVERS[key]
+        solver = case_solver(params, config)
         window = case.window or reach_window(case.t_s, case.wrist_m)
         reach = observed_reach(case.t_s, case.shoulder_m, case.elbow_m, case.wrist_m,
                                case.side, params, window=window)
         result = solver.solve(reach)
         errors = compare_with_single_costs(solver.ocp, reach, result) if compare else {}
+        try:
+            covariance = weight_covariance(solver.ocp, reach, result)
+        except OcpSolveError as err:
+            covariance = {'error': str(err)}
     except Exception as err:  # noqa: BLE001 - a failing case is reported, not fatal
         return {**base, 'status': 'failed', 'error': f'{type(err).__name__}: {err}',
                 'traceback': traceback.format_exc(limit=5),
@@ -111,6 +121,7 @@ def run_case(case: IocCase, config: IocConfig | None = None,
         'runs': [{k: (v.tolist() if isinstance(v, np.ndarray) else v)
                   for k, v in asdict(run).items()} for run in result.runs],
         'identifiability': result.identifiability,
+        'weight_covariance': covariance,
         'single_cost_comparison': errors,
     }
 

@@ -33,7 +33,7 @@ from ioc_worker.arm_model import (
     ArmParams, forward_kinematics, observe_joint_angles, relative_end_effector,
 )
 from ioc_worker.costs import BASIC_COSTS, cost_index, N_COSTS
-from ioc_worker.dtw import averaged_dtw, dtw_distance
+from ioc_worker.dtw import averaged_dtw, dtw_distance, dtw_path
 from ioc_worker.errors import IocError, OcpSolveError
 from ioc_worker.ocp import OcpConfig, OcpSolution, ReachingOcp, scale_factors_from_optima
 from reach_common.settings import check_settings, setting
@@ -647,3 +647,54 @@ def compare_with_single_costs(ocp: ReachingOcp, reach: ObservedReach,
     return {name: {'end_effector_m': averaged_dtw(sol.wrist_m, target_ee),
                    'joint_rad': averaged_dtw(sol.q_rad, target_q)}
             for name, sol in models.items()}
+
+
+def weight_covariance(ocp: ReachingOcp, reach: ObservedReach, result: IocResult,
+                      step: float = 0.02) -> dict:
+    """Gauss-Newton covariance of alpha* (eq. 8 with its warping path held fixed).
+
+    The weights relative to the largest (which stays 1) move one at a time by ``step``;
+    the wrist's change gives the Jacobian J of the matched model points, and
+    ``sigma^2 (J^T J)^-1`` the covariance, with sigma the residual per matched point and
+    axis (``D / sqrt(3 n_path)``: the misfit taken as white noise). Mapped to alpha*
+    (normalised to sum 1), it holds the correlations that moving one weight at a time
+    misses (two weights trading off along a flat valley) and the variance of sums such as
+    TC + Enr. A direction the wrist does not see gets a variance of about 1e12.
+
+    Returns
+    -------
+    dict
+        ``covariance`` of alpha* and ``relative_covariance`` of alpha* / max(alpha*) (5 x
+        5 lists, ``BASIC_COSTS`` order), ``se`` {name: standard error of alpha*},
+        ``noise_m`` (sigma) and ``n_path``.
+    """
+    n = ocp.n_intervals + 1
+    evaluator = _Evaluator(ocp, reach, result.scales)
+    best = result.solution
+    path = dtw_path(best.wrist_m, evaluator.target)
+    multiplicity = np.bincount(path[:, 0], minlength=n).astype(float)
+    residual = best.wrist_m[path[:, 0]] - evaluator.target[path[:, 1]]
+    noise = float(np.sqrt(np.sum(residual ** 2) / (3 * len(path))))
+    base = result.alpha / result.alpha.max()
+    free = [i for i in range(len(BASIC_COSTS)) if i != int(np.argmax(base))]
+    jacobian = np.zeros((n, 3, len(free)))
+    for k, i in enumerate(free):
+        delta = step if base[i] + step <= 1.0 else -step
+        moved = base.copy()
+        moved[i] += delta
+        solution = ocp.solve(reach.x_start, reach.x_end, reach.duration_s,
+                             evaluator.weights(moved), result.scales, warm_start=best)
+        jacobian[:, :, k] = (solution.wrist_m - best.wrist_m) / delta
+    flat = (jacobian * np.sqrt(multiplicity)[:, None, None]).reshape(3 * n, len(free))
+    values, vectors = np.linalg.eigh(flat.T @ flat)
+    values = np.maximum(values, 1e-12 * max(values.max(), 1e-300))
+    cov_free = noise ** 2 * (vectors / values) @ vectors.T
+    cov_base = np.zeros((len(base), len(base)))
+    cov_base[np.ix_(free, free)] = cov_free
+    # alpha = b / sum(b): d alpha_i / d b_k = (delta_ik - alpha_i) / sum(b).
+    gradient = (np.eye(len(base)) - result.alpha[:, None]) / base.sum()
+    cov = gradient @ cov_base @ gradient.T
+    return {'covariance': cov.tolist(), 'relative_covariance': cov_base.tolist(),
+            'se': {name: float(np.sqrt(max(cov[i, i], 0.0)))
+                   for i, name in enumerate(BASIC_COSTS)},
+            'noise_m': noise, 'n_path': int(len(path))}
