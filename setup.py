@@ -16,6 +16,7 @@ setup(
         'msg_adapters', 'msg_adapters.*',
         'reach_ros', 'reach_ros.*',
         'reach_eval', 'reach_eval.*',
+        'reach_study', 'reach_study.*',
         'reach_tools', 'reach_tools.*',
     ]),
     data_files=[
@@ -87,6 +88,7 @@ setup(
             'reach_echo = reach_tools.echo:main',
             'reach_rerun = reach_tools.rerun_view:main',
             'reach_pipeline = reach_tools.pipeline_job:main',
+            'reach_study = reach_tools.study:main',
         ],
     },
 )

@@ -5,7 +5,7 @@ Run as a script, it prints the package import graph (modules importing each pack
 The order, bottom to top (a package may import only the ones below it)::
 
     reach_common < ioc_worker < hybrid_predictor < msg_adapters < reach_ros < reach_tools
-                                                  reach_eval (above both cores) < reach_tools
+                              reach_eval (above both cores) < reach_study < reach_tools
 
 Every import counts, also one inside a function: a lazy import is still a dependency.
 """
@@ -24,8 +24,10 @@ ALLOWED = {
     'msg_adapters': {'reach_common', 'ioc_worker', 'hybrid_predictor'},
     'reach_ros': {'reach_common', 'ioc_worker', 'hybrid_predictor', 'msg_adapters'},
     'reach_eval': {'reach_common', 'ioc_worker', 'hybrid_predictor', 'msg_adapters'},
+    'reach_study': {'reach_common', 'ioc_worker', 'hybrid_predictor', 'msg_adapters',
+                    'reach_eval'},
     'reach_tools': {'reach_common', 'ioc_worker', 'hybrid_predictor', 'msg_adapters',
-                    'reach_ros', 'reach_eval'},
+                    'reach_ros', 'reach_eval', 'reach_study'},
 }
 
 
