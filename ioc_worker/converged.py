@@ -36,7 +36,7 @@ from ioc_worker.arm_model import check_side
 from ioc_worker.errors import ArmModelError, ConvergedError, ConvergedUnknownKeysError
 from reach_common.json_checks import (
     check_keys, finite_matrix, finite_number, finite_vector, identifier, Kind,
-    non_negative_int, number_list, number_rows, require,
+    non_negative_int, number_list, number_rows, require, stamp_seconds,
 )
 
 CONVERGED_SCHEMA = 'converged/2'
@@ -123,7 +123,7 @@ class ConvergedMovement:
         set_(self, 'n_observations', non_negative_int(self.n_observations, 'n_observations',
                                                       _E))
         set_(self, 'kl_last', finite_number(self.kl_last, 'kl_last', _E, 0.0))
-        set_(self, 'stamp_s', finite_number(self.stamp_s, 'stamp', _E, 0.0))
+        set_(self, 'stamp_s', stamp_seconds(self.stamp_s, 'stamp', _E))
         if (self.side is None) != (self.anthropometry is None):
             raise _E(f'expected side and anthropometry both given or both None, got '
                      f'{self.side!r} and {self.anthropometry!r}')

@@ -36,7 +36,8 @@ from ioc_worker.gpr import (
     PERSON_KERNEL_KEYS, PersonGpr, POPULATION_KERNEL_KEYS, posture_inputs, WeightGpr,
 )
 from reach_common.json_checks import (
-    finite_matrix, finite_number, finite_vector, identifier, load_json, number_rows, require,
+    finite_matrix, finite_number, finite_vector, identifier, load_json, non_negative_int,
+    number_rows, require, stamp_seconds,
 )
 
 SCHEMA = 'person_model/2'
@@ -96,11 +97,9 @@ def check_person_model_dict(data: Any) -> dict[str, Any]:
         raise PersonModelError(f'expected schema {SCHEMA!r}, got {schema!r}')
     v2 = schema == SCHEMA
     person_id = identifier(_require(data, 'person_id', str, ''), 'person_id', _E)
-    version = _require(data, 'version', int, '')
-    if version < 0:
-        raise PersonModelError(f'expected version >= 0, got {version}')
-    out: dict[str, Any] = {'person_id': person_id, 'version': version,
-                           'stamp': _number(_require(data, 'stamp', (int, float), ''), 'stamp')}
+    version = non_negative_int(_require(data, 'version', int, ''), 'version', _E)
+    stamp = stamp_seconds(_require(data, 'stamp', (int, float), ''), 'stamp', _E)
+    out: dict[str, Any] = {'person_id': person_id, 'version': version, 'stamp': stamp}
     arm = _require(data, 'arm', dict, '')
     for key in ('upper_arm_m', 'forearm_m'):
         value = _number(_require(arm, key, (int, float), 'arm.'), f'arm.{key}')

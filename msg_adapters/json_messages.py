@@ -49,12 +49,13 @@ from msg_adapters.errors import (
 )
 from reach_common.json_checks import (
     check_keys, finite_number, finite_vector, identifier, json_type, load_json,
-    non_negative_int, number_list, require,
+    non_negative_int, number_list, require, stamp_seconds,
 )
 
 MAX_JSON_BYTES = 1_000_000
 PREDICTION_INFO_SCHEMA = 'prediction_info/1'
-_STATUS_PATTERN = re.compile(r'^[a-z][a-z0-9_]{0,31}$')
+# Matched in full: ``$`` would let a trailing newline through.
+_STATUS_PATTERN = re.compile(r'[a-z][a-z0-9_]{0,31}')
 _INFO_KEYS = ('schema', 'person_id', 'movement_id', 'phase', 'target_probabilities',
               'model_version', 'status', 'stamp')
 PROBABILITY_SUM_TOLERANCE = 1e-6
@@ -229,10 +230,10 @@ class PredictionInfo:
         set_(self, 'target_probabilities', probs)
         set_(self, 'model_version', None if self.model_version is None else
              non_negative_int(self.model_version, 'model_version', _E))
-        if not isinstance(self.status, str) or not _STATUS_PATTERN.match(self.status):
+        if not isinstance(self.status, str) or not _STATUS_PATTERN.fullmatch(self.status):
             raise JsonMessageError(
                 f'expected status matching {_STATUS_PATTERN.pattern}, got {self.status!r}')
-        set_(self, 'stamp_s', finite_number(self.stamp_s, 'stamp', _E, 0.0))
+        set_(self, 'stamp_s', stamp_seconds(self.stamp_s, 'stamp', _E))
 
     def to_dict(self) -> dict[str, Any]:
         """Return the ``prediction_info/1`` message as plain JSON data."""
