@@ -154,5 +154,8 @@ def gpr_update_figure(updates: Sequence[dict], path: Path) -> Path:
         bottom.set_title(f'{task}{side}: predicted contributions', fontsize=9)
         bottom.set_xlabel('reaches added (one bar per subject)')
         bottom.set_ylim(0, 1)
-    axes[1, 0].legend(fontsize=7, loc='lower left')
+    if targets:
+        axes[1, 0].legend(fontsize=7, loc='lower left')
+    else:
+        axes[0, 0].set_title('no subject with both own and population reaches')
     return _save(fig, path)

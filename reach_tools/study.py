@@ -52,6 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help='worker processes of the local cluster (default: all cores)')
     parser.add_argument('--no-codegen', action='store_true',
                         help="use CasADi's virtual machine instead of compiled C code")
+    parser.add_argument('--limit', type=int, default=None,
+                        help='only the first N board and N real cases (for a quick look)')
     parser.add_argument('--rerun-failed', action='store_true',
                         help='also run cases whose stored result is a failure')
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
@@ -163,27 +165,37 @@ def main(argv: list[str] | None = None) -> int:
     report_dir = args.report or args.out / 'report'
     board_store, real_store = CaseStore(args.out / 'board'), CaseStore(args.out / 'real')
     group_store = _GroupStore(args.out / 'gpr_update')
-    board = [(cid, study_cases.run_board_item, a) for cid, a in study_cases.board_items(plan)]
+    if args.limit is not None:
+        real_cases = real_cases[:args.limit]
+    board = [(cid, study_cases.run_board_item, a)
+             for cid, a in study_cases.board_items(plan)[:args.limit]]
     real = [(c.case_id, study_cases.run_real_item, (c, plan.ioc)) for c in real_cases]
     todo = ([(*item, board_store) for item in _pending(board_store, board, args.rerun_failed)]
             + [(*item, real_store) for item in _pending(real_store, real, args.rerun_failed)])
     print(f'{len(board)} board and {len(real)} real cases, {len(todo)} to run', file=sys.stderr)
     started = time.perf_counter()
-    failed, n_groups = 0, 0
-    client, cluster = study_client(args.scheduler, args.workers)
+    failed, workers = 0, 0
+    wanted = {cid for cid, _, _ in real}
+    client = cluster = None
     try:
-        workers = len(client.scheduler_info()['workers'])
-        failed += run_items(client, todo, 'IOC', not args.no_progress)
+        if todo:
+            client, cluster = study_client(args.scheduler, args.workers)
+            workers = len(client.scheduler_info()['workers'])
+            failed += run_items(client, todo, 'IOC', not args.no_progress)
         ioc_done = time.perf_counter()
-        wanted = {cid for cid, _, _ in real}
         real_results = [r for r in real_store.results() if r['case_id'] in wanted]
         groups = update_items(plan, real_results, real_cases, group_store, args.rerun_failed)
-        n_groups = len(groups)
-        failed += run_items(client, groups, 'GPR update', not args.no_progress)
+        if groups:
+            if client is None:
+                client, cluster = study_client(args.scheduler, args.workers)
+                workers = len(client.scheduler_info()['workers'])
+            failed += run_items(client, groups, 'GPR update', not args.no_progress)
     finally:
-        client.close()
+        if client is not None:
+            client.close()
         if cluster is not None:
             cluster.close()
+    n_groups = len(groups)
     finished = time.perf_counter()
     board_ids = {cid for cid, _, _ in board}
     board_results = [r for r in board_store.results() if r['case_id'] in board_ids]
