@@ -60,7 +60,10 @@ def anova_table(rows: Sequence[Mapping], response: str, factors: Sequence[str],
                        for t, f in zip(terms, factors) if t in present)
     if not present or len(frame) <= n_params or frame['y'].std() == 0.0:
         return []
-    weights = np.ones(len(frame)) if weight is None else [float(r[weight]) for r in used]
+    # Weights of mean 1: Sum Sq stays in the response's units squared, as in Table 4.
+    weights = np.ones(len(frame)) if weight is None else np.array(
+        [float(r[weight]) for r in used])
+    weights = weights / weights.mean()
     model = wls('y ~ ' + ' + '.join(present), data=frame, weights=weights).fit()
     table = anova_lm(model, typ=2)
     df_resid = float(table.loc['Residual', 'df'])
