@@ -53,15 +53,53 @@
     executor: 'events'
     # World frame of the poses and the outputs
     frame_id: 'world'
+    input:
+      # Pose of tracker_frame in the world: x, y, z (m), qx, qy, qz, qw; a /tf_static transform
+      # replaces it
+      frame_to_world: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+      # Shoulder x, y, z (world frame) of a JointState without shoulder_x/y/z; [0.0] = the
+      # message must hold it, m
+      shoulder_position_m: [0.0]
+      # Name of each pose of a skeleton PoseArray, in order; the poses named shoulder, elbow and
+      # wrist are used
+      skeleton_joints: ['shoulder', 'elbow', 'wrist']
+      # Arm input: poses (shoulder/elbow/wrist PoseStamped), skeleton (PoseArray), joint_states
+      # (JointState of q1..q3 and the shoulder) or tf (/tf, /tf_static; needs tf2_msgs), one of
+      # 'poses', 'skeleton', 'joint_states', 'tf'
+      source: 'poses'
+      # TF child frames of the shoulder, elbow and wrist
+      tf_frames: ['shoulder', 'elbow', 'wrist']
+      # A second input frame, mapped to the world by frame_to_world; '' = the world frame only
+      tracker_frame: ''
     markers:
       # Publish the markers every n-th time the paths go out, >= 1
       every_n: 2
     models:
       # Depth of the latched models subscription, [1, 10000]
       max_persons: 16
+    occupancy:
+      # Publish prediction/occupancy (computed on its own thread)
+      enabled: true
+      # Voxel-draw tests per cloud at most; a wide distribution gets fewer draws, >= 10000
+      max_evaluations: 4000000
+      # Least wall-clock time between two occupancy clouds, s, >= 0
+      min_period_s: 0.2
+      # Quasi-Monte Carlo draws per step, [16, 65536]
+      n_samples: 2048
+      # Radius of the upper-arm and forearm capsules, m, (0, 0.5]
+      radius_m: 0.06
+      # Use every n-th predicted step (and the last), >= 1
+      step_stride: 2
+      # Least occupancy probability of a published voxel, (0, 1]
+      threshold: 0.05
+      # Voxel edge, m, [0.005, 0.5]
+      voxel_m: 0.04
     # Person id in converged/2 and prediction/info; '' = the first namespace component, else
     # 'person'
     person_id: ''
+    planner:
+      # Publish prediction/trajectory and prediction/joint_trajectory with the paths
+      trajectories: true
     prediction:
       # Std of each coordinate of a 'fallback' output, m, > 0
       fallback_std_m: 0.1

@@ -18,7 +18,9 @@ answer: the distance of a point to a segment moves by at most the largest displa
 the segment's ends, so voxels farther than that from the mean capsule's surface are all in
 or all out, exactly. The probability over the whole horizon is at least the published one
 (the across-time covariance is not known here). Measured against plain Monte Carlo with
-many draws (``test/test_planner_outputs.py``): within 0.02 at 2048 draws.
+many draws (``test/test_planner_outputs.py``): within 0.02 at 2048 draws. The work is
+bounded (``max_evaluations``): a wide distribution, whose uncertain band holds many voxels,
+is sampled with fewer draws, so its probabilities are coarser (about 0.5 / sqrt(draws)).
 
 The cloud (``sensor_msgs/PointCloud2``, ``height`` 1, little-endian, ``is_dense`` True,
 ``header.frame_id`` the world frame, ``header.stamp`` the prediction's)::
@@ -133,7 +135,8 @@ def _draw_arm(mean: NDArray[np.float64], cov: NDArray[np.float64],
 
 def step_occupancy(mean_m: NDArray[np.float64], covariance_m2: NDArray[np.float64],
                    radius_m: float, voxel_m: float, n_samples: int = 2048,
-                   elbow_wrist_covariance_m2: NDArray[np.float64] | None = None
+                   elbow_wrist_covariance_m2: NDArray[np.float64] | None = None,
+                   max_evaluations: int | None = None
                    ) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
     """Occupancy probabilities of the voxels near the arm at one step (module docstring).
 
@@ -149,6 +152,10 @@ def step_occupancy(mean_m: NDArray[np.float64], covariance_m2: NDArray[np.float6
         Quasi-Monte Carlo draws.
     elbow_wrist_covariance_m2 : numpy.ndarray, shape (6, 6), optional
         Joint covariance of elbow and wrist.
+    max_evaluations : int, optional
+        Bound on voxel-draw tests: where the uncertain band holds more voxels than
+        ``max_evaluations / n_samples``, the first power of two of draws that fits is used
+        (at least 16; still exact outside the band).
 
     Returns
     -------
@@ -174,13 +181,19 @@ def step_occupancy(mean_m: NDArray[np.float64], covariance_m2: NDArray[np.float6
     grid, centres = grid[near], centres[near]
     dists = [d[near] for d in dists]
     sure = (dists[0] <= radius_m - shifts[0]) | (dists[1] <= radius_m - shifts[1])
-    inside = np.zeros((grid.shape[0], draws.shape[0]), dtype=bool)
+    bands = [np.flatnonzero(~sure & (np.abs(dists[j] - radius_m) < shifts[j])) for j in (0, 1)]
+    n = draws.shape[0]
+    work = sum(b.size for b in bands)
+    if max_evaluations is not None and work * n > max_evaluations:
+        # A prefix of a Sobol sequence of 2^m points is itself balanced.
+        n = max(16, 2 ** int(np.log2(max(max_evaluations // max(work, 1), 1))))
+        n = min(n, draws.shape[0])
+    inside = np.zeros((grid.shape[0], n), dtype=bool)
     inside[sure] = True
     r2 = radius_m * radius_m
-    for j in (0, 1):
-        band = np.flatnonzero(~sure & (np.abs(dists[j] - radius_m) < shifts[j]))
+    for j, band in zip((0, 1), bands):
         if band.size:
-            inside[band] |= _distance2(centres[band], points[j], points[j + 1]) < r2
+            inside[band] |= _distance2(centres[band], points[j][:n], points[j + 1][:n]) < r2
     return grid, inside.mean(axis=1)
 
 
@@ -188,7 +201,8 @@ def occupancy_from_distribution(t_s: ArrayLike, means_m: ArrayLike, covariances_
                                 radius_m: float, voxel_m: float, threshold: float,
                                 n_samples: int = 2048,
                                 elbow_wrist_covariances_m2: ArrayLike | None = None,
-                                step_stride: int = 1) -> Occupancy:
+                                step_stride: int = 1,
+                                max_evaluations: int | None = None) -> Occupancy:
     """Return the voxels the predicted arm may occupy (module docstring: the method).
 
     Parameters
@@ -210,6 +224,9 @@ def occupancy_from_distribution(t_s: ArrayLike, means_m: ArrayLike, covariances_
         blocks replace those of ``covariances_m2``.
     step_stride : int
         Use every n-th step (and always the last).
+    max_evaluations : int, optional
+        Bound on the voxel-draw tests of the whole cloud, shared by the steps
+        (:func:`step_occupancy`).
 
     Returns
     -------
@@ -242,8 +259,10 @@ def occupancy_from_distribution(t_s: ArrayLike, means_m: ArrayLike, covariances_
                joint[k].tobytes())
         if key != previous:
             # A held posture (fallback, resting) repeats one step: computed once.
-            grid, prob = step_occupancy(means[k], covs[k], radius_m, voxel_m, n_samples,
-                                        None if joint is None else joint[k])
+            grid, prob = step_occupancy(
+                means[k], covs[k], radius_m, voxel_m, n_samples,
+                None if joint is None else joint[k],
+                None if max_evaluations is None else max(1, max_evaluations // len(steps)))
             previous = key
         for index, p in zip(map(tuple, grid[prob >= threshold].tolist()),
                             prob[prob >= threshold].tolist()):

@@ -111,6 +111,55 @@ class RealtimeSettings:
 
 
 @dataclass(frozen=True)
+class InputSettings:
+    """Which standard message carries the arm, and the frames it may be in."""
+
+    source: str = setting(
+        'poses', 'Arm input: poses (shoulder/elbow/wrist PoseStamped), skeleton (PoseArray), '
+        'joint_states (JointState of q1..q3 and the shoulder) or tf (/tf, /tf_static; needs '
+        'tf2_msgs)', choices=('poses', 'skeleton', 'joint_states', 'tf'))
+    skeleton_joints: tuple[str, ...] = setting(
+        ('shoulder', 'elbow', 'wrist'), 'Name of each pose of a skeleton PoseArray, in order; '
+        'the poses named shoulder, elbow and wrist are used')
+    tf_frames: tuple[str, ...] = setting(('shoulder', 'elbow', 'wrist'),
+                                         'TF child frames of the shoulder, elbow and wrist')
+    shoulder_position_m: tuple[float, ...] = setting(
+        (0.0,), 'Shoulder x, y, z (world frame) of a JointState without shoulder_x/y/z; [0.0] '
+        '= the message must hold it', unit='m')
+    tracker_frame: str = setting('', 'A second input frame, mapped to the world by '
+                                     "frame_to_world; '' = the world frame only")
+    frame_to_world: tuple[float, ...] = setting(
+        (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0), 'Pose of tracker_frame in the world: x, y, z (m), '
+        'qx, qy, qz, qw; a /tf_static transform replaces it')
+
+
+@dataclass(frozen=True)
+class PlannerSettings:
+    """The outputs a planner reads: trajectories, the elbow-wrist covariance."""
+
+    trajectories: bool = setting(True, 'Publish prediction/trajectory and '
+                                       'prediction/joint_trajectory with the paths')
+
+
+@dataclass(frozen=True)
+class OccupancySettings:
+    """The ``prediction/occupancy`` voxels (msg_adapters.occupancy)."""
+
+    enabled: bool = setting(True, 'Publish prediction/occupancy (computed on its own thread)')
+    radius_m: float = setting(0.06, 'Radius of the upper-arm and forearm capsules', unit='m',
+                              low=0.0, low_open=True, high=0.5)
+    voxel_m: float = setting(0.04, 'Voxel edge', unit='m', low=0.005, high=0.5)
+    threshold: float = setting(0.05, 'Least occupancy probability of a published voxel',
+                               low=0.0, low_open=True, high=1.0)
+    n_samples: int = setting(2048, 'Quasi-Monte Carlo draws per step', low=16, high=65536)
+    step_stride: int = setting(2, 'Use every n-th predicted step (and the last)', low=1)
+    max_evaluations: int = setting(4_000_000, 'Voxel-draw tests per cloud at most; a wide '
+                                   'distribution gets fewer draws', low=10_000)
+    min_period_s: float = setting(0.2, 'Least wall-clock time between two occupancy clouds',
+                                  unit='s', low=0.0)
+
+
+@dataclass(frozen=True)
 class PredictorNodeConfig:
     """The predictor node's own parameters (the core's are ``PredictorConfig``'s)."""
 
@@ -135,6 +184,9 @@ class PredictorNodeConfig:
     diagnostics: DiagnosticsSettings = field(default_factory=DiagnosticsSettings)
     coalesce: CoalesceSettings = field(default_factory=CoalesceSettings)
     realtime: RealtimeSettings = field(default_factory=RealtimeSettings)
+    input: InputSettings = field(default_factory=InputSettings)
+    planner: PlannerSettings = field(default_factory=PlannerSettings)
+    occupancy: OccupancySettings = field(default_factory=OccupancySettings)
 
     def __post_init__(self) -> None:
         """Check every field against its setting (raises ValueError naming it)."""

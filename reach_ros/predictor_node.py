@@ -6,12 +6,16 @@ by header stamp into samples, pushed through the core, and its outputs published
 
 Topics (relative, so one namespace per person and arm works, e.g. /adl003/right):
   in   shoulder/pose, elbow/pose, wrist/pose   geometry_msgs/PoseStamped, world frame, m
+  in   skeleton | joint_states | /tf, /tf_static   instead, by input.source (msg_adapters.inputs)
   in   targets                  geometry_msgs/PoseArray, latched: known reach targets
   in   models                   std_msgs/String person_model/2, latched: from the IOC worker
   out  prediction/distribution  sensor_msgs/PointCloud2: mean (m), covariance (m^2) per step
   out  prediction/wrist_path, prediction/elbow_path   nav_msgs/Path: the predicted mean
   out  prediction/markers       visualization_msgs/MarkerArray: means and ellipsoids
   out  prediction/info          std_msgs/String prediction_info/1: phase, target odds
+  out  prediction/trajectory, prediction/joint_trajectory   trajectory_msgs: the mean
+  out  prediction/occupancy     sensor_msgs/PointCloud2: voxels the arm may occupy
+  out  prediction/elbow_wrist_covariance   6x6 per step, when the core gives it
   out  converged                std_msgs/String converged/2 (with this arm), latched
   out  /diagnostics             rates, drops, latency percentiles (ms)
 
@@ -28,7 +32,7 @@ process, never on the executor thread. A bad message is logged (throttled), coun
 from __future__ import annotations
 
 from collections import Counter, deque
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 import gc
 import math
 import multiprocessing
@@ -40,7 +44,7 @@ from geometry_msgs.msg import PoseArray, PoseStamped
 from nav_msgs.msg import Path
 import numpy as np
 from rclpy.node import Node
-from sensor_msgs.msg import PointCloud2
+from sensor_msgs.msg import JointState, PointCloud2
 from std_msgs.msg import String
 from threadpoolctl import threadpool_limits
 from visualization_msgs.msg import MarkerArray
@@ -55,6 +59,11 @@ from msg_adapters import (
     serialized_path_from_trajectory, serialized_point_cloud_from_distribution,
 )
 from msg_adapters.errors import MessageError
+from msg_adapters.frames import FrameTransform
+from msg_adapters.inputs import (
+    frame_transform_from_tf, input_drop_reason, joint_samples_from_joint_state,
+    joint_samples_from_pose_array, joint_samples_from_tf,
+)
 from msg_adapters.json_messages import (
     drop_reason, person_model_from_string, PredictionInfo, string_from_converged,
     string_from_prediction_info,
@@ -62,8 +71,10 @@ from msg_adapters.json_messages import (
 from reach_ros.node_config import PredictorNodeConfig
 from reach_ros.node_main import make_executor, run_node
 from reach_ros.parameters import config_from_parameters, declare_config
+from reach_ros.planner_outputs import PlannerOutputs
 from reach_ros.qos import (
-    CONVERGED_QOS, DEFAULT_QOS, INFO_QOS, models_qos, POSE_QOS, PREDICTION_QOS, TARGETS_QOS,
+    CONVERGED_QOS, DEFAULT_QOS, INFO_QOS, INPUT_QOS, models_qos, POSE_QOS, PREDICTION_QOS,
+    TARGETS_QOS, TF_STATIC_QOS,
 )
 
 # Longest slice of path / marker / info publishing per executor event, s.
@@ -137,11 +148,17 @@ class PredictorNode(Node):
         self.converged_pub = self.create_publisher(String, 'converged', CONVERGED_QOS)
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics',
                                                      DEFAULT_QOS)
+        self.frames = FrameTransform.from_pose(self.frame_id, self.config.input.tracker_frame,
+                                               self.config.input.frame_to_world)
         self._pose_subscriptions = {
             joint: self.create_subscription(
                 PoseStamped, f'{joint}/pose', lambda data, joint=joint: self._on_pose(joint, data),
                 POSE_QOS, raw=True)
-            for joint in JOINTS}
+            for joint in JOINTS} if self.config.input.source == 'poses' else {}
+        #: Why the chosen input cannot be subscribed ('' = it is).
+        self.input_unavailable = self._subscribe_input()
+        self.planner_outputs = PlannerOutputs(self, ThreadPoolExecutor(
+            max_workers=1, thread_name_prefix='occupancy'))
         self.create_subscription(String, 'models', self._on_model,
                                  models_qos(self.config.models.max_persons))
         self.create_subscription(PoseArray, 'targets', self._on_targets, TARGETS_QOS)
@@ -176,6 +193,10 @@ class PredictorNode(Node):
         else:
             pose = self._parse(joint, data)
             samples = [] if pose is None else self._accept(*pose)
+        self._push(samples, received, cpu_start)
+
+    def _push(self, samples: list, received: float, cpu_start: float) -> None:
+        """Teach the core every assembled sample, predict on the newest, publish."""
         # Every sample teaches the core (segmentation needs them all); only the newest
         # is predicted on when several arrived while the previous prediction ran.
         last = len(samples) - 1
@@ -206,9 +227,64 @@ class PredictorNode(Node):
             self._drop('invalid_pose', str(err))
             return None
         if frame_id != self.frame_id:
-            self._drop('wrong_frame', f'{joint} in {frame_id!r}, expected {self.frame_id!r}')
-            return None
+            try:
+                position = self.frames.to_world(frame_id, position)
+            except MessageError as err:
+                self._drop('wrong_frame', f'{joint}: {err}')
+                return None
         return joint, stamp_ns, position
+
+    def _subscribe_input(self) -> str:
+        """Subscribe the input ``input.source`` names besides the poses; return why not."""
+        source, settings = self.config.input.source, self.config.input
+        if source == 'skeleton':
+            self.create_subscription(PoseArray, 'skeleton', lambda msg: self._on_input(
+                'skeleton', lambda: joint_samples_from_pose_array(
+                    msg, settings.skeleton_joints, self.frames)), INPUT_QOS)
+        elif source == 'joint_states':
+            shoulder = settings.shoulder_position_m
+            fixed = np.asarray(shoulder, dtype=float) if len(shoulder) == 3 else None
+            lengths = self.core.arm_params.lengths_m
+            self.create_subscription(JointState, 'joint_states', lambda msg: self._on_input(
+                'joint_states', lambda: joint_samples_from_joint_state(
+                    msg, lengths, self.side, self.frames, fixed)), INPUT_QOS)
+        elif source == 'tf':
+            try:
+                from tf2_msgs.msg import TFMessage
+            except ImportError:
+                reason = ('input.source tf needs tf2_msgs (a full ROS install), which is not '
+                          'importable here: no input is subscribed')
+                self.get_logger().error(reason)
+                return reason
+            self.create_subscription(TFMessage, '/tf', lambda msg: self._on_input(
+                'tf', lambda: joint_samples_from_tf(msg, settings.tf_frames, self.frames)),
+                INPUT_QOS)
+            self.create_subscription(TFMessage, '/tf_static', self._on_tf_static,
+                                     TF_STATIC_QOS)
+        return ''
+
+    def _on_input(self, source: str, read) -> None:
+        """Assemble the joint samples ``read()`` takes from one skeleton, joint-state or TF."""
+        received = time.perf_counter()
+        cpu_start = time.thread_time()
+        self.received[source] += 1
+        try:
+            joint_samples = sorted(read(), key=_stamp_of)
+        except MessageError as err:
+            self._drop(input_drop_reason(err, source), f'{source}: {err}')
+            return
+        samples = [s for sample in joint_samples for s in self._accept(*sample)]
+        self._push(samples, received, cpu_start)
+
+    def _on_tf_static(self, msg) -> None:
+        """Take the tracker frame's pose in the world from ``/tf_static``."""
+        try:
+            frames = frame_transform_from_tf(msg, self.frames)
+        except MessageError as err:
+            self._drop('invalid_tf_static', str(err))
+            return
+        if frames is not None:
+            self.frames = frames
 
     def _accept(self, joint: str, stamp_ns: int, position: np.ndarray) -> list:
         """Assemble one checked pose; return the samples it completed."""
@@ -251,6 +327,7 @@ class PredictorNode(Node):
         self.distribution_pub.publish(cloud)
         self.stamp_ages_s.append((time.time_ns() - stamp_ns) * 1e-9)
         self.n_predictions += 1
+        self.planner_outputs.offer_occupancy(output)
         if self._secondary:
             # The previous prediction's topics are still waiting (the executor served
             # poses first): out with them now, still after this distribution.
@@ -270,6 +347,7 @@ class PredictorNode(Node):
             self._secondary.append(lambda: self.elbow_path_pub.publish(
                 serialized_path_from_trajectory(output.stamp_s, self.frame_id, output.t_s,
                                                 output.means_m[:, 1])))
+            self._secondary.extend(self.planner_outputs.secondary(output))
             every = self.config.markers.every_n
             if self.paths_published % every == 1 or every == 1:
                 self._secondary.append(lambda: self.markers_pub.publish(
@@ -400,6 +478,7 @@ class PredictorNode(Node):
         manager thread has closed its wake-up pipe before the interpreter exits.
         """
         self.core.close()
+        self.planner_outputs.close()
         if self._seed_pool is not None:
             self._seed_pool.shutdown(wait=True, cancel_futures=True)
         super().destroy_node()

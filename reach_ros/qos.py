@@ -37,6 +37,10 @@ CONVERGED_QOS = _profile(100, latched=True)
 MODELS_QOS = _profile(100, latched=True)
 # Also /diagnostics' profile (rclpy's default: depth 10).
 DEFAULT_QOS = _profile(10)
+# The other arm inputs (skeleton, joint_states, /tf) are sensor data, as the poses.
+INPUT_QOS = POSE_QOS
+# tf2's static broadcaster: RELIABLE, TRANSIENT_LOCAL.
+TF_STATIC_QOS = _profile(100, latched=True)
 
 
 def models_qos(max_persons: int) -> QoSProfile:
@@ -60,6 +64,12 @@ _TABLE: tuple[tuple[str, QoSProfile, str], ...] = (
     ('prediction/elbow_path', PREDICTION_QOS, 'nav_msgs/msg/Path'),
     ('prediction/markers', PREDICTION_QOS, 'visualization_msgs/msg/MarkerArray'),
     ('prediction/info', INFO_QOS, 'std_msgs/msg/String'),
+    ('prediction/trajectory', PREDICTION_QOS, 'trajectory_msgs/msg/MultiDOFJointTrajectory'),
+    ('prediction/joint_trajectory', PREDICTION_QOS, 'trajectory_msgs/msg/JointTrajectory'),
+    ('prediction/occupancy', PREDICTION_QOS, 'sensor_msgs/msg/PointCloud2'),
+    ('prediction/elbow_wrist_covariance', PREDICTION_QOS, 'sensor_msgs/msg/PointCloud2'),
+    ('skeleton', INPUT_QOS, 'geometry_msgs/msg/PoseArray'),
+    ('joint_states', INPUT_QOS, 'sensor_msgs/msg/JointState'),
     ('converged', CONVERGED_QOS, 'std_msgs/msg/String'),
     ('models', MODELS_QOS, 'std_msgs/msg/String'),
 )
