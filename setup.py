@@ -82,6 +82,7 @@ setup(
             'reach_evaluate = reach_tools.evaluate:main',
             'reach_predictor = reach_ros.predictor_node:main',
             'reach_ioc_worker = reach_ros.ioc_worker_node:main',
+            'reach_safety_monitor = reach_ros.safety_monitor_node:main',
             'reach_bringup = reach_tools.bringup:main',
             'reach_replay = reach_tools.replay:main',
             'reach_record = reach_tools.record:main',

@@ -197,6 +197,23 @@ def step_occupancy(mean_m: NDArray[np.float64], covariance_m2: NDArray[np.float6
     return grid, inside.mean(axis=1)
 
 
+def point_occupancy(points_m: ArrayLike, mean_m: NDArray[np.float64],
+                    covariance_m2: NDArray[np.float64], radius_m: float,
+                    n_samples: int = 2048,
+                    elbow_wrist_covariance_m2: NDArray[np.float64] | None = None
+                    ) -> NDArray[np.float64]:
+    """Probability that each point (P, 3) lies in the arm's capsules at one step.
+
+    The same draws as :func:`step_occupancy`, at arbitrary points instead of voxel centres.
+    """
+    draws = standard_normal_draws(int(n_samples))
+    arm = _draw_arm(mean_m, covariance_m2, elbow_wrist_covariance_m2, draws)
+    v = np.atleast_2d(np.asarray(points_m, dtype=np.float64))
+    r2 = radius_m * radius_m
+    inside = (_distance2(v, arm[0], arm[1]) < r2) | (_distance2(v, arm[1], arm[2]) < r2)
+    return inside.mean(axis=1)
+
+
 def occupancy_from_distribution(t_s: ArrayLike, means_m: ArrayLike, covariances_m2: ArrayLike,
                                 radius_m: float, voxel_m: float, threshold: float,
                                 n_samples: int = 2048,
