@@ -19,11 +19,12 @@ import sys
 import time
 
 from ioc_worker.batch import CaseStore
+from reach_common.persistence import atomic_write_json
 from reach_eval.errors import DatasetError
 from reach_study import cases as study_cases
 from reach_study.analysis import case_rows
 from reach_study.gpr_update import GPR_SCHEMA, run_update, training_point
-from reach_study.report import analyse, write_report
+from reach_study.report import analyse, json_ready, write_report
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -209,6 +210,12 @@ def main(argv: list[str] | None = None) -> int:
               'n_groups_run': n_groups, 'cpu_s': cpu, 'workers': workers,
               'scheduler': args.scheduler or 'local cluster',
               'speed_up': cpu / (ioc_done - started) if todo else math.nan}
+    # The time is the run's that computed the cases; a rerun that only reports keeps it.
+    timing_path = args.out / 'timing.json'
+    if todo:
+        atomic_write_json(timing_path, json_ready(timing))
+    elif timing_path.exists():
+        timing = {**json.loads(timing_path.read_text()), 'from_earlier_run': True}
     doc, rows = analyse(board_results, real_results, updates, plan.to_dict(), timing)
     paths = write_report(doc, rows, report_dir, updates)
     for line in doc['findings']:
