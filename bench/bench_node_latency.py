@@ -31,6 +31,13 @@ prediction.publish_resting:=true`` the resting outputs (a posture held for 0.5 s
 timed apart: the same path without the prediction's maths. A private ``ROS_DOMAIN_ID``
 and ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` keep the traffic apart from other
 sessions. Figures of past runs: ``docs/tuning/ros.md``.
+
+Every run publishes the outputs the node had before the planner outputs (the planner
+trajectories and the occupancy switched off), so the figures stay comparable.
+``--planner-outputs`` adds after each run one with them on (``prediction/trajectory``,
+``prediction/joint_trajectory``, ``prediction/occupancy``, each with a subscriber in the
+listener) and prints their publication costs from the node's diagnostics beside the
+distribution's.
 """
 
 from __future__ import annotations
@@ -50,6 +57,11 @@ from node_bench_common import (
 import numpy as np
 
 MOVEMENT_START_PREDICTIONS = 30   # where the tail falls (by_position)
+# The outputs of every run: those before the planner outputs.
+TODAY_OUTPUTS = ['-p', 'planner.trajectories:=false', '-p', 'occupancy.enabled:=false']
+PLANNER_TOPICS = (('prediction/trajectory', 'trajectory_msgs.msg', 'MultiDOFJointTrajectory'),
+                  ('prediction/joint_trajectory', 'trajectory_msgs.msg', 'JointTrajectory'),
+                  ('prediction/occupancy', 'sensor_msgs.msg', 'PointCloud2'))
 
 
 # ------------------------------------------------------------------------------- relay
@@ -164,9 +176,16 @@ def core_costs(rate_hz: float, duration_s: float) -> None:
 
 def one_run(env: dict[str, str], executor: str, rate_hz: float, duration_s: float,
             label: str, node_args: list[str] | None = None, tree: Path | None = None,
-            relay: bool = False) -> dict:
-    """Start a node, feed it for ``duration_s``, print and return the figures."""
+            relay: bool = False, planner: bool = False) -> dict:
+    """Start a node, feed it for ``duration_s``, print and return the figures.
+
+    ``planner``: with the planner outputs on and subscribed (else switched off).
+    """
+    import importlib
+
     import psutil
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    node_args = list(node_args or []) + ([] if planner or relay else TODAY_OUTPUTS)
     if relay:
         node = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), '--role',
                                  'relay', '--namespace', NAMESPACE],
@@ -178,6 +197,14 @@ def one_run(env: dict[str, str], executor: str, rate_hz: float, duration_s: floa
             print(f'{label}: the node did not come up')
             return {}
         proc = psutil.Process(node.pid)
+        planner_counts = {}
+        if planner:
+            for topic, module, name in PLANNER_TOPICS:
+                planner_counts[topic] = []
+                listener.node.create_subscription(
+                    getattr(importlib.import_module(module), name), f'{NAMESPACE}/{topic}',
+                    lambda msg, kept=planner_counts[topic]: kept.append(1),
+                    QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
         before = dict(listener.diagnostics)
         cpu0, wall0 = proc.cpu_times(), time.monotonic()
         wall_start_ns = time.time_ns()
@@ -215,6 +242,9 @@ def one_run(env: dict[str, str], executor: str, rate_hz: float, duration_s: floa
               'coalesced': diag_int(after, 'samples_coalesced'),
               'secondary_flushed': diag_int(after, 'secondary_flushed'),
               'seeds_applied': diag_int(after, 'core.seeds_applied'),
+              'planner': ({'received': {t: len(v) for t, v in planner_counts.items()},
+                           **{k: after[k] for k in after if k.startswith('planner.')}}
+                          if planner else {}),
               # per prediction, for a look at where the tail falls (--json)
               'series': {'receive_s': ((np.asarray(listener.receive_ns) - wall_start_ns)
                                        * 1e-9).round(4).tolist(),
@@ -285,6 +315,19 @@ def print_result(r: dict) -> None:
           f"with the next distribution {r.get('secondary_flushed', 0)}")
     print(f"  node's own latency (diagnostics, last window): {r['node_latency_ms']}; "
           f"seeds applied {r['seeds_applied']}; RSS {r['rss_mb']:.0f} MB")
+    planner = r.get('planner')
+    if planner:
+        node = r['node_latency_ms']
+        print(f"  planner outputs: received {planner['received']}; publication p50 / p99, "
+              f"ms: distribution {node.get('publish_ms.p50', '?')} / "
+              f"{node.get('publish_ms.p99', '?')} (executor thread), trajectories "
+              f"{planner.get('planner.trajectory_ms.p50', '?')} / "
+              f"{planner.get('planner.trajectory_ms.p99', '?')} (executor thread, with the "
+              f"paths), occupancy {planner.get('planner.occupancy_compute_ms.p50', '?')} / "
+              f"{planner.get('planner.occupancy_compute_ms.p99', '?')} sampling + "
+              f"{planner.get('planner.occupancy_publish_ms.p50', '?')} / "
+              f"{planner.get('planner.occupancy_publish_ms.p99', '?')} publishing (own "
+              f"thread); {planner.get('planner.occupancy_published', '?')} clouds")
 
 
 def main() -> None:
@@ -322,6 +365,10 @@ def main() -> None:
                              "node's subscriptions; on every wrist pose a prediction-sized "
                              'distribution with its stamp, nothing computed): the latency '
                              'that DDS, rclpy and the machine leave')
+    parser.add_argument('--planner-outputs', action='store_true',
+                        help='after each run, one with the planner outputs on (trajectories, '
+                             'occupancy) and subscribed: their publication costs beside '
+                             "today's outputs at the same load")
     parser.add_argument('--json', type=Path, help='write the results here')
     args = parser.parse_args()
     if args.role == 'core':
@@ -350,6 +397,10 @@ def main() -> None:
         if args.floor:
             results.append(one_run(env, args.executor, args.rate_hz, args.duration_s,
                                    f'run {i + 1}, relay (the floor)', relay=True))
+        if args.planner_outputs:
+            results.append(one_run(env, args.executor, args.rate_hz, args.duration_s,
+                                   f'run {i + 1}, with the planner outputs', extra,
+                                   planner=True))
         if args.baseline:
             results.append(one_run(env, args.executor, args.rate_hz, args.duration_s,
                                    f'run {i + 1}, baseline without coalescing',

@@ -90,6 +90,8 @@
       radius_m: 0.06
       # Use every n-th predicted step (and the last), >= 1
       step_stride: 2
+      # Niceness added to the occupancy thread, [0, 19]
+      thread_nice: 10
       # Least occupancy probability of a published voxel, (0, 1]
       threshold: 0.05
       # Voxel edge, m, [0.005, 0.5]

@@ -269,7 +269,7 @@ def occupancy_from_distribution(t_s: ArrayLike, means_m: ArrayLike, covariances_
     steps = list(range(0, t.size, step_stride))
     if steps[-1] != t.size - 1:
         steps.append(t.size - 1)
-    best: dict[tuple[int, int, int], list[float]] = {}
+    found: list[tuple[NDArray[np.int64], NDArray[np.float64], float]] = []
     previous = None
     for k in steps:
         key = (means[k].tobytes(), covs[k].tobytes(), None if joint is None else
@@ -280,21 +280,21 @@ def occupancy_from_distribution(t_s: ArrayLike, means_m: ArrayLike, covariances_
                 means[k], covs[k], radius_m, voxel_m, n_samples,
                 None if joint is None else joint[k],
                 None if max_evaluations is None else max(1, max_evaluations // len(steps)))
+            keep = prob >= threshold
+            grid, prob = grid[keep], prob[keep]
             previous = key
-        for index, p in zip(map(tuple, grid[prob >= threshold].tolist()),
-                            prob[prob >= threshold].tolist()):
-            entry = best.get(index)
-            if entry is None:
-                best[index] = [p, float(t[k])]
-            elif p > entry[0]:
-                entry[0] = p
-    if not best:
+        found.append((grid, prob, float(t[k])))
+    if not any(g.shape[0] for g, _, _ in found):
         empty = np.empty((0, 3))
         return Occupancy(empty, np.empty(0), np.empty(0))
-    keys = sorted(best)
-    centres = (np.array(keys, dtype=np.float64) + 0.5) * voxel_m
-    values = np.array([best[k] for k in keys])
-    return Occupancy(centres, values[:, 0], values[:, 1])
+    grids = np.concatenate([g for g, _, _ in found])
+    probs = np.concatenate([p for _, p, _ in found])
+    times = np.concatenate([np.full(p.shape, tk) for _, p, tk in found])
+    # Steps in time order: a voxel's first row is its first step over the threshold.
+    voxels, first, inverse = np.unique(grids, axis=0, return_index=True, return_inverse=True)
+    best = np.zeros(voxels.shape[0])
+    np.maximum.at(best, inverse.reshape(-1), probs)
+    return Occupancy((voxels + 0.5) * voxel_m, best, times[first])
 
 
 def _occupancy_fields() -> list[PointField]:

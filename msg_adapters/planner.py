@@ -19,7 +19,7 @@
 
 from __future__ import annotations
 
-from builtin_interfaces.msg import Duration
+from builtin_interfaces.msg import Duration, Time
 from geometry_msgs.msg import Quaternion, Transform, Vector3
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -30,12 +30,15 @@ from trajectory_msgs.msg import (
 )
 
 from ioc_worker.arm_model import observe_joint_angles
+from msg_adapters.cdr import double_sentinel, int_sentinel, serialized_template, stamp_ints
 from msg_adapters.checks import (
     check_finite, check_frame_id, check_message_type, check_step_times, float_array,
     POINT_NAMES,
 )
 from msg_adapters.errors import MessageError, PointCloudLayoutError
-from msg_adapters.stamps import NS_PER_S, seconds_from_stamp, stamp_from_seconds
+from msg_adapters.stamps import (
+    nanoseconds_from_seconds, NS_PER_S, seconds_from_stamp, stamp_from_seconds,
+)
 
 ARM_JOINT_NAMES = ('q1', 'q2', 'q3')
 _UPPER = [(i, j) for i in range(6) for j in range(i, 6)]
@@ -79,6 +82,66 @@ def multi_dof_trajectory_from_prediction(stamp_s: float, frame_id: str, t_s: Arr
         time_from_start=_duration(float(tk))) for tk, step in zip(t, means)]
     return MultiDOFJointTrajectory(header=header, joint_names=list(POINT_NAMES),
                                    points=points)
+
+
+def _template_ints(stamp_s: float, t: NDArray[np.float64]) -> NDArray[np.int64]:
+    """Stamp (sec, nanosec) then every step's time_from_start (sec, nanosec)."""
+    steps = np.rint(t * NS_PER_S).astype(np.int64)
+    return np.concatenate([stamp_ints(np.array([nanoseconds_from_seconds(stamp_s)])),
+                           stamp_ints(steps)])
+
+
+def _sentinel_header(frame_id: str) -> Header:
+    return Header(stamp=Time(sec=int_sentinel(0), nanosec=int_sentinel(1)),
+                  frame_id=check_frame_id(frame_id))
+
+
+def _sentinel_duration(k: int) -> Duration:
+    return Duration(sec=int_sentinel(2 + 2 * k), nanosec=int_sentinel(3 + 2 * k))
+
+
+def serialized_multi_dof_trajectory_from_prediction(stamp_s: float, frame_id: str,
+                                                    t_s: ArrayLike, means_m: ArrayLike) -> bytes:
+    """Return the CDR bytes of :func:`multi_dof_trajectory_from_prediction`'s message.
+
+    The same message (and checks), for ``Publisher.publish``: from a template per frame id
+    and step count (:mod:`msg_adapters.cdr`), far cheaper than building the message.
+    """
+    t, means = _check_means(t_s, means_m)
+    n = t.size
+
+    def build():
+        identity = Quaternion(w=1.0)
+        points = [MultiDOFJointTrajectoryPoint(
+            transforms=[Transform(translation=Vector3(
+                x=double_sentinel(9 * k + 3 * j), y=double_sentinel(9 * k + 3 * j + 1),
+                z=double_sentinel(9 * k + 3 * j + 2)), rotation=identity) for j in range(3)],
+            time_from_start=_sentinel_duration(k)) for k in range(n)]
+        msg = MultiDOFJointTrajectory(header=_sentinel_header(frame_id),
+                                      joint_names=list(POINT_NAMES), points=points)
+        return msg, 9 * n, 2 + 2 * n
+
+    template = serialized_template(('multi_dof_trajectory', frame_id, n), build)
+    return template.fill(means.reshape(-1), _template_ints(stamp_s, t))
+
+
+def serialized_joint_trajectory_from_prediction(stamp_s: float, frame_id: str, t_s: ArrayLike,
+                                                means_m: ArrayLike, side: str) -> bytes:
+    """Return the CDR bytes of :func:`joint_trajectory_from_prediction`'s message."""
+    t, means = _check_means(t_s, means_m)
+    q = joint_angles_from_means(means, side)
+    n = t.size
+
+    def build():
+        points = [JointTrajectoryPoint(
+            positions=[double_sentinel(3 * k + j) for j in range(3)],
+            time_from_start=_sentinel_duration(k)) for k in range(n)]
+        msg = JointTrajectory(header=_sentinel_header(frame_id),
+                              joint_names=list(ARM_JOINT_NAMES), points=points)
+        return msg, 3 * n, 2 + 2 * n
+
+    template = serialized_template(('joint_trajectory', frame_id, n), build)
+    return template.fill(q.reshape(-1), _template_ints(stamp_s, t))
 
 
 def prediction_from_multi_dof_trajectory(

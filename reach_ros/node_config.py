@@ -157,6 +157,8 @@ class OccupancySettings:
                                    'distribution gets fewer draws', low=10_000)
     min_period_s: float = setting(0.2, 'Least wall-clock time between two occupancy clouds',
                                   unit='s', low=0.0)
+    # The sampling must not take the pose callbacks' core.
+    thread_nice: int = setting(10, 'Niceness added to the occupancy thread', low=0, high=19)
 
 
 @dataclass(frozen=True)

@@ -18,24 +18,36 @@ computed is skipped, so the pose callbacks never wait for it.
 from __future__ import annotations
 
 from collections import deque
-from concurrent.futures import Executor, Future
+from concurrent.futures import Executor, Future, ThreadPoolExecutor
+import os
 import threading
 import time
 from typing import Any, Callable
 
+import numpy as np
 from sensor_msgs.msg import PointCloud2
 from trajectory_msgs.msg import JointTrajectory, MultiDOFJointTrajectory
 
 from msg_adapters.errors import MessageError
 from msg_adapters.occupancy import occupancy_from_distribution, point_cloud_from_occupancy
 from msg_adapters.planner import (
-    joint_trajectory_from_prediction, multi_dof_trajectory_from_prediction,
-    point_cloud_from_elbow_wrist_covariance,
+    point_cloud_from_elbow_wrist_covariance, serialized_joint_trajectory_from_prediction,
+    serialized_multi_dof_trajectory_from_prediction,
 )
 from reach_ros.qos import PREDICTION_QOS
 
 # The output field of the predictor core that holds the elbow-wrist covariance, if any.
 ELBOW_WRIST_FIELD = 'elbow_wrist_covariances_m2'
+
+
+def lower_thread_priority(nice: int) -> None:
+    """Lower the calling thread's scheduling priority by ``nice`` (Linux: per thread)."""
+    if nice > 0:
+        try:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(),
+                           min(19, os.getpriority(os.PRIO_PROCESS, 0) + nice))
+        except OSError:
+            return   # not permitted: normal priority
 
 
 class PlannerOutputs:
@@ -45,14 +57,17 @@ class PlannerOutputs:
     ----------
     node : PredictorNode
         Gives ``config``, ``frame_id``, ``side``, the logger and ``create_publisher``.
-    executor : concurrent.futures.Executor
-        Runs the occupancy sampling (one worker thread); shut down by :meth:`close`.
+    executor : concurrent.futures.Executor, optional
+        Runs the occupancy sampling; default one thread ``occupancy.thread_nice`` below
+        the node's. Shut down by :meth:`close`.
     """
 
-    def __init__(self, node: Any, executor: Executor) -> None:
+    def __init__(self, node: Any, executor: Executor | None = None) -> None:
         """Create the publishers."""
         self.node = node
-        self.executor = executor
+        self.executor = executor or ThreadPoolExecutor(
+            max_workers=1, thread_name_prefix='occupancy', initializer=lower_thread_priority,
+            initargs=(node.config.occupancy.thread_nice,))
         self.trajectory_pub = node.create_publisher(
             MultiDOFJointTrajectory, 'prediction/trajectory', PREDICTION_QOS)
         self.joint_trajectory_pub = node.create_publisher(
@@ -98,13 +113,19 @@ class PlannerOutputs:
         frame, side = self.node.frame_id, self.node.side
 
         def publish() -> None:
-            self.trajectory_pub.publish(multi_dof_trajectory_from_prediction(
+            self.trajectory_pub.publish(serialized_multi_dof_trajectory_from_prediction(
                 output.stamp_s, frame, output.t_s, output.means_m))
-            self.joint_trajectory_pub.publish(joint_trajectory_from_prediction(
+            self.joint_trajectory_pub.publish(serialized_joint_trajectory_from_prediction(
                 output.stamp_s, frame, output.t_s, output.means_m, side))
             self.trajectories_published += 1
         self._publish(publish)
         self.trajectory_s.append(time.perf_counter() - started)
+
+    @property
+    def occupancy_running(self) -> bool:
+        """Whether an occupancy cloud is being computed."""
+        with self._lock:
+            return self._busy
 
     def offer_occupancy(self, output: Any) -> bool:
         """Start the occupancy of this prediction if it is due and none is running."""
@@ -149,6 +170,20 @@ class PlannerOutputs:
             self.errors += 1
             self.node.get_logger().warning(f'occupancy not published: {error}',
                                            throttle_duration_sec=5.0)
+
+    def diagnostic_values(self) -> dict[str, str]:
+        """Return the ``/diagnostics`` values: publication costs (ms) and counts."""
+        values = {'planner.trajectories_published': str(self.trajectories_published),
+                  'planner.occupancy_published': str(self.occupancy_published),
+                  'planner.errors': str(self.errors)}
+        for name, window in (('trajectory_ms', self.trajectory_s),
+                             ('occupancy_compute_ms', self.occupancy_compute_s),
+                             ('occupancy_publish_ms', self.occupancy_publish_s)):
+            if window:
+                ms = np.array(window) * 1e3
+                values[f'planner.{name}.p50'] = f'{np.percentile(ms, 50):.3f}'
+                values[f'planner.{name}.p99'] = f'{np.percentile(ms, 99):.3f}'
+        return values
 
     def close(self) -> None:
         """Cancel a waiting occupancy; wait for a running one."""

@@ -32,7 +32,7 @@ process, never on the executor thread. A bad message is logged (throttled), coun
 from __future__ import annotations
 
 from collections import Counter, deque
-from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures import ProcessPoolExecutor
 import gc
 import math
 import multiprocessing
@@ -157,8 +157,7 @@ class PredictorNode(Node):
             for joint in JOINTS} if self.config.input.source == 'poses' else {}
         #: Why the chosen input cannot be subscribed ('' = it is).
         self.input_unavailable = self._subscribe_input()
-        self.planner_outputs = PlannerOutputs(self, ThreadPoolExecutor(
-            max_workers=1, thread_name_prefix='occupancy'))
+        self.planner_outputs = PlannerOutputs(self)
         self.create_subscription(String, 'models', self._on_model,
                                  models_qos(self.config.models.max_persons))
         self.create_subscription(PoseArray, 'targets', self._on_targets, TARGETS_QOS)
@@ -451,6 +450,7 @@ class PredictorNode(Node):
         for key, count in sorted(self.core.stats.items()):
             values[f'core.{key}'] = str(count)
         values['predictions'] = str(self.n_predictions)
+        values.update(self.planner_outputs.diagnostic_values())
         values['model_version'] = str(self.core.model_version)
         level, message = DiagnosticStatus.OK, f'person {self.person_id}'
         stalled = self.assembler.messages_since_frame

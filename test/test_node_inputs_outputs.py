@@ -1,6 +1,6 @@
 """The predictor node over DDS with the standard inputs and the planner outputs.
 
-ADL003's right arm (FR1-FR3 of the bundled bag) goes in as a skeleton PoseArray in a
+ADL003's right arm (FR1-FR4 of the bundled bag) goes in as a skeleton PoseArray in a
 tracker frame with its static transform; the node must predict as from the pose topics,
 publish the trajectories and the occupancy, send a ``converged/2`` of its arm, drop a wrong
 frame and a non-finite skeleton by reason, and ignore the other arm's model. The left arm
@@ -105,7 +105,7 @@ def test_skeleton_in_a_tracker_frame_and_the_planner_outputs():
         assert wait_until(lambda: publisher.get_subscription_count()
                           and models.get_subscription_count(), 10.0)
         frames = FrameTransform.from_pose('world', 'mocap', TRACKER_POSE)
-        stamps, points = bag_frames('/adl003/right', 1609459200000000000, 1609459214210000000)
+        stamps, points = bag_frames('/adl003/right', 1609459200000000000, 1609459219830000000)
         seen = (points - frames.translation_m) @ frames.rotation
         head = np.array([0.0, 0.0, 1.7])
         messages = [pose_array_from_positions(int(s), 'mocap', [head, p[2], p[1], p[0]])
@@ -126,7 +126,7 @@ def test_skeleton_in_a_tracker_frame_and_the_planner_outputs():
                           and node.dropped['invalid_skeleton'] == 1
                           and node.dropped['other_arm'] == 1, 10.0), dict(node.dropped)
         feed(publisher, node, messages, 'skeleton')
-        assert wait_until(lambda: node.core.stats.get('movements_ended', 0) >= 3, 60.0)
+        assert wait_until(lambda: node.core.stats.get('movements_ended', 0) >= 4, 60.0)
         assert wait_until(lambda: len(clouds) == node.n_predictions > 50, 10.0)
         # Predicted in the world frame, from poses given in the tracker frame.
         _, frame_id, _, means, _, _ = distribution_from_point_cloud(clouds[-1])
@@ -141,15 +141,15 @@ def test_skeleton_in_a_tracker_frame_and_the_planner_outputs():
         expected = observe_joint_angles(traj_means[:, 0], traj_means[:, 1], traj_means[:, 2],
                                         side='R').q_rad
         np.testing.assert_allclose(q, expected, atol=1e-9)
-        assert wait_until(lambda: len(occupancies) >= 5, 30.0), (
-            list(node.planner_outputs.occupancy_compute_s), node.planner_outputs.errors,
-            node.planner_outputs._busy, len(occupancies))
+        # One at a time on a low-priority thread: a few clouds over the three reaches.
+        assert wait_until(lambda: len(occupancies) >= 2
+                          and not node.planner_outputs.occupancy_running, 30.0)
         assert len(occupancies) == node.planner_outputs.occupancy_published
         _, frame_id, occupancy = occupancy_from_point_cloud(occupancies[-1])
         assert frame_id == 'world' and occupancy.probability.size > 10
         assert np.all(occupancy.probability >= node.config.occupancy.threshold)
         assert node.planner_outputs.errors == 0
-        # FR2 and FR3 reach the target FR1 found: its ProMP converged, sent as converged/2.
+        # FR2-FR4 reach the target FR1 found: its ProMP converged, sent as converged/2.
         assert wait_until(lambda: converged, 10.0), node.core.stats
         movement = converged_from_string(converged[0])
         assert json.loads(converged[0].data)['schema'] == 'converged/2'

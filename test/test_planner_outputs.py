@@ -7,8 +7,10 @@ The occupancy probabilities are checked against plain Monte Carlo of the same Ga
 
 import numpy as np
 import pytest
+from rclpy.serialization import deserialize_message
 from scipy.linalg import sqrtm
 from threadpoolctl import threadpool_limits
+from trajectory_msgs.msg import JointTrajectory, MultiDOFJointTrajectory
 
 from hybrid_predictor.core import PredictorCore
 from ioc_worker.arm_model import arm_params_from_anthropometry, observe_joint_angles
@@ -22,6 +24,7 @@ from msg_adapters.planner import (
     angles_from_joint_trajectory, elbow_wrist_covariance_from_point_cloud,
     joint_trajectory_from_prediction, multi_dof_trajectory_from_prediction,
     point_cloud_from_elbow_wrist_covariance, prediction_from_multi_dof_trajectory,
+    serialized_joint_trajectory_from_prediction, serialized_multi_dof_trajectory_from_prediction,
 )
 from reach_tools.arm_report import default_bag_path
 
@@ -140,12 +143,24 @@ def test_trajectories_and_covariance_messages(predictions):
     stamp, frame, t, means = prediction_from_multi_dof_trajectory(msg)
     np.testing.assert_allclose(t, out.t_s, atol=1e-9)
     np.testing.assert_array_equal(means, out.means_m)
+    # The serialized form the node publishes is this message (CDR padding aside).
+    again = prediction_from_multi_dof_trajectory(deserialize_message(
+        serialized_multi_dof_trajectory_from_prediction(out.stamp_s, 'world', out.t_s,
+                                                        out.means_m), MultiDOFJointTrajectory))
+    assert again[:2] == (stamp, frame)
+    np.testing.assert_array_equal(again[2], t)
+    np.testing.assert_array_equal(again[3], means)
     joints = joint_trajectory_from_prediction(out.stamp_s, 'world', out.t_s, out.means_m, 'R')
     _, t_q, q = angles_from_joint_trajectory(joints)
     expected = observe_joint_angles(out.means_m[:, 0], out.means_m[:, 1], out.means_m[:, 2],
                                     side='R').q_rad
     np.testing.assert_allclose(q, expected)
     np.testing.assert_allclose(t_q, out.t_s, atol=1e-9)
+    again = angles_from_joint_trajectory(deserialize_message(
+        serialized_joint_trajectory_from_prediction(out.stamp_s, 'world', out.t_s,
+                                                    out.means_m, 'R'), JointTrajectory))
+    np.testing.assert_array_equal(again[2], q)
+    np.testing.assert_array_equal(again[1], t_q)
     assert np.all(np.abs(np.diff(q, axis=0)) < 0.2)   # a smooth reach, no branch jumps
     joint = np.stack([correlated(c) for c in out.covariances_m2])
     cloud = point_cloud_from_elbow_wrist_covariance(out.stamp_s, 'world', out.t_s, joint)
