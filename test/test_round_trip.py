@@ -8,8 +8,8 @@ the new person model, the across reaches AR1-AR5 (bag time 53-81 s; the left-arm
 between hold no sample of this arm, so skipping them changes nothing but the wall time).
 
 The round trip observed (paper Sec. 4.3.3, Fig. 4): the forward target's ProMP converges ->
-``converged/1`` on ``/converged`` -> the worker's IOC (its ``/diagnostics``: applied job,
-IOC wall time, DTW) -> ``person_model/1`` version 1 of ``adl003`` on ``/models`` -> the
+``converged/2`` on ``/converged`` -> the worker's IOC (its ``/diagnostics``: applied job,
+IOC wall time, DTW) -> ``person_model/2`` version 1 of ``adl003`` on ``/models`` -> the
 predictor's ``/diagnostics`` ``model_version`` = 1 -> the across target, discovered at the
 end of AR1, is seeded with that model, and ``prediction/info`` of a later movement reports
 ``model_version`` 1.
@@ -197,6 +197,8 @@ def test_round_trip(tmp_path):
             f'{listener.diag(NAMESPACE + "/reach_predictor")}')
         converged = converged_from_string(listener.snapshot(listener.converged)[0][1])
         assert converged.person_id == PERSON and converged.n_observations >= 2
+        # converged/2: the predictor names its arm and the anthropometrics it used.
+        assert converged.side == 'R' and converged.anthropometry is not None
 
         # The worker's IOC, then the new model version on /models and at the predictor.
         def model_versions():
@@ -272,5 +274,6 @@ def test_round_trip(tmp_path):
         raise AssertionError(f'{failure}\nbringup output:\n{output[-4000:]}') from failure
     assert bringup.returncode == 0, f'bringup exit code {bringup.returncode}:\n{output[-4000:]}'
     # The worker persisted the model it published.
-    stored = json.loads((tmp_path / 'models' / f'{PERSON}.json').read_text())
-    assert stored['schema'] == 'person_model/1' and stored['version'] >= 1
+    stored = json.loads((tmp_path / 'models' / f'{PERSON}.R.json').read_text())
+    assert stored['schema'] == 'person_model/2' and stored['version'] >= 1
+    assert stored['side'] == 'R'
