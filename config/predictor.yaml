@@ -96,6 +96,43 @@
       threshold: 0.05
       # Voxel edge, m, [0.005, 0.5]
       voxel_m: 0.04
+    open_set:
+      # Dirichlet-process concentration alpha: P(new) prior = alpha / (n + alpha) after n
+      # reaches, > 0
+      concentration: 1.0
+      # Relative std of the duration around the duration model's, > 0
+      duration_spread: 0.4
+      # Elbow over wrist displacement, [0, 1]
+      elbow_ratio: 0.5
+      # Add a new-target component to every prediction and weigh the targets by their end-point
+      # evidence
+      enabled: true
+      # Scatter of b between people: the direction scatter added while b is not yet learned, rad,
+      # >= 0
+      lift_between_rad: 0.7
+      # Decay of offset and scatter with the travelled fraction, >= 0
+      lift_decay: 2.2
+      # Prior b of the early direction offset u(0) - u_end, world frame
+      lift_prior: [0.0, 0.0, 0.6]
+      # Least theta of the angular scatter of u(0) around u_end + b, b the person's own, rad, > 0
+      lift_scatter_prior_rad: 0.4
+      # Candidate durations of the new-target component, >= 2
+      n_durations: 15
+      # Prior angular scatter of a reach around its target's mean path at the same distance, at
+      # the start (then the person's own), rad, > 0
+      path_scatter_rad: 0.15
+      # Reach length before the person has one, m, > 0
+      population_length_m: 0.3
+      # Scatter of reach lengths before the person has two, m, > 0
+      population_length_std_m: 0.1
+      # Position noise of the new-target prediction, m, > 0
+      position_noise_m: 0.002
+      # RMS misfit of a minimum-jerk profile to the travel of a real reach, m, > 0
+      profile_misfit_m: 0.02
+      # Shoulder over wrist displacement, [0, 1]
+      shoulder_ratio: 0.23
+      # Prior of a target's end scatter per axis, worth one reach, m, > 0
+      target_std_m: 0.03
     # Person id in converged/2 and prediction/info; '' = the first namespace component, else
     # 'person'
     person_id: ''
@@ -286,10 +323,18 @@
       min_displacement_m: 0.05
       # Shortest accepted movement, onset to end, s, > 0
       min_duration_s: 0.3
-      # How long the speed must stay above onset_speed_mps, s, > 0
-      onset_min_duration_s: 0.05
-      # Speed to exceed for onset_min_duration_s to detect an onset, m/s, > 0
-      onset_speed_mps: 0.1
+      # How long the speed must stay above the onset level, s, > 0
+      onset_min_duration_s: 0.01
+      # Lowest speed to exceed for onset_min_duration_s to detect an onset, m/s, > 0
+      onset_speed_mps: 0.05
+      # Onset level over the median resting speed (0: onset_speed_mps only), >= 0
+      rest_noise_factor: 4.0
+      # Highest onset level the rest noise may set, m/s, > 0
+      rest_noise_max_mps: 0.1
+      # Rest needed to know the rest noise (until then the level is rest_noise_max_mps), s, >= 0
+      rest_noise_min_s: 0.1
+      # Rest history of the resting-speed median, s, > 0
+      rest_noise_window_s: 0.5
       # Shortest run above end_speed_mps that counts as motion inside a movement, s, > 0
       resume_min_duration_s: 0.1
       # Time constant of an extra exponential smoother on the speed (0: off), s, >= 0

@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from hybrid_predictor.errors import PipelineError
+from hybrid_predictor.open_set import NewTargetConfig
 from hybrid_predictor.seeding import DurationModel, SeedConfig
 from hybrid_predictor.segmentation import SegmentationConfig
 from hybrid_predictor.targets import TargetConfig
@@ -178,6 +179,9 @@ class PredictorConfig:
     prediction: PredictionConfig = setting(description='Roll-out, mixture, validation and '
                                                        'resting output',
                                            default_factory=PredictionConfig)
+    open_set: NewTargetConfig = setting(description='The new-target component and the '
+                                                    'direction evidence',
+                                        default_factory=NewTargetConfig)
 
     def __post_init__(self) -> None:
         """Check the type of every group; raise :class:`PipelineError` naming a bad one."""

@@ -11,7 +11,15 @@ Per sample
     target's tempered prefix likelihood over its duration grid (``target_evidence =
     'phase'``) or :class:`~hybrid_predictor.targets.TargetPosterior` (``'posterior'``). Used
     targets are conditioned and rolled out on ``prediction.n_steps`` steps to the predicted
-    end (mean and 3x3 covariance per point). No target yet: no prediction.
+    end (mean and 3x3 covariance per point).
+
+Open set (``open_set.*``, :mod:`hybrid_predictor.open_set`)
+    Every prediction also holds a *new-target* component: a minimum-jerk reach fitted to
+    the prefix with the person's own reach length, duration ratio and early lift. Known
+    against new is weighed by each target's end-point and path evidence under a
+    Dirichlet-process prior (``StepOutput.new_target_probability``); the known targets
+    share the rest by their prefix likelihood times their end-point evidence. With no
+    target yet (the first reach of a session) the new-target component alone predicts.
 
 Target policy (``targets.policy``)
     ``'mixture'``: targets with posterior >= ``prediction.min_target_probability`` (at most
@@ -44,8 +52,8 @@ Output
     seeded), ``'predicting_unseeded'``, or ``'fallback'`` (failed or invalid prediction: the
     newest posture held with ``prediction.fallback_std_m``). Between movements None, or with
     ``prediction.publish_resting`` a ``'resting'`` hold for ``resting_horizon_s``. No target
-    known: None, counted ``no_target``. Outputs are validated (finite, increasing times, PSD
-    covariances); failures count as ``fallback:<reason>``.
+    known and the open set off: None, counted ``no_target``. Outputs are validated (finite,
+    increasing times, PSD covariances); failures count as ``fallback:<reason>``.
 
 Resets
     A backwards stamp calls :meth:`PredictorCore.reset` (``reset:time_backwards``), a gap
@@ -64,7 +72,7 @@ Coalescing: ``push_sample(..., predict=False)`` learns without predicting (``coa
 
 from __future__ import annotations
 
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
 import dataclasses
@@ -85,6 +93,10 @@ from hybrid_predictor.evidence import logsumexp, onset_log_density
 from hybrid_predictor.marginal import observed_marginal
 from hybrid_predictor.minimum_jerk import normalised_profile
 from hybrid_predictor.mixture import min_eigenvalue_below, roll_out_targets
+from hybrid_predictor.open_set import (
+    direction_log_density, direction_offsets, DirectionTable, end_point_log_densities,
+    fit_habits, NewTargetModel, open_set_posterior, path_angle_rad,
+)
 from hybrid_predictor.phase import PhaseEstimator
 from hybrid_predictor.promp import ConvergenceMonitor, ProMP
 from hybrid_predictor.seed_worker import prepare_worker_seeder, seed_in_worker
@@ -104,6 +116,8 @@ STATUS_FALLBACK = 'fallback'
 STATUS_RESTING = 'resting'
 # Bound of the cache of sample-free phase estimators (stale ones are pruned anyway).
 _MAX_ESTIMATOR_TEMPLATES = 256
+# Reaches whose length and duration ratio the new-target component's priors average.
+_MAX_REMEMBERED_REACHES = 100
 
 
 @dataclass(frozen=True, eq=False)
@@ -130,6 +144,9 @@ class StepOutput:
         Person model that seeded the best target; None = default weights or unseeded.
     status : str
         ``'predicting'``, ``'predicting_unseeded'``, ``'fallback'`` or ``'resting'``.
+    new_target_probability : float
+        Weight of the new-target component (:mod:`hybrid_predictor.open_set`); the known
+        targets share the rest by ``target_probabilities``.
 
     """
 
@@ -145,6 +162,7 @@ class StepOutput:
     movement_id: int | None
     model_version: int | None
     status: str
+    new_target_probability: float = 0.0
 
     @property
     def wrist_m(self) -> NDArray[np.float64]:
@@ -186,6 +204,11 @@ class _TargetState:
     future: Future | None = None
     seed_error: str | None = None
     converged_sent: bool = False
+    # End wrist positions of its reaches (the end scatter of the open-set evidence), m, and
+    # their RMS angles (scaled to the travel's start) from its mean path, rad.
+    ends_m: deque = field(default_factory=lambda: deque(maxlen=_MAX_REMEMBERED_REACHES))
+    path_angles_rad: deque = field(default_factory=lambda: deque(
+        maxlen=_MAX_REMEMBERED_REACHES))
 
     @property
     def final_prior(self) -> bool:
@@ -219,6 +242,12 @@ class _Running:
     # Pooled evidence: observed weight means (J, S), duration log priors on the grid (J, C).
     evidence_means: NDArray[np.float64] | None = None
     evidence_log_priors: NDArray[np.float64] | None = None
+    # The new-target component (None: open_set off), the targets' positions (k, 3) m and
+    # end scatters (k,) m at the onset.
+    new_target: NewTargetModel | None = None
+    target_positions_m: NDArray[np.float64] = field(default_factory=lambda: np.empty((0, 3)))
+    target_std_m: NDArray[np.float64] = field(default_factory=lambda: np.empty(0))
+    path_scatter_rad: NDArray[np.float64] = field(default_factory=lambda: np.empty(0))
 
 
 class _InlineFailure(PipelineError):
@@ -310,6 +339,14 @@ class PredictorCore:
         self._noise_m = self.config.promp.noise_std_m
         # See _evidence_setup_for.
         self._evidence_setup: tuple[ProMP, NDArray[np.float64], NDArray[np.float64]] | None = None
+        # The person's reach lengths (m) and durations over the duration model's (open set).
+        self._reach_lengths: deque[float] = deque(maxlen=_MAX_REMEMBERED_REACHES)
+        self._duration_ratios: deque[float] = deque(maxlen=_MAX_REMEMBERED_REACHES)
+        self._direction_offsets: deque[NDArray[np.float64]] = deque(
+            maxlen=_MAX_REMEMBERED_REACHES)
+        self._n_reaches = 0
+        # Per target model: its mean wrist path's directions by distance (open set).
+        self._direction_tables: dict[int, tuple[ProMP, DirectionTable]] = {}
         # Roll-out steps as fractions of the horizon, (n_steps,).
         n_steps = self.config.prediction.n_steps
         self._steps = np.arange(1, n_steps + 1) / n_steps
@@ -517,7 +554,7 @@ class PredictorCore:
         running = self._running
         if running is None:
             return self._resting(t) if self.config.prediction.publish_resting else None
-        if not running.models:
+        if not running.models and running.new_target is None:
             self._stats['no_target'] += 1
             return None
         return self._predict(running, t)
@@ -568,6 +605,13 @@ class PredictorCore:
             seeded=[self._states[i].seeded for i in range(k)],
             versions=[self._states[i].seed_version for i in range(k)])
         self._next_movement_id += 1
+        if self.config.open_set.enabled:
+            running.new_target = self._new_target_model()
+            running.target_positions_m = self.targets.positions_m[:k].copy()
+            running.target_std_m = np.array([self._target_scatter(self._states[i])
+                                             for i in range(k)])
+            running.path_scatter_rad = np.array([self._path_scatter(self._states[i])
+                                                 for i in range(k)])
         self._running = running
         positions = _stack(event.shoulder_m, event.elbow_m, event.wrist_m)
         for t, y in zip(event.t_s.tolist(), positions):
@@ -849,8 +893,46 @@ class PredictorCore:
             state.times_s.clear()
             state.positions_m.clear()
 
+    def _new_target_model(self) -> NewTargetModel:
+        """Return the new-target component of a movement, from the person's reaches so far."""
+        cfg = self.config.open_set
+        habits = fit_habits(cfg, self._reach_lengths, self._duration_ratios,
+                            self._direction_offsets)
+        duration = habits.duration_ratio * self.config.seeding.duration.duration_s(
+            habits.length_m)
+        return NewTargetModel(cfg, habits, duration, self.config.segmentation.backdate_speed_mps)
+
+    def _target_scatter(self, state: _TargetState) -> float:
+        """RMS distance per axis of a target's end points from their mean, with a prior, m.
+
+        The prior (``open_set.target_std_m``) is worth one end point.
+        """
+        prior = self.config.open_set.target_std_m
+        ends = np.asarray(state.ends_m).reshape(-1, 3)
+        if ends.shape[0] < 2:
+            return prior
+        scatter = float(((ends - ends.mean(axis=0)) ** 2).sum()) / 3.0
+        return math.sqrt((prior ** 2 + scatter) / ends.shape[0])
+
+    def _path_scatter(self, state: _TargetState) -> float:
+        """Angular scatter of reaches around a target's mean path at their start, rad.
+
+        The prior (``open_set.path_scatter_rad``) is worth one reach.
+        """
+        prior = self.config.open_set.path_scatter_rad
+        angles = np.asarray(state.path_angles_rad, dtype=np.float64)
+        return math.sqrt((prior ** 2 + float(angles @ angles)) / (1.0 + angles.size))
+
     def _learn(self, movement: Movement, t: float) -> None:
         self._sync_targets()
+        length = float(np.linalg.norm(movement.end.wrist_m - movement.start.wrist_m))
+        self._reach_lengths.append(length)
+        self._n_reaches += 1
+        offsets = direction_offsets(movement.wrist_m)
+        if offsets is not None:
+            self._direction_offsets.append(offsets)
+        self._duration_ratios.append(
+            movement.duration_s / self.config.seeding.duration.duration_s(length))
         index = self.targets.observe(movement.end.wrist_m)
         self._snapshot_targets()
         if index is None:
@@ -859,6 +941,12 @@ class PredictorCore:
         state = self._states.get(index)
         if state is None:
             state = self._new_target(index, movement.start)
+        state.ends_m.append(movement.end.wrist_m.copy())
+        if state.promp.n_demos_:
+            # (against the mean path learned before this reach; a prior line has no lift)
+            state.path_angles_rad.append(path_angle_rad(
+                movement.wrist_m, self._direction_table(state.promp),
+                self.config.open_set.lift_decay))
         times = movement.t_s - movement.t_onset_s
         positions = _stack(movement.shoulder_m, movement.elbow_m, movement.wrist_m)
         try:
@@ -905,27 +993,45 @@ class PredictorCore:
 
     def _predict(self, running: _Running, t: float) -> StepOutput:
         cfg = self.config.prediction
+        k = len(running.models)
+        probs = np.empty(0)
+        if k:
+            try:
+                self._sync_estimators(running)
+                if running.posterior is not None:
+                    probs = running.posterior.probabilities()
+                else:
+                    probs = self._phase_probabilities(running)
+            except (PhaseEstimationError, ProMPError, TargetError,
+                    np.linalg.LinAlgError) as err:
+                probs = running.prior
+                self._stats[f'fallback:target_{type(err).__name__}'] += 1
+        p_new, new_fit = 0.0, None
+        if running.new_target is not None:
+            try:
+                probs, p_new, new_fit = self._open_set(running, probs)
+            except (FloatingPointError, ValueError, np.linalg.LinAlgError) as err:
+                self._stats[f'fallback:open_set_{type(err).__name__}'] += 1
+        best = int(probs.argmax()) if k else None
         try:
-            self._sync_estimators(running)
-            if running.posterior is not None:
-                probs = running.posterior.probabilities()
-            else:
-                probs = self._phase_probabilities(running)
-        except (PhaseEstimationError, ProMPError, TargetError, np.linalg.LinAlgError) as err:
-            probs = running.prior
-            self._stats[f'fallback:target_{type(err).__name__}'] += 1
-        best = int(probs.argmax())
-        try:
-            if not math.isfinite(float(probs.sum())):
+            if k and not math.isfinite(float(probs.sum())):
                 raise _InlineFailure('probabilities')
-            used = self._used_targets(probs, best)
+            if not k and new_fit is None:
+                raise _InlineFailure('open_set')
+            used = self._used_targets(probs, best) if k else []
             running.last_used = used
-            weights = probs[used] / probs[used].sum()
+            use_new = new_fit is not None and (not used
+                                               or p_new >= cfg.min_target_probability)
+            weights = probs[used] / probs[used].sum() if used else np.empty(0)
+            if use_new:
+                weights = np.append((1.0 - p_new) * weights, p_new if used else 1.0)
             conditioned, durations = [], []
             for index in used:
                 promp, duration_map = self._estimator(running, index).map_conditioned()
                 conditioned.append(promp)
                 durations.append(duration_map)
+            if use_new:
+                durations.append(new_fit.duration_s)
             elapsed = t - running.onset_s
             duration = float(weights @ np.asarray(durations))
             end = max(duration, elapsed + cfg.min_horizon_s)
@@ -935,12 +1041,21 @@ class PredictorCore:
             # Strictly increasing, positive and finite, as horizon > 0.
             offsets = horizon * self._steps
             times = elapsed + offsets
-            # Roll-outs and minimum-jerk completions, batched over the targets.
-            means, covs = roll_out_targets([self._estimator(running, i) for i in used],
-                                           conditioned, durations, times)
-            means = means.reshape(len(used), cfg.n_steps, 3, 3)
-            if len(used) == 1:
-                # One target: skip combine_predictions (its m m^T round trip loses digits).
+            parts_mean, parts_cov = [], []
+            if used:
+                # Roll-outs and minimum-jerk completions, batched over the targets.
+                means, covs = roll_out_targets([self._estimator(running, i) for i in used],
+                                               conditioned, durations[:len(used)], times)
+                parts_mean.append(means.reshape(len(used), cfg.n_steps, 3, 3))
+                parts_cov.append(covs)
+            if use_new:
+                mean_new, cov_new = new_fit.roll_out(times)
+                parts_mean.append(mean_new[None])
+                parts_cov.append(cov_new[None])
+            means = np.concatenate(parts_mean)
+            covs = np.concatenate(parts_cov)
+            if means.shape[0] == 1:
+                # One component: skip combine_predictions (its m m^T round trip loses digits).
                 mean, cov = means[0], covs[0]
             else:
                 mean, cov = combine_predictions(weights, means, covs, 'mixture')
@@ -951,15 +1066,61 @@ class PredictorCore:
         except (_InlineFailure, PhaseEstimationError, ProMPError, TargetError,
                 np.linalg.LinAlgError, FloatingPointError) as err:
             reason = str(err) if isinstance(err, _InlineFailure) else type(err).__name__
-            return self._fallback(running, t, probs, best, reason)
-        seeded = all(running.seeded[i] for i in used)
+            return self._fallback(running, t, probs, best, reason, p_new)
+        seeded = bool(used) and all(running.seeded[i] for i in used)
         self._stats['predictions'] += 1
         return StepOutput(
             person_id=self.person_id, stamp_s=t, t_s=offsets, means_m=mean,
             covariances_m2=cov, target_probabilities=probs, most_likely_target=best,
             phase=float(min(max(elapsed / end, 0.0), 1.0)), duration_s=float(end),
-            movement_id=running.movement_id, model_version=running.versions[best],
-            status=STATUS_PREDICTING if seeded else STATUS_UNSEEDED)
+            movement_id=running.movement_id,
+            model_version=None if best is None else running.versions[best],
+            status=STATUS_PREDICTING if seeded else STATUS_UNSEEDED,
+            new_target_probability=float(p_new))
+
+    def _open_set(self, running: _Running, probs: NDArray[np.float64]
+                  ) -> tuple[NDArray[np.float64], float, Any]:
+        """Return the known targets' probabilities, P(new) and the new-target fit.
+
+        Direction evidence and the Dirichlet-process prior of :mod:`hybrid_predictor.open_set`.
+        """
+        cfg = self.config.open_set
+        positions = np.asarray(running.positions_m)
+        start, now = positions[0].reshape(3, 3), positions[-1].reshape(3, 3)
+        elapsed = np.asarray(running.times_s) - running.onset_s
+        fit = running.new_target.fit(elapsed, positions[:, 6:9], start, now)
+        k = len(running.models)
+        end_mean, end_cov = fit.end_distribution()
+        end_log = end_point_log_densities(end_mean, end_cov, running.target_positions_m,
+                                          running.target_std_m, start[2],
+                                          running.new_target.length_m)
+        # The path evidence: the displacement's direction against each known target's own
+        # mean path at the same distance; a new target's is uniform.
+        delta = now[2] - start[2]
+        distance = float(np.linalg.norm(delta))
+        decay = math.exp(-cfg.lift_decay * min(distance / running.new_target.length_m, 1.0))
+        path_log = np.array([
+            direction_log_density(delta, self._direction_table(model).direction(distance),
+                                  cfg.position_noise_m, float(scatter) * decay)
+            for model, scatter in zip(running.models, running.path_scatter_rad)]
+            + [-math.log(4.0 * math.pi)])
+        # A target given by the user counts as one reach to it.
+        n_reaches = max(self._n_reaches, k)
+        prior = running.prior if k else np.empty(0)
+        within, p_new = open_set_posterior(prior, probs, end_log, path_log, n_reaches,
+                                           cfg.concentration)
+        return within, p_new, fit
+
+    def _direction_table(self, model: ProMP) -> DirectionTable:
+        """Directions of ``model``'s mean wrist path by distance from its start (cached)."""
+        cached = self._direction_tables.get(id(model))
+        if cached is not None and cached[0] is model:
+            return cached[1]
+        table = DirectionTable(model.mean_trajectory(np.linspace(0.0, 1.0, 101))[:, 6:9])
+        if len(self._direction_tables) >= _MAX_ESTIMATOR_TEMPLATES:
+            self._direction_tables.clear()
+        self._direction_tables[id(model)] = (model, table)
+        return table
 
     def _phase_probabilities(self, running: _Running) -> NDArray[np.float64]:
         if len(running.models) == 1:
@@ -1123,24 +1284,27 @@ class PredictorCore:
         covs = np.broadcast_to(std_m ** 2 * np.eye(3), (n, 3, 3, 3)).copy()
         return offsets, means, covs
 
-    def _fallback(self, running: _Running, t: float, probs: NDArray[np.float64], best: int,
-                  reason: str) -> StepOutput:
+    def _fallback(self, running: _Running, t: float, probs: NDArray[np.float64],
+                  best: int | None, reason: str, p_new: float = 0.0) -> StepOutput:
         cfg = self.config.prediction
         self._stats[f'fallback:{reason}'] += 1
         elapsed = t - running.onset_s
-        duration = float(running.models[best].duration_mean_s_)
+        duration = (float(running.models[best].duration_mean_s_) if best is not None
+                    else math.nan)
         if not math.isfinite(duration):
             duration = elapsed
         horizon = max(duration - elapsed, cfg.min_horizon_s)
         offsets, means, covs = self._hold(t, horizon, cfg.fallback_std_m)
-        if not np.all(np.isfinite(probs)):
+        if probs.size and not np.all(np.isfinite(probs)):
             probs = np.full(probs.shape, 1.0 / probs.size)
         return StepOutput(
             person_id=self.person_id, stamp_s=t, t_s=offsets, means_m=means,
             covariances_m2=covs, target_probabilities=probs, most_likely_target=best,
             phase=float(min(max(elapsed / (elapsed + horizon), 0.0), 1.0)),
             duration_s=float(elapsed + horizon), movement_id=running.movement_id,
-            model_version=running.versions[best], status=STATUS_FALLBACK)
+            model_version=None if best is None else running.versions[best],
+            status=STATUS_FALLBACK,
+            new_target_probability=float(p_new) if math.isfinite(p_new) else 0.0)
 
     def _resting(self, t: float) -> StepOutput:
         cfg = self.config.prediction

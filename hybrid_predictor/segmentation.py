@@ -14,13 +14,18 @@ Hand speed
     exponential smoother (``speed_smoothing_tau_s``, off by default) adds about ``tau`` of
     uncompensated delay.
 
-Onset (hysteresis, backdated)
-    A movement starts when the speed stays above ``onset_speed_mps`` for
-    ``onset_min_duration_s``. The onset time is then backdated to the start of the
-    contiguous run above the lower ``backdate_speed_mps`` that contains the detection, so
-    that a ProMP's phase (Sec. 4.1) starts where the movement did. :class:`MovementStarted`
-    reports the detection time, the latency and the samples from the onset to the
-    detection.
+Onset (hysteresis, backdated, above the rest noise)
+    A movement starts when the speed stays above the onset level for
+    ``onset_min_duration_s``. The onset level is ``onset_speed_mps`` or, on a noisy stream,
+    ``rest_noise_factor`` times the median speed over the last ``rest_noise_window_s`` of
+    rest (marker noise and tremor set the speed a resting hand seems to have), whichever is
+    higher, but at most ``rest_noise_max_mps``; a speed above the level is not rest and does
+    not raise it. Until ``rest_noise_min_s`` of rest has been seen since the stream
+    (re)started the level is ``rest_noise_max_mps``. The onset time is then backdated to the
+    start of the contiguous run above ``backdate_speed_mps`` that contains the detection
+    (noise can only end that run early, never extend it), so that a ProMP's phase (Sec. 4.1)
+    starts where the movement did. :class:`MovementStarted` reports the detection time, the
+    latency and the samples from the onset to the detection.
 
 End (dwell, pause tolerance)
     Inside a movement, a *moving run* is a stretch of speed above ``end_speed_mps`` that
@@ -76,12 +81,25 @@ class SegmentationConfig:
     speed_smoothing_tau_s: float = setting(0.0, 'Time constant of an extra exponential '
                                                 'smoother on the speed (0: off)', unit='s',
                                            low=0.0)
-    onset_speed_mps: float = setting(0.10, 'Speed to exceed for onset_min_duration_s to '
-                                           'detect an onset', unit='m/s', low=0.0,
+    # 0.05 m/s is the dataset's own onset definition; with 10 ms above it the onset is
+    # detected about 50 ms after it (the filter's half window plus 10 ms).
+    onset_speed_mps: float = setting(0.05, 'Lowest speed to exceed for onset_min_duration_s '
+                                           'to detect an onset', unit='m/s', low=0.0,
                                      low_open=True)
-    onset_min_duration_s: float = setting(0.05, 'How long the speed must stay above '
-                                                'onset_speed_mps', unit='s', low=0.0,
-                                          low_open=True)
+    onset_min_duration_s: float = setting(0.01, 'How long the speed must stay above the onset '
+                                                'level', unit='s', low=0.0, low_open=True)
+    # 4: the median speed of resting-hand noise is well below its peaks; 4 times it clears
+    # marker noise with tremor while a reach crosses it within a few samples.
+    rest_noise_factor: float = setting(4.0, 'Onset level over the median resting speed (0: '
+                                            'onset_speed_mps only)', low=0.0)
+    # The former fixed onset level: a drifting hand must not raise the level beyond it.
+    rest_noise_max_mps: float = setting(0.10, 'Highest onset level the rest noise may set',
+                                        unit='m/s', low=0.0, low_open=True)
+    rest_noise_window_s: float = setting(0.5, 'Rest history of the resting-speed median',
+                                         unit='s', low=0.0, low_open=True)
+    rest_noise_min_s: float = setting(0.1, 'Rest needed to know the rest noise (until then '
+                                           'the level is rest_noise_max_mps)', unit='s',
+                                      low=0.0)
     # The dataset's own onset definition uses 0.05 m/s.
     backdate_speed_mps: float = setting(0.05, 'Lower level the onset is backdated to (<= '
                                               'onset_speed_mps)', unit='m/s', low=0.0,
@@ -366,6 +384,8 @@ class OnlineSegmenter:
         self._t_ref = 0.0
         self._speed_smooth: float | None = None
         self._last_te: float | None = None
+        # Filtered speeds at rest (effective time, speed) for the rest-noise level.
+        self._rest_speeds: deque[tuple[float, float]] = deque()
         # History for backdating: raw stamp, pose triple, effective time, speed (NaN if none).
         self._hist: deque[tuple[float, NDArray, NDArray, NDArray, float, float]] = deque()
         self._state = _REST
@@ -490,17 +510,38 @@ class OnlineSegmenter:
 
     # ------------------------------------------------------------------ state machine
 
+    @property
+    def rest_noise_level_mps(self) -> float:
+        """Onset level set by the rest noise, m/s (0: off; the most until it is known)."""
+        cfg = self.config
+        if cfg.rest_noise_factor <= 0.0:
+            return 0.0
+        rest = self._rest_speeds
+        if not rest or rest[-1][0] - rest[0][0] + _TIME_EPS_S < cfg.rest_noise_min_s:
+            # Too little rest seen to know the noise (a stream starting in motion).
+            return cfg.rest_noise_max_mps
+        speeds = [entry[1] for entry in self._rest_speeds]
+        level = self.config.rest_noise_factor * float(np.median(speeds))
+        return min(level, self.config.rest_noise_max_mps)
+
     def _step_rest(self, t: float, te: float, speed: float,
                    events: list[SegmentationEvent]) -> None:
         cfg = self.config
         if speed <= cfg.onset_speed_mps:
+            # Clearly resting: no median needed.
+            self._remember_rest(te, speed)
+            self._above_since = None
+            return
+        noise = self.rest_noise_level_mps
+        if speed <= noise:
+            self._remember_rest(te, speed)
             self._above_since = None
             return
         if self._above_since is None:
             self._above_since = te
         if te - self._above_since + _TIME_EPS_S < cfg.onset_min_duration_s:
             return
-        onset = self._backdate()
+        onset = self._backdate(cfg.backdate_speed_mps)
         start_index = self._nearest_history(onset)
         entries = list(self._hist)[start_index:]
         self._samples = [(e[0], e[1], e[2], e[3]) for e in entries]
@@ -520,9 +561,14 @@ class OnlineSegmenter:
             elbow_m=np.array([r[2] for r in self._samples]),
             wrist_m=np.array([r[3] for r in self._samples])))
 
-    def _backdate(self) -> float:
-        """Start of the run above ``backdate_speed_mps`` that contains the detection."""
-        level = self.config.backdate_speed_mps
+    def _remember_rest(self, te: float, speed: float) -> None:
+        rest = self._rest_speeds
+        rest.append((te, speed))
+        while rest[0][0] < te - self.config.rest_noise_window_s:
+            rest.popleft()
+
+    def _backdate(self, level: float) -> float:
+        """Start of the run above ``level`` (m/s) that contains the detection."""
         onset = None
         for entry in reversed(self._hist):
             te, speed = entry[4], entry[5]

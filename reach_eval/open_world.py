@@ -12,7 +12,8 @@ whose stamp is at or before the stamp of the last observed sample and not before
 trial's first sample; none is a failure, counted. Each held prediction is scored on the
 rest of the reach (elbow and wrist averaged DTW and time-aligned RMSE, 95 % coverage) with
 :func:`reach_eval.evaluation.score`, and its most likely target is wrong when that
-target lies more than ``wrong_target_m`` from the trial's end wrist position.
+target lies more than ``wrong_target_m`` from the trial's end wrist position (when the
+new-target component outweighs every known target, its predicted end is the target).
 
 Baselines on the same cut, each told the true onset:
 
@@ -152,15 +153,26 @@ def replay_arm(trials: Sequence[Trial], core: PredictorCore,
             out = core.push_sample(float(t_s), posture[0], posture[1], posture[2])
             if out is None or out.status == 'resting':
                 continue
-            best = out.most_likely_target
-            positions = core.targets.positions_m
             entry.outputs.append(HeldPrediction(
                 out.stamp_s, out.stamp_s + out.t_s, out.means_m.copy(),
-                out.covariances_m2.copy(),
-                None if best is None or best >= positions.shape[0] else positions[best].copy()))
+                out.covariances_m2.copy(), _most_likely_end(out, core.targets.positions_m)))
         stream.append(entry)
         start_s = float(t[-1]) + TRIAL_GAP_S + _DT_S
     return stream
+
+
+def _most_likely_end(out: Any, positions_m: NDArray[np.float64]) -> NDArray[np.float64] | None:
+    """Where the output's most likely target is: a known target, or the new one's end.
+
+    The new-target component is the most likely when its weight exceeds the best known
+    target's share; its target is the predicted end of the wrist.
+    """
+    best = out.most_likely_target
+    known = (0.0 if best is None or best >= positions_m.shape[0]
+             else (1.0 - out.new_target_probability) * float(out.target_probabilities[best]))
+    if out.new_target_probability > known:
+        return out.means_m[-1, 2].copy()
+    return None if best is None or best >= positions_m.shape[0] else positions_m[best].copy()
 
 
 def _reach_window(trial: Trial, k: int, t: NDArray[np.float64], joints: NDArray[np.float64]
@@ -365,9 +377,18 @@ def summarise(rows: Sequence[dict], fractions: Sequence[float] = FRACTIONS) -> d
                     'wrist_coverage_mean': _mean(_values(scoped, key, method,
                                                          'wrist_coverage')),
                     'wrong_target_share': _mean([float(w) for w in wrong]),
+                    'wrong_target_coverage_mean': _mean(_wrong_coverages(scoped, key, method)),
+                    'wrong_target_n': len(_wrong_coverages(scoped, key, method)),
                 }
             out[group][key] = entry
     return out
+
+
+def _wrong_coverages(rows: Iterable[dict], key: str, method: str) -> list[float]:
+    """Wrist 95 % coverage of the reaches whose most likely target is wrong at ``key``."""
+    return [r[key][method]['wrist_coverage'] for r in rows
+            if key in r and r[key].get(method) and r[key][method].get('wrong_target')
+            and 'wrist_coverage' in r[key][method]]
 
 
 def per_subject(rows: Sequence[dict], fraction: float = 0.3) -> dict[str, dict[str, Any]]:
@@ -416,13 +437,15 @@ def format_report(rows: Sequence[dict], fractions: Sequence[float] = FRACTIONS) 
             lines.append(f'| {_LABELS[method]} | {group[2:]} | ' + ' | '.join(cells) + ' |')
     lines += ['', 'This package, other measures (mean over reaches with a prediction): elbow '
               'DTW cm / wrist RMSE cm / wrist 95 % coverage / share whose most likely target '
-              'is wrong.', '', head, rule]
+              'is wrong (the new-target component counts as a target: its predicted end) / '
+              'wrist 95 % coverage of those reaches (their number).', '', head, rule]
     for group in summary:
         cells = []
         for key in keys:
             e = summary[group][key]['ours']
             cells.append(f'{_fmt(e["elbow_dtw_cm_mean"])} / {_fmt(e["wrist_rmse_cm_mean"])} / '
-                         f'{_fmt(e["wrist_coverage_mean"])} / {_fmt(e["wrong_target_share"])}')
+                         f'{_fmt(e["wrist_coverage_mean"])} / {_fmt(e["wrong_target_share"])} / '
+                         f'{_fmt(e["wrong_target_coverage_mean"])} ({e["wrong_target_n"]})')
         lines.append(f'| {_LABELS["ours"]} | {group[2:]} | ' + ' | '.join(cells) + ' |')
     subjects = per_subject(rows)
     lines += ['', 'Per subject, 30 % observed, k = 2..5, wrist DTW mean, cm:', '',

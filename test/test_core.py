@@ -23,6 +23,7 @@ from hybrid_predictor.core import PredictorCore, STATUS_PREDICTING, STATUS_UNSEE
 from hybrid_predictor.errors import PipelineError
 from hybrid_predictor.evidence import onset_log_density
 from hybrid_predictor.minimum_jerk import normalised_profile
+from hybrid_predictor.open_set import NewTargetConfig
 from hybrid_predictor.phase import PhaseEstimator
 from hybrid_predictor.promp import ProMP
 from hybrid_predictor.seeding import SeedConfig
@@ -41,6 +42,9 @@ FRACTION = 0.3
 # of the reach distance (25-35 cm) and the scale of the 95 % ellipsoids after one or two
 # demonstrations; ProMP leave-one-out errors on UE-ADL at 30 % are 1-3 cm.
 RMSE_BOUND_M = 0.03
+
+# The known targets' evidence on its own (tests of its mechanics).
+CLOSED_SET = NewTargetConfig(enabled=False)
 
 
 class InlineExecutor(Executor):
@@ -201,12 +205,16 @@ def test_one_movement_per_trial_two_targets_each_seeded(run, stream):
     assert stats.get('movements_cancelled', 0) == 0
     # Each detected movement lies inside one trial window, one per trial.
     starts = sorted({o.movement_id for o in outputs})
-    assert len(starts) == 9  # the first movement has no target yet
+    # Every movement predicts, the first from the new-target component alone.
+    assert len(starts) == 10
+    first = [o for o in outputs if o.movement_id == starts[0]]
+    assert all(o.target_probabilities.size == 0 and o.new_target_probability == 1.0
+               and o.most_likely_target is None for o in first)
     assert core.targets.n_targets == 2
     np.testing.assert_array_equal(core.targets.counts, [5, 5])
     assert stats['seeds_requested'] == 2 and stats['seeds_applied'] == 2
     assert core.target_seeded(0) and core.target_seeded(1)
-    assert stats['no_target'] > 0 and stats['reset:gap'] == 9
+    assert 'no_target' not in stats and stats['reset:gap'] == 9
     for trial in trials:
         lo, hi = trial['first_stamp_ns'] * 1e-9, trial['last_stamp_ns'] * 1e-9
         ids = {o.movement_id for o in outputs if lo <= o.stamp_s <= hi}
@@ -223,12 +231,16 @@ def test_outputs_are_finite_with_increasing_times(run):
         assert np.all(np.isfinite(out.means_m)) and np.all(np.isfinite(out.covariances_m2))
         assert out.t_s[0] > 0.0 and np.all(np.diff(out.t_s) > 0.0)
         assert 0.0 <= out.phase <= 1.0
-        np.testing.assert_allclose(out.target_probabilities.sum(), 1.0)
+        assert 0.0 <= out.new_target_probability <= 1.0
+        if out.target_probabilities.size:
+            np.testing.assert_allclose(out.target_probabilities.sum(), 1.0)
         eig = np.linalg.eigvalsh(out.covariances_m2)
         assert eig.min() >= -1e-12
         assert out.status in (STATUS_PREDICTING, STATUS_UNSEEDED)
-    # Synchronous seeds: every movement after the first of a target predicts seeded.
-    assert all(o.status == STATUS_PREDICTING for o in outputs)
+    # Synchronous seeds: every movement with a known target predicts seeded; the first
+    # movement (no target yet) predicts from the new-target component, unseeded.
+    assert all(o.status == (STATUS_PREDICTING if o.target_probabilities.size
+                            else STATUS_UNSEEDED) for o in outputs)
 
 
 def test_prediction_error_at_30_percent(run, stream):
@@ -253,6 +265,13 @@ def test_prediction_error_at_30_percent(run, stream):
     # 0.7 cm, the posterior at 30 % leaning to F for AR2 and AR3).
     assert max(err_a) < RMSE_BOUND_M
     assert np.mean(err_a) < 0.015
+
+
+def _output_at(outputs, movement, fraction=FRACTION):
+    """Return the first output of ``movement`` at or after ``fraction`` of it."""
+    when = movement.t_onset_s + fraction * movement.duration_s
+    return next(o for o in outputs
+                if movement.t_onset_s <= o.stamp_s <= movement.t_end_s and o.stamp_s >= when)
 
 
 def _probability_at(outputs, movement, target, fraction=FRACTION):
@@ -465,9 +484,12 @@ def test_person_model_versions(arm):
         core.set_person_model(FakePersonModel(9, person_id='other'))
     t, x = _synthetic_stream(3, TARGET)
     outputs = _feed(core, t, x)
-    # The discovered target was seeded with the newest model; outputs report its version.
+    # The discovered target was seeded with the newest model; outputs report its version
+    # (those of the first movement, before the target exists, have none).
     assert seeder.calls and seeder.calls[0][2] is newest
-    assert outputs and {o.model_version for o in outputs} == {3}
+    known = [o for o in outputs if o.most_likely_target is not None]
+    assert known and {o.model_version for o in known} == {3}
+    assert {o.model_version for o in outputs if o.most_likely_target is None} == {None}
     assert core.stats['person_model_ignored'] == 2
 
 
@@ -669,7 +691,7 @@ def test_decided_targets_are_pruned_and_come_back_when_the_evidence_turns(arm):
                                   # every candidate duration on every sample: the MAP
                                   # climb runs only where the evidence skipped the
                                   # estimate, which pruning changes
-                                  phase_map_full_every=1)))
+                                  phase_map_full_every=1), open_set=CLOSED_SET))
              for q in (0.0, 1e-4)}
     outputs = {q: _feed(core, t, x) for q, core in cores.items()}
     assert 'targets_pruned' not in cores[0.0].stats
@@ -788,7 +810,8 @@ def test_estimators_synced_together_predict_as_synced_one_by_one(arm, monkeypatc
     second = TARGET + [0.0, 0.4, 0.0]
     t, x = _synthetic_stream(4, TARGET)
     batched = PredictorCore('p1', 'R', arm, targets=[TARGET, second], seeder=LineSeeder(),
-                            executor=InlineExecutor())
+                            executor=InlineExecutor(),
+                            config=PredictorConfig(open_set=CLOSED_SET))
     calls, backlogs = [], []
     add, add_backlog = PhaseEstimator.add_sample_to_each, PhaseEstimator.add_samples_to_each
 
@@ -805,10 +828,13 @@ def test_estimators_synced_together_predict_as_synced_one_by_one(arm, monkeypatc
     outputs = _feed(batched, t, x)
     monkeypatch.setattr(PredictorCore, '_sync_estimators', lambda self, running: None)
     alone = PredictorCore('p1', 'R', arm, targets=[TARGET, second], seeder=LineSeeder(),
-                          executor=InlineExecutor())
+                          executor=InlineExecutor(),
+                          config=PredictorConfig(open_set=CLOSED_SET))
     reference = _feed(alone, t, x)
     assert len(calls) > 100 and 3 in calls   # both targets and the pooled evidence
-    assert backlogs and set(backlogs) == {3}   # each movement's first prediction
+    # Each movement's first prediction: both targets, and the pooled evidence's unless the
+    # onset is detected inside the onset window (then the evidence needs none yet).
+    assert backlogs and set(backlogs) <= {2, 3}
     assert len(outputs) == len(reference)
     for a, b in zip(reference, outputs):
         np.testing.assert_array_equal(a.means_m, b.means_m)
@@ -826,7 +852,8 @@ def test_no_target_evidence_within_the_onset_window(arm):
     second = TARGET + [0.0, 0.4, 0.0]
     t, x = _synthetic_stream(2, TARGET)
     config = PredictorConfig(segmentation=SegmentationConfig(onset_min_duration_s=0.02),
-                             prediction=PredictionConfig(target_onset_window_s=0.1))
+                             prediction=PredictionConfig(target_onset_window_s=0.1),
+                             open_set=CLOSED_SET)
     core = PredictorCore('p1', 'R', arm, targets=[TARGET, second], seeder=LineSeeder(),
                          executor=InlineExecutor(), config=config)
     inside, after = [], []
@@ -858,34 +885,39 @@ def test_untempered_target_evidence_is_confident_when_a_new_target_is_reached(ar
 
     The hard case of the online evaluation on the subjects outside the bundled bag
     (``bench/bench_online_accuracy.py``): after five across reaches the forward target is
-    learned from one reach. With the evidence untempered (``target_evidence_weight`` 1, the
-    default) the forward target holds P >= 0.9 at 30 % of each later forward reach (measured
-    here 0.96, 0.95, 1.00, 1.00; in the bench, with its 1 s seed delay, 0.94, 0.95, 1.00,
-    1.00); tempered by 0.5 it held 0.85 and 0.80 at F2 and F3 (bench 0.80, 0.81), and the
-    mixture's mean was pulled towards the across target (bench: wrist DTW at 30 % of F2
-    2.07 cm, against 0.75 offline with the task known).
+    learned from one reach. With the defaults (evidence untempered, the open set on) the
+    forward target holds P >= 0.9 at 30 % of each later forward reach, the new-target
+    component's share counted against it. The known targets' evidence alone (open set off)
+    untempered holds >= 0.85 (measured 0.96, 0.90, 1.00, 1.00); tempered by 0.5 it fell to
+    0.85 and 0.74 at F2 and F3, and the mixture's mean was pulled towards the across target
+    (bench: wrist DTW at 30 % of F2 2.07 cm, against 0.75 offline with the task known).
     """
     t, x, trials = _dataset_stream('ADL001', 'R')
     assert [trial.task for trial in trials] == ['A'] * 5 + ['F'] * 5
     movements = _movements(t, x)
     probabilities = {}
-    for weight in (1.0, 0.5):
-        config = PredictorConfig(prediction=PredictionConfig(target_evidence_weight=weight))
+    runs = {'default': PredictorConfig(),
+            1.0: PredictorConfig(open_set=CLOSED_SET),
+            0.5: PredictorConfig(prediction=PredictionConfig(target_evidence_weight=0.5),
+                                 open_set=CLOSED_SET)}
+    for name, config in runs.items():
         with PredictorCore('adl001', 'R', arm, config=config,
                            executor=InlineExecutor()) as core:
             outputs = _feed(core, t, x)
             forward = int(np.argmin(np.linalg.norm(core.targets.positions_m
                                                    - trials[-1].wrist_m[-1], axis=1)))
-            probabilities[weight] = []
+            probabilities[name] = []
             for movement in movements:
                 if np.linalg.norm(movement.wrist_m[-1] - trials[-1].wrist_m[-1]) > 0.05:
                     continue   # an across reach
-                probs, best = _probability_at(outputs, movement, forward)
-                probabilities[weight].append((float(probs[forward]) if forward < probs.size
-                                              else 0.0, best == forward))
-    print('\nP(forward) at 30 % of the forward reaches, untempered / tempered by 0.5:',
-          probabilities)
-    untempered, tempered = probabilities[1.0], probabilities[0.5]
-    assert len(untempered) == 5   # F1 (the forward target does not exist yet) .. F5
-    assert all(best and p >= 0.9 for p, best in untempered[1:])
-    assert min(p for p, _ in tempered[1:]) < 0.9
+                chosen = _output_at(outputs, movement)
+                probs, best = chosen.target_probabilities, chosen.most_likely_target
+                known = 1.0 - chosen.new_target_probability
+                probabilities[name].append((known * float(probs[forward])
+                                            if forward < probs.size else 0.0, best == forward))
+    print('\nP(forward) at 30 % of the forward reaches (default, closed set untempered, '
+          'tempered by 0.5):', probabilities)
+    assert all(len(p) == 5 for p in probabilities.values())   # F1 (no target yet) .. F5
+    assert all(best and p >= 0.9 for p, best in probabilities['default'][1:])
+    assert all(best and p >= 0.85 for p, best in probabilities[1.0][1:])
+    assert min(p for p, _ in probabilities[0.5][1:]) < 0.8

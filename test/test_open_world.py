@@ -51,6 +51,14 @@ def test_every_trial_is_scored_and_a_missing_prediction_is_a_failure(rows):
     assert 0.0 < entry['wrist_dtw_cm_mean'] < 3.0
     assert 0.0 <= entry['wrong_target_share'] <= 1.0
     assert summary['k=1']['10%']['minjerk_online']['predicted'] == 1
+    # Every reach predicted from 10 % on, the first of the stream and of a task included.
+    for key in ('10%', '20%', '30%', '50%'):
+        for group in ('k=1', 'k=2..5'):
+            assert summary[group][key]['ours']['predicted'] == summary[group][key]['ours']['n']
+    first_reach = summary['k=1']['30%']['ours']
+    assert 0.0 < first_reach['wrist_dtw_cm_mean'] < 12.0
+    wrong = summary['k=1']['30%']['ours']
+    assert wrong['wrong_target_n'] == 0 or 0.0 <= wrong['wrong_target_coverage_mean'] <= 1.0
 
 
 def test_the_report_names_the_worst_subject(rows):

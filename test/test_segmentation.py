@@ -30,13 +30,15 @@ BAG = REPO / 'bags' / 'ue_adl_adl003_adl008'
 # hovers within a few mm/s of 0.05 m/s for several frames: then the two filters (moving
 # average + difference vs 9-frame least-squares slope) cross at different frames of the
 # hover. The worst such case in ADL001/003/007 is ADL001/AR2 (onset 0.06 s early, offset
-# 0.19 s late: both speeds stay within 0.045-0.066 m/s over those stretches). Hence a loose
-# bound for every trial and a tight bound for the bulk.
+# 0.19 s late: both speeds stay within 0.045-0.066 m/s over those stretches). With the onset
+# detected at 0.05 m/s held 10 ms, a hover that touches 0.05 m/s before the README's crossing
+# starts the movement there (ADL001/FR3: 0.05 s early). Hence a loose bound for every trial
+# and a tight bound for the bulk (18 of ADL001's 20 trials).
 ONSET_TOL_S = 0.07
 OFFSET_TOL_S = 0.20
 TIGHT_ONSET_TOL_S = 0.02
 TIGHT_OFFSET_TOL_S = 0.03
-TIGHT_FRACTION = 0.95
+TIGHT_FRACTION = 0.9
 
 _ROW_RE = re.compile(r'^\| (ADL\d{3})/(\w+)\.csv \|.*\| ([\d.]+) \| ([\d.]+) \| ([\d.]+) \|$',
                      re.M)
@@ -91,8 +93,9 @@ def test_real_trials_give_one_movement_at_the_readme_onset_and_offset(subject, r
     assert offset_errors.max() <= OFFSET_TOL_S
     assert np.mean(onset_errors <= TIGHT_ONSET_TOL_S) >= TIGHT_FRACTION
     assert np.mean(offset_errors <= TIGHT_OFFSET_TOL_S) >= TIGHT_FRACTION
-    # Measured (default config): ADL001 onset |err| max 0.06 s (AR2), offset max 0.19 s
-    # (AR2), all others <= 0.01 s; ADL003 and ADL007: every onset and offset within 0.01 s.
+    # Measured (default config): ADL001 onset |err| max 0.06 s (AR2; FR3 0.05 s), offset max
+    # 0.19 s (AR2), all others <= 0.01 s; ADL003 and ADL007: every onset and offset within
+    # 0.01 s.
 
 
 def test_late_small_movement_is_not_merged_and_is_cancelled(readme_onsets):
@@ -190,8 +193,8 @@ def test_synthetic_reach_onset_end_and_latency():
     # phases 0.076..0.924.
     assert ended[0].t_onset_s == pytest.approx(t_start + 0.076, abs=0.02)
     assert ended[0].t_end_s == pytest.approx(t_start + 0.924, abs=0.02)
-    # Detection waits for 0.10 m/s held 0.05 s plus half the filter window.
-    assert 0.05 < started[0].latency_s < 0.2
+    # Detection waits for 0.05 m/s held 0.01 s plus half the filter window (0.04 s).
+    assert started[0].latency_s == pytest.approx(0.05, abs=0.011)
     # The event carries the backlog from onset to detection.
     backlog = started[0]
     assert backlog.t_s[0] == pytest.approx(backlog.t_onset_s, abs=0.006)
