@@ -209,11 +209,12 @@ def test_worker_faults_lose_nothing(tmp_path, adl003):
             and int(v['store_retries']) == 2)), 10.0), probe.statuses[-1]
         assert wait_until(lambda: any(m['version'] == model.version for m in probe.models),
                           10.0)
-        # One message stamped 1e300 s: counted and dropped, the worker goes on.
+        # One message stamped 1e300 s: refused by the message validator, counted and dropped,
+        # the worker goes on.
         probe.converged.publish(String(data=json.dumps({**movement, 'stamp': 1e300})))
         since = time.monotonic()
         assert wait_until(lambda: probe.status_since(since, lambda _, __, v: (
-            v.get('dropped.invalid_movement') == '1')), 10.0), third.text()
+            v.get('dropped.invalid_message') == '1')), 10.0), third.text()
 
         # 4. A second worker on the folder refuses to start, and says why.
         since = time.monotonic()
