@@ -117,7 +117,7 @@
       # Least theta of the angular scatter of u(0) around u_end + b, b the person's own, rad, > 0
       lift_scatter_prior_rad: 0.4
       # Candidate durations of the new-target component, >= 2
-      n_durations: 15
+      n_durations: 9
       # Prior angular scatter of a reach around its target's mean path at the same distance, at
       # the start (then the person's own), rad, > 0
       path_scatter_rad: 0.15

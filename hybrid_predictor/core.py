@@ -77,6 +77,7 @@ from collections.abc import Callable
 from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
 import dataclasses
 from dataclasses import dataclass, field
+import functools
 import math
 import pickle
 import threading
@@ -116,6 +117,8 @@ STATUS_FALLBACK = 'fallback'
 STATUS_RESTING = 'resting'
 # Bound of the cache of sample-free phase estimators (stale ones are pruned anyway).
 _MAX_ESTIMATOR_TEMPLATES = 256
+# Prefix samples (evenly spread, first and newest included) of the new-target fit.
+_OPEN_SET_SAMPLES = 25
 # Reaches whose length and duration ratio the new-target component's priors average.
 _MAX_REMEMBERED_REACHES = 100
 
@@ -252,6 +255,12 @@ class _Running:
 
 class _InlineFailure(PipelineError):
     """Internal marker: a prediction step produced an unusable result."""
+
+
+@functools.lru_cache(maxsize=1024)
+def _spread_rows(n: int) -> tuple[int, ...]:
+    """Return at most ``_OPEN_SET_SAMPLES`` evenly spread rows of ``n``, first and last in."""
+    return tuple(np.linspace(0.0, n - 1, min(n, _OPEN_SET_SAMPLES)).round().astype(int).tolist())
 
 
 def _stack(shoulder: NDArray, elbow: NDArray, wrist: NDArray) -> NDArray[np.float64]:
@@ -1085,9 +1094,12 @@ class PredictorCore:
         Direction evidence and the Dirichlet-process prior of :mod:`hybrid_predictor.open_set`.
         """
         cfg = self.config.open_set
-        positions = np.asarray(running.positions_m)
+        # The fit treats the prefix as one observation, so evenly spread samples serve.
+        rows = _spread_rows(len(running.times_s))
+        positions = np.array([running.positions_m[i] for i in rows])
         start, now = positions[0].reshape(3, 3), positions[-1].reshape(3, 3)
-        elapsed = np.asarray(running.times_s) - running.onset_s
+        times = running.times_s
+        elapsed = np.array([times[i] for i in rows]) - running.onset_s
         fit = running.new_target.fit(elapsed, positions[:, 6:9], start, now)
         k = len(running.models)
         end_mean, end_cov = fit.end_distribution()

@@ -97,7 +97,7 @@ class NewTargetConfig:
     profile_misfit_m: float = setting(0.02, 'RMS misfit of a minimum-jerk profile to the '
                                             'travel of a real reach', unit='m', low=0.0,
                                       low_open=True)
-    n_durations: int = setting(15, 'Candidate durations of the new-target component', low=2)
+    n_durations: int = setting(9, 'Candidate durations of the new-target component', low=2)
     duration_spread: float = setting(0.4, 'Relative std of the duration around the duration '
                                           "model's", low=0.0, low_open=True)
     shoulder_ratio: float = setting(0.23, 'Shoulder over wrist displacement', low=0.0,
@@ -113,15 +113,6 @@ class NewTargetConfig:
             raise PipelineError(msg)
 
 
-def gaussian_log_density(x: NDArray[np.float64], mean: NDArray[np.float64],
-                         cov: NDArray[np.float64]) -> float:
-    """Return the log density of N(mean, cov) at ``x`` ((3,), (3,), (3, 3))."""
-    lower = np.linalg.cholesky(cov)
-    z = np.linalg.solve(lower, x - mean)
-    return float(-0.5 * (z @ z) - np.log(np.diag(lower)).sum()
-                 - 0.5 * x.size * math.log(2.0 * math.pi))
-
-
 def end_point_log_densities(end_mean_m: NDArray[np.float64], end_cov_m2: NDArray[np.float64],
                             targets_m: NDArray[np.float64], target_std_m: NDArray[np.float64],
                             start_wrist_m: NDArray[np.float64], length_m: float
@@ -133,14 +124,33 @@ def end_point_log_densities(end_mean_m: NDArray[np.float64], end_cov_m2: NDArray
     ``N(x_j; end_mean, end_cov + s_j^2 I)``, a new target, whose position has the prior
     ``N(start wrist, length^2 I)``, gets ``N(end_mean; start wrist, end_cov + length^2 I)``.
     """
-    k = targets_m.shape[0]
-    out = np.empty(k + 1)
-    eye = np.eye(3)
-    for j in range(k):
-        out[j] = gaussian_log_density(targets_m[j], end_mean_m,
-                                      end_cov_m2 + target_std_m[j] ** 2 * eye)
-    out[k] = gaussian_log_density(end_mean_m, start_wrist_m, end_cov_m2 + length_m ** 2 * eye)
+    # Plain floats: a handful of 3x3 densities cost less than numpy's per-call overhead.
+    c = [[float(v) for v in row] for row in end_cov_m2]
+    m = [float(v) for v in end_mean_m]
+    out = np.empty(targets_m.shape[0] + 1)
+    for j, (point, spread) in enumerate(zip(targets_m.tolist(), target_std_m.tolist())):
+        out[j] = _log_density_3d([p - q for p, q in zip(point, m)], c, spread * spread)
+    out[-1] = _log_density_3d([p - float(q) for p, q in zip(m, start_wrist_m)], c,
+                              length_m * length_m)
     return out
+
+
+_LOG_2PI_3 = 3.0 * math.log(2.0 * math.pi)
+
+
+def _log_density_3d(d: list[float], cov: list[list[float]], extra: float) -> float:
+    """Return log N(d; 0, cov + extra I) for a 3-vector (closed-form cofactors)."""
+    a, b, c = cov[0][0] + extra, cov[0][1], cov[0][2]
+    e, f, i = cov[1][1] + extra, cov[1][2], cov[2][2] + extra
+    c00, c01, c02 = e * i - f * f, c * f - b * i, b * f - c * e
+    c11, c12, c22 = a * i - c * c, b * c - a * f, a * e - b * b
+    det = a * c00 + b * c01 + c * c02
+    if not det > 0.0:
+        return -math.inf
+    x0, x1, x2 = d
+    quad = (c00 * x0 * x0 + c11 * x1 * x1 + c22 * x2 * x2
+            + 2.0 * (c01 * x0 * x1 + c02 * x0 * x2 + c12 * x1 * x2))
+    return -0.5 * (quad / det + math.log(det) + _LOG_2PI_3)
 
 
 def direction_log_density(delta_m: NDArray[np.float64], direction: NDArray[np.float64],
@@ -226,16 +236,19 @@ def open_set_posterior(prior: NDArray[np.float64], evidence: NDArray[np.float64]
     if k == 0:
         return np.empty(0), 1.0
     p_new_prior = concentration / (n_reaches + concentration)
-    novelty = end_log + path_log
-    top = float(novelty.max())
-    known_mass = float(prior @ np.exp(novelty[:k] - top))
+    ends, paths, priors = end_log.tolist(), path_log.tolist(), prior.tolist()
+    novelty = [a + b for a, b in zip(ends, paths)]
+    top = max(novelty)
+    known_mass = sum(p * math.exp(v - top) for p, v in zip(priors, novelty[:k]))
     log_known = math.log(max(1.0 - p_new_prior, 1e-300)) + math.log(max(known_mass, 1e-300))
-    log_new = math.log(p_new_prior) + float(novelty[k]) - top
+    log_new = math.log(p_new_prior) + novelty[k] - top
     p_new = 1.0 / (1.0 + math.exp(min(log_known - log_new, 700.0)))
-    within = evidence * np.exp(end_log[:k] - end_log[:k].max())
-    total = float(within.sum())
-    within = within / total if total > 0.0 and math.isfinite(total) else prior / prior.sum()
-    return within, p_new
+    best = max(ends[:k])
+    within = [e * math.exp(v - best) for e, v in zip(evidence.tolist(), ends[:k])]
+    total = sum(within)
+    if total > 0.0 and math.isfinite(total):
+        return np.array(within) / total, p_new
+    return prior / prior.sum(), p_new
 
 
 class NewTargetFit:
@@ -274,33 +287,29 @@ class NewTargetFit:
         self.duration_s = float(weights @ durations_s)
         self.travel_m = float(weights @ travel_m)
 
-    def _end_blocks(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Per candidate the end (C, 3) m and its covariance (C, 3, 3) m^2."""
-        u = self.direction
-        outer = np.outer(u, u)
-        ends = self.start[2] + self.travel_all_m[:, None] * u
-        across = (self.scatter_rad * self.travel_all_m) ** 2
-        covs = (self.travel_var_m2[:, None, None] * outer
-                + across[:, None, None] * (np.eye(3) - outer))
-        return ends, covs
-
     def end_distribution(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Return the mean (3,) m and covariance (3, 3) m^2 of the wrist's end point."""
-        ends, covs = self._end_blocks()
-        w = self.weights
-        mean = w @ ends
-        spread = ends - mean
-        cov = (np.einsum('c,cij->ij', w, covs) + np.einsum('c,ci,cj->ij', w, spread, spread)
+        """Return the mean (3,) m and covariance (3, 3) m^2 of the wrist's end point.
+
+        The candidates' ends ``w_0 + D_c u`` moment-matched: along ``u`` the travel's
+        variance (within and between candidates), across it ``theta^2 E[D^2]``.
+        """
+        w, travel, u = self.weights, self.travel_all_m, self.direction
+        mean_travel = float(w @ travel)
+        var_travel = float(w @ self.travel_var_m2) + float(w @ (travel - mean_travel) ** 2)
+        across = self.scatter_rad ** 2 * float(w @ travel ** 2)
+        outer = np.outer(u, u)
+        cov = (var_travel * outer + across * (np.eye(3) - outer)
                + self.config.position_noise_m ** 2 * np.eye(3))
-        return mean, cov
+        return self.start[2] + mean_travel * u, cov
 
     def roll_out(self, times_s: NDArray[np.float64]
                  ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Return means (n, 3, 3) m and covariances (n, 3, 3, 3) m^2 at ``times_s`` (n,).
 
         Times in s since the onset, after the newest sample. Per candidate the wrist goes
-        from the newest sample to its end on the rest of its minimum-jerk profile (held past
-        its end); the candidates are moment-matched.
+        from the newest sample ``w`` to its end ``w_0 + D_c u`` on the rest of its
+        minimum-jerk profile (fraction ``f_c(t)``, held past its end): ``w + f_c g + f_c D_c
+        u`` with ``g = w_0 - w``; the candidates are moment-matched in closed form.
         """
         cfg = self.config
         tau0, durations, w = self.onset_phases, self.durations_s, self.weights
@@ -310,21 +319,30 @@ class NewTargetFit:
         p_now = normalised_profile(now_phase)
         fraction = ((normalised_profile(future) - p_now[:, None])
                     / np.maximum(1.0 - p_now[:, None], 1e-9))              # (C, n)
-        ends, end_covs = self._end_blocks()
+        travel = self.travel_all_m[:, None]
+        scaled = fraction * travel                                      # f_c D_c
+        mean_f = w @ fraction                                           # (n,)
+        mean_fd = w @ scaled
+        var_f = w @ fraction ** 2 - mean_f ** 2
+        var_fd = w @ scaled ** 2 - mean_fd ** 2
+        cov_f_fd = w @ (fraction * scaled) - mean_f * mean_fd
+        # The candidates' own end covariances carried by f_c^2.
+        along = w @ (fraction ** 2 * self.travel_var_m2[:, None])
+        across = self.scatter_rad ** 2 * (w @ (fraction ** 2 * travel ** 2))
+        u = self.direction
         wrist_now = self.now[2]
-        paths = wrist_now + fraction[:, :, None] * (ends - wrist_now)[:, None, :]   # (C, n, 3)
-        mean = np.einsum('c,cnj->nj', w, paths)
-        spread = paths - mean
-        cov = (np.einsum('c,cn,cij->nij', w, fraction ** 2, end_covs)
-               + np.einsum('c,cni,cnj->nij', w, spread, spread)
-               + cfg.position_noise_m ** 2 * np.eye(3))
-        n = times_s.size
-        means = np.empty((n, 3, 3))
-        covs = np.empty((n, 3, 3, 3))
+        g = self.start[2] - wrist_now
+        uu, gg, gu = np.outer(u, u), np.outer(g, g), np.outer(g, u)
         noise = cfg.position_noise_m ** 2 * np.eye(3)
-        for point, ratio in enumerate((cfg.shoulder_ratio, cfg.elbow_ratio, 1.0)):
-            means[:, point] = self.now[point] + ratio * (mean - wrist_now)
-            covs[:, point] = ratio ** 2 * cov + (1.0 - ratio ** 2) * noise
+        mean = wrist_now + mean_f[:, None] * g + mean_fd[:, None] * u
+        cov = (np.maximum(var_f, 0.0)[:, None, None] * gg
+               + cov_f_fd[:, None, None] * (gu + gu.T)
+               + (np.maximum(var_fd, 0.0) + along)[:, None, None] * uu
+               + across[:, None, None] * (np.eye(3) - uu) + noise)
+        ratios = np.array([cfg.shoulder_ratio, cfg.elbow_ratio, 1.0])
+        means = self.now[None] + ratios[None, :, None] * (mean - wrist_now)[:, None, :]
+        covs = ((ratios ** 2)[None, :, None, None] * cov[:, None]
+                + (1.0 - ratios ** 2)[None, :, None, None] * noise)
         return means, covs
 
 
@@ -435,6 +453,11 @@ class NewTargetModel:
         c = np.sqrt(np.minimum(onset_speed_mps * self.durations_s / (30.0 * self.length_m),
                                0.0625))
         self.onset_phases = 0.5 * (1.0 - np.sqrt(1.0 - 4.0 * c))
+        # Per candidate: phase rate (1 - tau0) / T, profile at the onset, travel per A.
+        self._rate = (1.0 - self.onset_phases) / self.durations_s
+        self._base = normalised_profile(self.onset_phases)[:, None]
+        self._span = 1.0 - self._base[:, 0]
+        self._prior_precision = 1.0 / habits.length_std_m ** 2
 
     def fit(self, elapsed_s: NDArray[np.float64], wrist_m: NDArray[np.float64],
             start: NDArray[np.float64], now: NDArray[np.float64]) -> NewTargetFit:
@@ -447,37 +470,37 @@ class NewTargetModel:
         person's lift at the travelled fraction.
         """
         cfg, habits = self.config, self.habits
-        along = np.linalg.norm(wrist_m - start[2], axis=1)              # (m,)
-        tau0 = self.onset_phases
-        phases = np.clip(tau0[:, None] + elapsed_s[None, :] / self.durations_s[:, None]
-                         * (1.0 - tau0[:, None]), 0.0, 1.0)
-        base = normalised_profile(tau0)
-        basis = normalised_profile(phases) - base[:, None]             # (C, m)
+        offsets = wrist_m - start[2]
+        along = np.sqrt(np.einsum('ij,ij->i', offsets, offsets))        # (m,)
+        tau0, span = self.onset_phases, self._span
+        phases = np.minimum(tau0[:, None] + self._rate[:, None] * elapsed_s[None, :], 1.0)
+        basis = phases ** 3 * (10.0 - 15.0 * phases + 6.0 * phases ** 2) - self._base
         # A real reach departs from the profile smoothly, so its samples' misfits are
         # correlated: the prefix counts as one observation with the misfit's variance.
         noise2 = cfg.profile_misfit_m ** 2 * along.size
-        prior_precision = 1.0 / habits.length_std_m ** 2
-        span = 1.0 - base                                              # travel = A * span
+        prior_precision = self._prior_precision
         # Prior on the travel D = A span: N(length, length_std^2).
-        precision = (basis ** 2).sum(axis=1) / noise2 + prior_precision * span ** 2
-        amplitude = ((basis @ along) / noise2
-                     + habits.length_m * span * prior_precision) / precision
-        residual = along[None, :] - amplitude[:, None] * basis
-        log_w = (-0.5 * (residual ** 2).sum(axis=1) / noise2
+        sum_bb = np.einsum('ij,ij->i', basis, basis)
+        sum_by = basis @ along
+        precision = sum_bb / noise2 + prior_precision * span ** 2
+        amplitude = (sum_by / noise2 + habits.length_m * span * prior_precision) / precision
+        # sum (y - A b)^2 = y.y - 2 A b.y + A^2 b.b, per candidate.
+        squares = float(along @ along) - 2.0 * amplitude * sum_by + amplitude ** 2 * sum_bb
+        log_w = (-0.5 * squares / noise2
                  - 0.5 * (amplitude * span - habits.length_m) ** 2 * prior_precision
                  - 0.5 * np.log(precision) + self.log_prior)
         weights = np.exp(log_w - log_w.max())
         weights /= weights.sum()
         travel = np.maximum(amplitude * span, float(along[-1]))
         delta = now[2] - start[2]
-        distance = float(np.linalg.norm(delta))
+        distance = math.sqrt(float(delta @ delta))
         fraction = min(distance / max(float(weights @ travel), 1e-9), 1.0)
         decay = math.exp(-cfg.lift_decay * fraction)
         if distance > 1e-9:
             heading = delta / distance - decay * habits.lift
         else:
             heading = -habits.lift
-        norm = float(np.linalg.norm(heading))
+        norm = math.sqrt(float(heading @ heading))
         direction = heading / norm if norm > 1e-9 else np.array([1.0, 0.0, 0.0])
         # Before any travel the direction is unknown: the scatter is capped at pi / 2.
         scatter = min(habits.lift_scatter_rad * decay, 0.5 * math.pi)
