@@ -109,13 +109,13 @@
       enabled: true
       # Scatter of b between people: the direction scatter added while b is not yet learned, rad,
       # >= 0
-      lift_between_rad: 0.7
+      lift_between_rad: 0.42
       # Decay of offset and scatter with the travelled fraction, >= 0
       lift_decay: 2.2
       # Prior b of the early direction offset u(0) - u_end, world frame
       lift_prior: [0.0, 0.0, 0.6]
       # Least theta of the angular scatter of u(0) around u_end + b, b the person's own, rad, > 0
-      lift_scatter_prior_rad: 0.4
+      lift_scatter_prior_rad: 0.3
       # Candidate durations of the new-target component, >= 2
       n_durations: 9
       # Prior angular scatter of a reach around its target's mean path at the same distance, at

@@ -62,17 +62,20 @@ class NewTargetConfig:
                                    low_open=True)
     # Early in a reach the hand lifts: the displacement direction u(f) at a fraction f of
     # the travel departs from the final direction u_end by b exp(-decay f) on average (the
-    # lift, b up to 0.6 towards +z on UE-ADL) with an angular scatter theta exp(-decay f).
+    # lift: b 0.54-0.62 towards +z, decay 1.9-2.5 in leave-one-subject-out fits on UE-ADL)
+    # with an angular scatter theta exp(-decay f).
     # Both are fitted per person from the reaches seen (b's vertical part only); these
     # priors are worth one reach.
     lift_prior: tuple[float, ...] = setting((0.0, 0.0, 0.6), 'Prior b of the early '
                                             'direction offset u(0) - u_end, world frame')
-    lift_scatter_prior_rad: float = setting(0.4, 'Least theta of the angular scatter of u(0) '
+    # 0.3 and 0.42: leave-one-subject-out fits of the within- and between-person scatter
+    # (bench/bench_reach_direction.py: 0.29-0.32 and 0.40-0.44 over the folds), also the
+    # open-world evaluation's choice in 7 of 8 folds (bench/bench_open_world.py).
+    lift_scatter_prior_rad: float = setting(0.3, 'Least theta of the angular scatter of u(0) '
                                                  "around u_end + b, b the person's own",
                                             unit='rad', low=0.0, low_open=True)
-    # sqrt(0.8^2 - 0.4^2): the scatter of u(0) around u_end + prior b is 0.8 rad.
-    lift_between_rad: float = setting(0.7, 'Scatter of b between people: the direction '
-                                           'scatter added while b is not yet learned',
+    lift_between_rad: float = setting(0.42, 'Scatter of b between people: the direction '
+                                            'scatter added while b is not yet learned',
                                       unit='rad', low=0.0)
     # Repetitions to one target set off along nearly the same path; 0.15 was chosen
     # leave-one-subject-out from 0.15, 0.25, 0.35 (bench/bench_open_world.py).
