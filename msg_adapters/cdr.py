@@ -7,6 +7,11 @@ once by rclpy itself, with a distinct sentinel in every field that changes; late
 messages copy those bytes and write the new values at the sentinels' offsets with numpy.
 Only numbers change, so the byte layout (string lengths, sequence sizes, alignment) is
 the template's.
+
+The serializer leaves alignment padding uninitialised, so padding may hold bytes of an
+earlier message, sentinels included. Each template therefore draws fresh random sentinels
+(a pattern of an earlier template cannot match) and is rebuilt with new ones should a
+pattern still be found more than once.
 """
 
 from __future__ import annotations
@@ -18,18 +23,34 @@ from msg_adapters.errors import MessageError
 from msg_adapters.stamps import NS_PER_S
 
 
-_DOUBLE_SENTINEL_BITS = 0x7FE1_2345_0000_0000
-_INT_SENTINEL = 0x5A5A_0000
+# Sentinel doubles: exponent 0x7FE (finite, about 1e308, no real field holds it), 20
+# random bits, then the index; sentinel ints: 0x4 in the top bits, 17 random bits, then a
+# 12-bit index (a stamp's sec or nanosec).
+_DOUBLE_SENTINEL_BITS = 0x7FE0_0000_0000_0000
+_INT_SENTINEL = 0x4000_0000
+_MAX_INT_SENTINELS = 1 << 12
+_ATTEMPTS = 5
+_RNG = np.random.default_rng()
+# The current template's sentinel bases (redrawn for every template).
+_bases = [_DOUBLE_SENTINEL_BITS, _INT_SENTINEL]
+
+
+def _draw_sentinel_bases() -> None:
+    _bases[0] = _DOUBLE_SENTINEL_BITS | (int(_RNG.integers(1, 1 << 20)) << 32)
+    _bases[1] = _INT_SENTINEL | (int(_RNG.integers(1, 1 << 17)) << 12)
 
 
 def double_sentinel(i: int) -> float:
-    """Return the i-th sentinel double: a finite value no real field holds."""
-    return float(np.array(_DOUBLE_SENTINEL_BITS + i, dtype=np.uint64).view(np.float64))
+    """Return the i-th sentinel double of the template being built."""
+    return float(np.array(_bases[0] + i, dtype=np.uint64).view(np.float64))
 
 
 def int_sentinel(i: int) -> int:
-    """Return the i-th sentinel of a 32-bit integer field (a stamp's sec or nanosec)."""
-    return _INT_SENTINEL + i
+    """Return the i-th sentinel of a 32-bit integer field of the template being built."""
+    if not 0 <= i < _MAX_INT_SENTINELS:
+        msg = f'serialized template: expected fewer than {_MAX_INT_SENTINELS} int fields'
+        raise MessageError(msg)
+    return _bases[1] + i
 
 
 class _SerializedTemplate:
@@ -40,7 +61,7 @@ class _SerializedTemplate:
         data = serialize_message(msg)
         self.data = np.frombuffer(data, dtype=np.uint8)
         offsets = []
-        for pattern in ([np.array(_DOUBLE_SENTINEL_BITS + i, dtype='<u8').tobytes()
+        for pattern in ([np.array(_bases[0] + i, dtype='<u8').tobytes()
                          for i in range(n_doubles)]
                         + [np.array(int_sentinel(i), dtype='<u4').tobytes()
                            for i in range(n_ints)]):
@@ -78,7 +99,15 @@ def serialized_template(key: tuple, build) -> _SerializedTemplate:
     if template is None:
         if len(_TEMPLATES) >= _MAX_TEMPLATES:   # bounded: shapes rarely change
             _TEMPLATES.clear()
-        template = _TEMPLATES[key] = _SerializedTemplate(*build())
+        for attempt in range(_ATTEMPTS):
+            _draw_sentinel_bases()
+            try:
+                template = _SerializedTemplate(*build())
+                break
+            except MessageError:
+                if attempt == _ATTEMPTS - 1:
+                    raise
+        _TEMPLATES[key] = template
     return template
 
 

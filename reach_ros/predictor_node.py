@@ -32,6 +32,7 @@ process, never on the executor thread. A bad message is logged (throttled), coun
 from __future__ import annotations
 
 from collections import Counter, deque
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 import gc
 import math
@@ -332,7 +333,7 @@ class PredictorNode(Node):
             # poses first): out with them now, still after this distribution.
             self.secondary_flushed += len(self._secondary)
             while self._secondary:
-                self._secondary.popleft()()
+                self._publish_secondary(self._secondary.popleft())
         # The rest of this prediction's topics go out from a zero-period timer (see
         # _publish_next_secondary): a pose that arrives meanwhile is handled first.
         now = time.monotonic()
@@ -375,9 +376,18 @@ class PredictorNode(Node):
         """
         deadline = time.perf_counter() + _SECONDARY_SLICE_S
         while self._secondary and time.perf_counter() < deadline:
-            self._secondary.popleft()()
+            self._publish_secondary(self._secondary.popleft())
         if not self._secondary:
             self._secondary_timer.cancel()
+
+    def _publish_secondary(self, publish: Callable[[], None]) -> None:
+        """Publish one secondary topic; a message that cannot be built is counted, not fatal."""
+        try:
+            publish()
+        except MessageError as err:
+            self.dropped['secondary_unpublished'] += 1
+            self.get_logger().warning(f'secondary topic not published: {err}',
+                                      throttle_duration_sec=5.0)
 
     def _publish_converged(self, movement) -> None:
         # converged/2: the worker learns this arm's model with this arm's anthropometrics.

@@ -104,3 +104,17 @@ def test_pose_sample_from_serialized_reads_what_the_message_holds():
     for broken in (data[:40], b'\x00\x00' + data[2:], b'', 'text'):
         with pytest.raises(MessageError, match='expected (a little-endian CDR|serialized bytes)'):
             pose_sample_from_serialized(broken)
+
+
+def test_templates_of_many_shapes_build_although_padding_holds_old_sentinels():
+    """Serialized padding is uninitialised; it once held earlier templates' sentinels.
+
+    Before the sentinels were drawn afresh per template, 10-31 of these 59 marker shapes
+    failed in one process (a sentinel found twice); now every one builds and fills.
+    """
+    from msg_adapters.markers import serialized_marker_array_from_distribution
+    for n_steps in range(1, 60):
+        data = serialized_marker_array_from_distribution(
+            1.0, 'world', np.zeros((n_steps, 3, 3)) + 0.1,
+            np.broadcast_to(np.eye(3) * 0.01, (n_steps, 3, 3, 3)).copy())
+        assert isinstance(data, bytes) and len(data) > 0
