@@ -208,13 +208,10 @@ def path_angle_rad(wrist_m: NDArray[np.float64], table: DirectionTable, decay: f
     direction is compared with ``table``'s at the same distance and the angle multiplied by
     ``exp(decay f)`` (the scatter's decay with the travel, as the evidence assumes).
     """
-    offsets = wrist_m - wrist_m[0]
-    distances = np.linalg.norm(offsets, axis=1)
-    total = float(distances[-1])
-    if total <= 1e-6:
+    travel = _travel_rows(wrist_m)
+    if travel is None:
         return 0.0
-    rows = np.minimum(np.searchsorted(np.maximum.accumulate(distances), _LIFT_FRACTIONS * total),
-                      distances.size - 1)
+    offsets, distances, rows = travel
     squares = []
     for fraction, row in zip(_LIFT_FRACTIONS, rows):
         u = offsets[row] / max(float(distances[row]), 1e-12)
@@ -378,19 +375,32 @@ class ReachHabits:
 _LIFT_FRACTIONS = np.array([0.05, 0.1, 0.2, 0.3, 0.5, 0.7])
 
 
-def direction_offsets(wrist_m: NDArray[np.float64]) -> NDArray[np.float64] | None:
-    """Return ``u(f) - u_end`` (6, 3) at the travelled fractions of a reach's wrist (n, 3).
+def _travel_rows(wrist_m: NDArray[np.float64]) -> tuple[NDArray, NDArray, NDArray] | None:
+    """Return a reach's offsets (n, 3), distances (n,) and rows at the travelled fractions.
 
-    None for a reach without travel.
+    ``wrist_m`` (n, 3) m; the rows (6,) are the first reaching each fraction of the total
+    travel. None for a reach without travel.
     """
     offsets = wrist_m - wrist_m[0]
     distances = np.linalg.norm(offsets, axis=1)
     total = float(distances[-1])
     if total <= 1e-6:
         return None
-    u_end = offsets[-1] / total
     rows = np.minimum(np.searchsorted(np.maximum.accumulate(distances), _LIFT_FRACTIONS * total),
                       distances.size - 1)
+    return offsets, distances, rows
+
+
+def direction_offsets(wrist_m: NDArray[np.float64]) -> NDArray[np.float64] | None:
+    """Return ``u(f) - u_end`` (6, 3) at the travelled fractions of a reach's wrist (n, 3).
+
+    None for a reach without travel.
+    """
+    travel = _travel_rows(wrist_m)
+    if travel is None:
+        return None
+    offsets, distances, rows = travel
+    u_end = offsets[-1] / float(distances[-1])
     return offsets[rows] / np.maximum(distances[rows], 1e-12)[:, None] - u_end
 
 
